@@ -1,0 +1,39 @@
+//! `joyra`: the command line. Parse → run → map errors to an exit code, once, here.
+//! Each subcommand's arguments and behaviour live in the crate that owns the work; this file
+//! only composes them.
+
+use clap::{Parser, Subcommand};
+
+/// joyra: train and ship a JoyAI-RA-style vision-language-action policy.
+#[derive(Parser)]
+#[command(name = "joyra", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Print the parameter counts of the named model configs.
+    Model,
+}
+
+fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result: anyhow::Result<()> = match cli.command {
+        Command::Model => Ok(()),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

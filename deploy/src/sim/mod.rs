@@ -1,0 +1,3 @@
+//! The simulated G1 world.
+
+pub mod scene;

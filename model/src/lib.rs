@@ -6,3 +6,4 @@
 //! depend on the sampler, checkpoint, deploy, worker or coordinator crates.
 
 pub mod action_space;
+pub mod batch;

@@ -1,0 +1,30 @@
+//! The model's input: one [`Example`] per sample, already tokenized and normalised. The
+//! tokenizers (`crate::tokens`) build it from raw samples; the model (`crate::vla`) consumes it.
+//! Nothing here knows about files or sources.
+
+/// One training or inference example, in the model's own terms.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Example {
+    /// One image per camera view, each `3 × image_size × image_size` f32, CHW, scaled to [-1, 1].
+    pub images: Vec<Vec<f32>>,
+    /// Prefix tokens (the instruction, and for VQA the question), ids in the joint vocabulary.
+    /// Images and prefix attend to each other bidirectionally.
+    pub prefix_tokens: Vec<u32>,
+    /// Output tokens, causal, trained by next-token prediction: the subtask text, then (stage 1)
+    /// FAST action tokens, or a VQA answer. Starts with BOS and ends with EOS where the
+    /// tokenizer says so.
+    pub target_tokens: Vec<u32>,
+    /// NLL weight per entry of `target_tokens` (the loss mask M): 1.0 counts, 0.0 does not.
+    pub target_mask: Vec<f32>,
+    /// How many leading `target_tokens` (the subtask text) the action expert may see; FAST
+    /// tokens after them are never visible to the expert.
+    pub expert_visible_targets: usize,
+    /// State s_t, normalised, `ACTION_DIM` values.
+    pub state: Vec<f32>,
+    /// Normalised action chunk a_{t:t+H}, `H × ACTION_DIM`, row-major; empty when the sample
+    /// has no actions (web VQA), in which case no flow-matching loss is taken.
+    pub actions: Vec<f32>,
+    /// Flow-matching mask, same shape as `actions`: 1.0 where the dimension is realised by the
+    /// embodiment AND the step lies inside the episode, else 0.0.
+    pub action_mask: Vec<f32>,
+}

@@ -1,3 +1,11 @@
 //! The simulated G1 world.
 
 pub mod scene;
+
+pub mod embodiment;
+pub mod ik;
+pub mod kinematics;
+pub mod robot;
+
+/// The fixed control rate of every simulated robot, Hz (one `Env::step` is 1/20 s).
+pub const CONTROL_HZ: f64 = 20.0;

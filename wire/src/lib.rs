@@ -224,7 +224,8 @@ impl Default for ZenohSettings {
 impl ZenohSettings {
     /// Renders the settings as a zenoh JSON5 configuration (`zenoh::Config::from_json5`).
     /// Gossip scouting follows multicast: off unless asked for, so only the listed endpoints
-    /// connect. An empty `listen` leaves zenoh's default listener (an ephemeral port).
+    /// connect. An empty `listen` means no listener at all (an embedded, local-only session,
+    /// or one that only connects out).
     pub fn to_json5(&self) -> String {
         let mode = match self.mode {
             ZenohMode::Peer => "peer",
@@ -239,13 +240,10 @@ impl ZenohSettings {
             self.multicast_scouting,
             self.lease_ms.max(100),
         );
-        if !self.listen.is_empty() {
-            cfg.push_str(&format!(
-                ", listen: {{ endpoints: {} }}",
-                list(&self.listen)
-            ));
-        }
-        cfg.push_str(" }");
+        cfg.push_str(&format!(
+            ", listen: {{ endpoints: {} }} }}",
+            list(&self.listen)
+        ));
         cfg
     }
 }
@@ -562,7 +560,8 @@ pub struct RunStage {
     /// stage's final one when starting stages 2 and 3, none for a fresh stage 1. The worker
     /// takes the step, sampler and optimiser state from its manifest.
     pub resume_from: Option<PathBuf>,
-    /// The job's run directory: rank 0 writes `metrics.jsonl` there.
+    /// The job's run directory (the coordinator writes `metrics.jsonl` and plots there from
+    /// the [`EventKind::Step`] reports; a worker may put its own files under it).
     pub run_dir: PathBuf,
     /// No collective may wait longer than this for a peer before failing the step.
     pub collective_deadline_ms: u64,
@@ -626,8 +625,8 @@ pub enum WorkerReply {
     },
 }
 
-/// Metrics of one completed step, as rank 0 reports them (and writes them to
-/// `metrics.jsonl`, one object per line).
+/// Metrics of one completed step, as rank 0 reports them; the coordinator appends them to
+/// `<run_dir>/metrics.jsonl`, one object per line.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StepMetrics {
     /// The stage.
@@ -689,7 +688,8 @@ pub enum EventKind {
         /// The committed checkpoint directory.
         path: PathBuf,
     },
-    /// The stage's last step is done and its final checkpoint committed (rank 0 only).
+    /// The stage's last step is done and its final checkpoint committed (every rank reports
+    /// it when its run ends; the coordinator acts on rank 0's).
     StageDone {
         /// The stage.
         stage: u8,
@@ -716,6 +716,38 @@ pub enum EventKind {
         /// The text.
         text: String,
     },
+}
+
+/// Why a stage run ended without finishing.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum RunError {
+    /// It was asked to stop ([`WorkerCommand::Stop`]) and did, without a checkpoint.
+    #[error("stopped")]
+    Stopped,
+    /// It failed in a way a re-formed group may not (a peer lost, a collective deadline).
+    #[error("{0}")]
+    Retryable(String),
+    /// It failed in a way a retry would repeat (bad data, a plan it cannot run).
+    #[error("{0}")]
+    Fatal(String),
+}
+
+/// One rank's training of one stage, as the worker crate implements it and the worker agent
+/// (the process that speaks this protocol) drives it. Pure interface: no I/O here.
+pub trait StageRunner: Send {
+    /// Runs `order` from its resume point (`order.resume_from`'s step, or 0) to the stage's
+    /// last step. Calls `report` with [`EventKind::Started`], then (rank 0) each
+    /// [`EventKind::Step`] and [`EventKind::Checkpoint`]; returns the stage's final
+    /// checkpoint (rank 0; other ranks return the path rank 0 commits to). Must look at
+    /// `stop` at least once per step and between collective waits, and return
+    /// [`RunError::Stopped`] soon after it is set.
+    fn run_stage(
+        &mut self,
+        order: &RunStage,
+        stop: &std::sync::atomic::AtomicBool,
+        report: &mut dyn FnMut(EventKind),
+    ) -> Result<PathBuf, RunError>;
 }
 
 #[cfg(test)]

@@ -3,3 +3,7 @@
 //! within a host, zenoh across hosts), so that every rank holds the same parameter bits.
 //!
 //! It must not schedule jobs or own membership decisions: the coordinator does that.
+#![deny(missing_docs)]
+
+pub mod collective;
+pub mod peer;

@@ -5,4 +5,6 @@
 //! It must not contain the training loop: the robot runtime never pulls in the worker or the
 //! coordinator.
 
+pub mod cli;
+pub mod datagen;
 pub mod sim;

@@ -10,7 +10,7 @@
 //! Locations use the tokens engineer's [`LocationTokenizer`] (its default bins), on
 //! coordinates normalised by the image size: points are object centres projected through the
 //! camera intrinsics and extrinsics; boxes are the projection of each part's bounding box,
-//! clipped to the image. An object counts as visible when at least [`MIN_VISIBLE_PX`] pixels
+//! clipped to the image. An object counts as visible when at least [`min_visible_px`] pixels
 //! of the id buffer show it (so occlusion by the robot counts).
 //!
 //! Web episodes carry no action supervision: their mask is all false.
@@ -34,8 +34,13 @@ use crate::sim::CONTROL_HZ;
 
 /// Views per episode.
 pub const VIEWS: usize = 3;
-/// Pixels an object must cover to count as visible.
-pub const MIN_VISIBLE_PX: usize = 6;
+/// Pixels an object must cover to count as visible, per 1024 pixels of image (at least 1).
+pub const MIN_VISIBLE_PX_PER_1024: usize = 2;
+
+/// Pixels an object must cover to count as visible in a `width`×`height` image.
+pub fn min_visible_px(width: u32, height: u32) -> usize {
+    (width as usize * height as usize * MIN_VISIBLE_PX_PER_1024 / 1024).max(1)
+}
 /// Points of an end-effector trajectory answer.
 pub const TRAJECTORY_POINTS: usize = 8;
 /// Ticks between trajectory points.
@@ -144,10 +149,11 @@ pub fn seen_objects(renderer: &mut Renderer, tick: &Tick, camera: &Camera) -> (V
             }
         }
     }
+    let min_px = min_visible_px(camera.width, camera.height);
     let seen = counts
         .iter()
         .enumerate()
-        .filter(|(_, &n)| n >= MIN_VISIBLE_PX)
+        .filter(|(_, &n)| n >= min_px)
         .filter_map(|(i, &n)| {
             let (centre, bbox) = place_of(camera, &tick.objects[i].primitives)?;
             Some(Seen { object: i, pixels: n, centre, bbox })

@@ -6,3 +6,6 @@
 //! samples and (seed, stage, step) into batches, nothing more.
 
 pub mod episode;
+pub mod mcap_io;
+
+pub use mcap_io::{EpisodeFile, EpisodeWriter, McapIoError, WriterOptions};

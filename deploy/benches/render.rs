@@ -42,26 +42,47 @@ fn task_sized_scene() -> Scene {
     let mut p = Vec::new();
     let solid = Surface::Solid;
     p.push(Primitive {
-        shape: Shape::Box { half_extents: Vector3::new(0.4, 0.7, 0.02) },
+        shape: Shape::Box {
+            half_extents: Vector3::new(0.4, 0.7, 0.02),
+        },
         world_from_shape: Isometry3::translation(0.52, 0.0, -0.02),
-        surface: Surface::Checker { a: [0.7, 0.6, 0.45], b: [0.5, 0.4, 0.3], cell: 0.08 },
+        surface: Surface::Checker {
+            a: [0.7, 0.6, 0.45],
+            b: [0.5, 0.4, 0.3],
+            cell: 0.08,
+        },
     });
     p.push(Primitive {
-        shape: Shape::Box { half_extents: Vector3::new(0.02, 1.5, 1.0) },
+        shape: Shape::Box {
+            half_extents: Vector3::new(0.02, 1.5, 1.0),
+        },
         world_from_shape: Isometry3::translation(1.3, 0.0, 0.3),
-        surface: Surface::Noise { base: [0.8, 0.8, 0.85], amplitude: 0.2, cell: 0.1, seed: 7 },
+        surface: Surface::Noise {
+            base: [0.8, 0.8, 0.85],
+            amplitude: 0.2,
+            cell: 0.1,
+            seed: 7,
+        },
     });
     for i in 0..10 {
         let x = 0.3 + 0.05 * i as f64;
         let y = -0.35 + 0.07 * i as f64;
         let shape = match i % 3 {
-            0 => Shape::Box { half_extents: Vector3::new(0.03, 0.04, 0.025) },
-            1 => Shape::Cylinder { radius: 0.035, half_height: 0.05 },
+            0 => Shape::Box {
+                half_extents: Vector3::new(0.03, 0.04, 0.025),
+            },
+            1 => Shape::Cylinder {
+                radius: 0.035,
+                half_height: 0.05,
+            },
             _ => Shape::Sphere { radius: 0.03 },
         };
         p.push(Primitive {
             shape,
-            world_from_shape: Isometry3::new(Vector3::new(x, y, 0.05), Vector3::new(0.0, 0.0, 0.3 * i as f64)),
+            world_from_shape: Isometry3::new(
+                Vector3::new(x, y, 0.05),
+                Vector3::new(0.0, 0.0, 0.3 * i as f64),
+            ),
             surface: solid([0.2 + 0.07 * i as f32, 0.5, 0.9 - 0.08 * i as f32]),
         });
     }
@@ -73,7 +94,10 @@ fn task_sized_scene() -> Scene {
             let shape = if j % 2 == 0 {
                 Shape::Sphere { radius: 0.035 }
             } else {
-                Shape::Cylinder { radius: 0.03, half_height: 0.05 }
+                Shape::Cylinder {
+                    radius: 0.03,
+                    half_height: 0.05,
+                }
             };
             p.push(Primitive {
                 shape,
@@ -85,7 +109,11 @@ fn task_sized_scene() -> Scene {
     Scene {
         primitives: p,
         background: [0.9, 0.92, 0.95],
-        light: Light { direction: Vector3::new(0.3, 0.2, -1.0), ambient: 0.45, diffuse: 0.6 },
+        light: Light {
+            direction: Vector3::new(0.3, 0.2, -1.0),
+            ambient: 0.45,
+            diffuse: 0.6,
+        },
     }
 }
 
@@ -114,28 +142,52 @@ fn fps(scene: &Scene, camera: &Camera, frames: usize, batches: usize) -> f64 {
 
 fn main() {
     let scene = task_sized_scene();
-    let empty = Scene { primitives: Vec::new(), ..scene.clone() };
-    println!("renderer, one core, {} primitives; median of 7 batches", scene.primitives.len());
-    println!("{:>9} {:>12} {:>16} {:>8}", "size", "frames/s", "clear-only fps", "ratio");
+    let empty = Scene {
+        primitives: Vec::new(),
+        ..scene.clone()
+    };
+    println!(
+        "renderer, one core, {} primitives; median of 7 batches",
+        scene.primitives.len()
+    );
+    println!(
+        "{:>9} {:>12} {:>16} {:>8}",
+        "size", "frames/s", "clear-only fps", "ratio"
+    );
     for size in [64u32, 128, 224] {
         let cam = head_camera(size);
         let n = (200_000 / (size as usize * size as usize / 16)).max(20);
         let f = fps(&scene, &cam, n, 7);
         let c = fps(&empty, &cam, n * 4, 7);
-        println!("{:>9} {:>12.0} {:>16.0} {:>8.2}", format!("{size}x{size}"), f, c, c / f);
+        println!(
+            "{:>9} {:>12.0} {:>16.0} {:>8.2}",
+            format!("{size}x{size}"),
+            f,
+            c,
+            c / f
+        );
     }
     println!();
     println!("generation, one core, 64x64 head camera, seed 0");
-    println!("{:>7} {:>9} {:>8} {:>10} {:>13}", "source", "episodes", "frames", "seconds", "episodes/min");
+    println!(
+        "{:>7} {:>9} {:>8} {:>10} {:>13}",
+        "source", "episodes", "frames", "seconds", "episodes/min"
+    );
     for source in Source::ALL {
         let dir = match tempfile::tempdir() {
             Ok(d) => d,
             Err(e) => {
-                println!("{:>7} cannot make a temporary directory: {e}", source.name());
+                println!(
+                    "{:>7} cannot make a temporary directory: {e}",
+                    source.name()
+                );
                 continue;
             }
         };
-        let opts = GenerateOptions::new(source, dir.path().to_path_buf()).episodes(2).tasks_all().progress(false);
+        let opts = GenerateOptions::new(source, dir.path().to_path_buf())
+            .episodes(2)
+            .tasks_all()
+            .progress(false);
         let t = Instant::now();
         match datagen::generate(&opts) {
             Ok(report) => {

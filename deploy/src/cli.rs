@@ -132,16 +132,31 @@ pub fn render_frame(args: &RenderArgs) -> Result<(u32, u32, Vec<u8>), DatagenErr
     let setting = Setting::from_name(&args.setting)?;
     check_image_size(args.size)?;
     let embodiment = parse_embodiment(&args.embodiment)?;
-    let tick = initial_tick(&args.task, setting, args.seed, embodiment, args.size, args.camera != "head")?;
-    let camera = tick.cameras.iter().find(|c| c.name == args.camera).ok_or_else(|| DatagenError::BadOption {
-        option: "--camera",
-        reason: format!(
-            "{} has no camera {:?}; it has: {}",
-            embodiment.name(),
-            args.camera,
-            tick.cameras.iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join(", ")
-        ),
-    })?;
+    let tick = initial_tick(
+        &args.task,
+        setting,
+        args.seed,
+        embodiment,
+        args.size,
+        args.camera != "head",
+    )?;
+    let camera = tick
+        .cameras
+        .iter()
+        .find(|c| c.name == args.camera)
+        .ok_or_else(|| DatagenError::BadOption {
+            option: "--camera",
+            reason: format!(
+                "{} has no camera {:?}; it has: {}",
+                embodiment.name(),
+                args.camera,
+                tick.cameras
+                    .iter()
+                    .map(|c| c.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        })?;
     let mut rgb = Vec::new();
     Renderer::new().render_into(&tick.scene, camera, &mut rgb);
     Ok((camera.width, camera.height, rgb))
@@ -162,26 +177,42 @@ const SHEET_GAP_PX: u32 = 2;
 pub fn contact_sheet(size: u32, seeds: u64) -> Result<(u32, u32, Vec<u8>), DatagenError> {
     check_image_size(size)?;
     if !(1..=8).contains(&seeds) {
-        return Err(DatagenError::BadOption { option: "--seeds", reason: format!("{seeds} is outside 1..=8") });
+        return Err(DatagenError::BadOption {
+            option: "--seeds",
+            reason: format!("{seeds} is outside 1..=8"),
+        });
     }
     let cols = 2 * seeds as u32;
     let rows = TASKS.len() as u32;
-    let (w, h) = (cols * size + (cols + 1) * SHEET_GAP_PX, rows * size + (rows + 1) * SHEET_GAP_PX);
+    let (w, h) = (
+        cols * size + (cols + 1) * SHEET_GAP_PX,
+        rows * size + (rows + 1) * SHEET_GAP_PX,
+    );
     let mut sheet = vec![255u8; (w * h * 3) as usize];
     let mut renderer = Renderer::new();
     let mut tile = Vec::new();
     for (r, task) in TASKS.iter().enumerate() {
         for c in 0..cols {
-            let setting = if c < seeds as u32 { Setting::Easy } else { Setting::Hard };
+            let setting = if c < seeds as u32 {
+                Setting::Easy
+            } else {
+                Setting::Hard
+            };
             let seed = (c as u64) % seeds;
             let tick = initial_tick(task, setting, seed, Embodiment::G1Gripper, size, false)?;
-            let Some(cam) = tick.cameras.first() else { continue };
+            let Some(cam) = tick.cameras.first() else {
+                continue;
+            };
             renderer.render_into(&tick.scene, cam, &mut tile);
-            let (x0, y0) = (SHEET_GAP_PX + c * (size + SHEET_GAP_PX), SHEET_GAP_PX + r as u32 * (size + SHEET_GAP_PX));
+            let (x0, y0) = (
+                SHEET_GAP_PX + c * (size + SHEET_GAP_PX),
+                SHEET_GAP_PX + r as u32 * (size + SHEET_GAP_PX),
+            );
             for y in 0..size {
                 let src = (y * size * 3) as usize;
                 let dst = (((y0 + y) * w + x0) * 3) as usize;
-                sheet[dst..dst + (size * 3) as usize].copy_from_slice(&tile[src..src + (size * 3) as usize]);
+                sheet[dst..dst + (size * 3) as usize]
+                    .copy_from_slice(&tile[src..src + (size * 3) as usize]);
             }
         }
     }
@@ -192,7 +223,10 @@ pub fn contact_sheet(size: u32, seeds: u64) -> Result<(u32, u32, Vec<u8>), Datag
 pub fn run_contact_sheet(args: &ContactSheetArgs) -> Result<PathBuf, DatagenError> {
     let (w, h, rgb) = contact_sheet(args.size, args.seeds)?;
     if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|source| DatagenError::Output { path: dir.to_path_buf(), source })?;
+        std::fs::create_dir_all(dir).map_err(|source| DatagenError::Output {
+            path: dir.to_path_buf(),
+            source,
+        })?;
     }
     write_png(&args.out, w, h, &rgb)?;
     Ok(args.out.clone())
@@ -210,7 +244,9 @@ pub fn run_sim(args: &SimArgs) -> Result<(), DatagenError> {
 
 /// The generation options of `joyra data generate`'s arguments, validated.
 pub fn generate_options(args: &GenerateArgs) -> Result<GenerateOptions, DatagenError> {
-    let source = Source::from_name(&args.source).ok_or_else(|| DatagenError::UnknownSource { name: args.source.clone() })?;
+    let source = Source::from_name(&args.source).ok_or_else(|| DatagenError::UnknownSource {
+        name: args.source.clone(),
+    })?;
     let settings = match args.setting.as_str() {
         "both" => Setting::ALL.to_vec(),
         s => vec![Setting::from_name(s)?],
@@ -218,10 +254,17 @@ pub fn generate_options(args: &GenerateArgs) -> Result<GenerateOptions, DatagenE
     let tasks: Vec<String> = if args.tasks.trim() == "all" {
         Vec::new()
     } else {
-        args.tasks.split(',').map(|t| t.trim().to_string()).filter(|t| !t.is_empty()).collect()
+        args.tasks
+            .split(',')
+            .map(|t| t.trim().to_string())
+            .filter(|t| !t.is_empty())
+            .collect()
     };
     if tasks.is_empty() && args.tasks.trim() != "all" {
-        return Err(DatagenError::BadOption { option: "--tasks", reason: "no task named; use a,b or all".into() });
+        return Err(DatagenError::BadOption {
+            option: "--tasks",
+            reason: "no task named; use a,b or all".into(),
+        });
     }
     let mut opts = GenerateOptions::new(source, args.out.clone());
     opts.tasks = tasks;

@@ -5,7 +5,9 @@
 use std::path::Path;
 
 use joyra_deploy::cli::{generate_options, GenerateArgs};
-use joyra_deploy::datagen::{self, file_path, generate_one, DatagenError, GenerateOptions, Setting};
+use joyra_deploy::datagen::{
+    self, file_path, generate_one, DatagenError, GenerateOptions, Setting,
+};
 use joyra_model::action_space::{Embodiment, RIGHT_GRIPPER, RIGHT_HAND};
 use joyra_sampler::episode::Source;
 use joyra_sampler::mcap_io::EpisodeFile;
@@ -25,7 +27,10 @@ fn opts(source: Source, dir: &Path, task: &str) -> GenerateOptions {
 #[test]
 fn same_seed_gives_the_same_bytes_for_every_source() {
     for source in Source::ALL {
-        let (a, b) = (tempfile::tempdir().expect("dir"), tempfile::tempdir().expect("dir"));
+        let (a, b) = (
+            tempfile::tempdir().expect("dir"),
+            tempfile::tempdir().expect("dir"),
+        );
         let ra = datagen::generate(&opts(source, a.path(), "mouse")).expect("generate");
         datagen::generate(&opts(source, b.path(), "mouse")).expect("generate");
         assert_eq!(ra.files.len(), 1);
@@ -52,7 +57,11 @@ fn the_sampler_reads_back_what_was_generated() {
         let made = generate_one(source, "cup", Setting::Hard, 5, &o).expect("generate");
         assert_eq!(read.len(), made.len(), "{source:?}");
         for (r, m) in read.iter().zip(&made) {
-            assert!(r == &m.episode, "{source:?}: episode {} differs after the round trip", m.episode.meta.episode_id);
+            assert!(
+                r == &m.episode,
+                "{source:?}: episode {} differs after the round trip",
+                m.episode.meta.episode_id
+            );
         }
         assert_eq!(report.episodes, made.len());
     }
@@ -61,9 +70,23 @@ fn the_sampler_reads_back_what_was_generated() {
 #[test]
 fn sim_source_has_three_embodiments_with_their_masks_and_rendered_cameras() {
     let dir = tempfile::tempdir().expect("dir");
-    let eps = generate_one(Source::Sim, "headphones", Setting::Easy, 1, &opts(Source::Sim, dir.path(), "headphones")).expect("gen");
+    let eps = generate_one(
+        Source::Sim,
+        "headphones",
+        Setting::Easy,
+        1,
+        &opts(Source::Sim, dir.path(), "headphones"),
+    )
+    .expect("gen");
     let kinds: Vec<Embodiment> = eps.iter().map(|g| g.episode.meta.embodiment).collect();
-    assert_eq!(kinds, vec![Embodiment::G1Gripper, Embodiment::G1Dexterous, Embodiment::SingleArmGripper]);
+    assert_eq!(
+        kinds,
+        vec![
+            Embodiment::G1Gripper,
+            Embodiment::G1Dexterous,
+            Embodiment::SingleArmGripper
+        ]
+    );
     for g in &eps {
         let ep = &g.episode;
         assert_eq!(ep.meta.action_mask, ep.meta.embodiment.mask().to_vec());
@@ -80,7 +103,10 @@ fn sim_source_has_three_embodiments_with_their_masks_and_rendered_cameras() {
         // The arm moves: the realised pose dims change over the episode.
         let first = &ep.frames[0].state;
         let last = &ep.frames[ep.frames.len() - 1].state;
-        assert!((6..9).any(|i| (first[i] - last[i]).abs() > 0.02), "right arm did not move");
+        assert!(
+            (6..9).any(|i| (first[i] - last[i]).abs() > 0.02),
+            "right arm did not move"
+        );
     }
 }
 
@@ -92,7 +118,10 @@ fn real_source_adds_noise_latency_and_calibration_error() {
     let sim = &generate_one(Source::Sim, "mouse", Setting::Hard, 5, &o).expect("sim")[0].episode;
     assert_eq!(real.meta.embodiment, Embodiment::G1Gripper);
     // Calibration error: the recorded extrinsics are off the truth by millimetres to centimetres.
-    let (rt, st) = (real.meta.cameras[0].base_from_camera_translation, sim.meta.cameras[0].base_from_camera_translation);
+    let (rt, st) = (
+        real.meta.cameras[0].base_from_camera_translation,
+        sim.meta.cameras[0].base_from_camera_translation,
+    );
     let d = ((rt[0] - st[0]).powi(2) + (rt[1] - st[1]).powi(2) + (rt[2] - st[2]).powi(2)).sqrt();
     assert!(d > 1e-4 && d < 0.08, "calibration offset {d} m");
     assert_eq!(real.meta.cameras[0].fx, sim.meta.cameras[0].fx);
@@ -122,7 +151,8 @@ fn human_source_is_the_hand_retargeted_to_the_g1_layout() {
         saw_closed |= mean > 0.9;
     }
     assert!(saw_closed, "the hand never closed");
-    let subtasks: std::collections::BTreeSet<&str> = ep.frames.iter().map(|f| f.subtask.as_str()).collect();
+    let subtasks: std::collections::BTreeSet<&str> =
+        ep.frames.iter().map(|f| f.subtask.as_str()).collect();
     assert!(subtasks.len() >= 3, "{subtasks:?}");
 }
 
@@ -133,7 +163,13 @@ fn web_source_asks_about_what_was_rendered() {
     let ep = &generate_one(Source::Web, "remedy", Setting::Easy, 0, &o).expect("web")[0].episode;
     assert!(ep.meta.action_mask.iter().all(|m| !m));
     assert_eq!(ep.frames.len(), joyra_deploy::datagen::web::VIEWS);
-    let answers = |q: &str| ep.vqa.iter().filter(|p| p.question.starts_with(q)).map(|p| p.answer.clone()).collect::<Vec<_>>();
+    let answers = |q: &str| {
+        ep.vqa
+            .iter()
+            .filter(|p| p.question.starts_with(q))
+            .map(|p| p.answer.clone())
+            .collect::<Vec<_>>()
+    };
     let points = answers("Point to");
     assert!(!points.is_empty());
     for p in &points {
@@ -146,13 +182,29 @@ fn web_source_asks_about_what_was_rendered() {
     // The first view, before the arm reaches in, shows the bag and the three boxes.
     assert_eq!(counts.len(), ep.frames.len());
     assert_eq!(counts[0], "4", "{counts:?}");
-    assert!(counts.iter().all(|c| c.parse::<usize>().map(|n| n >= 1).unwrap_or(false)), "{counts:?}");
+    assert!(
+        counts
+            .iter()
+            .all(|c| c.parse::<usize>().map(|n| n >= 1).unwrap_or(false)),
+        "{counts:?}"
+    );
     let next = answers("The task is");
-    assert!(next.iter().any(|a| a.contains("<loc_")), "trajectory answer");
-    assert!(next.iter().any(|a| a.contains("bag") || a == "done"), "next-subtask answer: {next:?}");
-    assert!(ep.vqa.iter().any(|p| p.question.starts_with("Break the task")));
+    assert!(
+        next.iter().any(|a| a.contains("<loc_")),
+        "trajectory answer"
+    );
+    assert!(
+        next.iter().any(|a| a.contains("bag") || a == "done"),
+        "next-subtask answer: {next:?}"
+    );
+    assert!(ep
+        .vqa
+        .iter()
+        .any(|p| p.question.starts_with("Break the task")));
     // The instruction names a drug; the caption lists the medicine boxes.
-    assert!(answers("Describe").iter().any(|c| c.contains("medicine box")));
+    assert!(answers("Describe")
+        .iter()
+        .any(|c| c.contains("medicine box")));
 }
 
 fn gen_args(source: &str, tasks: &str, setting: &str, out: &Path) -> GenerateArgs {
@@ -173,24 +225,53 @@ fn gen_args(source: &str, tasks: &str, setting: &str, out: &Path) -> GenerateArg
 fn bad_input_is_a_clear_error() {
     let dir = tempfile::tempdir().expect("dir");
     let e = generate_options(&gen_args("youtube", "all", "both", dir.path())).unwrap_err();
-    assert!(matches!(e, DatagenError::UnknownSource { .. }) && e.to_string().contains("youtube"), "{e}");
+    assert!(
+        matches!(e, DatagenError::UnknownSource { .. }) && e.to_string().contains("youtube"),
+        "{e}"
+    );
     let e = generate_options(&gen_args("sim", "cup,laundry", "both", dir.path())).unwrap_err();
-    assert!(matches!(e, DatagenError::UnknownTask { .. }) && e.to_string().contains("laundry"), "{e}");
+    assert!(
+        matches!(e, DatagenError::UnknownTask { .. }) && e.to_string().contains("laundry"),
+        "{e}"
+    );
     let e = generate_options(&gen_args("sim", "cup", "medium", dir.path())).unwrap_err();
     assert!(matches!(e, DatagenError::UnknownSetting { .. }), "{e}");
     let e = generate_options(&gen_args("sim", ",", "easy", dir.path())).unwrap_err();
-    assert!(matches!(e, DatagenError::BadOption { option: "--tasks", .. }), "{e}");
+    assert!(
+        matches!(
+            e,
+            DatagenError::BadOption {
+                option: "--tasks",
+                ..
+            }
+        ),
+        "{e}"
+    );
     let mut a = gen_args("sim", "cup", "easy", dir.path());
     a.episodes = 0;
     let e = datagen::generate(&generate_options(&a).expect("options")).unwrap_err();
-    assert!(matches!(e, DatagenError::BadOption { option: "--episodes", .. }), "{e}");
+    assert!(
+        matches!(
+            e,
+            DatagenError::BadOption {
+                option: "--episodes",
+                ..
+            }
+        ),
+        "{e}"
+    );
     // An output "directory" that is a file.
     let file = dir.path().join("plain_file");
     std::fs::write(&file, b"x").expect("write");
-    let e = datagen::generate(&generate_options(&gen_args("sim", "cup", "easy", &file)).expect("options")).unwrap_err();
+    let e = datagen::generate(
+        &generate_options(&gen_args("sim", "cup", "easy", &file)).expect("options"),
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("plain_file"), "{e}");
     // Nothing half-written stays behind as a result.
-    assert!(std::fs::metadata(&file).map(|m| m.is_file()).unwrap_or(false));
+    assert!(std::fs::metadata(&file)
+        .map(|m| m.is_file())
+        .unwrap_or(false));
 }
 
 #[test]
@@ -206,11 +287,15 @@ fn options_from_the_command_line_cover_all_tasks_and_both_settings() {
 /// Python's `mcap` package reads a generated file: topics, Foxglove image schema, messages.
 #[test]
 fn python_mcap_reads_a_generated_file() {
-    let have = std::process::Command::new("python3").args(["-c", "import mcap"]).output();
+    let have = std::process::Command::new("python3")
+        .args(["-c", "import mcap"])
+        .output();
     match have {
         Ok(o) if o.status.success() => {}
         Ok(_) | Err(_) => {
-            println!("SKIPPED: python3 with the `mcap` package is not available (.ci/run installs it)");
+            println!(
+                "SKIPPED: python3 with the `mcap` package is not available (.ci/run installs it)"
+            );
             return;
         }
     }
@@ -231,13 +316,31 @@ with open(sys.argv[1], "rb") as f:
 print(json.dumps({"schemas": sorted(schemas), "topics": len(topics), "messages": n, "images": images, "metadata": len(md)}))
 "#;
     let out = std::process::Command::new("python3")
-        .args(["-c", script, report.files[0].to_str().expect("utf-8 temp path")])
+        .args([
+            "-c",
+            script,
+            report.files[0].to_str().expect("utf-8 temp path"),
+        ])
         .output()
         .expect("python3 ran a moment ago");
-    assert!(out.status.success(), "python failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "python failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("python printed JSON");
-    assert!(v["schemas"].as_array().expect("list").iter().any(|s| s == "foxglove.RawImage"), "{v}");
-    assert_eq!(v["metadata"], 3, "one metadata record per episode (3 embodiments): {v}");
+    assert!(
+        v["schemas"]
+            .as_array()
+            .expect("list")
+            .iter()
+            .any(|s| s == "foxglove.RawImage"),
+        "{v}"
+    );
+    assert_eq!(
+        v["metadata"], 3,
+        "one metadata record per episode (3 embodiments): {v}"
+    );
     assert_eq!(v["images"].as_u64(), Some(report.frames as u64), "{v}");
 }
 

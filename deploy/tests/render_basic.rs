@@ -22,12 +22,18 @@ fn camera(size: u32) -> Camera {
 }
 
 fn light() -> Light {
-    Light { direction: Vector3::new(0.0, 0.0, 1.0), ambient: 0.3, diffuse: 0.7 }
+    Light {
+        direction: Vector3::new(0.0, 0.0, 1.0),
+        ambient: 0.3,
+        diffuse: 0.7,
+    }
 }
 
 fn boxed(centre: [f64; 3], half: [f64; 3], colour: [f32; 3]) -> Primitive {
     Primitive {
-        shape: Shape::Box { half_extents: Vector3::from(half) },
+        shape: Shape::Box {
+            half_extents: Vector3::from(half),
+        },
         world_from_shape: Isometry3::translation(centre[0], centre[1], centre[2]),
         surface: Surface::Solid(colour),
     }
@@ -76,8 +82,15 @@ fn box_covers_the_projected_square() {
 fn nearer_box_occludes_farther_in_any_draw_order() {
     let near = boxed([0.0, 0.0, 1.0], [0.1, 0.1, 0.05], [0.0, 1.0, 0.0]);
     let far = boxed([0.0, 0.0, 2.0], [0.5, 0.5, 0.05], [1.0, 0.0, 0.0]);
-    for prims in [vec![near.clone(), far.clone()], vec![far.clone(), near.clone()]] {
-        let scene = Scene { primitives: prims, background: [0.0; 3], light: light() };
+    for prims in [
+        vec![near.clone(), far.clone()],
+        vec![far.clone(), near.clone()],
+    ] {
+        let scene = Scene {
+            primitives: prims,
+            background: [0.0; 3],
+            light: light(),
+        };
         let img = render(&scene, &camera(W));
         let centre = px(&img, 32, 32);
         assert!(centre[1] > 200 && centre[0] == 0, "centre {centre:?}");
@@ -111,10 +124,17 @@ fn geometry_crossing_the_near_plane_is_clipped_not_dropped() {
     let scene = Scene {
         primitives: vec![boxed([0.0, 0.5, 2.0], [3.0, 0.01, 3.0], [1.0, 1.0, 1.0])],
         background: [0.0; 3],
-        light: Light { direction: Vector3::new(0.0, 1.0, 0.0), ambient: 0.5, diffuse: 0.5 },
+        light: Light {
+            direction: Vector3::new(0.0, 1.0, 0.0),
+            ambient: 0.5,
+            diffuse: 0.5,
+        },
     };
     let img = render(&scene, &camera(W));
-    assert!(px(&img, 32, 60)[0] > 100, "floor just below the camera must be drawn");
+    assert!(
+        px(&img, 32, 60)[0] > 100,
+        "floor just below the camera must be drawn"
+    );
     assert!(px(&img, 32, 40)[0] > 100);
     assert_eq!(px(&img, 32, 10), [0, 0, 0]);
 }
@@ -149,7 +169,13 @@ fn lambert_shading_darkens_faces_turned_from_the_light() {
 
 #[test]
 fn spheres_and_cylinders_cover_their_silhouettes() {
-    for shape in [Shape::Sphere { radius: 0.1 }, Shape::Cylinder { radius: 0.1, half_height: 0.1 }] {
+    for shape in [
+        Shape::Sphere { radius: 0.1 },
+        Shape::Cylinder {
+            radius: 0.1,
+            half_height: 0.1,
+        },
+    ] {
         let scene = Scene {
             primitives: vec![Primitive {
                 shape,
@@ -171,9 +197,15 @@ fn checker_alternates_in_world_xy() {
     // A wall at z = 1 facing the camera with 0.1 m cells: columns 6.4 px wide alternate.
     let scene = Scene {
         primitives: vec![Primitive {
-            shape: Shape::Box { half_extents: Vector3::new(1.0, 1.0, 0.01) },
+            shape: Shape::Box {
+                half_extents: Vector3::new(1.0, 1.0, 0.01),
+            },
             world_from_shape: Isometry3::translation(0.0, 0.0, 1.01),
-            surface: Surface::Checker { a: [1.0, 1.0, 1.0], b: [0.0, 0.0, 0.0], cell: 0.1 },
+            surface: Surface::Checker {
+                a: [1.0, 1.0, 1.0],
+                b: [0.0, 0.0, 0.0],
+                cell: 0.1,
+            },
         }],
         background: [0.5; 3],
         light: light(),
@@ -192,9 +224,16 @@ fn checker_alternates_in_world_xy() {
 fn noise_varies_by_cell_and_by_seed_and_is_deterministic() {
     let wall = |seed| Scene {
         primitives: vec![Primitive {
-            shape: Shape::Box { half_extents: Vector3::new(1.0, 1.0, 0.01) },
+            shape: Shape::Box {
+                half_extents: Vector3::new(1.0, 1.0, 0.01),
+            },
             world_from_shape: Isometry3::translation(0.0, 0.0, 1.01),
-            surface: Surface::Noise { base: [0.5, 0.5, 0.5], amplitude: 0.5, cell: 0.05, seed },
+            surface: Surface::Noise {
+                base: [0.5, 0.5, 0.5],
+                amplitude: 0.5,
+                cell: 0.05,
+                seed,
+            },
         }],
         background: [0.0; 3],
         light: light(),
@@ -213,8 +252,15 @@ fn rendering_is_deterministic_and_reuse_matches_fresh() {
             boxed([0.1, 0.0, 1.5], [0.2, 0.1, 0.1], [0.8, 0.2, 0.1]),
             Primitive {
                 shape: Shape::Sphere { radius: 0.15 },
-                world_from_shape: Isometry3::new(Vector3::new(-0.2, 0.1, 1.2), Vector3::new(0.3, 0.2, 0.1)),
-                surface: Surface::Checker { a: [0.9, 0.9, 0.9], b: [0.1, 0.4, 0.1], cell: 0.03 },
+                world_from_shape: Isometry3::new(
+                    Vector3::new(-0.2, 0.1, 1.2),
+                    Vector3::new(0.3, 0.2, 0.1),
+                ),
+                surface: Surface::Checker {
+                    a: [0.9, 0.9, 0.9],
+                    b: [0.1, 0.4, 0.1],
+                    cell: 0.03,
+                },
             },
         ],
         background: [0.1, 0.1, 0.2],
@@ -233,6 +279,10 @@ fn rendering_is_deterministic_and_reuse_matches_fresh() {
 fn project_matches_the_pinhole_model() {
     let cam = camera(W);
     let (u, v, z) = project(&cam, &Point3::new(0.1, -0.05, 1.0)).expect("in front");
-    assert!((u - (32.0 + 6.4)).abs() < 1e-9 && (v - (32.0 - 3.2)).abs() < 1e-9 && (z - 1.0).abs() < 1e-12);
+    assert!(
+        (u - (32.0 + 6.4)).abs() < 1e-9
+            && (v - (32.0 - 3.2)).abs() < 1e-9
+            && (z - 1.0).abs() < 1e-12
+    );
     assert!(project(&cam, &Point3::new(0.0, 0.0, -1.0)).is_none());
 }

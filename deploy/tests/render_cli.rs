@@ -1,7 +1,9 @@
 //! `joyra sim render` and `joyra sim contact-sheet` through the library: PNGs that decode to
 //! what the renderer drew, Hard differing from Easy, and clear errors on bad input.
 
-use joyra_deploy::cli::{contact_sheet, render_frame, run_contact_sheet, run_render, ContactSheetArgs, RenderArgs};
+use joyra_deploy::cli::{
+    contact_sheet, render_frame, run_contact_sheet, run_render, ContactSheetArgs, RenderArgs,
+};
 use joyra_deploy::datagen::DatagenError;
 
 fn args(task: &str, setting: &str, out: std::path::PathBuf) -> RenderArgs {
@@ -18,7 +20,9 @@ fn args(task: &str, setting: &str, out: std::path::PathBuf) -> RenderArgs {
 
 fn decode(path: &std::path::Path) -> (u32, u32, Vec<u8>) {
     let file = std::fs::File::open(path).expect("the PNG was just written");
-    let mut reader = png::Decoder::new(std::io::BufReader::new(file)).read_info().expect("valid PNG header");
+    let mut reader = png::Decoder::new(std::io::BufReader::new(file))
+        .read_info()
+        .expect("valid PNG header");
     let mut buf = vec![0; reader.output_buffer_size()];
     let info = reader.next_frame(&mut buf).expect("valid PNG data");
     assert_eq!(info.color_type, png::ColorType::Rgb);
@@ -36,16 +40,25 @@ fn render_writes_a_png_of_the_frame_and_is_deterministic() {
     assert_eq!((w, h), (48, 48));
     let (_, _, direct) = render_frame(&a).expect("render");
     assert_eq!(rgb, direct);
-    let distinct: std::collections::BTreeSet<[u8; 3]> = rgb.chunks(3).map(|p| [p[0], p[1], p[2]]).collect();
-    assert!(distinct.len() > 20, "a task scene has many colours, got {}", distinct.len());
+    let distinct: std::collections::BTreeSet<[u8; 3]> =
+        rgb.chunks(3).map(|p| [p[0], p[1], p[2]]).collect();
+    assert!(
+        distinct.len() > 20,
+        "a task scene has many colours, got {}",
+        distinct.len()
+    );
 }
 
 #[test]
 fn hard_differs_from_easy_and_seeds_differ_in_hard() {
     let dir = tempfile::tempdir().expect("temp dir");
     let p = dir.path().join("x.png");
-    let easy = render_frame(&args("mouse", "easy", p.clone())).expect("easy").2;
-    let hard = render_frame(&args("mouse", "hard", p.clone())).expect("hard").2;
+    let easy = render_frame(&args("mouse", "easy", p.clone()))
+        .expect("easy")
+        .2;
+    let hard = render_frame(&args("mouse", "hard", p.clone()))
+        .expect("hard")
+        .2;
     assert_ne!(easy, hard);
     let mut other = args("mouse", "hard", p);
     other.seed = 4;
@@ -58,19 +71,34 @@ fn bad_input_is_a_clear_error() {
     let p = dir.path().join("x.png");
     let e = render_frame(&args("laundry", "easy", p.clone())).unwrap_err();
     assert!(matches!(e, DatagenError::UnknownTask { .. }), "{e}");
-    assert!(e.to_string().contains("laundry") && e.to_string().contains("headphones"), "{e}");
+    assert!(
+        e.to_string().contains("laundry") && e.to_string().contains("headphones"),
+        "{e}"
+    );
     let e = render_frame(&args("cup", "medium", p.clone())).unwrap_err();
     assert!(matches!(e, DatagenError::UnknownSetting { .. }), "{e}");
     let mut a = args("cup", "easy", p.clone());
     a.camera = "belly".into();
     let e = render_frame(&a).unwrap_err();
-    assert!(e.to_string().contains("belly") && e.to_string().contains("head"), "{e}");
+    assert!(
+        e.to_string().contains("belly") && e.to_string().contains("head"),
+        "{e}"
+    );
     let mut a = args("cup", "easy", p.clone());
     a.size = 1000;
-    assert!(matches!(render_frame(&a).unwrap_err(), DatagenError::BadOption { option: "--size", .. }));
+    assert!(matches!(
+        render_frame(&a).unwrap_err(),
+        DatagenError::BadOption {
+            option: "--size",
+            ..
+        }
+    ));
     let mut a = args("cup", "easy", p);
     a.embodiment = "octopus".into();
-    assert!(render_frame(&a).unwrap_err().to_string().contains("octopus"));
+    assert!(render_frame(&a)
+        .unwrap_err()
+        .to_string()
+        .contains("octopus"));
     let a = args("cup", "easy", dir.path().join("no/such/dir/x.png"));
     let e = run_render(&a).unwrap_err();
     assert!(matches!(e, DatagenError::Output { .. }), "{e}");
@@ -86,11 +114,12 @@ fn contact_sheet_tiles_every_task_and_setting() {
     // Every tile differs from its neighbours.
     let tile = |c: u32, r: u32| -> Vec<u8> {
         let (x0, y0) = (2 + c * 18, 2 + r * 18);
-        (0..16).flat_map(|y| {
-            let s = (((y0 + y) * w + x0) * 3) as usize;
-            rgb[s..s + 48].to_vec()
-        })
-        .collect()
+        (0..16)
+            .flat_map(|y| {
+                let s = (((y0 + y) * w + x0) * 3) as usize;
+                rgb[s..s + 48].to_vec()
+            })
+            .collect()
     };
     for r in 0..6 {
         assert_ne!(tile(0, r), tile(1, r), "row {r}: easy == hard");
@@ -98,7 +127,10 @@ fn contact_sheet_tiles_every_task_and_setting() {
             assert_ne!(tile(0, r), tile(0, r - 1), "rows {r} and {} equal", r - 1);
         }
     }
-    assert!(matches!(contact_sheet(16, 0).unwrap_err(), DatagenError::BadOption { .. }));
+    assert!(matches!(
+        contact_sheet(16, 0).unwrap_err(),
+        DatagenError::BadOption { .. }
+    ));
 }
 
 /// Writes the committed contact sheet when `JOYRA_WRITE_CONTACT_SHEET` names a path (used to
@@ -110,7 +142,12 @@ fn contact_sheet_command_writes_a_png() {
         Ok(p) => (std::path::PathBuf::from(p), 128),
         Err(_) => (dir.path().join("sheet/contact.png"), 24),
     };
-    run_contact_sheet(&ContactSheetArgs { out: out.clone(), size, seeds: 2 }).expect("sheet");
+    run_contact_sheet(&ContactSheetArgs {
+        out: out.clone(),
+        size,
+        seeds: 2,
+    })
+    .expect("sheet");
     let (w, h, _) = decode(&out);
     assert_eq!((w, h), (4 * size + 5 * 2, 6 * size + 7 * 2));
 }

@@ -53,7 +53,12 @@ pub fn render_tick(renderer: &mut Renderer, tick: &Tick) -> Vec<Image> {
         .map(|cam| {
             let mut rgb = Vec::new();
             renderer.render_into(&tick.scene, cam, &mut rgb);
-            Image { camera: cam.name.clone(), width: cam.width, height: cam.height, rgb }
+            Image {
+                camera: cam.name.clone(),
+                width: cam.width,
+                height: cam.height,
+                rgb,
+            }
         })
         .collect()
 }
@@ -64,8 +69,21 @@ pub fn timestamp_ns(k: usize) -> u64 {
 }
 
 /// `<source>-<embodiment>-<task>-<setting>-<seed>`, safe as an MCAP topic part.
-pub fn episode_id(source: Source, embodiment: &str, task: &str, setting: Setting, seed: u64) -> String {
-    format!("{}-{}-{}-{}-{:06}", source.name(), embodiment, task, setting.name(), seed)
+pub fn episode_id(
+    source: Source,
+    embodiment: &str,
+    task: &str,
+    setting: Setting,
+    seed: u64,
+) -> String {
+    format!(
+        "{}-{}-{}-{}-{:06}",
+        source.name(),
+        embodiment,
+        task,
+        setting.name(),
+        seed
+    )
 }
 
 /// A progress bar on stderr (hidden when `visible` is false).
@@ -74,9 +92,11 @@ pub fn progress_bar(total: u64, visible: bool, what: &str) -> ProgressBar {
         return ProgressBar::hidden();
     }
     let bar = ProgressBar::new(total);
-    let style = ProgressStyle::with_template("{prefix:>6} [{bar:30}] {pos}/{len} episodes {per_sec} eta {eta}")
-        .unwrap_or_else(|_| ProgressStyle::default_bar())
-        .progress_chars("=> ");
+    let style = ProgressStyle::with_template(
+        "{prefix:>6} [{bar:30}] {pos}/{len} episodes {per_sec} eta {eta}",
+    )
+    .unwrap_or_else(|_| ProgressStyle::default_bar())
+    .progress_chars("=> ");
     bar.set_style(style);
     bar.set_prefix(what.to_string());
     bar
@@ -84,11 +104,17 @@ pub fn progress_bar(total: u64, visible: bool, what: &str) -> ProgressBar {
 
 /// Writes an RGB8 image as a PNG file.
 pub fn write_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<(), DatagenError> {
-    let file = std::fs::File::create(path).map_err(|source| DatagenError::Output { path: path.to_path_buf(), source })?;
+    let file = std::fs::File::create(path).map_err(|source| DatagenError::Output {
+        path: path.to_path_buf(),
+        source,
+    })?;
     let mut enc = png::Encoder::new(std::io::BufWriter::new(file), width, height);
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
-    let png_err = |e: png::EncodingError| DatagenError::Png { path: path.to_path_buf(), reason: e.to_string() };
+    let png_err = |e: png::EncodingError| DatagenError::Png {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    };
     let mut w = enc.write_header().map_err(png_err)?;
     w.write_image_data(rgb).map_err(png_err)?;
     w.finish().map_err(png_err)

@@ -3,11 +3,13 @@
 //! doing the same tasks with per-frame subtask labels, retargeted to the G1 layout.
 //!
 //! **Retargeting** (paper §Unified Action Space): both sides meet in the camera frame.
+//!
 //! - wrist pose → right arm end-effector pose: the hand's tool frame is its grasp centre, the
 //!   point the G1 gripper's tool frame also names, so the camera-frame pose is copied as it is
 //!   into `right_arm_pose` (6..12);
 //! - finger closure → right hand joints (20..26) as they are, and → right gripper (13) as
 //!   `1 − mean(closures)` (a closed fist is a closed gripper).
+//!
 //! The mask marks `right_arm_pose`, `right_gripper` and `right_hand`: a G1 with grippers
 //! learns from the pose and gripper dims, one with hands from the pose and hand dims.
 //!
@@ -38,13 +40,29 @@ pub fn retargeted_mask() -> Vec<bool> {
 }
 
 /// One human-hand episode.
-pub fn generate(task: &'static str, setting: Setting, seed: u64, opts: &GenerateOptions) -> Result<Generated, DatagenError> {
-    let traj = rollout(task, setting, seed, Embodiment::HumanHand, opts.image_size, false, OperatorStyle::default())?;
+pub fn generate(
+    task: &'static str,
+    setting: Setting,
+    seed: u64,
+    opts: &GenerateOptions,
+) -> Result<Generated, DatagenError> {
+    let traj = rollout(
+        task,
+        setting,
+        seed,
+        Embodiment::HumanHand,
+        opts.image_size,
+        false,
+        OperatorStyle::default(),
+    )?;
     let mut ep = episode_from(&traj, Source::Human);
     for f in &mut ep.frames {
         retarget(&mut f.state);
         retarget(&mut f.action);
     }
     ep.meta.action_mask = retargeted_mask();
-    Ok(Generated { episode: ep, expert_success: traj.success })
+    Ok(Generated {
+        episode: ep,
+        expert_success: traj.success,
+    })
 }

@@ -50,7 +50,9 @@ pub enum DatagenError {
         name: String,
     },
     /// A setting that is not easy, hard or both.
-    #[error("unknown setting {name:?}; known settings: easy, hard (and `both` for data generation)")]
+    #[error(
+        "unknown setting {name:?}; known settings: easy, hard (and `both` for data generation)"
+    )]
     UnknownSetting {
         /// What was asked for.
         name: String,
@@ -219,7 +221,12 @@ impl GenerateReport {
 
 /// The file of one source, task and setting under `dir`.
 pub fn file_path(dir: &Path, source: Source, task: &str, setting: Setting) -> PathBuf {
-    dir.join(format!("{}_{}_{}.mcap", source.name(), task, setting.name()))
+    dir.join(format!(
+        "{}_{}_{}.mcap",
+        source.name(),
+        task,
+        setting.name()
+    ))
 }
 
 /// One generated episode plus whether its expert succeeded.
@@ -251,10 +258,16 @@ pub fn generate_one(
 fn validate(opts: &GenerateOptions) -> Result<Vec<&'static str>, DatagenError> {
     let tasks = opts.resolved_tasks()?;
     if opts.episodes == 0 {
-        return Err(DatagenError::BadOption { option: "--episodes", reason: "must be at least 1".into() });
+        return Err(DatagenError::BadOption {
+            option: "--episodes",
+            reason: "must be at least 1".into(),
+        });
     }
     if opts.settings.is_empty() {
-        return Err(DatagenError::BadOption { option: "--setting", reason: "no setting chosen".into() });
+        return Err(DatagenError::BadOption {
+            option: "--setting",
+            reason: "no setting chosen".into(),
+        });
     }
     common::check_image_size(opts.image_size)?;
     Ok(tasks)
@@ -264,8 +277,10 @@ fn validate(opts: &GenerateOptions) -> Result<Vec<&'static str>, DatagenError> {
 /// `opts.out_dir`, showing progress, and returns what was written.
 pub fn generate(opts: &GenerateOptions) -> Result<GenerateReport, DatagenError> {
     let tasks = validate(opts)?;
-    std::fs::create_dir_all(&opts.out_dir)
-        .map_err(|source| DatagenError::Output { path: opts.out_dir.clone(), source })?;
+    std::fs::create_dir_all(&opts.out_dir).map_err(|source| DatagenError::Output {
+        path: opts.out_dir.clone(),
+        source,
+    })?;
     let total = (tasks.len() * opts.settings.len() * opts.episodes) as u64;
     let bar = common::progress_bar(total, opts.progress, opts.source.name());
     let start = Instant::now();
@@ -286,7 +301,9 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateReport, DatagenError> 
                 let seed = opts.seed.wrapping_add(i as u64);
                 for g in generate_one(opts.source, task, setting, seed, opts)? {
                     if !g.expert_success {
-                        report.expert_failures.push((task.to_string(), setting.name(), seed));
+                        report
+                            .expert_failures
+                            .push((task.to_string(), setting.name(), seed));
                     }
                     report.episodes += 1;
                     report.frames += g.episode.frames.len();

@@ -58,21 +58,49 @@ fn perturb(pose: &Isometry3<f64>, rng: &mut ChaCha8Rng) -> Isometry3<f64> {
     let dt = Vector3::new(n.sample(rng), n.sample(rng), n.sample(rng)) * CALIB_POS_SIGMA_M;
     let axis = Vector3::new(n.sample(rng), n.sample(rng), n.sample(rng));
     let angle = n.sample(rng) * CALIB_ROT_SIGMA_DEG.to_radians();
-    let dr = if axis.norm() > 1e-9 { UnitQuaternion::from_scaled_axis(axis.normalize() * angle) } else { UnitQuaternion::identity() };
-    Isometry3::from_parts(Translation3::from(pose.translation.vector + dt), dr * pose.rotation)
+    let dr = if axis.norm() > 1e-9 {
+        UnitQuaternion::from_scaled_axis(axis.normalize() * angle)
+    } else {
+        UnitQuaternion::identity()
+    };
+    Isometry3::from_parts(
+        Translation3::from(pose.translation.vector + dt),
+        dr * pose.rotation,
+    )
 }
 
 /// One noisy G1 demo.
-pub fn generate(task: &'static str, setting: Setting, seed: u64, opts: &GenerateOptions) -> Result<Generated, DatagenError> {
-    let style = OperatorStyle { hesitation: HESITATION, correction: CORRECTION, seed: seed ^ 0x7ea1 };
-    let traj = rollout(task, setting, seed, Embodiment::G1Gripper, opts.image_size, opts.wrist_cameras, style)?;
+pub fn generate(
+    task: &'static str,
+    setting: Setting,
+    seed: u64,
+    opts: &GenerateOptions,
+) -> Result<Generated, DatagenError> {
+    let style = OperatorStyle {
+        hesitation: HESITATION,
+        correction: CORRECTION,
+        seed: seed ^ 0x7ea1,
+    };
+    let traj = rollout(
+        task,
+        setting,
+        seed,
+        Embodiment::G1Gripper,
+        opts.image_size,
+        opts.wrist_cameras,
+        style,
+    )?;
     let mut ep = episode_from(&traj, Source::Real);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7ea1_0000_0000);
     let latency = rng.gen_range(1..=MAX_LATENCY_TICKS);
     let executed: Vec<Vec<f32>> = ep.frames.iter().map(|f| f.action.clone()).collect();
     let last = executed.len().saturating_sub(1);
     let mask = Embodiment::G1Gripper.mask();
-    let (pos, rot, eff) = (normal(STATE_POS_SIGMA_M), normal(STATE_ROT_SIGMA_RAD), normal(STATE_EFFECTOR_SIGMA));
+    let (pos, rot, eff) = (
+        normal(STATE_POS_SIGMA_M),
+        normal(STATE_ROT_SIGMA_RAD),
+        normal(STATE_EFFECTOR_SIGMA),
+    );
     let gains: [f64; 3] = std::array::from_fn(|_| rng.gen_range(0.9..1.1));
     let px = normal(IMAGE_SIGMA_LEVELS);
     for (k, frame) in ep.frames.iter_mut().enumerate() {
@@ -81,7 +109,9 @@ pub fn generate(task: &'static str, setting: Setting, seed: u64, opts: &Generate
             if !mask[i] {
                 continue;
             }
-            let in_pose = [LEFT_ARM_POSE, RIGHT_ARM_POSE].iter().find(|g| g.range().contains(&i));
+            let in_pose = [LEFT_ARM_POSE, RIGHT_ARM_POSE]
+                .iter()
+                .find(|g| g.range().contains(&i));
             let d = match in_pose {
                 Some(g) if i - g.start < 3 => pos.sample(&mut rng),
                 Some(_) => rot.sample(&mut rng),
@@ -104,5 +134,8 @@ pub fn generate(task: &'static str, setting: Setting, seed: u64, opts: &Generate
         }
     }
     debug_assert_eq!(GROUPS.len(), 7);
-    Ok(Generated { episode: ep, expert_success: traj.success })
+    Ok(Generated {
+        episode: ep,
+        expert_success: traj.success,
+    })
 }

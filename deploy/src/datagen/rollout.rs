@@ -25,7 +25,14 @@ use crate::sim::scene::{Camera, Light, Primitive, Scene, Surface};
 use crate::sim::world::{Appearance, World};
 
 /// The six tasks of the paper's real-world benchmark, in the paper's order.
-pub const TASKS: [&str; 6] = ["headphones", "mouse", "cup", "croissant", "food_scraps", "remedy"];
+pub const TASKS: [&str; 6] = [
+    "headphones",
+    "mouse",
+    "cup",
+    "croissant",
+    "food_scraps",
+    "remedy",
+];
 
 /// Clean (Easy) or randomised (Hard) scenes, as RoboTwin 2.0 has them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -54,7 +61,9 @@ impl Setting {
         match name {
             "easy" => Ok(Setting::Easy),
             "hard" => Ok(Setting::Hard),
-            _ => Err(DatagenError::UnknownSetting { name: name.to_string() }),
+            _ => Err(DatagenError::UnknownSetting {
+                name: name.to_string(),
+            }),
         }
     }
 }
@@ -65,7 +74,10 @@ pub fn task_name(name: &str) -> Result<&'static str, DatagenError> {
         .iter()
         .copied()
         .find(|t| *t == name)
-        .ok_or_else(|| DatagenError::UnknownTask { name: name.to_string(), known: TASKS.join(", ") })
+        .ok_or_else(|| DatagenError::UnknownTask {
+            name: name.to_string(),
+            known: TASKS.join(", "),
+        })
 }
 
 /// An object as VQA sees it.
@@ -180,15 +192,36 @@ fn appearance(rng: &mut ChaCha8Rng, setting: Setting) -> Appearance {
     match setting {
         Setting::Easy => Appearance::default(),
         Setting::Hard => {
-            let table_a = hsv(rng.gen_range(0.0..1.0), rng.gen_range(0.2..0.6), rng.gen_range(0.35..0.8));
-            let table_b = hsv(rng.gen_range(0.0..1.0), rng.gen_range(0.2..0.6), rng.gen_range(0.2..0.6));
+            let table_a = hsv(
+                rng.gen_range(0.0..1.0),
+                rng.gen_range(0.2..0.6),
+                rng.gen_range(0.35..0.8),
+            );
+            let table_b = hsv(
+                rng.gen_range(0.0..1.0),
+                rng.gen_range(0.2..0.6),
+                rng.gen_range(0.2..0.6),
+            );
             let table = if rng.gen_bool(0.5) {
-                Surface::Checker { a: table_a, b: table_b, cell: rng.gen_range(0.04..0.12) }
+                Surface::Checker {
+                    a: table_a,
+                    b: table_b,
+                    cell: rng.gen_range(0.04..0.12),
+                }
             } else {
-                Surface::Noise { base: table_a, amplitude: rng.gen_range(0.15..0.4), cell: rng.gen_range(0.02..0.06), seed: rng.gen() }
+                Surface::Noise {
+                    base: table_a,
+                    amplitude: rng.gen_range(0.15..0.4),
+                    cell: rng.gen_range(0.02..0.06),
+                    seed: rng.gen(),
+                }
             };
             let wall = Surface::Noise {
-                base: hsv(rng.gen_range(0.0..1.0), rng.gen_range(0.1..0.5), rng.gen_range(0.4..0.9)),
+                base: hsv(
+                    rng.gen_range(0.0..1.0),
+                    rng.gen_range(0.1..0.5),
+                    rng.gen_range(0.4..0.9),
+                ),
                 amplitude: rng.gen_range(0.1..0.35),
                 cell: rng.gen_range(0.05..0.2),
                 seed: rng.gen(),
@@ -197,9 +230,17 @@ fn appearance(rng: &mut ChaCha8Rng, setting: Setting) -> Appearance {
                 table,
                 table_dz_m: rng.gen_range(-0.03..0.03),
                 wall,
-                background: hsv(rng.gen_range(0.0..1.0), rng.gen_range(0.0..0.4), rng.gen_range(0.3..0.95)),
+                background: hsv(
+                    rng.gen_range(0.0..1.0),
+                    rng.gen_range(0.0..0.4),
+                    rng.gen_range(0.3..0.95),
+                ),
                 light: Light {
-                    direction: Vector3::new(rng.gen_range(-0.6..0.6), rng.gen_range(-0.6..0.6), -1.0),
+                    direction: Vector3::new(
+                        rng.gen_range(-0.6..0.6),
+                        rng.gen_range(-0.6..0.6),
+                        -1.0,
+                    ),
                     ambient: rng.gen_range(0.25..0.55),
                     diffuse: rng.gen_range(0.4..0.8),
                 },
@@ -218,86 +259,176 @@ fn build_task(task: &'static str, setting: Setting, seed: u64) -> TaskScene {
     let mut objs: Vec<Object> = Vec::new();
     let (dx, dy) = jitter(&mut rng, 0.04);
     let yaw = rng.gen_range(-0.4..0.4);
-    let (pick_name, place, instruction, subtasks): (&str, Point3<f64>, String, [&str; 3]) = match task {
-        "headphones" => {
-            let c = pick_colour(&mut rng, setting, [0.1, 0.1, 0.12]);
-            objs.push(objects::headphones(iso(0.40 + dx, -0.12 + dy, yaw), c));
-            objs.push(objects::hook_bracket(iso(0.55, 0.15, 0.0), 0.25));
-            let hook = Point3::new(0.55, 0.15, 0.27);
-            ("headphones", hook, "Hang the headphones on the hook bracket.".into(), ["grasp the headphones", "carry the headphones to the hook", "hang the headphones on the hook"])
-        }
-        "mouse" => {
-            let c = pick_colour(&mut rng, setting, [0.15, 0.15, 0.17]);
-            let pc = pick_colour(&mut rng, setting, [0.2, 0.3, 0.7]);
-            objs.push(objects::mouse(iso(0.38 + dx, -0.18 + dy, yaw), c));
-            objs.push(objects::mouse_pad(iso(0.45, 0.05, 0.0), pc));
-            objs.push(objects::laptop(iso(0.62, 0.25, 0.0)));
-            ("mouse", Point3::new(0.45, 0.05, 0.06), "Put the mouse on the mouse pad.".into(), ["grasp the mouse", "carry the mouse to the pad", "place the mouse on the pad"])
-        }
-        "cup" => {
-            let c = pick_colour(&mut rng, setting, [0.95, 0.95, 0.9]);
-            let tc = pick_colour(&mut rng, setting, [0.3, 0.3, 0.32]);
-            objs.push(objects::paper_cup(iso(0.38 + dx, -0.15 + dy, 0.0), c));
-            objs.push(objects::round_container("trash_can", "the trash can", iso(0.5, 0.12, 0.0), 0.08, 0.14, tc));
-            ("cup", Point3::new(0.5, 0.12, 0.26), "Throw the paper cup into the trash can.".into(), ["grasp the paper cup", "carry the cup over the trash can", "drop the cup into the trash can"])
-        }
-        "croissant" => {
-            objs.push(objects::croissant(iso(0.36 + dx, -0.2 + dy, yaw)));
-            let oc = pick_colour(&mut rng, setting, [0.75, 0.75, 0.78]);
-            let id = objs.len();
-            objs.extend(objects::oven(iso(0.62, 0.1, std::f64::consts::PI), id, oc));
-            let pc = pick_colour(&mut rng, setting, [0.9, 0.9, 0.88]);
-            objs.push(objects::plate("plate", "the plate", iso(0.42, 0.02, 0.0), pc, false));
-            ("croissant", Point3::new(0.42, 0.02, 0.07), "Put the croissant on the plate by the oven.".into(), ["grasp the croissant", "carry the croissant to the plate", "place the croissant on the plate"])
-        }
-        "food_scraps" => {
-            let a = pick_colour(&mut rng, setting, [0.92, 0.92, 0.9]);
-            let b = pick_colour(&mut rng, setting, [0.6, 0.8, 0.9]);
-            objs.push(objects::plate("plate_a", "the plate with scraps", iso(0.38 + dx, -0.16 + dy, 0.0), a, true));
-            objs.push(objects::plate("plate_b", "the other plate", iso(0.46, 0.14, 0.0), b, false));
-            ("plate_a", Point3::new(0.46, 0.14, 0.08), "Stack the plate with scraps on the other plate.".into(), ["grasp the plate", "carry the plate to the other plate", "stack the plates"])
-        }
-        _ => {
-            let bc = pick_colour(&mut rng, setting, [0.85, 0.75, 0.55]);
-            objs.push(objects::package_bag(iso(0.5, 0.12, 0.0), bc));
-            let names = ["red", "green", "blue"];
-            let colours = [[0.8, 0.1, 0.1], [0.1, 0.7, 0.2], [0.1, 0.25, 0.85]];
-            let target = rng.gen_range(0..3usize);
-            for k in 0..3 {
-                let (jx, jy) = jitter(&mut rng, 0.015);
-                objs.push(objects::medicine_box(
-                    &format!("drug_{k}"),
-                    &format!("the {} medicine box", names[k]),
-                    iso(0.34 + 0.07 * k as f64 + jx, -0.2 + jy, 0.0),
-                    colours[k],
-                ));
+    let (pick_name, place, instruction, subtasks): (&str, Point3<f64>, String, [&str; 3]) =
+        match task {
+            "headphones" => {
+                let c = pick_colour(&mut rng, setting, [0.1, 0.1, 0.12]);
+                objs.push(objects::headphones(iso(0.40 + dx, -0.12 + dy, yaw), c));
+                objs.push(objects::hook_bracket(iso(0.55, 0.15, 0.0), 0.25));
+                let hook = Point3::new(0.55, 0.15, 0.27);
+                (
+                    "headphones",
+                    hook,
+                    "Hang the headphones on the hook bracket.".into(),
+                    [
+                        "grasp the headphones",
+                        "carry the headphones to the hook",
+                        "hang the headphones on the hook",
+                    ],
+                )
             }
-            let pick = format!("drug_{target}");
-            let label = format!("the {} medicine box", names[target]);
-            let instruction = format!("Put {label} into the package bag.");
-            let world = World::new(with_clutter(objs, &mut rng, setting), look);
-            let id = world.id(&pick).unwrap_or(0);
-            return TaskScene {
-                world,
-                instruction,
-                pick: id,
-                place: Point3::new(0.5, 0.12, 0.2),
-                subtasks: [format!("grasp {label}"), "carry it to the bag".into(), "put it into the bag".into()],
-            };
-        }
-    };
+            "mouse" => {
+                let c = pick_colour(&mut rng, setting, [0.15, 0.15, 0.17]);
+                let pc = pick_colour(&mut rng, setting, [0.2, 0.3, 0.7]);
+                objs.push(objects::mouse(iso(0.38 + dx, -0.18 + dy, yaw), c));
+                objs.push(objects::mouse_pad(iso(0.45, 0.05, 0.0), pc));
+                objs.push(objects::laptop(iso(0.62, 0.25, 0.0)));
+                (
+                    "mouse",
+                    Point3::new(0.45, 0.05, 0.06),
+                    "Put the mouse on the mouse pad.".into(),
+                    [
+                        "grasp the mouse",
+                        "carry the mouse to the pad",
+                        "place the mouse on the pad",
+                    ],
+                )
+            }
+            "cup" => {
+                let c = pick_colour(&mut rng, setting, [0.95, 0.95, 0.9]);
+                let tc = pick_colour(&mut rng, setting, [0.3, 0.3, 0.32]);
+                objs.push(objects::paper_cup(iso(0.38 + dx, -0.15 + dy, 0.0), c));
+                objs.push(objects::round_container(
+                    "trash_can",
+                    "the trash can",
+                    iso(0.5, 0.12, 0.0),
+                    0.08,
+                    0.14,
+                    tc,
+                ));
+                (
+                    "cup",
+                    Point3::new(0.5, 0.12, 0.26),
+                    "Throw the paper cup into the trash can.".into(),
+                    [
+                        "grasp the paper cup",
+                        "carry the cup over the trash can",
+                        "drop the cup into the trash can",
+                    ],
+                )
+            }
+            "croissant" => {
+                objs.push(objects::croissant(iso(0.36 + dx, -0.2 + dy, yaw)));
+                let oc = pick_colour(&mut rng, setting, [0.75, 0.75, 0.78]);
+                let id = objs.len();
+                objs.extend(objects::oven(iso(0.62, 0.1, std::f64::consts::PI), id, oc));
+                let pc = pick_colour(&mut rng, setting, [0.9, 0.9, 0.88]);
+                objs.push(objects::plate(
+                    "plate",
+                    "the plate",
+                    iso(0.42, 0.02, 0.0),
+                    pc,
+                    false,
+                ));
+                (
+                    "croissant",
+                    Point3::new(0.42, 0.02, 0.07),
+                    "Put the croissant on the plate by the oven.".into(),
+                    [
+                        "grasp the croissant",
+                        "carry the croissant to the plate",
+                        "place the croissant on the plate",
+                    ],
+                )
+            }
+            "food_scraps" => {
+                let a = pick_colour(&mut rng, setting, [0.92, 0.92, 0.9]);
+                let b = pick_colour(&mut rng, setting, [0.6, 0.8, 0.9]);
+                objs.push(objects::plate(
+                    "plate_a",
+                    "the plate with scraps",
+                    iso(0.38 + dx, -0.16 + dy, 0.0),
+                    a,
+                    true,
+                ));
+                objs.push(objects::plate(
+                    "plate_b",
+                    "the other plate",
+                    iso(0.46, 0.14, 0.0),
+                    b,
+                    false,
+                ));
+                (
+                    "plate_a",
+                    Point3::new(0.46, 0.14, 0.08),
+                    "Stack the plate with scraps on the other plate.".into(),
+                    [
+                        "grasp the plate",
+                        "carry the plate to the other plate",
+                        "stack the plates",
+                    ],
+                )
+            }
+            _ => {
+                let bc = pick_colour(&mut rng, setting, [0.85, 0.75, 0.55]);
+                objs.push(objects::package_bag(iso(0.5, 0.12, 0.0), bc));
+                let names = ["red", "green", "blue"];
+                let colours = [[0.8, 0.1, 0.1], [0.1, 0.7, 0.2], [0.1, 0.25, 0.85]];
+                let target = rng.gen_range(0..3usize);
+                for k in 0..3 {
+                    let (jx, jy) = jitter(&mut rng, 0.015);
+                    objs.push(objects::medicine_box(
+                        &format!("drug_{k}"),
+                        &format!("the {} medicine box", names[k]),
+                        iso(0.34 + 0.07 * k as f64 + jx, -0.2 + jy, 0.0),
+                        colours[k],
+                    ));
+                }
+                let pick = format!("drug_{target}");
+                let label = format!("the {} medicine box", names[target]);
+                let instruction = format!("Put {label} into the package bag.");
+                let world = World::new(with_clutter(objs, &mut rng, setting), look);
+                let id = world.id(&pick).unwrap_or(0);
+                return TaskScene {
+                    world,
+                    instruction,
+                    pick: id,
+                    place: Point3::new(0.5, 0.12, 0.2),
+                    subtasks: [
+                        format!("grasp {label}"),
+                        "carry it to the bag".into(),
+                        "put it into the bag".into(),
+                    ],
+                };
+            }
+        };
     let world = World::new(with_clutter(objs, &mut rng, setting), look);
     let pick = world.id(pick_name).unwrap_or(0);
-    TaskScene { world, instruction, pick, place, subtasks: subtasks.map(|s| s.to_string()) }
+    TaskScene {
+        world,
+        instruction,
+        pick,
+        place,
+        subtasks: subtasks.map(|s| s.to_string()),
+    }
 }
 
 fn with_clutter(mut objs: Vec<Object>, rng: &mut ChaCha8Rng, setting: Setting) -> Vec<Object> {
     if setting == Setting::Hard {
         let n = rng.gen_range(1..=3);
         for k in 0..n {
-            let at = iso(rng.gen_range(0.7..0.85), rng.gen_range(-0.4..0.4), rng.gen_range(0.0..3.0));
+            let at = iso(
+                rng.gen_range(0.7..0.85),
+                rng.gen_range(-0.4..0.4),
+                rng.gen_range(0.0..3.0),
+            );
             let c = hsv(rng.gen_range(0.0..1.0), 0.7, 0.8);
-            objs.push(objects::clutter(&format!("clutter_{k}"), at, rng.gen_range(0..3), c));
+            objs.push(objects::clutter(
+                &format!("clutter_{k}"),
+                at,
+                rng.gen_range(0..3),
+                c,
+            ));
         }
     }
     objs
@@ -333,7 +464,11 @@ fn record(world: &World, robot: &Robot, action: [f32; ACTION_DIM], subtask: &str
         action,
         subtask: subtask.to_string(),
         objects: object_views(world),
-        tools: robot.arms.iter().map(|a| (a.side, a.world_from_tool())).collect(),
+        tools: robot
+            .arms
+            .iter()
+            .map(|a| (a.side, a.world_from_tool()))
+            .collect(),
     }
 }
 
@@ -357,7 +492,9 @@ pub fn initial_tick(
 fn set_effector(robot: &Robot, side: ArmSide, action: &mut [f32; ACTION_DIM], closed: bool) {
     if let Some(arm) = robot.arm(side) {
         match arm.effector {
-            Effector::Gripper { .. } => action[side.gripper_index()] = if closed { 0.0 } else { 1.0 },
+            Effector::Gripper { .. } => {
+                action[side.gripper_index()] = if closed { 0.0 } else { 1.0 }
+            }
             Effector::Hand { .. } => {
                 for i in side.hand_group().range() {
                     action[i] = if closed { 1.0 } else { 0.0 };
@@ -378,13 +515,29 @@ pub fn rollout(
     style: OperatorStyle,
 ) -> Result<Trajectory, DatagenError> {
     let task = task_name(task)?;
-    let TaskScene { mut world, instruction, pick, place, subtasks } = build_task(task, setting, seed);
+    let TaskScene {
+        mut world,
+        instruction,
+        pick,
+        place,
+        subtasks,
+    } = build_task(task, setting, seed);
     let mut robot = build_robot(embodiment, image_size, wrist_cameras);
     let mut rng = ChaCha8Rng::seed_from_u64(style.seed ^ 0x0be7_a70e);
     let side = ArmSide::Right;
-    let world_err = |reason: String| DatagenError::World { task: task.to_string(), setting: setting.name(), seed, reason };
-    let start = robot.arm(side).map(|a| a.world_from_tool()).ok_or_else(|| world_err("robot has no right arm".into()))?;
-    let grasp = world.grasp_site(pick, 0).ok_or_else(|| world_err("the object to pick has no grasp site".into()))?;
+    let world_err = |reason: String| DatagenError::World {
+        task: task.to_string(),
+        setting: setting.name(),
+        seed,
+        reason,
+    };
+    let start = robot
+        .arm(side)
+        .map(|a| a.world_from_tool())
+        .ok_or_else(|| world_err("robot has no right arm".into()))?;
+    let grasp = world
+        .grasp_site(pick, 0)
+        .ok_or_else(|| world_err("the object to pick has no grasp site".into()))?;
     let rot = start.rotation;
     let at = |p: Point3<f64>| Isometry3::from_parts(Translation3::from(p.coords), rot);
     let up = Vector3::new(0.0, 0.0, 0.10);
@@ -405,8 +558,15 @@ pub fn rollout(
     for (target, closed, sub, n) in waypoints {
         let mut legs = Vec::new();
         if rng.gen_bool(style.correction.clamp(0.0, 1.0)) {
-            let off = Vector3::new(rng.gen_range(-0.03..0.03), rng.gen_range(-0.03..0.03), rng.gen_range(0.0..0.02));
-            legs.push((Isometry3::from_parts(Translation3::from(target.translation.vector + off), rot), n / 2 + 2));
+            let off = Vector3::new(
+                rng.gen_range(-0.03..0.03),
+                rng.gen_range(-0.03..0.03),
+                rng.gen_range(0.0..0.02),
+            );
+            legs.push((
+                Isometry3::from_parts(Translation3::from(target.translation.vector + off), rot),
+                n / 2 + 2,
+            ));
         }
         legs.push((target, n));
         if rng.gen_bool(style.hesitation.clamp(0.0, 1.0)) {
@@ -426,7 +586,9 @@ pub fn rollout(
                 }
                 set_effector(&robot, side, &mut action, closed);
                 let tick = record(&world, &robot, action, &subtasks[sub]);
-                robot.apply_action(&action).map_err(|e| world_err(e.to_string()))?;
+                robot
+                    .apply_action(&action)
+                    .map_err(|e| world_err(e.to_string()))?;
                 world.update(&mut robot);
                 ticks.push(tick);
             }
@@ -436,8 +598,13 @@ pub fn rollout(
             held_ok = true;
         }
     }
-    let final_pick = world.objects.get(pick).map(|o| o.world_from_object.translation.vector);
-    let placed = final_pick.map(|p| (p.xy() - place.coords.xy()).norm() < 0.08).unwrap_or(false);
+    let final_pick = world
+        .objects
+        .get(pick)
+        .map(|o| o.world_from_object.translation.vector);
+    let placed = final_pick
+        .map(|p| (p.xy() - place.coords.xy()).norm() < 0.08)
+        .unwrap_or(false);
     Ok(Trajectory {
         task,
         setting,

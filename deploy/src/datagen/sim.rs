@@ -14,7 +14,11 @@ use crate::sim::render::Renderer;
 use crate::sim::CONTROL_HZ;
 
 /// The embodiments of the sim source, in the order their episodes are written.
-pub const EMBODIMENTS: [Embodiment; 3] = [Embodiment::G1Gripper, Embodiment::G1Dexterous, Embodiment::SingleArmGripper];
+pub const EMBODIMENTS: [Embodiment; 3] = [
+    Embodiment::G1Gripper,
+    Embodiment::G1Dexterous,
+    Embodiment::SingleArmGripper,
+];
 
 /// Turns a trajectory into an episode as it is: rendered images, state and action as recorded,
 /// the embodiment's mask, true camera poses.
@@ -35,11 +39,22 @@ pub fn episode_from(traj: &Trajectory, source: Source) -> Episode {
     let cameras = traj
         .ticks
         .first()
-        .map(|t| t.cameras.iter().map(|c| camera_info(c, &c.world_from_camera)).collect())
+        .map(|t| {
+            t.cameras
+                .iter()
+                .map(|c| camera_info(c, &c.world_from_camera))
+                .collect()
+        })
         .unwrap_or_default();
     Episode {
         meta: EpisodeMeta {
-            episode_id: episode_id(source, traj.embodiment.name(), traj.task, traj.setting, traj.seed),
+            episode_id: episode_id(
+                source,
+                traj.embodiment.name(),
+                traj.task,
+                traj.setting,
+                traj.seed,
+            ),
             source,
             embodiment: traj.embodiment,
             task: traj.task.to_string(),
@@ -56,12 +71,28 @@ pub fn episode_from(traj: &Trajectory, source: Source) -> Episode {
 }
 
 /// One episode per embodiment of [`EMBODIMENTS`] for this task, setting and seed.
-pub fn generate(task: &'static str, setting: Setting, seed: u64, opts: &GenerateOptions) -> Result<Vec<Generated>, DatagenError> {
+pub fn generate(
+    task: &'static str,
+    setting: Setting,
+    seed: u64,
+    opts: &GenerateOptions,
+) -> Result<Vec<Generated>, DatagenError> {
     EMBODIMENTS
         .iter()
         .map(|&e| {
-            let traj = rollout(task, setting, seed, e, opts.image_size, opts.wrist_cameras, OperatorStyle::default())?;
-            Ok(Generated { episode: episode_from(&traj, Source::Sim), expert_success: traj.success })
+            let traj = rollout(
+                task,
+                setting,
+                seed,
+                e,
+                opts.image_size,
+                opts.wrist_cameras,
+                OperatorStyle::default(),
+            )?;
+            Ok(Generated {
+                episode: episode_from(&traj, Source::Sim),
+                expert_success: traj.success,
+            })
         })
         .collect()
 }

@@ -93,7 +93,10 @@ pub struct Seen {
 fn local_corners(shape: &Shape) -> Vec<Vector3<f64>> {
     let h = match *shape {
         Shape::Box { half_extents } => half_extents,
-        Shape::Cylinder { radius, half_height } => Vector3::new(radius, radius, half_height),
+        Shape::Cylinder {
+            radius,
+            half_height,
+        } => Vector3::new(radius, radius, half_height),
         Shape::Sphere { radius } => Vector3::new(radius, radius, radius),
     };
     let mut out = Vec::with_capacity(8);
@@ -114,12 +117,21 @@ fn place_of(camera: &Camera, prims: &[Primitive]) -> Option<([f32; 2], [f32; 4])
         return None;
     }
     let (w, h) = (camera.width as f64, camera.height as f64);
-    let c = prims.iter().map(|p| p.world_from_shape.translation.vector).sum::<Vector3<f64>>() / prims.len() as f64;
+    let c = prims
+        .iter()
+        .map(|p| p.world_from_shape.translation.vector)
+        .sum::<Vector3<f64>>()
+        / prims.len() as f64;
     let (u, v, _) = project(camera, &Point3::from(c))?;
     if !(0.0..w).contains(&u) || !(0.0..h).contains(&v) {
         return None;
     }
-    let mut b = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+    let mut b = [
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+    ];
     for p in prims {
         for k in local_corners(&p.shape) {
             if let Some((x, y, _)) = project(camera, &(p.world_from_shape * Point3::from(k))) {
@@ -127,7 +139,12 @@ fn place_of(camera: &Camera, prims: &[Primitive]) -> Option<([f32; 2], [f32; 4])
             }
         }
     }
-    let bbox = [(b[0] / w).clamp(0.0, 1.0), (b[1] / h).clamp(0.0, 1.0), (b[2] / w).clamp(0.0, 1.0), (b[3] / h).clamp(0.0, 1.0)];
+    let bbox = [
+        (b[0] / w).clamp(0.0, 1.0),
+        (b[1] / h).clamp(0.0, 1.0),
+        (b[2] / w).clamp(0.0, 1.0),
+        (b[3] / h).clamp(0.0, 1.0),
+    ];
     Some(([(u / w) as f32, (v / h) as f32], bbox.map(|x| x as f32)))
 }
 
@@ -139,7 +156,11 @@ pub fn seen_objects(renderer: &mut Renderer, tick: &Tick, camera: &Camera) -> (V
         .scene
         .primitives
         .iter()
-        .map(|p| tick.objects.iter().position(|o: &ObjectView| o.primitives.contains(p)))
+        .map(|p| {
+            tick.objects
+                .iter()
+                .position(|o: &ObjectView| o.primitives.contains(p))
+        })
         .collect();
     let mut counts = vec![0usize; tick.objects.len()];
     for &id in &ids {
@@ -156,7 +177,12 @@ pub fn seen_objects(renderer: &mut Renderer, tick: &Tick, camera: &Camera) -> (V
         .filter(|(_, &n)| n >= min_px)
         .filter_map(|(i, &n)| {
             let (centre, bbox) = place_of(camera, &tick.objects[i].primitives)?;
-            Some(Seen { object: i, pixels: n, centre, bbox })
+            Some(Seen {
+                object: i,
+                pixels: n,
+                centre,
+                bbox,
+            })
         })
         .collect();
     (rgb, seen)
@@ -177,19 +203,40 @@ fn questions(
 ) -> Vec<VqaPair> {
     let tick = &traj.ticks[k];
     let mut out = Vec::new();
-    let mut qa = |q: String, a: String| out.push(VqaPair { frame: view, question: q, answer: a });
-    let labels: Vec<String> = seen.iter().map(|s| article_free(&tick.objects[s.object].label).to_string()).collect();
+    let mut qa = |q: String, a: String| {
+        out.push(VqaPair {
+            frame: view,
+            question: q,
+            answer: a,
+        })
+    };
+    let labels: Vec<String> = seen
+        .iter()
+        .map(|s| article_free(&tick.objects[s.object].label).to_string())
+        .collect();
     let caption = if labels.is_empty() {
         "A robot at an empty table.".to_string()
     } else {
-        format!("A robot at a table with {}.", join_and(&labels.iter().map(|l| format!("a {l}")).collect::<Vec<_>>()))
+        format!(
+            "A robot at a table with {}.",
+            join_and(&labels.iter().map(|l| format!("a {l}")).collect::<Vec<_>>())
+        )
     };
     qa("Describe the image.".into(), caption);
-    qa("How many objects are on the table?".into(), seen.len().to_string());
+    qa(
+        "How many objects are on the table?".into(),
+        seen.len().to_string(),
+    );
     if let Some(s) = seen.choose(rng) {
         let o = &tick.objects[s.object];
-        qa(format!("What colour is {}?", o.label), colour_name(o.colour).to_string());
-        qa(format!("Point to {}.", o.label), loc.format_point(s.centre[0], s.centre[1]));
+        qa(
+            format!("What colour is {}?", o.label),
+            colour_name(o.colour).to_string(),
+        );
+        qa(
+            format!("Point to {}.", o.label),
+            loc.format_point(s.centre[0], s.centre[1]),
+        );
     }
     if let Some(s) = seen.choose(rng) {
         let o = &tick.objects[s.object];
@@ -205,7 +252,10 @@ fn questions(
     if !path.is_empty() {
         let secs = (TRAJECTORY_POINTS * TRAJECTORY_STRIDE) as f64 / CONTROL_HZ;
         qa(
-            format!("The task is: {} Trace the right gripper's path for the next {secs:.0} seconds.", traj.instruction),
+            format!(
+                "The task is: {} Trace the right gripper's path for the next {secs:.0} seconds.",
+                traj.instruction
+            ),
             path.concat(),
         );
     }
@@ -215,10 +265,24 @@ fn questions(
         Some(_) => "done".to_string(),
         None => traj.plan.first().cloned().unwrap_or_else(|| "done".into()),
     };
-    qa(format!("The task is: {} The robot is doing: {}. What is the next subtask?", traj.instruction, tick.subtask), next);
+    qa(
+        format!(
+            "The task is: {} The robot is doing: {}. What is the next subtask?",
+            traj.instruction, tick.subtask
+        ),
+        next,
+    );
     if view == 0 {
-        let steps: Vec<String> = traj.plan.iter().enumerate().map(|(i, s)| format!("{}. {s}", i + 1)).collect();
-        qa(format!("Break the task into subtasks: {}", traj.instruction), steps.join(" "));
+        let steps: Vec<String> = traj
+            .plan
+            .iter()
+            .enumerate()
+            .map(|(i, s)| format!("{}. {s}", i + 1))
+            .collect();
+        qa(
+            format!("Break the task into subtasks: {}", traj.instruction),
+            steps.join(" "),
+        );
     }
     out
 }
@@ -232,19 +296,38 @@ fn join_and(items: &[String]) -> String {
 }
 
 /// One web episode: [`VIEWS`] head-camera views of a G1 demo with their questions.
-pub fn generate(task: &'static str, setting: Setting, seed: u64, opts: &GenerateOptions) -> Result<Generated, DatagenError> {
-    let traj = rollout(task, setting, seed, Embodiment::G1Gripper, opts.image_size, false, OperatorStyle::default())?;
+pub fn generate(
+    task: &'static str,
+    setting: Setting,
+    seed: u64,
+    opts: &GenerateOptions,
+) -> Result<Generated, DatagenError> {
+    let traj = rollout(
+        task,
+        setting,
+        seed,
+        Embodiment::G1Gripper,
+        opts.image_size,
+        false,
+        OperatorStyle::default(),
+    )?;
     let loc = LocationTokenizer::default();
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0ee_b000);
     let mut renderer = Renderer::new();
     let n = traj.ticks.len();
     let mut frames = Vec::new();
     let mut vqa = Vec::new();
-    let picks: Vec<usize> = (0..VIEWS).map(|v| v * n.saturating_sub(1) / VIEWS).collect();
+    let picks: Vec<usize> = (0..VIEWS)
+        .map(|v| v * n.saturating_sub(1) / VIEWS)
+        .collect();
     let mut cameras = Vec::new();
     for (view, &k) in picks.iter().enumerate() {
-        let Some(tick) = traj.ticks.get(k) else { continue };
-        let Some(camera) = tick.cameras.first() else { continue };
+        let Some(tick) = traj.ticks.get(k) else {
+            continue;
+        };
+        let Some(camera) = tick.cameras.first() else {
+            continue;
+        };
         if cameras.is_empty() {
             cameras.push(camera_info(camera, &camera.world_from_camera));
         }
@@ -252,7 +335,12 @@ pub fn generate(task: &'static str, setting: Setting, seed: u64, opts: &Generate
         vqa.extend(questions(&traj, k, view, &seen, camera, &loc, &mut rng));
         frames.push(Frame {
             timestamp_ns: timestamp_ns(k),
-            images: vec![Image { camera: camera.name.clone(), width: camera.width, height: camera.height, rgb }],
+            images: vec![Image {
+                camera: camera.name.clone(),
+                width: camera.width,
+                height: camera.height,
+                rgb,
+            }],
             state: tick.state.to_vec(),
             action: tick.action.to_vec(),
             subtask: tick.subtask.clone(),
@@ -260,7 +348,13 @@ pub fn generate(task: &'static str, setting: Setting, seed: u64, opts: &Generate
     }
     let episode = Episode {
         meta: EpisodeMeta {
-            episode_id: episode_id(Source::Web, Embodiment::G1Gripper.name(), task, setting, seed),
+            episode_id: episode_id(
+                Source::Web,
+                Embodiment::G1Gripper.name(),
+                task,
+                setting,
+                seed,
+            ),
             source: Source::Web,
             embodiment: Embodiment::G1Gripper,
             task: task.to_string(),
@@ -274,5 +368,8 @@ pub fn generate(task: &'static str, setting: Setting, seed: u64, opts: &Generate
         frames,
         vqa,
     };
-    Ok(Generated { episode, expert_success: traj.success })
+    Ok(Generated {
+        episode,
+        expert_success: traj.success,
+    })
 }

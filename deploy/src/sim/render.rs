@@ -48,7 +48,11 @@ struct UnitMesh {
 
 impl UnitMesh {
     fn new() -> Self {
-        UnitMesh { positions: Vec::new(), normals: Vec::new(), triangles: Vec::new() }
+        UnitMesh {
+            positions: Vec::new(),
+            normals: Vec::new(),
+            triangles: Vec::new(),
+        }
     }
 
     fn vertex(&mut self, p: [f32; 3], n: [f32; 3]) -> u32 {
@@ -165,7 +169,11 @@ struct Meshes {
 
 fn meshes() -> &'static Meshes {
     static MESHES: OnceLock<Meshes> = OnceLock::new();
-    MESHES.get_or_init(|| Meshes { cube: unit_box(), cylinder: unit_cylinder(), sphere: unit_sphere() })
+    MESHES.get_or_init(|| Meshes {
+        cube: unit_box(),
+        cylinder: unit_cylinder(),
+        sphere: unit_sphere(),
+    })
 }
 
 /// Linear 0..1 → sRGB byte, by a table of [`SRGB_LUT_LEN`] entries.
@@ -177,7 +185,11 @@ fn srgb_lut() -> &'static [u8; SRGB_LUT_LEN] {
         let mut t = [0u8; SRGB_LUT_LEN];
         for (i, slot) in t.iter_mut().enumerate() {
             let c = i as f64 / (SRGB_LUT_LEN - 1) as f64;
-            let s = if c <= 0.003_130_8 { 12.92 * c } else { 1.055 * c.powf(1.0 / 2.4) - 0.055 };
+            let s = if c <= 0.003_130_8 {
+                12.92 * c
+            } else {
+                1.055 * c.powf(1.0 / 2.4) - 0.055
+            };
             *slot = (s * 255.0).round().clamp(0.0, 255.0) as u8;
         }
         t
@@ -214,7 +226,12 @@ fn surface_colour(surface: &Surface, p: [f32; 3]) -> [f32; 3] {
                 b
             }
         }
-        Surface::Noise { base, amplitude, cell, seed } => {
+        Surface::Noise {
+            base,
+            amplitude,
+            cell,
+            seed,
+        } => {
             let cell = cell.max(1e-6) as f32;
             let ix = (p[0] / cell).floor() as i64 as u64;
             let iy = (p[1] / cell).floor() as i64 as u64;
@@ -244,8 +261,16 @@ impl Vert {
     fn lerp(a: &Vert, b: &Vert, t: f32) -> Vert {
         let l = |x: f32, y: f32| x + (y - x) * t;
         Vert {
-            cam: [l(a.cam[0], b.cam[0]), l(a.cam[1], b.cam[1]), l(a.cam[2], b.cam[2])],
-            world: [l(a.world[0], b.world[0]), l(a.world[1], b.world[1]), l(a.world[2], b.world[2])],
+            cam: [
+                l(a.cam[0], b.cam[0]),
+                l(a.cam[1], b.cam[1]),
+                l(a.cam[2], b.cam[2]),
+            ],
+            world: [
+                l(a.world[0], b.world[0]),
+                l(a.world[1], b.world[1]),
+                l(a.world[2], b.world[2]),
+            ],
             shade: l(a.shade, b.shade),
         }
     }
@@ -281,7 +306,10 @@ fn shape_scale(shape: &Shape) -> (Vector3<f64>, f64) {
             let s = half_extents.abs();
             (s, s.norm())
         }
-        Shape::Cylinder { radius, half_height } => {
+        Shape::Cylinder {
+            radius,
+            half_height,
+        } => {
             let (r, h) = (radius.abs(), half_height.abs());
             (Vector3::new(r, r, h), (r * r + h * h).sqrt())
         }
@@ -396,9 +424,17 @@ impl Renderer {
         out: &mut [u8],
         id: Option<u32>,
     ) {
-        let rc: Matrix3<f32> = camera_from_shape.rotation.to_rotation_matrix().matrix().cast();
+        let rc: Matrix3<f32> = camera_from_shape
+            .rotation
+            .to_rotation_matrix()
+            .matrix()
+            .cast();
         let tc: Vector3<f32> = camera_from_shape.translation.vector.cast();
-        let rw: Matrix3<f32> = world_from_shape.rotation.to_rotation_matrix().matrix().cast();
+        let rw: Matrix3<f32> = world_from_shape
+            .rotation
+            .to_rotation_matrix()
+            .matrix()
+            .cast();
         let tw: Vector3<f32> = world_from_shape.translation.vector.cast();
         let s: Vector3<f32> = scale.cast();
         let l: Vector3<f32> = (-light_dir).cast();
@@ -410,14 +446,22 @@ impl Renderer {
             let world = rw * local + tw;
             let normal = rw * Vector3::from(*n);
             let shade = ambient + diffuse * normal.dot(&l).max(0.0);
-            self.verts.push(Vert { cam: cam.into(), world: world.into(), shade });
+            self.verts.push(Vert {
+                cam: cam.into(),
+                world: world.into(),
+                shade,
+            });
         }
         let near = NEAR_M as f32;
         let verts = std::mem::take(&mut self.verts);
         for tri in &mesh.triangles {
             let [a, b, c] = tri.map(|i| verts[i as usize]);
             // Back-face culling: the camera sits at the origin of the camera frame.
-            let (pa, pb, pc) = (Vector3::from(a.cam), Vector3::from(b.cam), Vector3::from(c.cam));
+            let (pa, pb, pc) = (
+                Vector3::from(a.cam),
+                Vector3::from(b.cam),
+                Vector3::from(c.cam),
+            );
             if (pb - pa).cross(&(pc - pa)).dot(&pa) >= 0.0 {
                 continue;
             }
@@ -444,7 +488,15 @@ impl Renderer {
                         }
                     }
                     for j in 1..n.saturating_sub(1) {
-                        self.raster(&clipped[0], &clipped[j], &clipped[j + 1], surface, k, out, id);
+                        self.raster(
+                            &clipped[0],
+                            &clipped[j],
+                            &clipped[j + 1],
+                            surface,
+                            k,
+                            out,
+                            id,
+                        );
                     }
                 }
             }
@@ -573,7 +625,11 @@ pub fn project(camera: &Camera, world: &Point3<f64>) -> Option<(f64, f64, f64)> 
     if p.z < NEAR_M {
         return None;
     }
-    Some((camera.fx * p.x / p.z + camera.cx, camera.fy * p.y / p.z + camera.cy, p.z))
+    Some((
+        camera.fx * p.x / p.z + camera.cx,
+        camera.fy * p.y / p.z + camera.cy,
+        p.z,
+    ))
 }
 
 /// The number of triangles of the unit mesh of `shape` (for benchmarks and tests).
@@ -595,7 +651,11 @@ mod tests {
     #[test]
     fn unit_meshes_wind_outward() {
         let m = meshes();
-        for (name, mesh) in [("box", &m.cube), ("cylinder", &m.cylinder), ("sphere", &m.sphere)] {
+        for (name, mesh) in [
+            ("box", &m.cube),
+            ("cylinder", &m.cylinder),
+            ("sphere", &m.sphere),
+        ] {
             assert!(!mesh.triangles.is_empty(), "{name}");
             for t in &mesh.triangles {
                 let p = t.map(|i| Vector3::from(mesh.positions[i as usize]));

@@ -1,0 +1,336 @@
+//! Per-embodiment, per-dimension normalisation of states and actions (openpi-style quantile
+//! normalisation): the 1st and 99th percentiles of each realised dimension map to −1 and +1,
+//! and everything is clipped to `[−1, 1]`.
+//!
+//! This module holds the statistics type ([`NormStats`], serialised as JSON, travelling with
+//! every checkpoint and policy export) and the transforms. It must not compute the statistics
+//! from data sets: the sampler crate walks the episodes and fills [`DimStats`].
+//!
+//! Rules:
+//! - **Clipping loses the tails**: a value outside `[q01, q99]` normalises to ±1 and
+//!   denormalises to q01/q99, not to itself. Round trips are exact only inside the quantiles.
+//! - **Degenerate dimensions** (`q99 − q01 ≤ DEGENERATE_RANGE`, e.g. a gripper that never
+//!   moves) normalise to 0 and denormalise to the constant `mean`.
+//! - **Unrealised dimensions** (not in the embodiment's mask) are 0 both ways, whatever the
+//!   input holds.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use crate::action_space::{Embodiment, ACTION_DIM};
+use serde::{Deserialize, Serialize};
+
+/// A quantile range at or below this is treated as a constant dimension.
+pub const DEGENERATE_RANGE: f32 = 1e-6;
+
+/// Statistics of one dimension.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DimStats {
+    /// 1st percentile.
+    pub q01: f32,
+    /// 99th percentile.
+    pub q99: f32,
+    /// Mean.
+    pub mean: f32,
+    /// Standard deviation.
+    pub std: f32,
+}
+
+impl Default for DimStats {
+    /// The identity-like statistics of an unrealised dimension: q01 = −1, q99 = 1, mean 0,
+    /// std 1.
+    fn default() -> Self {
+        DimStats {
+            q01: -1.0,
+            q99: 1.0,
+            mean: 0.0,
+            std: 1.0,
+        }
+    }
+}
+
+impl DimStats {
+    /// Whether the quantile range is too small to scale by.
+    pub fn is_degenerate(&self) -> bool {
+        !(self.q99 - self.q01 > DEGENERATE_RANGE)
+    }
+
+    /// Map `x` so that q01 → −1 and q99 → +1, clipped to `[−1, 1]` (degenerate: 0).
+    pub fn normalize(&self, x: f32) -> f32 {
+        if self.is_degenerate() {
+            return 0.0;
+        }
+        let y = 2.0 * (x - self.q01) / (self.q99 - self.q01) - 1.0;
+        if y.is_nan() {
+            0.0
+        } else {
+            y.clamp(-1.0, 1.0)
+        }
+    }
+
+    /// Inverse of [`DimStats::normalize`] on `[−1, 1]` (inputs outside are clipped first);
+    /// degenerate dimensions return `mean`.
+    pub fn denormalize(&self, y: f32) -> f32 {
+        if self.is_degenerate() {
+            return self.mean;
+        }
+        let y = if y.is_nan() { 0.0 } else { y.clamp(-1.0, 1.0) };
+        (y + 1.0) * 0.5 * (self.q99 - self.q01) + self.q01
+    }
+}
+
+/// Statistics of one embodiment: one [`DimStats`] per unified dimension, for the state and
+/// for the action vectors (they differ: a state is where the arm is, an action where it goes).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EmbodimentStats {
+    /// Per-dimension state statistics, [`ACTION_DIM`] entries.
+    pub state: Vec<DimStats>,
+    /// Per-dimension action statistics, [`ACTION_DIM`] entries.
+    pub action: Vec<DimStats>,
+}
+
+impl Default for EmbodimentStats {
+    fn default() -> Self {
+        EmbodimentStats {
+            state: vec![DimStats::default(); ACTION_DIM],
+            action: vec![DimStats::default(); ACTION_DIM],
+        }
+    }
+}
+
+/// Which kind of vector a transform applies to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Quantity {
+    /// The state s_t.
+    State,
+    /// The action vectors (one per step of a chunk).
+    Action,
+}
+
+impl Quantity {
+    fn name(self) -> &'static str {
+        match self {
+            Quantity::State => "state",
+            Quantity::Action => "action",
+        }
+    }
+}
+
+/// Errors of normalisation; each names the embodiment, quantity, index or file at fault.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum NormError {
+    /// No statistics were recorded for this embodiment.
+    #[error("no normalisation statistics for embodiment `{}`", .0.name())]
+    MissingEmbodiment(Embodiment),
+    /// A statistics table does not have [`ACTION_DIM`] entries.
+    #[error("{quantity} statistics of `{}` have {got} dimensions, expected {ACTION_DIM}", embodiment.name())]
+    StatsLength {
+        /// The embodiment.
+        embodiment: Embodiment,
+        /// `state` or `action`.
+        quantity: &'static str,
+        /// Entries found.
+        got: usize,
+    },
+    /// A statistic is NaN/infinite or q01 > q99.
+    #[error("{quantity} statistics of `{}` dimension {dim} are invalid: {reason}", embodiment.name())]
+    InvalidStats {
+        /// The embodiment.
+        embodiment: Embodiment,
+        /// `state` or `action`.
+        quantity: &'static str,
+        /// The dimension.
+        dim: usize,
+        /// What is wrong.
+        reason: &'static str,
+    },
+    /// The values are not a whole number of [`ACTION_DIM`]-vectors.
+    #[error("{quantity} values have length {got}, not a multiple of {ACTION_DIM}")]
+    ValuesLength {
+        /// `state` or `action`.
+        quantity: &'static str,
+        /// Length found.
+        got: usize,
+    },
+    /// Reading or writing a statistics file failed.
+    #[error("normalisation stats file {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// The JSON form is malformed.
+    #[error("normalisation stats JSON{}: {source}", path.as_ref().map(|p| format!(" in {}", p.display())).unwrap_or_default())]
+    Json {
+        /// The file, when read from one.
+        path: Option<PathBuf>,
+        /// The cause (with line and column).
+        source: serde_json::Error,
+    },
+}
+
+/// Normalisation statistics of every embodiment in a data set, keyed by embodiment. The JSON
+/// form is `{"version": 1, "embodiments": {"g1_gripper": {"state": [{"q01":…,"q99":…,
+/// "mean":…,"std":…}, …32], "action": [...]}, …}}`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct NormStats {
+    /// Format version, 1.
+    pub version: u32,
+    /// Per-embodiment statistics.
+    pub embodiments: BTreeMap<Embodiment, EmbodimentStats>,
+}
+
+impl NormStats {
+    /// Empty statistics (version 1).
+    pub fn new() -> Self {
+        NormStats {
+            version: 1,
+            embodiments: BTreeMap::new(),
+        }
+    }
+
+    /// Record (or replace) the statistics of one embodiment.
+    pub fn insert(&mut self, embodiment: Embodiment, stats: EmbodimentStats) {
+        self.embodiments.insert(embodiment, stats);
+    }
+
+    /// Check every table: [`ACTION_DIM`] entries, finite values, q01 ≤ q99.
+    pub fn validate(&self) -> Result<(), NormError> {
+        for (&embodiment, stats) in &self.embodiments {
+            for (quantity, table) in [
+                (Quantity::State, &stats.state),
+                (Quantity::Action, &stats.action),
+            ] {
+                let quantity = quantity.name();
+                if table.len() != ACTION_DIM {
+                    return Err(NormError::StatsLength {
+                        embodiment,
+                        quantity,
+                        got: table.len(),
+                    });
+                }
+                for (dim, s) in table.iter().enumerate() {
+                    let finite = [s.q01, s.q99, s.mean, s.std].iter().all(|v| v.is_finite());
+                    let reason = if !finite {
+                        "non-finite value"
+                    } else if s.q01 > s.q99 {
+                        "q01 > q99"
+                    } else {
+                        continue;
+                    };
+                    return Err(NormError::InvalidStats {
+                        embodiment,
+                        quantity,
+                        dim,
+                        reason,
+                    });
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn table(&self, embodiment: Embodiment, quantity: Quantity) -> Result<&[DimStats], NormError> {
+        let stats = self
+            .embodiments
+            .get(&embodiment)
+            .ok_or(NormError::MissingEmbodiment(embodiment))?;
+        let table = match quantity {
+            Quantity::State => &stats.state,
+            Quantity::Action => &stats.action,
+        };
+        if table.len() != ACTION_DIM {
+            return Err(NormError::StatsLength {
+                embodiment,
+                quantity: quantity.name(),
+                got: table.len(),
+            });
+        }
+        Ok(table)
+    }
+
+    fn apply(
+        &self,
+        embodiment: Embodiment,
+        quantity: Quantity,
+        values: &mut [f32],
+        f: fn(&DimStats, f32) -> f32,
+    ) -> Result<(), NormError> {
+        if values.len() % ACTION_DIM != 0 {
+            return Err(NormError::ValuesLength {
+                quantity: quantity.name(),
+                got: values.len(),
+            });
+        }
+        let table = self.table(embodiment, quantity)?;
+        let mask = embodiment.mask();
+        for row in values.chunks_exact_mut(ACTION_DIM) {
+            for ((v, s), realised) in row.iter_mut().zip(table).zip(mask) {
+                *v = if realised { f(s, *v) } else { 0.0 };
+            }
+        }
+        Ok(())
+    }
+
+    /// Normalise in place one or more unified vectors (`values.len()` a multiple of
+    /// [`ACTION_DIM`], e.g. a state or an `H × ACTION_DIM` chunk): realised dimensions by
+    /// [`DimStats::normalize`] (clipped), unrealised ones set to 0.
+    pub fn normalize(
+        &self,
+        embodiment: Embodiment,
+        quantity: Quantity,
+        values: &mut [f32],
+    ) -> Result<(), NormError> {
+        self.apply(embodiment, quantity, values, DimStats::normalize)
+    }
+
+    /// Inverse of [`NormStats::normalize`]: realised dimensions by [`DimStats::denormalize`],
+    /// unrealised ones 0. Values that were clipped come back as q01/q99.
+    pub fn denormalize(
+        &self,
+        embodiment: Embodiment,
+        quantity: Quantity,
+        values: &mut [f32],
+    ) -> Result<(), NormError> {
+        self.apply(embodiment, quantity, values, DimStats::denormalize)
+    }
+
+    /// The JSON form (pretty-printed).
+    pub fn to_json(&self) -> Result<String, NormError> {
+        serde_json::to_string_pretty(self).map_err(|source| NormError::Json { path: None, source })
+    }
+
+    /// Parse and validate the JSON form.
+    pub fn from_json(json: &str) -> Result<Self, NormError> {
+        let stats: NormStats =
+            serde_json::from_str(json).map_err(|source| NormError::Json { path: None, source })?;
+        stats.validate()?;
+        Ok(stats)
+    }
+
+    /// Write the JSON form to `path`.
+    pub fn save(&self, path: &Path) -> Result<(), NormError> {
+        let json = self.to_json()?;
+        std::fs::write(path, json).map_err(|source| NormError::Io {
+            path: path.to_path_buf(),
+            source,
+        })
+    }
+
+    /// Read and validate the JSON form from `path`.
+    pub fn load(path: &Path) -> Result<Self, NormError> {
+        let json = std::fs::read_to_string(path).map_err(|source| NormError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let stats: NormStats = serde_json::from_str(&json).map_err(|source| NormError::Json {
+            path: Some(path.to_path_buf()),
+            source,
+        })?;
+        stats.validate()?;
+        Ok(stats)
+    }
+}

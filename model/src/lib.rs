@@ -7,3 +7,5 @@
 
 pub mod action_space;
 pub mod batch;
+pub mod normalize;
+pub mod tokens;

@@ -9,3 +9,6 @@ pub mod episode;
 pub mod mcap_io;
 
 pub use mcap_io::{EpisodeFile, EpisodeWriter, McapIoError, WriterOptions};
+pub mod mixture;
+
+pub use mixture::{ExhaustPolicy, MixtureSampler, SampleRef, SamplerError, SourceSpec, StageMixture, Weight};

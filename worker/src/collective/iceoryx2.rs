@@ -280,6 +280,7 @@ pub fn peer_is_dead(group: &str, rank: usize) -> bool {
 /// Removes the resources of every dead iceoryx2 node whose name belongs to `group`; returns
 /// how many were found. For tests and for a rank that re-forms a group after a failure.
 pub fn cleanup_dead_nodes(group: &str) -> usize {
+    set_log_level(LogLevel::Error);
     let prefix = format!("joyra-{group}-r");
     let mut dead = Vec::new();
     let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {

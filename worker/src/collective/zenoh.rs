@@ -61,8 +61,11 @@ pub fn session_config(
     set(&mut c, "scouting/multicast/enabled", "false".into())?;
     set(&mut c, "scouting/gossip/enabled", "false".into())?;
     set(&mut c, "transport/link/tx/lease", lease_ms.to_string())?;
-    set(&mut c, "connect/retry/period_init_ms", "50".into())?;
-    set(&mut c, "connect/retry/period_max_ms", "500".into())?;
+    set(
+        &mut c,
+        "connect/retry",
+        "{period_init_ms: 50, period_max_ms: 500, period_increase_factor: 2}".into(),
+    )?;
     Ok(c)
 }
 

@@ -1,0 +1,278 @@
+//! Collectives with real processes and real transports: `joyra-allreduce-peer` ranks
+//! all-reduce over iceoryx2 (shared memory) and over zenoh (loopback TCP); their results must
+//! equal the fixed-tree sum computed in this process, bit for bit, and a SIGKILLed peer must
+//! make the survivor fail with Timeout/PeerLost instead of hanging.
+//!
+//! New transport tests go here; the fixed-tree arithmetic itself is tested in the library.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU16, Ordering};
+use std::time::{Duration, Instant};
+
+use joyra_worker::collective::tree::{synthetic_leaf, tree_sum};
+
+const PEER: &str = env!("CARGO_BIN_EXE_joyra-allreduce-peer");
+
+/// Ports for zenoh endpoints: distinct per test and per test-binary run.
+fn base_port() -> u16 {
+    static NEXT: AtomicU16 = AtomicU16::new(0);
+    let slot = NEXT.fetch_add(1, Ordering::SeqCst);
+    20_000 + (std::process::id() % 2000) as u16 * 16 + slot * 8
+}
+
+fn group(name: &str) -> String {
+    format!("t{}-{name}", std::process::id())
+}
+
+struct Run<'a> {
+    transport: &'a str,
+    group: String,
+    world: usize,
+    local_world: usize,
+    len: usize,
+    micro: usize,
+    calls: u64,
+    bucket: usize,
+    port: u16,
+}
+
+fn spawn(run: &Run, rank: usize, out: &Path, extra: &[&str]) -> Child {
+    Command::new(PEER)
+        .args([
+            "--transport",
+            run.transport,
+            "--group",
+            &run.group,
+            "--rank",
+            &rank.to_string(),
+            "--world",
+            &run.world.to_string(),
+            "--local-world",
+            &run.local_world.to_string(),
+            "--base-port",
+            &run.port.to_string(),
+            "--max-len",
+            &run.len.to_string(),
+            "--len",
+            &run.len.to_string(),
+            "--micro",
+            &run.micro.to_string(),
+            "--calls",
+            &run.calls.to_string(),
+            "--bucket",
+            &run.bucket.to_string(),
+            "--seed",
+            "11",
+            "--out",
+        ])
+        .arg(out)
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("the peer binary starts")
+}
+
+/// Waits for a child, killing it (and failing) if it outlives `limit`.
+fn wait_bounded(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
+    let until = Instant::now() + limit;
+    loop {
+        if let Some(status) = child.try_wait().expect("try_wait") {
+            return status;
+        }
+        if Instant::now() > until {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("a peer hung past {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn stderr_of(child: &mut Child) -> String {
+    let mut s = String::new();
+    if let Some(mut e) = child.stderr.take() {
+        let _ = std::io::Read::read_to_string(&mut e, &mut s);
+    }
+    s
+}
+
+/// The fixed-tree sum over all micro-batches, as one process computes it.
+fn reference(run: &Run, call: u64) -> Vec<f32> {
+    let leaves: Vec<Vec<f32>> = (0..run.micro)
+        .map(|m| synthetic_leaf(11 + call, m as u64, run.len))
+        .collect();
+    let refs: Vec<&[f32]> = leaves.iter().map(|v| v.as_slice()).collect();
+    let mut out = vec![0.0; run.len];
+    tree_sum(&refs, &mut out).expect("equal lengths");
+    out
+}
+
+fn check_all_ranks_match_the_tree(run: Run) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let outs: Vec<_> = (0..run.world)
+        .map(|r| dir.path().join(format!("rank{r}.f32")))
+        .collect();
+    let mut children: Vec<Child> = (0..run.world)
+        .map(|r| spawn(&run, r, &outs[r], &[]))
+        .collect();
+    for (r, c) in children.iter_mut().enumerate() {
+        let status = wait_bounded(c, Duration::from_secs(90));
+        let err = stderr_of(c);
+        assert!(status.success(), "rank {r} failed: {status} {err}");
+    }
+    let mut any_order_sensitive = false;
+    for call in 0..run.calls {
+        let want = reference(&run, call);
+        // The data must distinguish orders, or the test could not fail.
+        let seq: Vec<f32> = (0..run.len)
+            .map(|i| {
+                (0..run.micro).fold(0.0f32, |a, m| {
+                    a + synthetic_leaf(11 + call, m as u64, run.len)[i]
+                })
+            })
+            .collect();
+        any_order_sensitive |= seq.iter().zip(&want).any(|(a, b)| a.to_bits() != b.to_bits());
+        for (r, out) in outs.iter().enumerate() {
+            let bytes = std::fs::read(out).expect("rank output");
+            assert_eq!(bytes.len(), run.len * 4 * run.calls as usize, "rank {r}");
+            let start = call as usize * run.len * 4;
+            let got: &[u8] = &bytes[start..start + run.len * 4];
+            let want_bytes: Vec<u8> = want.iter().flat_map(|x| x.to_ne_bytes()).collect();
+            assert!(
+                got == want_bytes.as_slice(),
+                "{} W={} rank {r} call {call}: not bit-identical to the fixed tree",
+                run.transport,
+                run.world
+            );
+        }
+    }
+    assert!(any_order_sensitive, "test data does not distinguish summation orders");
+}
+
+#[test]
+fn iceoryx2_two_ranks_bit_identical_to_the_tree() {
+    check_all_ranks_match_the_tree(Run {
+        transport: "iceoryx2",
+        group: group("ice2"),
+        world: 2,
+        local_world: 1,
+        len: 4099,
+        micro: 8,
+        calls: 3,
+        bucket: 0,
+        port: base_port(),
+    });
+}
+
+#[test]
+fn iceoryx2_four_ranks_bucketed_bit_identical_to_the_tree() {
+    check_all_ranks_match_the_tree(Run {
+        transport: "iceoryx2",
+        group: group("ice4"),
+        world: 4,
+        local_world: 1,
+        len: 3001,
+        micro: 8,
+        calls: 2,
+        bucket: 1000,
+        port: base_port(),
+    });
+}
+
+#[test]
+fn zenoh_two_ranks_bit_identical_to_the_tree() {
+    check_all_ranks_match_the_tree(Run {
+        transport: "zenoh",
+        group: group("zen2"),
+        world: 2,
+        local_world: 1,
+        len: 4099,
+        micro: 8,
+        calls: 3,
+        bucket: 0,
+        port: base_port(),
+    });
+}
+
+#[test]
+fn zenoh_four_ranks_bit_identical_to_the_tree() {
+    check_all_ranks_match_the_tree(Run {
+        transport: "zenoh",
+        group: group("zen4"),
+        world: 4,
+        local_world: 1,
+        len: 2053,
+        micro: 8,
+        calls: 2,
+        bucket: 0,
+        port: base_port(),
+    });
+}
+
+#[test]
+fn hierarchical_four_ranks_two_per_host_bit_identical_to_the_tree() {
+    check_all_ranks_match_the_tree(Run {
+        transport: "hier",
+        group: group("hier4"),
+        world: 4,
+        local_world: 2,
+        len: 2053,
+        micro: 8,
+        calls: 2,
+        bucket: 0,
+        port: base_port(),
+    });
+}
+
+/// Rank 1 connects, then stalls and is SIGKILLed; rank 0 must fail (Timeout or PeerLost)
+/// rather than hang.
+fn killed_peer_is_reported(transport: &str, name: &str) {
+    let run = Run {
+        transport,
+        group: group(name),
+        world: 2,
+        local_world: 1,
+        len: 1000,
+        micro: 2,
+        calls: 1,
+        bucket: 0,
+        port: base_port(),
+    };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut victim = spawn(&run, 1, &dir.path().join("r1"), &["--stall"]);
+    let mut survivor = spawn(&run, 0, &dir.path().join("r0"), &["--deadline-ms", "4000"]);
+    // Kill the victim once both have joined the group.
+    for (who, child) in [("victim", &mut victim), ("survivor", &mut survivor)] {
+        let mut line = String::new();
+        let stdout = child.stdout.take().expect("piped stdout");
+        BufReader::new(stdout).read_line(&mut line).expect("read ready");
+        assert_eq!(line.trim(), "ready", "{who}: {}", stderr_of(child));
+    }
+    victim.kill().expect("SIGKILL the victim");
+    let _ = victim.wait();
+    let status = wait_bounded(&mut survivor, Duration::from_secs(60));
+    let err = stderr_of(&mut survivor);
+    let code = status.code();
+    assert!(
+        code == Some(joyra_worker::peer::EXIT_TIMEOUT)
+            || code == Some(joyra_worker::peer::EXIT_PEER_LOST),
+        "survivor exited {status}: {err}"
+    );
+    assert!(err.contains("rank 1"), "the error names the lost peer: {err}");
+    if transport == "iceoryx2" {
+        joyra_worker::collective::iceoryx2::cleanup_dead_nodes(&run.group);
+    }
+}
+
+#[test]
+fn iceoryx2_killed_peer_gives_an_error_not_a_hang() {
+    killed_peer_is_reported("iceoryx2", "icekill");
+}
+
+#[test]
+fn zenoh_killed_peer_gives_an_error_not_a_hang() {
+    killed_peer_is_reported("zenoh", "zenkill");
+}

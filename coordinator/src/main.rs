@@ -16,6 +16,9 @@ struct Cli {
 enum Command {
     /// Print the parameter counts of the named model configs.
     Model,
+    /// Jobs: coordinator, submit, status, cancel, logs, worker, train --local, validate.
+    #[command(flatten)]
+    Jobs(joyra_coordinator::cli::Command),
 }
 
 fn main() -> std::process::ExitCode {
@@ -28,6 +31,7 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result: anyhow::Result<()> = match cli.command {
         Command::Model => Ok(()),
+        Command::Jobs(cmd) => joyra_coordinator::cli::run(cmd),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

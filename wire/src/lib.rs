@@ -558,7 +558,10 @@ pub struct RunStage {
     pub plan: StagePlan,
     /// The checkpoint to start from: the last one of this stage when resuming, the previous
     /// stage's final one when starting stages 2 and 3, none for a fresh stage 1. The worker
-    /// takes the step, sampler and optimiser state from its manifest.
+    /// takes the step, sampler and optimiser state from its manifest. It is the newest
+    /// checkpoint the coordinator has *heard of*: a runner must prefer a newer verified
+    /// checkpoint of the same job and stage under `plan.checkpoint.dir` (reports may have
+    /// been lost while the coordinator was down, and retention may have removed this one).
     pub resume_from: Option<PathBuf>,
     /// The job's run directory (the coordinator writes `metrics.jsonl` and plots there from
     /// the [`EventKind::Step`] reports; a worker may put its own files under it).
@@ -718,9 +721,8 @@ pub enum EventKind {
     },
 }
 
-/// Why a stage run ended without finishing.
+/// Why a stage run ended without finishing (exhaustive: the agent maps each to an event).
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[non_exhaustive]
 pub enum RunError {
     /// It was asked to stop ([`WorkerCommand::Stop`]) and did, without a checkpoint.
     #[error("stopped")]

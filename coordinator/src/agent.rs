@@ -1,0 +1,247 @@
+//! The worker agent: the zenoh side of one `joyra worker` process. It answers the
+//! coordinator's [`WorkerCommand`]s on [`Keys::worker_control`], holds the worker's liveliness
+//! token, runs each ordered stage on a [`StageRunner`] (the worker crate's training loop, or
+//! [`crate::synthetic::SyntheticRunner`]) on its own thread, and `put`s every event the
+//! runner reports on [`Keys::events`], followed by how the run ended.
+//!
+//! It must not train, schedule or retry: a runner trains, the coordinator decides.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use joyra_wire::{
+    decode, encode, EventKind, JobId, Keys, RunError, StageRunner, WorkerCommand, WorkerEvent,
+    WorkerId, WorkerInfo, WorkerReply, PROTOCOL_VERSION,
+};
+use zenoh::qos::CongestionControl;
+use zenoh::{Session, Wait};
+
+/// An error of the agent; names the key expression.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum AgentError {
+    /// zenoh refused a declaration.
+    #[error("zenoh on {key}: {message}")]
+    Zenoh {
+        /// The key expression.
+        key: String,
+        /// What zenoh said.
+        message: String,
+    },
+    /// The worker id cannot be a zenoh key chunk.
+    #[error("worker id {0:?} must be non-empty and free of '/', '*', '$', '?', '#'")]
+    BadWorkerId(String),
+}
+
+/// What the agent runs now.
+struct Current {
+    job: JobId,
+    generation: u64,
+    stop: Arc<AtomicBool>,
+}
+
+/// Serves the worker protocol for `worker` on `session` until `shutdown` is set, running
+/// stages on `runner`. Blocks; returns after the running stage (if any) has been stopped.
+pub fn serve(
+    session: &Session,
+    keys: &Keys,
+    worker: WorkerId,
+    host: String,
+    runner: Box<dyn StageRunner>,
+    shutdown: &AtomicBool,
+) -> Result<(), AgentError> {
+    if worker.is_empty() || worker.contains(['/', '*', '$', '?', '#']) {
+        return Err(AgentError::BadWorkerId(worker));
+    }
+    let zerr = |key: &str| {
+        let key = key.to_string();
+        move |e: zenoh::Error| AgentError::Zenoh {
+            key,
+            message: e.to_string(),
+        }
+    };
+    let control_key = keys.worker_control(&worker);
+    let queryable = session
+        .declare_queryable(&control_key)
+        .wait()
+        .map_err(zerr(&control_key))?;
+    let live_key = keys.worker_liveliness(&worker);
+    let _token = session
+        .liveliness()
+        .declare_token(&live_key)
+        .wait()
+        .map_err(zerr(&live_key))?;
+    tracing::info!(%worker, %host, "worker agent up");
+    let runner = Arc::new(Mutex::new(runner));
+    let current: Arc<Mutex<Option<Current>>> = Arc::new(Mutex::new(None));
+    let mut threads: Vec<std::thread::JoinHandle<()>> = Vec::new();
+    while !shutdown.load(Ordering::Relaxed) {
+        let query = match queryable.recv_timeout(Duration::from_millis(50)) {
+            Ok(Some(q)) => q,
+            Ok(None) => continue,
+            Err(e) => {
+                tracing::warn!(error = %e, "control queryable closed");
+                break;
+            }
+        };
+        let bytes = query.payload().map(|p| p.to_bytes().into_owned());
+        let cmd: Result<WorkerCommand, String> = match bytes {
+            Some(b) => decode(&b).map_err(|e| e.to_string()),
+            None => Err("empty control query".to_string()),
+        };
+        let reply = match cmd {
+            Err(reason) => WorkerReply::Refused { reason },
+            Ok(WorkerCommand::Describe) => WorkerReply::Info(WorkerInfo {
+                worker: worker.clone(),
+                host: host.clone(),
+                pid: std::process::id(),
+                protocol: PROTOCOL_VERSION,
+                busy: lock(&current)
+                    .as_ref()
+                    .map(|c| (c.job.clone(), c.generation)),
+            }),
+            Ok(WorkerCommand::Stop {
+                job,
+                generation,
+                reason,
+            }) => {
+                if let Some(c) = lock(&current).as_ref() {
+                    if c.job == job && c.generation <= generation {
+                        tracing::info!(%job, generation, %reason, "stopping");
+                        c.stop.store(true, Ordering::Relaxed);
+                    }
+                }
+                WorkerReply::Accepted
+            }
+            Ok(WorkerCommand::Run(order)) => {
+                let mut cur = lock(&current);
+                if let Some(c) = cur.as_ref() {
+                    WorkerReply::Refused {
+                        reason: format!("busy with {} generation {}", c.job, c.generation),
+                    }
+                } else if order.rank as usize >= order.peers.len()
+                    || order.peers[order.rank as usize].worker != worker
+                {
+                    WorkerReply::Refused {
+                        reason: format!(
+                            "rank {} of {} is not {worker}",
+                            order.rank,
+                            order.peers.len()
+                        ),
+                    }
+                } else {
+                    let stop = Arc::new(AtomicBool::new(false));
+                    *cur = Some(Current {
+                        job: order.job.clone(),
+                        generation: order.generation,
+                        stop: stop.clone(),
+                    });
+                    drop(cur);
+                    let (session, keys, worker, runner, slot) = (
+                        session.clone(),
+                        keys.clone(),
+                        worker.clone(),
+                        runner.clone(),
+                        current.clone(),
+                    );
+                    let spawned = std::thread::Builder::new()
+                        .name(format!("stage-{}-{}", order.job, order.generation))
+                        .spawn(move || {
+                            let publish = |kind: EventKind| {
+                                put_event(
+                                    &session,
+                                    &keys,
+                                    &WorkerEvent {
+                                        worker: worker.clone(),
+                                        rank: order.rank,
+                                        job: order.job.clone(),
+                                        generation: order.generation,
+                                        kind,
+                                    },
+                                )
+                            };
+                            let result = {
+                                let mut r = lock(&runner);
+                                let mut report = |k: EventKind| publish(k);
+                                r.run_stage(&order, &stop, &mut report)
+                            };
+                            let stage = order.plan.stage;
+                            // Free the worker before saying so: the coordinator may re-use it
+                            // the instant it hears.
+                            *lock(&slot) = None;
+                            publish(end_event(stage, result));
+                        });
+                    match spawned {
+                        Ok(h) => {
+                            threads.push(h);
+                            WorkerReply::Accepted
+                        }
+                        Err(e) => {
+                            *lock(&current) = None;
+                            WorkerReply::Refused {
+                                reason: format!("cannot start the stage thread: {e}"),
+                            }
+                        }
+                    }
+                }
+            }
+        };
+        match encode(&reply) {
+            Ok(b) => {
+                if let Err(e) = query.reply(query.key_expr().clone(), b).wait() {
+                    tracing::warn!(error = %e, "cannot reply to the coordinator");
+                }
+            }
+            Err(e) => tracing::warn!(error = %e, "cannot encode a reply"),
+        }
+        threads.retain(|h| !h.is_finished());
+    }
+    if let Some(c) = lock(&current).as_ref() {
+        c.stop.store(true, Ordering::Relaxed);
+    }
+    for h in threads {
+        let _ = h.join();
+    }
+    Ok(())
+}
+
+fn end_event(stage: u8, result: Result<PathBuf, RunError>) -> EventKind {
+    match result {
+        Ok(checkpoint) => EventKind::StageDone { stage, checkpoint },
+        Err(RunError::Stopped) => EventKind::Stopped { stage },
+        Err(RunError::Retryable(error)) => EventKind::Failed {
+            stage,
+            error,
+            retryable: true,
+        },
+        Err(RunError::Fatal(error)) => EventKind::Failed {
+            stage,
+            error,
+            retryable: false,
+        },
+    }
+}
+
+/// Publishes one event reliably (blocking congestion control: events are never dropped).
+pub fn put_event(session: &Session, keys: &Keys, event: &WorkerEvent) {
+    match encode(event) {
+        Ok(b) => {
+            if let Err(e) = session
+                .put(keys.events(), b)
+                .congestion_control(CongestionControl::Block)
+                .wait()
+            {
+                tracing::warn!(error = %e, "cannot publish a worker event");
+            }
+        }
+        Err(e) => tracing::warn!(error = %e, "cannot encode a worker event"),
+    }
+}
+
+/// Locks a mutex, taking the data even if a panicking thread poisoned it (the state here is
+/// always consistent between statements).
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}

@@ -1,0 +1,347 @@
+//! The coordinator's subcommands of `joyra`: `coordinator`, `submit`, `status`, `cancel`,
+//! `logs`, `worker` and `train --local`, as clap derive structs and one [`run`].
+//!
+//! It must not hold logic of its own: it parses, calls the library and prints.
+
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Duration;
+
+use clap::{Args, Subcommand, ValueEnum};
+use joyra_wire::{
+    ClientRequest, ClientResponse, JobId, JobStatus, Keys, StageRunner, ZenohMode, ZenohSettings,
+};
+
+use crate::client::{open_session, request};
+use crate::local::{host_name, train_local, LocalOptions};
+use crate::service::{Service, ServiceConfig};
+use crate::spec::Job;
+use crate::synthetic::SyntheticRunner;
+
+/// How a process reaches the zenoh network.
+#[derive(Debug, Clone, Args)]
+pub struct ZenohArgs {
+    /// zenoh mode.
+    #[arg(long, value_enum, default_value_t = ModeArg::Peer)]
+    pub mode: ModeArg,
+    /// Endpoints to listen on (repeatable), e.g. tcp/0.0.0.0:7447.
+    #[arg(long)]
+    pub listen: Vec<String>,
+    /// Endpoints to connect to (repeatable), e.g. tcp/127.0.0.1:7447.
+    #[arg(long)]
+    pub connect: Vec<String>,
+    /// Enable multicast (and gossip) scouting; off by default.
+    #[arg(long)]
+    pub multicast_scouting: bool,
+    /// Transport lease in ms (how fast a hung peer is declared lost).
+    #[arg(long, default_value_t = 2000)]
+    pub lease_ms: u64,
+    /// Key namespace (several deployments can share one zenoh network).
+    #[arg(long, default_value = "joyra")]
+    pub namespace: String,
+}
+
+/// `--mode` values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ModeArg {
+    /// Peer.
+    Peer,
+    /// Router.
+    Router,
+    /// Client of a router.
+    Client,
+}
+
+impl ZenohArgs {
+    /// The settings these arguments describe.
+    pub fn settings(&self) -> ZenohSettings {
+        ZenohSettings {
+            mode: match self.mode {
+                ModeArg::Peer => ZenohMode::Peer,
+                ModeArg::Router => ZenohMode::Router,
+                ModeArg::Client => ZenohMode::Client,
+            },
+            listen: self.listen.clone(),
+            connect: self.connect.clone(),
+            multicast_scouting: self.multicast_scouting,
+            lease_ms: self.lease_ms,
+        }
+    }
+
+    /// The keys of the namespace.
+    pub fn keys(&self) -> Keys {
+        Keys::new(self.namespace.clone())
+    }
+}
+
+/// Client arguments: where the coordinator is, how long to wait.
+#[derive(Debug, Clone, Args)]
+pub struct ClientArgs {
+    /// zenoh settings (use --connect tcp/HOST:7447).
+    #[command(flatten)]
+    pub zenoh: ZenohArgs,
+    /// How long to wait for the coordinator, in ms.
+    #[arg(long, default_value_t = 10_000)]
+    pub timeout_ms: u64,
+    /// Print the raw JSON answer.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Which training loop a worker runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum RunnerArg {
+    /// The synthetic objective (control-plane rehearsal; see `joyra_coordinator::synthetic`).
+    Synthetic,
+}
+
+/// The coordinator's subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the coordinator service.
+    Coordinator {
+        /// zenoh settings (default: peer, listen tcp/127.0.0.1:7447).
+        #[command(flatten)]
+        zenoh: ZenohArgs,
+        /// Journal directory.
+        #[arg(long, default_value = "joyra-state")]
+        state_dir: PathBuf,
+        /// Wait this long for a replacement before re-forming with fewer workers (ms).
+        #[arg(long, default_value_t = 3000)]
+        replacement_grace_ms: u64,
+    },
+    /// Submit a job spec to the coordinator.
+    Submit {
+        /// The job spec (TOML).
+        spec: PathBuf,
+        /// Client settings.
+        #[command(flatten)]
+        client: ClientArgs,
+    },
+    /// Show the status of one job or all.
+    Status {
+        /// The job (all when absent).
+        job: Option<String>,
+        /// Client settings.
+        #[command(flatten)]
+        client: ClientArgs,
+    },
+    /// Cancel a job.
+    Cancel {
+        /// The job.
+        job: String,
+        /// Client settings.
+        #[command(flatten)]
+        client: ClientArgs,
+    },
+    /// Print a job's log.
+    Logs {
+        /// The job.
+        job: String,
+        /// Client settings.
+        #[command(flatten)]
+        client: ClientArgs,
+    },
+    /// Run a worker process (one rank at a time).
+    Worker {
+        /// zenoh settings (use --connect tcp/COORDINATOR:7447).
+        #[command(flatten)]
+        zenoh: ZenohArgs,
+        /// The worker id (default HOST-PID).
+        #[arg(long)]
+        id: Option<String>,
+        /// The host name reported for rank ordering (default $HOSTNAME).
+        #[arg(long)]
+        host: Option<String>,
+        /// The training loop.
+        #[arg(long, value_enum, default_value_t = RunnerArg::Synthetic)]
+        runner: RunnerArg,
+        /// Synthetic runner: sleep this long per step (ms).
+        #[arg(long, default_value_t = 0)]
+        step_delay_ms: u64,
+    },
+    /// Train a job on this machine.
+    Train {
+        /// Run coordinator and one worker in this process (the only mode so far).
+        #[arg(long, required = true)]
+        local: bool,
+        /// The job spec (TOML).
+        spec: PathBuf,
+        /// Journal directory (default <run_dir>/coordinator).
+        #[arg(long)]
+        state_dir: Option<PathBuf>,
+        /// The training loop.
+        #[arg(long, value_enum, default_value_t = RunnerArg::Synthetic)]
+        runner: RunnerArg,
+        /// Synthetic runner: sleep this long per step (ms).
+        #[arg(long, default_value_t = 0)]
+        step_delay_ms: u64,
+    },
+    /// Validate a job spec and print its stage plans.
+    Validate {
+        /// The job spec (TOML).
+        spec: PathBuf,
+    },
+}
+
+fn runner(kind: RunnerArg, step_delay_ms: u64) -> Box<dyn StageRunner> {
+    match kind {
+        RunnerArg::Synthetic => Box::new(SyntheticRunner {
+            step_delay: Duration::from_millis(step_delay_ms),
+        }),
+    }
+}
+
+fn print_status(jobs: &[JobStatus]) {
+    println!(
+        "{:<24} {:<10} {:>5} {:>13} {:>4}  workers / message",
+        "JOB", "STATE", "STAGE", "STEP", "GEN"
+    );
+    for s in jobs {
+        println!(
+            "{:<24} {:<10} {:>5} {:>13} {:>4}  [{}] {}",
+            s.job.0,
+            format!("{:?}", s.state).to_lowercase(),
+            s.stage,
+            format!("{}/{}", s.step, s.stage_steps),
+            s.generation,
+            s.workers.join(","),
+            s.message
+        );
+    }
+}
+
+fn client_call(client: &ClientArgs, req: ClientRequest) -> anyhow::Result<ClientResponse> {
+    let session = open_session(&client.zenoh.settings())?;
+    let resp = request(
+        &session,
+        &client.zenoh.keys(),
+        &req,
+        Duration::from_millis(client.timeout_ms),
+    )?;
+    if client.json {
+        println!("{}", serde_json::to_string_pretty(&resp)?);
+    }
+    if let ClientResponse::Error { message } = &resp {
+        anyhow::bail!("{message}");
+    }
+    Ok(resp)
+}
+
+/// Runs one of the coordinator's subcommands.
+pub fn run(cmd: Command) -> anyhow::Result<()> {
+    match cmd {
+        Command::Coordinator {
+            mut zenoh,
+            state_dir,
+            replacement_grace_ms,
+        } => {
+            if zenoh.listen.is_empty() {
+                zenoh.listen.push("tcp/127.0.0.1:7447".into());
+            }
+            let session = open_session(&zenoh.settings())?;
+            let mut cfg = ServiceConfig::new(zenoh.keys(), state_dir);
+            cfg.replacement_grace = Duration::from_millis(replacement_grace_ms);
+            let mut service = Service::new(session, cfg)?;
+            tracing::info!(listen = ?zenoh.listen, "coordinator up");
+            let stop = AtomicBool::new(false);
+            service.run(&stop)?;
+        }
+        Command::Submit { spec, client } => {
+            // Validate here first: the error names the user's file, not "<submitted>".
+            let job = Job::load(&spec)?;
+            let text = std::fs::read_to_string(&spec)?;
+            let resp = client_call(
+                &client,
+                ClientRequest::Submit {
+                    spec_toml: text,
+                    base_dir: job.base_dir.clone(),
+                },
+            )?;
+            if let (ClientResponse::Submitted { job }, false) = (&resp, client.json) {
+                println!("{job}");
+            }
+        }
+        Command::Status { job, client } => {
+            let resp = client_call(
+                &client,
+                ClientRequest::Status {
+                    job: job.map(JobId),
+                },
+            )?;
+            if let (ClientResponse::Status { jobs }, false) = (&resp, client.json) {
+                print_status(jobs);
+            }
+        }
+        Command::Cancel { job, client } => {
+            let resp = client_call(&client, ClientRequest::Cancel { job: JobId(job) })?;
+            if let (ClientResponse::Cancelled { job, state }, false) = (&resp, client.json) {
+                println!("{job} {}", format!("{state:?}").to_lowercase());
+            }
+        }
+        Command::Logs { job, client } => {
+            let resp = client_call(
+                &client,
+                ClientRequest::Logs {
+                    job: JobId(job),
+                    since: 0,
+                },
+            )?;
+            if let (ClientResponse::Logs { lines, .. }, false) = (&resp, client.json) {
+                for l in lines {
+                    println!("{} {}", l.unix_ms, l.text);
+                }
+            }
+        }
+        Command::Worker {
+            zenoh,
+            id,
+            host,
+            runner: kind,
+            step_delay_ms,
+        } => {
+            let host = host.unwrap_or_else(host_name);
+            let id = id.unwrap_or_else(|| format!("{host}-{}", std::process::id()));
+            let session = open_session(&zenoh.settings())?;
+            let shutdown = Arc::new(AtomicBool::new(false));
+            crate::agent::serve(
+                &session,
+                &zenoh.keys(),
+                id,
+                host,
+                runner(kind, step_delay_ms),
+                &shutdown,
+            )?;
+        }
+        Command::Train {
+            local: _,
+            spec,
+            state_dir,
+            runner: kind,
+            step_delay_ms,
+        } => {
+            let status = train_local(
+                &spec,
+                LocalOptions {
+                    state_dir,
+                    runner: runner(kind, step_delay_ms),
+                    progress: true,
+                },
+            )?;
+            print_status(&[status]);
+        }
+        Command::Validate { spec } => {
+            let job = Job::load(&spec)?;
+            println!("{}", serde_json::to_string_pretty(&job.stages)?);
+            eprintln!(
+                "{}: valid; {} stage(s), {} steps, {} worker(s)",
+                spec.display(),
+                job.stages.len(),
+                job.total_steps(),
+                job.workers
+            );
+        }
+    }
+    Ok(())
+}

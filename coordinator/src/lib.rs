@@ -1,0 +1,21 @@
+//! joyra-coordinator: the `joyra` CLI's library — job specs ([`spec`]), the durable job
+//! journal ([`journal`]), worker membership by zenoh liveliness ([`membership`]), the
+//! coordinator service that validates jobs, forms groups and runs stages 1→2→3 ([`service`]),
+//! its clients ([`client`]), the worker side of the protocol ([`agent`]) with a synthetic
+//! training loop for rehearsals and tests ([`synthetic`]), per-step metrics and plots
+//! ([`metrics`]), local mode ([`local`]) and the subcommands ([`cli`]).
+//!
+//! It must not compute gradients or touch model parameters: workers train; the coordinator
+//! decides who trains what, from which checkpoint, and remembers it across restarts.
+#![deny(missing_docs)]
+
+pub mod agent;
+pub mod cli;
+pub mod client;
+pub mod journal;
+pub mod local;
+pub mod membership;
+pub mod metrics;
+pub mod service;
+pub mod spec;
+pub mod synthetic;

@@ -1,0 +1,841 @@
+//! The job spec: a TOML file parsed in two stages, ripgrep-style — the raw [`JobSpec`] exactly
+//! as written (serde, every table `deny_unknown_fields`, errors carrying the key path such as
+//! `stages[1].mixture.wieght`), then [`Job`], validated and resolved (absolute paths, defaults
+//! filled, every cross-reference checked), from which the coordinator builds the
+//! [`joyra_wire::StagePlan`] each worker runs.
+//!
+//! This module must not open sessions or start anything; it reads one file and judges it.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use joyra_wire::{
+    CheckpointPlan, LossKind, LrSchedule, MixtureEntry, ModelPlan, SourcePlan, StagePlan,
+    ZenohSettings,
+};
+use serde::{Deserialize, Serialize};
+
+/// The named model configs a job may ask for.
+pub const MODEL_CONFIGS: [&str; 3] = ["tiny", "small", "base"];
+
+/// An error reading or validating a job spec; every variant names the file and, where it
+/// applies, the key.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SpecError {
+    /// The file could not be read.
+    #[error("cannot read job spec {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The TOML did not parse into a [`JobSpec`]: bad syntax, an unknown key, a wrong type.
+    #[error("job spec {path}: at `{key}`: {message}")]
+    Parse {
+        /// The file (or `<submitted>` for text sent over the wire).
+        path: PathBuf,
+        /// The key path, e.g. `stages[1].mixture.wieght` (`.` for the top level).
+        key: String,
+        /// What the TOML parser said, with line and column.
+        message: String,
+    },
+    /// The spec parsed but a value is not acceptable.
+    #[error("job spec {path}: at `{key}`: {message}")]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// The key path of the offending value.
+        key: String,
+        /// Why it is refused.
+        message: String,
+    },
+}
+
+/// The raw job spec, exactly as the TOML file says it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JobSpec {
+    /// The job's name (a single zenoh key chunk: letters, digits, `-`, `_`, `.`).
+    pub name: String,
+    /// The seed fixing every global batch (with stage and step) and the model's init.
+    #[serde(default)]
+    pub seed: u64,
+    /// The run directory: metrics, plots and (by default) checkpoints. Relative paths
+    /// resolve against the spec file's directory.
+    pub run_dir: PathBuf,
+    /// The model.
+    pub model: ModelSpec,
+    /// The data.
+    pub data: DataSpec,
+    /// The stages, 1 to 3 of them, run in order.
+    pub stages: Vec<StageSpec>,
+    /// Checkpoint cadence and retention.
+    #[serde(default)]
+    pub checkpoint: CheckpointSpec,
+    /// Evaluation after the last stage.
+    #[serde(default)]
+    pub evaluation: Option<EvaluationSpec>,
+    /// The promotion gate.
+    #[serde(default)]
+    pub promotion: Option<PromotionSpec>,
+    /// The workers.
+    #[serde(default)]
+    pub workers: WorkersSpec,
+    /// The zenoh settings local mode and the chart use.
+    #[serde(default)]
+    pub zenoh: ZenohSettings,
+}
+
+/// `[model]`: a named config and overrides of its fields.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSpec {
+    /// `tiny`, `small` or `base`.
+    pub config: String,
+    /// Field overrides, e.g. `{ d_model = 96 }`.
+    #[serde(default)]
+    pub overrides: BTreeMap<String, toml::Value>,
+}
+
+/// `[data]`: where the sources live.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataSpec {
+    /// The data root; relative source directories resolve against it.
+    pub root: PathBuf,
+    /// The sources.
+    pub sources: Vec<SourceSpec>,
+}
+
+/// `[[data.sources]]`: one source.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SourceSpec {
+    /// Its name (`web_vqa`, `human`, `sim`, `real`, ...).
+    pub name: String,
+    /// Its directory of MCAP files (default: `<root>/<name>`).
+    #[serde(default)]
+    pub dir: Option<PathBuf>,
+}
+
+/// `[[stages]]`: one stage of the recipe.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageSpec {
+    /// The loss (default by position: `nll`, `nll_flow`, `flow`).
+    #[serde(default)]
+    pub loss: Option<LossKind>,
+    /// The steps of the stage.
+    pub steps: u64,
+    /// Samples per global batch.
+    pub global_batch: u32,
+    /// Fixed micro-batches per global batch: a power of two, ≥ workers, dividing the batch.
+    #[serde(default = "default_micro_batches")]
+    pub micro_batches: u32,
+    /// The mixture.
+    pub mixture: MixtureSpec,
+    /// The learning-rate schedule.
+    pub lr: LrSpec,
+    /// AdamW weight decay.
+    #[serde(default = "default_weight_decay")]
+    pub weight_decay: f64,
+    /// Gradient-norm clip (0 = none).
+    #[serde(default = "default_clip")]
+    pub clip_grad_norm: f64,
+    /// α, the weight of the NLL term in stage 2's α·NLL + flow matching.
+    #[serde(default = "default_alpha")]
+    pub alpha: f64,
+}
+
+fn default_micro_batches() -> u32 {
+    1
+}
+fn default_weight_decay() -> f64 {
+    0.01
+}
+fn default_clip() -> f64 {
+    1.0
+}
+fn default_alpha() -> f64 {
+    1.0
+}
+
+/// `[stages.mixture]`: source weights and optional piecewise-linear schedules.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MixtureSpec {
+    /// Weight per source name (normalised by the sampler; need not sum to 1).
+    pub weights: BTreeMap<String, f64>,
+    /// Optional `(step, weight)` knots per source, overriding its constant weight.
+    #[serde(default)]
+    pub schedules: BTreeMap<String, Vec<(u64, f64)>>,
+}
+
+/// `[stages.lr]`: linear warmup to `peak`, cosine down to `floor`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LrSpec {
+    /// The peak learning rate.
+    pub peak: f64,
+    /// Warmup steps.
+    #[serde(default)]
+    pub warmup_steps: u64,
+    /// The cosine floor (default peak/10).
+    #[serde(default)]
+    pub floor: Option<f64>,
+}
+
+/// `[checkpoint]`: cadence and retention.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CheckpointSpec {
+    /// Where checkpoints go (default `<run_dir>/checkpoints`).
+    #[serde(default)]
+    pub dir: Option<PathBuf>,
+    /// Commit every this many steps (and at each stage's end).
+    #[serde(default = "default_every")]
+    pub every_steps: u64,
+    /// Keep the last K.
+    #[serde(default = "default_keep_last")]
+    pub keep_last: u32,
+    /// Keep the best N by `best_metric`.
+    #[serde(default = "default_keep_best")]
+    pub keep_best: u32,
+    /// The metric ranking "best" (lower is better).
+    #[serde(default = "default_best_metric")]
+    pub best_metric: String,
+}
+
+fn default_every() -> u64 {
+    100
+}
+fn default_keep_last() -> u32 {
+    3
+}
+fn default_keep_best() -> u32 {
+    1
+}
+fn default_best_metric() -> String {
+    "loss".to_string()
+}
+
+impl Default for CheckpointSpec {
+    fn default() -> Self {
+        CheckpointSpec {
+            dir: None,
+            every_steps: default_every(),
+            keep_last: default_keep_last(),
+            keep_best: default_keep_best(),
+            best_metric: default_best_metric(),
+        }
+    }
+}
+
+/// `[evaluation]`: the benchmark run after the last stage.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvaluationSpec {
+    /// The sim tasks to evaluate (empty: all six of the paper's benchmark).
+    #[serde(default)]
+    pub tasks: Vec<String>,
+    /// Trials per task (the paper: 20).
+    #[serde(default = "default_trials")]
+    pub trials: u32,
+    /// `easy` or `hard`.
+    #[serde(default = "default_setting")]
+    pub setting: String,
+    /// The evaluation seed.
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn default_trials() -> u32 {
+    20
+}
+fn default_setting() -> String {
+    "easy".to_string()
+}
+
+/// `[promotion]`: the gate a checkpoint must pass to become the robot's policy.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PromotionSpec {
+    /// The minimum mean success rate, 0–1.
+    #[serde(default)]
+    pub min_success: f64,
+    /// It must beat the promoted policy's success rate by at least this much (0–1).
+    #[serde(default)]
+    pub beat_promoted_by: f64,
+}
+
+/// `[workers]`: the fleet the job needs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WorkersSpec {
+    /// Workers wanted.
+    #[serde(default = "default_count")]
+    pub count: u32,
+    /// The fewest the job may continue with after losing some (default: `count`, so the
+    /// job waits for a replacement).
+    #[serde(default)]
+    pub min_count: Option<u32>,
+    /// Hosts the workers must run on (empty: any).
+    #[serde(default)]
+    pub hosts: Vec<String>,
+    /// No collective waits longer than this (ms).
+    #[serde(default = "default_deadline")]
+    pub collective_deadline_ms: u64,
+    /// A running group that reports no step for this long is declared hung and re-formed (ms).
+    #[serde(default = "default_step_timeout")]
+    pub step_timeout_ms: u64,
+    /// How many times a job may re-form before it fails.
+    #[serde(default = "default_restarts")]
+    pub max_restarts: u32,
+}
+
+fn default_count() -> u32 {
+    1
+}
+fn default_deadline() -> u64 {
+    10_000
+}
+fn default_step_timeout() -> u64 {
+    120_000
+}
+fn default_restarts() -> u32 {
+    10
+}
+
+impl Default for WorkersSpec {
+    fn default() -> Self {
+        WorkersSpec {
+            count: default_count(),
+            min_count: None,
+            hosts: Vec::new(),
+            collective_deadline_ms: default_deadline(),
+            step_timeout_ms: default_step_timeout(),
+            max_restarts: default_restarts(),
+        }
+    }
+}
+
+/// A validated job: every path absolute, every default filled, every reference checked.
+/// Built only by [`Job::from_spec`] (or its wrappers).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Job {
+    /// The job's name.
+    pub name: String,
+    /// The spec as it was written (kept in the journal, so a restart rebuilds the same job).
+    pub spec: JobSpec,
+    /// The directory relative paths resolved against.
+    pub base_dir: PathBuf,
+    /// The run directory (absolute).
+    pub run_dir: PathBuf,
+    /// One plan per stage, in order; the coordinator fills in nothing but the group.
+    pub stages: Vec<StagePlan>,
+    /// The workers wanted.
+    pub workers: u32,
+    /// The fewest to continue with.
+    pub min_workers: u32,
+    /// Hosts allowed (empty: any).
+    pub hosts: Vec<String>,
+    /// The collective deadline (ms).
+    pub collective_deadline_ms: u64,
+    /// The hung-step timeout (ms).
+    pub step_timeout_ms: u64,
+    /// Re-forms allowed.
+    pub max_restarts: u32,
+    /// Evaluation, if asked for.
+    pub evaluation: Option<EvaluationSpec>,
+    /// The promotion gate, if any.
+    pub promotion: Option<PromotionSpec>,
+}
+
+impl Job {
+    /// Reads and validates the spec at `path`.
+    pub fn load(path: &Path) -> Result<Job, SpecError> {
+        let text = std::fs::read_to_string(path).map_err(|source| SpecError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let base = path
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_else(|| PathBuf::from("."));
+        let base = absolute(&base);
+        Job::from_toml(&text, path, &base)
+    }
+
+    /// Parses and validates spec text; `path` names it in errors, `base_dir` anchors its
+    /// relative paths.
+    pub fn from_toml(text: &str, path: &Path, base_dir: &Path) -> Result<Job, SpecError> {
+        let spec = parse_spec(text, path)?;
+        Job::from_spec(spec, path, base_dir)
+    }
+
+    /// Validates a parsed spec.
+    pub fn from_spec(spec: JobSpec, path: &Path, base_dir: &Path) -> Result<Job, SpecError> {
+        let bad = |key: String, message: String| SpecError::Invalid {
+            path: path.to_path_buf(),
+            key,
+            message,
+        };
+        let base_dir = absolute(base_dir);
+        if spec.name.is_empty()
+            || !spec
+                .name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+        {
+            return Err(bad(
+                "name".into(),
+                format!(
+                    "{:?} must be non-empty letters, digits, '-', '_' or '.'",
+                    spec.name
+                ),
+            ));
+        }
+        if !MODEL_CONFIGS.contains(&spec.model.config.as_str()) {
+            return Err(bad(
+                "model.config".into(),
+                format!(
+                    "unknown config {:?}; expected one of {MODEL_CONFIGS:?}",
+                    spec.model.config
+                ),
+            ));
+        }
+        let mut overrides = BTreeMap::new();
+        for (k, v) in &spec.model.overrides {
+            let j = serde_json::to_value(v).map_err(|e| {
+                bad(
+                    format!("model.overrides.{k}"),
+                    format!("not representable: {e}"),
+                )
+            })?;
+            overrides.insert(k.clone(), j);
+        }
+        let model = ModelPlan {
+            config: spec.model.config.clone(),
+            overrides,
+        };
+        let run_dir = resolve(&base_dir, &spec.run_dir);
+        let data_root = resolve(&base_dir, &spec.data.root);
+        if spec.data.sources.is_empty() {
+            return Err(bad("data.sources".into(), "no sources".into()));
+        }
+        let mut sources = Vec::new();
+        for (i, s) in spec.data.sources.iter().enumerate() {
+            if s.name.is_empty() {
+                return Err(bad(format!("data.sources[{i}].name"), "empty".into()));
+            }
+            if sources.iter().any(|p: &SourcePlan| p.name == s.name) {
+                return Err(bad(
+                    format!("data.sources[{i}].name"),
+                    format!("source {:?} listed twice", s.name),
+                ));
+            }
+            let dir = match &s.dir {
+                Some(d) => resolve(&data_root, d),
+                None => resolve(&data_root, Path::new(&s.name)),
+            };
+            sources.push(SourcePlan {
+                name: s.name.clone(),
+                dir,
+            });
+        }
+        let w = &spec.workers;
+        if w.count == 0 {
+            return Err(bad("workers.count".into(), "must be at least 1".into()));
+        }
+        let min_workers = w.min_count.unwrap_or(w.count);
+        if min_workers == 0 || min_workers > w.count {
+            return Err(bad(
+                "workers.min_count".into(),
+                format!("{min_workers} must be in 1..={}", w.count),
+            ));
+        }
+        if w.collective_deadline_ms == 0 || w.step_timeout_ms == 0 {
+            return Err(bad(
+                "workers".into(),
+                "collective_deadline_ms and step_timeout_ms must be positive".into(),
+            ));
+        }
+        let c = &spec.checkpoint;
+        if c.every_steps == 0 {
+            return Err(bad(
+                "checkpoint.every_steps".into(),
+                "must be at least 1".into(),
+            ));
+        }
+        if c.keep_last == 0 {
+            return Err(bad(
+                "checkpoint.keep_last".into(),
+                "must be at least 1 (resume needs the last checkpoint)".into(),
+            ));
+        }
+        let checkpoint = CheckpointPlan {
+            dir: match &c.dir {
+                Some(d) => resolve(&base_dir, d),
+                None => run_dir.join("checkpoints"),
+            },
+            every_steps: c.every_steps,
+            keep_last: c.keep_last,
+            keep_best: c.keep_best,
+            best_metric: c.best_metric.clone(),
+        };
+        if spec.stages.is_empty() || spec.stages.len() > 3 {
+            return Err(bad(
+                "stages".into(),
+                format!("{} stages; a job has 1 to 3", spec.stages.len()),
+            ));
+        }
+        let mut stages = Vec::new();
+        for (i, s) in spec.stages.iter().enumerate() {
+            let key = |k: &str| format!("stages[{i}].{k}");
+            let loss = s.loss.unwrap_or(match i {
+                0 => LossKind::Nll,
+                1 => LossKind::NllFlow,
+                _ => LossKind::Flow,
+            });
+            if s.steps == 0 {
+                return Err(bad(key("steps"), "must be at least 1".into()));
+            }
+            let m = s.micro_batches;
+            if m == 0 || !m.is_power_of_two() {
+                return Err(bad(
+                    key("micro_batches"),
+                    format!("{m} is not a power of two"),
+                ));
+            }
+            if m < w.count {
+                return Err(bad(
+                    key("micro_batches"),
+                    format!("{m} is fewer than workers.count = {}", w.count),
+                ));
+            }
+            if s.global_batch == 0 || s.global_batch % m != 0 {
+                return Err(bad(
+                    key("global_batch"),
+                    format!(
+                        "{} is not a positive multiple of micro_batches = {m}",
+                        s.global_batch
+                    ),
+                ));
+            }
+            let floor = s.lr.floor.unwrap_or(s.lr.peak / 10.0);
+            if !(s.lr.peak.is_finite() && s.lr.peak > 0.0) {
+                return Err(bad(key("lr.peak"), format!("{} must be > 0", s.lr.peak)));
+            }
+            if !(floor.is_finite() && (0.0..=s.lr.peak).contains(&floor)) {
+                return Err(bad(
+                    key("lr.floor"),
+                    format!("{floor} must be in [0, peak = {}]", s.lr.peak),
+                ));
+            }
+            if s.lr.warmup_steps > s.steps {
+                return Err(bad(
+                    key("lr.warmup_steps"),
+                    format!("{} exceeds steps = {}", s.lr.warmup_steps, s.steps),
+                ));
+            }
+            for (k, v) in [
+                ("weight_decay", s.weight_decay),
+                ("clip_grad_norm", s.clip_grad_norm),
+                ("alpha", s.alpha),
+            ] {
+                if !(v.is_finite() && v >= 0.0) {
+                    return Err(bad(key(k), format!("{v} must be finite and ≥ 0")));
+                }
+            }
+            if s.mixture.weights.is_empty() {
+                return Err(bad(key("mixture.weights"), "no sources".into()));
+            }
+            let mut mixture = Vec::new();
+            for (name, &weight) in &s.mixture.weights {
+                if !sources.iter().any(|p| &p.name == name) {
+                    return Err(bad(
+                        key(&format!("mixture.weights.{name}")),
+                        format!("unknown source {name:?}; not in data.sources"),
+                    ));
+                }
+                if !(weight.is_finite() && weight >= 0.0) {
+                    return Err(bad(
+                        key(&format!("mixture.weights.{name}")),
+                        format!("{weight} must be finite and ≥ 0"),
+                    ));
+                }
+                let schedule = s.mixture.schedules.get(name).cloned().unwrap_or_default();
+                for (j, &(step, wj)) in schedule.iter().enumerate() {
+                    let kk = key(&format!("mixture.schedules.{name}[{j}]"));
+                    if !(wj.is_finite() && wj >= 0.0) {
+                        return Err(bad(kk, format!("weight {wj} must be finite and ≥ 0")));
+                    }
+                    if step > s.steps {
+                        return Err(bad(kk, format!("step {step} beyond steps = {}", s.steps)));
+                    }
+                    if j > 0 && step <= schedule[j - 1].0 {
+                        return Err(bad(kk, "steps must strictly increase".into()));
+                    }
+                }
+                mixture.push(MixtureEntry {
+                    source: name.clone(),
+                    weight,
+                    schedule,
+                });
+            }
+            if let Some(name) = s
+                .mixture
+                .schedules
+                .keys()
+                .find(|n| !s.mixture.weights.contains_key(*n))
+            {
+                return Err(bad(
+                    key(&format!("mixture.schedules.{name}")),
+                    format!("source {name:?} has a schedule but no entry in mixture.weights"),
+                ));
+            }
+            for step in [0, s.steps / 2, s.steps] {
+                let total: f64 = mixture.iter().map(|e| e.weight_at(step)).sum();
+                if total <= 0.0 {
+                    return Err(bad(
+                        key("mixture"),
+                        format!("weights sum to 0 at step {step}"),
+                    ));
+                }
+            }
+            stages.push(StagePlan {
+                stage: (i + 1) as u8,
+                model: model.clone(),
+                seed: spec.seed,
+                sources: sources.clone(),
+                mixture,
+                steps: s.steps,
+                global_batch: s.global_batch,
+                micro_batches: m,
+                lr: LrSchedule {
+                    peak: s.lr.peak,
+                    warmup_steps: s.lr.warmup_steps,
+                    floor,
+                },
+                weight_decay: s.weight_decay,
+                clip_grad_norm: s.clip_grad_norm,
+                alpha: s.alpha,
+                loss,
+                checkpoint: checkpoint.clone(),
+            });
+        }
+        if let Some(p) = &spec.promotion {
+            for (k, v) in [
+                ("promotion.min_success", p.min_success),
+                ("promotion.beat_promoted_by", p.beat_promoted_by),
+            ] {
+                if !(0.0..=1.0).contains(&v) {
+                    return Err(bad(k.into(), format!("{v} must be in [0, 1]")));
+                }
+            }
+        }
+        if let Some(e) = &spec.evaluation {
+            if e.trials == 0 {
+                return Err(bad("evaluation.trials".into(), "must be at least 1".into()));
+            }
+            if !matches!(e.setting.as_str(), "easy" | "hard") {
+                return Err(bad(
+                    "evaluation.setting".into(),
+                    format!("{:?} is neither \"easy\" nor \"hard\"", e.setting),
+                ));
+            }
+        }
+        Ok(Job {
+            name: spec.name.clone(),
+            base_dir,
+            run_dir,
+            stages,
+            workers: w.count,
+            min_workers,
+            hosts: w.hosts.clone(),
+            collective_deadline_ms: w.collective_deadline_ms,
+            step_timeout_ms: w.step_timeout_ms,
+            max_restarts: w.max_restarts,
+            evaluation: spec.evaluation.clone(),
+            promotion: spec.promotion,
+            spec,
+        })
+    }
+
+    /// The total steps over every stage.
+    pub fn total_steps(&self) -> u64 {
+        self.stages.iter().map(|s| s.steps).sum()
+    }
+}
+
+/// Parses spec text into the raw [`JobSpec`], naming the key path of any error.
+pub fn parse_spec(text: &str, path: &Path) -> Result<JobSpec, SpecError> {
+    let de = toml::Deserializer::new(text);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let key = e.path().to_string();
+        SpecError::Parse {
+            path: path.to_path_buf(),
+            key,
+            message: e.into_inner().to_string().trim_end().to_string(),
+        }
+    })
+}
+
+/// `p` made absolute (against the current directory) and cleaned lexically of `.` and `..`.
+fn absolute(p: &Path) -> PathBuf {
+    let joined = if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        std::env::current_dir()
+            .map(|d| d.join(p))
+            .unwrap_or_else(|_| p.to_path_buf())
+    };
+    clean(&joined)
+}
+
+/// Removes `.` and resolves `..` lexically (no file-system access, no symlinks followed).
+fn clean(p: &Path) -> PathBuf {
+    use std::path::Component;
+    let mut out = PathBuf::new();
+    for c in p.components() {
+        match c {
+            Component::CurDir => {}
+            Component::ParentDir => {
+                if !out.pop() {
+                    out.push("..");
+                }
+            }
+            other => out.push(other.as_os_str()),
+        }
+    }
+    out
+}
+
+/// `base.join(rel)`, cleaned.
+fn resolve(base: &Path, rel: &Path) -> PathBuf {
+    clean(&base.join(rel))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = r#"
+name = "t"
+run_dir = "runs/t"
+[model]
+config = "tiny"
+[data]
+root = "data"
+sources = [{ name = "sim" }, { name = "real" }]
+[[stages]]
+steps = 10
+global_batch = 4
+micro_batches = 2
+mixture = { weights = { sim = 1.0 } }
+lr = { peak = 1e-3 }
+[[stages]]
+steps = 10
+global_batch = 4
+micro_batches = 2
+lr = { peak = 1e-3, warmup_steps = 2 }
+[stages.mixture]
+weights = { sim = 0.5, real = 0.5 }
+"#;
+
+    fn job(text: &str) -> Result<Job, SpecError> {
+        Job::from_toml(text, Path::new("job.toml"), Path::new("/base"))
+    }
+
+    #[test]
+    fn good_spec_resolves_paths_and_defaults() {
+        let j = job(GOOD).expect("valid spec");
+        assert_eq!(j.stages.len(), 2);
+        assert_eq!(j.stages[0].loss, LossKind::Nll);
+        assert_eq!(j.stages[1].loss, LossKind::NllFlow);
+        assert_eq!(j.run_dir, PathBuf::from("/base/runs/t"));
+        assert_eq!(j.stages[0].sources[1].dir, PathBuf::from("/base/data/real"));
+        assert_eq!(
+            j.stages[0].checkpoint.dir,
+            PathBuf::from("/base/runs/t/checkpoints")
+        );
+        assert!((j.stages[0].lr.floor - 1e-4).abs() < 1e-15);
+        assert_eq!(j.total_steps(), 20);
+        let up = job(&GOOD.replace("runs/t", "../runs/./t")).expect("valid");
+        assert_eq!(up.run_dir, PathBuf::from("/runs/t"));
+    }
+
+    #[test]
+    fn misspelt_key_is_named_with_its_path() {
+        let bad = GOOD.replace("weights = { sim = 0.5", "wieght = { sim = 0.5");
+        let e = job(&bad).expect_err("unknown key");
+        match &e {
+            SpecError::Parse { key, message, .. } => {
+                assert_eq!(key, "stages[1].mixture.wieght", "{message}");
+                assert!(message.contains("wieght"), "{message}");
+            }
+            other => panic!("wrong error {other:?}"),
+        }
+        assert!(e.to_string().contains("stages[1].mixture.wieght"));
+    }
+
+    #[test]
+    fn wrong_type_is_named_with_its_path() {
+        let bad = GOOD.replacen("steps = 10", "steps = \"ten\"", 1);
+        match job(&bad) {
+            Err(SpecError::Parse { key, .. }) => assert_eq!(key, "stages[0].steps"),
+            other => panic!("wrong result {other:?}"),
+        }
+    }
+
+    #[test]
+    fn unknown_source_in_mixture_is_refused() {
+        let bad = GOOD.replace("weights = { sim = 1.0 }", "weights = { simm = 1.0 }");
+        match job(&bad) {
+            Err(SpecError::Invalid { key, message, .. }) => {
+                assert_eq!(key, "stages[0].mixture.weights.simm");
+                assert!(message.contains("unknown source"));
+            }
+            other => panic!("wrong result {other:?}"),
+        }
+    }
+
+    #[test]
+    fn micro_batches_must_cover_workers_and_divide_batch() {
+        let bad = format!("{GOOD}\n[workers]\ncount = 4\n");
+        match job(&bad) {
+            Err(SpecError::Invalid { key, .. }) => assert_eq!(key, "stages[0].micro_batches"),
+            other => panic!("wrong result {other:?}"),
+        }
+        let bad = GOOD.replacen("global_batch = 4", "global_batch = 3", 1);
+        match job(&bad) {
+            Err(SpecError::Invalid { key, .. }) => assert_eq!(key, "stages[0].global_batch"),
+            other => panic!("wrong result {other:?}"),
+        }
+    }
+
+    #[test]
+    fn schedules_must_increase_and_stay_in_the_stage() {
+        let bad = format!("{GOOD}schedules = {{ real = [[0, 0.0], [0, 0.5]] }}\n");
+        match job(&bad) {
+            Err(SpecError::Invalid { key, .. }) => {
+                assert_eq!(key, "stages[1].mixture.schedules.real[1]")
+            }
+            other => panic!("wrong result {other:?}"),
+        }
+        let ok = format!("{GOOD}schedules = {{ real = [[0, 0.0], [5, 0.5]] }}\n");
+        let j = job(&ok).expect("valid schedule");
+        assert_eq!(j.stages[1].mixture[0].schedule, vec![(0, 0.0), (5, 0.5)]);
+    }
+
+    #[test]
+    fn examples_are_valid() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples");
+        for name in ["tiny_local.toml", "small_local.toml", "cluster.toml"] {
+            let j = Job::load(&dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert!(!j.stages.is_empty(), "{name}");
+        }
+    }
+}

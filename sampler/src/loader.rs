@@ -1,0 +1,348 @@
+//! The loader: background threads turn the sampler's batches into training [`Sample`]s.
+//!
+//! `threads` named worker threads (`joyra-loader-N`) each own the steps `start + k·threads + N`
+//! and push finished batches into their own bounded crossbeam channel (`prefetch` batches deep);
+//! [`Loader::next_batch`] reads the channels round-robin, so batches come out in step order and
+//! their content does not depend on the number of threads (each batch is a pure function of the
+//! step). A failing read is sent down the channel as an error and returned by `next_batch`; a
+//! worker that dies closes its channel, which `next_batch` also reports as an error — never a
+//! hang. Each worker keeps the files it has opened (memory-mapped, with a per-message offset
+//! index and a small decompressed-chunk cache, see [`EpisodeFile`]) and the low-dimensional
+//! data (state, action, subtask) of recently used episodes, so a random frame costs one chunk
+//! decompression at most.
+//!
+//! A sample: the images of frame t, the normalised state s_t, the normalised action chunk
+//! a_{t:t+H} (zero-padded past the episode end) with its mask = horizon mask × realised-dim
+//! mask, the instruction, the subtask text at t and the VQA pairs about frame t. Web samples
+//! carry no actions. FAST tokens and text tokens are made from a `Sample` by the model's
+//! tokenizers (`joyra_model::tokens`), not here.
+//!
+//! This module must not choose samples (the sampler does) nor tokenize.
+
+use crate::episode::{Image, Source, VqaPair, VECTOR_LEN};
+use crate::index::{DatasetIndex, IndexError};
+use crate::mcap_io::{EpisodeFile, LowDim, McapIoError};
+use crate::mixture::{MixtureSampler, SampleRef, SamplerError};
+use crossbeam_channel::{bounded, Receiver, RecvTimeoutError};
+use joyra_model::action_space::Embodiment;
+use joyra_model::normalize::{NormStats, Quantity};
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+
+/// One training sample.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sample {
+    /// Which sample of the sampler this is.
+    pub sample_ref: SampleRef,
+    /// Its source.
+    pub source: Source,
+    /// Its embodiment.
+    pub embodiment: Embodiment,
+    /// The episode id.
+    pub episode_id: String,
+    /// The frame t.
+    pub frame: usize,
+    /// The images at t, one per camera.
+    pub images: Vec<Image>,
+    /// s_t, normalised, `VECTOR_LEN` values.
+    pub state: Vec<f32>,
+    /// a_{t:t+H}, normalised, `H × VECTOR_LEN` row-major; empty for web samples.
+    pub actions: Vec<f32>,
+    /// Same shape as `actions`: 1 where the step lies inside the episode and the dimension is
+    /// realised by the embodiment, else 0.
+    pub action_mask: Vec<f32>,
+    /// The episode's instruction.
+    pub instruction: String,
+    /// The subtask text at t.
+    pub subtask: String,
+    /// VQA pairs about frame t (web).
+    pub vqa: Vec<VqaPair>,
+}
+
+/// A batch of one step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Batch {
+    /// The step.
+    pub step: u64,
+    /// The samples of this rank's slice, in order.
+    pub samples: Vec<Sample>,
+}
+
+/// Loader errors; each names the step and what failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum LoaderError {
+    /// Reading a file failed.
+    #[error("step {step}: {source}")]
+    Read {
+        /// The step.
+        step: u64,
+        /// The cause.
+        source: McapIoError,
+    },
+    /// The sampler refused the step.
+    #[error("step {step}: {source}")]
+    Sampler {
+        /// The step.
+        step: u64,
+        /// The cause.
+        source: SamplerError,
+    },
+    /// The index has no such sample.
+    #[error("step {step}: {source}")]
+    Index {
+        /// The step.
+        step: u64,
+        /// The cause.
+        source: IndexError,
+    },
+    /// Normalisation failed (e.g. no stats for an embodiment).
+    #[error("step {step}: normalisation: {what}")]
+    Normalize {
+        /// The step.
+        step: u64,
+        /// What failed.
+        what: String,
+    },
+    /// A sampler source name that is not one of the four data sources.
+    #[error("sampler source {0:?} is not a data source (web, human, sim, real)")]
+    UnknownSource(String),
+    /// A worker thread died.
+    #[error("loader thread {0} died")]
+    WorkerDied(usize),
+    /// A loader setting is invalid.
+    #[error("loader config: {0}")]
+    Config(String),
+}
+
+/// Loader settings.
+#[derive(Debug, Clone)]
+pub struct LoaderConfig {
+    /// Action horizon H.
+    pub horizon: usize,
+    /// Worker threads (≥ 1).
+    pub threads: usize,
+    /// Batches prefetched per worker (≥ 1).
+    pub prefetch: usize,
+    /// Stage index into the sampler.
+    pub stage: usize,
+    /// First step to load.
+    pub start_step: u64,
+    /// This rank.
+    pub rank: usize,
+    /// World size.
+    pub world: usize,
+}
+
+/// Turns sample references into samples; shared by the workers (one per worker, own caches).
+pub struct SampleReader {
+    index: Arc<DatasetIndex>,
+    stats: Arc<NormStats>,
+    sources: Vec<Source>,
+    horizon: usize,
+    files: HashMap<usize, EpisodeFile>,
+    lowdim: HashMap<(usize, usize), Arc<LowDim>>,
+}
+
+const LOWDIM_CACHE: usize = 512;
+
+impl SampleReader {
+    /// A reader for the sampler's sources (which must be named as [`Source::name`]).
+    pub fn new(index: Arc<DatasetIndex>, stats: Arc<NormStats>, sampler: &MixtureSampler, horizon: usize) -> Result<SampleReader, LoaderError> {
+        let sources = sampler
+            .sources()
+            .iter()
+            .map(|s| Source::from_name(&s.name).ok_or_else(|| LoaderError::UnknownSource(s.name.clone())))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(SampleReader { index, stats, sources, horizon, files: HashMap::new(), lowdim: HashMap::new() })
+    }
+
+    /// Decode one sample.
+    pub fn read(&mut self, step: u64, r: SampleRef) -> Result<Sample, LoaderError> {
+        let source = *self.sources.get(r.source as usize).ok_or(LoaderError::Index {
+            step,
+            source: IndexError::NoSample { source_name: "?", index: r.index, len: 0 },
+        })?;
+        let loc = self.index.locate(source, r.index).map_err(|source| LoaderError::Index { step, source })?;
+        if !self.files.contains_key(&loc.file) {
+            let path = self.index.file_path(loc.file).ok_or(LoaderError::Index {
+                step,
+                source: IndexError::NoSample { source_name: source.name(), index: r.index, len: 0 },
+            })?;
+            let f = EpisodeFile::open(&path).map_err(|source| LoaderError::Read { step, source })?;
+            self.files.insert(loc.file, f);
+        }
+        let file = &self.files[&loc.file];
+        let read = |source| LoaderError::Read { step, source };
+        let meta = file.meta(loc.episode).ok_or_else(|| {
+            read(McapIoError::NotFound { path: file.path().to_path_buf(), what: format!("episode #{}", loc.episode) })
+        })?;
+        let key = (loc.file, loc.episode);
+        let low = match self.lowdim.get(&key) {
+            Some(l) => l.clone(),
+            None => {
+                let l = Arc::new(file.read_lowdim(loc.episode).map_err(read)?);
+                if self.lowdim.len() >= LOWDIM_CACHE {
+                    self.lowdim.clear();
+                }
+                self.lowdim.insert(key, l.clone());
+                l
+            }
+        };
+        let frames = low.subtask.len();
+        let t = loc.frame;
+        if t >= frames {
+            return Err(read(McapIoError::NotFound { path: file.path().to_path_buf(), what: format!("frame {t} of {frames}") }));
+        }
+        let images = file.read_images(loc.episode, t).map_err(read)?;
+        let emb = meta.embodiment;
+        let norm = |e: joyra_model::normalize::NormError| LoaderError::Normalize { step, what: e.to_string() };
+        let mut state = low.state[t * VECTOR_LEN..(t + 1) * VECTOR_LEN].to_vec();
+        let (mut actions, mut action_mask) = (Vec::new(), Vec::new());
+        if source != Source::Web {
+            self.stats.normalize(emb, Quantity::State, &mut state).map_err(norm)?;
+            let h = self.horizon;
+            actions = vec![0.0f32; h * VECTOR_LEN];
+            action_mask = vec![0.0f32; h * VECTOR_LEN];
+            let realised = &meta.action_mask;
+            for k in 0..h {
+                let f = t + k;
+                if f >= frames {
+                    break;
+                }
+                actions[k * VECTOR_LEN..(k + 1) * VECTOR_LEN].copy_from_slice(&low.action[f * VECTOR_LEN..(f + 1) * VECTOR_LEN]);
+                for d in 0..VECTOR_LEN {
+                    action_mask[k * VECTOR_LEN + d] = if realised.get(d).copied().unwrap_or(false) { 1.0 } else { 0.0 };
+                }
+            }
+            self.stats.normalize(emb, Quantity::Action, &mut actions).map_err(norm)?;
+            // Padded rows stay exactly zero (normalisation of 0 may not be 0).
+            for k in 0..h {
+                if t + k >= frames {
+                    actions[k * VECTOR_LEN..(k + 1) * VECTOR_LEN].fill(0.0);
+                }
+            }
+        }
+        Ok(Sample {
+            sample_ref: r,
+            source,
+            embodiment: emb,
+            episode_id: meta.episode_id.clone(),
+            frame: t,
+            images,
+            state,
+            actions,
+            action_mask,
+            instruction: meta.instruction.clone(),
+            subtask: low.subtask[t].clone(),
+            vqa: low.vqa.iter().filter(|q| q.frame == t).cloned().collect(),
+        })
+    }
+}
+
+/// The background loader of one rank; see the module docs.
+pub struct Loader {
+    receivers: Vec<Receiver<Result<Batch, LoaderError>>>,
+    handles: Vec<Option<JoinHandle<()>>>,
+    stop: Arc<AtomicBool>,
+    next: u64,
+    start: u64,
+    end: u64,
+    failed: bool,
+}
+
+impl Loader {
+    /// Start the workers.
+    pub fn start(
+        index: Arc<DatasetIndex>,
+        stats: Arc<NormStats>,
+        sampler: Arc<MixtureSampler>,
+        cfg: LoaderConfig,
+    ) -> Result<Loader, LoaderError> {
+        if cfg.threads == 0 || cfg.prefetch == 0 || cfg.horizon == 0 {
+            return Err(LoaderError::Config("threads, prefetch and horizon must be positive".into()));
+        }
+        let steps = sampler.stage(cfg.stage).map_err(|source| LoaderError::Sampler { step: cfg.start_step, source })?.steps;
+        sampler.micro_batch_range(cfg.stage, cfg.rank, cfg.world).map_err(|source| LoaderError::Sampler { step: cfg.start_step, source })?;
+        let stop = Arc::new(AtomicBool::new(false));
+        let mut receivers = Vec::with_capacity(cfg.threads);
+        let mut handles = Vec::with_capacity(cfg.threads);
+        for w in 0..cfg.threads {
+            let (tx, rx) = bounded(cfg.prefetch);
+            let mut reader = SampleReader::new(index.clone(), stats.clone(), &sampler, cfg.horizon)?;
+            let sampler = sampler.clone();
+            let stop = stop.clone();
+            let cfg = cfg.clone();
+            let handle = std::thread::Builder::new()
+                .name(format!("joyra-loader-{w}"))
+                .spawn(move || {
+                    let mut step = cfg.start_step + w as u64;
+                    while step < steps && !stop.load(Ordering::Relaxed) {
+                        let result = (|| {
+                            let refs = sampler
+                                .rank_slice(cfg.stage, step, cfg.rank, cfg.world)
+                                .map_err(|source| LoaderError::Sampler { step, source })?;
+                            let samples = refs.into_iter().map(|r| reader.read(step, r)).collect::<Result<Vec<_>, _>>()?;
+                            Ok(Batch { step, samples })
+                        })();
+                        let failed = result.is_err();
+                        if tx.send(result).is_err() || failed {
+                            return;
+                        }
+                        step += cfg.threads as u64;
+                    }
+                })
+                .map_err(|e| LoaderError::Config(format!("cannot start a loader thread: {e}")))?;
+            receivers.push(rx);
+            handles.push(Some(handle));
+        }
+        Ok(Loader { receivers, handles, stop, next: cfg.start_step, start: cfg.start_step, end: steps, failed: false })
+    }
+
+    /// The next batch in step order; `Ok(None)` after the stage's last step. An error of a
+    /// read is returned here (once; later calls return `Ok(None)`).
+    pub fn next_batch(&mut self) -> Result<Option<Batch>, LoaderError> {
+        if self.failed || self.next >= self.end {
+            return Ok(None);
+        }
+        let w = ((self.next - self.start) % self.receivers.len() as u64) as usize;
+        loop {
+            match self.receivers[w].recv_timeout(std::time::Duration::from_millis(200)) {
+                Ok(Ok(batch)) => {
+                    self.next += 1;
+                    return Ok(Some(batch));
+                }
+                Ok(Err(e)) => {
+                    self.failed = true;
+                    return Err(e);
+                }
+                Err(RecvTimeoutError::Timeout) => {
+                    let dead = self.handles[w].as_ref().map(|h| h.is_finished()).unwrap_or(true);
+                    if dead && self.receivers[w].is_empty() {
+                        self.failed = true;
+                        return Err(LoaderError::WorkerDied(w));
+                    }
+                }
+                Err(RecvTimeoutError::Disconnected) => {
+                    self.failed = true;
+                    return Err(LoaderError::WorkerDied(w));
+                }
+            }
+        }
+    }
+}
+
+impl Drop for Loader {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        // Unblock senders by dropping the receivers first.
+        self.receivers.clear();
+        for h in self.handles.iter_mut() {
+            if let Some(h) = h.take() {
+                let _ = h.join();
+            }
+        }
+    }
+}

@@ -1,0 +1,353 @@
+//! The VLM backbone (paper §Model Architecture): a patch embedding of each camera view into
+//! vision tokens, token embeddings of the joint vocabulary (text + location + FAST), learned
+//! absolute positions (one table over the whole sequence, so each camera's patches have their
+//! own positions), pre-norm transformer blocks under a prefix-LM mask (images + prefix tokens
+//! bidirectional, targets causal), a final RMSNorm, and an LM head tied to the token
+//! embedding. Training packs the micro-batch's sequences row-wise (no padding; attention runs
+//! per segment). Inference uses a [`KvCache`]: the prefix runs once, then one row per token.
+//!
+//! It must not know about losses or the action expert: it returns hidden states.
+
+use crate::backend::{Backend, View, ViewMut};
+use crate::config::ModelConfig;
+use crate::kernels;
+use crate::layers::{Builder, Graph, KvNodes, Linear, RmsNorm, TransformerBlock};
+use crate::params::{Init, ParamId, ParamStore};
+use crate::tape::{NodeId, Segment, Tape};
+
+/// The backbone's parameters. See the module doc.
+#[derive(Debug, Clone)]
+pub struct Backbone {
+    /// Patch embedding `3·p² → d`.
+    pub patch: Linear,
+    /// Token embedding `[vocab, d]`, also the LM head (tied).
+    pub tok_emb: ParamId,
+    /// Position table `[max_seq, d]`.
+    pub pos: ParamId,
+    /// Transformer blocks.
+    pub blocks: Vec<TransformerBlock>,
+    /// Final norm.
+    pub final_norm: RmsNorm,
+    /// Width.
+    pub d: usize,
+    /// Heads.
+    pub heads: usize,
+    /// Vocabulary.
+    pub vocab: usize,
+}
+
+/// One example's rows in the packed sequence.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SeqLayout {
+    /// First row of the example.
+    pub off: usize,
+    /// Vision tokens.
+    pub n_img: usize,
+    /// Prefix tokens.
+    pub n_prefix: usize,
+    /// Target tokens fed.
+    pub n_target: usize,
+}
+
+impl SeqLayout {
+    /// Bidirectional rows (images + prefix).
+    pub fn prefix_len(&self) -> usize {
+        self.n_img + self.n_prefix
+    }
+    /// All rows.
+    pub fn len(&self) -> usize {
+        self.n_img + self.n_prefix + self.n_target
+    }
+    /// Whether it has no rows.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// The backbone's inputs for a packed micro-batch.
+#[derive(Debug, Clone, Default)]
+pub struct BackboneInput {
+    /// Flattened patches of every example's every camera, `(Σ n_img) × 3p²`, row-major.
+    pub patches: Vec<f32>,
+    /// Token ids of every example (prefix then targets), in example order.
+    pub tokens: Vec<usize>,
+    /// Per-example layout.
+    pub layout: Vec<SeqLayout>,
+}
+
+/// What the forward returns.
+#[derive(Debug, Clone)]
+pub struct BackboneOut {
+    /// Final-normed hidden states, `N × d` (N = Σ layout lens).
+    pub hidden: NodeId,
+    /// Each block's keys and values (what the KV cache keeps).
+    pub kv: Vec<KvNodes>,
+}
+
+/// Cut a CHW image (`3 × s × s`) into `(s/p)²` patches of `3·p²` values each (channel, then
+/// row, then column within the patch), appended to `out`.
+pub fn patchify(img: &[f32], s: usize, p: usize, out: &mut Vec<f32>) {
+    let n = s / p;
+    for py in 0..n {
+        for px in 0..n {
+            for c in 0..3 {
+                for dy in 0..p {
+                    let row = (c * s + py * p + dy) * s + px * p;
+                    out.extend_from_slice(&img[row..row + p]);
+                }
+            }
+        }
+    }
+}
+
+impl Backbone {
+    /// Register every parameter under `backbone.`.
+    pub fn new(bld: &mut Builder<'_>, cfg: &ModelConfig) -> Self {
+        let d = cfg.d_model;
+        let std = bld.std;
+        let patch = Linear::new(bld, "backbone.patch_embed", cfg.patch_dim(), d, true);
+        let tok_emb = bld.reg(
+            "backbone.tok_embed",
+            &[cfg.vocab_size, d],
+            Init::Normal(std),
+            false,
+        );
+        let pos = bld.reg(
+            "backbone.pos_embed",
+            &[cfg.max_seq(), d],
+            Init::Normal(std),
+            false,
+        );
+        let blocks = (0..cfg.n_layers)
+            .map(|i| {
+                TransformerBlock::new(
+                    bld,
+                    &format!("backbone.layers.{i}"),
+                    d,
+                    cfg.n_heads,
+                    cfg.d_ff,
+                    cfg.norm_eps,
+                )
+            })
+            .collect();
+        let final_norm = RmsNorm::new(bld, "backbone.final_norm", d, cfg.norm_eps);
+        Backbone {
+            patch,
+            tok_emb,
+            pos,
+            blocks,
+            final_norm,
+            d,
+            heads: cfg.n_heads,
+            vocab: cfg.vocab_size,
+        }
+    }
+
+    /// The packed forward pass (training, and the prefix pass of inference).
+    pub fn forward(
+        &self,
+        g: &mut Graph<'_>,
+        input: &BackboneInput,
+        patch_dim: usize,
+    ) -> BackboneOut {
+        let n_img: usize = input.layout.iter().map(|l| l.n_img).sum();
+        let patches = g.input(n_img, patch_dim, &input.patches);
+        let img = self.patch.forward(g, patches);
+        let emb = g.param(self.tok_emb);
+        let mut parts = vec![img];
+        if !input.tokens.is_empty() {
+            let tok = g.gather_rows(emb, &input.tokens);
+            parts.push(tok);
+        }
+        let both = g.concat_rows(&parts);
+        // Interleave per example: its image rows, then its token rows.
+        let total: usize = input.layout.iter().map(|l| l.len()).sum();
+        let mut order = Vec::with_capacity(total);
+        let mut positions = Vec::with_capacity(total);
+        let (mut img_at, mut tok_at) = (0, n_img);
+        let mut segs = Vec::with_capacity(input.layout.len());
+        for l in &input.layout {
+            order.extend(img_at..img_at + l.n_img);
+            img_at += l.n_img;
+            let nt = l.n_prefix + l.n_target;
+            order.extend(tok_at..tok_at + nt);
+            tok_at += nt;
+            positions.extend(0..l.len());
+            segs.push(Segment {
+                q_off: l.off,
+                q_len: l.len(),
+                k_off: l.off,
+                k_len: l.len(),
+                prefix: l.prefix_len(),
+                causal_shift: 0,
+            });
+        }
+        let x0 = g.gather_rows(both, &order);
+        let pos_t = g.param(self.pos);
+        let pos = g.gather_rows(pos_t, &positions);
+        let mut x = g.add(x0, pos);
+        let mut kv = Vec::with_capacity(self.blocks.len());
+        for b in &self.blocks {
+            let (y, k) = b.forward(g, x, &segs);
+            x = y;
+            kv.push(k);
+        }
+        BackboneOut {
+            hidden: self.final_norm.forward(g, x),
+            kv,
+        }
+    }
+
+    /// LM logits for chosen rows of `hidden` (`rows.len() × vocab`), through the tied embedding.
+    pub fn logits(&self, g: &mut Graph<'_>, hidden: NodeId, rows: &[usize]) -> NodeId {
+        let h = g.gather_rows(hidden, rows);
+        let emb = g.param(self.tok_emb);
+        g.matmul(h, emb, true)
+    }
+}
+
+/// Keys and values of every layer for one sequence, grown one row per decoded token; every
+/// buffer is reused across calls.
+#[derive(Debug, Clone, Default)]
+pub struct KvCache {
+    /// Per layer, keys `len × d`.
+    pub k: Vec<Vec<f32>>,
+    /// Per layer, values `len × d`.
+    pub v: Vec<Vec<f32>>,
+    /// Rows held.
+    pub len: usize,
+    x: Vec<f32>,
+    xn: Vec<f32>,
+    q: Vec<f32>,
+    att: Vec<f32>,
+    o: Vec<f32>,
+    hmid: Vec<f32>,
+    scores: Vec<f32>,
+}
+
+impl KvCache {
+    /// Fill the cache from a single-example prefix forward on `tape`.
+    pub fn fill(&mut self, tape: &Tape, params: &[f32], out: &BackboneOut) {
+        self.k.resize(out.kv.len(), Vec::new());
+        self.v.resize(out.kv.len(), Vec::new());
+        for (l, kvn) in out.kv.iter().enumerate() {
+            self.k[l].clear();
+            self.k[l].extend_from_slice(tape.value(params, kvn.k));
+            self.v[l].clear();
+            self.v[l].extend_from_slice(tape.value(params, kvn.v));
+        }
+        self.len = tape.shape(out.hidden).0;
+    }
+}
+
+fn linear_row(
+    be: &dyn Backend,
+    params: &[f32],
+    store: &ParamStore,
+    lin: &Linear,
+    x: &[f32],
+    y: &mut Vec<f32>,
+) {
+    let v = store.view(lin.w);
+    let (din, dout) = (v.shape[0], v.shape[1]);
+    y.clear();
+    y.resize(dout, 0.0);
+    be.gemm(
+        ViewMut::new(y, 1, dout),
+        View::new(x, 1, din),
+        View::new(&params[v.range()], din, dout),
+        1.0,
+        false,
+    );
+    if let Some(b) = lin.b {
+        for (yo, &bi) in y.iter_mut().zip(store.get(b)) {
+            *yo += bi;
+        }
+    }
+}
+
+impl Backbone {
+    /// Feed one token at sequence position `pos` through every layer against the cache,
+    /// appending its keys/values; writes its final-normed hidden state into `hidden` and its
+    /// LM logits into `logits`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn decode_step(
+        &self,
+        be: &dyn Backend,
+        store: &ParamStore,
+        cache: &mut KvCache,
+        token: usize,
+        pos: usize,
+        hidden: &mut Vec<f32>,
+        logits: &mut Vec<f32>,
+    ) {
+        let params = store.flat();
+        let d = self.d;
+        let dh = d / self.heads;
+        let scale = 1.0 / (dh as f32).sqrt();
+        let emb = store.get(self.tok_emb);
+        let pt = store.get(self.pos);
+        let c = cache;
+        c.x.clear();
+        c.x.extend(
+            emb[token * d..(token + 1) * d]
+                .iter()
+                .zip(&pt[pos * d..(pos + 1) * d])
+                .map(|(a, b)| a + b),
+        );
+        let n = c.len + 1;
+        for (l, blk) in self.blocks.iter().enumerate() {
+            c.xn.resize(d, 0.0);
+            kernels::rmsnorm_row(&c.x, store.get(blk.norm1.gain), blk.norm1.eps, &mut c.xn);
+            linear_row(be, params, store, &blk.attn.wq, &c.xn, &mut c.q);
+            linear_row(be, params, store, &blk.attn.wk, &c.xn, &mut c.o);
+            c.k[l].truncate(c.len * d);
+            c.k[l].extend_from_slice(&c.o);
+            linear_row(be, params, store, &blk.attn.wv, &c.xn, &mut c.o);
+            c.v[l].truncate(c.len * d);
+            c.v[l].extend_from_slice(&c.o);
+            c.att.clear();
+            c.att.resize(d, 0.0);
+            c.scores.resize(n, 0.0);
+            for h in 0..self.heads {
+                let qh = View::new(&c.q[h * dh..(h + 1) * dh], 1, dh);
+                let kh = View::strided(&c.k[l][h * dh..], n, dh, d);
+                be.gemm(ViewMut::new(&mut c.scores, 1, n), qh, kh.t(), scale, false);
+                kernels::softmax_row(&mut c.scores, n);
+                let vh = View::strided(&c.v[l][h * dh..], n, dh, d);
+                be.gemm(
+                    ViewMut::new(&mut c.att[h * dh..(h + 1) * dh], 1, dh),
+                    View::new(&c.scores, 1, n),
+                    vh,
+                    1.0,
+                    false,
+                );
+            }
+            linear_row(be, params, store, &blk.attn.wo, &c.att, &mut c.o);
+            c.x.iter_mut().zip(&c.o).for_each(|(a, b)| *a += b);
+            kernels::rmsnorm_row(&c.x, store.get(blk.norm2.gain), blk.norm2.eps, &mut c.xn);
+            linear_row(be, params, store, &blk.mlp.fc1, &c.xn, &mut c.hmid);
+            c.hmid.iter_mut().for_each(|v| *v = kernels::gelu(*v));
+            linear_row(be, params, store, &blk.mlp.fc2, &c.hmid, &mut c.o);
+            c.x.iter_mut().zip(&c.o).for_each(|(a, b)| *a += b);
+        }
+        c.len = n;
+        hidden.clear();
+        hidden.resize(d, 0.0);
+        kernels::rmsnorm_row(
+            &c.x,
+            store.get(self.final_norm.gain),
+            self.final_norm.eps,
+            hidden,
+        );
+        logits.clear();
+        logits.resize(self.vocab, 0.0);
+        be.gemm(
+            ViewMut::new(logits, 1, self.vocab),
+            View::new(hidden, 1, d),
+            View::new(emb, self.vocab, d).t(),
+            1.0,
+            false,
+        );
+    }
+}

@@ -1,0 +1,284 @@
+//! [`ModelConfig`]: every size of the policy in one serde struct, with the named configs
+//! `tiny` (tests: a train step on a micro-batch of 8 well under a second on one core), `small`
+//! (learns the simulated tasks on a laptop: 64×64 images, a few M parameters) and `base`
+//! (benchmarks, clusters). Unknown keys are refused when deserialising. `vocab_size` is the
+//! joint vocabulary (text + location + FAST), set by the tokenizers through
+//! [`ModelConfig::with_vocab_size`].
+
+use crate::action_space::ACTION_DIM;
+use crate::error::ModelError;
+
+/// The model's sizes. See the module doc; every field is documented with its role.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// The config's name (`tiny`, `small`, `base`, or a custom one).
+    pub name: String,
+    /// Side of each square camera image, pixels.
+    pub image_size: usize,
+    /// Camera views per observation (each gets its own patch positions).
+    pub n_cameras: usize,
+    /// Side of a square image patch, pixels (`image_size` must be a multiple).
+    pub patch_size: usize,
+    /// Backbone width.
+    pub d_model: usize,
+    /// Backbone transformer blocks.
+    pub n_layers: usize,
+    /// Backbone attention heads (`d_model` must be a multiple).
+    pub n_heads: usize,
+    /// Backbone MLP hidden width.
+    pub d_ff: usize,
+    /// Joint vocabulary size (text + location + FAST), set by the tokenizers.
+    pub vocab_size: usize,
+    /// Most prefix tokens (instruction, question) per example.
+    pub max_prefix_tokens: usize,
+    /// Most target tokens (subtask text, FAST tokens, answers) per example.
+    pub max_target_tokens: usize,
+    /// Action chunk length H (steps).
+    pub horizon: usize,
+    /// Action expert width.
+    pub expert_d_model: usize,
+    /// Time-aware Perceiver blocks of the expert.
+    pub expert_layers: usize,
+    /// Expert attention heads (`expert_d_model` must be a multiple).
+    pub expert_heads: usize,
+    /// Expert MLP hidden width.
+    pub expert_d_ff: usize,
+    /// Learned future query tokens f_future.
+    pub n_future_tokens: usize,
+    /// Width of the sinusoidal embedding of τ (even).
+    pub time_embed_dim: usize,
+    /// Euler steps at inference (paper/openpi: 10).
+    pub flow_steps: usize,
+    /// Epsilon of every norm.
+    pub norm_eps: f32,
+    /// Standard deviation of the normal init of matrices and embeddings.
+    pub init_std: f32,
+    /// τ law: s ~ Beta(`tau_beta_a`, 1), τ = `tau_max`·(1 − s); with a = 1.5 the density
+    /// of τ is ∝ (1 − τ/τ_max)^0.5, most weight near τ = 0, the noise end.
+    pub tau_beta_a: f32,
+    /// Largest τ sampled in training (keeps τ = 1, pure data, out as openpi does).
+    pub tau_max: f32,
+}
+
+impl ModelConfig {
+    /// The test config: a train step on 8 examples well under a second on one core.
+    pub fn tiny() -> Self {
+        ModelConfig {
+            name: "tiny".into(),
+            image_size: 16,
+            n_cameras: 2,
+            patch_size: 8,
+            d_model: 32,
+            n_layers: 2,
+            n_heads: 2,
+            d_ff: 64,
+            vocab_size: 64,
+            max_prefix_tokens: 8,
+            max_target_tokens: 12,
+            horizon: 4,
+            expert_d_model: 32,
+            expert_layers: 2,
+            expert_heads: 2,
+            expert_d_ff: 64,
+            n_future_tokens: 2,
+            time_embed_dim: 16,
+            flow_steps: 10,
+            norm_eps: 1e-5,
+            init_std: 0.02,
+            tau_beta_a: 1.5,
+            tau_max: 0.999,
+        }
+    }
+
+    /// The laptop config: 64×64 images from 2 cameras, a few M parameters.
+    pub fn small() -> Self {
+        ModelConfig {
+            name: "small".into(),
+            image_size: 64,
+            n_cameras: 2,
+            patch_size: 8,
+            d_model: 256,
+            n_layers: 4,
+            n_heads: 4,
+            d_ff: 1024,
+            vocab_size: 2048,
+            max_prefix_tokens: 48,
+            max_target_tokens: 96,
+            horizon: 16,
+            expert_d_model: 192,
+            expert_layers: 4,
+            expert_heads: 4,
+            expert_d_ff: 768,
+            n_future_tokens: 8,
+            time_embed_dim: 64,
+            flow_steps: 10,
+            norm_eps: 1e-5,
+            init_std: 0.02,
+            tau_beta_a: 1.5,
+            tau_max: 0.999,
+        }
+    }
+
+    /// The benchmark/cluster config.
+    pub fn base() -> Self {
+        ModelConfig {
+            name: "base".into(),
+            image_size: 128,
+            n_cameras: 3,
+            patch_size: 16,
+            d_model: 512,
+            n_layers: 8,
+            n_heads: 8,
+            d_ff: 2048,
+            vocab_size: 4096,
+            max_prefix_tokens: 64,
+            max_target_tokens: 160,
+            horizon: 32,
+            expert_d_model: 384,
+            expert_layers: 6,
+            expert_heads: 6,
+            expert_d_ff: 1536,
+            n_future_tokens: 16,
+            time_embed_dim: 128,
+            flow_steps: 10,
+            norm_eps: 1e-5,
+            init_std: 0.02,
+            tau_beta_a: 1.5,
+            tau_max: 0.999,
+        }
+    }
+
+    /// A named config (`tiny`, `small`, `base`), validated.
+    pub fn named(name: &str) -> Result<Self, ModelError> {
+        let c = match name {
+            "tiny" => Self::tiny(),
+            "small" => Self::small(),
+            "base" => Self::base(),
+            _ => {
+                return Err(ModelError::UnknownConfig {
+                    name: name.to_string(),
+                })
+            }
+        };
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// The same config with the joint vocabulary size the tokenizers report.
+    pub fn with_vocab_size(mut self, vocab_size: usize) -> Self {
+        self.vocab_size = vocab_size;
+        self
+    }
+
+    /// Patches per camera view.
+    pub fn patches_per_image(&self) -> usize {
+        let s = self.image_size / self.patch_size.max(1);
+        s * s
+    }
+
+    /// Vision tokens per example (all cameras).
+    pub fn image_tokens(&self) -> usize {
+        self.n_cameras * self.patches_per_image()
+    }
+
+    /// Longest backbone sequence (images + prefix + targets): the position table's length.
+    pub fn max_seq(&self) -> usize {
+        self.image_tokens() + self.max_prefix_tokens + self.max_target_tokens
+    }
+
+    /// Width of one flattened patch (3 colour channels).
+    pub fn patch_dim(&self) -> usize {
+        3 * self.patch_size * self.patch_size
+    }
+
+    /// Latent tokens of the expert: state + future queries + H action tokens.
+    pub fn expert_latents(&self) -> usize {
+        1 + self.n_future_tokens + self.horizon
+    }
+
+    /// Values in one action chunk (`horizon × ACTION_DIM`).
+    pub fn chunk_len(&self) -> usize {
+        self.horizon * ACTION_DIM
+    }
+
+    /// Check that the sizes fit together.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let bad = |key, reason: String| Err(ModelError::InvalidConfig { key, reason });
+        let positive = [
+            ("image_size", self.image_size),
+            ("n_cameras", self.n_cameras),
+            ("patch_size", self.patch_size),
+            ("d_model", self.d_model),
+            ("n_layers", self.n_layers),
+            ("n_heads", self.n_heads),
+            ("d_ff", self.d_ff),
+            ("vocab_size", self.vocab_size),
+            ("max_target_tokens", self.max_target_tokens),
+            ("horizon", self.horizon),
+            ("expert_d_model", self.expert_d_model),
+            ("expert_layers", self.expert_layers),
+            ("expert_heads", self.expert_heads),
+            ("expert_d_ff", self.expert_d_ff),
+            ("time_embed_dim", self.time_embed_dim),
+            ("flow_steps", self.flow_steps),
+        ];
+        for (k, v) in positive {
+            if v == 0 {
+                return bad(k, "must be positive".into());
+            }
+        }
+        if !self.image_size.is_multiple_of(self.patch_size) {
+            return bad(
+                "patch_size",
+                format!(
+                    "{} does not divide image_size {}",
+                    self.patch_size, self.image_size
+                ),
+            );
+        }
+        if !self.d_model.is_multiple_of(self.n_heads) {
+            return bad(
+                "n_heads",
+                format!("{} does not divide d_model {}", self.n_heads, self.d_model),
+            );
+        }
+        if !self.expert_d_model.is_multiple_of(self.expert_heads) {
+            return bad(
+                "expert_heads",
+                format!(
+                    "{} does not divide expert_d_model {}",
+                    self.expert_heads, self.expert_d_model
+                ),
+            );
+        }
+        if !self.time_embed_dim.is_multiple_of(2) {
+            return bad(
+                "time_embed_dim",
+                format!("{} must be even", self.time_embed_dim),
+            );
+        }
+        if !(self.norm_eps > 0.0 && self.norm_eps.is_finite()) {
+            return bad(
+                "norm_eps",
+                format!("{} must be positive and finite", self.norm_eps),
+            );
+        }
+        if !(self.init_std > 0.0 && self.init_std.is_finite()) {
+            return bad(
+                "init_std",
+                format!("{} must be positive and finite", self.init_std),
+            );
+        }
+        if !(self.tau_beta_a > 0.0 && self.tau_beta_a.is_finite()) {
+            return bad(
+                "tau_beta_a",
+                format!("{} must be positive and finite", self.tau_beta_a),
+            );
+        }
+        if !(self.tau_max > 0.0 && self.tau_max <= 1.0) {
+            return bad("tau_max", format!("{} must lie in (0, 1]", self.tau_max));
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,625 @@
+//! [`Vla`]: the whole policy — VLM backbone + action expert over one [`ParamStore`] — with the
+//! three calls the rest of joyra makes: [`Vla::loss_and_grad`] (one micro-batch of training),
+//! [`Vla::loss`] (forward only, for evaluation) and [`Vla::infer`] (the paper's inference:
+//! greedy subtask text from the KV-cached prefix, then the action chunk by Euler steps of the
+//! flow from noise at τ = 0 to data at τ = 1, the prefix computed once).
+//!
+//! Packing: a micro-batch's sequences are stacked row-wise, each `[vision tokens (camera by
+//! camera), prefix tokens, target tokens]`; attention runs per example under the prefix-LM
+//! mask. Target token `j` is predicted from the row just before it (the last prefix row for
+//! `j = 0`) and weighted by `target_mask[j]`. The expert's context z is the final-normed hidden
+//! states of the vision + prefix rows and the first `expert_visible_targets` target rows (never
+//! the FAST tokens after them); examples without actions take no flow loss. In stage 3 the
+//! target rows beyond the expert-visible ones are not even fed. Noise and τ of example `i` come
+//! from the seeded stream `(noise_seed, i)`, so a step is a pure function of
+//! (parameters, examples, stage, noise_seed). Everything runs sequentially in a fixed order:
+//! the same inputs give the same bits whatever the rayon thread count.
+//!
+//! It must not do I/O, own an optimiser or know about data sources.
+
+use crate::action_space::ACTION_DIM;
+use crate::backbone::{patchify, Backbone, BackboneInput, KvCache, SeqLayout};
+use crate::backend::{Backend, CpuBackend, View, ViewMut};
+use crate::batch::Example;
+use crate::config::ModelConfig;
+use crate::error::ModelError;
+use crate::expert::{Expert, ExpertRows};
+use crate::flow;
+use crate::kernels;
+use crate::layers::{Builder, Graph};
+use crate::loss::{LossReport, StageLoss};
+use crate::params::ParamStore;
+use crate::tape::{NodeId, Tape};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// What [`Vla::infer`] returns.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Inference {
+    /// The greedily generated subtask tokens (ending with `eos` unless cut by the limit).
+    pub subtask_tokens: Vec<u32>,
+    /// The action chunk, `horizon × ACTION_DIM`, row-major, normalised units.
+    pub actions: Vec<f32>,
+}
+
+/// The policy. See the module doc.
+#[derive(Debug)]
+pub struct Vla {
+    cfg: ModelConfig,
+    store: ParamStore,
+    backbone: Backbone,
+    expert: Expert,
+    tape: Tape,
+    input: BackboneInput,
+    cache: KvCache,
+    host: Vec<f32>,
+}
+
+/// Parameter count of a config (builds it once).
+pub fn param_count(cfg: &ModelConfig) -> Result<usize, ModelError> {
+    Ok(Vla::new(cfg.clone(), 0)?.param_count())
+}
+
+fn is_finite(v: &[f32]) -> bool {
+    v.iter().all(|x| x.is_finite())
+}
+
+impl Vla {
+    /// A freshly initialised policy; the same (config, seed) give the same parameters.
+    pub fn new(cfg: ModelConfig, seed: u64) -> Result<Self, ModelError> {
+        Self::with_backend(cfg, seed, Box::new(CpuBackend::default()))
+    }
+
+    /// The same on an explicit backend.
+    pub fn with_backend(
+        cfg: ModelConfig,
+        seed: u64,
+        backend: Box<dyn Backend>,
+    ) -> Result<Self, ModelError> {
+        cfg.validate()?;
+        let mut store = ParamStore::new();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut bld = Builder {
+            store: &mut store,
+            rng: &mut rng,
+            std: cfg.init_std,
+        };
+        let backbone = Backbone::new(&mut bld, &cfg);
+        let expert = Expert::new(&mut bld, &cfg);
+        Ok(Vla {
+            cfg,
+            store,
+            backbone,
+            expert,
+            tape: Tape::new(backend),
+            input: BackboneInput::default(),
+            cache: KvCache::default(),
+            host: Vec::new(),
+        })
+    }
+
+    /// The config.
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    /// The parameters.
+    pub fn params(&self) -> &ParamStore {
+        &self.store
+    }
+
+    /// The parameters, mutable (optimiser, checkpoint loading).
+    pub fn params_mut(&mut self) -> &mut ParamStore {
+        &mut self.store
+    }
+
+    /// Number of scalar parameters.
+    pub fn param_count(&self) -> usize {
+        self.store.len()
+    }
+
+    /// Floats held by the tape's reusable buffers (for memory reports).
+    pub fn tape_capacity_floats(&self) -> usize {
+        self.tape.capacity_floats()
+    }
+
+    /// Check one example against the config.
+    pub fn check_example(&self, index: usize, e: &Example) -> Result<(), ModelError> {
+        let c = &self.cfg;
+        let bad = |field, reason: String| {
+            Err(ModelError::BadExample {
+                index,
+                field,
+                reason,
+            })
+        };
+        if e.images.len() != c.n_cameras {
+            return bad(
+                "images",
+                format!(
+                    "{} camera views, the config has {}",
+                    e.images.len(),
+                    c.n_cameras
+                ),
+            );
+        }
+        let img_len = 3 * c.image_size * c.image_size;
+        for (k, im) in e.images.iter().enumerate() {
+            if im.len() != img_len {
+                return bad(
+                    "images",
+                    format!(
+                        "view {k} has {} values, expected 3×{}×{} = {img_len}",
+                        im.len(),
+                        c.image_size,
+                        c.image_size
+                    ),
+                );
+            }
+            if !is_finite(im) {
+                return bad("images", format!("view {k} holds a non-finite value"));
+            }
+        }
+        if e.prefix_tokens.len() > c.max_prefix_tokens {
+            return bad(
+                "prefix_tokens",
+                format!(
+                    "{} tokens, at most {}",
+                    e.prefix_tokens.len(),
+                    c.max_prefix_tokens
+                ),
+            );
+        }
+        if e.target_tokens.len() > c.max_target_tokens {
+            return bad(
+                "target_tokens",
+                format!(
+                    "{} tokens, at most {}",
+                    e.target_tokens.len(),
+                    c.max_target_tokens
+                ),
+            );
+        }
+        for (field, toks) in [
+            ("prefix_tokens", &e.prefix_tokens),
+            ("target_tokens", &e.target_tokens),
+        ] {
+            if let Some((j, t)) = toks
+                .iter()
+                .enumerate()
+                .find(|(_, &t)| t as usize >= c.vocab_size)
+            {
+                return bad(
+                    field,
+                    format!(
+                        "token {j} is id {t}, outside the vocabulary of {}",
+                        c.vocab_size
+                    ),
+                );
+            }
+        }
+        if e.target_mask.len() != e.target_tokens.len() {
+            return bad(
+                "target_mask",
+                format!(
+                    "{} weights for {} target tokens",
+                    e.target_mask.len(),
+                    e.target_tokens.len()
+                ),
+            );
+        }
+        if !is_finite(&e.target_mask) || e.target_mask.iter().any(|&w| w < 0.0) {
+            return bad(
+                "target_mask",
+                "weights must be finite and non-negative".into(),
+            );
+        }
+        if e.expert_visible_targets > e.target_tokens.len() {
+            return bad(
+                "expert_visible_targets",
+                format!(
+                    "{} of {} target tokens",
+                    e.expert_visible_targets,
+                    e.target_tokens.len()
+                ),
+            );
+        }
+        if e.state.len() != ACTION_DIM || !is_finite(&e.state) {
+            return bad(
+                "state",
+                format!("{} values (must be {ACTION_DIM}, finite)", e.state.len()),
+            );
+        }
+        if !e.actions.is_empty() && e.actions.len() != c.chunk_len() {
+            return bad(
+                "actions",
+                format!(
+                    "{} values, expected 0 or {}×{ACTION_DIM} = {}",
+                    e.actions.len(),
+                    c.horizon,
+                    c.chunk_len()
+                ),
+            );
+        }
+        if !is_finite(&e.actions) {
+            return bad("actions", "a non-finite value".into());
+        }
+        if e.action_mask.len() != e.actions.len() {
+            return bad(
+                "action_mask",
+                format!(
+                    "{} values for {} actions",
+                    e.action_mask.len(),
+                    e.actions.len()
+                ),
+            );
+        }
+        if !is_finite(&e.action_mask) || e.action_mask.iter().any(|&m| m < 0.0) {
+            return bad(
+                "action_mask",
+                "values must be finite and non-negative".into(),
+            );
+        }
+        Ok(())
+    }
+
+    fn pack(&mut self, examples: &[Example], n_targets: impl Fn(&Example) -> usize) {
+        let c = &self.cfg;
+        let inp = &mut self.input;
+        inp.patches.clear();
+        inp.tokens.clear();
+        inp.layout.clear();
+        let mut off = 0;
+        for e in examples {
+            for im in &e.images {
+                patchify(im, c.image_size, c.patch_size, &mut inp.patches);
+            }
+            let nt = n_targets(e);
+            inp.tokens
+                .extend(e.prefix_tokens.iter().map(|&t| t as usize));
+            inp.tokens
+                .extend(e.target_tokens[..nt].iter().map(|&t| t as usize));
+            let l = SeqLayout {
+                off,
+                n_img: c.image_tokens(),
+                n_prefix: e.prefix_tokens.len(),
+                n_target: nt,
+            };
+            off += l.len();
+            inp.layout.push(l);
+        }
+    }
+
+    /// Record the forward pass of a micro-batch; returns the total-loss node (None when no
+    /// term counted) and the report.
+    fn forward(
+        &mut self,
+        examples: &[Example],
+        stage: &StageLoss,
+        noise_seed: u64,
+    ) -> Result<(Option<NodeId>, LossReport), ModelError> {
+        if examples.is_empty() {
+            return Err(ModelError::EmptyBatch);
+        }
+        for (i, e) in examples.iter().enumerate() {
+            self.check_example(i, e)?;
+        }
+        if let StageLoss::Stage2 { alpha } = stage {
+            if !(alpha.is_finite() && *alpha >= 0.0) {
+                return Err(ModelError::InvalidConfig {
+                    key: "alpha",
+                    reason: format!("{alpha} must be finite and non-negative"),
+                });
+            }
+        }
+        let has_nll = stage.has_nll();
+        self.pack(examples, |e| {
+            if has_nll {
+                e.target_tokens.len()
+            } else {
+                e.expert_visible_targets
+            }
+        });
+        self.tape.reset();
+        let patch_dim = self.cfg.patch_dim();
+        let mut g = Graph {
+            tape: &mut self.tape,
+            store: &self.store,
+        };
+        let out = self.backbone.forward(&mut g, &self.input, patch_dim);
+        let mut report = LossReport::default();
+        let mut terms: Vec<(NodeId, f32)> = Vec::new();
+
+        if has_nll {
+            let (mut rows, mut targets, mut weights) = (Vec::new(), Vec::new(), Vec::new());
+            for (e, l) in examples.iter().zip(&self.input.layout) {
+                for (j, (&t, &w)) in e.target_tokens.iter().zip(&e.target_mask).enumerate() {
+                    let row = l.prefix_len() + j;
+                    if w > 0.0 && row > 0 {
+                        rows.push(l.off + row - 1);
+                        targets.push(t as usize);
+                        weights.push(w);
+                    }
+                }
+            }
+            report.nll_tokens = weights.iter().sum();
+            if report.nll_tokens > 0.0 {
+                let logits = self.backbone.logits(&mut g, out.hidden, &rows);
+                let nll = g.cross_entropy(logits, &targets, &weights);
+                let v = g.tape.value(g.store.flat(), nll)[0];
+                if !v.is_finite() {
+                    return Err(ModelError::NonFinite {
+                        what: "NLL",
+                        value: v,
+                    });
+                }
+                report.nll = Some(v);
+                terms.push((nll, stage.nll_weight()));
+            }
+        }
+
+        if stage.has_flow() {
+            let flow_ex: Vec<usize> = (0..examples.len())
+                .filter(|&i| {
+                    !examples[i].actions.is_empty()
+                        && examples[i].action_mask.iter().any(|&m| m > 0.0)
+                })
+                .collect();
+            if !flow_ex.is_empty() {
+                let h = self.cfg.horizon;
+                let chunk = self.cfg.chunk_len();
+                let mut z_rows = Vec::new();
+                let mut erows = Vec::with_capacity(flow_ex.len());
+                let mut taus = Vec::with_capacity(flow_ex.len());
+                let nb = flow_ex.len();
+                let (mut state, mut noisy, mut target, mut mask) = (
+                    Vec::with_capacity(nb * ACTION_DIM),
+                    vec![0.0; nb * chunk],
+                    vec![0.0; nb * chunk],
+                    Vec::with_capacity(nb * chunk),
+                );
+                let mut noise = vec![0.0; chunk];
+                for (k, &i) in flow_ex.iter().enumerate() {
+                    let e = &examples[i];
+                    let l = self.input.layout[i];
+                    let zl = l.prefix_len() + e.expert_visible_targets;
+                    erows.push(ExpertRows {
+                        z_off: z_rows.len(),
+                        z_len: zl,
+                    });
+                    z_rows.extend(l.off..l.off + zl);
+                    let mut rng = flow::example_rng(noise_seed, i);
+                    let tau = flow::sample_tau(&mut rng, self.cfg.tau_beta_a, self.cfg.tau_max);
+                    flow::sample_noise(&mut rng, &mut noise);
+                    flow::interpolate(
+                        tau,
+                        &e.actions,
+                        &noise,
+                        &mut noisy[k * chunk..(k + 1) * chunk],
+                        &mut target[k * chunk..(k + 1) * chunk],
+                    );
+                    taus.push(tau);
+                    state.extend_from_slice(&e.state);
+                    mask.extend_from_slice(&e.action_mask);
+                }
+                report.flow_elements = mask.iter().sum();
+                let z = g.gather_rows(out.hidden, &z_rows);
+                let s = g.input(nb, ACTION_DIM, &state);
+                let x = g.input(nb * h, ACTION_DIM, &noisy);
+                let v = self.expert.forward(&mut g, z, &erows, s, x, &taus);
+                let t = g.input(nb * h, ACTION_DIM, &target);
+                let m = g.input(nb * h, ACTION_DIM, &mask);
+                let fl = g.masked_mse(v, t, m);
+                let fv = g.tape.value(g.store.flat(), fl)[0];
+                if !fv.is_finite() {
+                    return Err(ModelError::NonFinite {
+                        what: "flow",
+                        value: fv,
+                    });
+                }
+                report.flow = Some(fv);
+                terms.push((fl, 1.0));
+            }
+        }
+
+        let mut total: Option<NodeId> = None;
+        for (node, w) in terms {
+            let scaled = if w == 1.0 {
+                node
+            } else {
+                g.scale_shift(node, w, 0.0)
+            };
+            total = Some(match total {
+                None => scaled,
+                Some(t) => g.add(t, scaled),
+            });
+        }
+        report.total = match total {
+            Some(t) => g.tape.value(g.store.flat(), t)[0],
+            None => 0.0,
+        };
+        Ok((total, report))
+    }
+
+    /// Loss of one micro-batch, forward only.
+    pub fn loss(
+        &mut self,
+        examples: &[Example],
+        stage: &StageLoss,
+        noise_seed: u64,
+    ) -> Result<LossReport, ModelError> {
+        Ok(self.forward(examples, stage, noise_seed)?.1)
+    }
+
+    /// Loss and gradient of ONE micro-batch. `grads` (the flat gradient buffer, the layout of
+    /// [`Vla::params`]) is OVERWRITTEN with d loss / d params. Deterministic: the same
+    /// (params, examples, stage, noise_seed) give the same bits.
+    pub fn loss_and_grad(
+        &mut self,
+        examples: &[Example],
+        stage: &StageLoss,
+        noise_seed: u64,
+        grads: &mut [f32],
+    ) -> Result<LossReport, ModelError> {
+        self.loss_and_grad_with_hook(examples, stage, noise_seed, grads, &mut |_| {})
+    }
+
+    /// [`Vla::loss_and_grad`], calling `on_ready(range)` as soon as the gradient of each
+    /// parameter (a contiguous range of `grads`) is final during backward, so a bucketed
+    /// all-reduce can start before backward ends. Every parameter's range is reported exactly
+    /// once; the ranges of parameters the stage does not use come first.
+    pub fn loss_and_grad_with_hook(
+        &mut self,
+        examples: &[Example],
+        stage: &StageLoss,
+        noise_seed: u64,
+        grads: &mut [f32],
+        on_ready: &mut dyn FnMut(std::ops::Range<usize>),
+    ) -> Result<LossReport, ModelError> {
+        if grads.len() != self.store.len() {
+            return Err(ModelError::BufferLen {
+                what: "gradient buffer",
+                expected: self.store.len(),
+                got: grads.len(),
+            });
+        }
+        let (total, report) = self.forward(examples, stage, noise_seed)?;
+        match total {
+            Some(t) => self.tape.backward(&self.store, t, grads, on_ready),
+            None => {
+                grads.iter_mut().for_each(|g| *g = 0.0);
+                for v in self.store.views() {
+                    on_ready(v.range());
+                }
+            }
+        }
+        Ok(report)
+    }
+
+    /// Inference as the paper runs it. The example's `target_tokens` are a forced start (the
+    /// tokenizer's BOS, typically); then up to `max_subtask_tokens` tokens are generated
+    /// greedily from the KV-cached prefix, stopping after `eos`. The expert then sees the
+    /// prefix and every fed target token (start + generated, `eos` included — match this with
+    /// `expert_visible_targets` in training) and integrates the flow in `flow_steps` Euler
+    /// steps from noise (seeded by `noise_seed`) at τ = 0 to τ = 1; the prefix is computed once.
+    pub fn infer(
+        &mut self,
+        example: &Example,
+        max_subtask_tokens: usize,
+        eos: u32,
+        noise_seed: u64,
+    ) -> Result<Inference, ModelError> {
+        self.check_example(0, example)?;
+        let d = self.cfg.d_model;
+        self.pack(std::slice::from_ref(example), |e| e.target_tokens.len());
+        self.tape.reset();
+        let patch_dim = self.cfg.patch_dim();
+        let out = {
+            let mut g = Graph {
+                tape: &mut self.tape,
+                store: &self.store,
+            };
+            self.backbone.forward(&mut g, &self.input, patch_dim)
+        };
+        let params = self.store.flat();
+        self.cache.fill(&self.tape, params, &out);
+        let n = self.cache.len;
+        // z: every row so far (vision, prefix, forced targets), then one per generated token.
+        let mut z = std::mem::take(&mut self.host);
+        z.clear();
+        z.extend_from_slice(self.tape.value(params, out.hidden));
+        let vocab = self.cfg.vocab_size;
+        let mut logits = vec![0.0; vocab];
+        let mut hidden = Vec::with_capacity(d);
+        self.tape.backend().gemm(
+            ViewMut::new(&mut logits, 1, vocab),
+            View::new(&z[(n - 1) * d..n * d], 1, d),
+            View::new(self.store.get(self.backbone.tok_emb), vocab, d).t(),
+            1.0,
+            false,
+        );
+        let mut generated = Vec::new();
+        let mut pos = n;
+        while generated.len() < max_subtask_tokens && pos < self.cfg.max_seq() {
+            let t = kernels::argmax(&logits);
+            generated.push(t as u32);
+            self.backbone.decode_step(
+                self.tape.backend(),
+                &self.store,
+                &mut self.cache,
+                t,
+                pos,
+                &mut hidden,
+                &mut logits,
+            );
+            z.extend_from_slice(&hidden);
+            pos += 1;
+            if t as u32 == eos {
+                break;
+            }
+        }
+        let nz = z.len() / d;
+        // The flow: a ← a − v·Δτ from τ = 0 (noise) to τ = 1.
+        let chunk = self.cfg.chunk_len();
+        let mut a = vec![0.0; chunk];
+        let mut rng = flow::example_rng(noise_seed, 0);
+        flow::sample_noise(&mut rng, &mut a);
+        let steps = self.cfg.flow_steps;
+        let dtau = 1.0 / steps as f32;
+        let mut v = vec![0.0; chunk];
+        for k in 0..steps {
+            let tau = k as f32 * dtau;
+            self.tape.reset();
+            let mut g = Graph {
+                tape: &mut self.tape,
+                store: &self.store,
+            };
+            let zn = g.input(nz, d, &z);
+            let s = g.input(1, ACTION_DIM, &example.state);
+            let x = g.input(self.cfg.horizon, ACTION_DIM, &a);
+            let vn = self.expert.forward(
+                &mut g,
+                zn,
+                &[ExpertRows {
+                    z_off: 0,
+                    z_len: nz,
+                }],
+                s,
+                x,
+                &[tau],
+            );
+            v.copy_from_slice(g.tape.value(g.store.flat(), vn));
+            flow::euler_step(&mut a, &v, dtau);
+        }
+        self.host = z;
+        if !is_finite(&a) {
+            return Err(ModelError::NonFinite {
+                what: "inferred action",
+                value: a
+                    .iter()
+                    .copied()
+                    .find(|x| !x.is_finite())
+                    .unwrap_or(f32::NAN),
+            });
+        }
+        Ok(Inference {
+            subtask_tokens: generated,
+            actions: a,
+        })
+    }
+
+    /// Hidden states (final-normed) of every row of one example's full forward, for tests of
+    /// the KV cache against the packed path.
+    pub fn hidden_states(&mut self, example: &Example) -> Result<Vec<f32>, ModelError> {
+        self.check_example(0, example)?;
+        self.pack(std::slice::from_ref(example), |e| e.target_tokens.len());
+        self.tape.reset();
+        let patch_dim = self.cfg.patch_dim();
+        let mut g = Graph {
+            tape: &mut self.tape,
+            store: &self.store,
+        };
+        let out = self.backbone.forward(&mut g, &self.input, patch_dim);
+        Ok(self.tape.value(self.store.flat(), out.hidden).to_vec())
+    }
+}

@@ -1,17 +1,19 @@
 //! Renderer and data-generation throughput on one core.
 //!
 //! `cargo bench -p joyra-deploy --bench render` prints frames/s of the software rasteriser at
-//! 64×64, 128×128 and 224×224 for a task-sized scene (a table, a wall, ten objects and a
-//! two-arm robot of 26 links: 52 primitives, about 2 400 triangles before culling), the median
-//! of several timed batches; then, for the rasteriser's peer, the cost of filling the frame
-//! with the background alone; then episodes/minute of `joyra data generate` per source at
-//! small N.
+//! 64×64, 128×128 and 224×224 for a synthetic task-sized scene (a table, a wall, ten objects
+//! and a two-arm robot of 26 links: 38 primitives) and for the first tick of every task of the
+//! world in its Hard setting (the G1's head camera), the median of several timed batches; the
+//! peer in the same run is the cost of filling the frame with the background alone. Then
+//! episodes/minute of `joyra data generate` per source at small N.
 
 use std::time::Instant;
 
-use joyra_deploy::datagen::{self, GenerateOptions};
+use joyra_deploy::datagen::rollout::initial_tick;
+use joyra_deploy::datagen::{self, GenerateOptions, Setting};
 use joyra_deploy::sim::render::Renderer;
 use joyra_deploy::sim::scene::{Camera, Light, Primitive, Scene, Shape, Surface};
+use joyra_model::action_space::Embodiment;
 use joyra_sampler::episode::Source;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
@@ -166,6 +168,27 @@ fn main() {
             c,
             c / f
         );
+    }
+    println!();
+    println!("task scenes (Hard, seed 0, G1 head camera), frames/s; median of 5 batches");
+    println!(
+        "{:>12} {:>11} {:>9} {:>9} {:>9}",
+        "task", "primitives", "64x64", "128x128", "224x224"
+    );
+    for task in datagen::TASKS {
+        let mut row = Vec::new();
+        let mut prims = 0;
+        for size in [64u32, 128, 224] {
+            match initial_tick(task, Setting::Hard, 0, Embodiment::G1Gripper, size, false) {
+                Ok(tick) => {
+                    prims = tick.scene.primitives.len();
+                    let n = (100_000 / (size as usize * size as usize / 16)).max(10);
+                    row.push(format!("{:>9.0}", fps(&tick.scene, &tick.cameras[0], n, 5)));
+                }
+                Err(e) => row.push(format!("{e}")),
+            }
+        }
+        println!("{:>12} {:>11} {}", task, prims, row.join(" "));
     }
     println!();
     println!("generation, one core, 64x64 head camera, seed 0");

@@ -12,7 +12,7 @@ use joyra_model::action_space::Embodiment;
 use joyra_sampler::episode::Source;
 
 use crate::datagen::common::{check_image_size, write_png};
-use crate::datagen::rollout::{initial_tick, Setting, TASKS};
+use crate::datagen::rollout::{initial_tick, parse_setting, Setting, TASKS};
 use crate::datagen::{self, DatagenError, GenerateOptions, GenerateReport};
 use crate::sim::render::Renderer;
 
@@ -129,7 +129,7 @@ fn parse_embodiment(name: &str) -> Result<Embodiment, DatagenError> {
 
 /// Renders one camera of a task's first tick; returns `(width, height, rgb)`.
 pub fn render_frame(args: &RenderArgs) -> Result<(u32, u32, Vec<u8>), DatagenError> {
-    let setting = Setting::from_name(&args.setting)?;
+    let setting = parse_setting(&args.setting)?;
     check_image_size(args.size)?;
     let embodiment = parse_embodiment(&args.embodiment)?;
     let tick = initial_tick(
@@ -249,7 +249,7 @@ pub fn generate_options(args: &GenerateArgs) -> Result<GenerateOptions, DatagenE
     })?;
     let settings = match args.setting.as_str() {
         "both" => Setting::ALL.to_vec(),
-        s => vec![Setting::from_name(s)?],
+        s => vec![parse_setting(s)?],
     };
     let tasks: Vec<String> = if args.tasks.trim() == "all" {
         Vec::new()

@@ -1,6 +1,7 @@
 //! The human egocentric source: the floating, skin-coloured human hand (the `human_hand`
 //! embodiment: wrist pose + six finger closures) seen from a head-height egocentric camera,
-//! doing the same tasks with per-frame subtask labels, retargeted to the G1 layout.
+//! doing the same tasks with per-frame subtask labels, retargeted to the G1 layout. The
+//! hand is one right hand, so the two-arm tasks (Food Scraps, Remedy) have no human episodes.
 //!
 //! **Retargeting** (paper §Unified Action Space): both sides meet in the camera frame.
 //!
@@ -18,7 +19,7 @@
 use joyra_model::action_space::{Embodiment, RIGHT_GRIPPER, RIGHT_HAND};
 use joyra_sampler::episode::Source;
 
-use super::rollout::{rollout, OperatorStyle, Setting};
+use super::rollout::{parse_task, rollout, supports, OperatorStyle, Setting};
 use super::sim::episode_from;
 use super::{DatagenError, GenerateOptions, Generated};
 
@@ -39,13 +40,16 @@ pub fn retargeted_mask() -> Vec<bool> {
     m
 }
 
-/// One human-hand episode.
+/// One human-hand episode, or none for the tasks that need two arms (the hand is one).
 pub fn generate(
     task: &'static str,
     setting: Setting,
     seed: u64,
     opts: &GenerateOptions,
-) -> Result<Generated, DatagenError> {
+) -> Result<Vec<Generated>, DatagenError> {
+    if !supports(parse_task(task)?, Embodiment::HumanHand) {
+        return Ok(Vec::new());
+    }
     let traj = rollout(
         task,
         setting,
@@ -61,8 +65,8 @@ pub fn generate(
         retarget(&mut f.action);
     }
     ep.meta.action_mask = retargeted_mask();
-    Ok(Generated {
+    Ok(vec![Generated {
         episode: ep,
         expert_success: traj.success,
-    })
+    }])
 }

@@ -29,7 +29,7 @@ use std::time::Instant;
 use joyra_sampler::episode::{Episode, Source};
 use joyra_sampler::mcap_io::{EpisodeWriter, McapIoError};
 
-pub use rollout::{Setting, TASKS};
+pub use rollout::{Setting, Task, TASKS};
 
 /// Why generation failed; each variant names what and where.
 #[derive(Debug, thiserror::Error)]
@@ -250,7 +250,7 @@ pub fn generate_one(
     match source {
         Source::Sim => sim::generate(task, setting, seed, opts),
         Source::Real => real::generate(task, setting, seed, opts).map(|g| vec![g]),
-        Source::Human => human::generate(task, setting, seed, opts).map(|g| vec![g]),
+        Source::Human => human::generate(task, setting, seed, opts),
         Source::Web => web::generate(task, setting, seed, opts).map(|g| vec![g]),
     }
 }

@@ -1,6 +1,7 @@
 //! The simulation source: scripted-expert demos of the G1 with grippers, the G1 with
 //! dexterous hands and the single-arm gripper robot, in the unified camera-frame action space
-//! with each embodiment's mask, every camera rendered every frame.
+//! with each embodiment's mask, every camera rendered every frame. Tasks that need two arms
+//! (Food Scraps, Remedy) have no single-arm episodes.
 //!
 //! It must not add noise: clean demos are what this source is.
 
@@ -8,7 +9,7 @@ use joyra_model::action_space::Embodiment;
 use joyra_sampler::episode::{Episode, EpisodeMeta, Frame, Source};
 
 use super::common::{camera_info, episode_id, render_tick, timestamp_ns};
-use super::rollout::{rollout, OperatorStyle, Setting, Trajectory};
+use super::rollout::{parse_task, rollout, supports, OperatorStyle, Setting, Trajectory};
 use super::{DatagenError, GenerateOptions, Generated};
 use crate::sim::render::Renderer;
 use crate::sim::CONTROL_HZ;
@@ -77,8 +78,10 @@ pub fn generate(
     seed: u64,
     opts: &GenerateOptions,
 ) -> Result<Vec<Generated>, DatagenError> {
+    let t = parse_task(task)?;
     EMBODIMENTS
         .iter()
+        .filter(|&&e| supports(t, e))
         .map(|&e| {
             let traj = rollout(
                 task,

@@ -46,29 +46,22 @@ pub const TRAJECTORY_POINTS: usize = 8;
 /// Ticks between trajectory points.
 pub const TRAJECTORY_STRIDE: usize = 5;
 
-/// Named colours (sRGB 0..255) for colour answers.
-const PALETTE: [(&str, [f32; 3]); 13] = [
-    ("red", [210.0, 40.0, 40.0]),
-    ("orange", [240.0, 140.0, 30.0]),
-    ("yellow", [230.0, 210.0, 40.0]),
-    ("green", [40.0, 170.0, 60.0]),
-    ("cyan", [40.0, 190.0, 200.0]),
-    ("blue", [40.0, 70.0, 210.0]),
-    ("purple", [140.0, 60.0, 190.0]),
-    ("pink", [235.0, 130.0, 180.0]),
-    ("brown", [140.0, 90.0, 50.0]),
-    ("beige", [225.0, 200.0, 160.0]),
-    ("white", [240.0, 240.0, 240.0]),
-    ("grey", [128.0, 128.0, 128.0]),
-    ("black", [25.0, 25.0, 25.0]),
+/// Colours objects may have beyond the world's palette (linear RGB), for colour answers.
+const EXTRA_COLOURS: [(&str, [f32; 3]); 4] = [
+    ("grey", [0.3, 0.3, 0.32]),
+    ("brown", [0.35, 0.18, 0.07]),
+    ("beige", [0.72, 0.6, 0.45]),
+    ("silver", [0.6, 0.6, 0.62]),
 ];
 
-/// The name of the palette colour nearest to a linear-RGB colour (compared in sRGB).
+/// The name of the colour nearest to a linear-RGB colour: the world's
+/// [`crate::sim::tasks::PALETTE`] (from which the tasks draw object colours, so those are named
+/// exactly) and a few greys and browns.
 pub fn colour_name(linear: [f32; 3]) -> &'static str {
-    let srgb = linear.map(|c| crate::sim::render::linear_to_srgb8(c) as f32);
-    PALETTE
+    crate::sim::tasks::PALETTE
         .iter()
-        .min_by(|a, b| dist2(a.1, srgb).total_cmp(&dist2(b.1, srgb)))
+        .chain(EXTRA_COLOURS.iter())
+        .min_by(|a, b| dist2(a.1, linear).total_cmp(&dist2(b.1, linear)))
         .map(|p| p.0)
         .unwrap_or("grey")
 }
@@ -224,7 +217,7 @@ fn questions(
     };
     qa("Describe the image.".into(), caption);
     qa(
-        "How many objects are on the table?".into(),
+        "How many objects can you see on the table?".into(),
         seen.len().to_string(),
     );
     if let Some(s) = seen.choose(rng) {

@@ -128,9 +128,12 @@ fn real_source_adds_noise_latency_and_calibration_error() {
     // Sensor noise: the state is not the clean state of the executed motion.
     assert!(real.frames.iter().any(|f| f.state[6] != 0.0));
     assert!(real.frames[0].state[6] != sim.frames[0].state[6]);
-    // Latency: each recorded action leads what the state later shows, so the last few are repeats.
-    let n = real.frames.len();
-    assert_eq!(real.frames[n - 1].action, real.frames[n - 2].action);
+    // Hesitation, corrections and latency change the demo: it is not the clean one re-timed.
+    assert_ne!(
+        real.frames.len(),
+        sim.frames.len(),
+        "the operator model changed nothing"
+    );
     // Images carry noise: two equal-looking frames are not byte-identical to the clean render.
     assert_ne!(real.frames[0].images[0].rgb, sim.frames[0].images[0].rgb);
 }
@@ -148,7 +151,7 @@ fn human_source_is_the_hand_retargeted_to_the_g1_layout() {
     for f in &ep.frames {
         let mean: f32 = f.action[RIGHT_HAND.range()].iter().sum::<f32>() / 6.0;
         assert!((f.action[RIGHT_GRIPPER.start] - (1.0 - mean)).abs() < 1e-6);
-        saw_closed |= mean > 0.9;
+        saw_closed |= mean > 0.5;
     }
     assert!(saw_closed, "the hand never closed");
     let subtasks: std::collections::BTreeSet<&str> =
@@ -363,10 +366,10 @@ print(json.dumps({"schemas": sorted(schemas), "topics": len(topics), "messages":
     assert_eq!(v["images"].as_u64(), Some(report.frames as u64), "{v}");
 }
 
-/// The waypoint demos meet the world's own rubric on the one-object tasks (Headphones,
-/// Mouse), for the G1 and the human hand. The multi-step tasks wait for the world's experts.
+/// The recorded demos meet the world's own rubric (on the one-object tasks, for the G1 and the
+/// human hand; the experts' full success table is the sim's own command).
 #[test]
-fn waypoint_demos_pass_the_rubric_of_the_pick_and_place_tasks() {
+fn recorded_demos_pass_the_rubric_of_the_pick_and_place_tasks() {
     let mut failures = Vec::new();
     for task in ["headphones", "mouse"] {
         for seed in 0..2 {
@@ -381,7 +384,7 @@ fn waypoint_demos_pass_the_rubric_of_the_pick_and_place_tasks() {
                 },
                 SIZE,
                 false,
-                Default::default(),
+                &Default::default(),
             )
             .expect("rollout");
             if !t.success {

@@ -19,7 +19,7 @@
 use joyra_model::action_space::{Embodiment, RIGHT_GRIPPER, RIGHT_HAND};
 use joyra_sampler::episode::Source;
 
-use super::rollout::{parse_task, rollout, supports, OperatorStyle, Setting};
+use super::rollout::{parse_task, rollout, supports, ExpertOptions, Setting};
 use super::sim::episode_from;
 use super::{DatagenError, GenerateOptions, Generated};
 
@@ -57,7 +57,10 @@ pub fn generate(
         Embodiment::HumanHand,
         opts.image_size,
         false,
-        OperatorStyle::default(),
+        &ExpertOptions {
+            seed,
+            ..ExpertOptions::default()
+        },
     )?;
     let mut ep = episode_from(&traj, Source::Human);
     for f in &mut ep.frames {

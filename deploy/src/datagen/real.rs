@@ -1,22 +1,22 @@
 //! The real-robot source: G1 demos with what hardware adds to a clean demo.
 //!
-//! - **Operator**: hesitation (pauses of 3–8 ticks before a waypoint, probability
-//!   [`HESITATION`]) and corrections (first going 1–3 cm off, then to the waypoint, probability
-//!   [`CORRECTION`]), through the expert's [`OperatorStyle`].
-//! - **Action latency**: a command takes effect `L` ticks late (`L` uniform in 1..=3 per
-//!   episode): the recorded action at frame `k` is the one the robot executed at `k + L`.
+//! - **Operator**: hesitation (pauses before moves) and corrections (overshoot beside the
+//!   target, then correct), from the world expert's [`ExpertOptions::real`].
+//! - **Action latency**: the robot executes the command of `L` ticks ago, `L` uniform in
+//!   1..=[`MAX_LATENCY_TICKS`] per episode (the expert's `latency_ticks`); the recorded action
+//!   is the one commanded, as a teleoperation log has it.
 //! - **Sensor noise**: Gaussian on the state (σ [`STATE_POS_SIGMA_M`] on positions,
 //!   [`STATE_ROT_SIGMA_RAD`] on axis-angle, [`STATE_EFFECTOR_SIGMA`] on gripper and hand) and on
 //!   the images (per-episode channel gains 0.9–1.1, per-pixel σ [`IMAGE_SIGMA_LEVELS`] levels).
 //! - **Calibration error**: the camera extrinsics written in the metadata are the true ones
-//!   perturbed by σ [`CALIB_POS_SIGMA_M`] and [`CALIB_ROT_SIGMA_DEG`] (about a random axis); the
-//!   images, states and actions are those of the true camera, as on a real robot whose
-//!   calibration is slightly wrong. The truth is the sim source's metadata for the same seed.
+//!   perturbed by σ [`CALIB_POS_SIGMA_M`] per axis and [`CALIB_ROT_SIGMA_DEG`] about a random
+//!   axis; images, states and actions are those of the true camera, as on a robot whose
+//!   calibration is slightly off. The truth is the sim source's metadata for the same seed.
 //!
-//! All of it is drawn from a ChaCha stream seeded by the scene seed, so it is deterministic.
+//! All of it is drawn from ChaCha streams seeded by the scene seed, so it is deterministic.
 //! It must not change the world: only what the demo records.
 
-use joyra_model::action_space::{Embodiment, GROUPS, LEFT_ARM_POSE, RIGHT_ARM_POSE};
+use joyra_model::action_space::{Embodiment, LEFT_ARM_POSE, RIGHT_ARM_POSE};
 use joyra_sampler::episode::Source;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
@@ -24,14 +24,10 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
 use super::common::camera_info;
-use super::rollout::{rollout, OperatorStyle, Setting};
+use super::rollout::{rollout, ExpertOptions, Setting};
 use super::sim::episode_from;
 use super::{DatagenError, GenerateOptions, Generated};
 
-/// Probability of a pause before each waypoint.
-pub const HESITATION: f64 = 0.25;
-/// Probability of an off-target approach and correction at each waypoint.
-pub const CORRECTION: f64 = 0.2;
 /// State noise on positions, m.
 pub const STATE_POS_SIGMA_M: f64 = 0.002;
 /// State noise on axis-angle components, rad.
@@ -76,10 +72,10 @@ pub fn generate(
     seed: u64,
     opts: &GenerateOptions,
 ) -> Result<Generated, DatagenError> {
-    let style = OperatorStyle {
-        hesitation: HESITATION,
-        correction: CORRECTION,
-        seed: seed ^ 0x7ea1,
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7ea1_0000_0000);
+    let operator = ExpertOptions {
+        latency_ticks: rng.gen_range(1..=MAX_LATENCY_TICKS),
+        ..ExpertOptions::real(seed ^ 0x7ea1)
     };
     let traj = rollout(
         task,
@@ -88,13 +84,9 @@ pub fn generate(
         Embodiment::G1Gripper,
         opts.image_size,
         opts.wrist_cameras,
-        style,
+        &operator,
     )?;
     let mut ep = episode_from(&traj, Source::Real);
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7ea1_0000_0000);
-    let latency = rng.gen_range(1..=MAX_LATENCY_TICKS);
-    let executed: Vec<Vec<f32>> = ep.frames.iter().map(|f| f.action.clone()).collect();
-    let last = executed.len().saturating_sub(1);
     let mask = Embodiment::G1Gripper.mask();
     let (pos, rot, eff) = (
         normal(STATE_POS_SIGMA_M),
@@ -103,16 +95,15 @@ pub fn generate(
     );
     let gains: [f64; 3] = std::array::from_fn(|_| rng.gen_range(0.9..1.1));
     let px = normal(IMAGE_SIGMA_LEVELS);
-    for (k, frame) in ep.frames.iter_mut().enumerate() {
-        frame.action = executed[(k + latency).min(last)].clone();
+    for frame in &mut ep.frames {
         for (i, s) in frame.state.iter_mut().enumerate() {
             if !mask[i] {
                 continue;
             }
-            let in_pose = [LEFT_ARM_POSE, RIGHT_ARM_POSE]
-                .iter()
+            let pose_group = [LEFT_ARM_POSE, RIGHT_ARM_POSE]
+                .into_iter()
                 .find(|g| g.range().contains(&i));
-            let d = match in_pose {
+            let d = match pose_group {
                 Some(g) if i - g.start < 3 => pos.sample(&mut rng),
                 Some(_) => rot.sample(&mut rng),
                 None => eff.sample(&mut rng),
@@ -126,14 +117,13 @@ pub fn generate(
             }
         }
     }
-    for cam in &mut ep.meta.cameras {
-        if let Some(tick) = traj.ticks.first() {
+    if let Some(tick) = traj.ticks.first() {
+        for cam in &mut ep.meta.cameras {
             if let Some(c) = tick.cameras.iter().find(|c| c.name == cam.name) {
                 *cam = camera_info(c, &perturb(&c.world_from_camera, &mut rng));
             }
         }
     }
-    debug_assert_eq!(GROUPS.len(), 7);
     Ok(Generated {
         episode: ep,
         expert_success: traj.success,

@@ -7,23 +7,22 @@
 //! The sources ([`super::sim`], [`super::real`], [`super::human`], [`super::web`]) only read
 //! [`Trajectory`]s; when the world's experts change, only this file follows.
 //!
-//! The demonstration here is a waypoint expert on the right arm (reach above the task's
-//! object, descend, close, lift, carry over the task's target, descend, open, retreat) driven
-//! through the step API (QP IK, grasp, release, settling); the left arm holds its pose.
-//! Success is the task's own rubric ([`Env::success`]). Tasks that need two arms (Food
-//! Scraps, Remedy) are refused by [`Env`] for one-armed embodiments; the sources skip those.
+//! The demonstrations are the world's scripted experts ([`crate::sim::expert::rollout`]),
+//! with [`ExpertOptions`] for the operator of the real source (hesitation, corrections,
+//! latency). Success is the task's own rubric. Tasks that need two arms (Food Scraps, Remedy)
+//! have no expert for one-armed embodiments; the sources skip those ([`supports`]).
 //!
 //! It must not render, and must not change the world's rules.
 
 use joyra_model::action_space::{Embodiment, ACTION_DIM};
-use nalgebra::{Isometry3, Point3, Translation3, Vector3};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use nalgebra::Isometry3;
 
 use super::DatagenError;
+use crate::sim::embodiment::arm_sides;
 use crate::sim::env::{Env, EnvConfig, SimError};
-use crate::sim::objects::Role;
-use crate::sim::robot::{pose_to_vec6, ArmSide, Effector, Robot};
+pub use crate::sim::expert::ExpertOptions;
+use crate::sim::expert::{self, RolloutFrame};
+use crate::sim::robot::{vec6_to_pose, ArmSide};
 use crate::sim::scene::{Camera, Primitive, Scene};
 pub use crate::sim::tasks::{Setting, Task};
 use crate::sim::world::World;
@@ -63,7 +62,7 @@ pub fn task_name(name: &str) -> Result<&'static str, DatagenError> {
 
 /// Whether `embodiment` can do `task` (two-arm tasks need a G1).
 pub fn supports(task: Task, embodiment: Embodiment) -> bool {
-    !task.needs_two_arms() || matches!(embodiment, Embodiment::G1Gripper | Embodiment::G1Dexterous)
+    expert::supported(task, embodiment)
 }
 
 /// An object as VQA sees it.
@@ -94,7 +93,8 @@ pub struct Tick {
     pub action: [f32; ACTION_DIM],
     /// The subtask being done.
     pub subtask: String,
-    /// The objects (not the table or the robot).
+    /// The objects (not the table or the robot); filled by [`initial_tick`] and, for chosen
+    /// ticks, by [`objects_at`]; empty in the ticks of [`rollout`].
     pub objects: Vec<ObjectView>,
     /// Each arm's tool pose in the world.
     pub tools: Vec<(ArmSide, Isometry3<f64>)>,
@@ -119,17 +119,6 @@ pub struct Trajectory {
     pub ticks: Vec<Tick>,
     /// Whether the demo did what the task asks.
     pub success: bool,
-}
-
-/// How an operator deviates from the clean expert (the real source).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct OperatorStyle {
-    /// Probability, per waypoint, of pausing 3–8 ticks before it.
-    pub hesitation: f64,
-    /// Probability, per waypoint, of first going to a point 1–3 cm off and then correcting.
-    pub correction: f64,
-    /// Seed of these choices.
-    pub seed: u64,
 }
 
 fn object_views(world: &World) -> Vec<ObjectView> {
@@ -206,94 +195,45 @@ pub fn initial_tick(
 ) -> Result<Tick, DatagenError> {
     let task = parse_task(task)?;
     let env = env_for(task, setting, seed, embodiment, image_size, wrist_cameras)?;
-    let plan = plan_of(task, &env);
-    Ok(record(
-        &env,
-        env.state(),
-        plan.subtasks.first().map(String::as_str).unwrap_or(""),
-    ))
+    Ok(record(&env, env.state(), "start"))
 }
 
-/// What the waypoint expert does in a task: carry `pick` to `place`.
-struct Plan {
-    pick: Option<usize>,
-    place: Option<Point3<f64>>,
-    subtasks: Vec<String>,
+/// Converts a recorded expert frame into a [`Tick`] (objects left empty: see [`objects_at`]).
+fn tick_of(frame: RolloutFrame, arms: &[ArmSide]) -> Option<Tick> {
+    let scene = frame.scene?;
+    let base_from_camera = frame.cameras.first()?.world_from_camera;
+    let tools = arms
+        .iter()
+        .map(|&side| {
+            let g = side.pose_group().range();
+            let v: [f64; 6] = std::array::from_fn(|k| frame.state[g.start + k] as f64);
+            (side, base_from_camera * vec6_to_pose(&v))
+        })
+        .collect();
+    Some(Tick {
+        scene,
+        cameras: frame.cameras,
+        state: frame.state,
+        action: frame.action,
+        subtask: frame.subtask,
+        objects: Vec::new(),
+        tools,
+    })
 }
 
-/// The object to carry and where its grasp site should be when it is let go.
-fn plan_of(task: Task, env: &Env) -> Plan {
-    let w = &env.world;
-    let (pick, dest) = match task {
-        Task::Headphones => ("headphones", "bracket"),
-        Task::Mouse => ("mouse", "pad"),
-        Task::Cup => ("cup", "trash_can"),
-        Task::Croissant => ("croissant", "plate"),
-        Task::FoodScraps => ("plate", "other_plate"),
-        Task::Remedy => (env.target().unwrap_or("drug_0"), "bag"),
-    };
-    let pick_id = w.id(pick);
-    let site_z = pick_id
-        .and_then(|i| w.objects.get(i))
-        .and_then(|o| o.grasp_sites.first())
-        .map(|p| p.z)
-        .unwrap_or(0.02);
-    let dest_obj = w.id(dest).and_then(|i| w.objects.get(i));
-    let place = dest_obj.map(|o| {
-        let local = match &o.role {
-            Role::Support { top_m, .. } => Point3::new(0.0, 0.0, top_m + site_z + 0.01),
-            Role::Container { rim_m, .. } => Point3::new(0.0, 0.0, rim_m + site_z + 0.04),
-            Role::Hook { arm_point, .. } => *arm_point,
-            Role::Item => Point3::new(0.0, 0.0, site_z + 0.05),
-        };
-        o.world_from_object * local
-    });
-    let label = |name: &str| {
-        w.id(name)
-            .and_then(|i| w.objects.get(i))
-            .map(|o| o.label.clone())
-            .unwrap_or_else(|| name.to_string())
-    };
-    let (pl, dl) = (label(pick), label(dest));
-    let verb = match task {
-        Task::Headphones => "hang",
-        Task::Cup | Task::Remedy => "drop",
-        _ => "place",
-    };
-    let prep = match task {
-        Task::Headphones => "on",
-        Task::Cup | Task::Remedy => "into",
-        _ => "on",
-    };
-    Plan {
-        pick: pick_id,
-        place,
-        subtasks: vec![
-            format!("grasp {pl}"),
-            format!("carry {pl} to {dl}"),
-            format!("{verb} {pl} {prep} {dl}"),
-            "retreat the arm".into(),
-        ],
-    }
-}
-
-/// Sets the effector part of `action` for `side`: gripper opening or hand closure.
-fn set_effector(robot: &Robot, side: ArmSide, action: &mut [f32; ACTION_DIM], closed: bool) {
-    if let Some(arm) = robot.arm(side) {
-        match arm.effector {
-            Effector::Gripper { .. } => {
-                action[side.gripper_index()] = if closed { 0.0 } else { 1.0 }
-            }
-            Effector::Hand { .. } => {
-                for i in side.hand_group().range() {
-                    action[i] = if closed { 1.0 } else { 0.0 };
-                }
-            }
+/// The distinct subtasks of a demo in the order they first appear.
+fn plan_of(ticks: &[Tick]) -> Vec<String> {
+    let mut plan: Vec<String> = Vec::new();
+    for t in ticks {
+        if !plan.contains(&t.subtask) {
+            plan.push(t.subtask.clone());
         }
     }
+    plan
 }
 
-/// Runs the task's demonstration for `embodiment` and records every tick.
+/// Runs the world's scripted expert of `task` for `embodiment` with `options` and records
+/// every tick (with its scene and cameras).
 pub fn rollout(
     task: &str,
     setting: Setting,
@@ -301,95 +241,85 @@ pub fn rollout(
     embodiment: Embodiment,
     image_size: u32,
     wrist_cameras: bool,
-    style: OperatorStyle,
+    options: &ExpertOptions,
 ) -> Result<Trajectory, DatagenError> {
     let task = parse_task(task)?;
-    let mut env = env_for(task, setting, seed, embodiment, image_size, wrist_cameras)?;
-    let plan = plan_of(task, &env);
-    let world_err = |reason: &str| DatagenError::World {
+    let mut cfg = EnvConfig::new(task, setting, seed, embodiment);
+    cfg.image_size = image_size;
+    cfg.wrist_cameras = wrist_cameras;
+    let opts = ExpertOptions {
+        record_scenes: true,
+        ..options.clone()
+    };
+    let r = expert::rollout(&cfg, &opts).map_err(|e| DatagenError::World {
         task: task.name().to_string(),
         setting: setting.name(),
         seed,
-        reason: reason.to_string(),
-    };
-    let side = ArmSide::Right;
-    let start = env
-        .robot
-        .arm(side)
-        .map(|a| a.world_from_tool())
-        .ok_or_else(|| world_err("robot has no right arm"))?;
-    let pick = plan
-        .pick
-        .ok_or_else(|| world_err("the task has no object to pick"))?;
-    let grasp = env
-        .world
-        .grasp_site(pick, 0)
-        .ok_or_else(|| world_err("the object to pick has no grasp site"))?;
-    let place = plan
-        .place
-        .ok_or_else(|| world_err("the task has no place to put the object"))?;
-    let mut rng = ChaCha8Rng::seed_from_u64(style.seed ^ 0x0be7_a70e);
-    let rot = start.rotation;
-    let at = |p: Point3<f64>| Isometry3::from_parts(Translation3::from(p.coords), rot);
-    let up = Vector3::new(0.0, 0.0, 0.10);
-    // (target, closed, subtask index, ticks to get there)
-    let waypoints: Vec<(Isometry3<f64>, bool, usize, usize)> = vec![
-        (at(grasp + up), false, 0, 20),
-        (at(grasp), false, 0, 10),
-        (at(grasp), true, 0, 6),
-        (at(grasp + up), true, 1, 10),
-        (at(place + up * 0.6), true, 1, 24),
-        (at(place), true, 2, 8),
-        (at(place), false, 2, 6),
-        (at(place + up), false, 3, 10),
-    ];
-    let mut ticks = Vec::new();
-    let mut from = start;
-    for (target, closed, sub, n) in waypoints {
-        let mut legs = Vec::new();
-        if rng.gen_bool(style.hesitation.clamp(0.0, 1.0)) {
-            legs.push((from, rng.gen_range(3..=8)));
-        }
-        if rng.gen_bool(style.correction.clamp(0.0, 1.0)) {
-            let off = Vector3::new(
-                rng.gen_range(-0.03..0.03),
-                rng.gen_range(-0.03..0.03),
-                rng.gen_range(0.0..0.02),
-            );
-            legs.push((
-                Isometry3::from_parts(Translation3::from(target.translation.vector + off), rot),
-                n / 2 + 2,
-            ));
-        }
-        legs.push((target, n));
-        for (goal, steps) in legs {
-            for k in 1..=steps {
-                let t = k as f64 / steps as f64;
-                let s = t * t * (3.0 - 2.0 * t);
-                let p = from.translation.vector.lerp(&goal.translation.vector, s);
-                let q = from.rotation.slerp(&goal.rotation, s);
-                let world_pose = Isometry3::from_parts(Translation3::from(p), q);
-                let mut action = env.state();
-                let v = pose_to_vec6(&env.robot.to_camera_frame(&world_pose));
-                for (j, i) in side.pose_group().range().enumerate() {
-                    action[i] = v[j] as f32;
-                }
-                set_effector(&env.robot, side, &mut action, closed);
-                let tick = record(&env, action, &plan.subtasks[sub]);
-                env.step(&action).map_err(sim_err(task, setting, seed))?;
-                ticks.push(tick);
-            }
-            from = goal;
-        }
-    }
+        reason: e.to_string(),
+    })?;
+    let arms = arm_sides(embodiment);
+    let ticks: Vec<Tick> = r
+        .frames
+        .into_iter()
+        .filter_map(|f| tick_of(f, arms))
+        .collect();
     Ok(Trajectory {
         task: task.name(),
         setting,
         seed,
         embodiment,
-        instruction: env.instruction().to_string(),
-        plan: plan.subtasks,
+        instruction: r.instruction,
+        plan: plan_of(&ticks),
         ticks,
-        success: env.success(),
+        success: r.success,
     })
+}
+
+/// The objects of the world at each of `at` (tick indices, ascending), found by replaying the
+/// recorded actions of a latency-free `traj` in a fresh [`Env`]. Errors if the replay does not
+/// reproduce the recorded scene (it must: the world is deterministic).
+pub fn objects_at(traj: &Trajectory, at: &[usize]) -> Result<Vec<Vec<ObjectView>>, DatagenError> {
+    let task = parse_task(traj.task)?;
+    let fail = |reason: String| DatagenError::World {
+        task: traj.task.to_string(),
+        setting: traj.setting.name(),
+        seed: traj.seed,
+        reason,
+    };
+    let size = traj
+        .ticks
+        .first()
+        .and_then(|t| t.cameras.first())
+        .map(|c| c.width)
+        .unwrap_or(64);
+    let wrist = traj
+        .ticks
+        .first()
+        .map(|t| t.cameras.len() > 1)
+        .unwrap_or(false);
+    let mut env = env_for(task, traj.setting, traj.seed, traj.embodiment, size, wrist)?;
+    let mut out = Vec::with_capacity(at.len());
+    let mut next = 0;
+    for (k, tick) in traj.ticks.iter().enumerate() {
+        if next < at.len() && at[next] == k {
+            if env.world.scene(&env.robot) != tick.scene {
+                return Err(fail(format!(
+                    "replay diverged from the recorded demo at tick {k}"
+                )));
+            }
+            out.push(object_views(&env.world));
+            next += 1;
+        }
+        if next == at.len() {
+            break;
+        }
+        env.step(&tick.action).map_err(|e| fail(e.to_string()))?;
+    }
+    if out.len() != at.len() {
+        return Err(fail(format!(
+            "asked for ticks {at:?} of a {}-tick demo",
+            traj.ticks.len()
+        )));
+    }
+    Ok(out)
 }

@@ -9,7 +9,7 @@ use joyra_model::action_space::Embodiment;
 use joyra_sampler::episode::{Episode, EpisodeMeta, Frame, Source};
 
 use super::common::{camera_info, episode_id, render_tick, timestamp_ns};
-use super::rollout::{parse_task, rollout, supports, OperatorStyle, Setting, Trajectory};
+use super::rollout::{parse_task, rollout, supports, ExpertOptions, Setting, Trajectory};
 use super::{DatagenError, GenerateOptions, Generated};
 use crate::sim::render::Renderer;
 use crate::sim::CONTROL_HZ;
@@ -90,7 +90,10 @@ pub fn generate(
                 e,
                 opts.image_size,
                 opts.wrist_cameras,
-                OperatorStyle::default(),
+                &ExpertOptions {
+                    seed,
+                    ..ExpertOptions::default()
+                },
             )?;
             Ok(Generated {
                 episode: episode_from(&traj, Source::Sim),

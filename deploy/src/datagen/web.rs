@@ -25,7 +25,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::common::{camera_info, episode_id, timestamp_ns};
-use super::rollout::{rollout, ObjectView, OperatorStyle, Setting, Tick, Trajectory};
+use super::rollout::{objects_at, rollout, ExpertOptions, ObjectView, Setting, Tick, Trajectory};
 use super::{DatagenError, GenerateOptions, Generated};
 use crate::sim::render::{project, Renderer, NO_PRIMITIVE};
 use crate::sim::robot::ArmSide;
@@ -185,8 +185,10 @@ fn article_free(label: &str) -> &str {
     label.strip_prefix("the ").unwrap_or(label)
 }
 
+#[allow(clippy::too_many_arguments)]
 fn questions(
     traj: &Trajectory,
+    tick: &Tick,
     k: usize,
     view: usize,
     seen: &[Seen],
@@ -194,7 +196,6 @@ fn questions(
     loc: &LocationTokenizer,
     rng: &mut ChaCha8Rng,
 ) -> Vec<VqaPair> {
-    let tick = &traj.ticks[k];
     let mut out = Vec::new();
     let mut qa = |q: String, a: String| {
         out.push(VqaPair {
@@ -302,7 +303,10 @@ pub fn generate(
         Embodiment::G1Gripper,
         opts.image_size,
         false,
-        OperatorStyle::default(),
+        &ExpertOptions {
+            seed,
+            ..ExpertOptions::default()
+        },
     )?;
     let loc = LocationTokenizer::default();
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0ee_b000);
@@ -310,14 +314,21 @@ pub fn generate(
     let n = traj.ticks.len();
     let mut frames = Vec::new();
     let mut vqa = Vec::new();
-    let picks: Vec<usize> = (0..VIEWS)
+    let mut picks: Vec<usize> = (0..VIEWS)
         .map(|v| v * n.saturating_sub(1) / VIEWS)
         .collect();
+    picks.dedup();
     let mut cameras = Vec::new();
-    for (view, &k) in picks.iter().enumerate() {
-        let Some(tick) = traj.ticks.get(k) else {
+    let objects = objects_at(&traj, &picks)?;
+    for (view, (&k, objs)) in picks.iter().zip(objects).enumerate() {
+        let Some(recorded) = traj.ticks.get(k) else {
             continue;
         };
+        let tick = Tick {
+            objects: objs,
+            ..recorded.clone()
+        };
+        let tick = &tick;
         let Some(camera) = tick.cameras.first() else {
             continue;
         };
@@ -325,7 +336,9 @@ pub fn generate(
             cameras.push(camera_info(camera, &camera.world_from_camera));
         }
         let (rgb, seen) = seen_objects(&mut renderer, tick, camera);
-        vqa.extend(questions(&traj, k, view, &seen, camera, &loc, &mut rng));
+        vqa.extend(questions(
+            &traj, tick, k, view, &seen, camera, &loc, &mut rng,
+        ));
         frames.push(Frame {
             timestamp_ns: timestamp_ns(k),
             images: vec![Image {

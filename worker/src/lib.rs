@@ -7,3 +7,5 @@
 
 pub mod collective;
 pub mod peer;
+pub mod rank;
+pub mod train;

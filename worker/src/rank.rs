@@ -1,0 +1,142 @@
+//! One rank's training step: its micro-batches of the global batch, one gradient each,
+//! summed with the fixed tree, all-reduced, divided by the global micro-batch count once,
+//! then AdamW (which clips the global norm) on the identical reduced gradient.
+//!
+//! Every rank of a group ends the step with the same parameter bits, and the same bits as
+//! one rank running the whole global batch: micro-batch m's gradient depends only on
+//! (parameters, micro-batch m, noise seed of m), and the sum is the fixed tree over m.
+//! This module must not read files or talk to the coordinator.
+
+use std::time::{Duration, Instant};
+
+use joyra_model::batch::Example;
+use joyra_model::loss::{LossReport, StageLoss};
+use joyra_model::optim::{AdamW, StepStats};
+use joyra_model::vla::Vla;
+use joyra_sampler::{MixtureSampler, SampleRef};
+
+use crate::collective::tree::TreeAccumulator;
+use crate::collective::{Collective, CommStats};
+use crate::train::TrainError;
+
+/// Turns a sampler's [`SampleRef`] into the model's [`Example`] (the loader's job).
+pub trait ExampleSource {
+    /// The example of `sample`.
+    fn example(&self, sample: &SampleRef) -> Result<Example, TrainError>;
+}
+
+/// The noise seed of global micro-batch `micro` of `step` in `stage`: independent of the
+/// rank that computes it, so W ranks draw the same flow-matching noise as one.
+pub fn micro_noise_seed(job_seed: u64, stage: usize, step: u64, micro: usize) -> u64 {
+    joyra_sampler::mixture::mix64(
+        job_seed ^ joyra_sampler::mixture::mix64(((stage as u64) << 56) ^ (step << 16) ^ micro as u64),
+    )
+}
+
+/// What one rank's step produced.
+#[derive(Debug, Clone)]
+pub struct StepOutcome {
+    /// Global loss terms: each term's mean over the global batch's micro-batches that have it
+    /// (`total`, `nll`, `flow`).
+    pub losses: Vec<(&'static str, f64)>,
+    /// The optimiser's report (learning rate, norm before clipping).
+    pub optim: StepStats,
+    /// Communication cost of the step.
+    pub comm: CommStats,
+    /// Wall time of the whole step.
+    pub elapsed: Duration,
+}
+
+/// Reusable buffers of one rank's step.
+#[derive(Debug)]
+pub struct RankStep {
+    grad: Vec<f32>,
+    micro_grad: Vec<f32>,
+    acc: TreeAccumulator,
+}
+
+impl RankStep {
+    /// Buffers for a model of `n_params` parameters.
+    pub fn new(n_params: usize) -> Self {
+        Self {
+            grad: vec![0.0; n_params],
+            micro_grad: vec![0.0; n_params],
+            acc: TreeAccumulator::new(n_params),
+        }
+    }
+
+    /// The reduced, divided gradient of the last step (identical on every rank).
+    pub fn gradient(&self) -> &[f32] {
+        &self.grad
+    }
+
+    /// Runs `step` of sampler stage `stage` as this collective's rank.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run(
+        &mut self,
+        vla: &mut Vla,
+        optim: &mut AdamW,
+        sampler: &MixtureSampler,
+        examples: &dyn ExampleSource,
+        coll: &mut dyn Collective,
+        stage: usize,
+        step: u64,
+        loss: &StageLoss,
+        job_seed: u64,
+        bucket_len: usize,
+        deadline: Duration,
+    ) -> Result<StepOutcome, TrainError> {
+        let start = Instant::now();
+        let (rank, world) = (coll.rank(), coll.world());
+        let spec = sampler.stage(stage)?;
+        let micro_total = spec.micro_batches;
+        let per_micro = spec.batch_size / micro_total;
+        let (lo, hi) = sampler.micro_batch_range(stage, rank, world)?;
+        let slice = sampler.rank_slice(stage, step, rank, world)?;
+        // Loss sums over this rank's micro-batches: total, nll, count(nll), flow, count(flow).
+        let mut sums = [0.0f32; 5];
+        for m in lo..hi {
+            let refs = &slice[(m - lo) * per_micro..(m - lo + 1) * per_micro];
+            let batch: Vec<Example> = refs
+                .iter()
+                .map(|r| examples.example(r))
+                .collect::<Result<_, _>>()?;
+            let seed = micro_noise_seed(job_seed, stage, step, m);
+            let report: LossReport =
+                vla.loss_and_grad(&batch, loss, seed, &mut self.micro_grad)?;
+            self.acc.push(&self.micro_grad)?;
+            sums[0] += report.total;
+            if let Some(nll) = report.nll {
+                sums[1] += nll;
+                sums[2] += 1.0;
+            }
+            if let Some(flow) = report.flow {
+                sums[3] += flow;
+                sums[4] += 1.0;
+            }
+        }
+        self.acc.finish_into(&mut self.grad)?;
+        coll.set_step(step);
+        let mut comm = coll.all_reduce_sum_bucketed(&mut self.grad, bucket_len, deadline)?;
+        let small = coll.all_reduce_sum(&mut sums, deadline)?;
+        comm.merge(&small);
+        let count = micro_total as f32;
+        for g in self.grad.iter_mut() {
+            *g /= count;
+        }
+        let optim_stats = optim.step(vla.params_mut().flat_mut(), &self.grad)?;
+        let mut losses = vec![("total", sums[0] as f64 / micro_total as f64)];
+        if sums[2] > 0.0 {
+            losses.push(("nll", (sums[1] / sums[2]) as f64));
+        }
+        if sums[4] > 0.0 {
+            losses.push(("flow", (sums[3] / sums[4]) as f64));
+        }
+        Ok(StepOutcome {
+            losses,
+            optim: optim_stats,
+            comm,
+            elapsed: start.elapsed(),
+        })
+    }
+}

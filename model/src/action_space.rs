@@ -40,36 +40,43 @@ impl Group {
     }
 }
 
+/// Left end-effector pose in the camera frame: xyz (m) then axis-angle (rad).
 pub const LEFT_ARM_POSE: Group = Group {
     name: "left_arm_pose",
     start: 0,
     len: 6,
 };
+/// Right end-effector pose in the camera frame: xyz (m) then axis-angle (rad).
 pub const RIGHT_ARM_POSE: Group = Group {
     name: "right_arm_pose",
     start: 6,
     len: 6,
 };
+/// Left gripper opening, 0 = closed, 1 = open.
 pub const LEFT_GRIPPER: Group = Group {
     name: "left_gripper",
     start: 12,
     len: 1,
 };
+/// Right gripper opening, 0 = closed, 1 = open.
 pub const RIGHT_GRIPPER: Group = Group {
     name: "right_gripper",
     start: 13,
     len: 1,
 };
+/// Left dexterous hand joints, 0..1 closure.
 pub const LEFT_HAND: Group = Group {
     name: "left_hand",
     start: 14,
     len: 6,
 };
+/// Right dexterous hand joints, 0..1 closure.
 pub const RIGHT_HAND: Group = Group {
     name: "right_hand",
     start: 20,
     len: 6,
 };
+/// Room for more groups (waist, head, base); no embodiment realises it yet.
 pub const RESERVED: Group = Group {
     name: "reserved",
     start: 26,

@@ -52,7 +52,7 @@ impl Default for DimStats {
 impl DimStats {
     /// Whether the quantile range is too small to scale by.
     pub fn is_degenerate(&self) -> bool {
-        !(self.q99 - self.q01 > DEGENERATE_RANGE)
+        (self.q99 - self.q01).is_nan() || self.q99 - self.q01 <= DEGENERATE_RANGE
     }
 
     /// Map `x` so that q01 → −1 and q99 → +1, clipped to `[−1, 1]` (degenerate: 0).
@@ -259,7 +259,7 @@ impl NormStats {
         values: &mut [f32],
         f: fn(&DimStats, f32) -> f32,
     ) -> Result<(), NormError> {
-        if values.len() % ACTION_DIM != 0 {
+        if !values.len().is_multiple_of(ACTION_DIM) {
             return Err(NormError::ValuesLength {
                 quantity: quantity.name(),
                 got: values.len(),

@@ -279,7 +279,7 @@ impl Tokenizers {
         let (actions, action_mask) = match input.actions {
             None => (Vec::new(), Vec::new()),
             Some((chunk, mask)) => {
-                if chunk.is_empty() || chunk.len() % ACTION_DIM != 0 {
+                if chunk.is_empty() || !chunk.len().is_multiple_of(ACTION_DIM) {
                     return Err(TokenError::Shape {
                         what: "action chunk",
                         expected: ACTION_DIM * (chunk.len() / ACTION_DIM).max(1),

@@ -66,8 +66,15 @@ pub fn run(args: DataArgs) -> Result<(), IndexError> {
             let index = DatasetIndex::build(&dir, skip_bad)?;
             let stats = compute_stats(&index)?;
             let out = out.unwrap_or_else(|| dir.join("norm_stats.json"));
-            stats.save(&out).map_err(|e| IndexError::Stats(e.to_string()))?;
-            println!("{}: statistics of {} embodiments written to {}", dir.display(), stats.embodiments.len(), out.display());
+            stats
+                .save(&out)
+                .map_err(|e| IndexError::Stats(e.to_string()))?;
+            println!(
+                "{}: statistics of {} embodiments written to {}",
+                dir.display(),
+                stats.embodiments.len(),
+                out.display()
+            );
             for b in &index.bad {
                 println!("  skipped bad file {}: {}", b.name, b.reason);
             }

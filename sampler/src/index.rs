@@ -160,7 +160,11 @@ struct Cache {
 }
 
 fn mtime_ns(meta: &std::fs::Metadata) -> u128 {
-    meta.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok()).map(|d| d.as_nanos()).unwrap_or(0)
+    meta.modified()
+        .ok()
+        .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+        .map(|d| d.as_nanos())
+        .unwrap_or(0)
 }
 
 fn sha256_file(path: &Path) -> Result<String, std::io::Error> {
@@ -183,7 +187,9 @@ fn index_file(path: &Path, name: &str, size: u64, mtime: u128) -> Result<FileEnt
     let sha256 = sha256_file(path).map_err(|e| e.to_string())?;
     let mut episodes = Vec::with_capacity(f.num_episodes());
     for e in 0..f.num_episodes() {
-        let (Some(meta), Some(frames)) = (f.meta(e), f.num_frames(e)) else { continue };
+        let (Some(meta), Some(frames)) = (f.meta(e), f.num_frames(e)) else {
+            continue;
+        };
         episodes.push(EpisodeEntry {
             episode_id: meta.episode_id.clone(),
             source: meta.source,
@@ -192,7 +198,13 @@ fn index_file(path: &Path, name: &str, size: u64, mtime: u128) -> Result<FileEnt
             frames: frames as u64,
         });
     }
-    Ok(FileEntry { name: name.to_string(), size, mtime_ns: mtime, sha256, episodes })
+    Ok(FileEntry {
+        name: name.to_string(),
+        size,
+        mtime_ns: mtime,
+        sha256,
+        episodes,
+    })
 }
 
 impl DatasetIndex {
@@ -216,13 +228,14 @@ impl DatasetIndex {
             .ok()
             .and_then(|b| serde_json::from_slice::<Cache>(&b).ok())
             .filter(|c| c.version == CACHE_VERSION);
-        let (cached_good, cached_bad): (BTreeMap<String, FileEntry>, BTreeMap<String, BadFile>) = match cache {
-            Some(c) => (
-                c.files.into_iter().map(|f| (f.name.clone(), f)).collect(),
-                c.bad.into_iter().map(|f| (f.name.clone(), f)).collect(),
-            ),
-            None => Default::default(),
-        };
+        let (cached_good, cached_bad): (BTreeMap<String, FileEntry>, BTreeMap<String, BadFile>) =
+            match cache {
+                Some(c) => (
+                    c.files.into_iter().map(|f| (f.name.clone(), f)).collect(),
+                    c.bad.into_iter().map(|f| (f.name.clone(), f)).collect(),
+                ),
+                None => Default::default(),
+            };
         let mut stats = Vec::with_capacity(names.len());
         let mut total_new = 0u64;
         for n in &names {
@@ -241,8 +254,10 @@ impl DatasetIndex {
         }
         let bar = indicatif::ProgressBar::new(total_new);
         bar.set_style(
-            indicatif::ProgressStyle::with_template("indexing {bar:30} {bytes}/{total_bytes} {msg}")
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            indicatif::ProgressStyle::with_template(
+                "indexing {bar:30} {bytes}/{total_bytes} {msg}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
         );
         if total_new == 0 {
             bar.finish_and_clear();
@@ -269,12 +284,21 @@ impl DatasetIndex {
                 Ok(entry) => files.push(entry),
                 Err(reason) => {
                     tracing::warn!(file = %p.display(), %reason, "bad data file");
-                    bad.push(BadFile { name: n, size, mtime_ns: mtime, reason });
+                    bad.push(BadFile {
+                        name: n,
+                        size,
+                        mtime_ns: mtime,
+                        reason,
+                    });
                 }
             }
         }
         bar.finish_and_clear();
-        let cache = Cache { version: CACHE_VERSION, files: files.clone(), bad: bad.clone() };
+        let cache = Cache {
+            version: CACHE_VERSION,
+            files: files.clone(),
+            bad: bad.clone(),
+        };
         let tmp = root.join(format!("{INDEX_CACHE_NAME}.tmp"));
         // Plain data always serialises.
         let bytes = serde_json::to_vec_pretty(&cache).expect("index cache serialises");
@@ -282,16 +306,29 @@ impl DatasetIndex {
         std::fs::rename(&tmp, &cache_path).map_err(io(&cache_path))?;
         if !skip_bad {
             if let Some(b) = bad.first() {
-                return Err(IndexError::BadFile { path: root.join(&b.name), reason: b.reason.clone() });
+                return Err(IndexError::BadFile {
+                    path: root.join(&b.name),
+                    reason: b.reason.clone(),
+                });
             }
         }
-        let mut index = DatasetIndex { root, files, bad, files_read, bytes_read: total_new, tables: BTreeMap::new() };
+        let mut index = DatasetIndex {
+            root,
+            files,
+            bad,
+            files_read,
+            bytes_read: total_new,
+            tables: BTreeMap::new(),
+        };
         index.build_tables();
         Ok(index)
     }
 
     fn build_tables(&mut self) {
-        let mut tables: BTreeMap<Source, SourceTable> = Source::ALL.iter().map(|&s| (s, SourceTable::default())).collect();
+        let mut tables: BTreeMap<Source, SourceTable> = Source::ALL
+            .iter()
+            .map(|&s| (s, SourceTable::default()))
+            .collect();
         for (fi, f) in self.files.iter().enumerate() {
             for (ei, e) in f.episodes.iter().enumerate() {
                 let t = tables.entry(e.source).or_default();
@@ -321,10 +358,18 @@ impl DatasetIndex {
     pub fn locate(&self, source: Source, index: u64) -> Result<SampleLoc, IndexError> {
         let len = self.source_len(source);
         let t = self.tables.get(&source).filter(|_| index < len);
-        let t = t.ok_or(IndexError::NoSample { source_name: source.name(), index, len })?;
+        let t = t.ok_or(IndexError::NoSample {
+            source_name: source.name(),
+            index,
+            len,
+        })?;
         let run = t.runs.partition_point(|r| r.0 <= index) - 1;
         let (start, file, episode, _) = t.runs[run];
-        Ok(SampleLoc { file, episode, frame: (index - start) as usize })
+        Ok(SampleLoc {
+            file,
+            episode,
+            frame: (index - start) as usize,
+        })
     }
 
     /// Full path of file `i`.
@@ -366,7 +411,8 @@ impl DatasetIndex {
         let mut out = BTreeMap::new();
         for f in &self.files {
             for e in &f.episodes {
-                *out.entry((e.source, e.embodiment, e.task.clone())).or_insert(0) += e.frames;
+                *out.entry((e.source, e.embodiment, e.task.clone()))
+                    .or_insert(0) += e.frames;
             }
         }
         out
@@ -398,7 +444,12 @@ impl DimAcc {
         }
         self.values.sort_by(f32::total_cmp);
         let std = (self.m2 / self.n as f64).sqrt() as f32;
-        DimStats { q01: quantile(&self.values, 0.01), q99: quantile(&self.values, 0.99), mean: self.mean as f32, std }
+        DimStats {
+            q01: quantile(&self.values, 0.01),
+            q99: quantile(&self.values, 0.99),
+            mean: self.mean as f32,
+            std,
+        }
     }
 }
 
@@ -437,9 +488,12 @@ pub fn compute_stats(index: &DatasetIndex) -> Result<NormStats, IndexError> {
             }
             let mask = e.embodiment.mask();
             let low = file.read_lowdim(ei)?;
-            let (state_acc, action_acc) = acc
-                .entry(e.embodiment)
-                .or_insert_with(|| (vec![DimAcc::default(); ACTION_DIM], vec![DimAcc::default(); ACTION_DIM]));
+            let (state_acc, action_acc) = acc.entry(e.embodiment).or_insert_with(|| {
+                (
+                    vec![DimAcc::default(); ACTION_DIM],
+                    vec![DimAcc::default(); ACTION_DIM],
+                )
+            });
             for row in low.state.chunks_exact(ACTION_DIM) {
                 for d in (0..ACTION_DIM).filter(|&d| mask[d]) {
                     state_acc[d].push(row[d]);
@@ -461,9 +515,14 @@ pub fn compute_stats(index: &DatasetIndex) -> Result<NormStats, IndexError> {
     for (emb, (s, a)) in acc {
         stats.insert(
             emb,
-            EmbodimentStats { state: s.into_iter().map(DimAcc::finish).collect(), action: a.into_iter().map(DimAcc::finish).collect() },
+            EmbodimentStats {
+                state: s.into_iter().map(DimAcc::finish).collect(),
+                action: a.into_iter().map(DimAcc::finish).collect(),
+            },
         );
     }
-    stats.validate().map_err(|e| IndexError::Stats(e.to_string()))?;
+    stats
+        .validate()
+        .map_err(|e| IndexError::Stats(e.to_string()))?;
     Ok(stats)
 }

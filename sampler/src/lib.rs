@@ -24,4 +24,6 @@ pub mod mixture;
 pub use index::{DatasetIndex, IndexError};
 pub use loader::{Batch, Loader, LoaderConfig, LoaderError, Sample};
 pub use mcap_io::{EpisodeFile, EpisodeWriter, McapIoError, WriterOptions};
-pub use mixture::{ExhaustPolicy, MixtureSampler, SampleRef, SamplerError, SourceSpec, StageMixture, Weight};
+pub use mixture::{
+    ExhaustPolicy, MixtureSampler, SampleRef, SamplerError, SourceSpec, StageMixture, Weight,
+};

@@ -150,34 +150,66 @@ const LOWDIM_CACHE: usize = 512;
 
 impl SampleReader {
     /// A reader for the sampler's sources (which must be named as [`Source::name`]).
-    pub fn new(index: Arc<DatasetIndex>, stats: Arc<NormStats>, sampler: &MixtureSampler, horizon: usize) -> Result<SampleReader, LoaderError> {
+    pub fn new(
+        index: Arc<DatasetIndex>,
+        stats: Arc<NormStats>,
+        sampler: &MixtureSampler,
+        horizon: usize,
+    ) -> Result<SampleReader, LoaderError> {
         let sources = sampler
             .sources()
             .iter()
-            .map(|s| Source::from_name(&s.name).ok_or_else(|| LoaderError::UnknownSource(s.name.clone())))
+            .map(|s| {
+                Source::from_name(&s.name).ok_or_else(|| LoaderError::UnknownSource(s.name.clone()))
+            })
             .collect::<Result<Vec<_>, _>>()?;
-        Ok(SampleReader { index, stats, sources, horizon, files: HashMap::new(), lowdim: HashMap::new() })
+        Ok(SampleReader {
+            index,
+            stats,
+            sources,
+            horizon,
+            files: HashMap::new(),
+            lowdim: HashMap::new(),
+        })
     }
 
     /// Decode one sample.
     pub fn read(&mut self, step: u64, r: SampleRef) -> Result<Sample, LoaderError> {
-        let source = *self.sources.get(r.source as usize).ok_or(LoaderError::Index {
-            step,
-            source: IndexError::NoSample { source_name: "?", index: r.index, len: 0 },
-        })?;
-        let loc = self.index.locate(source, r.index).map_err(|source| LoaderError::Index { step, source })?;
+        let source = *self
+            .sources
+            .get(r.source as usize)
+            .ok_or(LoaderError::Index {
+                step,
+                source: IndexError::NoSample {
+                    source_name: "?",
+                    index: r.index,
+                    len: 0,
+                },
+            })?;
+        let loc = self
+            .index
+            .locate(source, r.index)
+            .map_err(|source| LoaderError::Index { step, source })?;
         if !self.files.contains_key(&loc.file) {
             let path = self.index.file_path(loc.file).ok_or(LoaderError::Index {
                 step,
-                source: IndexError::NoSample { source_name: source.name(), index: r.index, len: 0 },
+                source: IndexError::NoSample {
+                    source_name: source.name(),
+                    index: r.index,
+                    len: 0,
+                },
             })?;
-            let f = EpisodeFile::open(&path).map_err(|source| LoaderError::Read { step, source })?;
+            let f =
+                EpisodeFile::open(&path).map_err(|source| LoaderError::Read { step, source })?;
             self.files.insert(loc.file, f);
         }
         let file = &self.files[&loc.file];
         let read = |source| LoaderError::Read { step, source };
         let meta = file.meta(loc.episode).ok_or_else(|| {
-            read(McapIoError::NotFound { path: file.path().to_path_buf(), what: format!("episode #{}", loc.episode) })
+            read(McapIoError::NotFound {
+                path: file.path().to_path_buf(),
+                what: format!("episode #{}", loc.episode),
+            })
         })?;
         let key = (loc.file, loc.episode);
         let low = match self.lowdim.get(&key) {
@@ -194,15 +226,23 @@ impl SampleReader {
         let frames = low.subtask.len();
         let t = loc.frame;
         if t >= frames {
-            return Err(read(McapIoError::NotFound { path: file.path().to_path_buf(), what: format!("frame {t} of {frames}") }));
+            return Err(read(McapIoError::NotFound {
+                path: file.path().to_path_buf(),
+                what: format!("frame {t} of {frames}"),
+            }));
         }
         let images = file.read_images(loc.episode, t).map_err(read)?;
         let emb = meta.embodiment;
-        let norm = |e: joyra_model::normalize::NormError| LoaderError::Normalize { step, what: e.to_string() };
+        let norm = |e: joyra_model::normalize::NormError| LoaderError::Normalize {
+            step,
+            what: e.to_string(),
+        };
         let mut state = low.state[t * VECTOR_LEN..(t + 1) * VECTOR_LEN].to_vec();
         let (mut actions, mut action_mask) = (Vec::new(), Vec::new());
         if source != Source::Web {
-            self.stats.normalize(emb, Quantity::State, &mut state).map_err(norm)?;
+            self.stats
+                .normalize(emb, Quantity::State, &mut state)
+                .map_err(norm)?;
             let h = self.horizon;
             actions = vec![0.0f32; h * VECTOR_LEN];
             action_mask = vec![0.0f32; h * VECTOR_LEN];
@@ -212,12 +252,19 @@ impl SampleReader {
                 if f >= frames {
                     break;
                 }
-                actions[k * VECTOR_LEN..(k + 1) * VECTOR_LEN].copy_from_slice(&low.action[f * VECTOR_LEN..(f + 1) * VECTOR_LEN]);
+                actions[k * VECTOR_LEN..(k + 1) * VECTOR_LEN]
+                    .copy_from_slice(&low.action[f * VECTOR_LEN..(f + 1) * VECTOR_LEN]);
                 for d in 0..VECTOR_LEN {
-                    action_mask[k * VECTOR_LEN + d] = if realised.get(d).copied().unwrap_or(false) { 1.0 } else { 0.0 };
+                    action_mask[k * VECTOR_LEN + d] = if realised.get(d).copied().unwrap_or(false) {
+                        1.0
+                    } else {
+                        0.0
+                    };
                 }
             }
-            self.stats.normalize(emb, Quantity::Action, &mut actions).map_err(norm)?;
+            self.stats
+                .normalize(emb, Quantity::Action, &mut actions)
+                .map_err(norm)?;
             // Padded rows stay exactly zero (normalisation of 0 may not be 0).
             for k in 0..h {
                 if t + k >= frames {
@@ -262,16 +309,30 @@ impl Loader {
         cfg: LoaderConfig,
     ) -> Result<Loader, LoaderError> {
         if cfg.threads == 0 || cfg.prefetch == 0 || cfg.horizon == 0 {
-            return Err(LoaderError::Config("threads, prefetch and horizon must be positive".into()));
+            return Err(LoaderError::Config(
+                "threads, prefetch and horizon must be positive".into(),
+            ));
         }
-        let steps = sampler.stage(cfg.stage).map_err(|source| LoaderError::Sampler { step: cfg.start_step, source })?.steps;
-        sampler.micro_batch_range(cfg.stage, cfg.rank, cfg.world).map_err(|source| LoaderError::Sampler { step: cfg.start_step, source })?;
+        let steps = sampler
+            .stage(cfg.stage)
+            .map_err(|source| LoaderError::Sampler {
+                step: cfg.start_step,
+                source,
+            })?
+            .steps;
+        sampler
+            .micro_batch_range(cfg.stage, cfg.rank, cfg.world)
+            .map_err(|source| LoaderError::Sampler {
+                step: cfg.start_step,
+                source,
+            })?;
         let stop = Arc::new(AtomicBool::new(false));
         let mut receivers = Vec::with_capacity(cfg.threads);
         let mut handles = Vec::with_capacity(cfg.threads);
         for w in 0..cfg.threads {
             let (tx, rx) = bounded(cfg.prefetch);
-            let mut reader = SampleReader::new(index.clone(), stats.clone(), &sampler, cfg.horizon)?;
+            let mut reader =
+                SampleReader::new(index.clone(), stats.clone(), &sampler, cfg.horizon)?;
             let sampler = sampler.clone();
             let stop = stop.clone();
             let cfg = cfg.clone();
@@ -284,7 +345,10 @@ impl Loader {
                             let refs = sampler
                                 .rank_slice(cfg.stage, step, cfg.rank, cfg.world)
                                 .map_err(|source| LoaderError::Sampler { step, source })?;
-                            let samples = refs.into_iter().map(|r| reader.read(step, r)).collect::<Result<Vec<_>, _>>()?;
+                            let samples = refs
+                                .into_iter()
+                                .map(|r| reader.read(step, r))
+                                .collect::<Result<Vec<_>, _>>()?;
                             Ok(Batch { step, samples })
                         })();
                         let failed = result.is_err();
@@ -298,7 +362,15 @@ impl Loader {
             receivers.push(rx);
             handles.push(Some(handle));
         }
-        Ok(Loader { receivers, handles, stop, next: cfg.start_step, start: cfg.start_step, end: steps, failed: false })
+        Ok(Loader {
+            receivers,
+            handles,
+            stop,
+            next: cfg.start_step,
+            start: cfg.start_step,
+            end: steps,
+            failed: false,
+        })
     }
 
     /// The next batch in step order; `Ok(None)` after the stage's last step. An error of a
@@ -319,7 +391,10 @@ impl Loader {
                     return Err(e);
                 }
                 Err(RecvTimeoutError::Timeout) => {
-                    let dead = self.handles[w].as_ref().map(|h| h.is_finished()).unwrap_or(true);
+                    let dead = self.handles[w]
+                        .as_ref()
+                        .map(|h| h.is_finished())
+                        .unwrap_or(true);
                     if dead && self.receivers[w].is_empty() {
                         self.failed = true;
                         return Err(LoaderError::WorkerDied(w));

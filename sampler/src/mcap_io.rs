@@ -144,8 +144,14 @@ fn vector_schema(title: &str, description: &str) -> String {
 fn schema_json(kind: ChannelKind) -> String {
     match kind {
         ChannelKind::Image => RAW_IMAGE_SCHEMA.to_string(),
-        ChannelKind::State => vector_schema("joyra.State", "Robot state in the unified action-space layout"),
-        ChannelKind::Action => vector_schema("joyra.Action", "Commanded action in the unified action-space layout"),
+        ChannelKind::State => vector_schema(
+            "joyra.State",
+            "Robot state in the unified action-space layout",
+        ),
+        ChannelKind::Action => vector_schema(
+            "joyra.Action",
+            "Commanded action in the unified action-space layout",
+        ),
         ChannelKind::Subtask => format!(
             r#"{{"title":"joyra.Subtask","description":"The subtask being done at this frame","type":"object","properties":{{"timestamp":{TIME_SCHEMA},"frame":{{"type":"integer","minimum":0}},"text":{{"type":"string"}}}},"required":["timestamp","frame","text"]}}"#
         ),
@@ -233,7 +239,10 @@ pub struct Time {
 
 impl Time {
     fn from_ns(ns: u64) -> Time {
-        Time { sec: ns / 1_000_000_000, nsec: (ns % 1_000_000_000) as u32 }
+        Time {
+            sec: ns / 1_000_000_000,
+            nsec: (ns % 1_000_000_000) as u32,
+        }
     }
 }
 
@@ -293,7 +302,10 @@ pub struct WriterOptions {
 
 impl Default for WriterOptions {
     fn default() -> Self {
-        WriterOptions { chunk_bytes: DEFAULT_CHUNK_BYTES, zstd_level: None }
+        WriterOptions {
+            chunk_bytes: DEFAULT_CHUNK_BYTES,
+            zstd_level: None,
+        }
     }
 }
 
@@ -306,7 +318,10 @@ pub struct EpisodeWriter {
 }
 
 fn mcap_err(path: &Path) -> impl Fn(mcap::McapError) -> McapIoError + '_ {
-    move |source| McapIoError::Mcap { path: path.to_path_buf(), source }
+    move |source| McapIoError::Mcap {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 fn json_bytes<T: Serialize>(value: &T) -> Vec<u8> {
@@ -318,8 +333,13 @@ fn check_topic_safe(id: &str) -> Result<(), String> {
     if id.is_empty() {
         return Err("episode_id is empty".into());
     }
-    if let Some(c) = id.chars().find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))) {
-        return Err(format!("episode_id has character {c:?}; allowed: ASCII letters, digits, '-', '_', '.'"));
+    if let Some(c) = id
+        .chars()
+        .find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.')))
+    {
+        return Err(format!(
+            "episode_id has character {c:?}; allowed: ASCII letters, digits, '-', '_', '.'"
+        ));
     }
     Ok(())
 }
@@ -331,9 +351,15 @@ impl EpisodeWriter {
     }
 
     /// Create (truncate) `path` with explicit options.
-    pub fn create_with(path: impl AsRef<Path>, options: WriterOptions) -> Result<EpisodeWriter, McapIoError> {
+    pub fn create_with(
+        path: impl AsRef<Path>,
+        options: WriterOptions,
+    ) -> Result<EpisodeWriter, McapIoError> {
         let path = path.as_ref().to_path_buf();
-        let file = File::create(&path).map_err(|source| McapIoError::Io { path: path.clone(), source })?;
+        let file = File::create(&path).map_err(|source| McapIoError::Io {
+            path: path.clone(),
+            source,
+        })?;
         let mut opts = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .chunk_size(Some(options.chunk_bytes))
@@ -346,15 +372,28 @@ impl EpisodeWriter {
         let mut schemas = HashMap::new();
         for kind in ChannelKind::ALL {
             let id = inner
-                .add_schema(kind.schema_name(), "jsonschema", schema_json(kind).as_bytes())
+                .add_schema(
+                    kind.schema_name(),
+                    "jsonschema",
+                    schema_json(kind).as_bytes(),
+                )
                 .map_err(mcap_err(&path))?;
             schemas.insert(kind, id);
         }
-        Ok(EpisodeWriter { path, inner, schemas, episodes: HashSet::new() })
+        Ok(EpisodeWriter {
+            path,
+            inner,
+            schemas,
+            episodes: HashSet::new(),
+        })
     }
 
     fn invalid(&self, episode: &str, what: impl Into<String>) -> McapIoError {
-        McapIoError::InvalidEpisode { path: self.path.clone(), episode: episode.to_string(), what: what.into() }
+        McapIoError::InvalidEpisode {
+            path: self.path.clone(),
+            episode: episode.to_string(),
+            what: what.into(),
+        }
     }
 
     fn validate(&self, ep: &Episode) -> Result<(), McapIoError> {
@@ -367,11 +406,18 @@ impl EpisodeWriter {
             return Err(self.invalid(id, "episode has no frames"));
         }
         if ep.meta.action_mask.len() != VECTOR_LEN {
-            return Err(self.invalid(id, format!("action_mask has {} entries, want {VECTOR_LEN}", ep.meta.action_mask.len())));
+            return Err(self.invalid(
+                id,
+                format!(
+                    "action_mask has {} entries, want {VECTOR_LEN}",
+                    ep.meta.action_mask.len()
+                ),
+            ));
         }
         let mut names = HashSet::new();
         for cam in &ep.meta.cameras {
-            check_topic_safe(&cam.name).map_err(|w| self.invalid(id, format!("camera name: {w}")))?;
+            check_topic_safe(&cam.name)
+                .map_err(|w| self.invalid(id, format!("camera name: {w}")))?;
             if !names.insert(cam.name.as_str()) {
                 return Err(self.invalid(id, format!("camera {:?} listed twice", cam.name)));
             }
@@ -381,43 +427,75 @@ impl EpisodeWriter {
             if f.state.len() != VECTOR_LEN || f.action.len() != VECTOR_LEN {
                 return Err(self.invalid(
                     id,
-                    format!("frame {k}: state has {} and action {} values, want {VECTOR_LEN}", f.state.len(), f.action.len()),
+                    format!(
+                        "frame {k}: state has {} and action {} values, want {VECTOR_LEN}",
+                        f.state.len(),
+                        f.action.len()
+                    ),
                 ));
             }
             if let Some(prev) = last_ts {
                 if f.timestamp_ns <= prev {
-                    return Err(self.invalid(id, format!("frame {k}: timestamp {} not after {prev}", f.timestamp_ns)));
+                    return Err(self.invalid(
+                        id,
+                        format!("frame {k}: timestamp {} not after {prev}", f.timestamp_ns),
+                    ));
                 }
             }
             last_ts = Some(f.timestamp_ns);
             if f.images.len() != ep.meta.cameras.len() {
                 return Err(self.invalid(
                     id,
-                    format!("frame {k}: {} images for {} cameras", f.images.len(), ep.meta.cameras.len()),
+                    format!(
+                        "frame {k}: {} images for {} cameras",
+                        f.images.len(),
+                        ep.meta.cameras.len()
+                    ),
                 ));
             }
             for (img, cam) in f.images.iter().zip(&ep.meta.cameras) {
                 if img.camera != cam.name {
-                    return Err(self.invalid(id, format!("frame {k}: image of camera {:?} where {:?} was expected", img.camera, cam.name)));
+                    return Err(self.invalid(
+                        id,
+                        format!(
+                            "frame {k}: image of camera {:?} where {:?} was expected",
+                            img.camera, cam.name
+                        ),
+                    ));
                 }
                 let want = img.width as usize * img.height as usize * 3;
                 if img.rgb.len() != want {
                     return Err(self.invalid(
                         id,
-                        format!("frame {k}: camera {:?}: {} bytes for {}x{} RGB8 (want {want})", img.camera, img.rgb.len(), img.width, img.height),
+                        format!(
+                            "frame {k}: camera {:?}: {} bytes for {}x{} RGB8 (want {want})",
+                            img.camera,
+                            img.rgb.len(),
+                            img.width,
+                            img.height
+                        ),
                     ));
                 }
             }
         }
         for (i, q) in ep.vqa.iter().enumerate() {
             if q.frame >= ep.frames.len() {
-                return Err(self.invalid(id, format!("vqa pair {i}: frame {} of {}", q.frame, ep.frames.len())));
+                return Err(self.invalid(
+                    id,
+                    format!("vqa pair {i}: frame {} of {}", q.frame, ep.frames.len()),
+                ));
             }
         }
         Ok(())
     }
 
-    fn channel(&mut self, ep: &str, kind: ChannelKind, suffix: &str, camera: Option<&str>) -> Result<u16, McapIoError> {
+    fn channel(
+        &mut self,
+        ep: &str,
+        kind: ChannelKind,
+        suffix: &str,
+        camera: Option<&str>,
+    ) -> Result<u16, McapIoError> {
         let mut meta = BTreeMap::new();
         meta.insert("episode_id".to_string(), ep.to_string());
         meta.insert("kind".to_string(), kind.name().to_string());
@@ -426,16 +504,31 @@ impl EpisodeWriter {
         }
         let topic = format!("{TOPIC_PREFIX}{ep}/{suffix}");
         let schema = self.schemas[&kind];
-        self.inner.add_channel(schema, &topic, "json", &meta).map_err(mcap_err(&self.path))
+        self.inner
+            .add_channel(schema, &topic, "json", &meta)
+            .map_err(mcap_err(&self.path))
     }
 
-    fn put(&mut self, channel: u16, sequence: u64, log_time: u64, data: &[u8]) -> Result<(), McapIoError> {
+    fn put(
+        &mut self,
+        channel: u16,
+        sequence: u64,
+        log_time: u64,
+        data: &[u8],
+    ) -> Result<(), McapIoError> {
         let sequence = u32::try_from(sequence).map_err(|_| McapIoError::Corrupt {
             path: self.path.clone(),
             what: format!("sequence {sequence} does not fit MCAP's u32"),
         })?;
-        let header = MessageHeader { channel_id: channel, sequence, log_time, publish_time: log_time };
-        self.inner.write_to_known_channel(&header, data).map_err(mcap_err(&self.path))
+        let header = MessageHeader {
+            channel_id: channel,
+            sequence,
+            log_time,
+            publish_time: log_time,
+        };
+        self.inner
+            .write_to_known_channel(&header, data)
+            .map_err(mcap_err(&self.path))
     }
 
     /// Append one episode. Errors if it is inconsistent (vector lengths, image sizes,
@@ -445,7 +538,10 @@ impl EpisodeWriter {
         let id = ep.meta.episode_id.clone();
         let meta = &ep.meta;
         let mut md = BTreeMap::new();
-        md.insert("meta".to_string(), String::from_utf8(json_bytes(meta)).unwrap_or_default());
+        md.insert(
+            "meta".to_string(),
+            String::from_utf8(json_bytes(meta)).unwrap_or_default(),
+        );
         md.insert("episode_id".to_string(), id.clone());
         md.insert("source".to_string(), meta.source.name().to_string());
         md.insert("embodiment".to_string(), meta.embodiment.name().to_string());
@@ -455,9 +551,15 @@ impl EpisodeWriter {
         md.insert("control_hz".to_string(), meta.control_hz.to_string());
         md.insert("frames".to_string(), ep.frames.len().to_string());
         md.insert("vqa_pairs".to_string(), ep.vqa.len().to_string());
-        md.insert("cameras".to_string(), String::from_utf8(json_bytes(&meta.cameras)).unwrap_or_default());
+        md.insert(
+            "cameras".to_string(),
+            String::from_utf8(json_bytes(&meta.cameras)).unwrap_or_default(),
+        );
         self.inner
-            .write_metadata(&Metadata { name: EPISODE_METADATA_NAME.to_string(), metadata: md })
+            .write_metadata(&Metadata {
+                name: EPISODE_METADATA_NAME.to_string(),
+                metadata: md,
+            })
             .map_err(mcap_err(&self.path))?;
 
         let t0 = ep.frames[0].timestamp_ns;
@@ -466,30 +568,87 @@ impl EpisodeWriter {
         let ch_state = self.channel(&id, ChannelKind::State, "state", None)?;
         let ch_action = self.channel(&id, ChannelKind::Action, "action", None)?;
         let ch_subtask = self.channel(&id, ChannelKind::Subtask, "subtask", None)?;
-        let ch_vqa = if ep.vqa.is_empty() { None } else { Some(self.channel(&id, ChannelKind::Vqa, "vqa", None)?) };
+        let ch_vqa = if ep.vqa.is_empty() {
+            None
+        } else {
+            Some(self.channel(&id, ChannelKind::Vqa, "vqa", None)?)
+        };
         let mut ch_cams = Vec::with_capacity(meta.cameras.len());
         for cam in &meta.cameras {
-            ch_cams.push(self.channel(&id, ChannelKind::Image, &format!("camera/{}", cam.name), Some(&cam.name))?);
+            ch_cams.push(self.channel(
+                &id,
+                ChannelKind::Image,
+                &format!("camera/{}", cam.name),
+                Some(&cam.name),
+            )?);
         }
 
-        self.put(ch_instr, 0, t0, &json_bytes(&TextMsg { timestamp: Time::from_ns(t0), text: meta.instruction.clone() }))?;
-        self.put(ch_mask, 0, t0, &json_bytes(&MaskMsg { timestamp: Time::from_ns(t0), mask: meta.action_mask.clone() }))?;
+        self.put(
+            ch_instr,
+            0,
+            t0,
+            &json_bytes(&TextMsg {
+                timestamp: Time::from_ns(t0),
+                text: meta.instruction.clone(),
+            }),
+        )?;
+        self.put(
+            ch_mask,
+            0,
+            t0,
+            &json_bytes(&MaskMsg {
+                timestamp: Time::from_ns(t0),
+                mask: meta.action_mask.clone(),
+            }),
+        )?;
         for (k, f) in ep.frames.iter().enumerate() {
             let ts = Time::from_ns(f.timestamp_ns);
-            self.put(ch_state, k as u64, f.timestamp_ns, &json_bytes(&VectorMsg { timestamp: ts, frame: k as u64, values: f.state.clone() }))?;
+            self.put(
+                ch_state,
+                k as u64,
+                f.timestamp_ns,
+                &json_bytes(&VectorMsg {
+                    timestamp: ts,
+                    frame: k as u64,
+                    values: f.state.clone(),
+                }),
+            )?;
         }
         for (k, f) in ep.frames.iter().enumerate() {
             let ts = Time::from_ns(f.timestamp_ns);
-            self.put(ch_action, k as u64, f.timestamp_ns, &json_bytes(&VectorMsg { timestamp: ts, frame: k as u64, values: f.action.clone() }))?;
+            self.put(
+                ch_action,
+                k as u64,
+                f.timestamp_ns,
+                &json_bytes(&VectorMsg {
+                    timestamp: ts,
+                    frame: k as u64,
+                    values: f.action.clone(),
+                }),
+            )?;
         }
         for (k, f) in ep.frames.iter().enumerate() {
             let ts = Time::from_ns(f.timestamp_ns);
-            self.put(ch_subtask, k as u64, f.timestamp_ns, &json_bytes(&SubtaskMsg { timestamp: ts, frame: k as u64, text: f.subtask.clone() }))?;
+            self.put(
+                ch_subtask,
+                k as u64,
+                f.timestamp_ns,
+                &json_bytes(&SubtaskMsg {
+                    timestamp: ts,
+                    frame: k as u64,
+                    text: f.subtask.clone(),
+                }),
+            )?;
         }
         if let Some(ch) = ch_vqa {
             for (i, q) in ep.vqa.iter().enumerate() {
                 let t = ep.frames[q.frame].timestamp_ns;
-                let msg = VqaMsg { timestamp: Time::from_ns(t), frame: q.frame as u64, question: q.question.clone(), answer: q.answer.clone() };
+                let msg = VqaMsg {
+                    timestamp: Time::from_ns(t),
+                    frame: q.frame as u64,
+                    question: q.question.clone(),
+                    answer: q.answer.clone(),
+                };
                 self.put(ch, i as u64, t, &json_bytes(&msg))?;
             }
         }
@@ -516,8 +675,14 @@ impl EpisodeWriter {
     pub fn finish(mut self) -> Result<(), McapIoError> {
         self.inner.finish().map_err(mcap_err(&self.path))?;
         let buf = self.inner.into_inner();
-        let file = buf.into_inner().map_err(|e| McapIoError::Io { path: self.path.clone(), source: e.into_error() })?;
-        file.sync_all().map_err(|source| McapIoError::Io { path: self.path.clone(), source })
+        let file = buf.into_inner().map_err(|e| McapIoError::Io {
+            path: self.path.clone(),
+            source: e.into_error(),
+        })?;
+        file.sync_all().map_err(|source| McapIoError::Io {
+            path: self.path.clone(),
+            source,
+        })
     }
 }
 
@@ -573,7 +738,10 @@ const CHUNK_CACHE: usize = 4;
 
 impl std::fmt::Debug for EpisodeFile {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("EpisodeFile").field("path", &self.path).field("episodes", &self.episodes.len()).finish()
+        f.debug_struct("EpisodeFile")
+            .field("path", &self.path)
+            .field("episodes", &self.episodes.len())
+            .finish()
     }
 }
 
@@ -583,10 +751,18 @@ impl EpisodeFile {
     /// frame count. Does not decompress chunks (see [`EpisodeFile::verify`]).
     pub fn open(path: impl AsRef<Path>) -> Result<EpisodeFile, McapIoError> {
         let path = path.as_ref().to_path_buf();
-        let file = File::open(&path).map_err(|source| McapIoError::Io { path: path.clone(), source })?;
+        let file = File::open(&path).map_err(|source| McapIoError::Io {
+            path: path.clone(),
+            source,
+        })?;
         let map = mmap_file(&file, &path)?;
-        let summary = mcap::Summary::read(&map).map_err(mcap_err(&path))?.ok_or(McapIoError::NoSummary { path: path.clone() })?;
-        let corrupt = |what: String| McapIoError::Corrupt { path: path.clone(), what };
+        let summary = mcap::Summary::read(&map)
+            .map_err(mcap_err(&path))?
+            .ok_or(McapIoError::NoSummary { path: path.clone() })?;
+        let corrupt = |what: String| McapIoError::Corrupt {
+            path: path.clone(),
+            what,
+        };
 
         // Episodes from metadata records.
         let mut metas: Vec<(EpisodeMeta, usize, usize)> = Vec::new();
@@ -595,29 +771,51 @@ impl EpisodeFile {
                 continue;
             }
             let md = mcap::read::metadata(&map, idx).map_err(mcap_err(&path))?;
-            let meta_json = md.metadata.get("meta").ok_or_else(|| corrupt(format!("metadata record at {} has no 'meta' key", idx.offset)))?;
-            let meta: EpisodeMeta = serde_json::from_str(meta_json)
-                .map_err(|e| corrupt(format!("metadata record at {}: bad episode meta: {e}", idx.offset)))?;
+            let meta_json = md.metadata.get("meta").ok_or_else(|| {
+                corrupt(format!(
+                    "metadata record at {} has no 'meta' key",
+                    idx.offset
+                ))
+            })?;
+            let meta: EpisodeMeta = serde_json::from_str(meta_json).map_err(|e| {
+                corrupt(format!(
+                    "metadata record at {}: bad episode meta: {e}",
+                    idx.offset
+                ))
+            })?;
             let num = |key: &str| -> Result<usize, McapIoError> {
                 md.metadata
                     .get(key)
                     .and_then(|v| v.parse().ok())
-                    .ok_or_else(|| corrupt(format!("episode {:?}: metadata key {key:?} missing or not a number", meta.episode_id)))
+                    .ok_or_else(|| {
+                        corrupt(format!(
+                            "episode {:?}: metadata key {key:?} missing or not a number",
+                            meta.episode_id
+                        ))
+                    })
             };
             let frames = num("frames")?;
             let vqa = num("vqa_pairs")?;
             metas.push((meta, frames, vqa));
         }
         if metas.is_empty() {
-            return Err(corrupt(format!("no '{EPISODE_METADATA_NAME}' metadata records: not a joyra episode file")));
+            return Err(corrupt(format!(
+                "no '{EPISODE_METADATA_NAME}' metadata records: not a joyra episode file"
+            )));
         }
 
         // Classify channels.
         let mut by_id = HashMap::new();
         let mut episodes = Vec::with_capacity(metas.len());
         for (meta, frames, vqa_pairs) in metas {
-            if by_id.insert(meta.episode_id.clone(), episodes.len()).is_some() {
-                return Err(corrupt(format!("episode {:?} appears twice", meta.episode_id)));
+            if by_id
+                .insert(meta.episode_id.clone(), episodes.len())
+                .is_some()
+            {
+                return Err(corrupt(format!(
+                    "episode {:?} appears twice",
+                    meta.episode_id
+                )));
             }
             let n_cams = meta.cameras.len();
             episodes.push(EpisodeChannels {
@@ -636,19 +834,40 @@ impl EpisodeFile {
         // channel id -> (episode, kind, camera index)
         let mut chan_map: HashMap<u16, (usize, ChannelKind, usize)> = HashMap::new();
         for (id, ch) in &summary.channels {
-            let Some(ep_id) = ch.metadata.get("episode_id") else { continue };
-            let Some(&e) = by_id.get(ep_id) else {
-                return Err(corrupt(format!("channel {:?} belongs to episode {ep_id:?} that has no metadata record", ch.topic)));
+            let Some(ep_id) = ch.metadata.get("episode_id") else {
+                continue;
             };
-            let bad = |what: String| McapIoError::BadChannel { path: path.clone(), episode: ep_id.clone(), what };
+            let Some(&e) = by_id.get(ep_id) else {
+                return Err(corrupt(format!(
+                    "channel {:?} belongs to episode {ep_id:?} that has no metadata record",
+                    ch.topic
+                )));
+            };
+            let bad = |what: String| McapIoError::BadChannel {
+                path: path.clone(),
+                episode: ep_id.clone(),
+                what,
+            };
             let kind_name = ch.metadata.get("kind").map(String::as_str).unwrap_or("");
-            let kind = ChannelKind::from_name(kind_name).ok_or_else(|| bad(format!("channel {:?}: unknown kind {kind_name:?}", ch.topic)))?;
+            let kind = ChannelKind::from_name(kind_name).ok_or_else(|| {
+                bad(format!(
+                    "channel {:?}: unknown kind {kind_name:?}",
+                    ch.topic
+                ))
+            })?;
             let schema_name = ch.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
             if schema_name != kind.schema_name() {
-                return Err(bad(format!("channel {:?}: schema {schema_name:?}, want {:?}", ch.topic, kind.schema_name())));
+                return Err(bad(format!(
+                    "channel {:?}: schema {schema_name:?}, want {:?}",
+                    ch.topic,
+                    kind.schema_name()
+                )));
             }
             if ch.message_encoding != "json" {
-                return Err(bad(format!("channel {:?}: message encoding {:?}, want \"json\"", ch.topic, ch.message_encoding)));
+                return Err(bad(format!(
+                    "channel {:?}: message encoding {:?}, want \"json\"",
+                    ch.topic, ch.message_encoding
+                )));
             }
             let cam = if kind == ChannelKind::Image {
                 let cam_name = ch.metadata.get("camera").cloned().unwrap_or_default();
@@ -657,7 +876,12 @@ impl EpisodeFile {
                     .cameras
                     .iter()
                     .position(|c| c.name == cam_name)
-                    .ok_or_else(|| bad(format!("channel {:?}: camera {cam_name:?} not in the episode's cameras", ch.topic)))?
+                    .ok_or_else(|| {
+                        bad(format!(
+                            "channel {:?}: camera {cam_name:?} not in the episode's cameras",
+                            ch.topic
+                        ))
+                    })?
             } else {
                 0
             };
@@ -671,7 +895,9 @@ impl EpisodeFile {
                 // A chunk holding only schema/channel records has no message index.
                 continue;
             }
-            let idx = summary.read_message_indexes(&map, chunk).map_err(mcap_err(&path))?;
+            let idx = summary
+                .read_message_indexes(&map, chunk)
+                .map_err(mcap_err(&path))?;
             for (ch, list) in idx {
                 let v = entries.entry(ch.id).or_default();
                 for m in list {
@@ -680,9 +906,14 @@ impl EpisodeFile {
             }
         }
         for (ch, mut list) in entries {
-            let Some(&(e, kind, cam)) = chan_map.get(&ch) else { continue };
+            let Some(&(e, kind, cam)) = chan_map.get(&ch) else {
+                continue;
+            };
             list.sort_unstable();
-            let locs: Vec<MsgLoc> = list.into_iter().map(|(_, chunk, offset)| MsgLoc { chunk, offset }).collect();
+            let locs: Vec<MsgLoc> = list
+                .into_iter()
+                .map(|(_, chunk, offset)| MsgLoc { chunk, offset })
+                .collect();
             let ep = &mut episodes[e];
             match kind {
                 ChannelKind::Image => ep.images[cam] = locs,
@@ -695,14 +926,22 @@ impl EpisodeFile {
             }
         }
         for ep in &episodes {
-            let bad = |what: String| McapIoError::BadChannel { path: path.clone(), episode: ep.meta.episode_id.clone(), what };
+            let bad = |what: String| McapIoError::BadChannel {
+                path: path.clone(),
+                episode: ep.meta.episode_id.clone(),
+                what,
+            };
             let check = |name: &str, got: usize, want: usize| {
                 if got == want {
                     Ok(())
                 } else if got == 0 {
-                    Err(bad(format!("missing channel {name:?} (want {want} messages)")))
+                    Err(bad(format!(
+                        "missing channel {name:?} (want {want} messages)"
+                    )))
                 } else {
-                    Err(bad(format!("channel {name:?} has {got} messages, want {want}")))
+                    Err(bad(format!(
+                        "channel {name:?} has {got} messages, want {want}"
+                    )))
                 }
             };
             check("state", ep.state.len(), ep.frames)?;
@@ -720,7 +959,14 @@ impl EpisodeFile {
                 return Err(bad("episode has no frames".into()));
             }
         }
-        Ok(EpisodeFile { path, map, chunks: summary.chunk_indexes, episodes, by_id, cache: Mutex::new(Vec::new()) })
+        Ok(EpisodeFile {
+            path,
+            map,
+            chunks: summary.chunk_indexes,
+            episodes,
+            by_id,
+            cache: Mutex::new(Vec::new()),
+        })
     }
 
     /// The file's path.
@@ -754,11 +1000,17 @@ impl EpisodeFile {
     }
 
     fn corrupt(&self, what: String) -> McapIoError {
-        McapIoError::Corrupt { path: self.path.clone(), what }
+        McapIoError::Corrupt {
+            path: self.path.clone(),
+            what,
+        }
     }
 
     fn not_found(&self, what: String) -> McapIoError {
-        McapIoError::NotFound { path: self.path.clone(), what }
+        McapIoError::NotFound {
+            path: self.path.clone(),
+            what,
+        }
     }
 
     /// Decompress chunk `ci`, checking its CRC.
@@ -768,10 +1020,19 @@ impl EpisodeFile {
                 return Ok(data.clone());
             }
         }
-        let index = self.chunks.get(ci as usize).ok_or_else(|| self.corrupt(format!("chunk {ci} out of range")))?;
+        let index = self
+            .chunks
+            .get(ci as usize)
+            .ok_or_else(|| self.corrupt(format!("chunk {ci} out of range")))?;
         let start = index.chunk_start_offset as usize;
-        let end = start.checked_add(index.chunk_length as usize).filter(|&e| e <= self.map.len() && start + 9 <= e);
-        let end = end.ok_or_else(|| self.corrupt(format!("chunk {ci} at {start} runs past the end of the file")))?;
+        let end = start
+            .checked_add(index.chunk_length as usize)
+            .filter(|&e| e <= self.map.len() && start + 9 <= e);
+        let end = end.ok_or_else(|| {
+            self.corrupt(format!(
+                "chunk {ci} at {start} runs past the end of the file"
+            ))
+        })?;
         if self.map[start] != op::CHUNK {
             return Err(self.corrupt(format!("chunk {ci}: record at {start} is not a chunk")));
         }
@@ -782,15 +1043,23 @@ impl EpisodeFile {
         };
         let size = usize::try_from(header.uncompressed_size).unwrap_or(usize::MAX);
         if size > (1 << 32) {
-            return Err(self.corrupt(format!("chunk {ci}: uncompressed size {size} is implausible")));
+            return Err(self.corrupt(format!(
+                "chunk {ci}: uncompressed size {size} is implausible"
+            )));
         }
         let raw = match header.compression.as_str() {
-            "zstd" => zstd::bulk::decompress(&data, size).map_err(|e| self.corrupt(format!("chunk {ci}: zstd: {e}")))?,
+            "zstd" => zstd::bulk::decompress(&data, size)
+                .map_err(|e| self.corrupt(format!("chunk {ci}: zstd: {e}")))?,
             "" => data.to_vec(),
-            other => return Err(self.corrupt(format!("chunk {ci}: unsupported compression {other:?}"))),
+            other => {
+                return Err(self.corrupt(format!("chunk {ci}: unsupported compression {other:?}")))
+            }
         };
         if raw.len() != size {
-            return Err(self.corrupt(format!("chunk {ci}: {} bytes after decompression, header says {size}", raw.len())));
+            return Err(self.corrupt(format!(
+                "chunk {ci}: {} bytes after decompression, header says {size}",
+                raw.len()
+            )));
         }
         if header.uncompressed_crc != 0 && crc32fast::hash(&raw) != header.uncompressed_crc {
             return Err(self.corrupt(format!("chunk {ci}: CRC mismatch")));
@@ -812,7 +1081,8 @@ impl EpisodeFile {
             let raw = self.decompress(ci)?;
             let mut pos = 0usize;
             while pos < raw.len() {
-                let (_, next) = record_at(&raw, pos).map_err(|w| self.corrupt(format!("chunk {ci}: {w}")))?;
+                let (_, next) =
+                    record_at(&raw, pos).map_err(|w| self.corrupt(format!("chunk {ci}: {w}")))?;
                 pos = next;
             }
         }
@@ -821,21 +1091,31 @@ impl EpisodeFile {
 
     fn message(&self, loc: MsgLoc) -> Result<Vec<u8>, McapIoError> {
         let raw = self.decompress(loc.chunk)?;
-        let (body, _) = record_at(&raw, loc.offset as usize).map_err(|w| self.corrupt(format!("chunk {}: {w}", loc.chunk)))?;
+        let (body, _) = record_at(&raw, loc.offset as usize)
+            .map_err(|w| self.corrupt(format!("chunk {}: {w}", loc.chunk)))?;
         match mcap::parse_record(op::MESSAGE, body) {
             Ok(Record::Message { data, .. }) => Ok(data.into_owned()),
-            Ok(_) => Err(self.corrupt(format!("chunk {} offset {}: not a message", loc.chunk, loc.offset))),
+            Ok(_) => Err(self.corrupt(format!(
+                "chunk {} offset {}: not a message",
+                loc.chunk, loc.offset
+            ))),
             Err(e) => Err(self.corrupt(format!("chunk {} offset {}: {e}", loc.chunk, loc.offset))),
         }
     }
 
-    fn decode<T: serde::de::DeserializeOwned>(&self, loc: MsgLoc, what: &str) -> Result<T, McapIoError> {
+    fn decode<T: serde::de::DeserializeOwned>(
+        &self,
+        loc: MsgLoc,
+        what: &str,
+    ) -> Result<T, McapIoError> {
         let data = self.message(loc)?;
         serde_json::from_slice(&data).map_err(|e| self.corrupt(format!("{what}: bad JSON: {e}")))
     }
 
     fn ep(&self, e: usize) -> Result<&EpisodeChannels, McapIoError> {
-        self.episodes.get(e).ok_or_else(|| self.not_found(format!("episode #{e}")))
+        self.episodes
+            .get(e)
+            .ok_or_else(|| self.not_found(format!("episode #{e}")))
     }
 
     /// State, action, subtask text and VQA pairs of episode `e` (no images).
@@ -846,8 +1126,12 @@ impl EpisodeFile {
         let mut action = Vec::with_capacity(ep.frames * VECTOR_LEN);
         let mut subtask = Vec::with_capacity(ep.frames);
         for k in 0..ep.frames {
-            for (locs, out, name) in [(&ep.state, &mut state, "state"), (&ep.action, &mut action, "action")] {
-                let m: VectorMsg = self.decode(locs[k], &format!("episode {id:?} {name} frame {k}"))?;
+            for (locs, out, name) in [
+                (&ep.state, &mut state, "state"),
+                (&ep.action, &mut action, "action"),
+            ] {
+                let m: VectorMsg =
+                    self.decode(locs[k], &format!("episode {id:?} {name} frame {k}"))?;
                 if m.frame != k as u64 || m.values.len() != VECTOR_LEN {
                     return Err(self.corrupt(format!(
                         "episode {id:?} {name} message {k}: frame {} with {} values",
@@ -857,38 +1141,71 @@ impl EpisodeFile {
                 }
                 out.extend_from_slice(&m.values);
             }
-            let s: SubtaskMsg = self.decode(ep.subtask[k], &format!("episode {id:?} subtask frame {k}"))?;
+            let s: SubtaskMsg =
+                self.decode(ep.subtask[k], &format!("episode {id:?} subtask frame {k}"))?;
             subtask.push(s.text);
         }
         let mut vqa = Vec::with_capacity(ep.vqa.len());
         for (i, &loc) in ep.vqa.iter().enumerate() {
             let m: VqaMsg = self.decode(loc, &format!("episode {id:?} vqa {i}"))?;
             let frame = usize::try_from(m.frame).ok().filter(|&f| f < ep.frames);
-            let frame = frame.ok_or_else(|| self.corrupt(format!("episode {id:?} vqa {i}: frame {} out of range", m.frame)))?;
-            vqa.push(VqaPair { frame, question: m.question, answer: m.answer });
+            let frame = frame.ok_or_else(|| {
+                self.corrupt(format!(
+                    "episode {id:?} vqa {i}: frame {} out of range",
+                    m.frame
+                ))
+            })?;
+            vqa.push(VqaPair {
+                frame,
+                question: m.question,
+                answer: m.answer,
+            });
         }
-        Ok(LowDim { state, action, subtask, vqa })
+        Ok(LowDim {
+            state,
+            action,
+            subtask,
+            vqa,
+        })
     }
 
     /// The images of frame `k` of episode `e`, one per camera in the order of the cameras.
     pub fn read_images(&self, e: usize, k: usize) -> Result<Vec<Image>, McapIoError> {
         let ep = self.ep(e)?;
         if k >= ep.frames {
-            return Err(self.not_found(format!("frame {k} in episode {:?} ({} frames)", ep.meta.episode_id, ep.frames)));
+            return Err(self.not_found(format!(
+                "frame {k} in episode {:?} ({} frames)",
+                ep.meta.episode_id, ep.frames
+            )));
         }
         let b64 = base64::engine::general_purpose::STANDARD;
         let mut out = Vec::with_capacity(ep.images.len());
         for (cam, locs) in ep.meta.cameras.iter().zip(&ep.images) {
-            let what = format!("episode {:?} camera {:?} frame {k}", ep.meta.episode_id, cam.name);
+            let what = format!(
+                "episode {:?} camera {:?} frame {k}",
+                ep.meta.episode_id, cam.name
+            );
             let m: RawImageMsg = self.decode(locs[k], &what)?;
             if m.encoding != "rgb8" {
                 return Err(self.corrupt(format!("{what}: encoding {:?}, want rgb8", m.encoding)));
             }
-            let rgb = b64.decode(m.data.as_bytes()).map_err(|err| self.corrupt(format!("{what}: bad base64: {err}")))?;
+            let rgb = b64
+                .decode(m.data.as_bytes())
+                .map_err(|err| self.corrupt(format!("{what}: bad base64: {err}")))?;
             if rgb.len() != m.width as usize * m.height as usize * 3 {
-                return Err(self.corrupt(format!("{what}: {} bytes for {}x{}", rgb.len(), m.width, m.height)));
+                return Err(self.corrupt(format!(
+                    "{what}: {} bytes for {}x{}",
+                    rgb.len(),
+                    m.width,
+                    m.height
+                )));
             }
-            out.push(Image { camera: cam.name.clone(), width: m.width, height: m.height, rgb });
+            out.push(Image {
+                camera: cam.name.clone(),
+                width: m.width,
+                height: m.height,
+                rgb,
+            });
         }
         Ok(out)
     }
@@ -902,37 +1219,61 @@ impl EpisodeFile {
         meta.instruction = instr.text;
         let mask: MaskMsg = self.decode(ep.mask[0], "action_mask")?;
         if mask.mask.len() != VECTOR_LEN {
-            return Err(self.corrupt(format!("episode {:?}: action_mask has {} entries", meta.episode_id, mask.mask.len())));
+            return Err(self.corrupt(format!(
+                "episode {:?}: action_mask has {} entries",
+                meta.episode_id,
+                mask.mask.len()
+            )));
         }
         meta.action_mask = mask.mask;
         let mut frames = Vec::with_capacity(ep.frames);
         for k in 0..ep.frames {
             let ts: VectorMsg = self.decode(ep.state[k], "state")?;
             frames.push(Frame {
-                timestamp_ns: ts.timestamp.sec.saturating_mul(1_000_000_000).saturating_add(ts.timestamp.nsec as u64),
+                timestamp_ns: ts
+                    .timestamp
+                    .sec
+                    .saturating_mul(1_000_000_000)
+                    .saturating_add(ts.timestamp.nsec as u64),
                 images: self.read_images(e, k)?,
                 state: low.state[k * VECTOR_LEN..(k + 1) * VECTOR_LEN].to_vec(),
                 action: low.action[k * VECTOR_LEN..(k + 1) * VECTOR_LEN].to_vec(),
                 subtask: low.subtask[k].clone(),
             });
         }
-        Ok(Episode { meta, frames, vqa: low.vqa })
+        Ok(Episode {
+            meta,
+            frames,
+            vqa: low.vqa,
+        })
     }
 
     /// Read every episode of the file, in file order.
     pub fn read_all(&self) -> Result<Vec<Episode>, McapIoError> {
-        (0..self.episodes.len()).map(|e| self.read_episode(e)).collect()
+        (0..self.episodes.len())
+            .map(|e| self.read_episode(e))
+            .collect()
     }
 }
 
 /// The record at `pos` of an uncompressed chunk: its body and the position after it.
 fn record_at(raw: &[u8], pos: usize) -> Result<(&[u8], usize), String> {
-    let head = raw.get(pos..pos + 9).ok_or_else(|| format!("record header at {pos} past the end ({})", raw.len()))?;
+    let head = raw
+        .get(pos..pos + 9)
+        .ok_or_else(|| format!("record header at {pos} past the end ({})", raw.len()))?;
     let mut len_bytes = [0u8; 8];
     len_bytes.copy_from_slice(&head[1..9]);
     let len = u64::from_le_bytes(len_bytes);
-    let end = usize::try_from(len).ok().and_then(|l| (pos + 9).checked_add(l)).filter(|&e| e <= raw.len());
-    let end = end.ok_or_else(|| format!("record at {pos} of length {len} runs past the chunk end ({})", raw.len()))?;
+    let end = usize::try_from(len)
+        .ok()
+        .and_then(|l| (pos + 9).checked_add(l))
+        .filter(|&e| e <= raw.len());
+    let end = end.ok_or_else(|| {
+        format!(
+            "record at {pos} of length {len} runs past the chunk end ({})",
+            raw.len()
+        )
+    })?;
     Ok((&raw[pos + 9..end], end))
 }
 
@@ -943,5 +1284,8 @@ fn mmap_file(file: &File, path: &Path) -> Result<memmap2::Mmap, McapIoError> {
     // which finishes before anyone reads them) and never modified in place; a file changed
     // under a running reader is outside the contract (the index notices changed size/mtime).
     // Every offset read through the map is bounds-checked against its length.
-    unsafe { memmap2::Mmap::map(file) }.map_err(|source| McapIoError::Io { path: path.to_path_buf(), source })
+    unsafe { memmap2::Mmap::map(file) }.map_err(|source| McapIoError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
 }

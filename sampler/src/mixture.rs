@@ -83,7 +83,9 @@ impl Weight {
         match self {
             Weight::Constant(w) => *w,
             Weight::Schedule(knots) => {
-                let Some(first) = knots.first() else { return 0.0 };
+                let Some(first) = knots.first() else {
+                    return 0.0;
+                };
                 if step <= first.0 {
                     return first.1;
                 }
@@ -200,7 +202,9 @@ pub enum SamplerError {
         steps: u64,
     },
     /// Every source with weight has stopped.
-    #[error("stage {stage:?}: step {step}: every weighted source is exhausted (all 'stop' policy)")]
+    #[error(
+        "stage {stage:?}: step {step}: every weighted source is exhausted (all 'stop' policy)"
+    )]
     Exhausted {
         /// The stage.
         stage: String,
@@ -251,14 +255,23 @@ impl Permutation {
     pub fn new(n: u64, key: u64) -> Permutation {
         let bits = 64 - n.saturating_sub(1).leading_zeros();
         let half_bits = bits.div_ceil(2).max(1);
-        let mask = if half_bits >= 32 { u32::MAX as u64 } else { (1u64 << half_bits) - 1 };
+        let mask = if half_bits >= 32 {
+            u32::MAX as u64
+        } else {
+            (1u64 << half_bits) - 1
+        };
         let mut keys = [0u64; 4];
         let mut k = key;
         for slot in &mut keys {
             k = mix64(k);
             *slot = k;
         }
-        Permutation { n, half_bits, mask, keys }
+        Permutation {
+            n,
+            half_bits,
+            mask,
+            keys,
+        }
     }
 
     #[inline]
@@ -313,14 +326,25 @@ pub struct MixtureSampler {
 
 impl MixtureSampler {
     /// Validate the mixtures and precompute the per-stage checkpoints.
-    pub fn new(seed: u64, sources: Vec<SourceSpec>, stages: Vec<StageMixture>) -> Result<MixtureSampler, SamplerError> {
+    pub fn new(
+        seed: u64,
+        sources: Vec<SourceSpec>,
+        stages: Vec<StageMixture>,
+    ) -> Result<MixtureSampler, SamplerError> {
         if sources.len() > u16::MAX as usize {
-            return Err(SamplerError::BadSources(format!("{} sources, at most {}", sources.len(), u16::MAX)));
+            return Err(SamplerError::BadSources(format!(
+                "{} sources, at most {}",
+                sources.len(),
+                u16::MAX
+            )));
         }
         let mut names = BTreeMap::new();
         for (i, s) in sources.iter().enumerate() {
             if names.insert(s.name.clone(), i).is_some() {
-                return Err(SamplerError::BadSources(format!("source {:?} listed twice", s.name)));
+                return Err(SamplerError::BadSources(format!(
+                    "source {:?} listed twice",
+                    s.name
+                )));
             }
         }
         let mut built = Vec::with_capacity(stages.len());
@@ -335,7 +359,12 @@ impl MixtureSampler {
             h.update(serde_json::to_vec(&st.spec).expect("stage specs serialise"));
         }
         let fingerprint = hex::encode(h.finalize());
-        let mut sampler = MixtureSampler { seed, sources, stages: built, fingerprint };
+        let mut sampler = MixtureSampler {
+            seed,
+            sources,
+            stages: built,
+            fingerprint,
+        };
         for si in 0..sampler.stages.len() {
             sampler.precompute(si)?;
         }
@@ -349,7 +378,10 @@ impl MixtureSampler {
 
     /// The stage mixtures.
     pub fn stage(&self, stage: usize) -> Result<&StageMixture, SamplerError> {
-        self.stages.get(stage).map(|s| &s.spec).ok_or(SamplerError::NoStage(stage))
+        self.stages
+            .get(stage)
+            .map(|s| &s.spec)
+            .ok_or(SamplerError::NoStage(stage))
     }
 
     /// Number of stages.
@@ -372,13 +404,20 @@ impl MixtureSampler {
         if saved == self.fingerprint {
             Ok(())
         } else {
-            Err(SamplerError::FingerprintMismatch { saved: saved.to_string(), now: self.fingerprint.clone() })
+            Err(SamplerError::FingerprintMismatch {
+                saved: saved.to_string(),
+                now: self.fingerprint.clone(),
+            })
         }
     }
 
     fn precompute(&mut self, si: usize) -> Result<(), SamplerError> {
         let n = self.sources.len();
-        let mut state = State { cum: vec![0; n], target: vec![0.0; n], stopped: vec![false; n] };
+        let mut state = State {
+            cum: vec![0; n],
+            target: vec![0.0; n],
+            stopped: vec![false; n],
+        };
         let steps = self.stages[si].spec.steps;
         let mut checkpoints = Vec::with_capacity((steps / CHECKPOINT_EVERY + 1) as usize);
         let mut counts = vec![0u64; n];
@@ -393,7 +432,13 @@ impl MixtureSampler {
     }
 
     /// One step of the apportionment: fills `counts`, updates `state`.
-    fn advance(&self, si: usize, state: &mut State, t: u64, counts: &mut [u64]) -> Result<(), SamplerError> {
+    fn advance(
+        &self,
+        si: usize,
+        state: &mut State,
+        t: u64,
+        counts: &mut [u64],
+    ) -> Result<(), SamplerError> {
         let stage = &self.stages[si];
         let b = stage.spec.batch_size as u64;
         let n = self.sources.len();
@@ -410,7 +455,10 @@ impl MixtureSampler {
             }
         }
         if total_w <= 0.0 {
-            return Err(SamplerError::Exhausted { stage: stage.spec.name.clone(), step: t });
+            return Err(SamplerError::Exhausted {
+                stage: stage.spec.name.clone(),
+                step: t,
+            });
         }
         for i in 0..n {
             if w[i] > 0.0 {
@@ -419,11 +467,17 @@ impl MixtureSampler {
         }
         // Largest-remainder apportionment of the cumulative total on the cumulative targets.
         let total: u64 = state.cum.iter().sum::<u64>() + b;
-        let mut lr: Vec<u64> = state.target.iter().map(|&x| x.max(0.0).floor() as u64).collect();
+        let mut lr: Vec<u64> = state
+            .target
+            .iter()
+            .map(|&x| x.max(0.0).floor() as u64)
+            .collect();
         let assigned: u64 = lr.iter().sum();
         let extra = total.saturating_sub(assigned);
         if extra > 0 {
-            let mut order: Vec<usize> = (0..n).filter(|&i| w[i] > 0.0 || state.target[i] > state.cum[i] as f64).collect();
+            let mut order: Vec<usize> = (0..n)
+                .filter(|&i| w[i] > 0.0 || state.target[i] > state.cum[i] as f64)
+                .collect();
             order.sort_by(|&a, &c| {
                 let fa = state.target[a] - state.target[a].floor();
                 let fc = state.target[c] - state.target[c].floor();
@@ -472,7 +526,10 @@ impl MixtureSampler {
                     da.total_cmp(&dc).then(a.cmp(&c))
                 });
             let Some(i) = pick else {
-                return Err(SamplerError::Exhausted { stage: stage.spec.name.clone(), step: t });
+                return Err(SamplerError::Exhausted {
+                    stage: stage.spec.name.clone(),
+                    step: t,
+                });
             };
             counts[i] += 1;
             sum += 1;
@@ -483,11 +540,18 @@ impl MixtureSampler {
         // Sources that just ran out stop; their target freezes at their count and the
         // difference goes to the others in proportion to their weights.
         for i in 0..n {
-            if self.sources[i].policy == ExhaustPolicy::Stop && !state.stopped[i] && state.cum[i] >= self.sources[i].len && w[i] > 0.0 {
+            if self.sources[i].policy == ExhaustPolicy::Stop
+                && !state.stopped[i]
+                && state.cum[i] >= self.sources[i].len
+                && w[i] > 0.0
+            {
                 state.stopped[i] = true;
                 let delta = state.target[i] - state.cum[i] as f64;
                 state.target[i] = state.cum[i] as f64;
-                let rest: f64 = (0..n).filter(|&j| j != i && !state.stopped[j]).map(|j| w[j]).sum();
+                let rest: f64 = (0..n)
+                    .filter(|&j| j != i && !state.stopped[j])
+                    .map(|j| w[j])
+                    .sum();
                 if rest > 0.0 {
                     for j in 0..n {
                         if j != i && !state.stopped[j] && w[j] > 0.0 {
@@ -503,7 +567,11 @@ impl MixtureSampler {
     fn state_before(&self, si: usize, step: u64) -> Result<(State, Vec<u64>), SamplerError> {
         let stage = self.stages.get(si).ok_or(SamplerError::NoStage(si))?;
         if step >= stage.spec.steps {
-            return Err(SamplerError::StepOutOfRange { stage: stage.spec.name.clone(), step, steps: stage.spec.steps });
+            return Err(SamplerError::StepOutOfRange {
+                stage: stage.spec.name.clone(),
+                step,
+                steps: stage.spec.steps,
+            });
         }
         let j = (step / CHECKPOINT_EVERY) as usize;
         let mut state = stage.checkpoints[j].clone();
@@ -518,7 +586,11 @@ impl MixtureSampler {
     pub fn step_counts(&self, stage: usize, step: u64) -> Result<StepCounts, SamplerError> {
         let (mut state, mut counts) = self.state_before(stage, step)?;
         self.advance(stage, &mut state, step, &mut counts)?;
-        Ok(StepCounts { counts, cumulative: state.cum, target: state.target })
+        Ok(StepCounts {
+            counts,
+            cumulative: state.cum,
+            target: state.target,
+        })
     }
 
     /// The global batch of `step` of `stage`: a pure function of (seed, stage, step).
@@ -540,13 +612,18 @@ impl MixtureSampler {
                 let p = match perm {
                     Some((e, p)) if e == epoch => p,
                     _ => {
-                        let key = mix64(self.seed ^ mix64((i as u64) << 32 ^ 0x5eed)) ^ mix64(epoch.wrapping_add(0x1234_5678));
+                        let key = mix64(self.seed ^ mix64((i as u64) << 32 ^ 0x5eed))
+                            ^ mix64(epoch.wrapping_add(0x1234_5678));
                         let p = Permutation::new(len, key);
                         perm = Some((epoch, p));
                         p
                     }
                 };
-                drawn.push(SampleRef { source: i as u16, index: p.apply(pos % len), epoch });
+                drawn.push(SampleRef {
+                    source: i as u16,
+                    index: p.apply(pos % len),
+                    epoch,
+                });
             }
         }
         let key = mix64(self.seed ^ mix64(0xba7c ^ (stage as u64) << 48) ^ mix64(step));
@@ -555,20 +632,33 @@ impl MixtureSampler {
     }
 
     /// The micro-batch range `[lo, hi)` rank `rank` of `world` takes in `stage`.
-    pub fn micro_batch_range(&self, stage: usize, rank: usize, world: usize) -> Result<(usize, usize), SamplerError> {
+    pub fn micro_batch_range(
+        &self,
+        stage: usize,
+        rank: usize,
+        world: usize,
+    ) -> Result<(usize, usize), SamplerError> {
         let m = self.stage(stage)?.micro_batches;
         let bad = |what: String| SamplerError::BadRank { rank, world, what };
         if world == 0 || rank >= world {
             return Err(bad("rank must be below a positive world size".into()));
         }
         if world > m {
-            return Err(bad(format!("more ranks than the stage's {m} micro-batches")));
+            return Err(bad(format!(
+                "more ranks than the stage's {m} micro-batches"
+            )));
         }
         Ok((rank * m / world, (rank + 1) * m / world))
     }
 
     /// The samples of rank `rank` of `world` at `step`: its micro-batches, concatenated.
-    pub fn rank_slice(&self, stage: usize, step: u64, rank: usize, world: usize) -> Result<Vec<SampleRef>, SamplerError> {
+    pub fn rank_slice(
+        &self,
+        stage: usize,
+        step: u64,
+        rank: usize,
+        world: usize,
+    ) -> Result<Vec<SampleRef>, SamplerError> {
         let (lo, hi) = self.micro_batch_range(stage, rank, world)?;
         let spec = self.stage(stage)?;
         let mb = spec.batch_size / spec.micro_batches;
@@ -579,7 +669,13 @@ impl MixtureSampler {
     /// A sequential cursor over `stage` from `start_step`: the cheap way to stream batches.
     pub fn cursor(&self, stage: usize, start_step: u64) -> Result<Cursor<'_>, SamplerError> {
         let (state, counts) = self.state_before(stage, start_step)?;
-        Ok(Cursor { sampler: self, stage, step: start_step, state, counts })
+        Ok(Cursor {
+            sampler: self,
+            stage,
+            step: start_step,
+            state,
+            counts,
+        })
     }
 }
 
@@ -617,54 +713,87 @@ impl Cursor<'_> {
             return None;
         }
         let before = self.state.cum.clone();
-        if let Err(e) = self.sampler.advance(self.stage, &mut self.state, self.step, &mut self.counts) {
+        if let Err(e) =
+            self.sampler
+                .advance(self.stage, &mut self.state, self.step, &mut self.counts)
+        {
             return Some(Err(e));
         }
-        let batch = self.sampler.compose(self.stage, self.step, &before, &self.counts);
+        let batch = self
+            .sampler
+            .compose(self.stage, self.step, &before, &self.counts);
         self.step += 1;
         Some(Ok(batch))
     }
 }
 
-fn build_stage(sources: &[SourceSpec], names: &BTreeMap<String, usize>, spec: StageMixture) -> Result<Stage, SamplerError> {
+fn build_stage(
+    sources: &[SourceSpec],
+    names: &BTreeMap<String, usize>,
+    spec: StageMixture,
+) -> Result<Stage, SamplerError> {
     let stage_name = spec.name.clone();
-    let bad_stage = |what: String| SamplerError::BadStage { stage: stage_name.clone(), what };
+    let bad_stage = |what: String| SamplerError::BadStage {
+        stage: stage_name.clone(),
+        what,
+    };
     if spec.steps == 0 {
         return Err(bad_stage("zero steps".into()));
     }
     if spec.batch_size == 0 || spec.micro_batches == 0 {
-        return Err(bad_stage("batch size and micro-batch count must be positive".into()));
+        return Err(bad_stage(
+            "batch size and micro-batch count must be positive".into(),
+        ));
     }
     if spec.batch_size % spec.micro_batches != 0 {
-        return Err(bad_stage(format!("{} micro-batches do not divide the batch of {}", spec.micro_batches, spec.batch_size)));
+        return Err(bad_stage(format!(
+            "{} micro-batches do not divide the batch of {}",
+            spec.micro_batches, spec.batch_size
+        )));
     }
     let mut weights = vec![None; sources.len()];
     let mut knots = vec![0, spec.steps - 1];
     for (name, w) in &spec.weights {
-        let &i = names
-            .get(name)
-            .ok_or_else(|| SamplerError::UnknownSource { stage: stage_name.clone(), source_name: name.clone() })?;
+        let &i = names.get(name).ok_or_else(|| SamplerError::UnknownSource {
+            stage: stage_name.clone(),
+            source_name: name.clone(),
+        })?;
         let check = |step: u64, weight: f64| {
             if weight.is_finite() && weight >= 0.0 {
                 Ok(())
             } else {
-                Err(SamplerError::BadWeight { stage: stage_name.clone(), source_name: name.clone(), step, weight })
+                Err(SamplerError::BadWeight {
+                    stage: stage_name.clone(),
+                    source_name: name.clone(),
+                    step,
+                    weight,
+                })
             }
         };
         match w {
             Weight::Constant(x) => check(0, *x)?,
             Weight::Schedule(k) => {
-                let bad = |what: String| SamplerError::BadSchedule { stage: stage_name.clone(), source_name: name.clone(), what };
+                let bad = |what: String| SamplerError::BadSchedule {
+                    stage: stage_name.clone(),
+                    source_name: name.clone(),
+                    what,
+                };
                 if k.is_empty() {
                     return Err(bad("empty schedule".into()));
                 }
                 for (j, &(s, x)) in k.iter().enumerate() {
                     check(s, x)?;
                     if s >= spec.steps {
-                        return Err(bad(format!("knot at step {s} is outside the stage's {} steps", spec.steps)));
+                        return Err(bad(format!(
+                            "knot at step {s} is outside the stage's {} steps",
+                            spec.steps
+                        )));
                     }
                     if j > 0 && s <= k[j - 1].0 {
-                        return Err(bad(format!("knot steps must increase: {} then {s}", k[j - 1].0)));
+                        return Err(bad(format!(
+                            "knot steps must increase: {} then {s}",
+                            k[j - 1].0
+                        )));
                     }
                 }
             }
@@ -683,8 +812,15 @@ fn build_stage(sources: &[SourceSpec], names: &BTreeMap<String, usize>, spec: St
             .map(|(w, _)| w.as_ref().map(|w| w.at(s)).unwrap_or(0.0))
             .sum();
         if total <= 0.0 {
-            return Err(SamplerError::AllZero { stage: stage_name.clone(), step: s });
+            return Err(SamplerError::AllZero {
+                stage: stage_name.clone(),
+                step: s,
+            });
         }
     }
-    Ok(Stage { spec, weights, checkpoints: vec![] })
+    Ok(Stage {
+        spec,
+        weights,
+        checkpoints: vec![],
+    })
 }

@@ -6,21 +6,60 @@ use joyra_model::action_space::{Embodiment, ACTION_DIM};
 use joyra_model::normalize::Quantity;
 use joyra_sampler::episode::Source;
 use joyra_sampler::index::compute_stats;
-use joyra_sampler::{DatasetIndex, EpisodeWriter, IndexError, Loader, LoaderConfig, LoaderError, MixtureSampler, StageMixture, Weight};
+use joyra_sampler::{
+    DatasetIndex, EpisodeWriter, IndexError, Loader, LoaderConfig, LoaderError, MixtureSampler,
+    StageMixture, Weight,
+};
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
 
 fn write_dataset(dir: &Path) {
     let mut w = EpisodeWriter::create(dir.join("a_sim.mcap")).expect("create");
-    w.write_episode(&common::episode("sim-1", Source::Sim, Embodiment::G1Gripper, 12, 1, 4, 4)).expect("w");
-    w.write_episode(&common::episode("sim-2", Source::Sim, Embodiment::SingleArmGripper, 9, 1, 4, 4)).expect("w");
+    w.write_episode(&common::episode(
+        "sim-1",
+        Source::Sim,
+        Embodiment::G1Gripper,
+        12,
+        1,
+        4,
+        4,
+    ))
+    .expect("w");
+    w.write_episode(&common::episode(
+        "sim-2",
+        Source::Sim,
+        Embodiment::SingleArmGripper,
+        9,
+        1,
+        4,
+        4,
+    ))
+    .expect("w");
     w.finish().expect("finish");
     let mut w = EpisodeWriter::create(dir.join("b_real.mcap")).expect("create");
-    w.write_episode(&common::episode("real-1", Source::Real, Embodiment::G1Gripper, 15, 2, 4, 4)).expect("w");
+    w.write_episode(&common::episode(
+        "real-1",
+        Source::Real,
+        Embodiment::G1Gripper,
+        15,
+        2,
+        4,
+        4,
+    ))
+    .expect("w");
     w.finish().expect("finish");
     let mut w = EpisodeWriter::create(dir.join("c_web.mcap")).expect("create");
-    w.write_episode(&common::episode("web-1", Source::Web, Embodiment::G1Gripper, 4, 1, 4, 4)).expect("w");
+    w.write_episode(&common::episode(
+        "web-1",
+        Source::Web,
+        Embodiment::G1Gripper,
+        4,
+        1,
+        4,
+        4,
+    ))
+    .expect("w");
     w.finish().expect("finish");
 }
 
@@ -42,13 +81,28 @@ fn index_counts_caches_and_rebuilds() {
     assert_eq!(again.files, idx.files);
     // A changed file is read again and the fingerprint changes.
     let mut w = EpisodeWriter::create(dir.path().join("b_real.mcap")).expect("create");
-    w.write_episode(&common::episode("real-9", Source::Real, Embodiment::G1Gripper, 5, 1, 4, 4)).expect("w");
+    w.write_episode(&common::episode(
+        "real-9",
+        Source::Real,
+        Embodiment::G1Gripper,
+        5,
+        1,
+        4,
+        4,
+    ))
+    .expect("w");
     w.finish().expect("finish");
     let changed = DatasetIndex::build(dir.path(), false).expect("index");
     assert_eq!(changed.files_read, 1);
     assert_eq!(changed.source_len(Source::Real), 5);
-    assert_ne!(changed.source_fingerprint(Source::Real), idx.source_fingerprint(Source::Real));
-    assert_eq!(changed.source_fingerprint(Source::Sim), idx.source_fingerprint(Source::Sim));
+    assert_ne!(
+        changed.source_fingerprint(Source::Real),
+        idx.source_fingerprint(Source::Real)
+    );
+    assert_eq!(
+        changed.source_fingerprint(Source::Sim),
+        idx.source_fingerprint(Source::Sim)
+    );
 }
 
 #[test]
@@ -56,7 +110,11 @@ fn bad_files_error_or_are_skipped() {
     let dir = tempfile::tempdir().expect("tempdir");
     write_dataset(dir.path());
     let good = std::fs::read(dir.path().join("b_real.mcap")).expect("read");
-    std::fs::write(dir.path().join("d_truncated.mcap"), &good[..good.len() * 2 / 3]).expect("write");
+    std::fs::write(
+        dir.path().join("d_truncated.mcap"),
+        &good[..good.len() * 2 / 3],
+    )
+    .expect("write");
     std::fs::write(dir.path().join("e_noise.mcap"), b"not an mcap file at all").expect("write");
     let err = DatasetIndex::build(dir.path(), false).expect_err("bad files fail the index");
     match &err {
@@ -82,16 +140,25 @@ fn stats_match_direct_computation() {
         common::episode("real-1", Source::Real, Embodiment::G1Gripper, 15, 2, 4, 4),
     ];
     let d = 3;
-    let mut vals: Vec<f32> = eps.iter().flat_map(|e| e.frames.iter().map(|f| f.action[d])).collect();
+    let mut vals: Vec<f32> = eps
+        .iter()
+        .flat_map(|e| e.frames.iter().map(|f| f.action[d]))
+        .collect();
     assert_eq!(vals.len(), 27);
     let mean = vals.iter().map(|&x| x as f64).sum::<f64>() / 27.0;
     assert!((g1.action[d].mean as f64 - mean).abs() < 1e-5);
     vals.sort_by(f32::total_cmp);
     let q99 = vals[25] as f64 + 0.26 * (vals[26] - vals[25]) as f64;
-    assert!((g1.action[d].q99 as f64 - q99).abs() < 1e-5, "{} vs {q99}", g1.action[d].q99);
+    assert!(
+        (g1.action[d].q99 as f64 - q99).abs() < 1e-5,
+        "{} vs {q99}",
+        g1.action[d].q99
+    );
     // An unrealised dimension keeps the default.
     assert_eq!(g1.action[20], Default::default());
-    assert!(stats.embodiments.contains_key(&Embodiment::SingleArmGripper));
+    assert!(stats
+        .embodiments
+        .contains_key(&Embodiment::SingleArmGripper));
     let _ = Quantity::State;
 }
 
@@ -100,13 +167,31 @@ fn sampler_for(idx: &DatasetIndex, steps: u64) -> MixtureSampler {
     weights.insert("sim".to_string(), Weight::Constant(0.5));
     weights.insert("real".to_string(), Weight::Constant(0.3));
     weights.insert("web".to_string(), Weight::Constant(0.2));
-    let stage = StageMixture { name: "stage2".into(), steps, batch_size: 10, micro_batches: 2, weights };
+    let stage = StageMixture {
+        name: "stage2".into(),
+        steps,
+        batch_size: 10,
+        micro_batches: 2,
+        weights,
+    };
     MixtureSampler::new(5, idx.source_specs(&BTreeMap::new()), vec![stage]).expect("sampler")
 }
 
-fn collect(idx: &Arc<DatasetIndex>, stats: &Arc<joyra_model::normalize::NormStats>, threads: usize) -> Vec<joyra_sampler::Batch> {
+fn collect(
+    idx: &Arc<DatasetIndex>,
+    stats: &Arc<joyra_model::normalize::NormStats>,
+    threads: usize,
+) -> Vec<joyra_sampler::Batch> {
     let sampler = Arc::new(sampler_for(idx, 6));
-    let cfg = LoaderConfig { horizon: 5, threads, prefetch: 2, stage: 0, start_step: 0, rank: 0, world: 1 };
+    let cfg = LoaderConfig {
+        horizon: 5,
+        threads,
+        prefetch: 2,
+        stage: 0,
+        start_step: 0,
+        rank: 0,
+        world: 1,
+    };
     let mut loader = Loader::start(idx.clone(), stats.clone(), sampler, cfg).expect("loader");
     let mut out = vec![];
     while let Some(b) = loader.next_batch().expect("batch") {
@@ -141,11 +226,25 @@ fn loader_content_independent_of_threads_and_masks_right() {
             let mask = s.embodiment.mask();
             for k in 0..5 {
                 for d in 0..ACTION_DIM {
-                    let want = if s.frame + k < frames && mask[d] { 1.0 } else { 0.0 };
-                    assert_eq!(s.action_mask[k * ACTION_DIM + d], want, "{} frame {} k {k} d {d}", s.episode_id, s.frame);
+                    let want = if s.frame + k < frames && mask[d] {
+                        1.0
+                    } else {
+                        0.0
+                    };
+                    assert_eq!(
+                        s.action_mask[k * ACTION_DIM + d],
+                        want,
+                        "{} frame {} k {k} d {d}",
+                        s.episode_id,
+                        s.frame
+                    );
                 }
             }
-            assert!(s.state.iter().chain(&s.actions).all(|v| (-1.0..=1.0).contains(v)));
+            assert!(s
+                .state
+                .iter()
+                .chain(&s.actions)
+                .all(|v| (-1.0..=1.0).contains(v)));
             assert_eq!(s.subtask, format!("subtask {}", s.frame / 3));
         }
     }
@@ -162,7 +261,15 @@ fn a_failing_read_is_an_error_not_a_hang() {
         std::fs::write(dir.path().join(name), b"gone").expect("write");
     }
     let sampler = Arc::new(sampler_for(&idx, 4));
-    let cfg = LoaderConfig { horizon: 5, threads: 2, prefetch: 1, stage: 0, start_step: 0, rank: 0, world: 1 };
+    let cfg = LoaderConfig {
+        horizon: 5,
+        threads: 2,
+        prefetch: 1,
+        stage: 0,
+        start_step: 0,
+        rank: 0,
+        world: 1,
+    };
     let mut loader = Loader::start(idx, stats, sampler, cfg).expect("loader");
     let err = loader.next_batch().expect_err("read fails");
     assert!(matches!(err, LoaderError::Read { step: 0, .. }), "{err}");
@@ -170,7 +277,11 @@ fn a_failing_read_is_an_error_not_a_hang() {
 
 #[test]
 fn python_mcap_reads_our_file() {
-    let ok = std::process::Command::new("python3").args(["-c", "import mcap"]).status().map(|s| s.success()).unwrap_or(false);
+    let ok = std::process::Command::new("python3")
+        .args(["-c", "import mcap"])
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false);
     if !ok {
         println!("skipped: python3 with the `mcap` package is not installed (.ci/run installs it)");
         return;
@@ -196,10 +307,18 @@ with open(sys.argv[1], "rb") as f:
     print(n, imgs, eps)
 "#;
     let out = std::process::Command::new("python3")
-        .args(["-c", script, &dir.path().join("b_real.mcap").to_string_lossy()])
+        .args([
+            "-c",
+            script,
+            &dir.path().join("b_real.mcap").to_string_lossy(),
+        ])
         .output()
         .expect("run python");
-    assert!(out.status.success(), "python failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "python failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let text = String::from_utf8_lossy(&out.stdout);
     // 15 frames × (2 cameras + state + action + subtask) + instruction + mask.
     assert_eq!(text.trim(), format!("{} 30 1", 15 * 5 + 2));

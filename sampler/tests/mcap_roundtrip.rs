@@ -11,12 +11,35 @@ fn round_trip_many_episodes() {
     let dir = tempfile::tempdir().expect("tempdir");
     let path = dir.path().join("a.mcap");
     let eps = vec![
-        common::episode("sim-g1-cup-000001", Source::Sim, Embodiment::G1Gripper, 7, 2, 8, 6),
+        common::episode(
+            "sim-g1-cup-000001",
+            Source::Sim,
+            Embodiment::G1Gripper,
+            7,
+            2,
+            8,
+            6,
+        ),
         common::episode("web-000002", Source::Web, Embodiment::G1Gripper, 3, 1, 5, 4),
-        common::episode("human-000003", Source::Human, Embodiment::HumanHand, 5, 1, 4, 4),
+        common::episode(
+            "human-000003",
+            Source::Human,
+            Embodiment::HumanHand,
+            5,
+            1,
+            4,
+            4,
+        ),
     ];
     // Small chunks so episodes span several chunks.
-    let mut w = EpisodeWriter::create_with(&path, WriterOptions { chunk_bytes: 512, zstd_level: None }).expect("create");
+    let mut w = EpisodeWriter::create_with(
+        &path,
+        WriterOptions {
+            chunk_bytes: 512,
+            zstd_level: None,
+        },
+    )
+    .expect("create");
     for ep in &eps {
         w.write_episode(ep).expect("write");
     }
@@ -27,7 +50,11 @@ fn round_trip_many_episodes() {
     let back = f.read_all().expect("read");
     assert_eq!(back.len(), eps.len());
     for (b, e) in back.iter().zip(&eps) {
-        assert!(b == e, "episode {} differs after the round trip", e.meta.episode_id);
+        assert!(
+            b == e,
+            "episode {} differs after the round trip",
+            e.meta.episode_id
+        );
     }
     assert_eq!(f.episode_index("web-000002"), Some(1));
 }
@@ -35,7 +62,15 @@ fn round_trip_many_episodes() {
 #[test]
 fn same_input_same_bytes() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let ep = common::episode("sim-000001", Source::Sim, Embodiment::G1Dexterous, 4, 1, 4, 4);
+    let ep = common::episode(
+        "sim-000001",
+        Source::Sim,
+        Embodiment::G1Dexterous,
+        4,
+        1,
+        4,
+        4,
+    );
     let mut bytes = vec![];
     for name in ["x.mcap", "y.mcap"] {
         let p = dir.path().join(name);
@@ -54,24 +89,49 @@ fn writer_rejects_bad_episodes() {
     let good = common::episode("e1", Source::Sim, Embodiment::G1Gripper, 3, 1, 4, 4);
     let mut bad = good.clone();
     bad.frames[1].state.pop();
-    assert!(matches!(w.write_episode(&bad), Err(McapIoError::InvalidEpisode { .. })));
+    assert!(matches!(
+        w.write_episode(&bad),
+        Err(McapIoError::InvalidEpisode { .. })
+    ));
     let mut bad = good.clone();
     bad.frames[2].timestamp_ns = bad.frames[1].timestamp_ns;
-    assert!(matches!(w.write_episode(&bad), Err(McapIoError::InvalidEpisode { .. })));
+    assert!(matches!(
+        w.write_episode(&bad),
+        Err(McapIoError::InvalidEpisode { .. })
+    ));
     let mut bad = good.clone();
     bad.frames[0].images[0].rgb.pop();
-    assert!(matches!(w.write_episode(&bad), Err(McapIoError::InvalidEpisode { .. })));
+    assert!(matches!(
+        w.write_episode(&bad),
+        Err(McapIoError::InvalidEpisode { .. })
+    ));
     let mut bad = good.clone();
     bad.meta.episode_id = "a/b".into();
-    assert!(matches!(w.write_episode(&bad), Err(McapIoError::InvalidEpisode { .. })));
+    assert!(matches!(
+        w.write_episode(&bad),
+        Err(McapIoError::InvalidEpisode { .. })
+    ));
     w.write_episode(&good).expect("good episode");
-    assert!(matches!(w.write_episode(&good), Err(McapIoError::InvalidEpisode { .. })), "duplicate id");
+    assert!(
+        matches!(
+            w.write_episode(&good),
+            Err(McapIoError::InvalidEpisode { .. })
+        ),
+        "duplicate id"
+    );
     w.finish().expect("finish");
 }
 
 fn write_one(path: &std::path::Path) {
     let ep = common::episode("e1", Source::Real, Embodiment::G1Gripper, 6, 1, 6, 6);
-    let mut w = EpisodeWriter::create_with(path, WriterOptions { chunk_bytes: 256, zstd_level: None }).expect("create");
+    let mut w = EpisodeWriter::create_with(
+        path,
+        WriterOptions {
+            chunk_bytes: 256,
+            zstd_level: None,
+        },
+    )
+    .expect("create");
     w.write_episode(&ep).expect("write");
     w.finish().expect("finish");
 }
@@ -86,12 +146,17 @@ fn truncated_and_random_files_are_errors() {
         std::fs::write(&path, &full[..cut]).expect("write");
         let r = EpisodeFile::open(&path).and_then(|f| f.verify().map(|_| f));
         let err = r.expect_err("truncated file must not open");
-        assert!(err.to_string().contains("t.mcap"), "error names the file: {err}");
+        assert!(
+            err.to_string().contains("t.mcap"),
+            "error names the file: {err}"
+        );
     }
     let mut state = 12345u64;
     let noise: Vec<u8> = (0..5000)
         .map(|_| {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             (state >> 33) as u8
         })
         .collect();

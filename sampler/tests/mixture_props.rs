@@ -2,14 +2,21 @@
 //! resume, epoch coverage, validation errors.
 
 use joyra_sampler::mixture::{Permutation, StepCounts};
-use joyra_sampler::{ExhaustPolicy, MixtureSampler, SamplerError, SourceSpec, StageMixture, Weight};
+use joyra_sampler::{
+    ExhaustPolicy, MixtureSampler, SamplerError, SourceSpec, StageMixture, Weight,
+};
 use proptest::prelude::*;
 use std::collections::BTreeMap;
 
 fn sources(lens: &[u64]) -> Vec<SourceSpec> {
     lens.iter()
         .enumerate()
-        .map(|(i, &len)| SourceSpec { name: format!("s{i}"), len, policy: ExhaustPolicy::Repeat, fingerprint: format!("fp{i}") })
+        .map(|(i, &len)| SourceSpec {
+            name: format!("s{i}"),
+            len,
+            policy: ExhaustPolicy::Repeat,
+            fingerprint: format!("fp{i}"),
+        })
         .collect()
 }
 
@@ -25,23 +32,38 @@ fn weight_strategy(steps: u64) -> impl Strategy<Value = Weight> {
 }
 
 fn mixture_strategy() -> impl Strategy<Value = (Vec<u64>, StageMixture)> {
-    (2usize..6, 1u64..120, prop_oneof![Just(1usize), Just(2), Just(4), Just(8)], 1usize..9).prop_flat_map(|(n, steps, m, per)| {
-        let b = m * per;
-        (
-            proptest::collection::vec(1u64..50, n),
-            proptest::collection::vec(weight_strategy(steps), n),
-            Just((steps, b, m)),
-        )
-            .prop_map(|(lens, ws, (steps, b, m))| {
-                let mut weights = BTreeMap::new();
-                for (i, w) in ws.into_iter().enumerate() {
-                    weights.insert(format!("s{i}"), w);
-                }
-                // Keep the mixture valid: source 0 always has some weight.
-                weights.insert("s0".into(), Weight::Constant(0.5));
-                (lens, StageMixture { name: "stage".into(), steps, batch_size: b, micro_batches: m, weights })
-            })
-    })
+    (
+        2usize..6,
+        1u64..120,
+        prop_oneof![Just(1usize), Just(2), Just(4), Just(8)],
+        1usize..9,
+    )
+        .prop_flat_map(|(n, steps, m, per)| {
+            let b = m * per;
+            (
+                proptest::collection::vec(1u64..50, n),
+                proptest::collection::vec(weight_strategy(steps), n),
+                Just((steps, b, m)),
+            )
+                .prop_map(|(lens, ws, (steps, b, m))| {
+                    let mut weights = BTreeMap::new();
+                    for (i, w) in ws.into_iter().enumerate() {
+                        weights.insert(format!("s{i}"), w);
+                    }
+                    // Keep the mixture valid: source 0 always has some weight.
+                    weights.insert("s0".into(), Weight::Constant(0.5));
+                    (
+                        lens,
+                        StageMixture {
+                            name: "stage".into(),
+                            steps,
+                            batch_size: b,
+                            micro_batches: m,
+                            weights,
+                        },
+                    )
+                })
+        })
 }
 
 /// The target computed independently: Σ_{k≤t} B·w_i(k)/Σ_j w_j(k).
@@ -49,7 +71,14 @@ fn independent_targets(m: &StageMixture, n: usize) -> Vec<Vec<f64>> {
     let mut acc = vec![0.0; n];
     let mut out = vec![];
     for t in 0..m.steps {
-        let w: Vec<f64> = (0..n).map(|i| m.weights.get(&format!("s{i}")).map(|w| w.at(t)).unwrap_or(0.0)).collect();
+        let w: Vec<f64> = (0..n)
+            .map(|i| {
+                m.weights
+                    .get(&format!("s{i}"))
+                    .map(|w| w.at(t))
+                    .unwrap_or(0.0)
+            })
+            .collect();
         let total: f64 = w.iter().sum();
         for i in 0..n {
             acc[i] += m.batch_size as f64 * w[i] / total;
@@ -144,7 +173,13 @@ fn one_epoch_covers_every_sample_once() {
     weights.insert("s0".to_string(), Weight::Constant(0.37));
     weights.insert("s1".to_string(), Weight::Constant(1.0));
     weights.insert("s2".to_string(), Weight::Constant(0.05));
-    let m = StageMixture { name: "st".into(), steps: 200, batch_size: 8, micro_batches: 4, weights };
+    let m = StageMixture {
+        name: "st".into(),
+        steps: 200,
+        batch_size: 8,
+        micro_batches: 4,
+        weights,
+    };
     let s = MixtureSampler::new(9, sources(&lens), vec![m]).expect("valid");
     let mut drawn: Vec<Vec<(u64, u64)>> = vec![vec![]; 3];
     let mut c = s.cursor(0, 0).expect("cursor");
@@ -164,7 +199,12 @@ fn one_epoch_covers_every_sample_once() {
         }
         // Different epochs use different orders.
         let e0: Vec<u64> = d.iter().filter(|x| x.0 == 0).map(|x| x.1).collect();
-        let e1: Vec<u64> = d.iter().filter(|x| x.0 == 1).map(|x| x.1).take(e0.len()).collect();
+        let e1: Vec<u64> = d
+            .iter()
+            .filter(|x| x.0 == 1)
+            .map(|x| x.1)
+            .take(e0.len())
+            .collect();
         if e1.len() == e0.len() && n > 4 {
             assert_ne!(e0, e1, "source {i}: epochs reshuffle");
         }
@@ -178,15 +218,30 @@ fn stopping_source_runs_out_and_share_moves() {
     let mut weights = BTreeMap::new();
     weights.insert("s0".to_string(), Weight::Constant(1.0));
     weights.insert("s1".to_string(), Weight::Constant(1.0));
-    let m = StageMixture { name: "st".into(), steps: 20, batch_size: 4, micro_batches: 2, weights };
+    let m = StageMixture {
+        name: "st".into(),
+        steps: 20,
+        batch_size: 4,
+        micro_batches: 2,
+        weights,
+    };
     let s = MixtureSampler::new(1, srcs, vec![m]).expect("valid");
     let last = s.step_counts(0, 19).expect("counts");
-    assert_eq!(last.cumulative[0], 10, "a stopping source gives each sample once");
+    assert_eq!(
+        last.cumulative[0], 10,
+        "a stopping source gives each sample once"
+    );
     assert_eq!(last.cumulative[1], 70);
     // Every sample of the stopping source exactly once.
     let mut seen = vec![];
     for t in 0..20 {
-        seen.extend(s.global_batch(0, t).expect("batch").into_iter().filter(|r| r.source == 0).map(|r| r.index));
+        seen.extend(
+            s.global_batch(0, t)
+                .expect("batch")
+                .into_iter()
+                .filter(|r| r.source == 0)
+                .map(|r| r.index),
+        );
     }
     seen.sort_unstable();
     assert_eq!(seen, (0..10).collect::<Vec<_>>());
@@ -195,8 +250,17 @@ fn stopping_source_runs_out_and_share_moves() {
     srcs[0].policy = ExhaustPolicy::Stop;
     let mut weights = BTreeMap::new();
     weights.insert("s0".to_string(), Weight::Constant(1.0));
-    let m = StageMixture { name: "dry".into(), steps: 5, batch_size: 2, micro_batches: 1, weights };
-    assert!(matches!(MixtureSampler::new(1, srcs, vec![m]), Err(SamplerError::Exhausted { .. })));
+    let m = StageMixture {
+        name: "dry".into(),
+        steps: 5,
+        batch_size: 2,
+        micro_batches: 1,
+        weights,
+    };
+    assert!(matches!(
+        MixtureSampler::new(1, srcs, vec![m]),
+        Err(SamplerError::Exhausted { .. })
+    ));
 }
 
 #[test]
@@ -206,42 +270,97 @@ fn validation_errors() {
         steps,
         batch_size: 8,
         micro_batches: 4,
-        weights: weights.into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
+        weights: weights
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect(),
     };
     let src = || sources(&[10, 10]);
-    let e = MixtureSampler::new(0, src(), vec![mk(vec![("nope", Weight::Constant(1.0))], 10)]).unwrap_err();
+    let e = MixtureSampler::new(
+        0,
+        src(),
+        vec![mk(vec![("nope", Weight::Constant(1.0))], 10)],
+    )
+    .unwrap_err();
     assert!(matches!(e, SamplerError::UnknownSource { .. }), "{e}");
-    let e = MixtureSampler::new(0, src(), vec![mk(vec![("s0", Weight::Constant(0.0)), ("s1", Weight::Constant(0.0))], 10)]).unwrap_err();
+    let e = MixtureSampler::new(
+        0,
+        src(),
+        vec![mk(
+            vec![("s0", Weight::Constant(0.0)), ("s1", Weight::Constant(0.0))],
+            10,
+        )],
+    )
+    .unwrap_err();
     assert!(matches!(e, SamplerError::AllZero { .. }), "{e}");
-    let e = MixtureSampler::new(0, src(), vec![mk(vec![("s0", Weight::Constant(-1.0))], 10)]).unwrap_err();
+    let e = MixtureSampler::new(0, src(), vec![mk(vec![("s0", Weight::Constant(-1.0))], 10)])
+        .unwrap_err();
     assert!(matches!(e, SamplerError::BadWeight { .. }), "{e}");
-    let e = MixtureSampler::new(0, src(), vec![mk(vec![("s0", Weight::Schedule(vec![(0, 1.0), (10, 2.0)]))], 10)]).unwrap_err();
+    let e = MixtureSampler::new(
+        0,
+        src(),
+        vec![mk(
+            vec![("s0", Weight::Schedule(vec![(0, 1.0), (10, 2.0)]))],
+            10,
+        )],
+    )
+    .unwrap_err();
     assert!(matches!(e, SamplerError::BadSchedule { .. }), "{e}");
     // A ramp that is zero at some step for every source.
     let e = MixtureSampler::new(
         0,
         src(),
-        vec![mk(vec![("s0", Weight::Schedule(vec![(0, 1.0), (5, 0.0)])), ("s1", Weight::Schedule(vec![(5, 0.0), (9, 1.0)]))], 10)],
+        vec![mk(
+            vec![
+                ("s0", Weight::Schedule(vec![(0, 1.0), (5, 0.0)])),
+                ("s1", Weight::Schedule(vec![(5, 0.0), (9, 1.0)])),
+            ],
+            10,
+        )],
     )
     .unwrap_err();
     assert!(matches!(e, SamplerError::AllZero { step: 5, .. }), "{e}");
     let mut bad = mk(vec![("s0", Weight::Constant(1.0))], 10);
     bad.micro_batches = 3;
-    assert!(matches!(MixtureSampler::new(0, src(), vec![bad]), Err(SamplerError::BadStage { .. })));
+    assert!(matches!(
+        MixtureSampler::new(0, src(), vec![bad]),
+        Err(SamplerError::BadStage { .. })
+    ));
     // A changed data set changes the fingerprint, and resume refuses it.
-    let a = MixtureSampler::new(0, src(), vec![mk(vec![("s0", Weight::Constant(1.0))], 10)]).expect("valid");
-    let b = MixtureSampler::new(0, sources(&[10, 11]), vec![mk(vec![("s0", Weight::Constant(1.0))], 10)]).expect("valid");
-    assert!(matches!(b.check_resume(a.fingerprint()), Err(SamplerError::FingerprintMismatch { .. })));
-    assert!(matches!(a.global_batch(0, 10), Err(SamplerError::StepOutOfRange { .. })));
+    let a = MixtureSampler::new(0, src(), vec![mk(vec![("s0", Weight::Constant(1.0))], 10)])
+        .expect("valid");
+    let b = MixtureSampler::new(
+        0,
+        sources(&[10, 11]),
+        vec![mk(vec![("s0", Weight::Constant(1.0))], 10)],
+    )
+    .expect("valid");
+    assert!(matches!(
+        b.check_resume(a.fingerprint()),
+        Err(SamplerError::FingerprintMismatch { .. })
+    ));
+    assert!(matches!(
+        a.global_batch(0, 10),
+        Err(SamplerError::StepOutOfRange { .. })
+    ));
 }
 
 #[test]
 fn progressive_ramp_follows_the_schedule() {
     // Stage 2 style: VQA introduced progressively from 0 to 30 %.
     let mut weights = BTreeMap::new();
-    weights.insert("s0".to_string(), Weight::Schedule(vec![(0, 0.0), (99, 0.3)]));
+    weights.insert(
+        "s0".to_string(),
+        Weight::Schedule(vec![(0, 0.0), (99, 0.3)]),
+    );
     weights.insert("s1".to_string(), Weight::Constant(0.7));
-    let m = StageMixture { name: "stage2".into(), steps: 100, batch_size: 32, micro_batches: 4, weights };
+    let m = StageMixture {
+        name: "stage2".into(),
+        steps: 100,
+        batch_size: 32,
+        micro_batches: 4,
+        weights,
+    };
     let s = MixtureSampler::new(3, sources(&[500, 500]), vec![m]).expect("valid");
     assert_eq!(s.step_counts(0, 0).expect("c").counts[0], 0);
     let late = s.step_counts(0, 99).expect("c").counts[0];

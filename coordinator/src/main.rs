@@ -19,6 +19,10 @@ enum Command {
     /// Jobs: coordinator, submit, status, cancel, logs, worker, train --local, validate.
     #[command(flatten)]
     Jobs(joyra_coordinator::cli::Command),
+    /// The simulated world: `sim render`, `sim contact-sheet`.
+    Sim(joyra_deploy::cli::SimArgs),
+    /// Training data: `data generate --source {web,human,sim,real}`.
+    Data(joyra_deploy::cli::DataArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -32,6 +36,8 @@ fn main() -> std::process::ExitCode {
     let result: anyhow::Result<()> = match cli.command {
         Command::Model => Ok(()),
         Command::Jobs(cmd) => joyra_coordinator::cli::run(cmd),
+        Command::Sim(a) => joyra_deploy::cli::run_sim(&a).map_err(Into::into),
+        Command::Data(a) => joyra_deploy::cli::run_data(&a).map(|_| ()).map_err(Into::into),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -5,7 +5,7 @@
 //! and a two-arm robot of 26 links: 38 primitives) and for the first tick of every task of the
 //! world in its Hard setting (the G1's head camera), the median of several timed batches; the
 //! peer in the same run is the cost of filling the frame with the background alone. Then
-//! episodes/minute of `joyra data generate` per source at small N.
+//! episodes/minute of `joyra data generate` per source at small N (1 episode per task and setting).
 
 use std::time::Instant;
 
@@ -208,7 +208,7 @@ fn main() {
             }
         };
         let opts = GenerateOptions::new(source, dir.path().to_path_buf())
-            .episodes(2)
+            .episodes(1)
             .tasks_all()
             .progress(false);
         let t = Instant::now();

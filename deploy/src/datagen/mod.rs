@@ -66,7 +66,7 @@ pub enum DatagenError {
         reason: String,
     },
     /// The output directory or file could not be created or written.
-    #[error("cannot write {path}: {source}")]
+    #[error("cannot write {path}")]
     Output {
         /// The path.
         path: PathBuf,

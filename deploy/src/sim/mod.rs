@@ -3,6 +3,8 @@
 pub mod scene;
 
 pub mod embodiment;
+pub mod env;
+pub mod expert;
 pub mod ik;
 pub mod kinematics;
 pub mod render;

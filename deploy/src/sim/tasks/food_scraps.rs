@@ -7,6 +7,9 @@ use crate::sim::objects;
 use crate::sim::robot::ArmSide;
 use crate::sim::world::{World, WorldEvent};
 
+/// Where (x, y) the right arm hands the plate to the left.
+pub const HANDOVER: [f64; 2] = [0.38, 0.06];
+
 /// Least fraction of the scraps that must go into the trash can.
 pub const MIN_EMPTIED: f64 = 0.8;
 
@@ -18,7 +21,7 @@ pub fn build(ctx: &mut Ctx<'_>) -> TaskParts {
     let trash = objects::round_container(
         "trash_can",
         "the trash can",
-        ctx.place((0.45, 0.5), (-0.38, -0.32), (0.0, 0.0), 0.1),
+        ctx.place((0.5, 0.55), (-0.06, 0.0), (0.0, 0.0), 0.1),
         0.075,
         0.12,
         trash_colour,
@@ -26,18 +29,18 @@ pub fn build(ctx: &mut Ctx<'_>) -> TaskParts {
     let dirty = objects::plate(
         "plate",
         "the plate with food scraps",
-        ctx.place((0.33, 0.4), (-0.18, -0.1), (0.0, 0.0), 0.1),
+        ctx.place((0.3, 0.35), (-0.24, -0.18), (0.0, 0.0), 0.1),
         plate_colour,
         true,
     );
     let other = objects::plate(
         "other_plate",
         "the other plate",
-        ctx.place((0.34, 0.42), (0.14, 0.22), (0.0, 0.0), 0.1),
+        ctx.place((0.3, 0.36), (0.18, 0.24), (0.0, 0.0), 0.1),
         other_colour,
         false,
     );
-    ctx.reserve(0.42, 0.0, 0.12);
+    ctx.reserve(HANDOVER[0], HANDOVER[1], 0.1);
     let t = ctx.pick(&[
         "Empty the food scraps into the trash can, pass the plate to the left hand and stack it on the other plate.",
         "Clean the plate: pour the scraps into the trash, hand it over, and put it on the other plate.",

@@ -432,6 +432,8 @@ impl MixtureSampler {
     }
 
     /// One step of the apportionment: fills `counts`, updates `state`.
+    // Several per-source arrays are indexed together; index loops read clearest.
+    #[allow(clippy::needless_range_loop)]
     fn advance(
         &self,
         si: usize,
@@ -745,7 +747,7 @@ fn build_stage(
             "batch size and micro-batch count must be positive".into(),
         ));
     }
-    if spec.batch_size % spec.micro_batches != 0 {
+    if !spec.batch_size.is_multiple_of(spec.micro_batches) {
         return Err(bad_stage(format!(
             "{} micro-batches do not divide the batch of {}",
             spec.micro_batches, spec.batch_size

@@ -225,8 +225,8 @@ fn loader_content_independent_of_threads_and_masks_right() {
             };
             let mask = s.embodiment.mask();
             for k in 0..5 {
-                for d in 0..ACTION_DIM {
-                    let want = if s.frame + k < frames && mask[d] {
+                for (d, &realised) in mask.iter().enumerate() {
+                    let want = if s.frame + k < frames && realised {
                         1.0
                     } else {
                         0.0

@@ -379,6 +379,7 @@ impl Vla {
                     Vec::with_capacity(nb * chunk),
                 );
                 let mut noise = vec![0.0; chunk];
+                let mut masked_actions = Vec::with_capacity(chunk);
                 for (k, &i) in flow_ex.iter().enumerate() {
                     let e = &examples[i];
                     let l = self.input.layout[i];
@@ -391,9 +392,19 @@ impl Vla {
                     let mut rng = flow::example_rng(noise_seed, i);
                     let tau = flow::sample_tau(&mut rng, self.cfg.tau_beta_a, self.cfg.tau_max);
                     flow::sample_noise(&mut rng, &mut noise);
+                    // Masked elements (unrealised dimensions, padded steps) carry no data: their
+                    // action is taken as 0, so whatever the example holds there changes nothing.
+                    masked_actions.clear();
+                    masked_actions.extend(e.actions.iter().zip(&e.action_mask).map(|(&a, &m)| {
+                        if m > 0.0 {
+                            a
+                        } else {
+                            0.0
+                        }
+                    }));
                     flow::interpolate(
                         tau,
-                        &e.actions,
+                        &masked_actions,
                         &noise,
                         &mut noisy[k * chunk..(k + 1) * chunk],
                         &mut target[k * chunk..(k + 1) * chunk],
@@ -502,6 +513,8 @@ impl Vla {
     /// prefix and every fed target token (start + generated, `eos` included — match this with
     /// `expert_visible_targets` in training) and integrates the flow in `flow_steps` Euler
     /// steps from noise (seeded by `noise_seed`) at τ = 0 to τ = 1; the prefix is computed once.
+    /// When `example.action_mask` holds a full chunk (the embodiment's dimensions), masked
+    /// elements follow the path of data 0, as in training, and come back as exactly 0.
     pub fn infer(
         &mut self,
         example: &Example,
@@ -564,6 +577,8 @@ impl Vla {
         let mut a = vec![0.0; chunk];
         let mut rng = flow::example_rng(noise_seed, 0);
         flow::sample_noise(&mut rng, &mut a);
+        let noise0 = a.clone();
+        let mask = (example.action_mask.len() == chunk).then(|| example.action_mask.clone());
         let steps = self.cfg.flow_steps;
         let dtau = 1.0 / steps as f32;
         let mut v = vec![0.0; chunk];
@@ -589,9 +604,24 @@ impl Vla {
                 &[tau],
             );
             v.copy_from_slice(g.tape.value(g.store.flat(), vn));
+            if let Some(m) = &mask {
+                // Masked elements follow the path of data 0 exactly: v = ω there.
+                for ((vi, &mi), &w) in v.iter_mut().zip(m.iter()).zip(&noise0) {
+                    if mi <= 0.0 {
+                        *vi = w;
+                    }
+                }
+            }
             flow::euler_step(&mut a, &v, dtau);
         }
         self.host = z;
+        if let Some(m) = &mask {
+            for (x, &mi) in a.iter_mut().zip(m.iter()) {
+                if mi <= 0.0 {
+                    *x = 0.0;
+                }
+            }
+        }
         if !is_finite(&a) {
             return Err(ModelError::NonFinite {
                 what: "inferred action",

@@ -1,0 +1,401 @@
+//! Behaviour of the whole policy: masking, over-fitting, determinism, the KV cache, errors,
+//! buffer reuse and the gradient-ready hook. Examples are hand-built (tests/common).
+
+mod common;
+
+use joyra_model::action_space::{Embodiment, ACTION_DIM};
+use joyra_model::config::ModelConfig;
+use joyra_model::error::ModelError;
+use joyra_model::loss::StageLoss;
+use joyra_model::optim::{AdamW, AdamWConfig, LrSchedule};
+use joyra_model::vla::Vla;
+
+fn tiny() -> (ModelConfig, Vla) {
+    let cfg = ModelConfig::tiny();
+    let vla = Vla::new(cfg.clone(), 21).expect("tiny is valid");
+    (cfg, vla)
+}
+
+#[test]
+fn masked_dimensions_get_exactly_zero_gradient() {
+    let (cfg, mut vla) = tiny();
+    // G1 with grippers only: dims 14..32 are unrealised.
+    let ex: Vec<_> = (0..4).map(|i| common::example(&cfg, 40 + i, 1)).collect();
+    let mut g = vec![0.0; vla.param_count()];
+    vla.loss_and_grad(&ex, &StageLoss::Stage3, 1, &mut g)
+        .expect("valid");
+    let w = vla
+        .params()
+        .view(vla.params().id("expert.velocity_head.w").expect("exists"))
+        .clone();
+    let b = vla
+        .params()
+        .view(vla.params().id("expert.velocity_head.b").expect("exists"))
+        .clone();
+    let realised = Embodiment::G1Gripper.mask();
+    let d_in = w.shape[0];
+    for (d, &r) in realised.iter().enumerate() {
+        let col: Vec<f32> = (0..d_in)
+            .map(|i| g[w.offset + i * ACTION_DIM + d])
+            .collect();
+        if r {
+            assert!(
+                col.iter().any(|&x| x != 0.0),
+                "realised dim {d} got no gradient"
+            );
+            assert_ne!(g[b.offset + d], 0.0);
+        } else {
+            assert!(
+                col.iter().all(|&x| x == 0.0),
+                "unrealised dim {d} got a gradient"
+            );
+            assert_eq!(g[b.offset + d], 0.0, "unrealised dim {d} bias");
+        }
+    }
+}
+
+#[test]
+fn padded_steps_and_masked_values_contribute_nothing() {
+    let (cfg, mut vla) = tiny();
+    let ex: Vec<_> = (0..3).map(|i| common::example(&cfg, 60 + i, 2)).collect();
+    let mut garbage = ex.clone();
+    for e in &mut garbage {
+        for (a, &m) in e.actions.iter_mut().zip(&e.action_mask) {
+            if m == 0.0 {
+                *a = 1e3;
+            }
+        }
+    }
+    for stage in [StageLoss::Stage2 { alpha: 1.0 }, StageLoss::Stage3] {
+        let mut g1 = vec![0.0; vla.param_count()];
+        let mut g2 = vec![0.0; vla.param_count()];
+        let r1 = vla.loss_and_grad(&ex, &stage, 4, &mut g1).expect("valid");
+        let r2 = vla
+            .loss_and_grad(&garbage, &stage, 4, &mut g2)
+            .expect("valid");
+        assert_eq!(r1.total.to_bits(), r2.total.to_bits());
+        assert!(g1.iter().zip(&g2).all(|(a, b)| a.to_bits() == b.to_bits()));
+    }
+    // And the masked values are really not all equal to begin with: real data changes the loss.
+    let mut other = ex.clone();
+    for e in &mut other {
+        for (a, &m) in e.actions.iter_mut().zip(&e.action_mask) {
+            if m > 0.0 {
+                *a += 0.5;
+            }
+        }
+    }
+    let a = vla.loss(&ex, &StageLoss::Stage3, 4).expect("valid").total;
+    let b = vla
+        .loss(&other, &StageLoss::Stage3, 4)
+        .expect("valid")
+        .total;
+    assert_ne!(a, b);
+}
+
+fn train(
+    vla: &mut Vla,
+    ex: &[joyra_model::batch::Example],
+    stage: StageLoss,
+    steps: u64,
+    lr: f32,
+) -> Vec<f32> {
+    let cfg = AdamWConfig {
+        schedule: LrSchedule {
+            peak_lr: lr,
+            min_lr: lr * 0.1,
+            warmup_steps: 10,
+            total_steps: steps,
+        },
+        weight_decay: 0.0,
+        ..AdamWConfig::default()
+    };
+    let mut opt = AdamW::new(cfg, vla.params().decay_mask());
+    let mut g = vec![0.0; vla.param_count()];
+    let mut losses = Vec::new();
+    for s in 0..steps {
+        let r = vla
+            .loss_and_grad(ex, &stage, 1000 + s, &mut g)
+            .expect("valid");
+        losses.push(r.total);
+        opt.step(vla.params_mut().flat_mut(), &g)
+            .expect("same layout");
+    }
+    losses
+}
+
+#[test]
+fn overfits_eight_examples_stage1_and_stage2() {
+    let (cfg, mut vla) = tiny();
+    let ex: Vec<_> = (0..8)
+        .map(|i| common::example(&cfg, 80 + i, i as usize % 2))
+        .collect();
+    let s1 = StageLoss::Stage1;
+    let before = vla
+        .loss(&ex, &s1, 0)
+        .expect("valid")
+        .nll
+        .expect("has tokens");
+    train(&mut vla, &ex, s1, 150, 1e-2);
+    let after = vla
+        .loss(&ex, &s1, 0)
+        .expect("valid")
+        .nll
+        .expect("has tokens");
+    eprintln!("stage-1 NLL {before} → {after}");
+    assert!(after * 10.0 <= before, "stage-1 NLL {before} → {after}");
+
+    let (_, mut vla) = tiny();
+    let s2 = StageLoss::Stage2 { alpha: 1.0 };
+    // Evaluate on a fixed set of noise draws (the same before and after).
+    let eval = |v: &mut Vla| {
+        (0..4)
+            .map(|k| v.loss(&ex, &s2, 7 + k).expect("valid").total)
+            .sum::<f32>()
+            / 4.0
+    };
+    let before = eval(&mut vla);
+    train(&mut vla, &ex, s2, 400, 5e-3);
+    let after = eval(&mut vla);
+    eprintln!("stage-2 loss {before} → {after}");
+    assert!(after * 10.0 <= before, "stage-2 loss {before} → {after}");
+}
+
+#[test]
+fn same_seed_same_loss_bits_after_20_steps() {
+    let cfg = ModelConfig::tiny();
+    let ex = common::batch(&cfg, 300, 6);
+    let run = |seed: u64| {
+        let mut v = Vla::new(cfg.clone(), seed).expect("valid");
+        let l = train(&mut v, &ex, StageLoss::Stage2 { alpha: 0.5 }, 20, 3e-3);
+        (
+            l[19].to_bits(),
+            v.params()
+                .flat()
+                .iter()
+                .map(|x| x.to_bits())
+                .collect::<Vec<_>>(),
+        )
+    };
+    let (a, pa) = run(5);
+    let (b, pb) = run(5);
+    let (c, _) = run(6);
+    assert_eq!(a, b);
+    assert_eq!(pa, pb);
+    assert_ne!(a, c, "a different seed must give a different run");
+}
+
+#[test]
+fn kv_cached_decoding_matches_the_full_forward() {
+    let (cfg, mut vla) = tiny();
+    let mut e = common::example(&cfg, 500, 0);
+    e.target_tokens.truncate(1);
+    e.target_mask.truncate(1);
+    e.expert_visible_targets = 1;
+    let inf = vla.infer(&e, 6, common::EOS, 3).expect("valid");
+    assert!(!inf.subtask_tokens.is_empty());
+    // Teacher-force the generated tokens and recompute every logit with the packed forward.
+    let mut full = e.clone();
+    full.target_tokens.extend(&inf.subtask_tokens);
+    full.target_mask = vec![1.0; full.target_tokens.len()];
+    let h = vla.hidden_states(&full).expect("valid");
+    let d = cfg.d_model;
+    let emb = vla
+        .params()
+        .get_named("backbone.tok_embed")
+        .expect("exists")
+        .to_vec();
+    let p = cfg.image_tokens() + e.prefix_tokens.len();
+    for (j, &t) in inf.subtask_tokens.iter().enumerate() {
+        let row = &h[(p + j) * d..(p + j + 1) * d];
+        let logits: Vec<f32> = (0..cfg.vocab_size)
+            .map(|v| {
+                row.iter()
+                    .zip(&emb[v * d..(v + 1) * d])
+                    .map(|(a, b)| a * b)
+                    .sum()
+            })
+            .collect();
+        let best = joyra_model::kernels::argmax(&logits);
+        assert_eq!(best as u32, t, "generated token {j}");
+    }
+    // The same example infers the same bits; a different noise seed moves the actions.
+    let again = vla.infer(&e, 6, common::EOS, 3).expect("valid");
+    assert_eq!(inf, again);
+    let other = vla.infer(&e, 6, common::EOS, 4).expect("valid");
+    assert_ne!(inf.actions, other.actions);
+}
+
+#[test]
+fn inference_zeroes_unrealised_dimensions() {
+    let (cfg, mut vla) = tiny();
+    let mut e = common::example(&cfg, 501, 0);
+    let m = Embodiment::SingleArmGripper.mask();
+    e.action_mask = (0..cfg.horizon)
+        .flat_map(|_| m.iter().map(|&b| if b { 1.0 } else { 0.0 }))
+        .collect();
+    let inf = vla.infer(&e, 3, common::EOS, 9).expect("valid");
+    assert_eq!(inf.actions.len(), cfg.chunk_len());
+    for (i, &a) in inf.actions.iter().enumerate() {
+        if m[i % ACTION_DIM] {
+            assert!(a.is_finite());
+        } else {
+            assert_eq!(a, 0.0, "element {i}");
+        }
+    }
+}
+
+#[test]
+fn bad_examples_are_errors_not_panics() {
+    let (cfg, mut vla) = tiny();
+    let good = common::example(&cfg, 600, 0);
+    let mut g = vec![0.0; vla.param_count()];
+    let mut e = good.clone();
+    e.images.pop();
+    let err = vla
+        .loss_and_grad(&[good.clone(), e], &StageLoss::Stage1, 0, &mut g)
+        .unwrap_err();
+    assert!(
+        matches!(
+            err,
+            ModelError::BadExample {
+                index: 1,
+                field: "images",
+                ..
+            }
+        ),
+        "{err}"
+    );
+    let mut e = good.clone();
+    e.target_tokens[1] = cfg.vocab_size as u32;
+    assert!(matches!(
+        vla.loss(&[e], &StageLoss::Stage1, 0),
+        Err(ModelError::BadExample {
+            field: "target_tokens",
+            ..
+        })
+    ));
+    let mut e = good.clone();
+    e.actions.pop();
+    assert!(matches!(
+        vla.infer(&e, 2, 2, 0),
+        Err(ModelError::BadExample {
+            field: "actions",
+            ..
+        })
+    ));
+    let mut e = good.clone();
+    e.expert_visible_targets = 99;
+    assert!(matches!(
+        vla.loss(&[e], &StageLoss::Stage3, 0),
+        Err(ModelError::BadExample {
+            field: "expert_visible_targets",
+            ..
+        })
+    ));
+    assert!(matches!(
+        vla.loss(&[], &StageLoss::Stage1, 0),
+        Err(ModelError::EmptyBatch)
+    ));
+    let mut short = vec![0.0; 3];
+    assert!(matches!(
+        vla.loss_and_grad(&[good], &StageLoss::Stage1, 0, &mut short),
+        Err(ModelError::BufferLen { .. })
+    ));
+    assert!(matches!(
+        ModelConfig::named("huge"),
+        Err(ModelError::UnknownConfig { .. })
+    ));
+}
+
+#[test]
+fn steady_state_steps_reuse_the_tape_buffers() {
+    let (cfg, mut vla) = tiny();
+    let ex = common::batch(&cfg, 700, 8);
+    let mut g = vec![0.0; vla.param_count()];
+    let stage = StageLoss::Stage2 { alpha: 1.0 };
+    vla.loss_and_grad(&ex, &stage, 0, &mut g).expect("valid");
+    let cap = vla.tape_capacity_floats();
+    for s in 1..4 {
+        vla.loss_and_grad(&ex, &stage, s, &mut g).expect("valid");
+        assert_eq!(
+            vla.tape_capacity_floats(),
+            cap,
+            "step {s} grew the tape's buffers"
+        );
+    }
+}
+
+#[test]
+fn ready_hook_reports_every_parameter_once_and_final() {
+    let (cfg, mut vla) = tiny();
+    let ex = common::batch(&cfg, 800, 4);
+    let n = vla.param_count();
+    let mut g = vec![0.0; n];
+    let mut seen = vec![0u8; n];
+    let mut ranges = Vec::new();
+    vla.loss_and_grad_with_hook(
+        &ex,
+        &StageLoss::Stage2 { alpha: 1.0 },
+        2,
+        &mut g,
+        &mut |r| {
+            for i in r.clone() {
+                seen[i] += 1;
+            }
+            ranges.push(r);
+        },
+    )
+    .expect("valid");
+    assert!(seen.iter().all(|&c| c == 1));
+    assert_eq!(ranges.len(), vla.params().views().len());
+    // Stage 1 never touches the expert: its ranges are reported first, as zeros.
+    let mut first = None;
+    vla.loss_and_grad_with_hook(&ex, &StageLoss::Stage1, 2, &mut g, &mut |r| {
+        first.get_or_insert(r);
+    })
+    .expect("valid");
+    let first = first.expect("some range");
+    let expert0 = vla
+        .params()
+        .views()
+        .iter()
+        .find(|v| v.name.starts_with("expert."))
+        .expect("expert params")
+        .range();
+    assert_eq!(first, expert0);
+    assert!(g[expert0].iter().all(|&x| x == 0.0));
+}
+
+#[test]
+fn schedule_and_clipping() {
+    let s = LrSchedule {
+        peak_lr: 1.0,
+        min_lr: 0.1,
+        warmup_steps: 4,
+        total_steps: 14,
+    };
+    assert_eq!(s.lr(0), 0.25);
+    assert_eq!(s.lr(3), 1.0);
+    assert!((s.lr(9) - 0.55).abs() < 1e-6);
+    assert!((s.lr(14) - 0.1).abs() < 1e-6);
+    let mut opt = AdamW::new(
+        AdamWConfig {
+            schedule: LrSchedule::constant(0.1),
+            max_grad_norm: Some(1.0),
+            weight_decay: 0.0,
+            ..AdamWConfig::default()
+        },
+        vec![1.0; 2],
+    );
+    let mut p = vec![0.0, 0.0];
+    let st = opt.step(&mut p, &[3.0, 4.0]).expect("same length");
+    assert_eq!(st.grad_norm, 5.0);
+    assert!(st.clipped);
+    // Adam's first step moves every coordinate by lr·sign(g), whatever the scale.
+    assert!(
+        (p[0] + 0.1).abs() < 1e-5 && (p[1] + 0.1).abs() < 1e-5,
+        "{p:?}"
+    );
+    assert!(opt.step(&mut p, &[1.0]).is_err());
+}

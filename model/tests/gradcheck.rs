@@ -1,0 +1,334 @@
+//! Central finite-difference checks of every op's backward, and of the whole tiny model on a
+//! sample of parameters.
+//!
+//! Method: each op's output is reduced to a scalar by a masked MSE against zero with random
+//! positive weights (itself an op under test); every input is a parameter, so its gradient
+//! lands in the flat gradient buffer. The derivative along each coordinate is
+//! `(L(θ + ε) − L(θ − ε)) / 2ε` with the loss accumulated in f64 inside the reductions and
+//! ε = 1e-3 (ops) / 3e-3 (whole model). Tolerance: |fd − analytic| ≤ 2e-3 + 2e-2·|analytic|
+//! for ops, 1e-3 + 5e-2·|analytic| for the model — f32 round-off divided by 2ε is ≈ 1e-4 at
+//! these loss scales (the observed worst model error is ≈ 1e-4).
+
+mod common;
+
+use joyra_model::config::ModelConfig;
+use joyra_model::loss::StageLoss;
+use joyra_model::params::{Init, ParamStore};
+use joyra_model::tape::{NodeId, Segment, Tape};
+use joyra_model::vla::Vla;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// A graph under test: builds a scalar loss on `tape` from the store's parameters.
+type Build = dyn Fn(&mut Tape, &ParamStore) -> NodeId;
+
+fn loss_of(tape: &mut Tape, store: &ParamStore, build: &Build) -> f64 {
+    tape.reset();
+    let l = build(tape, store);
+    tape.value(store.flat(), l)[0] as f64
+}
+
+fn check(name: &str, store: &mut ParamStore, build: &Build) {
+    let mut tape = Tape::default();
+    tape.reset();
+    let l = build(&mut tape, store);
+    let mut grads = vec![0.0; store.len()];
+    tape.backward(store, l, &mut grads, &mut |_| {});
+    let eps = 1e-3f32;
+    let mut worst = 0.0f64;
+    for i in 0..store.len() {
+        let x = store.flat()[i];
+        store.flat_mut()[i] = x + eps;
+        let lp = loss_of(&mut tape, store, build);
+        store.flat_mut()[i] = x - eps;
+        let lm = loss_of(&mut tape, store, build);
+        store.flat_mut()[i] = x;
+        let fd = (lp - lm) / (2.0 * eps as f64);
+        let an = grads[i] as f64;
+        let err = (fd - an).abs();
+        worst = worst.max(err);
+        assert!(
+            err <= 2e-3 + 2e-2 * an.abs(),
+            "{name}: coordinate {i}: finite difference {fd} vs backward {an}"
+        );
+    }
+    assert!(
+        grads.iter().any(|&g| g != 0.0),
+        "{name}: every gradient is zero, the check proves nothing"
+    );
+    eprintln!(
+        "{name}: {} coordinates, worst |fd − analytic| = {worst:.2e}",
+        store.len()
+    );
+}
+
+struct Setup {
+    store: ParamStore,
+    rng: ChaCha8Rng,
+}
+
+impl Setup {
+    fn new(seed: u64) -> Self {
+        Setup {
+            store: ParamStore::new(),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+    fn p(&mut self, name: &str, shape: &[usize], std: f32) -> joyra_model::params::ParamId {
+        self.store
+            .register(name, shape, Init::Normal(std), true, &mut self.rng)
+    }
+}
+
+/// Scalarise `y` by a masked MSE against 0 with random positive weights.
+fn reduce(tape: &mut Tape, store: &ParamStore, y: NodeId, seed: u64) -> NodeId {
+    let (r, c) = tape.shape(y);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let m: Vec<f32> = (0..r * c).map(|_| rng.gen_range(0.2..1.0)).collect();
+    let t: Vec<f32> = (0..r * c).map(|_| rng.gen_range(-0.5..0.5)).collect();
+    let tn = tape.input(r, c, &t);
+    let mn = tape.input(r, c, &m);
+    tape.masked_mse(store.flat(), y, tn, mn)
+}
+
+#[test]
+fn matmul_both_layouts() {
+    let mut s = Setup::new(1);
+    let a = s.p("a", &[3, 4], 1.0);
+    let b = s.p("b", &[4, 5], 1.0);
+    let bt = s.p("bt", &[5, 4], 1.0);
+    check("matmul", &mut s.store, &move |t, st| {
+        let (an, bn) = (t.param(st, a), t.param(st, b));
+        let y = t.matmul(st.flat(), an, bn, false);
+        reduce(t, st, y, 9)
+    });
+    check("matmul_trans_b", &mut s.store, &move |t, st| {
+        let (an, bn) = (t.param(st, a), t.param(st, bt));
+        let y = t.matmul(st.flat(), an, bn, true);
+        reduce(t, st, y, 9)
+    });
+}
+
+#[test]
+fn elementwise_ops() {
+    let mut s = Setup::new(2);
+    let x = s.p("x", &[3, 4], 1.0);
+    let y = s.p("y", &[3, 4], 1.0);
+    let b = s.p("b", &[4], 1.0);
+    check("add_bias", &mut s.store, &move |t, st| {
+        let (xn, bn) = (t.param(st, x), t.param(st, b));
+        let o = t.add_bias(st.flat(), xn, bn);
+        reduce(t, st, o, 3)
+    });
+    check("add", &mut s.store, &move |t, st| {
+        let (xn, yn) = (t.param(st, x), t.param(st, y));
+        let o = t.add(st.flat(), xn, yn);
+        reduce(t, st, o, 3)
+    });
+    check("mul", &mut s.store, &move |t, st| {
+        let (xn, yn) = (t.param(st, x), t.param(st, y));
+        let o = t.mul(st.flat(), xn, yn);
+        reduce(t, st, o, 3)
+    });
+    check("scale_shift", &mut s.store, &move |t, st| {
+        let xn = t.param(st, x);
+        let o = t.scale_shift(st.flat(), xn, -1.7, 0.3);
+        reduce(t, st, o, 3)
+    });
+    check("gelu", &mut s.store, &move |t, st| {
+        let xn = t.param(st, x);
+        let o = t.gelu(st.flat(), xn);
+        reduce(t, st, o, 3)
+    });
+    check("silu", &mut s.store, &move |t, st| {
+        let xn = t.param(st, x);
+        let o = t.silu(st.flat(), xn);
+        reduce(t, st, o, 3)
+    });
+}
+
+#[test]
+fn norms() {
+    let mut s = Setup::new(3);
+    let x = s.p("x", &[3, 6], 1.0);
+    let g = s.p("g", &[6], 1.0);
+    check("rmsnorm", &mut s.store, &move |t, st| {
+        let (xn, gn) = (t.param(st, x), t.param(st, g));
+        let o = t.rmsnorm(st.flat(), xn, gn, 1e-5);
+        reduce(t, st, o, 4)
+    });
+    check("layernorm", &mut s.store, &move |t, st| {
+        let xn = t.param(st, x);
+        let o = t.layernorm(st.flat(), xn, 1e-5);
+        reduce(t, st, o, 4)
+    });
+}
+
+#[test]
+fn gather_and_concat_rows() {
+    let mut s = Setup::new(4);
+    let x = s.p("x", &[4, 3], 1.0);
+    let y = s.p("y", &[2, 3], 1.0);
+    check("gather_rows (with repeats)", &mut s.store, &move |t, st| {
+        let xn = t.param(st, x);
+        let o = t.gather_rows(st.flat(), xn, &[3, 0, 3, 1, 3]);
+        reduce(t, st, o, 5)
+    });
+    check("concat_rows", &mut s.store, &move |t, st| {
+        let (xn, yn) = (t.param(st, x), t.param(st, y));
+        let o = t.concat_rows(st.flat(), &[yn, xn, yn]);
+        reduce(t, st, o, 5)
+    });
+}
+
+#[test]
+fn attention_prefix_lm_and_full() {
+    let mut s = Setup::new(5);
+    // Two packed sequences of lengths 4 and 3 (width 4, 2 heads).
+    let q = s.p("q", &[7, 4], 1.0);
+    let k = s.p("k", &[7, 4], 1.0);
+    let v = s.p("v", &[7, 4], 1.0);
+    check("attention (prefix-LM)", &mut s.store, &move |t, st| {
+        let (qn, kn, vn) = (t.param(st, q), t.param(st, k), t.param(st, v));
+        let segs = [
+            Segment {
+                q_off: 0,
+                q_len: 4,
+                k_off: 0,
+                k_len: 4,
+                prefix: 2,
+                causal_shift: 0,
+            },
+            Segment {
+                q_off: 4,
+                q_len: 3,
+                k_off: 4,
+                k_len: 3,
+                prefix: 1,
+                causal_shift: 0,
+            },
+        ];
+        let o = t.attention(st.flat(), qn, kn, vn, 2, &segs);
+        reduce(t, st, o, 6)
+    });
+    let q2 = s.p("q2", &[3, 4], 1.0);
+    check("attention (full, cross)", &mut s.store, &move |t, st| {
+        let (qn, kn, vn) = (t.param(st, q2), t.param(st, k), t.param(st, v));
+        let segs = [Segment::full(0, 2, 0, 5), Segment::full(2, 1, 5, 2)];
+        let o = t.attention(st.flat(), qn, kn, vn, 2, &segs);
+        reduce(t, st, o, 6)
+    });
+}
+
+#[test]
+fn cross_entropy_and_masked_mse() {
+    let mut s = Setup::new(6);
+    let l = s.p("logits", &[4, 5], 1.5);
+    check("cross_entropy", &mut s.store, &move |t, st| {
+        let ln = t.param(st, l);
+        t.cross_entropy(st.flat(), ln, &[1, 4, 0, 4], &[1.0, 0.5, 0.0, 2.0])
+    });
+    check("masked_mse", &mut s.store, &move |t, st| {
+        let ln = t.param(st, l);
+        reduce(t, st, ln, 7)
+    });
+}
+
+#[test]
+fn attention_masks_what_it_should() {
+    // A query must not depend on a key it may not see: perturbing a later target key leaves
+    // an earlier row's output unchanged (bit for bit).
+    let mut s = Setup::new(8);
+    let q = s.p("q", &[5, 4], 1.0);
+    let k = s.p("k", &[5, 4], 1.0);
+    let v = s.p("v", &[5, 4], 1.0);
+    let seg = [Segment {
+        q_off: 0,
+        q_len: 5,
+        k_off: 0,
+        k_len: 5,
+        prefix: 2,
+        causal_shift: 0,
+    }];
+    let run = |st: &ParamStore| {
+        let mut t = Tape::default();
+        let (qn, kn, vn) = (t.param(st, q), t.param(st, k), t.param(st, v));
+        let o = t.attention(st.flat(), qn, kn, vn, 2, &seg);
+        t.value(st.flat(), o).to_vec()
+    };
+    let before = run(&s.store);
+    let kv = s.store.view(k).offset;
+    let vv = s.store.view(v).offset;
+    // Perturb key and value of row 3 (a causal target row).
+    for j in 0..4 {
+        s.store.flat_mut()[kv + 3 * 4 + j] += 0.5;
+        s.store.flat_mut()[vv + 3 * 4 + j] -= 0.5;
+    }
+    let after = run(&s.store);
+    // Rows 0, 1 (prefix) and 2 (target before row 3) do not see row 3; rows 3 and 4 do.
+    assert_eq!(&before[..12], &after[..12]);
+    assert_ne!(&before[12..], &after[12..]);
+}
+
+/// Randomise every parameter (so zero-initialised heads and modulations are active).
+fn randomise(vla: &mut Vla, seed: u64, std: f32) {
+    let mut r = ChaCha8Rng::seed_from_u64(seed);
+    for x in vla.params_mut().flat_mut() {
+        *x = std * joyra_model::params::standard_normal(&mut r);
+    }
+    // Norm gains near one.
+    let gains: Vec<_> = vla
+        .params()
+        .views()
+        .iter()
+        .filter(|v| v.name.ends_with(".gain"))
+        .map(|v| v.range())
+        .collect();
+    for g in gains {
+        for x in &mut vla.params_mut().flat_mut()[g] {
+            *x += 1.0;
+        }
+    }
+}
+
+#[test]
+fn whole_tiny_model_matches_finite_differences() {
+    let cfg = ModelConfig::tiny();
+    let mut vla = Vla::new(cfg.clone(), 11).expect("tiny is valid");
+    randomise(&mut vla, 12, 0.15);
+    let ex = common::batch(&cfg, 100, 3);
+    let stage = StageLoss::Stage2 { alpha: 0.7 };
+    let mut grads = vec![0.0; vla.param_count()];
+    vla.loss_and_grad(&ex, &stage, 5, &mut grads)
+        .expect("valid batch");
+    // Sample: the first and a random coordinate of every view.
+    let mut r = ChaCha8Rng::seed_from_u64(13);
+    let mut coords = Vec::new();
+    for v in vla.params().views() {
+        coords.push((v.name.clone(), v.offset));
+        coords.push((v.name.clone(), v.offset + r.gen_range(0..v.len)));
+    }
+    let eps = 3e-3f32;
+    let mut checked_nonzero = 0;
+    for (name, i) in coords {
+        let x = vla.params().flat()[i];
+        vla.params_mut().flat_mut()[i] = x + eps;
+        let lp = vla.loss(&ex, &stage, 5).expect("valid").total as f64;
+        vla.params_mut().flat_mut()[i] = x - eps;
+        let lm = vla.loss(&ex, &stage, 5).expect("valid").total as f64;
+        vla.params_mut().flat_mut()[i] = x;
+        let fd = (lp - lm) / (2.0 * eps as f64);
+        let an = grads[i] as f64;
+        if an != 0.0 {
+            checked_nonzero += 1;
+        }
+        assert!(
+            (fd - an).abs() <= 1e-3 + 5e-2 * an.abs(),
+            "{name} (flat index {i}): finite difference {fd} vs backward {an}"
+        );
+    }
+    assert!(
+        checked_nonzero > 50,
+        "only {checked_nonzero} sampled gradients were non-zero"
+    );
+}

@@ -94,7 +94,13 @@ fn main() {
     println!("all-reduce W=2, {iters} timed iterations, medians; GB/s = 1e9 bytes/s");
     println!(
         "{:>8} {:>12} {:>14} {:>12} {:>14} {:>12} {:>10}",
-        "MiB", "memcpy GB/s", "iceoryx2 busbw", "ice/memcpy", "zenoh busbw", "zenoh/memcpy", "ice ms"
+        "MiB",
+        "memcpy GB/s",
+        "iceoryx2 busbw",
+        "ice/memcpy",
+        "zenoh busbw",
+        "zenoh/memcpy",
+        "ice ms"
     );
     for (i, &mib) in sizes.iter().enumerate() {
         let bytes = (mib * (1 << 20)) as f64;

@@ -91,7 +91,10 @@ pub fn connect(args: &GroupArgs) -> Result<Box<dyn Collective>, CollectiveError>
 
 /// The peer process's arguments.
 #[derive(Debug, Clone, clap::Parser)]
-#[command(name = "joyra-allreduce-peer", about = "One rank of a collective test or benchmark")]
+#[command(
+    name = "joyra-allreduce-peer",
+    about = "One rank of a collective test or benchmark"
+)]
 pub struct PeerArgs {
     /// Group membership.
     #[command(flatten)]
@@ -187,7 +190,10 @@ pub fn rank_leaf(
 /// Runs one peer to completion.
 pub fn run(args: &PeerArgs) -> Result<(), PeerError> {
     let g = &args.group_args;
-    if g.world == 0 || args.micro % g.world != 0 || !(args.micro / g.world).is_power_of_two() {
+    if g.world == 0
+        || !args.micro.is_multiple_of(g.world)
+        || !(args.micro / g.world).is_power_of_two()
+    {
         return Err(PeerError::Args(format!(
             "--micro {} must be a power-of-two multiple of --world {}",
             args.micro, g.world

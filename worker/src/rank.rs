@@ -29,7 +29,8 @@ pub trait ExampleSource {
 /// rank that computes it, so W ranks draw the same flow-matching noise as one.
 pub fn micro_noise_seed(job_seed: u64, stage: usize, step: u64, micro: usize) -> u64 {
     joyra_sampler::mixture::mix64(
-        job_seed ^ joyra_sampler::mixture::mix64(((stage as u64) << 56) ^ (step << 16) ^ micro as u64),
+        job_seed
+            ^ joyra_sampler::mixture::mix64(((stage as u64) << 56) ^ (step << 16) ^ micro as u64),
     )
 }
 
@@ -102,8 +103,7 @@ impl RankStep {
                 .map(|r| examples.example(r))
                 .collect::<Result<_, _>>()?;
             let seed = micro_noise_seed(job_seed, stage, step, m);
-            let report: LossReport =
-                vla.loss_and_grad(&batch, loss, seed, &mut self.micro_grad)?;
+            let report: LossReport = vla.loss_and_grad(&batch, loss, seed, &mut self.micro_grad)?;
             self.acc.push(&self.micro_grad)?;
             sums[0] += report.total;
             if let Some(nll) = report.nll {

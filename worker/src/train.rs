@@ -107,6 +107,7 @@ pub fn checkpoint_id(stage: u8, next_step: u64) -> String {
 }
 
 /// Commits the model, the AdamW state and the manifest (rank 0's job).
+#[allow(clippy::too_many_arguments)]
 pub fn commit_checkpoint(
     store: &Store,
     vla: &Vla,
@@ -263,8 +264,11 @@ pub fn train_stage(
             spec.bucket_len,
             spec.collective_deadline,
         )?;
-        let losses: BTreeMap<String, f64> =
-            out.losses.iter().map(|(k, v)| (k.to_string(), *v)).collect();
+        let losses: BTreeMap<String, f64> = out
+            .losses
+            .iter()
+            .map(|(k, v)| (k.to_string(), *v))
+            .collect();
         report.last_loss = losses.get("total").copied();
         report.next_step = step + 1;
         if let Some(f) = metrics_file.as_mut() {
@@ -336,7 +340,9 @@ impl ExampleSource for SyntheticExamples {
         let vocab = c.vocab_size.max(2) as f32;
         let mut tok = |n: usize| -> Vec<u32> {
             (0..n)
-                .map(|_| (((unit() + 1.0) * 0.5 * (vocab - 1.0)) as u32).min(c.vocab_size as u32 - 1))
+                .map(|_| {
+                    (((unit() + 1.0) * 0.5 * (vocab - 1.0)) as u32).min(c.vocab_size as u32 - 1)
+                })
                 .collect()
         };
         let prefix_tokens = tok(c.max_prefix_tokens.min(4));
@@ -351,7 +357,13 @@ impl ExampleSource for SyntheticExamples {
             let n = c.chunk_len();
             let a: Vec<f32> = (0..n).map(|_| unit()).collect();
             let m: Vec<f32> = (0..n)
-                .map(|i| if i % joyra_model::action_space::ACTION_DIM < 14 { 1.0 } else { 0.0 })
+                .map(|i| {
+                    if i % joyra_model::action_space::ACTION_DIM < 14 {
+                        1.0
+                    } else {
+                        0.0
+                    }
+                })
                 .collect();
             (a, m)
         };
@@ -370,7 +382,9 @@ impl ExampleSource for SyntheticExamples {
 
 /// A tiny job for CI and the W-invariance tests: the `tiny` model, two synthetic sources,
 /// one stage-2 mixture of `steps` steps with a global batch of 8 in 4 micro-batches.
-pub fn tiny_job(steps: u64) -> Result<(ModelConfig, MixtureSampler, TrainSpec, AdamWConfig), TrainError> {
+pub fn tiny_job(
+    steps: u64,
+) -> Result<(ModelConfig, MixtureSampler, TrainSpec, AdamWConfig), TrainError> {
     let cfg = ModelConfig::tiny();
     let sources = vec![
         SourceSpec {
@@ -461,7 +475,9 @@ pub fn run_tiny(
         _ => 0,
     };
     let examples = SyntheticExamples { cfg };
-    let report = train_stage(&mut vla, &mut optim, &sampler, &examples, coll, &spec, store, start)?;
+    let report = train_stage(
+        &mut vla, &mut optim, &sampler, &examples, coll, &spec, store, start,
+    )?;
     Ok((vla.params().flat().to_vec(), report))
 }
 

@@ -134,7 +134,10 @@ fn check_all_ranks_match_the_tree(run: Run) {
                 })
             })
             .collect();
-        any_order_sensitive |= seq.iter().zip(&want).any(|(a, b)| a.to_bits() != b.to_bits());
+        any_order_sensitive |= seq
+            .iter()
+            .zip(&want)
+            .any(|(a, b)| a.to_bits() != b.to_bits());
         for (r, out) in outs.iter().enumerate() {
             let bytes = std::fs::read(out).expect("rank output");
             assert_eq!(bytes.len(), run.len * 4 * run.calls as usize, "rank {r}");
@@ -149,7 +152,10 @@ fn check_all_ranks_match_the_tree(run: Run) {
             );
         }
     }
-    assert!(any_order_sensitive, "test data does not distinguish summation orders");
+    assert!(
+        any_order_sensitive,
+        "test data does not distinguish summation orders"
+    );
 }
 
 #[test]
@@ -248,7 +254,9 @@ fn killed_peer_is_reported(transport: &str, name: &str) {
     for (who, child) in [("victim", &mut victim), ("survivor", &mut survivor)] {
         let mut line = String::new();
         let stdout = child.stdout.take().expect("piped stdout");
-        BufReader::new(stdout).read_line(&mut line).expect("read ready");
+        BufReader::new(stdout)
+            .read_line(&mut line)
+            .expect("read ready");
         assert_eq!(line.trim(), "ready", "{who}: {}", stderr_of(child));
     }
     victim.kill().expect("SIGKILL the victim");
@@ -261,7 +269,10 @@ fn killed_peer_is_reported(transport: &str, name: &str) {
             || code == Some(joyra_worker::peer::EXIT_PEER_LOST),
         "survivor exited {status}: {err}"
     );
-    assert!(err.contains("rank 1"), "the error names the lost peer: {err}");
+    assert!(
+        err.contains("rank 1"),
+        "the error names the lost peer: {err}"
+    );
     if transport == "iceoryx2" {
         joyra_worker::collective::iceoryx2::cleanup_dead_nodes(&run.group);
     }

@@ -18,7 +18,9 @@ fn bits(v: &[f32]) -> Vec<u32> {
 }
 
 fn one_rank() -> Vec<f32> {
-    run_tiny(&mut Local, STEPS, None, 0, None).expect("W=1 run").0
+    run_tiny(&mut Local, STEPS, None, 0, None)
+        .expect("W=1 run")
+        .0
 }
 
 fn ranks(transport: &str, world: usize, port: u16) -> Vec<Vec<f32>> {
@@ -112,9 +114,21 @@ fn resume_from_a_checkpoint_equals_an_uninterrupted_run() {
     let other = tempfile::tempdir().expect("tempdir");
     let store2 = Store::open(other.path()).expect("store");
     let examples = SyntheticExamples { cfg };
-    train_stage(&mut vla, &mut optim, &sampler, &examples, &mut Local, &spec, Some(&store2), next)
-        .expect("resumed run");
-    assert!(bits(vla.params().flat()) == bits(&want), "resumed run differs");
+    train_stage(
+        &mut vla,
+        &mut optim,
+        &sampler,
+        &examples,
+        &mut Local,
+        &spec,
+        Some(&store2),
+        next,
+    )
+    .expect("resumed run");
+    assert!(
+        bits(vla.params().flat()) == bits(&want),
+        "resumed run differs"
+    );
 }
 
 #[test]
@@ -126,8 +140,10 @@ fn rank_zero_writes_one_metrics_line_per_step() {
     let mut vla = joyra_model::vla::Vla::new(cfg.clone(), 7).expect("init");
     let mut optim = joyra_model::optim::AdamW::new(optim_cfg, vla.params().decay_mask());
     let examples = SyntheticExamples { cfg };
-    train_stage(&mut vla, &mut optim, &sampler, &examples, &mut Local, &spec, None, 0)
-        .expect("run");
+    train_stage(
+        &mut vla, &mut optim, &sampler, &examples, &mut Local, &spec, None, 0,
+    )
+    .expect("run");
     let text = std::fs::read_to_string(&path).expect("metrics file");
     let lines: Vec<joyra_wire::StepMetrics> = text
         .lines()
@@ -141,7 +157,10 @@ fn rank_zero_writes_one_metrics_line_per_step() {
         let actual: u64 = m.samples_actual.values().sum();
         assert_eq!(actual, 8 * (i as u64 + 1), "cumulative samples");
         for (src, &a) in &m.samples_actual {
-            assert!((a as f64 - m.samples_target[src]).abs() <= 1.0, "{src} ratio");
+            assert!(
+                (a as f64 - m.samples_target[src]).abs() <= 1.0,
+                "{src} ratio"
+            );
         }
         assert!(m.grad_norm > 0.0 && m.lr > 0.0);
     }

@@ -113,25 +113,26 @@ impl Link for HierLink {
         dst: &mut [f32],
     ) -> Result<Duration, CollectiveError> {
         let (link, p) = self.route(peer)?;
-        link.recv(p, tag, step, deadline, op, dst).map_err(|e| match e {
-            // Errors name global ranks.
-            CollectiveError::Timeout {
-                step,
-                round,
-                phase,
-                waited_ms,
-                ..
-            } => CollectiveError::Timeout {
-                peer,
-                step,
-                round,
-                phase,
-                waited_ms,
-            },
-            CollectiveError::PeerLost { step, detail, .. } => {
-                CollectiveError::PeerLost { peer, step, detail }
-            }
-            other => other,
-        })
+        link.recv(p, tag, step, deadline, op, dst)
+            .map_err(|e| match e {
+                // Errors name global ranks.
+                CollectiveError::Timeout {
+                    step,
+                    round,
+                    phase,
+                    waited_ms,
+                    ..
+                } => CollectiveError::Timeout {
+                    peer,
+                    step,
+                    round,
+                    phase,
+                    waited_ms,
+                },
+                CollectiveError::PeerLost { step, detail, .. } => {
+                    CollectiveError::PeerLost { peer, step, detail }
+                }
+                other => other,
+            })
     }
 }

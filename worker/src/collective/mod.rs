@@ -536,7 +536,10 @@ mod tests {
                     .expect("spawn")
             })
             .collect();
-        handles.into_iter().map(|h| h.join().expect("join")).collect()
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("join"))
+            .collect()
     }
 
     #[test]
@@ -548,7 +551,10 @@ mod tests {
                 let mut want = vec![0.0; len];
                 tree::tree_sum(&refs, &mut want).expect("lengths");
                 for (r, got) in run_world(world, len, bucket).iter().enumerate() {
-                    let same = got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
+                    let same = got
+                        .iter()
+                        .zip(&want)
+                        .all(|(a, b)| a.to_bits() == b.to_bits());
                     assert!(same, "W={world} len={len} bucket={bucket} rank {r}");
                 }
             }

@@ -237,7 +237,7 @@ mod tests {
     fn segments_partition_the_buffer() {
         for levels in 0..4u32 {
             let w = 1usize << levels;
-            let mut covered = vec![0u8; 37];
+            let mut covered = [0u8; 37];
             for r in 0..w {
                 for i in segment(37, r, levels) {
                     covered[i] += 1;

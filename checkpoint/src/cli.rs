@@ -126,7 +126,10 @@ pub enum CliError {
 }
 
 fn metrics_text(m: &std::collections::BTreeMap<String, f64>) -> String {
-    m.iter().map(|(k, v)| format!("{k}={v:.6}")).collect::<Vec<_>>().join(" ")
+    m.iter()
+        .map(|(k, v)| format!("{k}={v:.6}"))
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 /// Runs `joyra ckpt ...`, writing human-readable output to `out`.
@@ -135,20 +138,41 @@ pub fn run_ckpt(args: &CkptArgs, out: &mut dyn Write) -> Result<(), CliError> {
     match &args.command {
         CkptCommand::List => {
             let latest = store.latest()?;
-            writeln!(out, "{:<24} {:>5} {:>10} {:>12} {:<16} {:<8} metrics", "id", "stage", "step", "bytes", "manifest", "valid")?;
+            writeln!(
+                out,
+                "{:<24} {:>5} {:>10} {:>12} {:<16} {:<8} metrics",
+                "id", "stage", "step", "bytes", "manifest", "valid"
+            )?;
             for e in store.list()? {
                 let (stage, step, metrics) = match &e.manifest {
-                    Some(m) => (m.stage.to_string(), m.step.to_string(), metrics_text(&m.metrics)),
+                    Some(m) => (
+                        m.stage.to_string(),
+                        m.step.to_string(),
+                        metrics_text(&m.metrics),
+                    ),
                     None => ("?".into(), "?".into(), String::new()),
                 };
-                let mark = if latest.as_ref() == Some(&e.id) { "*" } else { " " };
-                let digest = e.manifest_sha256.as_deref().map(|d| &d[..16.min(d.len())]).unwrap_or("-");
+                let mark = if latest.as_ref() == Some(&e.id) {
+                    "*"
+                } else {
+                    " "
+                };
+                let digest = e
+                    .manifest_sha256
+                    .as_deref()
+                    .map(|d| &d[..16.min(d.len())])
+                    .unwrap_or("-");
                 let valid = match &e.validity {
                     Validity::Valid if e.signed => "ok+sig".to_string(),
                     Validity::Valid => "ok".to_string(),
                     Validity::Invalid(_) => "CORRUPT".to_string(),
                 };
-                writeln!(out, "{mark}{:<23} {stage:>5} {step:>10} {:>12} {digest:<16} {valid:<8} {metrics}", e.id.as_str(), e.total_bytes)?;
+                writeln!(
+                    out,
+                    "{mark}{:<23} {stage:>5} {step:>10} {:>12} {digest:<16} {valid:<8} {metrics}",
+                    e.id.as_str(),
+                    e.total_bytes
+                )?;
                 if let Validity::Invalid(why) = &e.validity {
                     writeln!(out, "    {why}")?;
                 }
@@ -159,12 +183,35 @@ pub fn run_ckpt(args: &CkptArgs, out: &mut dyn Write) -> Result<(), CliError> {
             match &loaded {
                 Ok(l) => {
                     let m = l.manifest();
-                    writeln!(out, "id: {}\nvalid: yes\nmanifest sha256: {}", l.id(), l.manifest_sha256())?;
-                    writeln!(out, "job: {}\nstage: {}\nstep: {}\nworld size: {}", m.job, m.stage, m.step, m.world_size)?;
-                    writeln!(out, "parent: {}\ndata fingerprint: {}", m.parent.as_deref().unwrap_or("-"), m.data_fingerprint)?;
-                    writeln!(out, "created (unix): {}\nmetrics: {}", m.created_unix, metrics_text(&m.metrics))?;
+                    writeln!(
+                        out,
+                        "id: {}\nvalid: yes\nmanifest sha256: {}",
+                        l.id(),
+                        l.manifest_sha256()
+                    )?;
+                    writeln!(
+                        out,
+                        "job: {}\nstage: {}\nstep: {}\nworld size: {}",
+                        m.job, m.stage, m.step, m.world_size
+                    )?;
+                    writeln!(
+                        out,
+                        "parent: {}\ndata fingerprint: {}",
+                        m.parent.as_deref().unwrap_or("-"),
+                        m.data_fingerprint
+                    )?;
+                    writeln!(
+                        out,
+                        "created (unix): {}\nmetrics: {}",
+                        m.created_unix,
+                        metrics_text(&m.metrics)
+                    )?;
                     writeln!(out, "model config: {}", m.model_config)?;
-                    writeln!(out, "sampler state: {}\nrng state: {}", m.sampler_state, m.rng_state)?;
+                    writeln!(
+                        out,
+                        "sampler state: {}\nrng state: {}",
+                        m.sampler_state, m.rng_state
+                    )?;
                     writeln!(out, "files:")?;
                     for (name, f) in &m.files {
                         writeln!(out, "  {name:<24} {:>12} {}", f.size, f.sha256)?;
@@ -183,9 +230,16 @@ pub fn run_ckpt(args: &CkptArgs, out: &mut dyn Write) -> Result<(), CliError> {
             loaded?;
         }
         CkptCommand::Verify { ids, key } => {
-            let key = key.as_deref().map(signing::load_verifying_key).transpose()?;
+            let key = key
+                .as_deref()
+                .map(signing::load_verifying_key)
+                .transpose()?;
             let ids: Vec<String> = if ids.is_empty() {
-                store.list()?.into_iter().map(|e| e.id.as_str().to_string()).collect()
+                store
+                    .list()?
+                    .into_iter()
+                    .map(|e| e.id.as_str().to_string())
+                    .collect()
             } else {
                 ids.clone()
             };
@@ -196,7 +250,11 @@ pub fn run_ckpt(args: &CkptArgs, out: &mut dyn Write) -> Result<(), CliError> {
                     None => store.verify(id),
                 };
                 match r {
-                    Ok(()) => writeln!(out, "{id}: ok{}", if key.is_some() { " (signature ok)" } else { "" })?,
+                    Ok(()) => writeln!(
+                        out,
+                        "{id}: ok{}",
+                        if key.is_some() { " (signature ok)" } else { "" }
+                    )?,
                     Err(e) => {
                         failed += 1;
                         writeln!(out, "{id}: FAILED: {e}")?;
@@ -204,23 +262,44 @@ pub fn run_ckpt(args: &CkptArgs, out: &mut dyn Write) -> Result<(), CliError> {
                 }
             }
             if failed > 0 {
-                return Err(CliError::VerifyFailed { failed, total: ids.len() });
+                return Err(CliError::VerifyFailed {
+                    failed,
+                    total: ids.len(),
+                });
             }
         }
         CkptCommand::Diff { a, b } => diff(&store, a, b, out)?,
         CkptCommand::Sign { id, key } => {
             let key = signing::load_signing_key(key)?;
             let s = store.sign(id, &key)?;
-            writeln!(out, "{id}: signed manifest {} with key {}", s.manifest_sha256, s.key_id)?;
+            writeln!(
+                out,
+                "{id}: signed manifest {} with key {}",
+                s.manifest_sha256, s.key_id
+            )?;
         }
         CkptCommand::Promote { target, id, reason } => {
             let l = store.load(id)?;
-            let r = store.promotions()?.promote(target, id, l.manifest_sha256(), reason)?;
-            writeln!(out, "{target}: {} -> {} (seq {})", r.previous.as_deref().unwrap_or("-"), r.checkpoint, r.seq)?;
+            let r = store
+                .promotions()?
+                .promote(target, id, l.manifest_sha256(), reason)?;
+            writeln!(
+                out,
+                "{target}: {} -> {} (seq {})",
+                r.previous.as_deref().unwrap_or("-"),
+                r.checkpoint,
+                r.seq
+            )?;
         }
         CkptCommand::Rollback { target, reason } => {
             let r = store.promotions()?.rollback(target, reason)?;
-            writeln!(out, "{target}: rolled back {} -> {} (seq {})", r.previous.as_deref().unwrap_or("-"), r.checkpoint, r.seq)?;
+            writeln!(
+                out,
+                "{target}: rolled back {} -> {} (seq {})",
+                r.previous.as_deref().unwrap_or("-"),
+                r.checkpoint,
+                r.seq
+            )?;
         }
         CkptCommand::History { target } => {
             for r in store.promotions()?.history(target)? {
@@ -250,18 +329,39 @@ fn diff(store: &Store, a: &str, b: &str, out: &mut dyn Write) -> Result<(), CliE
         ("job", ma.job.clone(), mb.job.clone()),
         ("stage", ma.stage.to_string(), mb.stage.to_string()),
         ("step", ma.step.to_string(), mb.step.to_string()),
-        ("world_size", ma.world_size.to_string(), mb.world_size.to_string()),
-        ("parent", format!("{:?}", ma.parent), format!("{:?}", mb.parent)),
-        ("data_fingerprint", ma.data_fingerprint.clone(), mb.data_fingerprint.clone()),
-        ("model_config", ma.model_config.to_string(), mb.model_config.to_string()),
-        ("sampler_state", ma.sampler_state.to_string(), mb.sampler_state.to_string()),
+        (
+            "world_size",
+            ma.world_size.to_string(),
+            mb.world_size.to_string(),
+        ),
+        (
+            "parent",
+            format!("{:?}", ma.parent),
+            format!("{:?}", mb.parent),
+        ),
+        (
+            "data_fingerprint",
+            ma.data_fingerprint.clone(),
+            mb.data_fingerprint.clone(),
+        ),
+        (
+            "model_config",
+            ma.model_config.to_string(),
+            mb.model_config.to_string(),
+        ),
+        (
+            "sampler_state",
+            ma.sampler_state.to_string(),
+            mb.sampler_state.to_string(),
+        ),
     ];
     for (name, x, y) in fields {
         if x != y {
             writeln!(out, "  {name}: {x} -> {y}")?;
         }
     }
-    let keys: std::collections::BTreeSet<&String> = ma.metrics.keys().chain(mb.metrics.keys()).collect();
+    let keys: std::collections::BTreeSet<&String> =
+        ma.metrics.keys().chain(mb.metrics.keys()).collect();
     for k in keys {
         let (x, y) = (ma.metrics.get(k), mb.metrics.get(k));
         if x != y {
@@ -269,14 +369,22 @@ fn diff(store: &Store, a: &str, b: &str, out: &mut dyn Write) -> Result<(), CliE
         }
     }
     writeln!(out, "model tensors (max |a-b|):")?;
-    let names: std::collections::BTreeSet<&str> = la.model().names().chain(lb.model().names()).collect();
+    let names: std::collections::BTreeSet<&str> =
+        la.model().names().chain(lb.model().names()).collect();
     for name in names {
         match (la.model().get(name), lb.model().get(name)) {
             (Ok(ta), Ok(tb)) if ta.shape == tb.shape => {
-                let m = ta.data.iter().zip(tb.data).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+                let m = ta
+                    .data
+                    .iter()
+                    .zip(tb.data)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0.0f32, f32::max);
                 writeln!(out, "  {name:<40} {m:.6e}")?;
             }
-            (Ok(ta), Ok(tb)) => writeln!(out, "  {name:<40} shape {:?} -> {:?}", ta.shape, tb.shape)?,
+            (Ok(ta), Ok(tb)) => {
+                writeln!(out, "  {name:<40} shape {:?} -> {:?}", ta.shape, tb.shape)?
+            }
             (Ok(_), Err(_)) => writeln!(out, "  {name:<40} only in {a}")?,
             _ => writeln!(out, "  {name:<40} only in {b}")?,
         }
@@ -289,8 +397,17 @@ pub fn run_keys(args: &KeysArgs, out: &mut dyn Write) -> Result<(), CliError> {
     match &args.command {
         KeysCommand::Generate { out: dir } => {
             let k = signing::generate_keypair(dir)?;
-            writeln!(out, "secret key: {} (mode 0600; keep it off robots and out of git)", k.secret_path.display())?;
-            writeln!(out, "public key: {}\nkey id: {}", k.public_path.display(), k.key_id)?;
+            writeln!(
+                out,
+                "secret key: {} (mode 0600; keep it off robots and out of git)",
+                k.secret_path.display()
+            )?;
+            writeln!(
+                out,
+                "public key: {}\nkey id: {}",
+                k.public_path.display(),
+                k.key_id
+            )?;
         }
     }
     Ok(())

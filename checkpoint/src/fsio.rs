@@ -39,15 +39,23 @@ pub(crate) fn unix_now() -> u64 {
 /// Checks a name used as a directory or file name inside the store: 1..=128 characters of
 /// `[A-Za-z0-9._-]`, not starting with a dot.
 pub(crate) fn check_name(name: &str) -> Result<()> {
-    let bad = |why| Error::InvalidName { name: name.to_string(), why };
+    let bad = |why| Error::InvalidName {
+        name: name.to_string(),
+        why,
+    };
     if name.is_empty() || name.len() > 128 {
         return Err(bad("must be 1 to 128 characters"));
     }
     if name.starts_with('.') {
         return Err(bad("must not start with '.'"));
     }
-    if !name.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'.' || b == b'_' || b == b'-') {
-        return Err(bad("only ASCII letters, digits, '.', '_' and '-' are allowed"));
+    if !name
+        .bytes()
+        .all(|b| b.is_ascii_alphanumeric() || b == b'.' || b == b'_' || b == b'-')
+    {
+        return Err(bad(
+            "only ASCII letters, digits, '.', '_' and '-' are allowed",
+        ));
     }
     Ok(())
 }
@@ -109,7 +117,10 @@ pub(crate) fn write_hashed(path: &Path, chunks: &[&[u8]]) -> Result<FileEntry> {
             h.finalize()
         }
     };
-    Ok(FileEntry { size, sha256: hex::encode(digest) })
+    Ok(FileEntry {
+        size,
+        sha256: hex::encode(digest),
+    })
 }
 
 /// Writes `bytes` to `path` through a temporary sibling, fsyncs it, renames it over `path` and
@@ -152,7 +163,10 @@ pub(crate) fn safetensors_header(
     let mut offset = 0usize;
     for t in tensors {
         if t.name.is_empty() || t.name == "__metadata__" {
-            return Err(bad(t.name, "name must be non-empty and not __metadata__".into()));
+            return Err(bad(
+                t.name,
+                "name must be non-empty and not __metadata__".into(),
+            ));
         }
         let numel = t.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
         if numel != Some(t.data.len()) {
@@ -162,7 +176,8 @@ pub(crate) fn safetensors_header(
             ));
         }
         let end = offset + std::mem::size_of_val(t.data);
-        let info = serde_json::json!({"dtype": "F32", "shape": t.shape, "data_offsets": [offset, end]});
+        let info =
+            serde_json::json!({"dtype": "F32", "shape": t.shape, "data_offsets": [offset, end]});
         if header.insert(t.name.to_string(), info).is_some() {
             return Err(bad(t.name, "duplicate tensor name".into()));
         }
@@ -188,7 +203,11 @@ pub(crate) fn write_safetensors(
     let header = safetensors_header(file, tensors, metadata)?;
     let mut chunks: Vec<&[u8]> = Vec::with_capacity(tensors.len() + 1);
     chunks.push(&header);
-    chunks.extend(tensors.iter().map(|t| bytemuck::cast_slice::<f32, u8>(t.data)));
+    chunks.extend(
+        tensors
+            .iter()
+            .map(|t| bytemuck::cast_slice::<f32, u8>(t.data)),
+    );
     write_hashed(path, &chunks)
 }
 
@@ -197,9 +216,15 @@ pub(crate) fn write_safetensors(
 pub(crate) fn map_file(path: &Path) -> Result<Mmap> {
     let f = File::open(path).map_err(|e| {
         if e.kind() == std::io::ErrorKind::NotFound {
-            Error::MissingFile { path: path.to_path_buf() }
+            Error::MissingFile {
+                path: path.to_path_buf(),
+            }
         } else {
-            Error::Io { op: "open", path: path.to_path_buf(), source: e }
+            Error::Io {
+                op: "open",
+                path: path.to_path_buf(),
+                source: e,
+            }
         }
     })?;
     // SAFETY: the map is read-only and the files mapped are inside committed checkpoint or
@@ -234,18 +259,34 @@ impl TensorFile {
     /// Parses a mapped safetensors file (the caller has verified its digest); every tensor must
     /// be F32 and 4-byte aligned in memory.
     pub(crate) fn parse(path: &Path, map: Mmap) -> Result<TensorFile> {
-        let bad = |why: String| Error::BadSafetensors { path: path.to_path_buf(), why };
-        let (n, meta) = safetensors::SafeTensors::read_metadata(&map).map_err(|e| bad(e.to_string()))?;
+        let bad = |why: String| Error::BadSafetensors {
+            path: path.to_path_buf(),
+            why,
+        };
+        let (n, meta) =
+            safetensors::SafeTensors::read_metadata(&map).map_err(|e| bad(e.to_string()))?;
         let data_start = 8 + n;
         let mut index: Vec<(String, Vec<usize>, usize, usize)> = meta
             .tensors()
             .into_iter()
-            .map(|(name, info)| (name, info.shape.clone(), info.data_offsets.0, info.data_offsets.1))
+            .map(|(name, info)| {
+                (
+                    name,
+                    info.shape.clone(),
+                    info.data_offsets.0,
+                    info.data_offsets.1,
+                )
+            })
             .collect();
         for (name, _, s, _) in &index {
-            let info = meta.info(name).ok_or_else(|| bad(format!("tensor {name:?} vanished")))?;
+            let info = meta
+                .info(name)
+                .ok_or_else(|| bad(format!("tensor {name:?} vanished")))?;
             if info.dtype != safetensors::Dtype::F32 {
-                return Err(bad(format!("tensor {name:?} is {:?}, only F32 is stored", info.dtype)));
+                return Err(bad(format!(
+                    "tensor {name:?} is {:?}, only F32 is stored",
+                    info.dtype
+                )));
             }
             let addr = map.as_ptr() as usize + data_start + s;
             if addr % std::mem::align_of::<f32>() != 0 {
@@ -253,13 +294,24 @@ impl TensorFile {
             }
         }
         index.sort_by_key(|(_, _, s, _)| *s);
-        let by_name = index.iter().enumerate().map(|(i, (n, ..))| (n.clone(), i)).collect();
+        let by_name = index
+            .iter()
+            .enumerate()
+            .map(|(i, (n, ..))| (n.clone(), i))
+            .collect();
         let metadata = meta
             .metadata()
             .as_ref()
             .map(|m| m.iter().map(|(k, v)| (k.clone(), v.clone())).collect())
             .unwrap_or_default();
-        Ok(TensorFile { path: path.to_path_buf(), map, data_start, index, by_name, metadata })
+        Ok(TensorFile {
+            path: path.to_path_buf(),
+            map,
+            data_start,
+            index,
+            by_name,
+            metadata,
+        })
     }
 
     /// The file this was mapped from.
@@ -295,10 +347,11 @@ impl TensorFile {
     fn view(&self, i: usize) -> Result<TensorRef<'_>> {
         let (name, shape, s, e) = &self.index[i];
         let bytes = &self.map[self.data_start + s..self.data_start + e];
-        let data = bytemuck::try_cast_slice::<u8, f32>(bytes).map_err(|err| Error::BadSafetensors {
-            path: self.path.clone(),
-            why: format!("tensor {name:?}: {err}"),
-        })?;
+        let data =
+            bytemuck::try_cast_slice::<u8, f32>(bytes).map_err(|err| Error::BadSafetensors {
+                path: self.path.clone(),
+                why: format!("tensor {name:?}: {err}"),
+            })?;
         Ok(TensorRef { name, shape, data })
     }
 
@@ -306,7 +359,10 @@ impl TensorFile {
     pub fn get(&self, name: &str) -> Result<TensorRef<'_>> {
         match self.by_name.get(name) {
             Some(&i) => self.view(i),
-            None => Err(Error::NoSuchTensor { path: self.path.clone(), name: name.to_string() }),
+            None => Err(Error::NoSuchTensor {
+                path: self.path.clone(),
+                name: name.to_string(),
+            }),
         }
     }
 

@@ -89,23 +89,35 @@ pub struct LoadedPolicy {
 }
 
 fn json_bytes(path: &Path, v: &Value) -> Result<Vec<u8>> {
-    serde_json::to_vec_pretty(v).map_err(|e| Error::BadField { field: path.display().to_string(), why: e.to_string() })
+    serde_json::to_vec_pretty(v).map_err(|e| Error::BadField {
+        field: path.display().to_string(),
+        why: e.to_string(),
+    })
 }
 
 /// Writes a signed policy directory at `out_dir` (which must not exist), atomically: built
 /// under a temporary sibling name, fsynced, signed, renamed into place.
-pub fn export_policy(out_dir: &Path, inputs: &PolicyInputs, key: &SigningKey) -> Result<PolicyManifest> {
+pub fn export_policy(
+    out_dir: &Path,
+    inputs: &PolicyInputs,
+    key: &SigningKey,
+) -> Result<PolicyManifest> {
     if out_dir.exists() {
-        return Err(Error::AlreadyExists { path: out_dir.to_path_buf() });
+        return Err(Error::AlreadyExists {
+            path: out_dir.to_path_buf(),
+        });
     }
     let parent = match out_dir.parent() {
         Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
         _ => PathBuf::from("."),
     };
-    let name = out_dir.file_name().and_then(|n| n.to_str()).ok_or_else(|| Error::InvalidName {
-        name: out_dir.display().to_string(),
-        why: "policy directory needs a UTF-8 final component",
-    })?;
+    let name = out_dir
+        .file_name()
+        .and_then(|n| n.to_str())
+        .ok_or_else(|| Error::InvalidName {
+            name: out_dir.display().to_string(),
+            why: "policy directory needs a UTF-8 final component",
+        })?;
     std::fs::create_dir_all(&parent).map_err(Error::io("create directory", &parent))?;
     let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
     if tmp.exists() {
@@ -138,8 +150,10 @@ pub fn export_policy(out_dir: &Path, inputs: &PolicyInputs, key: &SigningKey) ->
             files,
         };
         let mpath = tmp.join(POLICY_MANIFEST_FILE);
-        let mbytes = serde_json::to_vec_pretty(&manifest)
-            .map_err(|e| Error::BadField { field: "policy manifest".into(), why: e.to_string() })?;
+        let mbytes = serde_json::to_vec_pretty(&manifest).map_err(|e| Error::BadField {
+            field: "policy manifest".into(),
+            why: e.to_string(),
+        })?;
         fsio::write_hashed(&mpath, &[&mbytes])?;
         signing::write_signature_file(&tmp.join(POLICY_SIGNATURE_FILE), &mbytes, key)?;
         fsio::fsync_dir(&tmp)?;
@@ -164,36 +178,70 @@ pub fn load_policy(dir: &Path, key: &VerifyingKey) -> Result<LoadedPolicy> {
     let mpath = dir.join(POLICY_MANIFEST_FILE);
     let mbytes = std::fs::read(&mpath).map_err(|e| {
         if e.kind() == std::io::ErrorKind::NotFound {
-            Error::MissingFile { path: mpath.clone() }
+            Error::MissingFile {
+                path: mpath.clone(),
+            }
         } else {
-            Error::Io { op: "read", path: mpath.clone(), source: e }
+            Error::Io {
+                op: "read",
+                path: mpath.clone(),
+                source: e,
+            }
         }
     })?;
     signing::check_signature_file(&dir.join(POLICY_SIGNATURE_FILE), &mbytes, key)?;
-    let bad = |why: String| Error::BadManifest { path: mpath.clone(), why };
-    let manifest: PolicyManifest = serde_json::from_slice(&mbytes).map_err(|e| bad(e.to_string()))?;
-    if manifest.kind != "joyra-policy" || manifest.format_version == 0 || manifest.format_version > FORMAT_VERSION {
-        return Err(bad(format!("kind {:?} version {} is not a readable policy", manifest.kind, manifest.format_version)));
+    let bad = |why: String| Error::BadManifest {
+        path: mpath.clone(),
+        why,
+    };
+    let manifest: PolicyManifest =
+        serde_json::from_slice(&mbytes).map_err(|e| bad(e.to_string()))?;
+    if manifest.kind != "joyra-policy"
+        || manifest.format_version == 0
+        || manifest.format_version > FORMAT_VERSION
+    {
+        return Err(bad(format!(
+            "kind {:?} version {} is not a readable policy",
+            manifest.kind, manifest.format_version
+        )));
     }
     for name in manifest.files.keys() {
         fsio::check_name(name).map_err(|e| bad(format!("files: {e}")))?;
     }
-    for required in [WEIGHTS_FILE, NORM_STATS_FILE, TOKENIZER_FILE, ACTION_SPACE_FILE, MODEL_CONFIG_FILE] {
+    for required in [
+        WEIGHTS_FILE,
+        NORM_STATS_FILE,
+        TOKENIZER_FILE,
+        ACTION_SPACE_FILE,
+        MODEL_CONFIG_FILE,
+    ] {
         if !manifest.files.contains_key(required) {
             return Err(bad(format!("files does not list {required}")));
         }
     }
     let mut maps = verify_files(dir, &manifest.files, &[WEIGHTS_FILE])?.into_iter();
-    let weights = maps.next().ok_or_else(|| Error::MissingFile { path: dir.join(WEIGHTS_FILE) })?;
+    let weights = maps.next().ok_or_else(|| Error::MissingFile {
+        path: dir.join(WEIGHTS_FILE),
+    })?;
     let read_json = |fname: &str| -> Result<Value> {
         let path = dir.join(fname);
         let bytes = std::fs::read(&path).map_err(Error::io("read", &path))?;
-        let entry = manifest.files.get(fname).ok_or_else(|| Error::MissingFile { path: path.clone() })?;
+        let entry = manifest
+            .files
+            .get(fname)
+            .ok_or_else(|| Error::MissingFile { path: path.clone() })?;
         let actual = fsio::sha256_hex(&bytes);
         if actual != entry.sha256 {
-            return Err(Error::DigestMismatch { path, expected: entry.sha256.clone(), actual });
+            return Err(Error::DigestMismatch {
+                path,
+                expected: entry.sha256.clone(),
+                actual,
+            });
         }
-        serde_json::from_slice(&bytes).map_err(|e| Error::BadManifest { path: dir.join(fname), why: e.to_string() })
+        serde_json::from_slice(&bytes).map_err(|e| Error::BadManifest {
+            path: dir.join(fname),
+            why: e.to_string(),
+        })
     };
     Ok(LoadedPolicy {
         model_config: read_json(MODEL_CONFIG_FILE)?,

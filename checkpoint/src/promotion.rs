@@ -84,7 +84,13 @@ impl Promotions {
         let text = match std::fs::read_to_string(&path) {
             Ok(t) => t,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
-            Err(e) => return Err(Error::Io { op: "read", path, source: e }),
+            Err(e) => {
+                return Err(Error::Io {
+                    op: "read",
+                    path,
+                    source: e,
+                })
+            }
         };
         let complete = text.ends_with('\n');
         let lines: Vec<&str> = text.lines().collect();
@@ -99,7 +105,11 @@ impl Promotions {
                     tracing::warn!(path = %path.display(), "ignoring a torn final history line");
                 }
                 Err(e) => {
-                    return Err(Error::BadHistory { path, line: i + 1, why: e.to_string() });
+                    return Err(Error::BadHistory {
+                        path,
+                        line: i + 1,
+                        why: e.to_string(),
+                    });
                 }
             }
         }
@@ -111,7 +121,9 @@ impl Promotions {
         let mut stack: Vec<(String, String)> = Vec::new();
         for r in history {
             match r.action {
-                PromotionAction::Promote => stack.push((r.checkpoint.clone(), r.manifest_sha256.clone())),
+                PromotionAction::Promote => {
+                    stack.push((r.checkpoint.clone(), r.manifest_sha256.clone()))
+                }
                 PromotionAction::Rollback => {
                     stack.pop();
                 }
@@ -125,12 +137,14 @@ impl Promotions {
     pub fn current(&self, target: &str) -> Result<Option<Pointer>> {
         let history = self.history(target)?;
         let seq = history.last().map(|r| r.seq).unwrap_or(0);
-        Ok(Self::stack(&history).pop().map(|(checkpoint, manifest_sha256)| Pointer {
-            target: target.to_string(),
-            checkpoint,
-            manifest_sha256,
-            seq,
-        }))
+        Ok(Self::stack(&history)
+            .pop()
+            .map(|(checkpoint, manifest_sha256)| Pointer {
+                target: target.to_string(),
+                checkpoint,
+                manifest_sha256,
+                seq,
+            }))
     }
 
     /// Every target with a history.
@@ -138,7 +152,12 @@ impl Promotions {
         let rd = std::fs::read_dir(&self.dir).map_err(Error::io("read directory", &self.dir))?;
         let mut out: Vec<String> = rd
             .flatten()
-            .filter_map(|e| e.file_name().to_str()?.strip_suffix(".jsonl").map(str::to_string))
+            .filter_map(|e| {
+                e.file_name()
+                    .to_str()?
+                    .strip_suffix(".jsonl")
+                    .map(str::to_string)
+            })
             .filter(|t| fsio::check_name(t).is_ok())
             .collect();
         out.sort();
@@ -163,9 +182,17 @@ impl Promotions {
         // Drop a torn final line (a crash mid-append) so that the file stays line-aligned.
         if let Ok(text) = std::fs::read(&path) {
             if !text.is_empty() && !text.ends_with(b"\n") {
-                let keep = text.iter().rposition(|&b| b == b'\n').map(|p| p + 1).unwrap_or(0);
-                let f = std::fs::OpenOptions::new().write(true).open(&path).map_err(Error::io("open", &path))?;
-                f.set_len(keep as u64).map_err(Error::io("truncate torn line", &path))?;
+                let keep = text
+                    .iter()
+                    .rposition(|&b| b == b'\n')
+                    .map(|p| p + 1)
+                    .unwrap_or(0);
+                let f = std::fs::OpenOptions::new()
+                    .write(true)
+                    .open(&path)
+                    .map_err(Error::io("open", &path))?;
+                f.set_len(keep as u64)
+                    .map_err(Error::io("truncate torn line", &path))?;
             }
         }
         let mut line = serde_json::to_vec(record).map_err(|e| Error::Promotion {
@@ -195,7 +222,13 @@ impl Promotions {
     }
 
     /// Makes `checkpoint` (whose manifest digest is `manifest_sha256`) the target's policy.
-    pub fn promote(&self, target: &str, checkpoint: &str, manifest_sha256: &str, reason: &str) -> Result<PromotionRecord> {
+    pub fn promote(
+        &self,
+        target: &str,
+        checkpoint: &str,
+        manifest_sha256: &str,
+        reason: &str,
+    ) -> Result<PromotionRecord> {
         fsio::check_name(target)?;
         fsio::check_name(checkpoint)?;
         if manifest_sha256.len() != 64 || !manifest_sha256.bytes().all(|b| b.is_ascii_hexdigit()) {
@@ -226,12 +259,17 @@ impl Promotions {
         let history = self.history(target)?;
         let mut stack = Self::stack(&history);
         let Some((current, _)) = stack.pop() else {
-            return Err(Error::Promotion { target: target.to_string(), why: "nothing is promoted".into() });
+            return Err(Error::Promotion {
+                target: target.to_string(),
+                why: "nothing is promoted".into(),
+            });
         };
         let Some((back_to, sha)) = stack.pop() else {
             return Err(Error::Promotion {
                 target: target.to_string(),
-                why: format!("{current} is the only checkpoint ever promoted; nothing to roll back to"),
+                why: format!(
+                    "{current} is the only checkpoint ever promoted; nothing to roll back to"
+                ),
             });
         };
         let record = PromotionRecord {

@@ -67,7 +67,10 @@ pub fn generate_keypair(dir: &Path) -> Result<GeneratedKeys> {
     let key = SigningKey::generate(&mut rand::rngs::OsRng);
     let pem = key
         .to_pkcs8_pem(ed25519_dalek::pkcs8::spki::der::pem::LineEnding::LF)
-        .map_err(|e| Error::BadKey { path: secret_path.clone(), why: e.to_string() })?;
+        .map_err(|e| Error::BadKey {
+            path: secret_path.clone(),
+            why: e.to_string(),
+        })?;
     {
         let mut f = std::fs::OpenOptions::new()
             .write(true)
@@ -75,18 +78,26 @@ pub fn generate_keypair(dir: &Path) -> Result<GeneratedKeys> {
             .mode(0o600)
             .open(&secret_path)
             .map_err(Error::io("create", &secret_path))?;
-        f.write_all(pem.as_bytes()).map_err(Error::io("write", &secret_path))?;
+        f.write_all(pem.as_bytes())
+            .map_err(Error::io("write", &secret_path))?;
         f.sync_all().map_err(Error::io("fsync", &secret_path))?;
     }
     let public = key.verifying_key();
     let pub_pem = public
         .to_public_key_pem(ed25519_dalek::pkcs8::spki::der::pem::LineEnding::LF)
-        .map_err(|e| Error::BadKey { path: public_path.clone(), why: e.to_string() })?;
+        .map_err(|e| Error::BadKey {
+            path: public_path.clone(),
+            why: e.to_string(),
+        })?;
     fsio::atomic_replace(&public_path, pub_pem.as_bytes())?;
     fsio::fsync_dir(dir)?;
     let key_id = key_id(&public);
     tracing::info!(key_id, public = %public_path.display(), "generated signing key pair");
-    Ok(GeneratedKeys { secret_path, public_path, key_id })
+    Ok(GeneratedKeys {
+        secret_path,
+        public_path,
+        key_id,
+    })
 }
 
 /// Loads a secret key; refuses a file that group or others can read.
@@ -140,7 +151,11 @@ fn digest_of(bytes: &[u8]) -> [u8; 32] {
 }
 
 /// Signs `manifest_bytes` and writes the signature file at `path` atomically.
-pub(crate) fn write_signature_file(path: &Path, manifest_bytes: &[u8], key: &SigningKey) -> Result<SignatureFile> {
+pub(crate) fn write_signature_file(
+    path: &Path,
+    manifest_bytes: &[u8],
+    key: &SigningKey,
+) -> Result<SignatureFile> {
     let digest = digest_of(manifest_bytes);
     let sig = sign_manifest(key, &digest);
     let file = SignatureFile {
@@ -160,22 +175,43 @@ pub(crate) fn write_signature_file(path: &Path, manifest_bytes: &[u8], key: &Sig
 /// Checks the signature file at `path` against `manifest_bytes` and `key`: refuses a missing
 /// file (unsigned), another key, a digest that is not the manifest's (tampered manifest) and a
 /// signature that does not verify.
-pub fn check_signature_file(path: &Path, manifest_bytes: &[u8], key: &VerifyingKey) -> Result<SignatureFile> {
-    let bad = |why: String| Error::BadSignature { path: path.to_path_buf(), why };
+pub fn check_signature_file(
+    path: &Path,
+    manifest_bytes: &[u8],
+    key: &VerifyingKey,
+) -> Result<SignatureFile> {
+    let bad = |why: String| Error::BadSignature {
+        path: path.to_path_buf(),
+        why,
+    };
     let bytes = match std::fs::read(path) {
         Ok(b) => b,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(Error::Unsigned { path: path.to_path_buf() })
+            return Err(Error::Unsigned {
+                path: path.to_path_buf(),
+            })
         }
-        Err(e) => return Err(Error::Io { op: "read", path: path.to_path_buf(), source: e }),
+        Err(e) => {
+            return Err(Error::Io {
+                op: "read",
+                path: path.to_path_buf(),
+                source: e,
+            })
+        }
     };
     let file: SignatureFile = serde_json::from_slice(&bytes).map_err(|e| bad(e.to_string()))?;
     if file.algorithm != "ed25519" {
-        return Err(bad(format!("algorithm {:?} is not ed25519", file.algorithm)));
+        return Err(bad(format!(
+            "algorithm {:?} is not ed25519",
+            file.algorithm
+        )));
     }
     let expected_id = key_id(key);
     if file.key_id != expected_id {
-        return Err(bad(format!("signed by key {}, the trusted key is {expected_id}", file.key_id)));
+        return Err(bad(format!(
+            "signed by key {}, the trusted key is {expected_id}",
+            file.key_id
+        )));
     }
     let digest = digest_of(manifest_bytes);
     if file.manifest_sha256 != hex::encode(digest) {
@@ -185,7 +221,8 @@ pub fn check_signature_file(path: &Path, manifest_bytes: &[u8], key: &VerifyingK
             hex::encode(digest)
         )));
     }
-    let raw = hex::decode(&file.signature).map_err(|e| bad(format!("signature is not hex: {e}")))?;
+    let raw =
+        hex::decode(&file.signature).map_err(|e| bad(format!("signature is not hex: {e}")))?;
     let sig = Signature::from_slice(&raw).map_err(|e| bad(format!("malformed signature: {e}")))?;
     verify(key, &digest, &sig).map_err(|_| bad("ed25519 verification failed".into()))?;
     Ok(file)

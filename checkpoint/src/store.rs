@@ -157,9 +157,15 @@ impl Loaded {
 fn read_listed(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|e| {
         if e.kind() == std::io::ErrorKind::NotFound {
-            Error::MissingFile { path: path.to_path_buf() }
+            Error::MissingFile {
+                path: path.to_path_buf(),
+            }
         } else {
-            Error::Io { op: "read", path: path.to_path_buf(), source: e }
+            Error::Io {
+                op: "read",
+                path: path.to_path_buf(),
+                source: e,
+            }
         }
     })
 }
@@ -187,9 +193,15 @@ fn check_bytes(path: &Path, entry: &FileEntry, bytes: &[u8]) -> Result<()> {
 fn verify_mapped(path: &Path, entry: &FileEntry) -> Result<memmap2::Mmap> {
     let meta = std::fs::metadata(path).map_err(|e| {
         if e.kind() == std::io::ErrorKind::NotFound {
-            Error::MissingFile { path: path.to_path_buf() }
+            Error::MissingFile {
+                path: path.to_path_buf(),
+            }
         } else {
-            Error::Io { op: "stat", path: path.to_path_buf(), source: e }
+            Error::Io {
+                op: "stat",
+                path: path.to_path_buf(),
+                source: e,
+            }
         }
     })?;
     if meta.len() != entry.size {
@@ -206,7 +218,10 @@ fn verify_mapped(path: &Path, entry: &FileEntry) -> Result<memmap2::Mmap> {
 
 /// Parses and checks a manifest's bytes (version, id, file names).
 fn parse_manifest(path: &Path, bytes: &[u8], dir_name: &str) -> Result<Manifest> {
-    let bad = |why: String| Error::BadManifest { path: path.to_path_buf(), why };
+    let bad = |why: String| Error::BadManifest {
+        path: path.to_path_buf(),
+        why,
+    };
     let m: Manifest = serde_json::from_slice(bytes).map_err(|e| bad(e.to_string()))?;
     if m.format_version == 0 || m.format_version > FORMAT_VERSION {
         return Err(bad(format!(
@@ -215,7 +230,10 @@ fn parse_manifest(path: &Path, bytes: &[u8], dir_name: &str) -> Result<Manifest>
         )));
     }
     if m.id != dir_name {
-        return Err(bad(format!("id {:?} does not match the directory {dir_name:?}", m.id)));
+        return Err(bad(format!(
+            "id {:?} does not match the directory {dir_name:?}",
+            m.id
+        )));
     }
     for required in [MODEL_FILE, OPTIM_FILE] {
         if !m.files.contains_key(required) {
@@ -283,9 +301,16 @@ pub(crate) fn verify_files(
         if let Some(h) = first_handle {
             let first_result = match h {
                 Ok(handle) => handle.join().unwrap_or_else(|_| {
-                    Err(Error::BadManifest { path: dir.to_path_buf(), why: "verifier thread panicked".into() })
+                    Err(Error::BadManifest {
+                        path: dir.to_path_buf(),
+                        why: "verifier thread panicked".into(),
+                    })
                 }),
-                Err(e) => Err(Error::Io { op: "spawn verifier thread", path: dir.to_path_buf(), source: e }),
+                Err(e) => Err(Error::Io {
+                    op: "spawn verifier thread",
+                    path: dir.to_path_buf(),
+                    source: e,
+                }),
             };
             results.push(Some(first_result));
         }
@@ -297,7 +322,11 @@ pub(crate) fn verify_files(
     })?;
     let mut out = Vec::with_capacity(mapped.len());
     for (name, r) in mapped.iter().zip(results) {
-        let map = r.unwrap_or_else(|| Err(Error::MissingFile { path: dir.join(name) }))?;
+        let map = r.unwrap_or_else(|| {
+            Err(Error::MissingFile {
+                path: dir.join(name),
+            })
+        })?;
         out.push(TensorFile::parse(&dir.join(name), map)?);
     }
     Ok(out)
@@ -330,7 +359,10 @@ impl Store {
     fn check_id(id: &str) -> Result<()> {
         fsio::check_name(id)?;
         if RESERVED_IDS.contains(&id) {
-            return Err(Error::InvalidName { name: id.to_string(), why: "reserved by the store" });
+            return Err(Error::InvalidName {
+                name: id.to_string(),
+                why: "reserved by the store",
+            });
         }
         Ok(())
     }
@@ -373,17 +405,26 @@ impl Store {
         Self::check_id(id)?;
         for (k, v) in &fields.metrics {
             if !v.is_finite() {
-                return Err(Error::BadField { field: format!("metrics.{k}"), why: format!("{v} is not finite") });
+                return Err(Error::BadField {
+                    field: format!("metrics.{k}"),
+                    why: format!("{v} is not finite"),
+                });
             }
         }
         let mut seen = BTreeSet::new();
         for (name, _) in extra_files {
             fsio::check_name(name)?;
             if RESERVED_FILES.contains(name) {
-                return Err(Error::InvalidName { name: name.to_string(), why: "reserved file name" });
+                return Err(Error::InvalidName {
+                    name: name.to_string(),
+                    why: "reserved file name",
+                });
             }
             if !seen.insert(*name) {
-                return Err(Error::InvalidName { name: name.to_string(), why: "extra file given twice" });
+                return Err(Error::InvalidName {
+                    name: name.to_string(),
+                    why: "extra file given twice",
+                });
             }
         }
         let dest = self.dir(id);
@@ -403,11 +444,20 @@ impl Store {
         }
         if let Err(e) = std::fs::rename(&tmp, &dest) {
             let _ = std::fs::remove_dir_all(&tmp);
-            return Err(Error::Io { op: "rename into place", path: dest, source: e });
+            return Err(Error::Io {
+                op: "rename into place",
+                path: dest,
+                source: e,
+            });
         }
         fsio::fsync_dir(&self.root)?;
         self.set_latest(id)?;
-        tracing::info!(id, step = fields.step, stage = fields.stage, "checkpoint committed");
+        tracing::info!(
+            id,
+            step = fields.step,
+            stage = fields.stage,
+            "checkpoint committed"
+        );
         Ok(CheckpointId(id.to_string()))
     }
 
@@ -426,10 +476,16 @@ impl Store {
                 ("joyra_checkpoint".to_string(), id.to_string()),
                 ("joyra_kind".to_string(), kind.to_string()),
             ]);
-            files.insert(name.to_string(), fsio::write_safetensors(&tmp.join(name), name, tensors, &meta)?);
+            files.insert(
+                name.to_string(),
+                fsio::write_safetensors(&tmp.join(name), name, tensors, &meta)?,
+            );
         }
         for (name, bytes) in extra_files {
-            files.insert(name.to_string(), fsio::write_hashed(&tmp.join(name), &[bytes])?);
+            files.insert(
+                name.to_string(),
+                fsio::write_hashed(&tmp.join(name), &[bytes])?,
+            );
         }
         let manifest = Manifest::new(id, fields, files, fsio::unix_now());
         let json = serde_json::to_vec_pretty(&manifest).map_err(|e| Error::BadField {
@@ -444,7 +500,10 @@ impl Store {
     pub fn set_latest(&self, id: &str) -> Result<()> {
         Self::check_id(id)?;
         if !self.dir(id).is_dir() {
-            return Err(Error::NotFound { id: id.to_string(), root: self.root.clone() });
+            return Err(Error::NotFound {
+                id: id.to_string(),
+                root: self.root.clone(),
+            });
         }
         fsio::atomic_replace(&self.root.join(LATEST_FILE), format!("{id}\n").as_bytes())
     }
@@ -459,7 +518,11 @@ impl Store {
                 Ok(Some(CheckpointId(id.to_string())))
             }
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(Error::Io { op: "read", path, source: e }),
+            Err(e) => Err(Error::Io {
+                op: "read",
+                path,
+                source: e,
+            }),
         }
     }
 
@@ -467,7 +530,10 @@ impl Store {
         Self::check_id(id)?;
         let dir = self.dir(id);
         if !dir.is_dir() {
-            return Err(Error::NotFound { id: id.to_string(), root: self.root.clone() });
+            return Err(Error::NotFound {
+                id: id.to_string(),
+                root: self.root.clone(),
+            });
         }
         let path = dir.join(MANIFEST_FILE);
         let bytes = read_listed(&path)?;
@@ -478,7 +544,9 @@ impl Store {
         let manifest = parse_manifest(&dir.join(MANIFEST_FILE), bytes, id)?;
         let mut maps = verify_files(&dir, &manifest.files, &[MODEL_FILE, OPTIM_FILE])?.into_iter();
         let (Some(model), Some(optim)) = (maps.next(), maps.next()) else {
-            return Err(Error::MissingFile { path: dir.join(MODEL_FILE) });
+            return Err(Error::MissingFile {
+                path: dir.join(MODEL_FILE),
+            });
         };
         Ok(Loaded {
             id: CheckpointId(id.to_string()),
@@ -554,7 +622,14 @@ impl Store {
                 }
             };
             let total_bytes = manifest.as_ref().map(|m| m.total_bytes()).unwrap_or(0);
-            out.push(Entry { id: CheckpointId(id), manifest, manifest_sha256: sha, total_bytes, signed, validity });
+            out.push(Entry {
+                id: CheckpointId(id),
+                manifest,
+                manifest_sha256: sha,
+                total_bytes,
+                signed,
+                validity,
+            });
         }
         out.sort_by(|a, b| order_key(a).cmp(&order_key(b)));
         Ok(out)
@@ -567,7 +642,9 @@ impl Store {
         if let Some(id) = &latest {
             match self.load(id.as_str()) {
                 Ok(l) => return Ok(Some((id.clone(), l))),
-                Err(e) => tracing::warn!(id = %id, error = %e, "LATEST does not verify; looking for an older one"),
+                Err(e) => {
+                    tracing::warn!(id = %id, error = %e, "LATEST does not verify; looking for an older one")
+                }
             }
         }
         let mut keyed = Vec::new();
@@ -625,7 +702,12 @@ impl Store {
             if best.higher_is_better {
                 scored.reverse();
             }
-            keep.extend(scored.into_iter().take(best.n).map(|(_, id)| id.to_string()));
+            keep.extend(
+                scored
+                    .into_iter()
+                    .take(best.n)
+                    .map(|(_, id)| id.to_string()),
+            );
         }
         if !valid.iter().any(|e| keep.contains(e.id.as_str())) {
             if let Some(newest) = valid.last() {

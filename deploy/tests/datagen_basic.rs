@@ -394,3 +394,28 @@ fn recorded_demos_pass_the_rubric_of_the_pick_and_place_tasks() {
     }
     assert!(failures.is_empty(), "expert failed on {failures:?}");
 }
+
+/// With wrist cameras on, every camera of the G1 is rendered in every frame and described in
+/// the metadata (intrinsics and the true extrinsics of the first frame).
+#[test]
+fn wrist_cameras_are_rendered_and_described() {
+    let dir = tempfile::tempdir().expect("dir");
+    let mut o = opts(Source::Sim, dir.path(), "mouse");
+    o.wrist_cameras = true;
+    let eps = generate_one(Source::Sim, "mouse", Setting::Easy, 0, &o).expect("sim");
+    let g1 = &eps[0].episode;
+    let names: Vec<&str> = g1.meta.cameras.iter().map(|c| c.name.as_str()).collect();
+    assert_eq!(names, vec!["head", "left_wrist", "right_wrist"]);
+    for c in &g1.meta.cameras {
+        assert!(c.fx > 0.0 && c.width == SIZE);
+        let q = c.base_from_camera_rotation_xyzw;
+        let n = (q.iter().map(|x| x * x).sum::<f64>()).sqrt();
+        assert!((n - 1.0).abs() < 1e-9, "unit quaternion: {q:?}");
+    }
+    for f in &g1.frames {
+        assert_eq!(f.images.len(), 3);
+    }
+    // The right wrist camera moves with the arm: its view changes over the demo.
+    let first = &g1.frames[0].images[2].rgb;
+    assert!(g1.frames.iter().any(|f| &f.images[2].rgb != first));
+}

@@ -289,7 +289,7 @@ impl TensorFile {
                 )));
             }
             let addr = map.as_ptr() as usize + data_start + s;
-            if addr % std::mem::align_of::<f32>() != 0 {
+            if addr & (std::mem::align_of::<f32>() - 1) != 0 {
                 return Err(bad(format!("tensor {name:?} is not 4-byte aligned")));
             }
         }

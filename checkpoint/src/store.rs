@@ -631,7 +631,7 @@ impl Store {
                 validity,
             });
         }
-        out.sort_by(|a, b| order_key(a).cmp(&order_key(b)));
+        out.sort_by_key(order_key);
         Ok(out)
     }
 

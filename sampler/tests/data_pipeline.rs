@@ -3,7 +3,6 @@
 mod common;
 
 use joyra_model::action_space::{Embodiment, ACTION_DIM};
-use joyra_model::normalize::Quantity;
 use joyra_sampler::episode::Source;
 use joyra_sampler::index::compute_stats;
 use joyra_sampler::{
@@ -159,7 +158,6 @@ fn stats_match_direct_computation() {
     assert!(stats
         .embodiments
         .contains_key(&Embodiment::SingleArmGripper));
-    let _ = Quantity::State;
 }
 
 fn sampler_for(idx: &DatasetIndex, steps: u64) -> MixtureSampler {
@@ -322,4 +320,50 @@ with open(sys.argv[1], "rb") as f:
     let text = String::from_utf8_lossy(&out.stdout);
     // 15 frames × (2 cameras + state + action + subtask) + instruction + mask.
     assert_eq!(text.trim(), format!("{} 30 1", 15 * 5 + 2));
+}
+
+#[test]
+fn cli_index_and_stats_through_the_library() {
+    use joyra_sampler::cli::{run, DataArgs, DataCommand};
+    let dir = tempfile::tempdir().expect("tempdir");
+    write_dataset(dir.path());
+    run(DataArgs {
+        command: DataCommand::Index {
+            dir: dir.path().to_path_buf(),
+            skip_bad: false,
+        },
+    })
+    .expect("index");
+    assert!(dir
+        .path()
+        .join(joyra_sampler::index::INDEX_CACHE_NAME)
+        .exists());
+    let out = dir.path().join("stats.json");
+    run(DataArgs {
+        command: DataCommand::Stats {
+            dir: dir.path().to_path_buf(),
+            out: Some(out.clone()),
+            skip_bad: false,
+        },
+    })
+    .expect("stats");
+    let text = std::fs::read_to_string(&out).expect("stats file");
+    let stats = joyra_model::normalize::NormStats::from_json(&text).expect("valid stats JSON");
+    assert!(stats.embodiments.contains_key(&Embodiment::G1Gripper));
+    std::fs::write(dir.path().join("zz_bad.mcap"), b"junk").expect("write");
+    let err = run(DataArgs {
+        command: DataCommand::Index {
+            dir: dir.path().to_path_buf(),
+            skip_bad: false,
+        },
+    })
+    .expect_err("bad file");
+    assert!(err.to_string().contains("zz_bad.mcap"), "{err}");
+    run(DataArgs {
+        command: DataCommand::Index {
+            dir: dir.path().to_path_buf(),
+            skip_bad: true,
+        },
+    })
+    .expect("skip-bad");
 }

@@ -36,7 +36,7 @@ fn check(name: &str, store: &mut ParamStore, build: &Build) {
     tape.backward(store, l, &mut grads, &mut |_| {});
     let eps = 1e-3f32;
     let mut worst = 0.0f64;
-    for i in 0..store.len() {
+    for (i, &an) in grads.iter().enumerate() {
         let x = store.flat()[i];
         store.flat_mut()[i] = x + eps;
         let lp = loss_of(&mut tape, store, build);
@@ -44,7 +44,7 @@ fn check(name: &str, store: &mut ParamStore, build: &Build) {
         let lm = loss_of(&mut tape, store, build);
         store.flat_mut()[i] = x;
         let fd = (lp - lm) / (2.0 * eps as f64);
-        let an = grads[i] as f64;
+        let an = an as f64;
         let err = (fd - an).abs();
         worst = worst.max(err);
         assert!(

@@ -1,0 +1,118 @@
+//! Train-step and inference benchmark of the policy (not a test): parameter counts, train-step
+//! ms/step and samples/s for tiny/small/base at stated micro-batch sizes, inference ms per
+//! action chunk (subtask decode from the KV cache + 10 Euler steps, prefix once), and faer GEMM
+//! GFLOP/s at the model's own shapes beside the machine's AVX-512 FMA peak (≈166 GF/s/core,
+//! shared/notes/deps.md). Everything runs on ONE thread (the backend's default).
+//!
+//! Run: `cargo bench -p joyra-model --bench train_step` (add `-- quick` for fewer repeats).
+
+#[path = "../tests/common/mod.rs"]
+mod common;
+
+use joyra_model::backend::{Backend, CpuBackend, View, ViewMut};
+use joyra_model::config::ModelConfig;
+use joyra_model::loss::StageLoss;
+use joyra_model::optim::{AdamW, AdamWConfig};
+use joyra_model::vla::Vla;
+use std::time::Instant;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).expect("finite timings"));
+    v[v.len() / 2]
+}
+
+fn gemm_gflops(m: usize, k: usize, n: usize, reps: usize) -> f64 {
+    let be = CpuBackend::default();
+    let a: Vec<f32> = (0..m * k).map(|i| (i % 7) as f32 * 0.1).collect();
+    let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 * 0.1).collect();
+    let mut c = vec![0.0; m * n];
+    let mut t = Vec::new();
+    for _ in 0..reps {
+        let s = Instant::now();
+        be.gemm(
+            ViewMut::new(&mut c, m, n),
+            View::new(&a, m, k),
+            View::new(&b, k, n),
+            1.0,
+            false,
+        );
+        t.push(s.elapsed().as_secs_f64());
+    }
+    2.0 * (m * k * n) as f64 / median(t) / 1e9
+}
+
+fn main() {
+    let quick = std::env::args().any(|a| a == "quick");
+    println!("joyra-model train_step bench (1 thread, backend cpu-faer, Par::Seq)");
+    let plans: [(&str, usize, usize); 3] = [("tiny", 8, 20), ("small", 8, 5), ("base", 2, 2)];
+    for (name, batch, reps) in plans {
+        let cfg = ModelConfig::named(name).expect("named config");
+        let mut vla = Vla::new(cfg.clone(), 1).expect("valid");
+        let ex: Vec<_> = (0..batch)
+            .map(|i| common::example(&cfg, 10 + i as u64, 1))
+            .collect();
+        let seq = cfg.image_tokens()
+            + ex.iter()
+                .map(|e| e.prefix_tokens.len() + e.target_tokens.len())
+                .sum::<usize>()
+                / batch;
+        let mut g = vec![0.0; vla.param_count()];
+        let mut opt = AdamW::new(AdamWConfig::default(), vla.params().decay_mask());
+        let stage = StageLoss::Stage2 { alpha: 1.0 };
+        vla.loss_and_grad(&ex, &stage, 0, &mut g).expect("valid");
+        let reps = if quick { reps.min(3) } else { reps };
+        let mut t = Vec::new();
+        for s in 0..reps {
+            let st = Instant::now();
+            vla.loss_and_grad(&ex, &stage, s as u64, &mut g)
+                .expect("valid");
+            opt.step(vla.params_mut().flat_mut(), &g).expect("layout");
+            t.push(st.elapsed().as_secs_f64());
+        }
+        let ms = median(t) * 1e3;
+        println!(
+            "{name:>5}: {:>10} params | train step (stage 2, batch {batch}, ~{seq} backbone tokens/example): {ms:8.1} ms/step, {:7.1} samples/s (median of {reps})",
+            vla.param_count(),
+            batch as f64 / ms * 1e3
+        );
+        let e = {
+            let mut e = ex[0].clone();
+            e.target_tokens.truncate(1);
+            e.target_mask.truncate(1);
+            e.expert_visible_targets = 1;
+            e
+        };
+        let n_inf = if quick { 3 } else { 10 };
+        let mut ti = Vec::new();
+        let mut ntok = 0;
+        for s in 0..n_inf {
+            let st = Instant::now();
+            let inf = vla.infer(&e, 8, common::EOS, s).expect("valid");
+            ti.push(st.elapsed().as_secs_f64());
+            ntok = inf.subtask_tokens.len();
+        }
+        println!(
+            "{name:>5}: inference {:8.2} ms/chunk (prefix {} tokens once, {ntok} subtask tokens from the KV cache, {} Euler steps; median of {n_inf})",
+            median(ti) * 1e3,
+            cfg.image_tokens() + e.prefix_tokens.len() + 1,
+            cfg.flow_steps
+        );
+    }
+    println!("GEMM GFLOP/s at the model's shapes (faer, Par::Seq, 1 thread; peak ≈ 166 GF/s/core AVX-512 FMA):");
+    let shapes = [
+        ("small qkv/o   [8·~140, 256]·[256, 256]", 1120, 256, 256),
+        ("small mlp up  [8·~140, 256]·[256, 1024]", 1120, 256, 1024),
+        ("small mlp dn  [8·~140, 1024]·[1024, 256]", 1120, 1024, 256),
+        ("small expert  [8·25, 192]·[192, 768]", 200, 192, 768),
+        ("base qkv/o    [2·~200, 512]·[512, 512]", 400, 512, 512),
+        ("base mlp up   [2·~200, 512]·[512, 2048]", 400, 512, 2048),
+        ("attn scores   [140, 64]·[64, 140]", 140, 64, 140),
+    ];
+    for (label, m, k, n) in shapes {
+        let gf = gemm_gflops(m, k, n, if quick { 5 } else { 20 });
+        println!(
+            "  {label:<44} {gf:7.1} GF/s ({:4.0}% of peak)",
+            gf / 166.0 * 100.0
+        );
+    }
+}

@@ -3,8 +3,19 @@
 //! within a host, zenoh across hosts), so that every rank holds the same parameter bits.
 //!
 //! It must not schedule jobs or own membership decisions: the coordinator does that.
+//!
+//! # Overview
+//! - [`collective`]: the [`collective::Collective`] trait (`all_reduce_sum`, bucketed), the
+//!   fixed-tree algorithm [`collective::RecursiveHalving`] over a [`collective::Link`]
+//!   (iceoryx2, zenoh, hierarchical), [`collective::Local`] for W = 1, and
+//!   [`collective::tree`] (the in-rank tree sum).
+//! - [`rank`]: one training step of one rank; [`train`]: the stage loop with metrics,
+//!   rank-0 checkpoints and resume.
+//! - [`peer`] and the `joyra-allreduce-peer` / `joyra-train-peer` binaries: processes for the
+//!   multi-process tests and the `allreduce` benchmark; [`cli`]: `joyra collective …`.
 #![deny(missing_docs)]
 
+pub mod cli;
 pub mod collective;
 pub mod peer;
 pub mod rank;

@@ -132,6 +132,9 @@ pub struct PeerArgs {
     pub out: PathBuf,
 }
 
+/// Untimed all-reduce calls before each benchmark size.
+pub const WARMUP_CALLS: usize = 3;
+
 /// Exit code for a [`CollectiveError::Timeout`].
 pub const EXIT_TIMEOUT: i32 = 2;
 /// Exit code for a [`CollectiveError::PeerLost`].
@@ -219,10 +222,11 @@ pub fn run(args: &PeerArgs) -> Result<(), PeerError> {
             let mut buf = synthetic_leaf(args.seed, g.rank as u64, len);
             let mut times = Vec::with_capacity(args.iters);
             let mut wait = Vec::with_capacity(args.iters);
-            for i in 0..args.iters + 1 {
+            // Warm-up calls fault in the shared-memory segments and socket buffers.
+            for i in 0..args.iters + WARMUP_CALLS {
                 let t = Instant::now();
                 let stats = coll.all_reduce_sum(&mut buf, deadline)?;
-                if i > 0 {
+                if i >= WARMUP_CALLS {
                     times.push(t.elapsed().as_secs_f64());
                     wait.push(stats.wait.as_secs_f64());
                 }

@@ -8,7 +8,7 @@
 //!
 //! Gradients must never be dropped, so safe overflow is **off** (iceoryx2's default is on)
 //! and the publisher retries until delivered. That cannot block forever: the protocol is in
-//! lockstep per pair, so at most three of a partner's messages are ever unread, below the
+//! lockstep per pair, so at most two of a partner's messages are ever unread (W = 2; a few more at larger W), below the
 //! subscriber buffer of [`SUBSCRIBER_BUFFER`]. Waits poll the partner's node liveness, so a
 //! killed partner gives [`CollectiveError::PeerLost`] (and its stale resources are removed),
 //! a stalled one [`CollectiveError::Timeout`]. This module must not allocate per message
@@ -32,7 +32,7 @@ use ::iceoryx2::service::port_factory::{event, publish_subscribe};
 use super::{partners, tree, CollectiveError, Link, RecvOp, Tag};
 
 /// Subscriber queue depth per directed pair (see the module doc for why it suffices).
-pub const SUBSCRIBER_BUFFER: usize = 8;
+pub const SUBSCRIBER_BUFFER: usize = 4;
 
 /// How often a waiting rank checks whether its partner's process is still alive.
 const LIVENESS_PERIOD: Duration = Duration::from_millis(100);

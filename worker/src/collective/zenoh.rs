@@ -2,12 +2,12 @@
 //!
 //! Each rank's session listens on its own endpoint and connects to the endpoints of its
 //! lower-ranked partners (explicit endpoints; multicast scouting and gossip off, so nothing
-//! outside the group is discovered). A rank subscribes to `joyra/{group}/ar/{rank}/*` and
-//! publishes to each partner on `joyra/{group}/ar/{peer}/{rank}` with congestion control
+//! outside the group is discovered; [`ZenohLink::with_session`] instead rides an existing session, prefix `{prefix}`). A rank subscribes to `{prefix}/ar/{rank}/*` and
+//! publishes to each partner on `{prefix}/ar/{peer}/{rank}` with congestion control
 //! `Block` (reliable, never dropped). A message is a 24-byte header (sender, [`Tag`]) followed
 //! by the segment's f32 values in the host's byte order. Messages that arrive before they are
 //! wanted wait in a small stash. Each rank declares a liveliness token
-//! `joyra/{group}/alive/{rank}`; its deletion (the process or link died) turns a wait into
+//! `{prefix}/alive/{rank}`; its deletion (the process or link died) turns a wait into
 //! [`CollectiveError::PeerLost`]. This module must not wait without a deadline.
 
 use std::collections::HashMap;
@@ -124,18 +124,40 @@ impl ZenohLink {
         let session = ::zenoh::open(config)
             .wait()
             .map_err(|e| err(format!("open session listening on {listen}"), e))?;
-        let key = format!("joyra/{group}/ar/{rank}/*");
+        Self::with_session(
+            session,
+            &format!("joyra/{group}"),
+            rank,
+            partner_ranks,
+            until.saturating_duration_since(Instant::now()),
+        )
+    }
+
+    /// Builds the link on an existing session (for instance the worker's control-plane
+    /// session in router mode, with `prefix` = the coordinator's `Keys::collective(job,
+    /// generation)`), so that no endpoint of its own is needed. Waits at most
+    /// `setup_timeout` for every partner to subscribe.
+    pub fn with_session(
+        session: Session,
+        prefix: &str,
+        rank: usize,
+        partner_ranks: &[usize],
+        setup_timeout: Duration,
+    ) -> Result<Self, CollectiveError> {
+        let until = Instant::now() + setup_timeout;
+        let group = prefix.trim_end_matches('/').to_string();
+        let key = format!("{group}/ar/{rank}/*");
         let subscriber = session
             .declare_subscriber(key.clone())
             .wait()
             .map_err(|e| err(format!("declare subscriber {key}"), e))?;
-        let alive = format!("joyra/{group}/alive/*");
+        let alive = format!("{group}/alive/*");
         let liveliness = session
             .liveliness()
             .declare_subscriber(alive.clone())
             .wait()
             .map_err(|e| err(format!("declare liveliness subscriber {alive}"), e))?;
-        let token_key = format!("joyra/{group}/alive/{rank}");
+        let token_key = format!("{group}/alive/{rank}");
         let token = session
             .liveliness()
             .declare_token(token_key.clone())
@@ -143,7 +165,7 @@ impl ZenohLink {
             .map_err(|e| err(format!("declare token {token_key}"), e))?;
         let mut publishers = HashMap::new();
         for &p in partner_ranks {
-            let k = format!("joyra/{group}/ar/{p}/{rank}");
+            let k = format!("{group}/ar/{p}/{rank}");
             let publisher = session
                 .declare_publisher(k.clone())
                 .congestion_control(CongestionControl::Block)
@@ -178,7 +200,7 @@ impl ZenohLink {
             std::thread::sleep(Duration::from_millis(10));
         }
         Ok(Self {
-            group: group.to_string(),
+            group,
             rank,
             publishers,
             subscriber,
@@ -307,7 +329,7 @@ impl Link for ZenohLink {
                         peer,
                         step,
                         detail: format!(
-                            "zenoh liveliness token joyra/{}/alive/{peer} was dropped (waiting for {tag})",
+                            "zenoh liveliness token {}/alive/{peer} was dropped (waiting for {tag})",
                             self.group
                         ),
                     });

@@ -4,7 +4,8 @@
 //! GFLOP/s at the model's own shapes beside the machine's AVX-512 FMA peak (≈166 GF/s/core,
 //! shared/notes/deps.md). Everything runs on ONE thread (the backend's default).
 //!
-//! Run: `cargo bench -p joyra-model --bench train_step` (add `-- quick` for fewer repeats).
+//! Run: `cargo bench -p joyra-model --bench train_step` (add `-- quick` for fewer repeats,
+//! `-- gemm` for the GEMM table only).
 
 #[path = "../tests/common/mod.rs"]
 mod common;
@@ -44,8 +45,12 @@ fn gemm_gflops(m: usize, k: usize, n: usize, reps: usize) -> f64 {
 fn main() {
     let quick = std::env::args().any(|a| a == "quick");
     println!("joyra-model train_step bench (1 thread, backend cpu-faer, Par::Seq)");
+    let gemm_only = std::env::args().any(|a| a == "gemm");
     let plans: [(&str, usize, usize); 3] = [("tiny", 8, 20), ("small", 8, 5), ("base", 2, 2)];
     for (name, batch, reps) in plans {
+        if gemm_only {
+            break;
+        }
         let cfg = ModelConfig::named(name).expect("named config");
         let mut vla = Vla::new(cfg.clone(), 1).expect("valid");
         let ex: Vec<_> = (0..batch)
@@ -107,6 +112,8 @@ fn main() {
         ("base qkv/o    [2·~200, 512]·[512, 512]", 400, 512, 512),
         ("base mlp up   [2·~200, 512]·[512, 2048]", 400, 512, 2048),
         ("attn scores   [140, 64]·[64, 140]", 140, 64, 140),
+        ("peer: square  [256, 256]·[256, 256]", 256, 256, 256),
+        ("peer: square  [512, 512]·[512, 512]", 512, 512, 512),
     ];
     for (label, m, k, n) in shapes {
         let gf = gemm_gflops(m, k, n, if quick { 5 } else { 20 });

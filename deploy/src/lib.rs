@@ -7,4 +7,7 @@
 
 pub mod cli;
 pub mod datagen;
+pub mod eval;
+pub mod promote;
+pub mod runtime;
 pub mod sim;

@@ -1,0 +1,472 @@
+//! Evaluation on the simulated G1: N seeded trials per task, skipping seeds the scripted
+//! expert fails (as RoboTwin 2.0 does), each trial run through the robot's own control loop
+//! ([`crate::runtime::control::run_episode`]), just not over the network. The result is a
+//! pure function of (policy, tasks, setting, trials, seed, options): trials are spread over
+//! worker threads, each with its own copy of the policy, and gathered back in trial order.
+//!
+//! It must not decide promotions ([`crate::promote`] does) and must not put timing into the
+//! deterministic results (latency goes to a separate summary).
+
+pub mod report;
+
+use std::path::{Path, PathBuf};
+
+use ed25519_dalek::VerifyingKey;
+use joyra_model::action_space::Embodiment;
+use joyra_sampler::episode::{Episode, EpisodeMeta, Source};
+use serde::{Deserialize, Serialize};
+
+use crate::datagen::common::camera_info;
+use crate::runtime::control::{mix_seed, run_episode, ControlError, ControlOptions, PolicySlot};
+use crate::runtime::policy::{Policy, PolicyError};
+use crate::sim::embodiment::{MAX_IMAGE_SIZE, MIN_IMAGE_SIZE};
+use crate::sim::env::{Env, EnvConfig};
+use crate::sim::expert::{self, ExpertOptions};
+use crate::sim::render::Renderer;
+use crate::sim::tasks::{Setting, Task};
+use crate::sim::CONTROL_HZ;
+
+/// Errors of an evaluation; each names the task and seed where it applies.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum EvalError {
+    /// The policy would not load or does not fit.
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+    /// A trial failed to run (not: failed the task).
+    #[error("task {task} seed {seed}: {source}")]
+    Trial {
+        /// The task.
+        task: &'static str,
+        /// The seed.
+        seed: u64,
+        /// Why.
+        #[source]
+        source: ControlError,
+    },
+    /// The scripted expert could not run.
+    #[error("task {task} seed {seed}: expert: {source}")]
+    Expert {
+        /// The task.
+        task: &'static str,
+        /// The seed.
+        seed: u64,
+        /// Why.
+        #[source]
+        source: expert::ExpertError,
+    },
+    /// Too few seeds the expert solves.
+    #[error("task {task}: the expert solved {found} of {tried} seeds, {needed} needed")]
+    TooFewSeeds {
+        /// The task.
+        task: &'static str,
+        /// Seeds solved.
+        found: usize,
+        /// Seeds tried.
+        tried: u64,
+        /// Trials asked for.
+        needed: usize,
+    },
+    /// Bad options.
+    #[error("eval options: {0}")]
+    Options(String),
+    /// Writing an output failed.
+    #[error("write {path}: {why}")]
+    Output {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        why: String,
+    },
+}
+
+/// What to evaluate and how.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvalOptions {
+    /// Tasks, in report order.
+    pub tasks: Vec<Task>,
+    /// Easy or Hard.
+    pub setting: Setting,
+    /// Trials per task (seeds the expert solves).
+    pub trials: usize,
+    /// Base seed: candidate seeds are `seed, seed + 1, …`.
+    pub seed: u64,
+    /// The robot.
+    pub embodiment: Embodiment,
+    /// Cut every trial at this many ticks (None: the task's own budget).
+    pub max_ticks: Option<u64>,
+    /// Actions executed per chunk before re-planning.
+    pub replan_every: usize,
+    /// Worker threads (each loads its own copy of the policy); results do not depend on it.
+    pub jobs: usize,
+    /// Where to write the MCAP recordings (one file per task), if anywhere.
+    pub record_dir: Option<PathBuf>,
+    /// Show a progress bar on stderr.
+    pub progress: bool,
+}
+
+impl EvalOptions {
+    /// The paper's protocol: all six tasks, 20 trials, the G1 with grippers, re-plan every 4.
+    pub fn new(setting: Setting, seed: u64) -> EvalOptions {
+        EvalOptions {
+            tasks: Task::ALL.to_vec(),
+            setting,
+            trials: 20,
+            seed,
+            embodiment: Embodiment::G1Gripper,
+            max_ticks: None,
+            replan_every: 4,
+            jobs: 1,
+            record_dir: None,
+            progress: false,
+        }
+    }
+}
+
+/// One trial's deterministic result.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrialResult {
+    /// The scene seed.
+    pub seed: u64,
+    /// All rubric items done.
+    pub success: bool,
+    /// Rubric score (items done / items).
+    pub score: f64,
+    /// Ticks run.
+    pub ticks: u64,
+    /// Each rubric item's flag.
+    pub rubric: Vec<bool>,
+}
+
+/// One task's results.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TaskResult {
+    /// Task name.
+    pub task: String,
+    /// Seeds skipped because the scripted expert fails them.
+    pub skipped_seeds: Vec<u64>,
+    /// The trials, in seed order.
+    pub trials: Vec<TrialResult>,
+    /// Fraction of trials that succeeded.
+    pub success_rate: f64,
+    /// Mean rubric score.
+    pub mean_score: f64,
+}
+
+/// A whole evaluation's deterministic results (the report's JSON).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalResults {
+    /// The policy's manifest digest.
+    pub policy_digest: String,
+    /// The checkpoint the policy came from.
+    pub source_checkpoint: String,
+    /// `easy` or `hard`.
+    pub setting: String,
+    /// Base seed.
+    pub seed: u64,
+    /// Trials per task.
+    pub trials: usize,
+    /// Embodiment name.
+    pub embodiment: String,
+    /// Tick cap, if any.
+    pub max_ticks: Option<u64>,
+    /// Re-plan interval.
+    pub replan_every: usize,
+    /// Per task.
+    pub tasks: Vec<TaskResult>,
+    /// Mean of the per-task success rates.
+    pub average_success: f64,
+    /// Mean of the per-task mean scores.
+    pub average_score: f64,
+}
+
+/// Timing of an evaluation (not deterministic; kept out of [`EvalResults`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalTiming {
+    /// Ticks run in all.
+    pub ticks: u64,
+    /// Median per-tick latency, microseconds.
+    pub tick_p50_us: u64,
+    /// 99th percentile per-tick latency, microseconds.
+    pub tick_p99_us: u64,
+    /// Wall time of the whole evaluation, seconds.
+    pub wall_s: f64,
+}
+
+/// Seeds `seed, seed + 1, …` the expert solves, `n` of them, and those it fails on the way.
+pub fn expert_seeds(
+    task: Task,
+    setting: Setting,
+    embodiment: Embodiment,
+    seed: u64,
+    n: usize,
+) -> Result<(Vec<u64>, Vec<u64>), EvalError> {
+    let opts = ExpertOptions {
+        record_scenes: false,
+        ..ExpertOptions::default()
+    };
+    let (mut ok, mut failed) = (Vec::new(), Vec::new());
+    let limit = (4 * n as u64).max(8);
+    let mut s = seed;
+    while ok.len() < n && s - seed < limit {
+        let r = expert::rollout(&EnvConfig::new(task, setting, s, embodiment), &opts).map_err(
+            |source| EvalError::Expert {
+                task: task.name(),
+                seed: s,
+                source,
+            },
+        )?;
+        if r.success {
+            ok.push(s);
+        } else {
+            failed.push(s);
+        }
+        s += 1;
+    }
+    if ok.len() < n {
+        return Err(EvalError::TooFewSeeds {
+            task: task.name(),
+            found: ok.len(),
+            tried: s - seed,
+            needed: n,
+        });
+    }
+    Ok((ok, failed))
+}
+
+fn image_side(policy_px: usize) -> u32 {
+    (policy_px as u32).clamp(MIN_IMAGE_SIZE, MAX_IMAGE_SIZE)
+}
+
+/// The env a trial runs in: the policy's image size and camera count.
+pub fn trial_env_config(
+    task: Task,
+    setting: Setting,
+    seed: u64,
+    embodiment: Embodiment,
+    policy: &Policy,
+) -> EnvConfig {
+    let mut c = EnvConfig::new(task, setting, seed, embodiment);
+    c.image_size = image_side(policy.config().image_size);
+    c.wrist_cameras = policy.config().n_cameras > 1;
+    c
+}
+
+/// One trial to run.
+pub(crate) struct Job {
+    pub(crate) task: Task,
+    pub(crate) seed: u64,
+    pub(crate) index: usize,
+}
+
+/// One finished trial.
+pub(crate) struct Done {
+    pub(crate) index: usize,
+    pub(crate) result: TrialResult,
+    pub(crate) latencies: Vec<u64>,
+    pub(crate) episode: Option<Episode>,
+}
+
+fn run_trial(
+    slot: &PolicySlot,
+    job: &Job,
+    opts: &EvalOptions,
+    renderer: &mut Renderer,
+) -> Result<Done, EvalError> {
+    let active = slot.active();
+    let cfg = {
+        let p = active.lock().unwrap_or_else(|e| e.into_inner());
+        trial_env_config(job.task, opts.setting, job.seed, opts.embodiment, &p)
+    };
+    let trial_err = |source| EvalError::Trial {
+        task: job.task.name(),
+        seed: job.seed,
+        source,
+    };
+    let mut env = Env::new(cfg.clone()).map_err(|e| trial_err(ControlError::Sim(e)))?;
+    let copts = ControlOptions {
+        replan_every: opts.replan_every,
+        max_ticks: opts.max_ticks,
+        noise_seed: mix_seed(opts.seed ^ job.seed, job.task as u64 + 1),
+        record: opts.record_dir.is_some(),
+    };
+    let out = run_episode(&mut env, slot, &copts, renderer, &mut |_| {}).map_err(trial_err)?;
+    let episode = opts.record_dir.as_ref().map(|_| {
+        let obs = env.observation();
+        let cameras = obs
+            .cameras
+            .iter()
+            .map(|c| camera_info(c, &c.world_from_camera))
+            .collect();
+        Episode {
+            meta: EpisodeMeta {
+                episode_id: format!(
+                    "eval-{}-{}-{}-{:06}",
+                    cfg.embodiment.name(),
+                    job.task.name(),
+                    opts.setting.name(),
+                    job.seed
+                ),
+                source: Source::Sim,
+                embodiment: cfg.embodiment,
+                task: job.task.name().to_string(),
+                seed: job.seed,
+                setting: opts.setting.name().to_string(),
+                instruction: obs.instruction.clone(),
+                control_hz: CONTROL_HZ,
+                action_mask: cfg.embodiment.mask().to_vec(),
+                cameras,
+            },
+            frames: out.frames.clone(),
+            vqa: Vec::new(),
+        }
+    });
+    Ok(Done {
+        index: job.index,
+        result: TrialResult {
+            seed: job.seed,
+            success: out.success,
+            score: out.score,
+            ticks: out.ticks,
+            rubric: out.rubric.iter().map(|(_, d)| *d).collect(),
+        },
+        latencies: out.latencies_us,
+        episode,
+    })
+}
+
+fn percentile(sorted: &[u64], q: f64) -> u64 {
+    if sorted.is_empty() {
+        return 0;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+/// Runs the evaluation of the policy at `policy_dir` (verified against `key`).
+pub fn evaluate(
+    policy_dir: &Path,
+    key: &VerifyingKey,
+    opts: &EvalOptions,
+) -> Result<(EvalResults, EvalTiming), EvalError> {
+    let t0 = std::time::Instant::now();
+    if opts.trials == 0 || opts.tasks.is_empty() || opts.replan_every == 0 || opts.jobs == 0 {
+        return Err(EvalError::Options(
+            "trials, tasks, replan_every and jobs must be at least 1".into(),
+        ));
+    }
+    let first = Policy::load(policy_dir, key)?;
+    first.check_fits(opts.embodiment)?;
+    let digest = first.digest().to_string();
+    let source = first.source_checkpoint().to_string();
+    // Seeds the expert solves, per task (deterministic, sequential).
+    let mut jobs = Vec::new();
+    let mut skipped = Vec::new();
+    for &task in &opts.tasks {
+        if !expert::supported(task, opts.embodiment) {
+            return Err(EvalError::Options(format!(
+                "task {} needs two arms; embodiment {} has one",
+                task.name(),
+                opts.embodiment.name()
+            )));
+        }
+        let (ok, failed) =
+            expert_seeds(task, opts.setting, opts.embodiment, opts.seed, opts.trials)?;
+        skipped.push(failed);
+        for seed in ok {
+            jobs.push(Job {
+                task,
+                seed,
+                index: jobs.len(),
+            });
+        }
+    }
+    let bar = crate::datagen::common::progress_bar(jobs.len() as u64, opts.progress, "eval");
+    let n_workers = opts.jobs.min(jobs.len()).max(1);
+    let mut slots = vec![PolicySlot::new(first)];
+    for _ in 1..n_workers {
+        slots.push(PolicySlot::new(Policy::load(policy_dir, key)?));
+    }
+    let mut done: Vec<Result<Done, EvalError>> = Vec::new();
+    std::thread::scope(|scope| {
+        let mut handles = Vec::new();
+        for (w, slot) in slots.iter().enumerate() {
+            let mine: Vec<&Job> = jobs.iter().skip(w).step_by(n_workers).collect();
+            let bar = &bar;
+            let h = std::thread::Builder::new()
+                .name(format!("eval-{w}"))
+                .spawn_scoped(scope, move || {
+                    let mut renderer = Renderer::new();
+                    let mut out = Vec::new();
+                    for job in mine {
+                        let r = run_trial(slot, job, opts, &mut renderer);
+                        bar.inc(1);
+                        let stop = r.is_err();
+                        out.push(r);
+                        if stop {
+                            break;
+                        }
+                    }
+                    out
+                });
+            handles.push(h);
+        }
+        for h in handles {
+            match h {
+                Ok(h) => match h.join() {
+                    Ok(v) => done.extend(v),
+                    Err(_) => done.push(Err(EvalError::Options("an eval worker panicked".into()))),
+                },
+                Err(e) => done.push(Err(EvalError::Options(format!("spawn eval worker: {e}")))),
+            }
+        }
+    });
+    bar.finish_and_clear();
+    let mut done: Vec<Done> = done.into_iter().collect::<Result<_, _>>()?;
+    done.sort_by_key(|d| d.index);
+    let mut lat: Vec<u64> = done
+        .iter()
+        .flat_map(|d| d.latencies.iter().copied())
+        .collect();
+    lat.sort_unstable();
+    if let Some(dir) = &opts.record_dir {
+        report::write_recordings(dir, &opts.tasks, &jobs, &done)?;
+    }
+    let mut tasks = Vec::new();
+    for (ti, &task) in opts.tasks.iter().enumerate() {
+        let trials: Vec<TrialResult> = done
+            .iter()
+            .filter(|d| jobs[d.index].task == task)
+            .map(|d| d.result.clone())
+            .collect();
+        let n = trials.len().max(1) as f64;
+        tasks.push(TaskResult {
+            task: task.name().to_string(),
+            skipped_seeds: skipped[ti].clone(),
+            success_rate: trials.iter().filter(|t| t.success).count() as f64 / n,
+            mean_score: trials.iter().map(|t| t.score).sum::<f64>() / n,
+            trials,
+        });
+    }
+    let nt = tasks.len().max(1) as f64;
+    let results = EvalResults {
+        policy_digest: digest,
+        source_checkpoint: source,
+        setting: opts.setting.name().to_string(),
+        seed: opts.seed,
+        trials: opts.trials,
+        embodiment: opts.embodiment.name().to_string(),
+        max_ticks: opts.max_ticks,
+        replan_every: opts.replan_every,
+        average_success: tasks.iter().map(|t| t.success_rate).sum::<f64>() / nt,
+        average_score: tasks.iter().map(|t| t.mean_score).sum::<f64>() / nt,
+        tasks,
+    };
+    let timing = EvalTiming {
+        ticks: lat.len() as u64,
+        tick_p50_us: percentile(&lat, 0.5),
+        tick_p99_us: percentile(&lat, 0.99),
+        wall_s: t0.elapsed().as_secs_f64(),
+    };
+    Ok((results, timing))
+}

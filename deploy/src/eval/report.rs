@@ -1,0 +1,206 @@
+//! The evaluation report: `results.json` (the deterministic [`EvalResults`]), `timing.json`,
+//! `table.md` (the paper's table shape: one column per task plus the average, rows for
+//! success rate and rubric score), `success.svg` (a grouped bar chart, plotters) and the MCAP
+//! recordings of every rollout (the sampler's episode writer, one file per task; they open in
+//! Foxglove).
+//!
+//! It must not run trials; it writes what [`super::evaluate`] returns.
+
+use std::path::{Path, PathBuf};
+
+use joyra_sampler::mcap_io::EpisodeWriter;
+use plotters::prelude::*;
+
+use super::{Done, EvalError, EvalResults, EvalTiming, Job};
+use crate::sim::tasks::Task;
+
+/// Paths of a written report.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReportPaths {
+    /// `results.json`.
+    pub json: PathBuf,
+    /// `timing.json`.
+    pub timing: PathBuf,
+    /// `table.md`.
+    pub table: PathBuf,
+    /// `success.svg`.
+    pub chart: PathBuf,
+}
+
+fn out_err(path: &Path) -> impl Fn(String) -> EvalError + '_ {
+    move |why| EvalError::Output {
+        path: path.to_path_buf(),
+        why,
+    }
+}
+
+/// The paper's display name of a task.
+pub fn display_name(task: &str) -> &str {
+    match task {
+        "headphones" => "Headphones Hanging",
+        "mouse" => "Mouse Picking and Placing",
+        "cup" => "Cup Discarding",
+        "croissant" => "Croissant Toasting",
+        "food_scraps" => "Food Scraps Cleaning",
+        "remedy" => "Remedy Packaging",
+        other => other,
+    }
+}
+
+/// The Markdown table: columns = tasks + Avg., rows = success (%) and rubric score (%).
+pub fn markdown_table(r: &EvalResults) -> String {
+    let mut s = format!(
+        "Policy `{}` (from `{}`), setting **{}**, {} trials per task, seed {}, embodiment {}.\n\n",
+        &r.policy_digest[..r.policy_digest.len().min(12)],
+        r.source_checkpoint,
+        r.setting,
+        r.trials,
+        r.seed,
+        r.embodiment
+    );
+    s.push_str("| Metric |");
+    for t in &r.tasks {
+        s.push_str(&format!(" {} |", display_name(&t.task)));
+    }
+    s.push_str(" Avg. |\n|---|");
+    for _ in &r.tasks {
+        s.push_str("---:|");
+    }
+    s.push_str("---:|\n| Success (%) |");
+    for t in &r.tasks {
+        s.push_str(&format!(" {:.1} |", 100.0 * t.success_rate));
+    }
+    s.push_str(&format!(
+        " **{:.1}** |\n| Score (%) |",
+        100.0 * r.average_success
+    ));
+    for t in &r.tasks {
+        s.push_str(&format!(" {:.1} |", 100.0 * t.mean_score));
+    }
+    s.push_str(&format!(" **{:.1}** |\n", 100.0 * r.average_score));
+    s
+}
+
+/// Draws the grouped bar chart (success and score per task, and the average) as SVG.
+pub fn bar_chart(r: &EvalResults, path: &Path) -> Result<(), EvalError> {
+    let err = out_err(path);
+    let mut labels: Vec<String> = r.tasks.iter().map(|t| t.task.clone()).collect();
+    labels.push("avg".into());
+    let mut success: Vec<f64> = r.tasks.iter().map(|t| 100.0 * t.success_rate).collect();
+    success.push(100.0 * r.average_success);
+    let mut score: Vec<f64> = r.tasks.iter().map(|t| 100.0 * t.mean_score).collect();
+    score.push(100.0 * r.average_score);
+    let n = labels.len();
+    let root = SVGBackend::new(path, (900, 420)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!(
+                "Sim G1, {} setting: success and rubric score (%)",
+                r.setting
+            ),
+            ("sans-serif", 20),
+        )
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(44)
+        .build_cartesian_2d(0f64..n as f64, 0f64..100f64)
+        .map_err(|e| err(e.to_string()))?;
+    let lbl = labels.clone();
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(n * 2 + 1)
+        .x_label_formatter(&move |x| {
+            let i = x.floor() as usize;
+            if (x - x.floor() - 0.5).abs() < 0.26 && i < lbl.len() {
+                lbl[i].clone()
+            } else {
+                String::new()
+            }
+        })
+        .y_desc("%")
+        .draw()
+        .map_err(|e| err(e.to_string()))?;
+    let blue = RGBColor(52, 101, 164);
+    let orange = RGBColor(230, 140, 40);
+    chart
+        .draw_series(success.iter().enumerate().map(|(i, v)| {
+            let x = i as f64;
+            Rectangle::new([(x + 0.12, 0.0), (x + 0.48, *v)], blue.filled())
+        }))
+        .map_err(|e| err(e.to_string()))?
+        .label("success")
+        .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], blue.filled()));
+    chart
+        .draw_series(score.iter().enumerate().map(|(i, v)| {
+            let x = i as f64;
+            Rectangle::new([(x + 0.52, 0.0), (x + 0.88, *v)], orange.filled())
+        }))
+        .map_err(|e| err(e.to_string()))?
+        .label("rubric score")
+        .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], orange.filled()));
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()
+        .map_err(|e| err(e.to_string()))?;
+    root.present().map_err(|e| err(e.to_string()))?;
+    Ok(())
+}
+
+/// Writes `results.json`, `timing.json`, `table.md` and `success.svg` under `dir`.
+pub fn write_report(
+    dir: &Path,
+    results: &EvalResults,
+    timing: &EvalTiming,
+) -> Result<ReportPaths, EvalError> {
+    std::fs::create_dir_all(dir).map_err(|e| out_err(dir)(e.to_string()))?;
+    let paths = ReportPaths {
+        json: dir.join("results.json"),
+        timing: dir.join("timing.json"),
+        table: dir.join("table.md"),
+        chart: dir.join("success.svg"),
+    };
+    let write =
+        |p: &Path, bytes: Vec<u8>| std::fs::write(p, bytes).map_err(|e| out_err(p)(e.to_string()));
+    let json =
+        serde_json::to_vec_pretty(results).map_err(|e| out_err(&paths.json)(e.to_string()))?;
+    write(&paths.json, json)?;
+    let tj =
+        serde_json::to_vec_pretty(timing).map_err(|e| out_err(&paths.timing)(e.to_string()))?;
+    write(&paths.timing, tj)?;
+    write(&paths.table, markdown_table(results).into_bytes())?;
+    bar_chart(results, &paths.chart)?;
+    Ok(paths)
+}
+
+/// The MCAP file of a task's rollouts under `dir`.
+pub fn recording_path(dir: &Path, task: Task) -> PathBuf {
+    dir.join(format!("rollouts-{}.mcap", task.name()))
+}
+
+pub(crate) fn write_recordings(
+    dir: &Path,
+    tasks: &[Task],
+    jobs: &[Job],
+    done: &[Done],
+) -> Result<(), EvalError> {
+    std::fs::create_dir_all(dir).map_err(|e| out_err(dir)(e.to_string()))?;
+    for &task in tasks {
+        let path = recording_path(dir, task);
+        let err = out_err(&path);
+        let mut w = EpisodeWriter::create(&path).map_err(|e| err(e.to_string()))?;
+        for d in done.iter().filter(|d| jobs[d.index].task == task) {
+            if let Some(ep) = &d.episode {
+                if ep.frames.is_empty() {
+                    continue;
+                }
+                w.write_episode(ep).map_err(|e| err(e.to_string()))?;
+            }
+        }
+        w.finish().map_err(|e| err(e.to_string()))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,342 @@
+//! The command lines of the robot side: `joyra eval`, `joyra promote`, `joyra rollback`,
+//! `joyra robot` and `joyra policy init` (clap derive structs plus `run_*` functions the
+//! `joyra` binary calls).
+//!
+//! It must not hold logic of its own beyond parsing and printing.
+
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+use joyra_model::action_space::Embodiment;
+
+use crate::eval::{self, report, EvalOptions, EvalResults};
+use crate::promote::{self, Gate};
+use crate::runtime::robot::{self, PromotionNotice, RobotOptions};
+use crate::sim::tasks::{Setting, Task};
+
+/// Errors of the robot-side commands.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum CliError {
+    /// A bad argument.
+    #[error("{arg}: {why}")]
+    Arg {
+        /// Which.
+        arg: &'static str,
+        /// Why.
+        why: String,
+    },
+    /// Evaluation failed.
+    #[error(transparent)]
+    Eval(#[from] eval::EvalError),
+    /// Promotion failed.
+    #[error(transparent)]
+    Promote(#[from] promote::PromoteError),
+    /// The policy failed.
+    #[error(transparent)]
+    Policy(#[from] crate::runtime::policy::PolicyError),
+    /// A key could not be read.
+    #[error("key: {0}")]
+    Key(#[from] joyra_checkpoint::Error),
+    /// The robot process or the notice failed.
+    #[error("robot: {0}")]
+    Robot(String),
+}
+
+/// Parses `all` or a comma-separated task list.
+pub fn parse_tasks(s: &str) -> Result<Vec<Task>, CliError> {
+    if s == "all" {
+        return Ok(Task::ALL.to_vec());
+    }
+    s.split(',')
+        .map(|t| {
+            crate::datagen::rollout::parse_task(t.trim()).map_err(|e| CliError::Arg {
+                arg: "--tasks",
+                why: e.to_string(),
+            })
+        })
+        .collect()
+}
+
+fn parse_setting(s: &str) -> Result<Setting, CliError> {
+    crate::datagen::rollout::parse_setting(s).map_err(|e| CliError::Arg {
+        arg: "--setting",
+        why: e.to_string(),
+    })
+}
+
+fn parse_embodiment(s: &str) -> Result<Embodiment, CliError> {
+    Embodiment::from_name(s).ok_or_else(|| CliError::Arg {
+        arg: "--embodiment",
+        why: format!("unknown embodiment {s:?}"),
+    })
+}
+
+/// `joyra eval POLICY_DIR --tasks all --setting easy --trials 20 --seed S`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EvalArgs {
+    /// The policy export directory.
+    pub policy: PathBuf,
+    /// Public key (SPKI PEM) the policy must be signed with.
+    #[arg(long)]
+    pub key: PathBuf,
+    /// `all` or a comma-separated list of tasks.
+    #[arg(long, default_value = "all")]
+    pub tasks: String,
+    /// `easy` or `hard`.
+    #[arg(long, default_value = "easy")]
+    pub setting: String,
+    /// Trials per task.
+    #[arg(long, default_value_t = 20)]
+    pub trials: usize,
+    /// Base seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Embodiment.
+    #[arg(long, default_value = "g1_gripper")]
+    pub embodiment: String,
+    /// Cut trials at this many ticks.
+    #[arg(long)]
+    pub max_ticks: Option<u64>,
+    /// Actions executed per chunk before re-planning.
+    #[arg(long, default_value_t = 4)]
+    pub replan_every: usize,
+    /// Worker threads (results do not depend on it).
+    #[arg(long, default_value_t = 1)]
+    pub jobs: usize,
+    /// Report directory.
+    #[arg(long, default_value = "eval-report")]
+    pub out: PathBuf,
+    /// Skip the MCAP recordings.
+    #[arg(long)]
+    pub no_record: bool,
+}
+
+impl EvalArgs {
+    /// The evaluation options these arguments describe.
+    pub fn options(&self) -> Result<EvalOptions, CliError> {
+        let mut o = EvalOptions::new(parse_setting(&self.setting)?, self.seed);
+        o.tasks = parse_tasks(&self.tasks)?;
+        o.trials = self.trials;
+        o.embodiment = parse_embodiment(&self.embodiment)?;
+        o.max_ticks = self.max_ticks;
+        o.replan_every = self.replan_every;
+        o.jobs = self.jobs;
+        o.record_dir = (!self.no_record).then(|| self.out.join("rollouts"));
+        o.progress = true;
+        Ok(o)
+    }
+}
+
+/// Runs `joyra eval`; returns the results and the report paths.
+pub fn run_eval(args: &EvalArgs) -> Result<(EvalResults, report::ReportPaths), CliError> {
+    let key = joyra_checkpoint::signing::load_verifying_key(&args.key)?;
+    let (results, timing) = eval::evaluate(&args.policy, &key, &args.options()?)?;
+    let paths = report::write_report(&args.out, &results, &timing)?;
+    println!("{}", report::markdown_table(&results));
+    println!(
+        "ticks {} · tick latency p50 {} µs p99 {} µs · {:.1} s",
+        timing.ticks, timing.tick_p50_us, timing.tick_p99_us, timing.wall_s
+    );
+    println!(
+        "report: {} {} {}",
+        paths.json.display(),
+        paths.table.display(),
+        paths.chart.display()
+    );
+    Ok((results, paths))
+}
+
+/// `joyra promote POLICY_DIR --robot NAME`: evaluate, gate, promote, notify.
+#[derive(Debug, Clone, clap::Args)]
+pub struct PromoteArgs {
+    /// The evaluation to run (policy, key, tasks, …).
+    #[command(flatten)]
+    pub eval: EvalArgs,
+    /// The robot target.
+    #[arg(long)]
+    pub robot: String,
+    /// Promotions directory.
+    #[arg(long, default_value = "promotions")]
+    pub promotions: PathBuf,
+    /// Minimum average success, 0–1.
+    #[arg(long, default_value_t = 0.0)]
+    pub min_success: f64,
+    /// Margin over the promoted policy's average success, 0–1.
+    #[arg(long, default_value_t = 0.0)]
+    pub beat_promoted_by: f64,
+    /// Endpoint of a running robot runtime to notify (e.g. `tcp/127.0.0.1:7447`).
+    #[arg(long)]
+    pub notify: Option<String>,
+}
+
+/// Runs `joyra promote`; returns whether it passed.
+pub fn run_promote(args: &PromoteArgs) -> Result<bool, CliError> {
+    let (results, _) = run_eval(&args.eval)?;
+    let gate = Gate {
+        min_success: args.min_success,
+        beat_promoted_by: args.beat_promoted_by,
+    };
+    let (decision, record) = promote::promote(
+        &args.promotions,
+        &args.robot,
+        &args.eval.policy,
+        &results,
+        &gate,
+    )?;
+    println!(
+        "{}: {}",
+        if decision.passed {
+            "PROMOTED"
+        } else {
+            "REFUSED"
+        },
+        decision.reason
+    );
+    if let (Some(_), Some(ep)) = (record, &args.notify) {
+        notify_promote(&args.robot, ep, &args.eval.policy)?;
+    }
+    Ok(decision.passed)
+}
+
+/// Tells the robot at `endpoint` to load the policy at `dir`.
+pub fn notify_promote(robot: &str, endpoint: &str, dir: &std::path::Path) -> Result<(), CliError> {
+    let mpath = dir.join(joyra_checkpoint::policy::POLICY_MANIFEST_FILE);
+    let bytes =
+        std::fs::read(&mpath).map_err(|e| CliError::Robot(format!("{}: {e}", mpath.display())))?;
+    use sha2::Digest;
+    let notice = PromotionNotice::Promote {
+        digest: hex::encode(sha2::Sha256::digest(&bytes)),
+        manifest_bytes: bytes.len() as u64,
+        path: std::fs::canonicalize(dir).unwrap_or_else(|_| dir.to_path_buf()),
+    };
+    robot::send_notice(robot, endpoint, &notice).map_err(CliError::Robot)
+}
+
+/// `joyra rollback --robot NAME`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RollbackArgs {
+    /// The robot target.
+    #[arg(long)]
+    pub robot: String,
+    /// Promotions directory.
+    #[arg(long, default_value = "promotions")]
+    pub promotions: PathBuf,
+    /// Why.
+    #[arg(long, default_value = "operator rollback")]
+    pub reason: String,
+    /// Endpoint of a running robot runtime to notify.
+    #[arg(long)]
+    pub notify: Option<String>,
+}
+
+/// Runs `joyra rollback`.
+pub fn run_rollback(args: &RollbackArgs) -> Result<(), CliError> {
+    let r = promote::rollback(&args.promotions, &args.robot, &args.reason)?;
+    println!("{} now runs {} (seq {})", r.target, r.checkpoint, r.seq);
+    if let Some(ep) = &args.notify {
+        robot::send_notice(&args.robot, ep, &PromotionNotice::Rollback).map_err(CliError::Robot)?;
+    }
+    Ok(())
+}
+
+/// `joyra robot --sim g1 --name NAME --policy DIR --key PUB`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RobotArgs {
+    /// The simulated robot (`g1`).
+    #[arg(long, default_value = "g1")]
+    pub sim: String,
+    /// The robot's name.
+    #[arg(long)]
+    pub name: String,
+    /// Endpoint to listen on.
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    pub listen: String,
+    /// The policy to start with.
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// Public key promotions must be signed with.
+    #[arg(long)]
+    pub key: PathBuf,
+    /// The task to run.
+    #[arg(long, default_value = "mouse")]
+    pub task: String,
+    /// `easy` or `hard`.
+    #[arg(long, default_value = "easy")]
+    pub setting: String,
+    /// Re-plan interval.
+    #[arg(long, default_value_t = 4)]
+    pub replan_every: usize,
+    /// Stop after this many episodes.
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    /// Cut each episode at this many ticks.
+    #[arg(long)]
+    pub max_ticks: Option<u64>,
+    /// Run as fast as possible instead of at the control rate.
+    #[arg(long)]
+    pub fast: bool,
+}
+
+/// Runs `joyra robot` until its episodes are done (or forever).
+pub fn run_robot(args: &RobotArgs) -> Result<(), CliError> {
+    if args.sim != "g1" {
+        return Err(CliError::Arg {
+            arg: "--sim",
+            why: format!("{:?}: only `g1` is simulated", args.sim),
+        });
+    }
+    let opts = RobotOptions {
+        name: args.name.clone(),
+        listen: args.listen.clone(),
+        policy: args.policy.clone(),
+        key: joyra_checkpoint::signing::load_verifying_key(&args.key)?,
+        embodiment: Embodiment::G1Gripper,
+        task: crate::datagen::rollout::parse_task(&args.task).map_err(|e| CliError::Arg {
+            arg: "--task",
+            why: e.to_string(),
+        })?,
+        setting: parse_setting(&args.setting)?,
+        replan_every: args.replan_every,
+        episodes: args.episodes,
+        max_ticks: args.max_ticks,
+        realtime: !args.fast,
+    };
+    let r = robot::run_robot(&opts, Arc::new(AtomicBool::new(false))).map_err(CliError::Robot)?;
+    println!(
+        "ticks {} late {} swaps {} running {}",
+        r.ticks, r.late_ticks, r.swaps, r.digest
+    );
+    Ok(())
+}
+
+/// `joyra policy-init OUT --key-dir DIR`: a signed export of a freshly initialised policy.
+#[derive(Debug, Clone, clap::Args)]
+pub struct PolicyInitArgs {
+    /// Output directory (must not exist).
+    pub out: PathBuf,
+    /// Private key (PKCS#8 PEM) to sign with.
+    #[arg(long)]
+    pub signing_key: PathBuf,
+    /// Model config name.
+    #[arg(long, default_value = "tiny")]
+    pub config: String,
+    /// Init seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// Runs `joyra policy-init`.
+pub fn run_policy_init(args: &PolicyInitArgs) -> Result<String, CliError> {
+    let key = joyra_checkpoint::signing::load_signing_key(&args.signing_key)?;
+    let d = crate::runtime::initial_policy(
+        &args.out,
+        &args.config,
+        args.seed,
+        &[Embodiment::G1Gripper, Embodiment::G1Dexterous],
+        &key,
+    )?;
+    println!("{} {}", args.out.display(), d);
+    Ok(d)
+}

@@ -1,0 +1,350 @@
+//! The control loop the robot runtime and evaluation share: at each tick of the sim's control
+//! rate, cameras + state → policy → action chunk, executed `replan_every` steps and then
+//! re-planned (openpi's chunk broker), each action → QP IK → the robot (inside
+//! [`Env::step`]); per-tick latency recorded. Policies are swapped only at a tick boundary
+//! through a [`PolicySlot`], so a swap never costs a tick.
+//!
+//! It must not verify or load policies (that is [`super::policy`] and the loader thread) nor
+//! pace itself to wall-clock time (the robot process does that in its tick hook; evaluation
+//! runs as fast as it can).
+
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::Instant;
+
+use joyra_model::action_space::ACTION_DIM;
+use joyra_model::tokens::ImageInput;
+use joyra_sampler::episode::{Frame, Image};
+
+use super::policy::{Policy, PolicyError, PolicyObservation};
+use crate::sim::env::{Env, SimError};
+use crate::sim::render::Renderer;
+use crate::sim::CONTROL_HZ;
+
+/// Errors of a control loop run.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ControlError {
+    /// The policy failed at a tick.
+    #[error("tick {tick}: policy {digest}: {source}")]
+    Policy {
+        /// The tick.
+        tick: u64,
+        /// The policy that failed.
+        digest: String,
+        /// Why.
+        #[source]
+        source: PolicyError,
+    },
+    /// The world refused an action.
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    /// The options are unusable.
+    #[error("control options: {0}")]
+    Options(String),
+}
+
+/// A shared policy: the control loop locks it once per re-plan.
+pub type SharedPolicy = Arc<Mutex<Policy>>;
+
+fn lock(p: &SharedPolicy) -> MutexGuard<'_, Policy> {
+    // A panic while holding the policy leaves it as it was before the call (inference only
+    // reads the weights), so a poisoned lock is still usable.
+    p.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+enum Pending {
+    Swap(SharedPolicy),
+    Rollback,
+}
+
+struct SlotState {
+    active: SharedPolicy,
+    digest: String,
+    /// Policies run before the active one, most recent last.
+    history: Vec<(SharedPolicy, String)>,
+    pending: Option<Pending>,
+    swaps: u64,
+}
+
+/// The robot's current policy and what waits to replace it. Loader threads [`stage`] a
+/// verified policy; the control loop applies it at the next tick boundary
+/// ([`PolicySlot::at_tick_boundary`]).
+///
+/// [`stage`]: PolicySlot::stage
+pub struct PolicySlot {
+    state: Mutex<SlotState>,
+}
+
+impl std::fmt::Debug for PolicySlot {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PolicySlot")
+            .field("active", &self.active_digest())
+            .finish()
+    }
+}
+
+impl PolicySlot {
+    /// A slot running `policy`.
+    pub fn new(policy: Policy) -> PolicySlot {
+        let digest = policy.digest().to_string();
+        PolicySlot {
+            state: Mutex::new(SlotState {
+                active: Arc::new(Mutex::new(policy)),
+                digest,
+                history: Vec::new(),
+                pending: None,
+                swaps: 0,
+            }),
+        }
+    }
+
+    fn st(&self) -> MutexGuard<'_, SlotState> {
+        // Every critical section below only moves Arcs; a poisoned lock holds a consistent state.
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Queues `policy` to become active at the next tick boundary (replacing anything queued).
+    pub fn stage(&self, policy: Policy) {
+        self.st().pending = Some(Pending::Swap(Arc::new(Mutex::new(policy))));
+    }
+
+    /// Queues a return to the previous policy; false when there is none.
+    pub fn stage_rollback(&self) -> bool {
+        let mut s = self.st();
+        if s.history.is_empty() {
+            return false;
+        }
+        s.pending = Some(Pending::Rollback);
+        true
+    }
+
+    /// Applies what is queued; returns the new active digest when it changed. Called by the
+    /// control loop between two ticks.
+    pub fn at_tick_boundary(&self) -> Option<String> {
+        let mut s = self.st();
+        match s.pending.take()? {
+            Pending::Swap(p) => {
+                let digest = lock(&p).digest().to_string();
+                let old = std::mem::replace(&mut s.active, p);
+                let old_digest = std::mem::replace(&mut s.digest, digest.clone());
+                s.history.push((old, old_digest));
+                s.swaps += 1;
+                Some(digest)
+            }
+            Pending::Rollback => {
+                let (p, d) = s.history.pop()?;
+                s.active = p;
+                s.digest = d.clone();
+                s.swaps += 1;
+                Some(d)
+            }
+        }
+    }
+
+    /// The active policy.
+    pub fn active(&self) -> SharedPolicy {
+        self.st().active.clone()
+    }
+
+    /// The active policy's digest.
+    pub fn active_digest(&self) -> String {
+        self.st().digest.clone()
+    }
+
+    /// Swaps applied so far (promotions and rollbacks).
+    pub fn swaps(&self) -> u64 {
+        self.st().swaps
+    }
+}
+
+/// How the loop runs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ControlOptions {
+    /// Execute this many actions of each chunk, then re-plan (1 ..= horizon; larger values are
+    /// cut to the chunk's length).
+    pub replan_every: usize,
+    /// Stop after this many ticks even if the task's budget is larger.
+    pub max_ticks: Option<u64>,
+    /// Base seed of the flow's noise; re-plan `r` uses `mix(noise_seed, r)`.
+    pub noise_seed: u64,
+    /// Keep every tick's rendered images, state, action and subtask (for MCAP).
+    pub record: bool,
+}
+
+impl Default for ControlOptions {
+    fn default() -> Self {
+        ControlOptions {
+            replan_every: 4,
+            max_ticks: None,
+            noise_seed: 0,
+            record: false,
+        }
+    }
+}
+
+/// What the loop reports to its hook after every tick.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TickInfo {
+    /// The tick just executed.
+    pub tick: u64,
+    /// Digest of the policy that produced its action.
+    pub digest: String,
+    /// Whether this tick re-planned.
+    pub replanned: bool,
+    /// Wall time of the tick (render, inference if any, IK, world), microseconds.
+    pub latency_us: u64,
+}
+
+/// How an episode ended.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeOutcome {
+    /// All rubric items done.
+    pub success: bool,
+    /// Items done / items.
+    pub score: f64,
+    /// Each rubric item and its flag.
+    pub rubric: Vec<(String, bool)>,
+    /// Ticks executed.
+    pub ticks: u64,
+    /// Inferences made.
+    pub replans: u64,
+    /// Per-tick latency, microseconds (not part of any deterministic result).
+    pub latencies_us: Vec<u64>,
+    /// Every tick, when recording.
+    pub frames: Vec<Frame>,
+}
+
+/// SplitMix64 step: the seed of re-plan `r` from a base seed.
+pub fn mix_seed(base: u64, r: u64) -> u64 {
+    let mut z = base ^ r.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Runs one episode of `env` under the slot's policy until the task is done or out of ticks.
+/// `hook` sees every tick (the robot paces and publishes there). The outcome is a pure
+/// function of (env config, policies, options) as long as the slot does not change.
+pub fn run_episode(
+    env: &mut Env,
+    slot: &PolicySlot,
+    opts: &ControlOptions,
+    renderer: &mut Renderer,
+    hook: &mut dyn FnMut(&TickInfo),
+) -> Result<EpisodeOutcome, ControlError> {
+    if opts.replan_every == 0 {
+        return Err(ControlError::Options(
+            "replan_every must be at least 1".into(),
+        ));
+    }
+    let embodiment = env.config().embodiment;
+    let budget = env.config().task.max_ticks();
+    let max_ticks = opts.max_ticks.map_or(budget, |m| m.min(budget));
+    let mut queue: Vec<[f32; ACTION_DIM]> = Vec::new();
+    let mut next = 0usize;
+    let mut executed = 0usize;
+    let mut subtask = String::new();
+    let mut replans = 0u64;
+    let mut latencies = Vec::new();
+    let mut frames = Vec::new();
+    let mut rgb: Vec<Vec<u8>> = Vec::new();
+    let mut policy = slot.active();
+    let mut digest = slot.active_digest();
+    while env.tick() < max_ticks {
+        let t0 = Instant::now();
+        if let Some(d) = slot.at_tick_boundary() {
+            policy = slot.active();
+            digest = d;
+            // A new policy plans from this tick on; the old chunk is dropped.
+            queue.clear();
+        }
+        let tick = env.tick();
+        let replan = next >= queue.len() || executed >= opts.replan_every;
+        let obs = env.observation();
+        if replan || opts.record {
+            rgb.resize_with(obs.cameras.len(), Vec::new);
+            for (cam, buf) in obs.cameras.iter().zip(rgb.iter_mut()) {
+                renderer.render_into(&obs.scene, cam, buf);
+            }
+        }
+        if replan {
+            let images: Vec<ImageInput> = obs
+                .cameras
+                .iter()
+                .zip(&rgb)
+                .map(|(c, b)| ImageInput {
+                    width: c.width,
+                    height: c.height,
+                    rgb: b,
+                })
+                .collect();
+            let pobs = PolicyObservation {
+                images: &images,
+                state: &obs.state,
+                instruction: &obs.instruction,
+            };
+            let out = lock(&policy)
+                .act(&pobs, embodiment, mix_seed(opts.noise_seed, replans))
+                .map_err(|source| ControlError::Policy {
+                    tick,
+                    digest: digest.clone(),
+                    source,
+                })?;
+            if out.actions.is_empty() {
+                return Err(ControlError::Policy {
+                    tick,
+                    digest: digest.clone(),
+                    source: PolicyError::Observation("the policy returned an empty chunk".into()),
+                });
+            }
+            queue = out.actions;
+            subtask = out.subtask;
+            next = 0;
+            executed = 0;
+            replans += 1;
+        }
+        let action = queue[next];
+        next += 1;
+        executed += 1;
+        let result = env.step(&action)?;
+        let latency_us = t0.elapsed().as_micros() as u64;
+        latencies.push(latency_us);
+        if opts.record {
+            frames.push(Frame {
+                timestamp_ns: (tick as f64 * 1e9 / CONTROL_HZ).round() as u64,
+                images: obs
+                    .cameras
+                    .iter()
+                    .zip(&rgb)
+                    .map(|(c, b)| Image {
+                        camera: c.name.clone(),
+                        width: c.width,
+                        height: c.height,
+                        rgb: b.clone(),
+                    })
+                    .collect(),
+                state: obs.state.to_vec(),
+                action: action.to_vec(),
+                subtask: subtask.clone(),
+            });
+        }
+        hook(&TickInfo {
+            tick,
+            digest: digest.clone(),
+            replanned: replan,
+            latency_us,
+        });
+        if result.done {
+            break;
+        }
+    }
+    Ok(EpisodeOutcome {
+        success: env.success(),
+        score: env.rubric_score(),
+        rubric: env.rubric(),
+        ticks: env.tick(),
+        replans,
+        latencies_us: latencies,
+        frames,
+    })
+}

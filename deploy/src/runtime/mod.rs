@@ -1,0 +1,84 @@
+//! The robot runtime: the policy wrapper ([`policy`]), the control loop shared by the robot and
+//! evaluation ([`control`]), the robot process on zenoh that receives, verifies and hot-swaps
+//! promoted policies ([`robot`]), and the CLI of `joyra robot | eval | promote | rollback`
+//! ([`cli`]).
+//!
+//! It must not pull in the training loop (no worker, no coordinator) and must never run a
+//! policy that did not verify.
+//!
+//! # Overview
+//! - [`policy::Policy::load`]`(dir, &key)` verifies and loads a policy export;
+//!   [`policy::Policy::act`] maps an observation to a denormalised chunk.
+//! - [`control::PolicySlot`] holds the active policy; [`control::run_episode`] is the loop.
+//! - [`initial_policy`] writes a signed export of a freshly initialised model (tests, and the
+//!   quickstart's baseline).
+
+pub mod cli;
+pub mod control;
+pub mod policy;
+pub mod robot;
+
+use std::path::Path;
+
+use ed25519_dalek::SigningKey;
+use joyra_model::action_space::{Embodiment, ACTION_DIM};
+use joyra_model::config::ModelConfig;
+use joyra_model::normalize::{EmbodimentStats, NormStats};
+use joyra_model::tokens::{
+    FastConfig, FastTokenizer, LocationTokenizer, TextTokenizer, Tokenizers,
+};
+use joyra_model::vla::Vla;
+
+use policy::{export_vla, ActionSpaceSpec, ExportParts, PolicyError};
+
+/// Tokenizers with no learned merges (bytes-only text, 32 location bins, a FAST tokenizer fit
+/// on zero chunks) for a policy of `horizon` steps.
+pub fn plain_tokenizers(horizon: usize) -> Result<Tokenizers, PolicyError> {
+    let fast_cfg = FastConfig {
+        horizon,
+        action_dim: ACTION_DIM,
+        scale: 10.0,
+        vocab_size: 64,
+    };
+    let zeros = vec![0.0f32; horizon * ACTION_DIM];
+    let fast = FastTokenizer::train(std::iter::once(&zeros[..]), fast_cfg)?;
+    Ok(Tokenizers::new(
+        TextTokenizer::bytes_only(),
+        LocationTokenizer::new(32)?,
+        fast,
+    ))
+}
+
+/// Writes a signed export of a freshly initialised policy (`config` by name, `seed`) for the
+/// G1 embodiments with identity normalisation at `out_dir`; returns its digest. This is the
+/// untrained baseline, not a trained policy.
+pub fn initial_policy(
+    out_dir: &Path,
+    config: &str,
+    seed: u64,
+    embodiments: &[Embodiment],
+    key: &SigningKey,
+) -> Result<String, PolicyError> {
+    let base = ModelConfig::named(config)?;
+    let tokenizers = plain_tokenizers(base.horizon)?;
+    let cfg = base.with_vocab_size(tokenizers.vocab_size());
+    let vla = Vla::new(cfg, seed)?;
+    let mut norm = NormStats::new();
+    for &e in embodiments {
+        norm.insert(e, EmbodimentStats::default());
+    }
+    let spec = ActionSpaceSpec::unified(embodiments);
+    let source = format!("init-{config}-{seed}");
+    export_vla(
+        out_dir,
+        &vla,
+        &ExportParts {
+            norm: &norm,
+            tokenizers: &tokenizers,
+            action_space: &spec,
+            source_checkpoint: &source,
+            source_manifest_sha256: &"0".repeat(64),
+        },
+        key,
+    )
+}

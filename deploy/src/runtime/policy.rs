@@ -1,0 +1,387 @@
+//! The policy wrapper: a verified policy export (weights, normalisation statistics, tokenizers,
+//! action-space spec, model config) turned into something a robot can call — observation
+//! (rendered cameras + unified state + instruction) → [`Example`] → [`Vla::infer`] (subtask
+//! text + action chunk) → denormalised unified actions.
+//!
+//! It must not load anything that did not verify (size, digest, ed25519 signature: the
+//! checkpoint crate's [`load_policy`]) nor run a policy whose action space does not fit the
+//! robot's embodiment.
+
+use std::path::Path;
+
+use ed25519_dalek::{SigningKey, VerifyingKey};
+use joyra_checkpoint::policy::{load_policy, PolicyInputs};
+use joyra_checkpoint::{export_policy, TensorRef};
+use joyra_model::action_space::{Embodiment, ACTION_DIM};
+use joyra_model::batch::Example;
+use joyra_model::config::ModelConfig;
+use joyra_model::normalize::{NormStats, Quantity};
+use joyra_model::tokens::{ExampleInput, ExampleLimits, ImageInput, Tokenizers};
+use joyra_model::vla::Vla;
+use serde::{Deserialize, Serialize};
+
+/// Errors of loading or running a policy; each names what and where.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum PolicyError {
+    /// The export did not verify or could not be read (unsigned, tampered, missing file).
+    #[error("policy {dir}: {source}")]
+    Verify {
+        /// The policy directory.
+        dir: String,
+        /// What the checkpoint crate refused.
+        #[source]
+        source: joyra_checkpoint::Error,
+    },
+    /// A JSON part of the export does not parse as what it must be.
+    #[error("policy {dir}: {part} is not valid: {why}")]
+    Part {
+        /// The policy directory.
+        dir: String,
+        /// Which part (`model_config.json`, …).
+        part: &'static str,
+        /// Why.
+        why: String,
+    },
+    /// The policy's action space does not fit the robot.
+    #[error("policy {digest}: action space does not fit embodiment `{embodiment}`: {why}")]
+    Mismatch {
+        /// The policy's manifest digest.
+        digest: String,
+        /// The robot's embodiment.
+        embodiment: &'static str,
+        /// Why.
+        why: String,
+    },
+    /// The observation does not fit the policy (camera count, image bytes, state).
+    #[error("observation: {0}")]
+    Observation(String),
+    /// The model refused the example or produced a non-finite action.
+    #[error("model: {0}")]
+    Model(#[from] joyra_model::error::ModelError),
+    /// Normalisation failed (an embodiment without statistics).
+    #[error("normalisation: {0}")]
+    Norm(#[from] joyra_model::normalize::NormError),
+    /// The tokenizers refused the observation.
+    #[error("tokens: {0}")]
+    Tokens(#[from] joyra_model::tokens::TokenError),
+}
+
+/// `action_space.json` of a policy export: which unified layout and embodiments it was
+/// trained for.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActionSpaceSpec {
+    /// Width of the unified action vector (must be [`ACTION_DIM`]).
+    pub action_dim: usize,
+    /// Embodiments the policy may drive.
+    pub embodiments: Vec<Embodiment>,
+    /// Control rate the chunks were trained at, Hz.
+    pub control_hz: f64,
+}
+
+impl ActionSpaceSpec {
+    /// The spec of a policy for `embodiments` in the unified layout at the sim's rate.
+    pub fn unified(embodiments: &[Embodiment]) -> ActionSpaceSpec {
+        ActionSpaceSpec {
+            action_dim: ACTION_DIM,
+            embodiments: embodiments.to_vec(),
+            control_hz: crate::sim::CONTROL_HZ,
+        }
+    }
+
+    /// Why this spec cannot drive `embodiment` at `control_hz`, or `None` when it fits.
+    pub fn misfit(&self, embodiment: Embodiment, control_hz: f64) -> Option<String> {
+        if self.action_dim != ACTION_DIM {
+            return Some(format!(
+                "action_dim {} but the robot's unified layout has {ACTION_DIM}",
+                self.action_dim
+            ));
+        }
+        if !self.embodiments.contains(&embodiment) {
+            let names: Vec<&str> = self.embodiments.iter().map(|e| e.name()).collect();
+            return Some(format!("trained for {names:?} only"));
+        }
+        if (self.control_hz - control_hz).abs() > 1e-9 {
+            return Some(format!(
+                "chunks at {} Hz but the robot runs at {control_hz} Hz",
+                self.control_hz
+            ));
+        }
+        None
+    }
+}
+
+/// What the policy sees at a tick: one RGB8 image per camera (head first), the unified state
+/// in physical units, the instruction.
+#[derive(Debug, Clone, Copy)]
+pub struct PolicyObservation<'a> {
+    /// One image per camera.
+    pub images: &'a [ImageInput<'a>],
+    /// Unified state, physical units, [`ACTION_DIM`] values.
+    pub state: &'a [f32; ACTION_DIM],
+    /// The task's instruction.
+    pub instruction: &'a str,
+}
+
+/// What the policy answers.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicyOutput {
+    /// The generated subtask text.
+    pub subtask: String,
+    /// The action chunk, `horizon` unified actions in physical units (unrealised dims 0).
+    pub actions: Vec<[f32; ACTION_DIM]>,
+}
+
+/// A loaded, verified policy.
+#[derive(Debug)]
+pub struct Policy {
+    vla: Vla,
+    norm: NormStats,
+    tokenizers: Tokenizers,
+    spec: ActionSpaceSpec,
+    digest: String,
+    source: String,
+}
+
+fn part<T: serde::de::DeserializeOwned>(
+    dir: &Path,
+    name: &'static str,
+    v: serde_json::Value,
+) -> Result<T, PolicyError> {
+    serde_json::from_value(v).map_err(|e| PolicyError::Part {
+        dir: dir.display().to_string(),
+        part: name,
+        why: e.to_string(),
+    })
+}
+
+impl Policy {
+    /// Loads and verifies the policy export at `dir` against `key`: refuses an unsigned or
+    /// tampered export, unreadable parts and weights that do not fit the model config.
+    pub fn load(dir: &Path, key: &VerifyingKey) -> Result<Policy, PolicyError> {
+        let verify = |source| PolicyError::Verify {
+            dir: dir.display().to_string(),
+            source,
+        };
+        let loaded = load_policy(dir, key).map_err(verify)?;
+        let cfg: ModelConfig = part(dir, "model_config.json", loaded.model_config.clone())?;
+        let norm: NormStats = part(dir, "norm_stats.json", loaded.norm_stats.clone())?;
+        norm.validate().map_err(|e| PolicyError::Part {
+            dir: dir.display().to_string(),
+            part: "norm_stats.json",
+            why: e.to_string(),
+        })?;
+        let tokenizers: Tokenizers = part(dir, "tokenizer.json", loaded.tokenizer.clone())?;
+        if tokenizers.vocab_size() > cfg.vocab_size {
+            return Err(PolicyError::Part {
+                dir: dir.display().to_string(),
+                part: "tokenizer.json",
+                why: format!(
+                    "vocabulary of {} ids exceeds the model's {}",
+                    tokenizers.vocab_size(),
+                    cfg.vocab_size
+                ),
+            });
+        }
+        let spec: ActionSpaceSpec = part(dir, "action_space.json", loaded.action_space.clone())?;
+        let mut vla = Vla::new(cfg, 0)?;
+        let names: Vec<String> = vla.params().iter().map(|(n, _, _)| n.to_string()).collect();
+        for name in names {
+            let t = loaded.weights.get(&name).map_err(verify)?;
+            vla.params_mut().load_named(&name, t.data)?;
+        }
+        Ok(Policy {
+            vla,
+            norm,
+            tokenizers,
+            spec,
+            digest: loaded.manifest_sha256,
+            source: loaded.manifest.source_checkpoint,
+        })
+    }
+
+    /// Refuses with [`PolicyError::Mismatch`] unless the policy can drive `embodiment` at the
+    /// sim's control rate (layout, embodiment list, rate, normalisation statistics).
+    pub fn check_fits(&self, embodiment: Embodiment) -> Result<(), PolicyError> {
+        let mismatch = |why: String| PolicyError::Mismatch {
+            digest: self.digest.clone(),
+            embodiment: embodiment.name(),
+            why,
+        };
+        if let Some(why) = self.spec.misfit(embodiment, crate::sim::CONTROL_HZ) {
+            return Err(mismatch(why));
+        }
+        let mut probe = [0.0f32; ACTION_DIM];
+        self.norm
+            .normalize(embodiment, Quantity::State, &mut probe)
+            .map_err(|e| mismatch(format!("no normalisation statistics: {e}")))?;
+        Ok(())
+    }
+
+    /// The manifest digest (sha256 of `policy.json`, hex).
+    pub fn digest(&self) -> &str {
+        &self.digest
+    }
+
+    /// The checkpoint the weights come from.
+    pub fn source_checkpoint(&self) -> &str {
+        &self.source
+    }
+
+    /// The model config.
+    pub fn config(&self) -> &ModelConfig {
+        self.vla.config()
+    }
+
+    /// The action-space spec.
+    pub fn action_space(&self) -> &ActionSpaceSpec {
+        &self.spec
+    }
+
+    /// Builds the model's example for `obs` (normalised state, resized images, the
+    /// instruction as prefix, BOS as the forced start of the targets).
+    pub fn example(
+        &self,
+        obs: &PolicyObservation<'_>,
+        embodiment: Embodiment,
+    ) -> Result<Example, PolicyError> {
+        let cfg = self.vla.config();
+        if obs.images.len() < cfg.n_cameras {
+            return Err(PolicyError::Observation(format!(
+                "{} camera images, the policy needs {}",
+                obs.images.len(),
+                cfg.n_cameras
+            )));
+        }
+        let mut state = obs.state.to_vec();
+        self.norm
+            .normalize(embodiment, Quantity::State, &mut state)?;
+        let limits = ExampleLimits {
+            image_size: cfg.image_size,
+            with_fast: false,
+            max_prefix: cfg.max_prefix_tokens,
+            max_target: cfg.max_target_tokens.max(3),
+        };
+        let input = ExampleInput {
+            images: &obs.images[..cfg.n_cameras],
+            instruction: obs.instruction,
+            subtask: None,
+            vqa: None,
+            state: &state,
+            actions: None,
+        };
+        let mut ex = self.tokenizers.build_example(&input, &limits)?;
+        ex.target_tokens = vec![self.tokenizers.bos_id()];
+        ex.target_mask = vec![0.0];
+        ex.expert_visible_targets = 1;
+        Ok(ex)
+    }
+
+    /// One inference: the subtask greedily (up to the config's target budget, stopping at
+    /// SEP, which ends the subtask in training), then the chunk, denormalised for
+    /// `embodiment`. `noise_seed` seeds the flow's starting noise: the same observation and
+    /// seed give the same bits.
+    pub fn act(
+        &mut self,
+        obs: &PolicyObservation<'_>,
+        embodiment: Embodiment,
+        noise_seed: u64,
+    ) -> Result<PolicyOutput, PolicyError> {
+        let ex = self.example(obs, embodiment)?;
+        let budget = self.vla.config().max_target_tokens.saturating_sub(1);
+        let sep = self.tokenizers.sep_id();
+        let inf = self.vla.infer(&ex, budget, sep, noise_seed)?;
+        let text: Vec<u32> = inf
+            .subtask_tokens
+            .iter()
+            .copied()
+            .take_while(|&t| t != sep && t != self.tokenizers.eos_id())
+            .collect();
+        let subtask = self.tokenizers.decode_text(&text);
+        let mut chunk = inf.actions;
+        self.norm
+            .denormalize(embodiment, Quantity::Action, &mut chunk)?;
+        let actions = chunk
+            .chunks_exact(ACTION_DIM)
+            .map(|row| {
+                let mut a = [0.0f32; ACTION_DIM];
+                a.copy_from_slice(row);
+                a
+            })
+            .collect();
+        Ok(PolicyOutput { subtask, actions })
+    }
+}
+
+/// Everything [`export_vla`] writes besides the weights.
+#[derive(Debug, Clone, Copy)]
+pub struct ExportParts<'a> {
+    /// Normalisation statistics.
+    pub norm: &'a NormStats,
+    /// The joint tokenizers.
+    pub tokenizers: &'a Tokenizers,
+    /// The action-space spec.
+    pub action_space: &'a ActionSpaceSpec,
+    /// Id of the checkpoint the weights come from.
+    pub source_checkpoint: &'a str,
+    /// That checkpoint's manifest sha256 (hex).
+    pub source_manifest_sha256: &'a str,
+}
+
+fn json<T: Serialize>(what: &'static str, v: &T) -> Result<serde_json::Value, PolicyError> {
+    serde_json::to_value(v).map_err(|e| PolicyError::Part {
+        dir: String::new(),
+        part: what,
+        why: e.to_string(),
+    })
+}
+
+/// Writes a signed policy export of `vla` at `out_dir` (which must not exist) through the
+/// checkpoint crate's [`export_policy`]; returns the manifest digest.
+pub fn export_vla(
+    out_dir: &Path,
+    vla: &Vla,
+    parts: &ExportParts<'_>,
+    key: &SigningKey,
+) -> Result<String, PolicyError> {
+    let owned: Vec<(String, Vec<usize>, &[f32])> = vla
+        .params()
+        .iter()
+        .map(|(n, s, d)| (n.to_string(), s.to_vec(), d))
+        .collect();
+    let weights: Vec<TensorRef> = owned
+        .iter()
+        .map(|(n, s, d)| TensorRef {
+            name: n,
+            shape: s,
+            data: d,
+        })
+        .collect();
+    let model_config = json("model_config.json", vla.config())?;
+    let norm_stats = json("norm_stats.json", parts.norm)?;
+    let tokenizer = json("tokenizer.json", parts.tokenizers)?;
+    let action_space = json("action_space.json", parts.action_space)?;
+    let inputs = PolicyInputs {
+        source_checkpoint: parts.source_checkpoint,
+        source_manifest_sha256: parts.source_manifest_sha256,
+        weights: &weights,
+        model_config: &model_config,
+        norm_stats: &norm_stats,
+        tokenizer: &tokenizer,
+        action_space: &action_space,
+    };
+    let verify = |source| PolicyError::Verify {
+        dir: out_dir.display().to_string(),
+        source,
+    };
+    export_policy(out_dir, &inputs, key).map_err(verify)?;
+    let bytes = std::fs::read(out_dir.join(joyra_checkpoint::policy::POLICY_MANIFEST_FILE))
+        .map_err(|e| PolicyError::Part {
+            dir: out_dir.display().to_string(),
+            part: "policy.json",
+            why: e.to_string(),
+        })?;
+    use sha2::Digest;
+    Ok(hex::encode(sha2::Sha256::digest(&bytes)))
+}

@@ -1,0 +1,314 @@
+//! The robot process (`joyra robot --sim g1 --name NAME`): a zenoh peer (explicit endpoints,
+//! no multicast scouting) that runs the simulated G1's control loop at the sim's control rate
+//! and listens on `joyra/robot/<name>/promote` for [`PromotionNotice`]s. A notice is checked
+//! (size and digest of `policy.json`, then the checkpoint crate's signature and per-file
+//! digests, then the action space against the robot) and loaded in a background thread; the
+//! verified policy is swapped in at a tick boundary. Anything that does not verify is refused
+//! with the reason logged and the old policy keeps running. A rollback notice returns to the
+//! previous policy.
+//!
+//! It must not train, and must not stop the control loop for a promotion.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use ed25519_dalek::VerifyingKey;
+use joyra_checkpoint::policy::POLICY_MANIFEST_FILE;
+use joyra_model::action_space::Embodiment;
+use serde::{Deserialize, Serialize};
+use sha2::Digest;
+use zenoh::Wait;
+
+use super::control::{run_episode, ControlOptions, PolicySlot};
+use super::policy::{Policy, PolicyError};
+use crate::sim::env::{Env, EnvConfig};
+use crate::sim::render::Renderer;
+use crate::sim::tasks::{Setting, Task};
+use crate::sim::CONTROL_HZ;
+
+/// What a promotion tells the robot.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "action", rename_all = "snake_case")]
+pub enum PromotionNotice {
+    /// Run the policy export at `path` (a shared path).
+    Promote {
+        /// sha256 of its `policy.json` (hex).
+        digest: String,
+        /// Size of its `policy.json`, bytes.
+        manifest_bytes: u64,
+        /// The policy directory.
+        path: PathBuf,
+    },
+    /// Go back to the previous policy.
+    Rollback,
+}
+
+/// Why a promotion was refused.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum Refusal {
+    /// `policy.json` is not the size the notice announced.
+    #[error("{path}: size {got} bytes, the notice says {expected}")]
+    Size {
+        /// The manifest.
+        path: PathBuf,
+        /// Announced.
+        expected: u64,
+        /// Found.
+        got: u64,
+    },
+    /// `policy.json` does not hash to the announced digest.
+    #[error("{path}: sha256 {got}, the notice says {expected}")]
+    Digest {
+        /// The manifest.
+        path: PathBuf,
+        /// Announced.
+        expected: String,
+        /// Found.
+        got: String,
+    },
+    /// The manifest could not be read.
+    #[error("{path}: {why}")]
+    Read {
+        /// The manifest.
+        path: PathBuf,
+        /// Why.
+        why: String,
+    },
+    /// Signature, file digests, parts or action space.
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+}
+
+/// Checks a promoted policy end to end and loads it: the notice's size and digest, the
+/// signature and every file ([`Policy::load`]), the action space ([`Policy::check_fits`]).
+pub fn verify_and_load(
+    path: &Path,
+    digest: &str,
+    manifest_bytes: u64,
+    key: &VerifyingKey,
+    embodiment: Embodiment,
+) -> Result<Policy, Refusal> {
+    let mpath = path.join(POLICY_MANIFEST_FILE);
+    let bytes = std::fs::read(&mpath).map_err(|e| Refusal::Read {
+        path: mpath.clone(),
+        why: e.to_string(),
+    })?;
+    if bytes.len() as u64 != manifest_bytes {
+        return Err(Refusal::Size {
+            path: mpath,
+            expected: manifest_bytes,
+            got: bytes.len() as u64,
+        });
+    }
+    let got = hex::encode(sha2::Sha256::digest(&bytes));
+    if !got.eq_ignore_ascii_case(digest) {
+        return Err(Refusal::Digest {
+            path: mpath,
+            expected: digest.to_string(),
+            got,
+        });
+    }
+    let policy = Policy::load(path, key)?;
+    if !policy.digest().eq_ignore_ascii_case(digest) {
+        return Err(Refusal::Digest {
+            path: mpath,
+            expected: digest.to_string(),
+            got: policy.digest().to_string(),
+        });
+    }
+    policy.check_fits(embodiment)?;
+    Ok(policy)
+}
+
+/// Handles one notice: a promotion is verified and staged (the old policy keeps running when
+/// it is refused), a rollback is staged. Returns the refusal, if any, after logging it.
+pub fn handle_notice(
+    slot: &PolicySlot,
+    notice: &PromotionNotice,
+    key: &VerifyingKey,
+    embodiment: Embodiment,
+) -> Result<(), Refusal> {
+    match notice {
+        PromotionNotice::Promote {
+            digest,
+            manifest_bytes,
+            path,
+        } => match verify_and_load(path, digest, *manifest_bytes, key, embodiment) {
+            Ok(p) => {
+                tracing::info!(digest = %digest, path = %path.display(), "promotion verified; swapping at the next tick");
+                slot.stage(p);
+                Ok(())
+            }
+            Err(e) => {
+                tracing::warn!(digest = %digest, path = %path.display(), reason = %e, "promotion refused; the old policy keeps running");
+                Err(e)
+            }
+        },
+        PromotionNotice::Rollback => {
+            if !slot.stage_rollback() {
+                tracing::warn!("rollback refused: no previous policy");
+            }
+            Ok(())
+        }
+    }
+}
+
+/// Zenoh key of a robot's promotion notices.
+pub fn promote_key(name: &str) -> String {
+    format!("joyra/robot/{name}/promote")
+}
+
+/// A zenoh peer config: explicit endpoints, multicast and gossip scouting off.
+pub fn zenoh_config(listen: &[String], connect: &[String]) -> Result<zenoh::Config, String> {
+    let json = serde_json::json!({
+        "mode": "peer",
+        "listen": { "endpoints": listen },
+        "connect": { "endpoints": connect },
+        "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
+    });
+    zenoh::Config::from_json5(&json.to_string()).map_err(|e| e.to_string())
+}
+
+/// Publishes `notice` to robot `name` through a peer connected to `connect`.
+pub fn send_notice(name: &str, connect: &str, notice: &PromotionNotice) -> Result<(), String> {
+    let cfg = zenoh_config(&[], &[connect.to_string()])?;
+    let session = zenoh::open(cfg).wait().map_err(|e| e.to_string())?;
+    // Give the TCP link a moment to come up before the put.
+    std::thread::sleep(Duration::from_millis(300));
+    let body = serde_json::to_vec(notice).map_err(|e| e.to_string())?;
+    session
+        .put(promote_key(name), body)
+        .wait()
+        .map_err(|e| e.to_string())?;
+    std::thread::sleep(Duration::from_millis(200));
+    session.close().wait().map_err(|e| e.to_string())
+}
+
+/// How the robot process runs.
+#[derive(Debug, Clone)]
+pub struct RobotOptions {
+    /// The robot's name (zenoh keys, promotion target).
+    pub name: String,
+    /// Endpoint to listen on, e.g. `tcp/127.0.0.1:7447`.
+    pub listen: String,
+    /// The policy to start with.
+    pub policy: PathBuf,
+    /// The public key promotions must be signed with.
+    pub key: VerifyingKey,
+    /// Embodiment.
+    pub embodiment: Embodiment,
+    /// The task the robot does, episode after episode.
+    pub task: Task,
+    /// Easy or hard scenes.
+    pub setting: Setting,
+    /// Re-plan interval.
+    pub replan_every: usize,
+    /// Stop after this many episodes (None: run until stopped).
+    pub episodes: Option<u64>,
+    /// Cut each episode at this many ticks (None: the task's budget).
+    pub max_ticks: Option<u64>,
+    /// Pace ticks to the control rate (false: as fast as possible).
+    pub realtime: bool,
+}
+
+/// What the robot did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RobotReport {
+    /// Ticks run.
+    pub ticks: u64,
+    /// Ticks that ran later than their slot.
+    pub late_ticks: u64,
+    /// Policy swaps applied.
+    pub swaps: u64,
+    /// The digest running at the end.
+    pub digest: String,
+}
+
+/// Runs the robot process until `stop` is set or the episodes are done.
+pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotReport, String> {
+    let first = Policy::load(&opts.policy, &opts.key).map_err(|e| e.to_string())?;
+    first
+        .check_fits(opts.embodiment)
+        .map_err(|e| e.to_string())?;
+    let cfg0 = (first.config().image_size, first.config().n_cameras);
+    let slot = Arc::new(PolicySlot::new(first));
+    let session = zenoh::open(zenoh_config(&[opts.listen.clone()], &[])?)
+        .wait()
+        .map_err(|e| e.to_string())?;
+    let (s2, key, emb) = (slot.clone(), opts.key, opts.embodiment);
+    let _sub = session
+        .declare_subscriber(promote_key(&opts.name))
+        .callback(move |sample| {
+            let bytes = sample.payload().to_bytes();
+            let notice: PromotionNotice = match serde_json::from_slice(&bytes) {
+                Ok(n) => n,
+                Err(e) => {
+                    tracing::warn!(reason = %e, "unreadable promotion notice refused");
+                    return;
+                }
+            };
+            let s3 = s2.clone();
+            // Load in the background: the control loop never waits for a load.
+            let spawned = std::thread::Builder::new()
+                .name("policy-loader".into())
+                .spawn(move || {
+                    let _ = handle_notice(&s3, &notice, &key, emb);
+                });
+            if let Err(e) = spawned {
+                tracing::warn!(reason = %e, "could not start the policy loader");
+            }
+        })
+        .wait()
+        .map_err(|e| e.to_string())?;
+    tracing::info!(name = %opts.name, listen = %opts.listen, "robot runtime up");
+    let mut renderer = Renderer::new();
+    let period = Duration::from_secs_f64(1.0 / CONTROL_HZ);
+    let (mut ticks, mut late) = (0u64, 0u64);
+    let mut episode = 0u64;
+    let start = Instant::now();
+    while !stop.load(Ordering::Relaxed) && opts.episodes.is_none_or(|n| episode < n) {
+        let mut cfg = EnvConfig::new(opts.task, opts.setting, episode, opts.embodiment);
+        cfg.image_size = (cfg0.0 as u32).clamp(8, 224);
+        cfg.wrist_cameras = cfg0.1 > 1;
+        let mut env = Env::new(cfg).map_err(|e| e.to_string())?;
+        let copts = ControlOptions {
+            replan_every: opts.replan_every,
+            noise_seed: episode,
+            record: false,
+            max_ticks: opts.max_ticks,
+        };
+        let out = run_episode(&mut env, &slot, &copts, &mut renderer, &mut |t| {
+            ticks += 1;
+            if opts.realtime {
+                let due = start + period * ticks as u32;
+                let now = Instant::now();
+                if now > due + period {
+                    late += 1;
+                } else if due > now {
+                    std::thread::sleep(due - now);
+                }
+            }
+            if t.tick % 200 == 0 {
+                tracing::info!(tick = t.tick, digest = %&t.digest[..12], latency_us = t.latency_us, "tick");
+            }
+        })
+        .map_err(|e| e.to_string())?;
+        tracing::info!(
+            episode,
+            success = out.success,
+            score = out.score,
+            "episode done"
+        );
+        episode += 1;
+    }
+    let _ = session.close().wait();
+    Ok(RobotReport {
+        ticks,
+        late_ticks: late,
+        swaps: slot.swaps(),
+        digest: slot.active_digest(),
+    })
+}

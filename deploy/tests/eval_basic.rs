@@ -1,0 +1,175 @@
+//! Evaluation: the same seed and policy give the same results, whatever the worker count;
+//! the report (JSON, Markdown table, SVG chart) and the MCAP recordings are written and read
+//! back; promotion gates, logs every decision and rolls back.
+
+use std::path::PathBuf;
+
+use joyra_checkpoint::signing::{generate_keypair, load_signing_key, load_verifying_key};
+use joyra_deploy::eval::{self, report, EvalOptions};
+use joyra_deploy::promote::{self, Gate};
+use joyra_deploy::runtime::initial_policy;
+use joyra_deploy::sim::tasks::{Setting, Task};
+use joyra_model::action_space::Embodiment;
+use joyra_sampler::mcap_io::EpisodeFile;
+
+struct Fixture {
+    _tmp: tempfile::TempDir,
+    root: PathBuf,
+    key: ed25519_dalek::VerifyingKey,
+    sk: ed25519_dalek::SigningKey,
+}
+
+fn fixture() -> Fixture {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let root = tmp.path().to_path_buf();
+    let keys = generate_keypair(&root.join("keys")).expect("keys");
+    Fixture {
+        sk: load_signing_key(&keys.secret_path).expect("sk"),
+        key: load_verifying_key(&keys.public_path).expect("pk"),
+        _tmp: tmp,
+        root,
+    }
+}
+
+fn opts(seed: u64, jobs: usize, record: Option<PathBuf>) -> EvalOptions {
+    let mut o = EvalOptions::new(Setting::Easy, seed);
+    o.tasks = vec![Task::Mouse, Task::Remedy];
+    o.trials = 2;
+    o.max_ticks = Some(24);
+    o.jobs = jobs;
+    o.record_dir = record;
+    o
+}
+
+#[test]
+fn evaluation_is_deterministic_and_writes_its_report() {
+    let f = fixture();
+    let p = f.root.join("policy");
+    initial_policy(&p, "tiny", 7, &[Embodiment::G1Gripper], &f.sk).expect("export");
+    let rec = f.root.join("rollouts");
+    let (r1, t1) = eval::evaluate(&p, &f.key, &opts(11, 1, Some(rec.clone()))).expect("eval 1");
+    let (r2, _) = eval::evaluate(&p, &f.key, &opts(11, 2, None)).expect("eval 2");
+    assert_eq!(r1, r2, "same seed and policy, 1 or 2 workers: same results");
+    assert_eq!(r1.tasks.len(), 2);
+    for t in &r1.tasks {
+        assert_eq!(t.trials.len(), 2);
+        for tr in &t.trials {
+            assert!(!t.skipped_seeds.contains(&tr.seed));
+            assert!(tr.ticks <= 24 && tr.ticks > 0);
+        }
+    }
+    assert_eq!(
+        t1.ticks,
+        r1.tasks
+            .iter()
+            .flat_map(|t| &t.trials)
+            .map(|t| t.ticks)
+            .sum::<u64>()
+    );
+    // Another seed gives other scenes.
+    let (r3, _) = eval::evaluate(&p, &f.key, &opts(12, 1, None)).expect("eval 3");
+    assert_ne!(
+        r1.tasks[0]
+            .trials
+            .iter()
+            .map(|t| t.seed)
+            .collect::<Vec<_>>(),
+        r3.tasks[0]
+            .trials
+            .iter()
+            .map(|t| t.seed)
+            .collect::<Vec<_>>()
+    );
+
+    let out = f.root.join("report");
+    let paths = report::write_report(&out, &r1, &t1).expect("report");
+    let back: eval::EvalResults =
+        serde_json::from_slice(&std::fs::read(&paths.json).expect("json")).expect("parse");
+    assert_eq!(back, r1);
+    let md = std::fs::read_to_string(&paths.table).expect("md");
+    assert!(
+        md.contains("| Metric | Mouse Picking and Placing | Remedy Packaging | Avg. |"),
+        "{md}"
+    );
+    assert!(md.contains("| Success (%) |"));
+    let svg = std::fs::read_to_string(&paths.chart).expect("svg");
+    assert!(
+        svg.starts_with("<svg") && svg.contains("rect"),
+        "an SVG with bars"
+    );
+
+    for task in [Task::Mouse, Task::Remedy] {
+        let file = EpisodeFile::open(report::recording_path(&rec, task)).expect("mcap opens");
+        let eps = file.read_all().expect("read back");
+        assert_eq!(eps.len(), 2);
+        for (ep, tr) in eps
+            .iter()
+            .zip(&r1.tasks[if task == Task::Mouse { 0 } else { 1 }].trials)
+        {
+            assert_eq!(ep.frames.len() as u64, tr.ticks);
+            assert_eq!(ep.meta.seed, tr.seed);
+            assert!(ep.frames[0].images.len() >= 2, "head and wrist cameras");
+        }
+    }
+}
+
+#[test]
+fn evaluation_refuses_a_policy_that_does_not_fit() {
+    let f = fixture();
+    let p = f.root.join("single");
+    initial_policy(&p, "tiny", 7, &[Embodiment::SingleArmGripper], &f.sk).expect("export");
+    let err = eval::evaluate(&p, &f.key, &opts(1, 1, None)).expect_err("mismatch");
+    assert!(err.to_string().contains("does not fit"), "{err}");
+}
+
+#[test]
+fn the_gate_promotes_refuses_logs_and_rolls_back() {
+    let f = fixture();
+    let a = f.root.join("pa");
+    let b = f.root.join("pb");
+    initial_policy(&a, "tiny", 1, &[Embodiment::G1Gripper], &f.sk).expect("a");
+    initial_policy(&b, "tiny", 2, &[Embodiment::G1Gripper], &f.sk).expect("b");
+    let (mut ra, _) = eval::evaluate(&a, &f.key, &opts(3, 1, None)).expect("eval a");
+    let (mut rb, _) = eval::evaluate(&b, &f.key, &opts(3, 1, None)).expect("eval b");
+    let dir = f.root.join("promotions");
+    let gate = Gate {
+        min_success: 0.0,
+        beat_promoted_by: 0.1,
+    };
+    // Averages are set by hand to exercise the gate's arithmetic; digests stay real.
+    ra.average_success = 0.4;
+    let (d, rec) = promote::promote(&dir, "g1", &a, &ra, &gate).expect("promote a");
+    assert!(d.passed && rec.is_some(), "{}", d.reason);
+    rb.average_success = 0.45;
+    let (d, rec) = promote::promote(&dir, "g1", &b, &rb, &gate).expect("gate b");
+    assert!(
+        !d.passed && rec.is_none(),
+        "0.45 does not beat 0.4 by 0.1: {}",
+        d.reason
+    );
+    assert_eq!(d.promoted_success, Some(0.4));
+    rb.average_success = 0.6;
+    let (d, _) = promote::promote(&dir, "g1", &b, &rb, &gate).expect("promote b");
+    assert!(d.passed, "{}", d.reason);
+    assert_eq!(
+        promote::current_policy_dir(&dir, "g1").expect("cur"),
+        Some(b.clone())
+    );
+    let strict = Gate {
+        min_success: 0.9,
+        beat_promoted_by: 0.0,
+    };
+    let (d, _) = promote::promote(&dir, "g1", &a, &ra, &strict).expect("threshold");
+    assert!(!d.passed);
+    assert_eq!(
+        promote::decisions(&dir, "g1").expect("log").len(),
+        4,
+        "every decision logged"
+    );
+    let r = promote::rollback(&dir, "g1", "test").expect("rollback");
+    assert_eq!(r.checkpoint, "pa");
+    assert_eq!(
+        promote::current_policy_dir(&dir, "g1").expect("cur"),
+        Some(a)
+    );
+}

@@ -1,0 +1,233 @@
+//! The robot runtime: refusals (unsigned, tampered, wrong key, mismatched action space, wrong
+//! notice digest) keep the old policy; a verified promotion swaps at a tick boundary without
+//! missing a tick; rollback returns to the previous policy; a promotion over zenoh reaches a
+//! running robot.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+use joyra_checkpoint::signing::{generate_keypair, load_signing_key, load_verifying_key};
+use joyra_deploy::runtime::control::{run_episode, ControlOptions, PolicySlot};
+use joyra_deploy::runtime::policy::Policy;
+use joyra_deploy::runtime::robot::{handle_notice, PromotionNotice, Refusal};
+use joyra_deploy::runtime::{initial_policy, robot};
+use joyra_deploy::sim::env::{Env, EnvConfig};
+use joyra_deploy::sim::render::Renderer;
+use joyra_deploy::sim::tasks::{Setting, Task};
+use joyra_model::action_space::Embodiment;
+use sha2::Digest;
+
+const G1: Embodiment = Embodiment::G1Gripper;
+
+struct Fixture {
+    _tmp: tempfile::TempDir,
+    root: PathBuf,
+    key: ed25519_dalek::VerifyingKey,
+    sk: ed25519_dalek::SigningKey,
+    a: PathBuf,
+    b: PathBuf,
+}
+
+fn fixture() -> Fixture {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let root = tmp.path().to_path_buf();
+    let keys = generate_keypair(&root.join("keys")).expect("keys");
+    let sk = load_signing_key(&keys.secret_path).expect("secret key");
+    let key = load_verifying_key(&keys.public_path).expect("public key");
+    let a = root.join("policy-a");
+    let b = root.join("policy-b");
+    initial_policy(&a, "tiny", 1, &[G1], &sk).expect("export a");
+    initial_policy(&b, "tiny", 2, &[G1], &sk).expect("export b");
+    Fixture {
+        _tmp: tmp,
+        root,
+        key,
+        sk,
+        a,
+        b,
+    }
+}
+
+fn notice(dir: &Path) -> PromotionNotice {
+    let bytes = std::fs::read(dir.join("policy.json")).expect("policy.json");
+    PromotionNotice::Promote {
+        digest: hex::encode(sha2::Sha256::digest(&bytes)),
+        manifest_bytes: bytes.len() as u64,
+        path: dir.to_path_buf(),
+    }
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).expect("mkdir");
+    for e in std::fs::read_dir(from).expect("read_dir") {
+        let e = e.expect("entry");
+        std::fs::copy(e.path(), to.join(e.file_name())).expect("copy");
+    }
+}
+
+fn assert_kept(slot: &PolicySlot, old: &str) {
+    assert_eq!(
+        slot.at_tick_boundary(),
+        None,
+        "nothing may be staged after a refusal"
+    );
+    assert_eq!(slot.active_digest(), old);
+}
+
+#[test]
+fn refuses_unsigned_tampered_foreign_and_mismatched_and_keeps_the_old_policy() {
+    let f = fixture();
+    let slot = PolicySlot::new(Policy::load(&f.a, &f.key).expect("load a"));
+    let old = slot.active_digest();
+
+    // Unsigned: the signature file is gone.
+    let unsigned = f.root.join("unsigned");
+    copy_dir(&f.b, &unsigned);
+    std::fs::remove_file(unsigned.join("policy.sig.json")).expect("rm sig");
+    let err = handle_notice(&slot, &notice(&unsigned), &f.key, G1).expect_err("unsigned");
+    assert!(
+        err.to_string().contains("unsigned") || err.to_string().contains("sig"),
+        "{err}"
+    );
+    assert_kept(&slot, &old);
+
+    // Tampered: one byte of the weights flipped (the manifest is intact and signed).
+    let tampered = f.root.join("tampered");
+    copy_dir(&f.b, &tampered);
+    let w = tampered.join("weights.safetensors");
+    let mut bytes = std::fs::read(&w).expect("weights");
+    let last = bytes.len() - 1;
+    bytes[last] ^= 0x40;
+    std::fs::write(&w, bytes).expect("write");
+    let err = handle_notice(&slot, &notice(&tampered), &f.key, G1).expect_err("tampered");
+    assert!(matches!(err, Refusal::Policy(_)), "{err}");
+    assert_kept(&slot, &old);
+
+    // Signed by another key.
+    let keys2 = generate_keypair(&f.root.join("keys2")).expect("keys2");
+    let sk2 = load_signing_key(&keys2.secret_path).expect("sk2");
+    let foreign = f.root.join("foreign");
+    initial_policy(&foreign, "tiny", 3, &[G1], &sk2).expect("foreign");
+    handle_notice(&slot, &notice(&foreign), &f.key, G1).expect_err("foreign key");
+    assert_kept(&slot, &old);
+
+    // Mismatched action space: trained for a single-arm robot only.
+    let sk = &f.sk;
+    let single = f.root.join("single");
+    initial_policy(&single, "tiny", 4, &[Embodiment::SingleArmGripper], sk).expect("single");
+    let err = handle_notice(&slot, &notice(&single), &f.key, G1).expect_err("mismatch");
+    assert!(err.to_string().contains("does not fit"), "{err}");
+    assert_kept(&slot, &old);
+
+    // A notice whose digest is not the manifest's.
+    let mut n = notice(&f.b);
+    if let PromotionNotice::Promote { digest, .. } = &mut n {
+        *digest = "0".repeat(64);
+    }
+    let err = handle_notice(&slot, &n, &f.key, G1).expect_err("digest");
+    assert!(matches!(err, Refusal::Digest { .. }), "{err}");
+    assert_kept(&slot, &old);
+
+    // The genuine one goes through; rollback returns to A.
+    handle_notice(&slot, &notice(&f.b), &f.key, G1).expect("b verifies");
+    let new = slot.at_tick_boundary().expect("b staged");
+    assert_ne!(new, old);
+    assert_eq!(slot.active_digest(), new);
+    handle_notice(&slot, &PromotionNotice::Rollback, &f.key, G1).expect("rollback");
+    assert_eq!(slot.at_tick_boundary().as_deref(), Some(old.as_str()));
+    assert!(!slot.stage_rollback(), "nothing before A");
+}
+
+#[test]
+fn a_hot_swap_misses_no_tick() {
+    let f = fixture();
+    let slot = Arc::new(PolicySlot::new(Policy::load(&f.a, &f.key).expect("load a")));
+    let a = slot.active_digest();
+    let mut cfg = EnvConfig::new(Task::Mouse, Setting::Easy, 3, G1);
+    cfg.image_size = 16;
+    cfg.wrist_cameras = true;
+    let mut env = Env::new(cfg).expect("env");
+    let opts = ControlOptions {
+        replan_every: 2,
+        max_ticks: Some(300),
+        noise_seed: 5,
+        record: false,
+    };
+    let mut seen: Vec<(u64, String)> = Vec::new();
+    let mut loader = None;
+    let (s2, key, b) = (slot.clone(), f.key, f.b.clone());
+    let mut spawn = Some(move || {
+        std::thread::Builder::new()
+            .name("test-loader".into())
+            .spawn(move || handle_notice(&s2, &notice(&b), &key, G1).map_err(|e| e.to_string()))
+            .expect("spawn")
+    });
+    let out = run_episode(&mut env, &slot, &opts, &mut Renderer::new(), &mut |t| {
+        seen.push((t.tick, t.digest.clone()));
+        if t.tick == 10 {
+            if let Some(s) = spawn.take() {
+                loader = Some(s());
+            }
+        }
+    })
+    .expect("episode");
+    loader
+        .expect("loader started")
+        .join()
+        .expect("join")
+        .expect("b verified");
+    let ticks: Vec<u64> = seen.iter().map(|(t, _)| *t).collect();
+    assert_eq!(
+        ticks,
+        (0..out.ticks).collect::<Vec<_>>(),
+        "every tick ran exactly once"
+    );
+    assert_eq!(out.latencies_us.len() as u64, out.ticks);
+    let first_b = seen
+        .iter()
+        .position(|(_, d)| *d != a)
+        .expect("the swap happened within the episode");
+    assert!(first_b > 10, "swap only after the load started");
+    assert!(
+        seen[first_b..].iter().all(|(_, d)| *d == seen[first_b].1),
+        "one swap, no flapping"
+    );
+    assert_eq!(slot.swaps(), 1);
+}
+
+#[test]
+fn a_promotion_over_zenoh_reaches_a_running_robot() {
+    let f = fixture();
+    let port = 17000 + (std::process::id() % 2000) as u16;
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let opts = robot::RobotOptions {
+        name: "g1-test".into(),
+        listen: endpoint.clone(),
+        policy: f.a.clone(),
+        key: f.key,
+        embodiment: G1,
+        task: Task::Mouse,
+        setting: Setting::Easy,
+        replan_every: 4,
+        episodes: Some(1),
+        max_ticks: Some(80),
+        realtime: true,
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let h = std::thread::Builder::new()
+        .name("robot".into())
+        .spawn(move || robot::run_robot(&opts, stop))
+        .expect("spawn robot");
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    // A refused one first, then the genuine one.
+    let unsigned = f.root.join("unsigned");
+    copy_dir(&f.b, &unsigned);
+    std::fs::remove_file(unsigned.join("policy.sig.json")).expect("rm sig");
+    robot::send_notice("g1-test", &endpoint, &notice(&unsigned)).expect("send unsigned");
+    robot::send_notice("g1-test", &endpoint, &notice(&f.b)).expect("send b");
+    let b_digest = Policy::load(&f.b, &f.key).expect("b").digest().to_string();
+    let r = h.join().expect("join").expect("robot ran");
+    assert_eq!(r.swaps, 1, "only the verified promotion swapped");
+    assert_eq!(r.digest, b_digest);
+}

@@ -687,8 +687,6 @@ fn croissant(d: &mut Driver) -> Step {
     d.go(side, pose(out, front))?;
     d.grip(side, false)?;
     d.subtask = "retreat".to_string();
-    let back = out + Vector3::new(-0.06, 0.0, 0.04);
-    d.go(side, pose(back, front))?;
     d.lift(side, 0.12)?;
     // 3. Croissant from the plate onto the tray.
     let cs = d.site(food, 0);
@@ -710,22 +708,21 @@ fn croissant(d: &mut Driver) -> Step {
         target,
         0.06,
     )?;
-    // 4. Push the tray in.
+    // 4. Push the tray in: the handle is out of the oven now, so take it from above.
     let th = d.site(tray, 0);
+    let top = down(0.0);
     d.pick(
         side,
         "the baking tray handle",
-        pose(th, front),
-        Vector3::new(-0.08, 0.0, 0.0),
+        pose(th, top),
+        Vector3::new(0.0, 0.0, 0.08),
         0.0,
     )?;
     d.subtask = "push the baking tray back in".to_string();
     let inside = th + Vector3::new(0.17, 0.0, 0.0);
-    d.go(side, pose(inside, front))?;
+    d.go(side, pose(inside, top))?;
     d.grip(side, false)?;
     d.subtask = "retreat".to_string();
-    let back = inside + Vector3::new(-0.08, 0.0, 0.0);
-    d.go(side, pose(back, front))?;
     d.lift(side, 0.1)?;
     // 5. Close the door: grasp the handle where it lies, swing it up.
     let h = d.site(door, 0);
@@ -773,7 +770,7 @@ fn food_scraps(d: &mut Driver) -> Step {
     d.go(right, t)?;
     d.subtask = "empty the food scraps into the trash can".to_string();
     let mut tilted = t;
-    tilted.rotation = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 1.4) * t.rotation;
+    tilted.rotation = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), -1.4) * t.rotation;
     d.go(right, tilted)?;
     d.wait(20)?;
     d.go(right, t)?;

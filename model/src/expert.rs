@@ -140,6 +140,11 @@ impl Expert {
         }
     }
 
+    /// The context projected to the expert width (τ-independent: inference computes it once).
+    pub fn project_context(&self, g: &mut Graph<'_>, z: NodeId) -> NodeId {
+        self.z_proj.forward(g, z)
+    }
+
     /// The velocity `v = f_θ(z, a^τ, τ)` for B examples: `z` is `Nz × d_model` (context rows of
     /// all examples), `state` `B × 32`, `noisy` `(B·H) × 32`, `tau` one per example. Returns the
     /// velocity node, `(B·H) × 32`, rows in (example, step) order.
@@ -147,6 +152,21 @@ impl Expert {
         &self,
         g: &mut Graph<'_>,
         z: NodeId,
+        rows: &[ExpertRows],
+        state: NodeId,
+        noisy: NodeId,
+        tau: &[f32],
+    ) -> NodeId {
+        let ze = self.project_context(g, z);
+        self.forward_projected(g, ze, rows, state, noisy, tau)
+    }
+
+    /// [`Expert::forward`] on a context already through [`Expert::project_context`]
+    /// (`Nz × d_e`).
+    pub fn forward_projected(
+        &self,
+        g: &mut Graph<'_>,
+        ze: NodeId,
         rows: &[ExpertRows],
         state: NodeId,
         noisy: NodeId,
@@ -189,8 +209,6 @@ impl Expert {
             order.extend(b + f + e * h..b + f + (e + 1) * h);
         }
         let mut hcur = g.gather_rows(all, &order);
-        // Context.
-        let ze = self.z_proj.forward(g, z);
         let mut z_example = Vec::new();
         let mut prow = Vec::with_capacity(b);
         for (e, r) in rows.iter().enumerate() {

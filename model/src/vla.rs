@@ -582,6 +582,18 @@ impl Vla {
         let steps = self.cfg.flow_steps;
         let dtau = 1.0 / steps as f32;
         let mut v = vec![0.0; chunk];
+        // The context's projection does not depend on τ: once per chunk.
+        let de = self.cfg.expert_d_model;
+        self.tape.reset();
+        let ze_host = {
+            let mut g = Graph {
+                tape: &mut self.tape,
+                store: &self.store,
+            };
+            let zn = g.input(nz, d, &z);
+            let ze = self.expert.project_context(&mut g, zn);
+            g.tape.value(g.store.flat(), ze).to_vec()
+        };
         for k in 0..steps {
             let tau = k as f32 * dtau;
             self.tape.reset();
@@ -589,10 +601,10 @@ impl Vla {
                 tape: &mut self.tape,
                 store: &self.store,
             };
-            let zn = g.input(nz, d, &z);
+            let zn = g.input(nz, de, &ze_host);
             let s = g.input(1, ACTION_DIM, &example.state);
             let x = g.input(self.cfg.horizon, ACTION_DIM, &a);
-            let vn = self.expert.forward(
+            let vn = self.expert.forward_projected(
                 &mut g,
                 zn,
                 &[ExpertRows {

@@ -5,6 +5,10 @@
 //!
 //! It must not decide anything: the service decides, the journal remembers.
 
+// The transaction closures return redb's own (large) error so that `?` converts every redb
+// error type; `Journal::write` boxes it into the small `JournalError` at once.
+#![allow(clippy::result_large_err)]
+
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
@@ -30,8 +34,8 @@ pub enum JournalError {
     Db {
         /// The database file.
         path: PathBuf,
-        /// What redb said.
-        source: redb::Error,
+        /// What redb said (boxed: redb's error is large).
+        source: Box<redb::Error>,
     },
     /// A stored record did not decode (written by an incompatible version).
     #[error("journal {path}: record {key:?} does not decode: {source}")]
@@ -177,7 +181,7 @@ impl Journal {
         }
         let db = Database::create(path).map_err(|e| JournalError::Db {
             path: path.to_path_buf(),
-            source: e.into(),
+            source: Box::new(e.into()),
         })?;
         let j = Journal {
             db,
@@ -200,7 +204,7 @@ impl Journal {
     fn db_err(&self, e: impl Into<redb::Error>) -> JournalError {
         JournalError::Db {
             path: self.path.clone(),
-            source: e.into(),
+            source: Box::new(e.into()),
         }
     }
 

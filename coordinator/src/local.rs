@@ -80,15 +80,12 @@ pub fn host_name() -> String {
         .unwrap_or_else(|| "localhost".to_string())
 }
 
-/// Runs the job at `spec_path` to its end in this process and returns its final status.
+/// Runs the job at `spec_path` to its end in this process, on one worker, and returns its
+/// final status.
 /// If the journal holds an unfinished job of the same name (an interrupted earlier run),
 /// that job is carried on instead of submitting a new one.
 pub fn train_local(spec_path: &Path, opts: LocalOptions) -> Result<JobStatus, LocalError> {
     let job = Job::load(spec_path)?;
-    let text = std::fs::read_to_string(spec_path).map_err(|source| LocalError::Io {
-        path: spec_path.to_path_buf(),
-        source,
-    })?;
     let state_dir = opts
         .state_dir
         .clone()
@@ -122,8 +119,12 @@ pub fn train_local(spec_path: &Path, opts: LocalOptions) -> Result<JobStatus, Lo
             id
         }
         None => {
-            let base = job.base_dir.clone();
-            match service.submit(&text, &base) {
+            // One worker, whatever the spec asks for a cluster: the fixed micro-batches make
+            // its parameters the same as a group's.
+            let mut local_job = job.clone();
+            local_job.workers = 1;
+            local_job.min_workers = 1;
+            match service.submit_job(local_job) {
                 joyra_wire::ClientResponse::Submitted { job } => job,
                 joyra_wire::ClientResponse::Error { message } => {
                     return Err(LocalError::Refused(message))

@@ -37,7 +37,9 @@ fn main() -> std::process::ExitCode {
         Command::Model => Ok(()),
         Command::Jobs(cmd) => joyra_coordinator::cli::run(cmd),
         Command::Sim(a) => joyra_deploy::cli::run_sim(&a).map_err(Into::into),
-        Command::Data(a) => joyra_deploy::cli::run_data(&a).map(|_| ()).map_err(Into::into),
+        Command::Data(a) => joyra_deploy::cli::run_data(&a)
+            .map(|_| ())
+            .map_err(Into::into),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -213,14 +213,16 @@ impl Service {
 
     /// Validates and queues a job from spec text (the same path as a client's submit).
     pub fn submit(&mut self, spec_toml: &str, base_dir: &Path) -> ClientResponse {
-        let job = match Job::from_toml(spec_toml, Path::new("<submitted>"), base_dir) {
-            Ok(j) => j,
-            Err(e) => {
-                return ClientResponse::Error {
-                    message: e.to_string(),
-                }
-            }
-        };
+        match Job::from_toml(spec_toml, Path::new("<submitted>"), base_dir) {
+            Ok(job) => self.submit_job(job),
+            Err(e) => ClientResponse::Error {
+                message: e.to_string(),
+            },
+        }
+    }
+
+    /// Queues an already validated job.
+    pub fn submit_job(&mut self, job: Job) -> ClientResponse {
         let result = (|| -> Result<JobId, JournalError> {
             let id = self.journal.next_job_id(&job.name)?;
             let rec = JobRecord::new(id.clone(), job);
@@ -795,7 +797,7 @@ impl Service {
                 &self.session,
                 &self.cfg.keys,
                 &p.worker,
-                &WorkerCommand::Run(order),
+                &WorkerCommand::Run(Box::new(order)),
                 self.cfg.control_timeout,
             ) {
                 Ok(WorkerReply::Accepted) => {

@@ -350,3 +350,32 @@ fn a_worker_killed_mid_stage_is_seen_and_the_job_resumes_bit_identically() {
     assert!(logs.contains("stage 2 generation"), "{logs}");
     assert_eq!(final_params(&s), reference_params(&w, &spec));
 }
+
+#[test]
+fn a_replacement_worker_takes_the_lost_ones_place() {
+    let mut w = World::new("replace");
+    w.coordinator();
+    w.worker("w0", 50);
+    w.worker("w1", 50);
+    // Two workers wanted and two required: the group waits for a replacement.
+    let spec = w.spec("replace", 1, 30, 2, 2);
+    let job = w.submit(&spec);
+    w.wait_for(&job, "a checkpoint", Duration::from_secs(60), |s| {
+        s.state == JobState::Running && s.last_checkpoint.is_some()
+    });
+    w.kill("w1");
+    let s = w.wait_for(&job, "re-forming", Duration::from_secs(30), |s| {
+        s.state == JobState::Reforming
+    });
+    assert!(s.workers.is_empty(), "{s:?}");
+    w.worker("w2", 50);
+    let s = w.wait_for(&job, "the new group", Duration::from_secs(30), |s| {
+        s.state == JobState::Running && s.workers.len() == 2
+    });
+    assert_eq!(s.workers, vec!["w0".to_string(), "w2".to_string()]);
+    let s = w.wait_for(&job, "success", Duration::from_secs(120), |s| {
+        s.state.is_terminal()
+    });
+    assert_eq!(s.state, JobState::Succeeded, "{s:?}");
+    assert_eq!(final_params(&s), reference_params(&w, &spec));
+}

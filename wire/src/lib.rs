@@ -584,8 +584,8 @@ pub enum WorkerCommand {
     /// Ask who the worker is (answered with [`WorkerReply::Info`]).
     Describe,
     /// Run a stage (answered with [`WorkerReply::Accepted`] once it has started, or
-    /// [`WorkerReply::Refused`]).
-    Run(RunStage),
+    /// [`WorkerReply::Refused`]). Boxed: the order is far larger than the other commands.
+    Run(Box<RunStage>),
     /// Stop whatever runs for (job, generation) at the next step boundary or deadline,
     /// without committing a checkpoint (answered with [`WorkerReply::Accepted`]).
     Stop {

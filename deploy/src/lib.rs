@@ -9,5 +9,6 @@ pub mod cli;
 pub mod datagen;
 pub mod eval;
 pub mod promote;
+pub mod quickstart;
 pub mod runtime;
 pub mod sim;

@@ -385,3 +385,88 @@ pub fn export_vla(
     use sha2::Digest;
     Ok(hex::encode(sha2::Sha256::digest(&bytes)))
 }
+
+/// Exports the training checkpoint at `ckpt_dir` (a checkpoint-crate checkpoint: its parent is
+/// the store, its name the id) as a signed policy at `out_dir`: the model tensors, the
+/// manifest's model config, and the checkpoint's `norm_stats.json` / `tokenizer.json` extra
+/// files (identity statistics for `embodiments` and plain tokenizers where it has none).
+/// Returns the digest and whether the checkpoint carried its own statistics and tokenizer.
+pub fn export_checkpoint(
+    ckpt_dir: &Path,
+    out_dir: &Path,
+    embodiments: &[Embodiment],
+    key: &SigningKey,
+) -> Result<(String, bool), PolicyError> {
+    let verify = |source| PolicyError::Verify {
+        dir: ckpt_dir.display().to_string(),
+        source,
+    };
+    let (store_dir, id) = match (
+        ckpt_dir.parent(),
+        ckpt_dir.file_name().and_then(|n| n.to_str()),
+    ) {
+        (Some(p), Some(id)) => (p, id),
+        _ => {
+            return Err(PolicyError::Part {
+                dir: ckpt_dir.display().to_string(),
+                part: "checkpoint path",
+                why: "needs a store directory and a UTF-8 id".into(),
+            })
+        }
+    };
+    let store = joyra_checkpoint::Store::open(store_dir).map_err(verify)?;
+    let loaded = store.load(id).map_err(verify)?;
+    let cfg: ModelConfig = part(
+        ckpt_dir,
+        "model_config",
+        loaded.manifest().model_config.clone(),
+    )?;
+    let mut vla = Vla::new(cfg.clone(), 0)?;
+    let names: Vec<String> = vla.params().iter().map(|(n, _, _)| n.to_string()).collect();
+    for name in names {
+        let t = loaded.model().get(&name).map_err(verify)?;
+        vla.params_mut().load_named(&name, t.data)?;
+    }
+    let (norm, tokenizers, own) = match (
+        loaded.extra("norm_stats.json"),
+        loaded.extra("tokenizer.json"),
+    ) {
+        (Ok(n), Ok(t)) => {
+            let norm = NormStats::from_json(&String::from_utf8_lossy(&n))?;
+            let tok = Tokenizers::from_json(&String::from_utf8_lossy(&t))?;
+            (norm, tok, true)
+        }
+        _ => {
+            let mut norm = NormStats::new();
+            for &e in embodiments {
+                norm.insert(e, joyra_model::normalize::EmbodimentStats::default());
+            }
+            (norm, crate::runtime::plain_tokenizers(cfg.horizon)?, false)
+        }
+    };
+    if tokenizers.vocab_size() > cfg.vocab_size {
+        return Err(PolicyError::Part {
+            dir: ckpt_dir.display().to_string(),
+            part: "tokenizer",
+            why: format!(
+                "vocabulary of {} ids exceeds the model's {}",
+                tokenizers.vocab_size(),
+                cfg.vocab_size
+            ),
+        });
+    }
+    let spec = ActionSpaceSpec::unified(embodiments);
+    let digest = export_vla(
+        out_dir,
+        &vla,
+        &ExportParts {
+            norm: &norm,
+            tokenizers: &tokenizers,
+            action_space: &spec,
+            source_checkpoint: id,
+            source_manifest_sha256: loaded.manifest_sha256(),
+        },
+        key,
+    )?;
+    Ok((digest, own))
+}

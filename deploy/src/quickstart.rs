@@ -1,0 +1,398 @@
+//! The quickstart's robot-side steps (README's main command, `joyra quickstart [--tiny]`):
+//! generate a small data set of all four sources, write the three-stage job spec, hand it to
+//! a training callback (the coordinator's local mode — this crate must not train), export the
+//! final checkpoint as a signed policy, evaluate it on the sim G1, gate and promote it to a
+//! robot runtime running on zenoh in this process, and summarise with the paths of the
+//! report and plots.
+//!
+//! It must not contain the training loop: training is the caller's callback.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+use joyra_model::action_space::Embodiment;
+use joyra_sampler::episode::Source;
+use serde::{Deserialize, Serialize};
+
+use crate::datagen::{generate, GenerateOptions};
+use crate::eval::{self, report, EvalOptions};
+use crate::promote::{self, Gate};
+use crate::runtime::initial_policy;
+use crate::runtime::policy::{export_checkpoint, Policy};
+use crate::runtime::robot::{self, PromotionNotice, RobotOptions};
+use crate::sim::tasks::{Setting, Task};
+
+/// Errors of the quickstart, by step.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum QuickstartError {
+    /// A step failed.
+    #[error("quickstart step `{step}`: {why}")]
+    Step {
+        /// Which step.
+        step: &'static str,
+        /// Why.
+        why: String,
+    },
+}
+
+fn step<E: std::fmt::Display>(step: &'static str) -> impl Fn(E) -> QuickstartError {
+    move |e| QuickstartError::Step {
+        step,
+        why: e.to_string(),
+    }
+}
+
+/// How the quickstart runs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QuickstartOptions {
+    /// Everything goes under this directory.
+    pub out_dir: PathBuf,
+    /// The CI variant: one task's data, a few training steps, two short trials per task.
+    pub tiny: bool,
+    /// Seed of data, training and evaluation.
+    pub seed: u64,
+    /// Endpoint the local robot runtime listens on.
+    pub robot_endpoint: String,
+}
+
+/// What the quickstart did.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct QuickstartSummary {
+    /// The data root (one directory per source).
+    pub data_dir: PathBuf,
+    /// Episodes generated, per source.
+    pub episodes: Vec<(String, usize)>,
+    /// The job spec handed to training.
+    pub job_spec: PathBuf,
+    /// The final training checkpoint, if training produced one.
+    pub final_checkpoint: Option<PathBuf>,
+    /// The evaluated policy export.
+    pub policy_dir: PathBuf,
+    /// Whether the policy holds trained weights (false: the training runner produced no
+    /// model checkpoint, and the freshly initialised policy was evaluated instead).
+    pub trained: bool,
+    /// A note on what was evaluated.
+    pub note: String,
+    /// `results.json`, `table.md`, `success.svg`.
+    pub report: Vec<PathBuf>,
+    /// The rollout recordings.
+    pub recordings: PathBuf,
+    /// Average success.
+    pub average_success: f64,
+    /// Average rubric score.
+    pub average_score: f64,
+    /// Whether the gate passed and the robot was told.
+    pub promoted: bool,
+    /// Swaps the robot runtime applied.
+    pub robot_swaps: u64,
+    /// The digest the robot ran at the end.
+    pub robot_digest: String,
+}
+
+/// The four sources' data directories' names (as the job spec names them).
+pub const SOURCES: [(Source, &str); 4] = [
+    (Source::Web, "web"),
+    (Source::Human, "human"),
+    (Source::Sim, "sim"),
+    (Source::Real, "real"),
+];
+
+/// Generates the data set under `data_dir/<source>`.
+pub fn generate_data(
+    data_dir: &Path,
+    tiny: bool,
+    seed: u64,
+) -> Result<Vec<(String, usize)>, QuickstartError> {
+    let mut out = Vec::new();
+    for (source, name) in SOURCES {
+        let mut o = GenerateOptions::new(source, data_dir.join(name));
+        o.seed = seed;
+        o.wrist_cameras = true;
+        if tiny {
+            o.tasks = vec!["mouse".into()];
+            o.episodes = 1;
+            o.settings = vec![Setting::Easy];
+            o.image_size = 16;
+        } else {
+            o.episodes = 2;
+            o.image_size = 32;
+        }
+        let r = generate(&o).map_err(step("generate data"))?;
+        out.push((name.to_string(), r.episodes));
+    }
+    Ok(out)
+}
+
+/// The three-stage job spec (coordinator TOML) for `data_dir` and `run_dir`.
+pub fn job_spec(data_dir: &Path, run_dir: &Path, tiny: bool, seed: u64) -> String {
+    let steps = if tiny { 4 } else { 60 };
+    format!(
+        r#"# Written by `joyra quickstart`: stages 1 → 2 → 3 on the four generated sources.
+name = "quickstart{tiny}"
+seed = {seed}
+run_dir = "{run}"
+
+[model]
+config = "tiny"
+
+[data]
+root = "{data}"
+sources = [{{ name = "web" }}, {{ name = "human" }}, {{ name = "sim" }}, {{ name = "real" }}]
+
+[[stages]]
+loss = "nll"
+steps = {steps}
+global_batch = 8
+micro_batches = 2
+lr = {{ peak = 1e-3, warmup_steps = 1, floor = 1e-4 }}
+mixture = {{ weights = {{ web = 0.4, human = 0.2, sim = 0.4 }} }}
+
+[[stages]]
+loss = "nll_flow"
+steps = {steps}
+global_batch = 8
+micro_batches = 2
+alpha = 0.5
+lr = {{ peak = 5e-4, warmup_steps = 1, floor = 5e-5 }}
+mixture = {{ weights = {{ web = 0.1, human = 0.2, sim = 0.3, real = 0.4 }} }}
+
+[[stages]]
+loss = "flow"
+steps = {steps}
+global_batch = 8
+micro_batches = 2
+lr = {{ peak = 2e-4, warmup_steps = 0, floor = 2e-5 }}
+mixture = {{ weights = {{ real = 1.0 }} }}
+
+[checkpoint]
+every_steps = {steps}
+keep_last = 2
+keep_best = 1
+best_metric = "loss"
+
+[promotion]
+min_success = 0.0
+beat_promoted_by = 0.0
+
+[workers]
+count = 1
+collective_deadline_ms = 5000
+step_timeout_ms = 60000
+"#,
+        tiny = if tiny { "-tiny" } else { "" },
+        run = run_dir.display(),
+        data = data_dir.display(),
+    )
+}
+
+fn keys(
+    dir: &Path,
+) -> Result<(ed25519_dalek::SigningKey, ed25519_dalek::VerifyingKey), QuickstartError> {
+    use joyra_checkpoint::signing::{
+        generate_keypair, load_signing_key, load_verifying_key, PUBLIC_KEY_FILE, SECRET_KEY_FILE,
+    };
+    if !dir.join(SECRET_KEY_FILE).exists() {
+        generate_keypair(dir).map_err(step("generate keys"))?;
+    }
+    Ok((
+        load_signing_key(&dir.join(SECRET_KEY_FILE)).map_err(step("load keys"))?,
+        load_verifying_key(&dir.join(PUBLIC_KEY_FILE)).map_err(step("load keys"))?,
+    ))
+}
+
+/// Runs the quickstart. `train` gets the job spec's path and returns the final checkpoint's
+/// directory (None if training produced none).
+pub fn run(
+    opts: &QuickstartOptions,
+    train: &mut dyn FnMut(&Path) -> Result<Option<PathBuf>, String>,
+) -> Result<QuickstartSummary, QuickstartError> {
+    let out = &opts.out_dir;
+    std::fs::create_dir_all(out).map_err(step("create output directory"))?;
+    let out = std::fs::canonicalize(out).map_err(step("create output directory"))?;
+    let (sk, pk) = keys(&out.join("keys"))?;
+    let embodiments = [Embodiment::G1Gripper, Embodiment::G1Dexterous];
+
+    tracing::info!("quickstart 1/5: generating data (web, human, sim, real)");
+    let data_dir = out.join("data");
+    let episodes = generate_data(&data_dir, opts.tiny, opts.seed)?;
+
+    tracing::info!("quickstart 2/5: training stages 1 → 2 → 3 locally");
+    let spec_path = out.join("job.toml");
+    std::fs::write(
+        &spec_path,
+        job_spec(&data_dir, &out.join("run"), opts.tiny, opts.seed),
+    )
+    .map_err(step("write job spec"))?;
+    let final_checkpoint = train(&spec_path).map_err(step("train"))?;
+
+    tracing::info!("quickstart 3/5: exporting the signed policy");
+    let policies = out.join("policies");
+    std::fs::create_dir_all(&policies).map_err(step("export policy"))?;
+    let baseline = policies.join(format!("initial-tiny-{}", opts.seed));
+    if !baseline.exists() {
+        initial_policy(&baseline, "tiny", opts.seed, &embodiments, &sk)
+            .map_err(step("export baseline"))?;
+    }
+    let (policy_dir, trained, note) = match &final_checkpoint {
+        Some(ck) => {
+            let name = ck
+                .file_name()
+                .and_then(|n| n.to_str())
+                .unwrap_or("final")
+                .to_string();
+            let dir = policies.join(format!("policy-{name}"));
+            if dir.exists() {
+                std::fs::remove_dir_all(&dir).map_err(step("export policy"))?;
+            }
+            match export_checkpoint(ck, &dir, &embodiments, &sk) {
+                Ok((_, own)) => (
+                    dir,
+                    true,
+                    if own {
+                        format!("trained policy from {}", ck.display())
+                    } else {
+                        format!("trained weights from {} (identity normalisation, plain tokenizers: the checkpoint carried none)", ck.display())
+                    },
+                ),
+                Err(e) => (
+                    baseline.clone(),
+                    false,
+                    format!("the training runner's checkpoint {} is not a model checkpoint ({e}); evaluated the freshly initialised policy instead", ck.display()),
+                ),
+            }
+        }
+        None => (
+            baseline.clone(),
+            false,
+            "training produced no checkpoint; evaluated the freshly initialised policy".into(),
+        ),
+    };
+    if !trained {
+        tracing::warn!("{note}");
+    }
+
+    tracing::info!("quickstart 4/5: evaluating on the sim G1");
+    let mut eo = EvalOptions::new(Setting::Easy, opts.seed);
+    if opts.tiny {
+        eo.tasks = vec![Task::Mouse, Task::Cup];
+        eo.trials = 2;
+        eo.max_ticks = Some(40);
+    } else {
+        eo.trials = 3;
+        eo.max_ticks = Some(400);
+        eo.jobs = 2;
+    }
+    let report_dir = out.join("report");
+    eo.record_dir = Some(report_dir.join("rollouts"));
+    eo.progress = true;
+    let (results, timing) = eval::evaluate(&policy_dir, &pk, &eo).map_err(step("evaluate"))?;
+    let paths =
+        report::write_report(&report_dir, &results, &timing).map_err(step("write report"))?;
+
+    tracing::info!("quickstart 5/5: promoting to the local robot runtime");
+    let robot_opts = RobotOptions {
+        name: "g1-local".into(),
+        listen: opts.robot_endpoint.clone(),
+        policy: baseline.clone(),
+        key: pk,
+        embodiment: Embodiment::G1Gripper,
+        task: Task::Mouse,
+        setting: Setting::Easy,
+        replan_every: 4,
+        episodes: Some(1),
+        max_ticks: Some(60),
+        realtime: true,
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let robot_thread = std::thread::Builder::new()
+        .name("robot-runtime".into())
+        .spawn(move || robot::run_robot(&robot_opts, stop))
+        .map_err(step("start robot runtime"))?;
+    let gate = Gate {
+        min_success: 0.0,
+        beat_promoted_by: 0.0,
+    };
+    let (decision, record) = promote::promote(
+        &out.join("promotions"),
+        "g1-local",
+        &policy_dir,
+        &results,
+        &gate,
+    )
+    .map_err(step("promote"))?;
+    // Give the runtime a moment to come up, then tell it.
+    std::thread::sleep(std::time::Duration::from_millis(800));
+    if record.is_some() {
+        let bytes = std::fs::read(policy_dir.join(joyra_checkpoint::policy::POLICY_MANIFEST_FILE))
+            .map_err(step("notify robot"))?;
+        use sha2::Digest;
+        let notice = PromotionNotice::Promote {
+            digest: hex::encode(sha2::Sha256::digest(&bytes)),
+            manifest_bytes: bytes.len() as u64,
+            path: policy_dir.clone(),
+        };
+        robot::send_notice("g1-local", &opts.robot_endpoint, &notice)
+            .map_err(step("notify robot"))?;
+    }
+    let robot_report = robot_thread
+        .join()
+        .map_err(|_| step("robot runtime")("panicked"))?
+        .map_err(step("robot runtime"))?;
+    let expected = Policy::load(&policy_dir, &pk)
+        .map_err(step("check robot"))?
+        .digest()
+        .to_string();
+    if decision.passed && robot_report.digest != expected && policy_dir != baseline {
+        return Err(step("check robot")(format!(
+            "the robot runs {} after the promotion of {expected}",
+            robot_report.digest
+        )));
+    }
+    let summary = QuickstartSummary {
+        data_dir,
+        episodes,
+        job_spec: spec_path,
+        final_checkpoint,
+        policy_dir,
+        trained,
+        note,
+        report: vec![paths.json, paths.table, paths.chart],
+        recordings: report_dir.join("rollouts"),
+        average_success: results.average_success,
+        average_score: results.average_score,
+        promoted: decision.passed,
+        robot_swaps: robot_report.swaps,
+        robot_digest: robot_report.digest,
+    };
+    let sj = serde_json::to_vec_pretty(&summary).map_err(step("write summary"))?;
+    std::fs::write(out.join("summary.json"), sj).map_err(step("write summary"))?;
+    Ok(summary)
+}
+
+/// The summary as the terminal shows it.
+pub fn print_summary(s: &QuickstartSummary) {
+    println!("joyra quickstart — done");
+    println!("  data:        {} ({:?})", s.data_dir.display(), s.episodes);
+    println!("  job spec:    {}", s.job_spec.display());
+    if let Some(c) = &s.final_checkpoint {
+        println!("  checkpoint:  {}", c.display());
+    }
+    println!("  policy:      {} ({})", s.policy_dir.display(), s.note);
+    println!(
+        "  evaluation:  average success {:.1}%, rubric score {:.1}%",
+        100.0 * s.average_success,
+        100.0 * s.average_score
+    );
+    for p in &s.report {
+        println!("  report:      {}", p.display());
+    }
+    println!("  recordings:  {}", s.recordings.display());
+    println!(
+        "  promotion:   {} · robot swaps {} · robot runs {}",
+        if s.promoted { "passed" } else { "refused" },
+        s.robot_swaps,
+        &s.robot_digest[..s.robot_digest.len().min(16)]
+    );
+}

@@ -1,21 +1,36 @@
 //! Crash safety of commit: a child process (this test binary re-executed with
-//! `JOYRA_CKPT_CRASH_CHILD` set) commits checkpoints in a loop; the parent SIGKILLs it at random
-//! moments, at least 50 times, and after every kill checks that every visible checkpoint
-//! verifies and holds exactly the values of its step (never a partial one), that no step is
-//! missing, and that `LATEST` names a valid checkpoint.
+//! `JOYRA_CKPT_CRASH_CHILD` set) commits checkpoints in a loop and announces on stdout when each
+//! commit starts and when it returns (with its duration). The parent lets the first commit of
+//! every child complete (to measure how long a commit takes right now), then, as soon as the
+//! next commit starts, sleeps a random delay drawn uniformly within the shortest recent commit
+//! duration and SIGKILLs the child. A kill counts as landing inside a commit when the child had
+//! announced the start of that commit and never announced its end; at least 50 kills must land
+//! inside one. After every kill the parent checks that the store holds either the old state or
+//! the new checkpoint — never a partial one — that every visible checkpoint verifies and holds
+//! exactly the values of its step, and that `LATEST` names a valid checkpoint. It also records
+//! in which phase of the commit each kill left the store (temporary directory with which files,
+//! renamed but `LATEST` not yet moved, `LATEST` moved) and prints the histogram.
+//!
+//! The hook is the child harness's own stdout; the library's production path is untouched.
 
+use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
-use joyra_checkpoint::{ManifestFields, Store, TensorRef};
-use rand::Rng;
+use joyra_checkpoint::{ManifestFields, Store, TensorRef, Validity};
+use rand::{Rng, SeedableRng};
 
+/// Set (to the store directory) in the child.
 const CHILD_ENV: &str = "JOYRA_CKPT_CRASH_CHILD";
-/// The line the child prints once it is committing (so that kills land in the commit loop).
-const READY: &str = "JOYRA-CRASH-CHILD-READY";
-/// Values per tensor: big enough (≈ 1.5 MB per checkpoint) that a kill often lands mid-write.
+/// The first step the child commits (the parent knows what the store holds).
+const NEXT_ENV: &str = "JOYRA_CKPT_CRASH_NEXT";
+/// Values per tensor: three tensors, ≈ 1.5 MB per checkpoint.
 const N: usize = 128 * 1024;
+/// Kills that must land inside a commit.
+const REQUIRED_INSIDE: usize = 50;
+/// Give up (and fail) after this many children.
+const MAX_ROUNDS: usize = 120;
 
 fn tensor(step: u64, which: u64) -> Vec<f32> {
     (0..N)
@@ -27,21 +42,19 @@ fn id(step: u64) -> String {
     format!("s1-{step:06}")
 }
 
-/// The child: continue from the newest valid checkpoint and commit forever.
+/// The child: commit steps `NEXT, NEXT+1, …` forever, printing `START k` before and
+/// `END k <micros>` after each commit.
 #[test]
 fn crash_child() {
     let Ok(dir) = std::env::var(CHILD_ENV) else {
         return;
     };
+    let mut step: u64 = std::env::var(NEXT_ENV)
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .expect("the parent sets JOYRA_CKPT_CRASH_NEXT");
     let store = Store::open(&dir).expect("child opens the store");
-    let mut step = store
-        .latest_valid()
-        .expect("child reads the store")
-        .map(|(_, l)| l.manifest().step)
-        .unwrap_or(0);
-    println!("{READY}");
     loop {
-        step += 1;
         let (a, b, m) = (tensor(step, 0), tensor(step, 1), tensor(step, 2));
         let model = [
             TensorRef {
@@ -67,145 +80,240 @@ fn crash_child() {
             parent: (step > 1).then(|| id(step - 1)),
             ..Default::default()
         };
+        let sampler = step.to_string();
+        // stdout is line-buffered: each line reaches the pipe when printed.
+        println!("START {step}");
+        let t = Instant::now();
         store
             .commit(
                 &id(step),
                 &model,
                 &optim,
                 &fields,
-                &[("sampler.json", step.to_string().as_bytes())],
+                &[("sampler.json", sampler.as_bytes())],
             )
             .expect("child commit");
+        println!("END {step} {}", t.elapsed().as_micros());
+        step += 1;
     }
 }
 
+/// What a kill left behind, from the store's own state.
+fn phase(root: &std::path::Path, store: &Store, step: u64) -> String {
+    let tmp = std::fs::read_dir(root)
+        .expect("read store dir")
+        .flatten()
+        .find(|e| e.file_name().to_string_lossy().starts_with(".tmp-"));
+    if let Some(tmp) = tmp {
+        let mut files: Vec<String> = std::fs::read_dir(tmp.path())
+            .map(|rd| {
+                rd.flatten()
+                    .map(|e| e.file_name().to_string_lossy().to_string())
+                    .collect()
+            })
+            .unwrap_or_default();
+        files.sort();
+        return format!("temporary dir [{}]", files.join(" "));
+    }
+    let present = store.dir(&id(step)).is_dir();
+    let latest = store.latest().expect("read LATEST");
+    match (present, latest) {
+        (false, _) => "before the temporary dir".into(),
+        (true, Some(l)) if l.as_str() == id(step) => "LATEST moved".into(),
+        (true, _) => "renamed, LATEST not yet moved".into(),
+    }
+}
+
+/// Checks every visible checkpoint and returns their steps, sorted.
+fn check_store(store: &Store, round: usize) -> Vec<u64> {
+    let mut steps = Vec::new();
+    for e in store.list().expect("list after kill") {
+        assert_eq!(
+            e.validity,
+            Validity::Valid,
+            "round {round}: {} is partial",
+            e.id
+        );
+        let l = store.load(e.id.as_str()).expect("valid checkpoint loads");
+        let step = l.manifest().step;
+        assert_eq!(e.id.as_str(), id(step), "round {round}: id and step differ");
+        let get = |f: &joyra_checkpoint::TensorFile, name: &str| {
+            f.get(name)
+                .map(|t| t.data.to_vec())
+                .expect("tensor present")
+        };
+        assert_eq!(
+            get(l.model(), "layers.0.w"),
+            tensor(step, 0),
+            "round {round}"
+        );
+        assert_eq!(
+            get(l.model(), "layers.1.w"),
+            tensor(step, 1),
+            "round {round}"
+        );
+        assert_eq!(
+            get(l.optim(), "adamw.m.layers.0.w"),
+            tensor(step, 2),
+            "round {round}"
+        );
+        assert_eq!(
+            l.extra("sampler.json").expect("extra file"),
+            step.to_string().as_bytes(),
+            "round {round}"
+        );
+        steps.push(step);
+    }
+    steps.sort();
+    steps
+}
+
 #[test]
-fn sigkill_during_commit_never_leaves_a_partial_checkpoint() {
+fn sigkill_inside_commit_never_leaves_a_partial_checkpoint() {
     let exe = std::env::current_exe().expect("test binary path");
     let t = tempfile::tempdir().expect("temp dir");
     let store = Store::open(t.path()).expect("open store");
-    let mut rng = rand::thread_rng();
-    let mut highest_seen = 0u64;
-    let kills = 60;
-    let mut killed_mid_commit = 0usize;
-    for round in 0..kills {
+    let seed: u64 = rand::thread_rng().gen();
+    eprintln!("crash test seed {seed}");
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+
+    // The store before each kill: its steps (all verified) and LATEST.
+    let mut before: Vec<u64> = Vec::new();
+    let mut recent_us: Vec<u64> = Vec::new();
+    let (mut inside, mut outside) = (0usize, 0usize);
+    let (mut kept_old, mut got_new) = (0usize, 0usize);
+    let mut phases: BTreeMap<String, usize> = BTreeMap::new();
+    let mut round = 0usize;
+    while inside < REQUIRED_INSIDE {
+        assert!(
+            round < MAX_ROUNDS,
+            "only {inside} of {round} kills landed inside a commit"
+        );
+        let next = before.last().copied().unwrap_or(0) + 1;
         let mut child = Command::new(&exe)
             .args(["--exact", "crash_child", "--nocapture", "--test-threads=1"])
             .env(CHILD_ENV, t.path())
+            .env(NEXT_ENV, next.to_string())
             .stdout(Stdio::piped())
             .stderr(Stdio::null())
             .spawn()
             .expect("spawn child");
         let stdout = child.stdout.take().expect("child stdout is piped");
         let mut lines = BufReader::new(stdout).lines();
-        let ready = lines.any(|l| l.map(|l| l.contains(READY)).unwrap_or(false));
-        assert!(ready, "round {round}: the child exited before it was ready");
-        std::thread::sleep(Duration::from_micros(rng.gen_range(0..40_000)));
+        let mut next_line = || -> Option<Vec<String>> {
+            for l in lines.by_ref() {
+                let l = l.ok()?;
+                let words: Vec<String> = l.split_whitespace().map(String::from).collect();
+                if matches!(words.first().map(String::as_str), Some("START" | "END")) {
+                    return Some(words);
+                }
+            }
+            None
+        };
+        // The first commit of the child completes: it measures the commit duration now.
+        let mut first_done = false;
+        let mut target = None;
+        while let Some(w) = next_line() {
+            match (w[0].as_str(), first_done) {
+                ("END", false) => {
+                    let us: u64 = w.get(2).and_then(|s| s.parse().ok()).expect("END k us");
+                    recent_us.push(us);
+                    if recent_us.len() > 5 {
+                        recent_us.remove(0);
+                    }
+                    first_done = true;
+                }
+                ("START", true) => {
+                    target = w.get(1).and_then(|s| s.parse::<u64>().ok());
+                    break;
+                }
+                _ => {}
+            }
+        }
+        let target = target.unwrap_or_else(|| panic!("round {round}: the child died early"));
+        assert_eq!(target, next + 1, "round {round}: child skipped a step");
+        let window = recent_us.iter().copied().min().expect("a commit was timed");
+        std::thread::sleep(Duration::from_micros(rng.gen_range(0..window.max(1))));
         child.kill().expect("SIGKILL the child");
         let status = child.wait().expect("reap child");
         assert!(
             !status.success(),
             "round {round}: the child must die by the signal"
         );
-
-        let mid_commit = std::fs::read_dir(t.path())
-            .expect("read store dir")
-            .flatten()
-            .any(|e| e.file_name().to_string_lossy().starts_with(".tmp-"));
-        killed_mid_commit += usize::from(mid_commit);
-        let entries = store.list().expect("list after kill");
-        let mut steps = Vec::new();
-        for e in &entries {
-            assert_eq!(
-                e.validity,
-                joyra_checkpoint::Validity::Valid,
-                "round {round}: {} is partial",
-                e.id
-            );
-            let l = store.load(e.id.as_str()).expect("valid checkpoint loads");
-            let step = l.manifest().step;
-            assert_eq!(
-                l.model().get("layers.0.w").unwrap().data,
-                &tensor(step, 0)[..],
-                "round {round}"
-            );
-            assert_eq!(
-                l.model().get("layers.1.w").unwrap().data,
-                &tensor(step, 1)[..],
-                "round {round}"
-            );
-            assert_eq!(
-                l.optim().get("adamw.m.layers.0.w").unwrap().data,
-                &tensor(step, 2)[..],
-                "round {round}"
-            );
-            steps.push(step);
-        }
-        steps.sort();
-        for w in steps.windows(2) {
-            assert_eq!(
-                w[0] + 1,
-                w[1],
-                "round {round}: a committed step vanished: {steps:?}"
-            );
-        }
-        let newest = steps.last().copied().unwrap_or(0);
-        assert!(
-            newest >= highest_seen,
-            "round {round}: a committed checkpoint disappeared"
-        );
-        if highest_seen > 0 {
-            assert!(
-                steps.contains(&highest_seen),
-                "round {round}: step {highest_seen} vanished"
-            );
-        }
-        highest_seen = newest;
-        match store.latest().expect("read LATEST") {
-            Some(latest) => {
-                store
-                    .verify(latest.as_str())
-                    .expect("LATEST names a valid checkpoint");
-                let s = store.load(latest.as_str()).unwrap().manifest().step;
-                assert!(
-                    s == newest || s + 1 == newest,
-                    "round {round}: LATEST {s} lags newest {newest}"
-                );
+        // Did the killed commit return before the signal? Then the kill was outside it.
+        let mut finished = false;
+        while let Some(w) = next_line() {
+            if w[0] == "END" && w.get(1).and_then(|s| s.parse::<u64>().ok()) == Some(target) {
+                finished = true;
             }
-            // A kill between the first rename and the first LATEST write leaves one checkpoint
-            // and no pointer; `latest_valid` must still find it.
-            None => assert!(
-                newest <= 1,
-                "round {round}: checkpoints up to {newest} but no LATEST"
-            ),
         }
-        if newest > 0 {
-            let (_, l) = store
-                .latest_valid()
-                .expect("latest_valid")
-                .expect("a valid checkpoint");
-            assert!(
-                l.manifest().step + 1 >= newest,
-                "round {round}: latest_valid is stale"
-            );
+        let landed = phase(t.path(), &store, target);
+
+        // Old or new, never partial: the store holds `before` + the first commit of this
+        // child, plus the killed one only if it is complete.
+        let after = check_store(&store, round);
+        let mut old = before.clone();
+        old.push(next);
+        let mut new = old.clone();
+        new.push(target);
+        let is_new = after == new;
+        assert!(
+            after == old || is_new,
+            "round {round}: store holds {after:?}, expected {old:?} or {new:?} (kill: {landed})"
+        );
+        if finished {
+            assert!(is_new, "round {round}: a returned commit is missing");
+            outside += 1;
+        } else {
+            inside += 1;
+            *phases.entry(landed.clone()).or_default() += 1;
+            if is_new {
+                got_new += 1;
+            } else {
+                kept_old += 1;
+            }
         }
-        // Keep the disk use bounded; retention keeps LATEST, so the checks above still hold.
+        let latest = store
+            .latest()
+            .expect("read LATEST")
+            .expect("LATEST exists after a completed commit");
+        store
+            .verify(latest.as_str())
+            .expect("LATEST names a valid checkpoint");
+        let latest_step = store.load(latest.as_str()).expect("load").manifest().step;
+        assert!(
+            latest_step == next || (is_new && latest_step == target),
+            "round {round}: LATEST is step {latest_step} (kill: {landed})"
+        );
+        let (_, lv) = store
+            .latest_valid()
+            .expect("latest_valid")
+            .expect("a valid checkpoint");
+        assert_eq!(lv.manifest().step, latest_step, "round {round}");
+        before = after;
+
+        // Keep the disk use bounded; retention keeps LATEST and the newest.
         if round % 10 == 9 {
             let policy = joyra_checkpoint::Retention {
-                keep_last: 3,
+                keep_last: 2,
                 ..Default::default()
             };
             store.apply_retention(&policy).expect("retention");
-            assert!(store.list().expect("list").len() <= 3);
+            before = check_store(&store, round);
+            assert!(before.len() <= 3, "retention kept {before:?}");
         }
+        round += 1;
     }
-    eprintln!("{kills} kills, {killed_mid_commit} landed inside a commit (a temporary directory was left)");
-    assert!(
-        highest_seen > 0,
-        "no commit ever completed; the kill window is too short"
+    eprintln!(
+        "{round} kills: {inside} inside a commit ({kept_old} kept the old state, {got_new} \
+         already the new), {outside} after it returned; commit window {recent_us:?} us"
     );
+    for (p, n) in &phases {
+        eprintln!("  {n:>3} x {p}");
+    }
+    assert!(inside >= REQUIRED_INSIDE);
     assert!(
-        killed_mid_commit >= 1,
-        "only {killed_mid_commit} of {kills} kills hit a commit in progress"
+        phases.keys().any(|p| p.starts_with("temporary dir")),
+        "no kill left a partially written temporary directory: {phases:?}"
     );
 }

@@ -89,8 +89,19 @@ fn main() {
         .unwrap_or(7);
     let world = 2.0f64;
     let factor = 2.0 * (world - 1.0) / world;
-    let ice = allreduce_seconds("iceoryx2", &sizes, iters, 0);
-    let zen = allreduce_seconds("zenoh", &sizes, iters, 27447);
+    // One pair of processes per size, their segments sized to it (as in training, where the
+    // gradient buffer's length is fixed): oversized shared-memory slots cost page faults.
+    let mut ice = Vec::new();
+    let mut zen = Vec::new();
+    for (i, &mib) in sizes.iter().enumerate() {
+        ice.extend(allreduce_seconds("iceoryx2", &[mib], iters, 0));
+        zen.extend(allreduce_seconds(
+            "zenoh",
+            &[mib],
+            iters,
+            27447 + 8 * i as u16,
+        ));
+    }
     println!("all-reduce W=2, {iters} timed iterations, medians; GB/s = 1e9 bytes/s");
     println!(
         "{:>8} {:>12} {:>14} {:>12} {:>14} {:>12} {:>10}",

@@ -103,6 +103,21 @@ impl World {
         self.children.retain(|(l, _)| l != label);
     }
 
+    /// Sends `signal` (e.g. `-STOP`) to a process this world started.
+    fn signal(&self, label: &str, signal: &str) {
+        let (_, child) = self
+            .children
+            .iter()
+            .find(|(l, _)| l == label)
+            .expect("a process with that label");
+        let ok = Command::new("kill")
+            .args([signal, &child.id().to_string()])
+            .status()
+            .expect("kill(1)")
+            .success();
+        assert!(ok, "kill {signal} {label}");
+    }
+
     fn client(&self, args: &[&str]) -> Output {
         let mut all: Vec<&str> = args.to_vec();
         all.extend(["--namespace", &self.ns, "--connect", &self.endpoint]);
@@ -377,5 +392,33 @@ fn a_replacement_worker_takes_the_lost_ones_place() {
         s.state.is_terminal()
     });
     assert_eq!(s.state, JobState::Succeeded, "{s:?}");
+    assert_eq!(final_params(&s), reference_params(&w, &spec));
+}
+
+#[test]
+fn a_hung_worker_is_declared_lost_by_the_lease_and_the_job_goes_on() {
+    let mut w = World::new("hung");
+    w.coordinator();
+    w.worker("w0", 40);
+    w.worker("w1", 40);
+    let spec = w.spec("hung", 1, 40, 2, 1);
+    let job = w.submit(&spec);
+    let s = w.wait_for(&job, "a checkpoint", Duration::from_secs(60), |s| {
+        s.state == JobState::Running && s.last_checkpoint.is_some() && s.workers.len() == 2
+    });
+    // SIGSTOP of rank 0 (the rank that reports and checkpoints): the process lives and its
+    // TCP connection stays open, so only the transport lease can tell it is gone.
+    let victim = s.workers[0].clone();
+    w.signal(&victim, "-STOP");
+    let s = w.wait_for(&job, "success", Duration::from_secs(120), |s| {
+        s.state.is_terminal()
+    });
+    w.kill(&victim);
+    assert_eq!(s.state, JobState::Succeeded, "{s:?}");
+    let logs = w.logs(&job);
+    assert!(
+        logs.contains(&format!("re-forming after worker {victim} lost")),
+        "{logs}"
+    );
     assert_eq!(final_params(&s), reference_params(&w, &spec));
 }

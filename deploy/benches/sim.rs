@@ -26,36 +26,48 @@ fn main() {
         .and_then(|e| Embodiment::from_name(&e))
         .unwrap_or(Embodiment::G1Gripper);
 
-    // Steps/s: a hold-still policy (IK at its fixed point) vs. the expert's moving arms.
-    let mut hold_rates = Vec::new();
-    for seed in 0..5 {
-        let mut env = match Env::new(EnvConfig::new(
-            Task::Croissant,
-            Setting::Easy,
-            seed,
-            Embodiment::G1Gripper,
-        )) {
-            Ok(e) => e,
-            Err(e) => {
-                eprintln!("env: {e}");
-                return;
+    // Steps/s without rendering: a hold-still policy (the IK at its fixed point exits early) and
+    // a sway policy (both arms tracking a moving target, so every tick solves 3 QPs per arm).
+    for (label, sway) in [
+        ("hold-still", false),
+        ("sway (IK active, 3 QP/arm/tick)", true),
+    ] {
+        let mut rates = Vec::new();
+        for seed in 0..5 {
+            let mut env = match Env::new(EnvConfig::new(
+                Task::Croissant,
+                Setting::Easy,
+                seed,
+                Embodiment::G1Gripper,
+            )) {
+                Ok(e) => e,
+                Err(e) => {
+                    eprintln!("env: {e}");
+                    return;
+                }
+            };
+            let base = env.state();
+            let n = 400;
+            let t = Instant::now();
+            for k in 0..n {
+                let mut a = base;
+                if sway {
+                    let d = 0.03 * (k as f32 / 8.0).sin();
+                    a[0] += d;
+                    a[7] -= d;
+                }
+                if env.step(&a).is_err() {
+                    break;
+                }
             }
-        };
-        let a = env.state();
-        let t = Instant::now();
-        let n = 400;
-        for _ in 0..n {
-            if env.step(&a).is_err() {
-                break;
-            }
+            rates.push(n as f64 / t.elapsed().as_secs_f64());
         }
-        hold_rates.push(n as f64 / t.elapsed().as_secs_f64());
+        rates.sort_by(|a, b| a.total_cmp(b));
+        println!(
+            "sim steps/s without rendering, G1 two arms, {label}, median of 5 runs of 400: {:.0}",
+            rates[2]
+        );
     }
-    hold_rates.sort_by(|a, b| a.total_cmp(b));
-    println!(
-        "sim steps/s, hold-still G1 (2 arms, 3 QP/arm/tick), median of 5: {:.0}",
-        hold_rates[2]
-    );
 
     println!(
         "\nexpert success, {} seeds per cell, embodiment {}",

@@ -16,6 +16,7 @@ pub mod journal;
 pub mod local;
 pub mod membership;
 pub mod metrics;
+pub mod quickstart;
 pub mod service;
 pub mod spec;
 pub mod synthetic;

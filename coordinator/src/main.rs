@@ -23,6 +23,18 @@ enum Command {
     Sim(joyra_deploy::cli::SimArgs),
     /// Training data: `data generate --source {web,human,sim,real}`.
     Data(joyra_deploy::cli::DataArgs),
+    /// Evaluate a policy on the sim G1: report (JSON, table, chart) and MCAP recordings.
+    Eval(joyra_deploy::runtime::cli::EvalArgs),
+    /// Evaluate, gate and promote a policy to a robot; notify a running robot runtime.
+    Promote(joyra_deploy::runtime::cli::PromoteArgs),
+    /// Undo a robot's last promotion.
+    Rollback(joyra_deploy::runtime::cli::RollbackArgs),
+    /// The robot runtime: a simulated G1 on zenoh that receives promotions.
+    Robot(joyra_deploy::runtime::cli::RobotArgs),
+    /// Write a signed export of a freshly initialised policy.
+    PolicyInit(joyra_deploy::runtime::cli::PolicyInitArgs),
+    /// Data → train stages 1–3 locally → evaluate → promote, in one command.
+    Quickstart(joyra_coordinator::quickstart::QuickstartArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -41,6 +53,18 @@ fn main() -> std::process::ExitCode {
         Command::Data(a) => joyra_deploy::cli::run_data(&a)
             .map(|_| ())
             .map_err(Into::into),
+        Command::Eval(a) => joyra_deploy::runtime::cli::run_eval(&a)
+            .map(|_| ())
+            .map_err(Into::into),
+        Command::Promote(a) => joyra_deploy::runtime::cli::run_promote(&a)
+            .map(|_| ())
+            .map_err(Into::into),
+        Command::Rollback(a) => joyra_deploy::runtime::cli::run_rollback(&a).map_err(Into::into),
+        Command::Robot(a) => joyra_deploy::runtime::cli::run_robot(&a).map_err(Into::into),
+        Command::PolicyInit(a) => joyra_deploy::runtime::cli::run_policy_init(&a)
+            .map(|_| ())
+            .map_err(Into::into),
+        Command::Quickstart(a) => joyra_coordinator::quickstart::run(&a).map(|_| ()),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -1,0 +1,66 @@
+//! `joyra quickstart [--tiny]`, README's main command: the deploy crate's quickstart
+//! ([`joyra_deploy::quickstart`]: data → train → evaluate → promote) with training done by
+//! this crate's local mode ([`crate::local::train_local`]: the coordinator service and one
+//! worker in this process).
+//!
+//! It must not add steps of its own: it only wires local training into the deploy side.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use joyra_deploy::quickstart::{self, QuickstartOptions, QuickstartSummary};
+use joyra_wire::StageRunner;
+
+use crate::local::{train_local, LocalOptions};
+use crate::synthetic::SyntheticRunner;
+
+/// `joyra quickstart [--tiny] [--out DIR]`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct QuickstartArgs {
+    /// The CI variant (a few minutes at most): one task's data, 4 steps per stage, two short
+    /// trials of two tasks.
+    #[arg(long)]
+    pub tiny: bool,
+    /// Output directory (data, run, policies, report, promotions).
+    #[arg(long, default_value = "quickstart")]
+    pub out: PathBuf,
+    /// Seed of data, training and evaluation.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Endpoint the local robot runtime listens on.
+    #[arg(long, default_value = "tcp/127.0.0.1:7461")]
+    pub robot_endpoint: String,
+}
+
+/// The stage runner local training uses. Only the synthetic runner exists in this crate
+/// today; when the worker crate's model runner lands it goes here.
+pub fn local_runner() -> Box<dyn StageRunner> {
+    Box::new(SyntheticRunner {
+        step_delay: Duration::ZERO,
+    })
+}
+
+/// Runs the quickstart and prints its summary.
+pub fn run(args: &QuickstartArgs) -> anyhow::Result<QuickstartSummary> {
+    let opts = QuickstartOptions {
+        out_dir: args.out.clone(),
+        tiny: args.tiny,
+        seed: args.seed,
+        robot_endpoint: args.robot_endpoint.clone(),
+    };
+    let mut train = |spec: &std::path::Path| -> Result<Option<PathBuf>, String> {
+        let status = train_local(
+            spec,
+            LocalOptions {
+                state_dir: None,
+                runner: local_runner(),
+                progress: true,
+            },
+        )
+        .map_err(|e| e.to_string())?;
+        Ok(status.last_checkpoint)
+    };
+    let summary = quickstart::run(&opts, &mut train)?;
+    quickstart::print_summary(&summary);
+    Ok(summary)
+}

@@ -42,7 +42,7 @@ pub enum EvalError {
         seed: u64,
         /// Why.
         #[source]
-        source: ControlError,
+        source: Box<ControlError>,
     },
     /// The scripted expert could not run.
     #[error("task {task} seed {seed}: expert: {source}")]
@@ -53,7 +53,7 @@ pub enum EvalError {
         seed: u64,
         /// Why.
         #[source]
-        source: expert::ExpertError,
+        source: Box<expert::ExpertError>,
     },
     /// Too few seeds the expert solves.
     #[error("task {task}: the expert solved {found} of {tried} seeds, {needed} needed")]
@@ -213,7 +213,7 @@ pub fn expert_seeds(
             |source| EvalError::Expert {
                 task: task.name(),
                 seed: s,
-                source,
+                source: Box::new(source),
             },
         )?;
         if r.success {
@@ -281,7 +281,7 @@ fn run_trial(
     let trial_err = |source| EvalError::Trial {
         task: job.task.name(),
         seed: job.seed,
-        source,
+        source: Box::new(source),
     };
     let mut env = Env::new(cfg.clone()).map_err(|e| trial_err(ControlError::Sim(e)))?;
     let copts = ControlOptions {

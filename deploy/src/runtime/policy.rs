@@ -31,7 +31,7 @@ pub enum PolicyError {
         dir: String,
         /// What the checkpoint crate refused.
         #[source]
-        source: joyra_checkpoint::Error,
+        source: Box<joyra_checkpoint::Error>,
     },
     /// A JSON part of the export does not parse as what it must be.
     #[error("policy {dir}: {part} is not valid: {why}")]
@@ -58,13 +58,31 @@ pub enum PolicyError {
     Observation(String),
     /// The model refused the example or produced a non-finite action.
     #[error("model: {0}")]
-    Model(#[from] joyra_model::error::ModelError),
+    Model(Box<joyra_model::error::ModelError>),
     /// Normalisation failed (an embodiment without statistics).
     #[error("normalisation: {0}")]
-    Norm(#[from] joyra_model::normalize::NormError),
+    Norm(Box<joyra_model::normalize::NormError>),
     /// The tokenizers refused the observation.
     #[error("tokens: {0}")]
-    Tokens(#[from] joyra_model::tokens::TokenError),
+    Tokens(Box<joyra_model::tokens::TokenError>),
+}
+
+impl From<joyra_model::error::ModelError> for PolicyError {
+    fn from(e: joyra_model::error::ModelError) -> Self {
+        PolicyError::Model(Box::new(e))
+    }
+}
+
+impl From<joyra_model::normalize::NormError> for PolicyError {
+    fn from(e: joyra_model::normalize::NormError) -> Self {
+        PolicyError::Norm(Box::new(e))
+    }
+}
+
+impl From<joyra_model::tokens::TokenError> for PolicyError {
+    fn from(e: joyra_model::tokens::TokenError) -> Self {
+        PolicyError::Tokens(Box::new(e))
+    }
 }
 
 /// `action_space.json` of a policy export: which unified layout and embodiments it was
@@ -162,7 +180,7 @@ impl Policy {
     pub fn load(dir: &Path, key: &VerifyingKey) -> Result<Policy, PolicyError> {
         let verify = |source| PolicyError::Verify {
             dir: dir.display().to_string(),
-            source,
+            source: Box::new(source),
         };
         let loaded = load_policy(dir, key).map_err(verify)?;
         let cfg: ModelConfig = part(dir, "model_config.json", loaded.model_config.clone())?;
@@ -373,7 +391,7 @@ pub fn export_vla(
     };
     let verify = |source| PolicyError::Verify {
         dir: out_dir.display().to_string(),
-        source,
+        source: Box::new(source),
     };
     export_policy(out_dir, &inputs, key).map_err(verify)?;
     let bytes = std::fs::read(out_dir.join(joyra_checkpoint::policy::POLICY_MANIFEST_FILE))
@@ -399,7 +417,7 @@ pub fn export_checkpoint(
 ) -> Result<(String, bool), PolicyError> {
     let verify = |source| PolicyError::Verify {
         dir: ckpt_dir.display().to_string(),
-        source,
+        source: Box::new(source),
     };
     let (store_dir, id) = match (
         ckpt_dir.parent(),

@@ -235,7 +235,7 @@ pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotRepo
         .map_err(|e| e.to_string())?;
     let cfg0 = (first.config().image_size, first.config().n_cameras);
     let slot = Arc::new(PolicySlot::new(first));
-    let session = zenoh::open(zenoh_config(&[opts.listen.clone()], &[])?)
+    let session = zenoh::open(zenoh_config(std::slice::from_ref(&opts.listen), &[])?)
         .wait()
         .map_err(|e| e.to_string())?;
     let (s2, key, emb) = (slot.clone(), opts.key, opts.embodiment);

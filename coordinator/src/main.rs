@@ -14,15 +14,19 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Print the parameter counts of the named model configs.
+    /// Print the parameter counts of the named model configs (tiny, small, base).
     Model,
     /// Jobs: coordinator, submit, status, cancel, logs, worker, train --local, validate.
     #[command(flatten)]
     Jobs(joyra_coordinator::cli::Command),
     /// The simulated world: `sim render`, `sim contact-sheet`.
     Sim(joyra_deploy::cli::SimArgs),
-    /// Training data: `data generate --source {web,human,sim,real}`.
-    Data(joyra_deploy::cli::DataArgs),
+    /// Training data: `data generate`, `data index`, `data stats`.
+    Data(DataArgs),
+    /// Checkpoints: `ckpt list|show|verify|diff|sign|promote|rollback|history`.
+    Ckpt(joyra_checkpoint::cli::CkptArgs),
+    /// Signing keys: `keys generate --out DIR`.
+    Keys(joyra_checkpoint::cli::KeysArgs),
     /// Evaluate a policy on the sim G1: report (JSON, table, chart) and MCAP recordings.
     Eval(joyra_deploy::runtime::cli::EvalArgs),
     /// Evaluate, gate and promote a policy to a robot; notify a running robot runtime.
@@ -37,6 +41,34 @@ enum Command {
     Quickstart(joyra_coordinator::quickstart::QuickstartArgs),
 }
 
+/// `joyra data`: generation lives in the deploy crate, the index and stats in the sampler.
+#[derive(clap::Args)]
+struct DataArgs {
+    #[command(subcommand)]
+    command: DataCommand,
+}
+
+#[derive(Subcommand)]
+enum DataCommand {
+    #[command(flatten)]
+    Generate(joyra_deploy::cli::DataCommand),
+    #[command(flatten)]
+    Dataset(joyra_sampler::cli::DataCommand),
+}
+
+/// `joyra model`: the parameter count of every named config.
+fn print_model_configs() -> anyhow::Result<()> {
+    for name in ["tiny", "small", "base"] {
+        let cfg = joyra_model::config::ModelConfig::named(name)?;
+        let n = joyra_model::vla::param_count(&cfg)?;
+        println!(
+            "{name:>5}: {n:>12} parameters (d_model {}, {} layers)",
+            cfg.d_model, cfg.n_layers
+        );
+    }
+    Ok(())
+}
+
 fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -47,12 +79,26 @@ fn main() -> std::process::ExitCode {
         .init();
     let cli = Cli::parse();
     let result: anyhow::Result<()> = match cli.command {
-        Command::Model => Ok(()),
+        Command::Model => print_model_configs(),
         Command::Jobs(cmd) => joyra_coordinator::cli::run(cmd),
         Command::Sim(a) => joyra_deploy::cli::run_sim(&a).map_err(Into::into),
-        Command::Data(a) => joyra_deploy::cli::run_data(&a)
-            .map(|_| ())
-            .map_err(Into::into),
+        Command::Data(a) => match a.command {
+            DataCommand::Generate(command) => {
+                joyra_deploy::cli::run_data(&joyra_deploy::cli::DataArgs { command })
+                    .map(|_| ())
+                    .map_err(Into::into)
+            }
+            DataCommand::Dataset(command) => {
+                joyra_sampler::cli::run(joyra_sampler::cli::DataArgs { command })
+                    .map_err(Into::into)
+            }
+        },
+        Command::Ckpt(a) => {
+            joyra_checkpoint::cli::run_ckpt(&a, &mut std::io::stdout()).map_err(Into::into)
+        }
+        Command::Keys(a) => {
+            joyra_checkpoint::cli::run_keys(&a, &mut std::io::stdout()).map_err(Into::into)
+        }
         Command::Eval(a) => joyra_deploy::runtime::cli::run_eval(&a)
             .map(|_| ())
             .map_err(Into::into),

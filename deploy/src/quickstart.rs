@@ -304,6 +304,7 @@ pub fn run(
         episodes: Some(1),
         max_ticks: Some(60),
         realtime: true,
+        cache_dir: out.join("robot-cache"),
     };
     let stop = Arc::new(AtomicBool::new(false));
     let robot_thread = std::thread::Builder::new()

@@ -211,8 +211,9 @@ fn a_promotion_over_zenoh_reaches_a_running_robot() {
         setting: Setting::Easy,
         replan_every: 4,
         episodes: Some(1),
-        max_ticks: Some(80),
+        max_ticks: Some(120),
         realtime: true,
+        cache_dir: f.root.join("cache"),
     };
     let stop = Arc::new(AtomicBool::new(false));
     let h = std::thread::Builder::new()
@@ -226,8 +227,37 @@ fn a_promotion_over_zenoh_reaches_a_running_robot() {
     std::fs::remove_file(unsigned.join("policy.sig.json")).expect("rm sig");
     robot::send_notice("g1-test", &endpoint, &notice(&unsigned)).expect("send unsigned");
     robot::send_notice("g1-test", &endpoint, &notice(&f.b)).expect("send b");
-    let b_digest = Policy::load(&f.b, &f.key).expect("b").digest().to_string();
+    // Then policy C streamed in chunks over a queryable (no shared path in the notice).
+    let c = f.root.join("policy-c");
+    initial_policy(&c, "tiny", 9, &[G1], &f.sk).expect("export c");
+    let session = zenoh::Wait::wait(zenoh::open(
+        robot::zenoh_config(&[], std::slice::from_ref(&endpoint)).expect("config"),
+    ))
+    .expect("session");
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    let (_server, c_digest) = robot::PolicyServer::start(&session, &c).expect("serve c");
+    let size = std::fs::metadata(c.join("policy.json"))
+        .expect("meta")
+        .len();
+    robot::put_notice(
+        &session,
+        "g1-test",
+        &PromotionNotice::PromoteStreamed {
+            digest: c_digest.clone(),
+            manifest_bytes: size,
+        },
+    )
+    .expect("send c");
     let r = h.join().expect("join").expect("robot ran");
-    assert_eq!(r.swaps, 1, "only the verified promotion swapped");
-    assert_eq!(r.digest, b_digest);
+    assert_eq!(
+        r.swaps, 2,
+        "the verified promotions swapped, the unsigned one did not"
+    );
+    assert_eq!(r.digest, c_digest);
+    assert!(f
+        .root
+        .join("cache")
+        .join(&c_digest)
+        .join("weights.safetensors")
+        .exists());
 }

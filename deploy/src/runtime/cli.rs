@@ -277,6 +277,9 @@ pub struct RobotArgs {
     /// Run as fast as possible instead of at the control rate.
     #[arg(long)]
     pub fast: bool,
+    /// Where streamed policies are stored.
+    #[arg(long, default_value = "robot-cache")]
+    pub cache_dir: PathBuf,
 }
 
 /// Runs `joyra robot` until its episodes are done (or forever).
@@ -302,6 +305,7 @@ pub fn run_robot(args: &RobotArgs) -> Result<(), CliError> {
         episodes: args.episodes,
         max_ticks: args.max_ticks,
         realtime: !args.fast,
+        cache_dir: args.cache_dir.clone(),
     };
     let r = robot::run_robot(&opts, Arc::new(AtomicBool::new(false))).map_err(CliError::Robot)?;
     println!(

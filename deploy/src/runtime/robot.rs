@@ -41,8 +41,166 @@ pub enum PromotionNotice {
         /// The policy directory.
         path: PathBuf,
     },
+    /// Fetch the policy with this digest in chunks from the zenoh queryable a
+    /// [`PolicyServer`] declares (for a robot with no shared disk), then run it.
+    PromoteStreamed {
+        /// sha256 of its `policy.json` (hex).
+        digest: String,
+        /// Size of its `policy.json`, bytes.
+        manifest_bytes: u64,
+    },
     /// Go back to the previous policy.
     Rollback,
+}
+
+/// Bytes per streamed chunk.
+pub const CHUNK_BYTES: usize = 1 << 20;
+
+/// Zenoh key prefix under which a policy with `digest` is served.
+pub fn policy_key(digest: &str) -> String {
+    format!("joyra/policy/{digest}")
+}
+
+fn policy_files(dir: &Path) -> Result<Vec<(String, u64)>, String> {
+    let m: joyra_checkpoint::policy::PolicyManifest = serde_json::from_slice(
+        &std::fs::read(dir.join(POLICY_MANIFEST_FILE)).map_err(|e| e.to_string())?,
+    )
+    .map_err(|e| e.to_string())?;
+    let mut files: Vec<(String, u64)> = m.files.iter().map(|(n, e)| (n.clone(), e.size)).collect();
+    for extra in [
+        POLICY_MANIFEST_FILE,
+        joyra_checkpoint::policy::POLICY_SIGNATURE_FILE,
+    ] {
+        let len = std::fs::metadata(dir.join(extra))
+            .map_err(|e| e.to_string())?
+            .len();
+        files.push((extra.to_string(), len));
+    }
+    Ok(files)
+}
+
+/// Serves a policy directory over a zenoh queryable: `<policy_key>/files` answers the JSON
+/// list of (name, bytes); `<policy_key>/file/<name>/<chunk>` answers chunk `chunk` of a listed
+/// file ([`CHUNK_BYTES`] each). Only listed files are served.
+pub struct PolicyServer {
+    _queryable: zenoh::query::Queryable<()>,
+}
+
+impl PolicyServer {
+    /// Declares the queryable for the policy at `dir` on `session`; returns it and the digest.
+    pub fn start(session: &zenoh::Session, dir: &Path) -> Result<(PolicyServer, String), String> {
+        let bytes = std::fs::read(dir.join(POLICY_MANIFEST_FILE)).map_err(|e| e.to_string())?;
+        let digest = hex::encode(sha2::Sha256::digest(&bytes));
+        let files = policy_files(dir)?;
+        let prefix = policy_key(&digest);
+        let dir = dir.to_path_buf();
+        let p2 = prefix.clone();
+        let queryable = session
+            .declare_queryable(format!("{prefix}/**"))
+            .callback(move |query| {
+                let key = query.key_expr().as_str().to_string();
+                let rest = key.strip_prefix(&p2).unwrap_or("").trim_start_matches('/');
+                let answer: Result<Vec<u8>, String> = if rest == "files" {
+                    serde_json::to_vec(&files).map_err(|e| e.to_string())
+                } else if let Some(tail) = rest.strip_prefix("file/") {
+                    match tail.rsplit_once('/') {
+                        Some((name, chunk)) if files.iter().any(|(n, _)| n == name) => {
+                            match (chunk.parse::<usize>(), std::fs::read(dir.join(name))) {
+                                (Ok(c), Ok(all)) => {
+                                    let start = (c * CHUNK_BYTES).min(all.len());
+                                    let end = (start + CHUNK_BYTES).min(all.len());
+                                    Ok(all[start..end].to_vec())
+                                }
+                                (Err(e), _) => Err(format!("chunk {chunk:?}: {e}")),
+                                (_, Err(e)) => Err(format!("{name}: {e}")),
+                            }
+                        }
+                        _ => Err(format!("{tail:?} is not a served file")),
+                    }
+                } else {
+                    Err(format!("{rest:?}: unknown request"))
+                };
+                let sent = match answer {
+                    Ok(b) => query.reply(query.key_expr().clone(), b).wait(),
+                    Err(e) => query.reply_err(e).wait(),
+                };
+                if let Err(e) = sent {
+                    tracing::warn!(key = %key, reason = %e, "policy server reply failed");
+                }
+            })
+            .wait()
+            .map_err(|e| e.to_string())?;
+        Ok((
+            PolicyServer {
+                _queryable: queryable,
+            },
+            digest,
+        ))
+    }
+}
+
+fn query_bytes(session: &zenoh::Session, key: &str) -> Result<Vec<u8>, String> {
+    let replies = session
+        .get(key)
+        .timeout(Duration::from_secs(10))
+        .wait()
+        .map_err(|e| format!("{key}: {e}"))?;
+    match replies.recv_timeout(Duration::from_secs(11)) {
+        Ok(Some(reply)) => match reply.result() {
+            Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
+            Err(err) => Err(format!(
+                "{key}: {}",
+                String::from_utf8_lossy(&err.payload().to_bytes())
+            )),
+        },
+        _ => Err(format!("{key}: no answer")),
+    }
+}
+
+/// Fetches the policy with `digest` from a [`PolicyServer`] into `cache/<digest>` (chunk by
+/// chunk, checking each file's announced size) and returns that directory. Verification is
+/// the caller's ([`verify_and_load`]).
+pub fn fetch_policy(
+    session: &zenoh::Session,
+    digest: &str,
+    cache: &Path,
+) -> Result<PathBuf, String> {
+    if digest.len() != 64 || !digest.bytes().all(|b| b.is_ascii_hexdigit()) {
+        return Err(format!("digest {digest:?} is not 64 hex digits"));
+    }
+    let prefix = policy_key(digest);
+    let files: Vec<(String, u64)> =
+        serde_json::from_slice(&query_bytes(session, &format!("{prefix}/files"))?)
+            .map_err(|e| format!("{prefix}/files: {e}"))?;
+    let dir = cache.join(digest);
+    let tmp = cache.join(format!(".{digest}.partial"));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
+    for (name, size) in &files {
+        if name.contains('/') || name.contains("..") || name.is_empty() {
+            return Err(format!("refusing file name {name:?}"));
+        }
+        let mut data = Vec::with_capacity(*size as usize);
+        let mut chunk = 0usize;
+        while (data.len() as u64) < *size {
+            let b = query_bytes(session, &format!("{prefix}/file/{name}/{chunk}"))?;
+            if b.is_empty() {
+                break;
+            }
+            data.extend_from_slice(&b);
+            chunk += 1;
+        }
+        if data.len() as u64 != *size {
+            return Err(format!(
+                "{name}: received {} bytes, announced {size}",
+                data.len()
+            ));
+        }
+        std::fs::write(tmp.join(name), &data).map_err(|e| format!("{name}: {e}"))?;
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::rename(&tmp, &dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    Ok(dir)
 }
 
 /// Why a promotion was refused.
@@ -147,12 +305,57 @@ pub fn handle_notice(
                 Err(e)
             }
         },
+        PromotionNotice::PromoteStreamed { digest, .. } => {
+            let e = Refusal::Read {
+                path: PathBuf::from(policy_key(digest)),
+                why: "a streamed promotion needs a zenoh session (handle_streamed)".into(),
+            };
+            tracing::warn!(reason = %e, "promotion refused; the old policy keeps running");
+            Err(e)
+        }
         PromotionNotice::Rollback => {
             if !slot.stage_rollback() {
                 tracing::warn!("rollback refused: no previous policy");
             }
             Ok(())
         }
+    }
+}
+
+/// Handles any notice, fetching a streamed policy over `session` into `cache` first.
+pub fn handle_any(
+    slot: &PolicySlot,
+    notice: &PromotionNotice,
+    key: &VerifyingKey,
+    embodiment: Embodiment,
+    session: &zenoh::Session,
+    cache: &Path,
+) -> Result<(), Refusal> {
+    match notice {
+        PromotionNotice::PromoteStreamed {
+            digest,
+            manifest_bytes,
+        } => {
+            let dir = fetch_policy(session, digest, cache).map_err(|why| {
+                let e = Refusal::Read {
+                    path: PathBuf::from(policy_key(digest)),
+                    why,
+                };
+                tracing::warn!(reason = %e, "streamed promotion refused; the old policy keeps running");
+                e
+            })?;
+            handle_notice(
+                slot,
+                &PromotionNotice::Promote {
+                    digest: digest.clone(),
+                    manifest_bytes: *manifest_bytes,
+                    path: dir,
+                },
+                key,
+                embodiment,
+            )
+        }
+        other => handle_notice(slot, other, key, embodiment),
     }
 }
 
@@ -170,6 +373,19 @@ pub fn zenoh_config(listen: &[String], connect: &[String]) -> Result<zenoh::Conf
         "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
     });
     zenoh::Config::from_json5(&json.to_string()).map_err(|e| e.to_string())
+}
+
+/// Publishes `notice` to robot `name` on an open session.
+pub fn put_notice(
+    session: &zenoh::Session,
+    name: &str,
+    notice: &PromotionNotice,
+) -> Result<(), String> {
+    let body = serde_json::to_vec(notice).map_err(|e| e.to_string())?;
+    session
+        .put(promote_key(name), body)
+        .wait()
+        .map_err(|e| e.to_string())
 }
 
 /// Publishes `notice` to robot `name` through a peer connected to `connect`.
@@ -212,6 +428,8 @@ pub struct RobotOptions {
     pub max_ticks: Option<u64>,
     /// Pace ticks to the control rate (false: as fast as possible).
     pub realtime: bool,
+    /// Where streamed policies are stored.
+    pub cache_dir: PathBuf,
 }
 
 /// What the robot did.
@@ -239,6 +457,7 @@ pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotRepo
         .wait()
         .map_err(|e| e.to_string())?;
     let (s2, key, emb) = (slot.clone(), opts.key, opts.embodiment);
+    let (sess2, cache) = (session.clone(), opts.cache_dir.clone());
     let _sub = session
         .declare_subscriber(promote_key(&opts.name))
         .callback(move |sample| {
@@ -250,12 +469,12 @@ pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotRepo
                     return;
                 }
             };
-            let s3 = s2.clone();
+            let (s3, sess3, cache3) = (s2.clone(), sess2.clone(), cache.clone());
             // Load in the background: the control loop never waits for a load.
             let spawned = std::thread::Builder::new()
                 .name("policy-loader".into())
                 .spawn(move || {
-                    let _ = handle_notice(&s3, &notice, &key, emb);
+                    let _ = handle_any(&s3, &notice, &key, emb, &sess3, &cache3);
                 });
             if let Err(e) = spawned {
                 tracing::warn!(reason = %e, "could not start the policy loader");

@@ -46,10 +46,14 @@ fn main() {
     let quick = std::env::args().any(|a| a == "quick");
     println!("joyra-model train_step bench (1 thread, backend cpu-faer, Par::Seq)");
     let gemm_only = std::env::args().any(|a| a == "gemm");
+    let infer_only = std::env::args().any(|a| a == "infer");
     let plans: [(&str, usize, usize); 3] = [("tiny", 8, 20), ("small", 8, 5), ("base", 2, 2)];
     for (name, batch, reps) in plans {
         if gemm_only {
             break;
+        }
+        if infer_only && name != "small" {
+            continue;
         }
         let cfg = ModelConfig::named(name).expect("named config");
         let mut vla = Vla::new(cfg.clone(), 1).expect("valid");
@@ -64,8 +68,11 @@ fn main() {
         let mut g = vec![0.0; vla.param_count()];
         let mut opt = AdamW::new(AdamWConfig::default(), vla.params().decay_mask());
         let stage = StageLoss::Stage2 { alpha: 1.0 };
-        vla.loss_and_grad(&ex, &stage, 0, &mut g).expect("valid");
         let reps = if quick { reps.min(3) } else { reps };
+        let reps = if infer_only { 0 } else { reps };
+        if reps > 0 {
+            vla.loss_and_grad(&ex, &stage, 0, &mut g).expect("valid");
+        }
         let mut t = Vec::new();
         for s in 0..reps {
             let st = Instant::now();
@@ -74,12 +81,14 @@ fn main() {
             opt.step(vla.params_mut().flat_mut(), &g).expect("layout");
             t.push(st.elapsed().as_secs_f64());
         }
-        let ms = median(t) * 1e3;
-        println!(
+        if !t.is_empty() {
+            let ms = median(t) * 1e3;
+            println!(
             "{name:>5}: {:>10} params | train step (stage 2, batch {batch}, ~{seq} backbone tokens/example): {ms:8.1} ms/step, {:7.1} samples/s (median of {reps})",
             vla.param_count(),
             batch as f64 / ms * 1e3
         );
+        }
         let e = {
             let mut e = ex[0].clone();
             e.target_tokens.truncate(1);
@@ -87,7 +96,13 @@ fn main() {
             e.expert_visible_targets = 1;
             e
         };
-        let n_inf = if quick { 3 } else { 10 };
+        let n_inf = if quick {
+            3
+        } else if infer_only {
+            21
+        } else {
+            10
+        };
         let mut ti = Vec::new();
         let mut ntok = 0;
         for s in 0..n_inf {
@@ -102,6 +117,9 @@ fn main() {
             cfg.image_tokens() + e.prefix_tokens.len() + 1,
             cfg.flow_steps
         );
+    }
+    if infer_only {
+        return;
     }
     println!("GEMM GFLOP/s at the model's shapes (faer, Par::Seq, 1 thread; peak ≈ 166 GF/s/core AVX-512 FMA):");
     let shapes = [

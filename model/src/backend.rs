@@ -1,10 +1,16 @@
 //! The backend seam: the one trait ([`Backend`]) through which the tape runs its matrix
 //! products, so that a GPU backend can go here later. [`CpuBackend`] runs every product through
-//! faer into caller-owned buffers (no allocation), sequentially for the small shapes of this
-//! model (threading small GEMMs loses, see shared/notes/deps.md) and with faer's rayon
-//! parallelism only above a size threshold where it pays.
+//! faer into caller-owned buffers (no allocation). faer's own threading (`Par::rayon`) loses at
+//! this model's small shapes (shared/notes/deps.md) and its blocking may depend on the thread
+//! count, so it is used only above an opt-in threshold. Instead, a product of at least
+//! [`SPLIT_MIN_MACS`] multiply-adds is cut into [`SPLIT_PARTS`] fixed pieces along its output
+//! rows (or, with few rows, its output columns) — the cut depends on the shape alone, never
+//! on the thread count — and the pieces run under `rayon::join`: on a one-thread pool they run
+//! one after the other, on two threads side by side, and every output element is the same
+//! sequential faer reduction either way, so the bits do not depend on the thread count.
 //!
-//! A backend must be deterministic: the same inputs give the same bits on every call.
+//! A backend must be deterministic: the same inputs give the same bits on every call, whatever
+//! the size of the rayon pool it runs in.
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
@@ -105,6 +111,18 @@ impl<'a> ViewMut<'a> {
     }
 }
 
+/// Products with at least this many multiply-adds (`m·n·k`) are cut into [`SPLIT_PARTS`]
+/// fixed pieces that may run in parallel (see the module doc). Below it a `rayon::join` costs
+/// more than it saves.
+pub const SPLIT_MIN_MACS: usize = 1 << 17;
+
+/// Pieces a large product is cut into (fixed: the cut must not depend on the thread count).
+pub const SPLIT_PARTS: usize = 2;
+
+/// Rows (or columns) a piece boundary is rounded to, so that each piece keeps whole
+/// micro-kernel tiles.
+const SPLIT_ALIGN: usize = 16;
+
 /// Where the model's matrix products run. See the module doc.
 pub trait Backend: Send + Sync + std::fmt::Debug {
     /// `c ← alpha·a·b` (or `c ← c + alpha·a·b` when `accumulate`). Shapes must agree:
@@ -142,6 +160,62 @@ fn as_ref<'a>(v: View<'a>) -> MatRef<'a, f32> {
     }
 }
 
+impl CpuBackend {
+    /// One piece: faer, sequential (or faer-threaded above the opt-in threshold).
+    fn piece(
+        &self,
+        c: MatMut<'_, f32>,
+        a: MatRef<'_, f32>,
+        b: MatRef<'_, f32>,
+        alpha: f32,
+        beta: Accum,
+    ) {
+        let (m, k, n) = (a.nrows(), a.ncols(), b.ncols());
+        let par = if m.saturating_mul(n).saturating_mul(k) >= self.par_threshold && self.threads > 1
+        {
+            Par::rayon(self.threads)
+        } else {
+            Par::Seq
+        };
+        matmul(c, beta, a, b, alpha, par);
+    }
+
+    /// Cut a product into its fixed pieces (module doc) and run them under `rayon::join`:
+    /// along the output rows when there are enough, else along the output columns.
+    fn split(
+        &self,
+        c: MatMut<'_, f32>,
+        a: MatRef<'_, f32>,
+        b: MatRef<'_, f32>,
+        alpha: f32,
+        beta: Accum,
+    ) {
+        let (m, k, n) = (a.nrows(), a.ncols(), b.ncols());
+        let cut = |len: usize| (len / SPLIT_PARTS).div_ceil(SPLIT_ALIGN) * SPLIT_ALIGN;
+        if m.saturating_mul(n).saturating_mul(k) < SPLIT_MIN_MACS {
+            self.piece(c, a, b, alpha, beta);
+        } else if m >= 4 * SPLIT_ALIGN {
+            let r = cut(m);
+            let (c0, c1) = c.split_at_row_mut(r);
+            let (a0, a1) = a.split_at_row(r);
+            rayon::join(
+                || self.piece(c0, a0, b, alpha, beta),
+                || self.piece(c1, a1, b, alpha, beta),
+            );
+        } else if n >= 4 * SPLIT_ALIGN {
+            let q = cut(n);
+            let (c0, c1) = c.split_at_col_mut(q);
+            let (b0, b1) = b.split_at_col(q);
+            rayon::join(
+                || self.piece(c0, a, b0, alpha, beta),
+                || self.piece(c1, a, b1, alpha, beta),
+            );
+        } else {
+            self.piece(c, a, b, alpha, beta);
+        }
+    }
+}
+
 impl Backend for CpuBackend {
     fn gemm(&self, c: ViewMut<'_>, a: View<'_>, b: View<'_>, alpha: f32, accumulate: bool) {
         assert_eq!(
@@ -174,18 +248,12 @@ impl Backend for CpuBackend {
             }
             return;
         }
-        let par = if m.saturating_mul(n).saturating_mul(k) >= self.par_threshold && self.threads > 1
-        {
-            Par::rayon(self.threads)
-        } else {
-            Par::Seq
-        };
         let beta = if accumulate {
             Accum::Add
         } else {
             Accum::Replace
         };
-        matmul(cm.as_mut(), beta, as_ref(a), as_ref(b), alpha, par);
+        self.split(cm, as_ref(a), as_ref(b), alpha, beta);
     }
 
     fn name(&self) -> &'static str {

@@ -529,7 +529,7 @@ impl Tape {
         id
     }
 
-    fn unary(&mut self, params: &[f32], x: NodeId, op: Op, f: fn(f32) -> f32) -> NodeId {
+    fn unary(&mut self, params: &[f32], x: NodeId, op: Op, f: impl Fn(f32) -> f32) -> NodeId {
         let (r, c) = self.shape(x);
         let ng = self.ng(x);
         let id = self.push(op, r, c, ng, true);
@@ -995,16 +995,19 @@ impl Tape {
                 restore(nodes, s);
             }
             Op::Gelu { x } | Op::Silu { x } => {
-                let df: fn(f32) -> f32 = if matches!(node.op, Op::Gelu { .. }) {
-                    kernels::gelu_grad
-                } else {
-                    kernels::silu_grad
-                };
+                let gelu = matches!(node.op, Op::Gelu { .. });
                 let mut s = take_slot(nodes, x);
                 if let Some(gx) = slot_mut(&mut s, grads) {
                     let xv = value(nodes, params, x);
-                    for ((d, &gi), &xi) in gx.iter_mut().zip(g).zip(xv) {
-                        *d += gi * df(xi);
+                    // Two monomorphic loops (not a fn pointer) so that each vectorises.
+                    if gelu {
+                        for ((d, &gi), &xi) in gx.iter_mut().zip(g).zip(xv) {
+                            *d += gi * kernels::gelu_grad(xi);
+                        }
+                    } else {
+                        for ((d, &gi), &xi) in gx.iter_mut().zip(g).zip(xv) {
+                            *d += gi * kernels::silu_grad(xi);
+                        }
                     }
                 }
                 restore(nodes, s);

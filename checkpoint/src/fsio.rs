@@ -126,13 +126,74 @@ pub(crate) fn write_hashed(path: &Path, chunks: &[&[u8]]) -> Result<FileEntry> {
 /// Writes `bytes` to `path` through a temporary sibling, fsyncs it, renames it over `path` and
 /// fsyncs the directory: readers see the old content or the new, never a mix.
 pub(crate) fn atomic_replace(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = stage_replace(path, bytes)?;
+    finish_replace(&tmp, path)
+}
+
+/// First half of [`atomic_replace`]: writes and fsyncs `bytes` in a temporary sibling of
+/// `path` and returns the sibling's path; `path` itself is untouched.
+pub(crate) fn stage_replace(path: &Path, bytes: &[u8]) -> Result<PathBuf> {
     let dir = path.parent().unwrap_or(Path::new("."));
     let fname = path.file_name().and_then(|n| n.to_str()).unwrap_or("file");
     let tmp = dir.join(format!(".{fname}.tmp-{}", std::process::id()));
     let _ = std::fs::remove_file(&tmp);
     write_hashed(&tmp, &[bytes])?;
-    std::fs::rename(&tmp, path).map_err(Error::io("rename", &tmp))?;
+    Ok(tmp)
+}
+
+/// Second half of [`atomic_replace`]: renames the staged `tmp` over `path` and fsyncs the
+/// directory.
+pub(crate) fn finish_replace(tmp: &Path, path: &Path) -> Result<()> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    std::fs::rename(tmp, path).map_err(Error::io("rename", tmp))?;
     fsync_dir(dir)
+}
+
+/// Writes several files at once, each as [`write_hashed`] does (its own writer thread and its
+/// own sha256 thread, fsynced when written), so that one file's hashing and fsync overlap the
+/// others' writing. `also` runs on the calling thread meanwhile. Returns the entries in the
+/// order of `files`, and `also`'s result; the first error wins.
+pub(crate) fn write_hashed_concurrently<T>(
+    files: &[(PathBuf, Vec<&[u8]>)],
+    also: impl FnOnce() -> Result<T>,
+) -> Result<(Vec<FileEntry>, T)> {
+    std::thread::scope(|s| {
+        let handles: Vec<_> = files
+            .iter()
+            .map(|(path, chunks)| {
+                std::thread::Builder::new()
+                    .name("ckpt-write".into())
+                    .spawn_scoped(s, move || write_hashed(path, chunks))
+            })
+            .collect();
+        let also = also();
+        let mut entries = Vec::with_capacity(files.len());
+        let mut first_err = None;
+        for ((path, chunks), h) in files.iter().zip(handles) {
+            let r = match h {
+                Ok(handle) => handle.join().unwrap_or_else(|_| {
+                    Err(Error::Io {
+                        op: "join writer thread (it panicked)",
+                        path: path.clone(),
+                        source: std::io::Error::other("writer thread panicked"),
+                    })
+                }),
+                // No thread to spare: write it on this one.
+                Err(_) => write_hashed(path, chunks),
+            };
+            match r {
+                Ok(e) => entries.push(e),
+                Err(e) => {
+                    first_err.get_or_insert(e);
+                }
+            }
+        }
+        match (first_err, also) {
+            (Some(e), _) => Err(e),
+            (None, Err(e)) => Err(e),
+            (None, Ok(t)) => Ok((entries, t)),
+        }
+    })
 }
 
 /// sha256 of a byte slice, hex.
@@ -193,6 +254,19 @@ pub(crate) fn safetensors_header(
     Ok(out)
 }
 
+/// The pieces of a safetensors file of f32 tensors: the header, then every tensor's bytes
+/// borrowed from the caller's slices (no copy). Write them in order.
+pub(crate) fn safetensors_pieces<'a>(header: &'a [u8], tensors: &[TensorRef<'a>]) -> Vec<&'a [u8]> {
+    let mut chunks: Vec<&[u8]> = Vec::with_capacity(tensors.len() + 1);
+    chunks.push(header);
+    chunks.extend(
+        tensors
+            .iter()
+            .map(|t| bytemuck::cast_slice::<f32, u8>(t.data)),
+    );
+    chunks
+}
+
 /// Writes a safetensors file of f32 tensors at `path` (hashing while writing, fsynced).
 pub(crate) fn write_safetensors(
     path: &Path,
@@ -201,14 +275,7 @@ pub(crate) fn write_safetensors(
     metadata: &BTreeMap<String, String>,
 ) -> Result<FileEntry> {
     let header = safetensors_header(file, tensors, metadata)?;
-    let mut chunks: Vec<&[u8]> = Vec::with_capacity(tensors.len() + 1);
-    chunks.push(&header);
-    chunks.extend(
-        tensors
-            .iter()
-            .map(|t| bytemuck::cast_slice::<f32, u8>(t.data)),
-    );
-    write_hashed(path, &chunks)
+    write_hashed(path, &safetensors_pieces(&header, tensors))
 }
 
 /// Maps a file read-only.

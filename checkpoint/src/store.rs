@@ -368,21 +368,28 @@ impl Store {
     }
 
     /// Removes temporary directories left by writers that no longer run (crashed commits)
-    /// and half-deleted ones left by an interrupted retention.
+    /// (and the `LATEST` they staged) and half-deleted ones left by an interrupted retention.
     fn sweep(&self) -> Result<()> {
         let me = std::process::id().to_string();
         let rd = std::fs::read_dir(&self.root).map_err(Error::io("read directory", &self.root))?;
         for e in rd.flatten() {
             let name = e.file_name().to_string_lossy().to_string();
+            let dead = |pid: &str| pid != me && !Path::new("/proc").join(pid).exists();
             let stale = if let Some(rest) = name.strip_prefix(".tmp-") {
-                let pid = rest.split('-').next().unwrap_or("");
-                pid != me && !Path::new("/proc").join(pid).exists()
+                dead(rest.split('-').next().unwrap_or(""))
+            } else if let Some(pid) = name.strip_prefix(&format!(".{LATEST_FILE}.tmp-")) {
+                // A LATEST staged by a commit that never got to rename it.
+                dead(pid)
             } else {
                 name.starts_with(".trash-")
             };
             if stale {
                 tracing::debug!(path = %e.path().display(), "removing stale temporary directory");
-                let _ = std::fs::remove_dir_all(e.path());
+                let _ = if e.path().is_dir() {
+                    std::fs::remove_dir_all(e.path())
+                } else {
+                    std::fs::remove_file(e.path())
+                };
             }
         }
         Ok(())
@@ -437,21 +444,28 @@ impl Store {
             std::fs::remove_dir_all(&tmp).map_err(Error::io("remove", &tmp))?;
         }
         std::fs::create_dir(&tmp).map_err(Error::io("create directory", &tmp))?;
-        let result = self.write_into(&tmp, id, model, optim, fields, extra_files);
-        if let Err(e) = result {
-            let _ = std::fs::remove_dir_all(&tmp);
-            return Err(e);
-        }
+        let latest_path = self.root.join(LATEST_FILE);
+        let staged = match self.write_into(&tmp, id, model, optim, fields, extra_files) {
+            Ok(staged) => staged,
+            Err(e) => {
+                let _ = std::fs::remove_dir_all(&tmp);
+                let staged = format!(".{LATEST_FILE}.tmp-{}", std::process::id());
+                let _ = std::fs::remove_file(self.root.join(staged));
+                return Err(e);
+            }
+        };
         if let Err(e) = std::fs::rename(&tmp, &dest) {
             let _ = std::fs::remove_dir_all(&tmp);
+            let _ = std::fs::remove_file(&staged);
             return Err(Error::Io {
                 op: "rename into place",
                 path: dest,
                 source: e,
             });
         }
+        // The checkpoint is durable before LATEST may name it.
         fsio::fsync_dir(&self.root)?;
-        self.set_latest(id)?;
+        fsio::finish_replace(&staged, &latest_path)?;
         tracing::info!(
             id,
             step = fields.step,
@@ -461,6 +475,11 @@ impl Store {
         Ok(CheckpointId(id.to_string()))
     }
 
+    /// Writes every file of checkpoint `id` into `tmp` and fsyncs it; meanwhile stages the new
+    /// `LATEST` content (written and fsynced under a temporary name, not yet renamed) and
+    /// returns the staged file's path. The model and optimiser files are written at once, each
+    /// by its own writer thread with its own sha256 thread, straight from the caller's slices;
+    /// the extra files and the staging run on this thread meanwhile.
     fn write_into(
         &self,
         tmp: &Path,
@@ -469,31 +488,56 @@ impl Store {
         optim: &[TensorRef],
         fields: &ManifestFields,
         extra_files: &[(&str, &[u8])],
-    ) -> Result<()> {
-        let mut files = BTreeMap::new();
+    ) -> Result<PathBuf> {
+        let mut headers = Vec::with_capacity(2);
         for (name, tensors, kind) in [(MODEL_FILE, model, "model"), (OPTIM_FILE, optim, "optim")] {
             let meta = BTreeMap::from([
                 ("joyra_checkpoint".to_string(), id.to_string()),
                 ("joyra_kind".to_string(), kind.to_string()),
             ]);
-            files.insert(
-                name.to_string(),
-                fsio::write_safetensors(&tmp.join(name), name, tensors, &meta)?,
-            );
+            headers.push(fsio::safetensors_header(name, tensors, &meta)?);
         }
-        for (name, bytes) in extra_files {
-            files.insert(
-                name.to_string(),
-                fsio::write_hashed(&tmp.join(name), &[bytes])?,
-            );
-        }
-        let manifest = Manifest::new(id, fields, files, fsio::unix_now());
-        let json = serde_json::to_vec_pretty(&manifest).map_err(|e| Error::BadField {
-            field: "manifest".into(),
-            why: e.to_string(),
+        let big = [
+            (
+                tmp.join(MODEL_FILE),
+                fsio::safetensors_pieces(&headers[0], model),
+            ),
+            (
+                tmp.join(OPTIM_FILE),
+                fsio::safetensors_pieces(&headers[1], optim),
+            ),
+        ];
+        let (entries, (mut files, staged)) = fsio::write_hashed_concurrently(&big, || {
+            let mut files = BTreeMap::new();
+            for (name, bytes) in extra_files {
+                files.insert(
+                    name.to_string(),
+                    fsio::write_hashed(&tmp.join(name), &[bytes])?,
+                );
+            }
+            let staged =
+                fsio::stage_replace(&self.root.join(LATEST_FILE), format!("{id}\n").as_bytes())?;
+            Ok((files, staged))
         })?;
-        fsio::write_hashed(&tmp.join(MANIFEST_FILE), &[&json])?;
-        fsio::fsync_dir(tmp)
+        for (name, entry) in [MODEL_FILE, OPTIM_FILE].into_iter().zip(entries) {
+            files.insert(name.to_string(), entry);
+        }
+        let result = (|| {
+            let manifest = Manifest::new(id, fields, files, fsio::unix_now());
+            let json = serde_json::to_vec_pretty(&manifest).map_err(|e| Error::BadField {
+                field: "manifest".into(),
+                why: e.to_string(),
+            })?;
+            fsio::write_hashed(&tmp.join(MANIFEST_FILE), &[&json])?;
+            fsio::fsync_dir(tmp)
+        })();
+        match result {
+            Ok(()) => Ok(staged),
+            Err(e) => {
+                let _ = std::fs::remove_file(&staged);
+                Err(e)
+            }
+        }
     }
 
     /// Points `LATEST` at `id` (atomically: write temp, fsync, rename, fsync the root).

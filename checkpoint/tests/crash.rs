@@ -1,6 +1,6 @@
 //! Crash safety of commit: a child process (this test binary re-executed with
 //! `JOYRA_CKPT_CRASH_CHILD` set) commits checkpoints in a loop and announces on stdout when each
-//! commit starts and when it returns (with its duration). The parent lets the first commit of
+//! commit starts and when it returns (with its duration). The parent lets the first two commits of
 //! every child complete (to measure how long a commit takes right now), then, as soon as the
 //! next commit starts, sleeps a random delay drawn uniformly within the shortest recent commit
 //! duration and SIGKILLs the child. A kill counts as landing inside a commit when the child had
@@ -29,6 +29,8 @@ const NEXT_ENV: &str = "JOYRA_CKPT_CRASH_NEXT";
 const N: usize = 128 * 1024;
 /// Kills that must land inside a commit.
 const REQUIRED_INSIDE: usize = 50;
+/// Commits each child completes (and times) before the parent aims a kill at the next one.
+const WARM: u64 = 2;
 /// Give up (and fail) after this many children.
 const MAX_ROUNDS: usize = 120;
 
@@ -210,28 +212,29 @@ fn sigkill_inside_commit_never_leaves_a_partial_checkpoint() {
             }
             None
         };
-        // The first commit of the child completes: it measures the commit duration now.
-        let mut first_done = false;
+        // The first WARM commits of the child complete: they measure the commit duration now.
+        let mut last_end = next - 1;
         let mut target = None;
         while let Some(w) = next_line() {
-            match (w[0].as_str(), first_done) {
-                ("END", false) => {
+            let step = w.get(1).and_then(|s| s.parse::<u64>().ok());
+            match w[0].as_str() {
+                "END" => {
                     let us: u64 = w.get(2).and_then(|s| s.parse().ok()).expect("END k us");
                     recent_us.push(us);
                     if recent_us.len() > 5 {
                         recent_us.remove(0);
                     }
-                    first_done = true;
+                    last_end = step.expect("END k us");
                 }
-                ("START", true) => {
-                    target = w.get(1).and_then(|s| s.parse::<u64>().ok());
+                _ if last_end >= next + WARM - 1 => {
+                    target = step;
                     break;
                 }
                 _ => {}
             }
         }
         let target = target.unwrap_or_else(|| panic!("round {round}: the child died early"));
-        assert_eq!(target, next + 1, "round {round}: child skipped a step");
+        assert_eq!(target, next + WARM, "round {round}: child skipped a step");
         let window = recent_us.iter().copied().min().expect("a commit was timed");
         std::thread::sleep(Duration::from_micros(rng.gen_range(0..window.max(1))));
         child.kill().expect("SIGKILL the child");
@@ -240,29 +243,29 @@ fn sigkill_inside_commit_never_leaves_a_partial_checkpoint() {
             !status.success(),
             "round {round}: the child must die by the signal"
         );
-        // Did the killed commit return before the signal? Then the kill was outside it.
-        let mut finished = false;
+        // Commits that returned before the signal (the kill may have come after the target
+        // commit returned, even after later ones).
         while let Some(w) = next_line() {
-            if w[0] == "END" && w.get(1).and_then(|s| s.parse::<u64>().ok()) == Some(target) {
-                finished = true;
+            if w[0] == "END" {
+                last_end = w.get(1).and_then(|s| s.parse().ok()).expect("END k us");
             }
         }
-        let landed = phase(t.path(), &store, target);
+        let in_progress = last_end + 1;
+        let landed = phase(t.path(), &store, in_progress);
 
-        // Old or new, never partial: the store holds `before` + the first commit of this
-        // child, plus the killed one only if it is complete.
+        // Old or new, never partial: the store holds `before` + every commit that returned,
+        // plus the one in progress only if it is complete.
         let after = check_store(&store, round);
         let mut old = before.clone();
-        old.push(next);
+        old.extend(next..=last_end);
         let mut new = old.clone();
-        new.push(target);
+        new.push(in_progress);
         let is_new = after == new;
         assert!(
             after == old || is_new,
             "round {round}: store holds {after:?}, expected {old:?} or {new:?} (kill: {landed})"
         );
-        if finished {
-            assert!(is_new, "round {round}: a returned commit is missing");
+        if in_progress != target {
             outside += 1;
         } else {
             inside += 1;
@@ -282,7 +285,7 @@ fn sigkill_inside_commit_never_leaves_a_partial_checkpoint() {
             .expect("LATEST names a valid checkpoint");
         let latest_step = store.load(latest.as_str()).expect("load").manifest().step;
         assert!(
-            latest_step == next || (is_new && latest_step == target),
+            latest_step == last_end || (is_new && latest_step == in_progress),
             "round {round}: LATEST is step {latest_step} (kill: {landed})"
         );
         let (_, lv) = store

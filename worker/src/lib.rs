@@ -13,10 +13,15 @@
 //!   rank-0 checkpoints and resume.
 //! - [`peer`] and the `joyra-allreduce-peer` / `joyra-train-peer` binaries: processes for the
 //!   multi-process tests and the `allreduce` benchmark; [`cli`]: `joyra collective …`.
+//! - [`data`]: the job's prepared data (index, norm stats, tokenizers) and
+//!   [`data::DatasetExamples`], the MCAP-backed example source; [`runner`]:
+//!   [`runner::ModelRunner`], the real `joyra_wire::StageRunner`.
 #![deny(missing_docs)]
 
 pub mod cli;
 pub mod collective;
+pub mod data;
 pub mod peer;
 pub mod rank;
+pub mod runner;
 pub mod train;

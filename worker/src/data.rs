@@ -1,0 +1,481 @@
+//! What a rank trains on: the job's data prepared once (one dataset index over every source
+//! directory, normalisation statistics, tokenizers trained on the data) and
+//! [`DatasetExamples`], the real [`ExampleSource`] that turns a sampler's [`SampleRef`] into
+//! the model's [`Example`] by reading the frame from its MCAP file and tokenizing it.
+//!
+//! Preparation ([`prepare`]) gathers the plan's source directories into
+//! `run_dir/prepared/data` (hard links, a copy where linking fails), indexes it, computes the
+//! per-embodiment statistics and trains the text BPE (instructions, subtasks, VQA text) and
+//! the FAST tokenizer (normalised action chunks at the model's horizon). The results are
+//! cached as `run_dir/prepared/{norm_stats.json,tokenizers.json}` with the data fingerprint
+//! beside them (`fingerprint.txt`), each written atomically; a second rank or a resumed job
+//! with the same data reuses them, so every rank tokenizes with identical files.
+//!
+//! This module must not choose samples (the sampler does) nor train: it reads and tokenizes.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+use joyra_model::action_space::ACTION_DIM;
+use joyra_model::batch::Example;
+use joyra_model::config::ModelConfig;
+use joyra_model::normalize::{NormStats, Quantity};
+use joyra_model::tokens::{
+    ExampleInput, ExampleLimits, FastConfig, FastTokenizer, ImageInput, LocationTokenizer,
+    TextTokenizer, Tokenizers,
+};
+use joyra_sampler::episode::Source;
+use joyra_sampler::index::compute_stats;
+use joyra_sampler::loader::SampleReader;
+use joyra_sampler::{
+    DatasetIndex, EpisodeFile, ExhaustPolicy, MixtureSampler, SampleRef, SourceSpec,
+};
+use sha2::Digest;
+
+use crate::rank::ExampleSource;
+use crate::train::TrainError;
+
+/// Version of the preparation recipe; bumping it invalidates cached preparations.
+pub const PREPARE_VERSION: u32 = 1;
+/// The cached statistics' file name under `run_dir/prepared` (and the checkpoint extra name
+/// deploy's `export_checkpoint` reads).
+pub const NORM_STATS_FILE: &str = "norm_stats.json";
+/// The cached tokenizers' file name under `run_dir/prepared`.
+pub const TOKENIZERS_FILE: &str = "tokenizers.json";
+/// The checkpoint extra file deploy's `export_checkpoint` reads the tokenizers from.
+pub const CHECKPOINT_TOKENIZER_FILE: &str = "tokenizer.json";
+/// The fingerprint of the data the cached files were made from.
+pub const FINGERPRINT_FILE: &str = "fingerprint.txt";
+/// At most this many action chunks train the FAST tokenizer (evenly strided over the data).
+pub const MAX_FAST_CHUNKS: usize = 4096;
+
+/// An error preparing or reading the data, naming the file or sample.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum DataError {
+    /// A file or directory could not be read or written.
+    #[error("{what} {path}: {source}")]
+    Io {
+        /// What was being done.
+        what: &'static str,
+        /// The path.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// A plan source's name is not one of the four data sources.
+    #[error("source {name:?} (dir {dir}): not one of web, human, sim, real")]
+    UnknownSource {
+        /// The name.
+        name: String,
+        /// Its directory.
+        dir: PathBuf,
+    },
+    /// The dataset index could not be built.
+    #[error("index: {0}")]
+    Index(#[from] joyra_sampler::IndexError),
+    /// An episode file could not be read.
+    #[error("episodes: {0}")]
+    Episodes(#[from] joyra_sampler::McapIoError),
+    /// The tokenizers could not be trained or read.
+    #[error("tokenizers: {0}")]
+    Tokens(#[from] joyra_model::tokens::TokenError),
+    /// The statistics could not be computed, normalised with or read.
+    #[error("norm stats: {0}")]
+    Norm(#[from] joyra_model::normalize::NormError),
+    /// The sampler refused the sources.
+    #[error("loader: {0}")]
+    Loader(#[from] joyra_sampler::LoaderError),
+}
+
+/// The job's prepared data: shared by every stage of the job and identical on every rank.
+#[derive(Debug, Clone)]
+pub struct Prepared {
+    /// The index over `run_dir/prepared/data`.
+    pub index: Arc<DatasetIndex>,
+    /// Per-embodiment statistics of state and action.
+    pub stats: Arc<NormStats>,
+    /// The joint vocabulary trained on the data.
+    pub tokenizers: Arc<Tokenizers>,
+    /// The sampler sources, in the plan's source order, with sizes and fingerprints.
+    pub sources: Vec<SourceSpec>,
+    /// The digest of the data and recipe the statistics and tokenizers were made from.
+    pub fingerprint: String,
+    /// `norm_stats.json` as written (checkpoint extra).
+    pub norm_json: String,
+    /// The tokenizers' JSON as written (checkpoint extra).
+    pub tokenizers_json: String,
+}
+
+fn io(what: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> DataError {
+    let path = path.to_path_buf();
+    move |source| DataError::Io { what, path, source }
+}
+
+/// Writes `bytes` to `path` atomically (a temporary file of this process, then a rename).
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
+    let tmp = path.with_extension(format!("tmp-{}", std::process::id()));
+    std::fs::write(&tmp, bytes).map_err(io("write", &tmp))?;
+    std::fs::rename(&tmp, path).map_err(io("rename into", path))
+}
+
+/// The `.mcap` files of `dir`, sorted by name.
+fn mcap_files(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
+    let mut out: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(io("read directory", dir))?
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_type().map(|t| t.is_file()).unwrap_or(false))
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    out.sort();
+    Ok(out)
+}
+
+/// Gathers every source directory's MCAP files into `combined` (hard links named
+/// `<source>--<file>`, a copy where linking fails), removing files no source has any more.
+fn gather(sources: &[(String, PathBuf)], combined: &Path) -> Result<(), DataError> {
+    std::fs::create_dir_all(combined).map_err(io("create directory", combined))?;
+    let mut wanted = BTreeMap::new();
+    let mut seen_dirs = Vec::new();
+    for (name, dir) in sources {
+        let canon = std::fs::canonicalize(dir).map_err(io("open source directory", dir))?;
+        if seen_dirs.contains(&canon) {
+            continue;
+        }
+        seen_dirs.push(canon.clone());
+        for f in mcap_files(&canon)? {
+            let file = f
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            wanted.insert(format!("{name}--{file}"), f);
+        }
+    }
+    for existing in mcap_files(combined)? {
+        let n = existing
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let stale = match wanted.get(&n) {
+            None => true,
+            Some(src) => {
+                let (a, b) = (std::fs::metadata(src), std::fs::metadata(&existing));
+                match (a, b) {
+                    (Ok(a), Ok(b)) => a.len() != b.len() || a.modified().ok() != b.modified().ok(),
+                    _ => true,
+                }
+            }
+        };
+        if stale {
+            std::fs::remove_file(&existing).map_err(io("remove stale", &existing))?;
+        }
+    }
+    for (n, src) in &wanted {
+        let dst = combined.join(n);
+        if dst.exists() {
+            continue;
+        }
+        if let Err(e) = std::fs::hard_link(src, &dst) {
+            if e.kind() == std::io::ErrorKind::AlreadyExists {
+                continue;
+            }
+            // Another filesystem: copy under a temporary name, then rename.
+            let tmp = combined.join(format!(".{n}.tmp-{}", std::process::id()));
+            std::fs::copy(src, &tmp).map_err(io("copy", src))?;
+            std::fs::rename(&tmp, &dst).map_err(io("rename into", &dst))?;
+        }
+    }
+    Ok(())
+}
+
+/// The text vocabulary size (specials and bytes included) the recipe asks for a model.
+fn text_vocab(cfg: &ModelConfig) -> usize {
+    joyra_model::tokens::text::MIN_VOCAB + (cfg.d_model * 4).clamp(128, 8192)
+}
+
+/// The FAST configuration for a model: its horizon, the unified action space, scale 10 and
+/// the alphabet plus a merge budget that grows with the model.
+fn fast_config(cfg: &ModelConfig) -> FastConfig {
+    let mut c = FastConfig {
+        horizon: cfg.horizon,
+        action_dim: ACTION_DIM,
+        scale: 10.0,
+        vocab_size: 0,
+    };
+    c.vocab_size = c.alphabet_size() + (cfg.d_model * 2).clamp(64, 1024);
+    c
+}
+
+/// Trains the tokenizers on the index's text and normalised action chunks.
+fn train_tokenizers(
+    index: &DatasetIndex,
+    stats: &NormStats,
+    cfg: &ModelConfig,
+) -> Result<Tokenizers, DataError> {
+    let mut text: Vec<String> = Vec::new();
+    let mut chunks: Vec<Vec<f32>> = Vec::new();
+    let h = cfg.horizon;
+    let total_frames: u64 = [Source::Human, Source::Sim, Source::Real]
+        .iter()
+        .map(|&s| index.source_len(s))
+        .sum();
+    let stride = (total_frames as usize).div_ceil(MAX_FAST_CHUNKS).max(1);
+    let mut k = 0usize;
+    for fi in 0..index.files.len() {
+        let Some(path) = index.file_path(fi) else {
+            continue;
+        };
+        let file = EpisodeFile::open(&path)?;
+        for e in 0..file.num_episodes() {
+            let Some(meta) = file.meta(e) else { continue };
+            let low = file.read_lowdim(e)?;
+            text.push(meta.instruction.clone());
+            let mut last = String::new();
+            for s in &low.subtask {
+                if *s != last {
+                    text.push(s.clone());
+                    last = s.clone();
+                }
+            }
+            for q in &low.vqa {
+                text.push(q.question.clone());
+                text.push(q.answer.clone());
+            }
+            if meta.source == Source::Web {
+                continue;
+            }
+            let frames = low.subtask.len();
+            for t in 0..frames {
+                k += 1;
+                if (k - 1) % stride != 0 {
+                    continue;
+                }
+                let mut chunk = vec![0.0f32; h * ACTION_DIM];
+                for j in 0..h.min(frames - t) {
+                    let f = t + j;
+                    if let Some(row) = low.action.get(f * ACTION_DIM..(f + 1) * ACTION_DIM) {
+                        chunk[j * ACTION_DIM..(j + 1) * ACTION_DIM].copy_from_slice(row);
+                    }
+                }
+                stats.normalize(meta.embodiment, Quantity::Action, &mut chunk)?;
+                for j in frames - t..h {
+                    chunk[j * ACTION_DIM..(j + 1) * ACTION_DIM].fill(0.0);
+                }
+                chunks.push(chunk);
+            }
+        }
+    }
+    let text_tok = if text.iter().all(|t| t.is_empty()) {
+        TextTokenizer::bytes_only()
+    } else {
+        TextTokenizer::train(text.iter().map(|s| s.as_str()), text_vocab(cfg))?
+    };
+    let fast_cfg = fast_config(cfg);
+    if chunks.is_empty() {
+        chunks.push(vec![0.0; h * ACTION_DIM]);
+    }
+    let fast = FastTokenizer::train(chunks.iter().map(|c| c.as_slice()), fast_cfg)?;
+    Ok(Tokenizers::new(
+        text_tok,
+        LocationTokenizer::default(),
+        fast,
+    ))
+}
+
+/// Prepares the job's data under `run_dir/prepared` (see the module docs): reuses the cached
+/// statistics and tokenizers when their fingerprint matches the data and recipe, otherwise
+/// computes and writes them. `sources` are the plan's (name, directory) pairs; each name must
+/// be a [`Source`] name.
+pub fn prepare(
+    sources: &[(String, PathBuf)],
+    run_dir: &Path,
+    cfg: &ModelConfig,
+) -> Result<Prepared, DataError> {
+    let mut kinds = Vec::with_capacity(sources.len());
+    for (name, dir) in sources {
+        let s = Source::from_name(name).ok_or_else(|| DataError::UnknownSource {
+            name: name.clone(),
+            dir: dir.clone(),
+        })?;
+        kinds.push(s);
+    }
+    let prepared = run_dir.join("prepared");
+    let combined = prepared.join("data");
+    gather(sources, &combined)?;
+    let index = DatasetIndex::build(&combined, false)?;
+    let specs: Vec<SourceSpec> = sources
+        .iter()
+        .zip(&kinds)
+        .map(|((name, _), &s)| SourceSpec {
+            name: name.clone(),
+            len: index.source_len(s),
+            policy: ExhaustPolicy::Repeat,
+            fingerprint: index.source_fingerprint(s),
+        })
+        .collect();
+    let mut h = sha2::Sha256::new();
+    h.update(PREPARE_VERSION.to_le_bytes());
+    h.update(cfg.horizon.to_le_bytes());
+    h.update(text_vocab(cfg).to_le_bytes());
+    h.update(fast_config(cfg).vocab_size.to_le_bytes());
+    for s in &specs {
+        h.update(s.name.as_bytes());
+        h.update([0]);
+        h.update(s.fingerprint.as_bytes());
+    }
+    let fingerprint = hex::encode(h.finalize());
+    let (norm_path, tok_path, fp_path) = (
+        prepared.join(NORM_STATS_FILE),
+        prepared.join(TOKENIZERS_FILE),
+        prepared.join(FINGERPRINT_FILE),
+    );
+    let cached = std::fs::read_to_string(&fp_path)
+        .ok()
+        .filter(|f| f.trim() == fingerprint)
+        .and_then(|_| {
+            let n = std::fs::read_to_string(&norm_path).ok()?;
+            let t = std::fs::read_to_string(&tok_path).ok()?;
+            Some((n, t))
+        });
+    let (stats, tokenizers, norm_json, tokenizers_json) = match cached {
+        Some((n, t)) => {
+            let stats = NormStats::from_json(&n)?;
+            let tok = Tokenizers::from_json(&t)?;
+            tracing::info!(dir = %prepared.display(), "reusing prepared statistics and tokenizers");
+            (stats, tok, n, t)
+        }
+        None => {
+            tracing::info!(dir = %prepared.display(), "computing statistics and training tokenizers");
+            let stats = compute_stats(&index)?;
+            let tok = train_tokenizers(&index, &stats, cfg)?;
+            let (n, t) = (stats.to_json()?, tok.to_json()?);
+            write_atomic(&norm_path, n.as_bytes())?;
+            write_atomic(&tok_path, t.as_bytes())?;
+            write_atomic(&fp_path, fingerprint.as_bytes())?;
+            (stats, tok, n, t)
+        }
+    };
+    Ok(Prepared {
+        index: Arc::new(index),
+        stats: Arc::new(stats),
+        tokenizers: Arc::new(tokenizers),
+        sources: specs,
+        fingerprint,
+        norm_json,
+        tokenizers_json,
+    })
+}
+
+/// What one stage asks of its examples.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StageNeeds {
+    /// FAST action tokens in the targets (stage 1).
+    pub fast_targets: bool,
+}
+
+/// The real [`ExampleSource`]: reads a sample's frame (images, normalised state and action
+/// chunk, instruction, subtask, VQA) through the sampler's [`SampleReader`] (which keeps its
+/// open [`EpisodeFile`]s) and builds the model's example with the job's tokenizers. The
+/// example of a [`SampleRef`] depends on nothing else: deterministic.
+pub struct DatasetExamples {
+    reader: Mutex<SampleReader>,
+    tokenizers: Arc<Tokenizers>,
+    limits: ExampleLimits,
+    n_cameras: usize,
+}
+
+impl DatasetExamples {
+    /// Examples for `sampler`'s sources from `prepared`, shaped for `cfg`.
+    pub fn new(
+        prepared: &Prepared,
+        sampler: &MixtureSampler,
+        cfg: &ModelConfig,
+        needs: StageNeeds,
+    ) -> Result<Self, DataError> {
+        let reader = SampleReader::new(
+            prepared.index.clone(),
+            prepared.stats.clone(),
+            sampler,
+            cfg.horizon,
+        )?;
+        Ok(DatasetExamples {
+            reader: Mutex::new(reader),
+            tokenizers: prepared.tokenizers.clone(),
+            limits: ExampleLimits {
+                image_size: cfg.image_size,
+                with_fast: needs.fast_targets,
+                max_prefix: cfg.max_prefix_tokens,
+                max_target: cfg.max_target_tokens.max(3),
+            },
+            n_cameras: cfg.n_cameras,
+        })
+    }
+}
+
+impl ExampleSource for DatasetExamples {
+    fn example(&self, s: &SampleRef) -> Result<Example, TrainError> {
+        let bad = |what: String| TrainError::Example { sample: *s, what };
+        let sample = {
+            let mut reader = self
+                .reader
+                .lock()
+                .map_err(|_| bad("the sample reader's lock is poisoned".into()))?;
+            reader.read(0, *s).map_err(|e| bad(e.to_string()))?
+        };
+        if sample.images.is_empty() {
+            return Err(bad(format!(
+                "episode {} frame {} has no camera images",
+                sample.episode_id, sample.frame
+            )));
+        }
+        // The model's first n_cameras views (the policy at inference takes the same); an
+        // episode with fewer views repeats its last one.
+        let images: Vec<ImageInput<'_>> = (0..self.n_cameras)
+            .map(|i| {
+                let im = &sample.images[i.min(sample.images.len() - 1)];
+                ImageInput {
+                    width: im.width,
+                    height: im.height,
+                    rgb: &im.rgb,
+                }
+            })
+            .collect();
+        let vqa = if sample.vqa.is_empty() {
+            None
+        } else {
+            let q = &sample.vqa[((s.index ^ s.epoch) % sample.vqa.len() as u64) as usize];
+            Some((q.question.as_str(), q.answer.as_str()))
+        };
+        let actions = if sample.actions.is_empty() {
+            None
+        } else {
+            Some((sample.actions.as_slice(), sample.action_mask.as_slice()))
+        };
+        let subtask = (!sample.subtask.is_empty()).then_some(sample.subtask.as_str());
+        let state_zero;
+        let state: &[f32] = if sample.state.len() == ACTION_DIM {
+            &sample.state
+        } else {
+            state_zero = vec![0.0f32; ACTION_DIM];
+            &state_zero
+        };
+        let input = ExampleInput {
+            images: &images,
+            instruction: &sample.instruction,
+            subtask,
+            vqa: if actions.is_none() { vqa } else { None },
+            state,
+            actions,
+        };
+        self.tokenizers
+            .build_example(&input, &self.limits)
+            .map_err(|e| {
+                bad(format!(
+                    "episode {} frame {}: {e}",
+                    sample.episode_id, sample.frame
+                ))
+            })
+    }
+}

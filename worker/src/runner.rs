@@ -1,0 +1,534 @@
+//! [`ModelRunner`], the real [`StageRunner`]: one rank trains one stage of a job on the job's
+//! MCAP data with the VLA model — prepare the data ([`crate::data::prepare`]), build or
+//! resume the model and AdamW, build the [`MixtureSampler`] from the plan's mixture, connect
+//! the collective for the world (W = 1: [`Local`]; all ranks on one host: iceoryx2; otherwise
+//! zenoh over the agent's session), then run the steps of [`RankStep`], reporting each step
+//! and checkpoint and looking at `stop` before every step.
+//!
+//! Checkpoints (rank 0) live in one store per stage, `<checkpoint.dir>/<job>/stage<S>`, with
+//! ids `s<S>-<step:06>`; besides the model, the AdamW moments and the manifest (model
+//! config with the trained vocabulary size, sampler and RNG state) each carries
+//! `norm_stats.json` and `tokenizer.json`, what `joyra_deploy`'s `export_checkpoint` reads to
+//! export a policy. Stages 2 and 3 start from the previous stage's final weights with a
+//! **fresh** optimiser state (the moments belong to another loss and schedule).
+//!
+//! It must not decide membership or retry: an error ends the stage (retryable for transport
+//! failures, fatal for bad data or plans) and the coordinator re-forms the group.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use joyra_checkpoint::{ManifestFields, Retention, Store, TensorRef};
+use joyra_model::config::ModelConfig;
+use joyra_model::loss::StageLoss;
+use joyra_model::optim::{AdamW, AdamWConfig, LrSchedule};
+use joyra_model::vla::Vla;
+use joyra_sampler::mixture::mix64;
+use joyra_sampler::{MixtureSampler, StageMixture, Weight};
+use joyra_wire::{
+    EventKind, Keys, LossKind, RunError, RunStage, StagePlan, StageRunner, StepMetrics,
+};
+
+use crate::collective::iceoryx2::IceLink;
+use crate::collective::zenoh::ZenohLink;
+use crate::collective::{partners, Collective, Local, RecursiveHalving};
+use crate::data::{self, DataError, DatasetExamples, Prepared, StageNeeds};
+use crate::rank::RankStep;
+use crate::train::{checkpoint_id, resume, TrainError};
+
+/// Elements per gradient bucket of the all-reduce.
+pub const BUCKET_LEN: usize = 1 << 16;
+/// How long a rank waits for its partners to appear when the collective is set up.
+pub const SETUP_TIMEOUT: Duration = Duration::from_secs(60);
+
+/// The real stage runner (see the module docs).
+pub struct ModelRunner {
+    session: Option<zenoh::Session>,
+    keys: Keys,
+    /// Draw a progress bar on stderr (rank 0).
+    pub progress: bool,
+}
+
+impl ModelRunner {
+    /// A runner without a zenoh session: W = 1, or all ranks on one host (iceoryx2).
+    pub fn local() -> Self {
+        ModelRunner {
+            session: None,
+            keys: Keys::default(),
+            progress: false,
+        }
+    }
+
+    /// A runner whose cross-host collectives go over `session` (the agent's), under
+    /// `keys.collective(job, generation)`.
+    pub fn with_session(session: zenoh::Session, keys: Keys) -> Self {
+        ModelRunner {
+            session: Some(session),
+            keys,
+            progress: false,
+        }
+    }
+}
+
+fn fatal(e: impl std::fmt::Display) -> RunError {
+    RunError::Fatal(e.to_string())
+}
+
+fn train_err(e: TrainError) -> RunError {
+    match e {
+        TrainError::Collective(c) => RunError::Retryable(format!("collective: {c}")),
+        TrainError::Io { .. } | TrainError::Checkpoint(_) => RunError::Retryable(e.to_string()),
+        other => RunError::Fatal(other.to_string()),
+    }
+}
+
+/// The model config a plan names, with its overrides applied field by field (unknown fields
+/// and wrong types are errors) and validated.
+pub fn model_config(plan: &StagePlan) -> Result<ModelConfig, RunError> {
+    let base = ModelConfig::named(&plan.model.config).map_err(fatal)?;
+    if plan.model.overrides.is_empty() {
+        return Ok(base);
+    }
+    let mut v = serde_json::to_value(&base).map_err(fatal)?;
+    let obj = v
+        .as_object_mut()
+        .ok_or_else(|| fatal("model config is not an object"))?;
+    for (k, val) in &plan.model.overrides {
+        if !obj.contains_key(k) {
+            return Err(fatal(format!("model.overrides.{k}: no such config field")));
+        }
+        obj.insert(k.clone(), val.clone());
+    }
+    let cfg: ModelConfig =
+        serde_json::from_value(v).map_err(|e| fatal(format!("model.overrides: {e}")))?;
+    cfg.validate().map_err(fatal)?;
+    Ok(cfg)
+}
+
+/// The model loss of a plan's loss.
+pub fn stage_loss(plan: &StagePlan) -> StageLoss {
+    match plan.loss {
+        LossKind::Nll => StageLoss::Stage1,
+        LossKind::NllFlow => StageLoss::Stage2 {
+            alpha: plan.alpha as f32,
+        },
+        LossKind::Flow => StageLoss::Stage3,
+    }
+}
+
+/// The sampler of one stage: the prepared sources, the plan's mixture, seeded by (job seed,
+/// stage) so each stage draws its own batches.
+pub fn stage_sampler(plan: &StagePlan, prepared: &Prepared) -> Result<MixtureSampler, RunError> {
+    let weights: BTreeMap<String, Weight> = plan
+        .mixture
+        .iter()
+        .map(|m| {
+            let w = if m.schedule.is_empty() {
+                Weight::Constant(m.weight)
+            } else {
+                Weight::Schedule(m.schedule.clone())
+            };
+            (m.source.clone(), w)
+        })
+        .collect();
+    let stage = StageMixture {
+        name: format!("stage{}", plan.stage),
+        steps: plan.steps,
+        batch_size: plan.global_batch as usize,
+        micro_batches: plan.micro_batches as usize,
+        weights,
+    };
+    MixtureSampler::new(
+        mix64(plan.seed ^ (u64::from(plan.stage) << 56)),
+        prepared.sources.clone(),
+        vec![stage],
+    )
+    .map_err(fatal)
+}
+
+/// The AdamW settings of a plan.
+pub fn adamw_config(plan: &StagePlan) -> AdamWConfig {
+    AdamWConfig {
+        schedule: LrSchedule {
+            peak_lr: plan.lr.peak as f32,
+            min_lr: plan.lr.floor as f32,
+            warmup_steps: plan.lr.warmup_steps,
+            total_steps: plan.steps,
+        },
+        weight_decay: plan.weight_decay as f32,
+        max_grad_norm: (plan.clip_grad_norm > 0.0).then_some(plan.clip_grad_norm as f32),
+        ..AdamWConfig::default()
+    }
+}
+
+/// The checkpoint store of `stage` of `job` under the plan's checkpoint directory.
+pub fn stage_store_dir(plan: &StagePlan, job: &str, stage: u8) -> PathBuf {
+    plan.checkpoint.dir.join(job).join(format!("stage{stage}"))
+}
+
+/// The store and id of a checkpoint directory (its parent is the store).
+fn split_checkpoint(dir: &Path) -> Result<(Store, String), RunError> {
+    let (Some(parent), Some(id)) = (dir.parent(), dir.file_name().and_then(|n| n.to_str())) else {
+        return Err(fatal(format!(
+            "checkpoint {}: needs a store directory and a UTF-8 id",
+            dir.display()
+        )));
+    };
+    Ok((Store::open(parent).map_err(fatal)?, id.to_string()))
+}
+
+/// Where this stage starts: a checkpoint of this stage to resume (newest verified of the
+/// stage's store or the ordered one, whichever is further), or previous-stage weights.
+enum Start {
+    Fresh,
+    Resume(Store, String),
+    Weights(Store, String),
+}
+
+fn choose_start(order: &RunStage, store: &Store) -> Result<Start, RunError> {
+    let plan = &order.plan;
+    let job = order.job.to_string();
+    let own = store
+        .latest_valid()
+        .map_err(fatal)?
+        .filter(|(_, l)| l.manifest().job == job && l.manifest().stage == plan.stage)
+        .map(|(id, l)| (id.as_str().to_string(), l.manifest().step));
+    let ordered = match &order.resume_from {
+        Some(dir) => {
+            let (s, id) = split_checkpoint(dir)?;
+            match s.load(&id) {
+                Ok(l) => Some((s, id, l.manifest().stage, l.manifest().step)),
+                Err(e) => {
+                    tracing::warn!(dir = %dir.display(), error = %e, "the ordered resume point does not verify");
+                    None
+                }
+            }
+        }
+        None => None,
+    };
+    match (own, ordered) {
+        (Some((id, step)), Some((s, oid, ostage, ostep))) => {
+            if ostage == plan.stage && ostep > step {
+                Ok(Start::Resume(s, oid))
+            } else {
+                Ok(Start::Resume(Store::open(store.root()).map_err(fatal)?, id))
+            }
+        }
+        (Some((id, _)), None) => Ok(Start::Resume(Store::open(store.root()).map_err(fatal)?, id)),
+        (None, Some((s, oid, ostage, _))) => {
+            if ostage == plan.stage {
+                Ok(Start::Resume(s, oid))
+            } else {
+                Ok(Start::Weights(s, oid))
+            }
+        }
+        (None, None) if plan.stage > 1 => {
+            // The previous stage's newest verified checkpoint, if the coordinator named none.
+            let prev = Store::open(stage_store_dir(plan, &job, plan.stage - 1)).map_err(fatal)?;
+            match prev.latest_valid().map_err(fatal)? {
+                Some((id, _)) => Ok(Start::Weights(prev, id.as_str().to_string())),
+                None => Ok(Start::Fresh),
+            }
+        }
+        (None, None) => Ok(Start::Fresh),
+    }
+}
+
+/// Commits rank 0's checkpoint with the extras a policy export needs.
+#[allow(clippy::too_many_arguments)]
+fn commit(
+    store: &Store,
+    vla: &Vla,
+    optim: &AdamW,
+    sampler: &MixtureSampler,
+    order: &RunStage,
+    prepared: &Prepared,
+    next_step: u64,
+    metrics: &BTreeMap<String, f64>,
+    parent: Option<String>,
+) -> Result<String, RunError> {
+    let params = vla.params();
+    let owned: Vec<(String, Vec<usize>, &[f32])> = params
+        .iter()
+        .map(|(n, s, d)| (n.to_string(), s.to_vec(), d))
+        .collect();
+    let model: Vec<TensorRef> = owned
+        .iter()
+        .map(|(n, s, d)| TensorRef {
+            name: n,
+            shape: s,
+            data: d,
+        })
+        .collect();
+    let n = [optim.m().len()];
+    let optim_t = [
+        TensorRef {
+            name: "adamw.m",
+            shape: &n,
+            data: optim.m(),
+        },
+        TensorRef {
+            name: "adamw.v",
+            shape: &n,
+            data: optim.v(),
+        },
+    ];
+    let plan = &order.plan;
+    let fields = ManifestFields {
+        job: order.job.to_string(),
+        stage: plan.stage,
+        step: next_step,
+        model_config: serde_json::to_value(vla.config()).map_err(fatal)?,
+        data_fingerprint: prepared.fingerprint.clone(),
+        sampler_state: serde_json::json!({
+            "stage_index": 0,
+            "next_step": next_step,
+            "seed": sampler.seed(),
+            "fingerprint": sampler.fingerprint(),
+        }),
+        rng_state: serde_json::json!({
+            "job_seed": plan.seed,
+            "noise": "micro_noise_seed(job_seed, 0, step, micro)",
+            "adamw_step": optim.step_count(),
+        }),
+        world_size: order.world_size(),
+        metrics: metrics
+            .iter()
+            .filter(|(_, v)| v.is_finite())
+            .map(|(k, v)| (k.clone(), *v))
+            .chain(
+                metrics
+                    .get("total")
+                    .filter(|v| v.is_finite())
+                    .map(|v| ("loss".to_string(), *v)),
+            )
+            .collect(),
+        parent,
+    };
+    let id = checkpoint_id(plan.stage, next_step);
+    let extras: [(&str, &[u8]); 2] = [
+        (data::NORM_STATS_FILE, prepared.norm_json.as_bytes()),
+        (
+            data::CHECKPOINT_TOKENIZER_FILE,
+            prepared.tokenizers_json.as_bytes(),
+        ),
+    ];
+    store
+        .commit(&id, &model, &optim_t, &fields, &extras)
+        .map_err(|e| RunError::Retryable(format!("commit checkpoint {id}: {e}")))?;
+    let final_id = checkpoint_id(plan.stage, plan.steps);
+    let retention = Retention {
+        keep_last: plan.checkpoint.keep_last.max(1) as usize,
+        keep_best: (plan.checkpoint.keep_best > 0).then(|| joyra_checkpoint::BestBy {
+            metric: plan.checkpoint.best_metric.clone(),
+            n: plan.checkpoint.keep_best as usize,
+            higher_is_better: false,
+        }),
+        protect: BTreeSet::from([final_id]),
+    };
+    if let Err(e) = store.apply_retention(&retention) {
+        tracing::warn!(error = %e, "checkpoint retention failed");
+    }
+    Ok(id)
+}
+
+/// A group name usable by iceoryx2 services: the job and generation, only safe characters.
+fn ice_group(order: &RunStage) -> String {
+    let job: String = order
+        .job
+        .0
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
+        .collect();
+    format!("joyra_{job}_g{}", order.generation)
+}
+
+impl ModelRunner {
+    fn collective(
+        &self,
+        order: &RunStage,
+        n_params: usize,
+    ) -> Result<Box<dyn Collective>, RunError> {
+        let (rank, world) = (order.rank as usize, order.peers.len());
+        if world <= 1 {
+            return Ok(Box::new(Local));
+        }
+        let transport = |e: crate::collective::CollectiveError| RunError::Retryable(e.to_string());
+        let one_host = order.peers.windows(2).all(|p| p[0].host == p[1].host);
+        if one_host {
+            let link = IceLink::connect(&ice_group(order), rank, world, n_params, SETUP_TIMEOUT)
+                .map_err(transport)?;
+            return Ok(Box::new(
+                RecursiveHalving::new(link, rank, world).map_err(transport)?,
+            ));
+        }
+        let session = self.session.clone().ok_or_else(|| {
+            fatal("ranks on several hosts need a zenoh session (ModelRunner::with_session)")
+        })?;
+        let prefix = self.keys.collective(&order.job, order.generation);
+        let link = ZenohLink::with_session(
+            session,
+            &prefix,
+            rank,
+            &partners(rank, world),
+            SETUP_TIMEOUT,
+        )
+        .map_err(transport)?;
+        Ok(Box::new(
+            RecursiveHalving::new(link, rank, world).map_err(transport)?,
+        ))
+    }
+}
+
+impl StageRunner for ModelRunner {
+    fn run_stage(
+        &mut self,
+        order: &RunStage,
+        stop: &AtomicBool,
+        report: &mut dyn FnMut(EventKind),
+    ) -> Result<PathBuf, RunError> {
+        let plan = &order.plan;
+        let job = order.job.to_string();
+        let base_cfg = model_config(plan)?;
+        let sources: Vec<(String, PathBuf)> = plan
+            .sources
+            .iter()
+            .map(|s| (s.name.clone(), s.dir.clone()))
+            .collect();
+        let prepared = data::prepare(&sources, &order.run_dir, &base_cfg)
+            .map_err(|e: DataError| fatal(format!("prepare data: {e}")))?;
+        let cfg = base_cfg.with_vocab_size(prepared.tokenizers.vocab_size());
+        cfg.validate().map_err(fatal)?;
+        let sampler = stage_sampler(plan, &prepared)?;
+        let loss = stage_loss(plan);
+        let examples = DatasetExamples::new(
+            &prepared,
+            &sampler,
+            &cfg,
+            StageNeeds {
+                fast_targets: matches!(loss, StageLoss::Stage1),
+            },
+        )
+        .map_err(fatal)?;
+        let store = Store::open(stage_store_dir(plan, &job, plan.stage)).map_err(fatal)?;
+        let mut vla = Vla::new(cfg.clone(), plan.seed).map_err(fatal)?;
+        let mut optim = AdamW::new(adamw_config(plan), vla.params().decay_mask());
+        let mut start_step = 0;
+        match choose_start(order, &store)? {
+            Start::Fresh => {}
+            Start::Resume(s, id) => {
+                start_step = resume(&s, &id, &mut vla, &mut optim, &sampler).map_err(train_err)?;
+                tracing::info!(id, start_step, "resuming the stage");
+            }
+            Start::Weights(s, id) => {
+                let loaded = s.load(&id).map_err(fatal)?;
+                let names: Vec<String> =
+                    vla.params().iter().map(|(n, _, _)| n.to_string()).collect();
+                for name in names {
+                    let t = loaded
+                        .model()
+                        .get(&name)
+                        .map_err(|e| fatal(format!("checkpoint {id}: {e}")))?;
+                    vla.params_mut()
+                        .load_named(&name, t.data)
+                        .map_err(|e| fatal(format!("checkpoint {id}: {e}")))?;
+                }
+                tracing::info!(id, "starting from the previous stage's weights");
+            }
+        }
+        report(EventKind::Started {
+            stage: plan.stage,
+            start_step,
+        });
+        let final_dir = store.dir(&checkpoint_id(plan.stage, plan.steps));
+        if start_step >= plan.steps {
+            return Ok(final_dir);
+        }
+        let mut coll = self.collective(order, vla.param_count())?;
+        let mut step_buf = RankStep::new(vla.param_count());
+        let deadline = Duration::from_millis(order.collective_deadline_ms.max(1));
+        let names: Vec<String> = sampler.sources().iter().map(|s| s.name.clone()).collect();
+        let rank = order.rank;
+        let bar = if self.progress && rank == 0 {
+            indicatif::ProgressBar::new(plan.steps)
+        } else {
+            indicatif::ProgressBar::hidden()
+        };
+        bar.set_position(start_step);
+        let mut parent = None;
+        for step in start_step..plan.steps {
+            if stop.load(Ordering::Relaxed) {
+                bar.finish_and_clear();
+                return Err(RunError::Stopped);
+            }
+            let out = step_buf
+                .run(
+                    &mut vla,
+                    &mut optim,
+                    &sampler,
+                    &examples,
+                    coll.as_mut(),
+                    0,
+                    step,
+                    &loss,
+                    plan.seed,
+                    BUCKET_LEN,
+                    deadline,
+                )
+                .map_err(train_err)?;
+            let losses: BTreeMap<String, f64> = out
+                .losses
+                .iter()
+                .map(|(k, v)| (k.to_string(), *v))
+                .collect();
+            if losses.values().any(|v| !v.is_finite()) {
+                return Err(fatal(format!(
+                    "stage {} step {step}: non-finite loss {losses:?}",
+                    plan.stage
+                )));
+            }
+            if rank == 0 {
+                let counts = sampler.step_counts(0, step).map_err(fatal)?;
+                let secs = out.elapsed.as_secs_f64().max(1e-9);
+                report(EventKind::Step(StepMetrics {
+                    stage: plan.stage,
+                    step,
+                    losses: losses.clone(),
+                    samples_actual: names.iter().cloned().zip(counts.cumulative).collect(),
+                    samples_target: names.iter().cloned().zip(counts.target).collect(),
+                    grad_norm: f64::from(out.optim.grad_norm),
+                    lr: f64::from(out.optim.lr),
+                    samples_per_sec: f64::from(plan.global_batch) / secs,
+                    comm_fraction: (out.comm.elapsed.as_secs_f64() / secs).min(1.0),
+                    world_size: order.world_size(),
+                }));
+            }
+            let done = step + 1;
+            let every = plan.checkpoint.every_steps;
+            if rank == 0 && ((every > 0 && done % every == 0) || done == plan.steps) {
+                let id = commit(
+                    &store,
+                    &vla,
+                    &optim,
+                    &sampler,
+                    order,
+                    &prepared,
+                    done,
+                    &losses,
+                    parent.take(),
+                )?;
+                report(EventKind::Checkpoint {
+                    stage: plan.stage,
+                    step: done,
+                    path: store.dir(&id),
+                });
+                parent = Some(id);
+            }
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+        Ok(final_dir)
+    }
+}

@@ -1,0 +1,280 @@
+//! `ModelRunner` end to end on a tiny generated data set (one task, one episode per source,
+//! 16-pixel images) with the `tiny` model at W = 1: stages 1 → 2 → 3 with hand-off, the
+//! loss going down on fixed data, bit-identical resume from a mid-stage checkpoint, and the
+//! final checkpoint exporting as a policy through deploy's `export_checkpoint`.
+//!
+//! New runner tests go here; collective and train-loop tests live in `collective.rs` and
+//! `train.rs`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::OnceLock;
+
+use joyra_checkpoint::Store;
+use joyra_deploy::datagen::{generate, GenerateOptions};
+use joyra_deploy::sim::tasks::Setting;
+use joyra_model::action_space::Embodiment;
+use joyra_sampler::episode::Source;
+use joyra_wire::{
+    CheckpointPlan, EventKind, JobId, LossKind, LrSchedule, MixtureEntry, ModelPlan, Peer,
+    RunError, RunStage, SourcePlan, StagePlan, StageRunner,
+};
+use joyra_worker::runner::ModelRunner;
+
+const SOURCES: [(Source, &str); 4] = [
+    (Source::Web, "web"),
+    (Source::Human, "human"),
+    (Source::Sim, "sim"),
+    (Source::Real, "real"),
+];
+
+/// The tiny data set, generated once per test binary.
+fn data_dir() -> &'static Path {
+    static DIR: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
+    let (_, p) = DIR.get_or_init(|| {
+        let t = tempfile::tempdir().expect("temp dir");
+        let root = t.path().join("data");
+        for (source, name) in SOURCES {
+            let mut o = GenerateOptions::new(source, root.join(name));
+            o.seed = 3;
+            o.wrist_cameras = true;
+            o.tasks = vec!["mouse".into()];
+            o.episodes = 1;
+            o.settings = vec![Setting::Easy];
+            o.image_size = 16;
+            o.progress = false;
+            generate(&o).expect("generate data");
+        }
+        (t, root)
+    });
+    p
+}
+
+fn plan(stage: u8, steps: u64, every: u64, ckpt: &Path) -> StagePlan {
+    let (loss, mixture, peak): (LossKind, &[(&str, f64)], f64) = match stage {
+        1 => (
+            LossKind::Nll,
+            &[("web", 0.4), ("human", 0.2), ("sim", 0.4)],
+            1e-3,
+        ),
+        2 => (
+            LossKind::NllFlow,
+            &[("web", 0.1), ("human", 0.2), ("sim", 0.3), ("real", 0.4)],
+            1e-3,
+        ),
+        _ => (LossKind::Flow, &[("real", 1.0)], 5e-4),
+    };
+    StagePlan {
+        stage,
+        model: ModelPlan {
+            config: "tiny".into(),
+            overrides: BTreeMap::new(),
+        },
+        seed: 11,
+        sources: SOURCES
+            .iter()
+            .map(|(_, n)| SourcePlan {
+                name: n.to_string(),
+                dir: data_dir().join(n),
+            })
+            .collect(),
+        mixture: mixture
+            .iter()
+            .map(|(s, w)| MixtureEntry {
+                source: s.to_string(),
+                weight: *w,
+                schedule: Vec::new(),
+            })
+            .collect(),
+        steps,
+        global_batch: 8,
+        micro_batches: 2,
+        lr: LrSchedule {
+            peak,
+            warmup_steps: 1,
+            floor: peak / 10.0,
+        },
+        weight_decay: 0.01,
+        clip_grad_norm: 1.0,
+        alpha: 0.5,
+        loss,
+        checkpoint: CheckpointPlan {
+            dir: ckpt.to_path_buf(),
+            every_steps: every,
+            keep_last: 4,
+            keep_best: 1,
+            best_metric: "loss".into(),
+        },
+    }
+}
+
+fn order(plan: StagePlan, run_dir: &Path, resume_from: Option<PathBuf>) -> RunStage {
+    RunStage {
+        job: JobId("tiny-1".into()),
+        generation: 1,
+        rank: 0,
+        peers: vec![Peer {
+            rank: 0,
+            worker: "w0".into(),
+            host: "localhost".into(),
+        }],
+        plan,
+        resume_from,
+        run_dir: run_dir.to_path_buf(),
+        collective_deadline_ms: 5000,
+    }
+}
+
+/// Runs one order; returns the final checkpoint and every event.
+fn run(
+    o: &RunStage,
+    stop_after_checkpoint: Option<u64>,
+) -> (Result<PathBuf, RunError>, Vec<EventKind>) {
+    let stop = AtomicBool::new(false);
+    let mut events = Vec::new();
+    let mut runner = ModelRunner::local();
+    let r = runner.run_stage(o, &stop, &mut |e| {
+        if let (EventKind::Checkpoint { step, .. }, Some(at)) = (&e, stop_after_checkpoint) {
+            if *step == at {
+                stop.store(true, Ordering::Relaxed);
+            }
+        }
+        events.push(e);
+    });
+    (r, events)
+}
+
+fn step_losses(events: &[EventKind]) -> Vec<f64> {
+    events
+        .iter()
+        .filter_map(|e| match e {
+            EventKind::Step(m) => m.losses.get("total").copied(),
+            _ => None,
+        })
+        .collect()
+}
+
+fn params(ckpt: &Path) -> Vec<(String, Vec<u32>)> {
+    let store = Store::open(ckpt.parent().expect("store")).expect("open store");
+    let id = ckpt.file_name().and_then(|n| n.to_str()).expect("id");
+    let loaded = store.load(id).expect("load");
+    let mut out: Vec<(String, Vec<u32>)> = loaded
+        .model()
+        .names()
+        .map(|n| {
+            let t = loaded.model().get(n).expect("tensor");
+            (n.to_string(), t.data.iter().map(|v| v.to_bits()).collect())
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+#[test]
+fn three_stages_hand_off_and_export_a_policy() {
+    let t = tempfile::tempdir().expect("temp dir");
+    let (run_dir, ckpt) = (t.path().join("run"), t.path().join("ckpt"));
+    let mut from = None;
+    for stage in 1..=3u8 {
+        let o = order(plan(stage, 3, 0, &ckpt), &run_dir, from.clone());
+        let (r, events) = run(&o, None);
+        let last = r.expect("stage runs");
+        assert!(
+            matches!(events.first(), Some(EventKind::Started { stage: s, start_step: 0 }) if *s == stage)
+        );
+        let losses = step_losses(&events);
+        assert_eq!(losses.len(), 3, "one step event per step");
+        assert!(losses.iter().all(|l| l.is_finite()), "{losses:?}");
+        assert!(last.is_dir(), "final checkpoint {} exists", last.display());
+        assert!(events
+            .iter()
+            .any(|e| matches!(e, EventKind::Checkpoint { step: 3, path, .. } if *path == last)));
+        if let Some(prev) = &from {
+            assert_ne!(
+                params(prev),
+                params(&last),
+                "stage {stage} trained on from its predecessor"
+            );
+        }
+        from = Some(last);
+    }
+    let last = from.expect("three stages ran");
+    // Cached preparation: the statistics and tokenizers were written once and reused.
+    for f in ["norm_stats.json", "tokenizers.json", "fingerprint.txt"] {
+        assert!(run_dir.join("prepared").join(f).is_file(), "{f}");
+    }
+    let key_dir = t.path().join("keys");
+    let keys = joyra_checkpoint::signing::generate_keypair(&key_dir).expect("keys");
+    let sk = joyra_checkpoint::signing::load_signing_key(&keys.secret_path).expect("sk");
+    let (digest, own) = joyra_deploy::runtime::policy::export_checkpoint(
+        &last,
+        &t.path().join("policy"),
+        &[Embodiment::G1Gripper, Embodiment::G1Dexterous],
+        &sk,
+    )
+    .expect("export");
+    assert!(
+        own,
+        "the checkpoint carried its own statistics and tokenizer"
+    );
+    assert_eq!(digest.len(), 64);
+}
+
+#[test]
+fn stage2_loss_decreases_on_fixed_data() {
+    let t = tempfile::tempdir().expect("temp dir");
+    let mut p = plan(2, 30, 0, &t.path().join("ckpt"));
+    p.lr.peak = 3e-3;
+    p.lr.floor = 3e-4;
+    let o = order(p, &t.path().join("run"), None);
+    let (r, events) = run(&o, None);
+    r.expect("stage runs");
+    let l = step_losses(&events);
+    assert_eq!(l.len(), 30);
+    assert!(l.iter().all(|v| v.is_finite()), "{l:?}");
+    let first: f64 = l[..5].iter().sum::<f64>() / 5.0;
+    let last: f64 = l[25..].iter().sum::<f64>() / 5.0;
+    assert!(
+        last < 0.9 * first,
+        "mean loss of the last 5 steps {last} vs first 5 {first}: {l:?}"
+    );
+}
+
+#[test]
+fn resume_mid_stage_gives_the_same_bits() {
+    let t = tempfile::tempdir().expect("temp dir");
+    let straight = order(
+        plan(2, 8, 4, &t.path().join("ckpt-a")),
+        &t.path().join("run-a"),
+        None,
+    );
+    let (r, _) = run(&straight, None);
+    let a = r.expect("uninterrupted run");
+
+    let o = order(
+        plan(2, 8, 4, &t.path().join("ckpt-b")),
+        &t.path().join("run-b"),
+        None,
+    );
+    let (r, events) = run(&o, Some(4));
+    assert_eq!(
+        r,
+        Err(RunError::Stopped),
+        "stops after the step-4 checkpoint"
+    );
+    assert_eq!(step_losses(&events).len(), 4);
+    // Resumed with no resume point named: the runner finds its own newest checkpoint.
+    let (r, events) = run(&o, None);
+    let b = r.expect("resumed run");
+    assert!(matches!(
+        events.first(),
+        Some(EventKind::Started { start_step: 4, .. })
+    ));
+    assert_eq!(step_losses(&events).len(), 4);
+    assert_eq!(
+        params(&a),
+        params(&b),
+        "resumed parameters equal bit for bit"
+    );
+}

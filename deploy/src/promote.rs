@@ -215,3 +215,51 @@ pub fn current_policy_dir(dir: &Path, robot: &str) -> Result<Option<PathBuf>, Pr
         .find(|d| d.passed && d.digest.eq_ignore_ascii_case(&ptr.manifest_sha256))
         .map(|d| d.policy_dir))
 }
+
+/// What a job's automatic evaluation and promotion ended with.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AutoPromotion {
+    /// The logged decision (with its evaluation).
+    pub decision: Decision,
+    /// Whether a running robot was told.
+    pub notified: bool,
+}
+
+/// The end of a job (`[evaluation]` + `[promotion]` of its spec): evaluate the policy at
+/// `policy_dir`, run the gate, promote on a pass, and tell the robot at `notify` (a zenoh
+/// endpoint) if given. The report goes to `report_dir`.
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate_and_promote(
+    policy_dir: &Path,
+    key: &ed25519_dalek::VerifyingKey,
+    eval_opts: &crate::eval::EvalOptions,
+    report_dir: &Path,
+    promotions_dir: &Path,
+    robot: &str,
+    gate: &Gate,
+    notify: Option<&str>,
+) -> Result<AutoPromotion, PromoteError> {
+    let fail = |why: String| PromoteError::Log {
+        path: report_dir.to_path_buf(),
+        why,
+    };
+    let (results, timing) =
+        crate::eval::evaluate(policy_dir, key, eval_opts).map_err(|e| fail(e.to_string()))?;
+    crate::eval::report::write_report(report_dir, &results, &timing)
+        .map_err(|e| fail(e.to_string()))?;
+    let (decision, record) = promote(promotions_dir, robot, policy_dir, &results, gate)?;
+    let mut notified = false;
+    if let (Some(_), Some(endpoint)) = (record, notify) {
+        let bytes = std::fs::read(policy_dir.join(joyra_checkpoint::policy::POLICY_MANIFEST_FILE))
+            .map_err(|e| fail(e.to_string()))?;
+        use sha2::Digest;
+        let notice = crate::runtime::robot::PromotionNotice::Promote {
+            digest: hex::encode(sha2::Sha256::digest(&bytes)),
+            manifest_bytes: bytes.len() as u64,
+            path: std::fs::canonicalize(policy_dir).unwrap_or_else(|_| policy_dir.to_path_buf()),
+        };
+        crate::runtime::robot::send_notice(robot, endpoint, &notice).map_err(fail)?;
+        notified = true;
+    }
+    Ok(AutoPromotion { decision, notified })
+}

@@ -173,3 +173,55 @@ fn the_gate_promotes_refuses_logs_and_rolls_back() {
         Some(a)
     );
 }
+
+#[test]
+fn a_job_can_end_with_automatic_evaluation_and_promotion() {
+    let f = fixture();
+    let p = f.root.join("final");
+    initial_policy(&p, "tiny", 5, &[Embodiment::G1Gripper], &f.sk).expect("export");
+    let gate = Gate {
+        min_success: 0.0,
+        beat_promoted_by: 0.0,
+    };
+    let auto = promote::evaluate_and_promote(
+        &p,
+        &f.key,
+        &opts(2, 1, None),
+        &f.root.join("report"),
+        &f.root.join("promotions"),
+        "g1",
+        &gate,
+        None,
+    )
+    .expect("auto");
+    assert!(auto.decision.passed && !auto.notified);
+    assert!(f.root.join("report/table.md").exists());
+    // A strict gate refuses the same policy and says why.
+    let strict = Gate {
+        min_success: 1.01,
+        beat_promoted_by: 0.0,
+    };
+    let auto = promote::evaluate_and_promote(
+        &p,
+        &f.key,
+        &opts(2, 1, None),
+        &f.root.join("report2"),
+        &f.root.join("promotions"),
+        "g1",
+        &strict,
+        None,
+    )
+    .expect("auto 2");
+    assert!(!auto.decision.passed);
+    assert!(
+        auto.decision.reason.contains("below the threshold"),
+        "{}",
+        auto.decision.reason
+    );
+    assert_eq!(
+        promote::decisions(&f.root.join("promotions"), "g1")
+            .expect("log")
+            .len(),
+        2
+    );
+}

@@ -34,12 +34,13 @@ use policy::{export_vla, ActionSpaceSpec, ExportParts, PolicyError};
 /// Tokenizers with no learned merges (bytes-only text, 32 location bins, a FAST tokenizer fit
 /// on zero chunks) for a policy of `horizon` steps.
 pub fn plain_tokenizers(horizon: usize) -> Result<Tokenizers, PolicyError> {
-    let fast_cfg = FastConfig {
+    let mut fast_cfg = FastConfig {
         horizon,
         action_dim: ACTION_DIM,
         scale: 10.0,
         vocab_size: 64,
     };
+    fast_cfg.vocab_size = fast_cfg.alphabet_size().max(64);
     let zeros = vec![0.0f32; horizon * ACTION_DIM];
     let fast = FastTokenizer::train(std::iter::once(&zeros[..]), fast_cfg)?;
     Ok(Tokenizers::new(

@@ -249,7 +249,7 @@ fn train_tokenizers(
             let frames = low.subtask.len();
             for t in 0..frames {
                 k += 1;
-                if (k - 1) % stride != 0 {
+                if !(k - 1).is_multiple_of(stride) {
                     continue;
                 }
                 let mut chunk = vec![0.0f32; h * ACTION_DIM];

@@ -2,7 +2,8 @@
 //! ms/step and samples/s for tiny/small/base at stated micro-batch sizes, inference ms per
 //! action chunk (subtask decode from the KV cache + 10 Euler steps, prefix once), and faer GEMM
 //! GFLOP/s at the model's own shapes beside the machine's AVX-512 FMA peak (≈166 GF/s/core,
-//! shared/notes/deps.md). Everything runs on ONE thread (the backend's default).
+//! shared/notes/deps.md). Train step and inference run in a rayon pool of 1, then 2 threads
+//! (the backend's fixed GEMM pieces; identical bits either way), with the speed-up printed.
 //!
 //! Run: `cargo bench -p joyra-model --bench train_step` (add `-- quick` for fewer repeats,
 //! `-- gemm` for the GEMM table only).
@@ -10,6 +11,7 @@
 #[path = "../tests/common/mod.rs"]
 mod common;
 
+use joyra_model::action_space::ACTION_DIM;
 use joyra_model::backend::{Backend, CpuBackend, View, ViewMut};
 use joyra_model::config::ModelConfig;
 use joyra_model::loss::StageLoss;
@@ -42,9 +44,47 @@ fn gemm_gflops(m: usize, k: usize, n: usize, reps: usize) -> f64 {
     2.0 * (m * k * n) as f64 / median(t) / 1e9
 }
 
+/// Matrix-product FLOPs (2 per multiply-add) of one inferred chunk: the prefix pass over
+/// `n` rows, `gen` decoded tokens, the context projection and `flow_steps` expert passes. The
+/// element-wise work (norms, activations, softmax) is left out: it is O(rows·width).
+fn chunk_flops(c: &ModelConfig, n: usize, gen: usize) -> f64 {
+    let (d, ff, de, eff) = (c.d_model, c.d_ff, c.expert_d_model, c.expert_d_ff);
+    let mut macs = c.image_tokens() * c.patch_dim() * d + d * c.vocab_size;
+    macs += c.n_layers * (4 * n * d * d + 2 * n * d * ff + 2 * n * n * d);
+    for t in 0..gen {
+        let ctx = n + t + 1;
+        macs += c.n_layers * (4 * d * d + 2 * d * ff + 2 * ctx * d) + d * c.vocab_size;
+    }
+    let nz = n + gen;
+    macs += nz * d * de;
+    let (h, l) = (c.horizon, 1 + c.n_future_tokens + c.horizon);
+    let nkv = l + nz;
+    let per_step = c.time_embed_dim * de
+        + 2 * de * de
+        + ACTION_DIM * de
+        + h * ACTION_DIM * de
+        + h * de * de
+        + c.expert_layers
+            * (2 * de * de
+                + 2 * l * de * de
+                + 2 * nkv * de * de
+                + 2 * l * nkv * de
+                + 2 * l * de * eff)
+        + h * de * ACTION_DIM;
+    macs += c.flow_steps * per_step;
+    2.0 * macs as f64
+}
+
+fn pool(threads: usize) -> rayon::ThreadPool {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("a rayon pool builds")
+}
+
 fn main() {
     let quick = std::env::args().any(|a| a == "quick");
-    println!("joyra-model train_step bench (1 thread, backend cpu-faer, Par::Seq)");
+    println!("joyra-model train_step bench (backend cpu-faer: Par::Seq pieces; 1 and 2 rayon threads in the same run)");
     let gemm_only = std::env::args().any(|a| a == "gemm");
     let infer_only = std::env::args().any(|a| a == "infer");
     let plans: [(&str, usize, usize); 3] = [("tiny", 8, 20), ("small", 8, 5), ("base", 2, 2)];
@@ -70,24 +110,36 @@ fn main() {
         let stage = StageLoss::Stage2 { alpha: 1.0 };
         let reps = if quick { reps.min(3) } else { reps };
         let reps = if infer_only { 0 } else { reps };
-        if reps > 0 {
-            vla.loss_and_grad(&ex, &stage, 0, &mut g).expect("valid");
-        }
-        let mut t = Vec::new();
-        for s in 0..reps {
-            let st = Instant::now();
-            vla.loss_and_grad(&ex, &stage, s as u64, &mut g)
-                .expect("valid");
-            opt.step(vla.params_mut().flat_mut(), &g).expect("layout");
-            t.push(st.elapsed().as_secs_f64());
-        }
-        if !t.is_empty() {
+        let mut train_ms = Vec::new();
+        for threads in [1, 2] {
+            if reps == 0 {
+                break;
+            }
+            let t = pool(threads).install(|| {
+                vla.loss_and_grad(&ex, &stage, 0, &mut g).expect("valid");
+                let mut t = Vec::new();
+                for s in 0..reps {
+                    let st = Instant::now();
+                    vla.loss_and_grad(&ex, &stage, s as u64, &mut g)
+                        .expect("valid");
+                    opt.step(vla.params_mut().flat_mut(), &g).expect("layout");
+                    t.push(st.elapsed().as_secs_f64());
+                }
+                t
+            });
             let ms = median(t) * 1e3;
+            train_ms.push(ms);
             println!(
-            "{name:>5}: {:>10} params | train step (stage 2, batch {batch}, ~{seq} backbone tokens/example): {ms:8.1} ms/step, {:7.1} samples/s (median of {reps})",
-            vla.param_count(),
-            batch as f64 / ms * 1e3
-        );
+                "{name:>5}: {:>10} params | train step (stage 2, batch {batch}, ~{seq} backbone tokens/example), {threads} thread(s): {ms:8.1} ms/step, {:7.1} samples/s (median of {reps})",
+                vla.param_count(),
+                batch as f64 / ms * 1e3
+            );
+        }
+        if let [one, two] = train_ms[..] {
+            println!(
+                "{name:>5}: train step 1→2 threads speed-up {:.2}×",
+                one / two
+            );
         }
         let e = {
             let mut e = ex[0].clone();
@@ -103,30 +155,47 @@ fn main() {
         } else {
             10
         };
-        let mut ti = Vec::new();
-        let mut ntok = 0;
-        for s in 0..n_inf {
-            let st = Instant::now();
-            let inf = vla.infer(&e, 8, common::EOS, s).expect("valid");
-            ti.push(st.elapsed().as_secs_f64());
-            ntok = inf.subtask_tokens.len();
+        let n_rows = cfg.image_tokens() + e.prefix_tokens.len() + 1;
+        let mut inf_ms = Vec::new();
+        for threads in [1, 2] {
+            let (ti, ntok) = pool(threads).install(|| {
+                vla.infer(&e, 8, common::EOS, 0).expect("valid");
+                let mut ti = Vec::new();
+                let mut ntok = 0;
+                for s in 0..n_inf {
+                    let st = Instant::now();
+                    let inf = vla.infer(&e, 8, common::EOS, s).expect("valid");
+                    ti.push(st.elapsed().as_secs_f64());
+                    ntok = inf.subtask_tokens.len();
+                }
+                (ti, ntok)
+            });
+            let ms = median(ti) * 1e3;
+            inf_ms.push(ms);
+            let gf = chunk_flops(&cfg, n_rows, ntok);
+            println!(
+                "{name:>5}: inference, {threads} thread(s): {ms:8.2} ms/chunk (prefix {n_rows} tokens once, {ntok} subtask tokens from the KV cache, {} Euler steps; median of {n_inf}) | {:.3} GFLOP/chunk in products, {:.1} GF/s",
+                cfg.flow_steps,
+                gf / 1e9,
+                gf / 1e9 / (ms / 1e3)
+            );
         }
         println!(
-            "{name:>5}: inference {:8.2} ms/chunk (prefix {} tokens once, {ntok} subtask tokens from the KV cache, {} Euler steps; median of {n_inf})",
-            median(ti) * 1e3,
-            cfg.image_tokens() + e.prefix_tokens.len() + 1,
-            cfg.flow_steps
+            "{name:>5}: inference 1→2 threads speed-up {:.2}×",
+            inf_ms[0] / inf_ms[1]
         );
     }
     if infer_only {
         return;
     }
-    println!("GEMM GFLOP/s at the model's shapes (faer, Par::Seq, 1 thread; peak ≈ 166 GF/s/core AVX-512 FMA):");
+    println!("GEMM GFLOP/s at the model's shapes (faer, one call, 1-thread pool; peak ≈ 166 GF/s/core AVX-512 FMA):");
     let shapes = [
         ("small qkv/o   [8·~140, 256]·[256, 256]", 1120, 256, 256),
         ("small mlp up  [8·~140, 256]·[256, 1024]", 1120, 256, 1024),
         ("small mlp dn  [8·~140, 1024]·[1024, 256]", 1120, 1024, 256),
         ("small expert  [8·25, 192]·[192, 768]", 200, 192, 768),
+        ("infer z k/v   [~165, 192]·[192, 192]", 165, 192, 192),
+        ("infer mlp up  [25, 192]·[192, 768]", 25, 192, 768),
         ("base qkv/o    [2·~200, 512]·[512, 512]", 400, 512, 512),
         ("base mlp up   [2·~200, 512]·[512, 2048]", 400, 512, 2048),
         ("attn scores   [140, 64]·[64, 140]", 140, 64, 140),
@@ -134,9 +203,11 @@ fn main() {
         ("peer: square  [512, 512]·[512, 512]", 512, 512, 512),
     ];
     for (label, m, k, n) in shapes {
-        let gf = gemm_gflops(m, k, n, if quick { 5 } else { 20 });
+        let reps = if quick { 5 } else { 20 };
+        let gf = pool(1).install(|| gemm_gflops(m, k, n, reps));
+        let gf2 = pool(2).install(|| gemm_gflops(m, k, n, reps));
         println!(
-            "  {label:<44} {gf:7.1} GF/s ({:4.0}% of peak)",
+            "  {label:<44} {gf:7.1} GF/s ({:4.0}% of peak) | 2 threads {gf2:7.1} GF/s",
             gf / 166.0 * 100.0
         );
     }

@@ -4,7 +4,8 @@
 //! this model's small shapes (shared/notes/deps.md) and its blocking may depend on the thread
 //! count, so it is used only above an opt-in threshold. Instead, a product of at least
 //! [`SPLIT_MIN_MACS`] multiply-adds is cut into [`SPLIT_PARTS`] fixed pieces along its output
-//! rows (or, with few rows, its output columns) — the cut depends on the shape alone, never
+//! rows (a single-row product from [`SPLIT_MIN_MACS_ROW`] on: along its output columns; few
+//! rows are never cut, each piece would pack the whole other operand again) — the cut depends on the shape alone, never
 //! on the thread count — and the pieces run under `rayon::join`: on a one-thread pool they run
 //! one after the other, on two threads side by side, and every output element is the same
 //! sequential faer reduction either way, so the bits do not depend on the thread count.
@@ -114,7 +115,11 @@ impl<'a> ViewMut<'a> {
 /// Products with at least this many multiply-adds (`m·n·k`) are cut into [`SPLIT_PARTS`]
 /// fixed pieces that may run in parallel (see the module doc). Below it a `rayon::join` costs
 /// more than it saves.
-pub const SPLIT_MIN_MACS: usize = 1 << 17;
+pub const SPLIT_MIN_MACS: usize = 1 << 20;
+
+/// A single-row product (a GEMV of KV-cached decoding, memory-bound) is cut along its output
+/// columns from this many multiply-adds on: each piece then streams half of the weights.
+pub const SPLIT_MIN_MACS_ROW: usize = 1 << 18;
 
 /// Pieces a large product is cut into (fixed: the cut must not depend on the thread count).
 pub const SPLIT_PARTS: usize = 2;
@@ -181,7 +186,7 @@ impl CpuBackend {
     }
 
     /// Cut a product into its fixed pieces (module doc) and run them under `rayon::join`:
-    /// along the output rows when there are enough, else along the output columns.
+    /// along the output rows when there are enough, along the columns of a single row.
     fn split(
         &self,
         c: MatMut<'_, f32>,
@@ -192,9 +197,8 @@ impl CpuBackend {
     ) {
         let (m, k, n) = (a.nrows(), a.ncols(), b.ncols());
         let cut = |len: usize| (len / SPLIT_PARTS).div_ceil(SPLIT_ALIGN) * SPLIT_ALIGN;
-        if m.saturating_mul(n).saturating_mul(k) < SPLIT_MIN_MACS {
-            self.piece(c, a, b, alpha, beta);
-        } else if m >= 4 * SPLIT_ALIGN {
+        let macs = m.saturating_mul(n).saturating_mul(k);
+        if m >= 4 * SPLIT_ALIGN && macs >= SPLIT_MIN_MACS {
             let r = cut(m);
             let (c0, c1) = c.split_at_row_mut(r);
             let (a0, a1) = a.split_at_row(r);
@@ -202,7 +206,7 @@ impl CpuBackend {
                 || self.piece(c0, a0, b, alpha, beta),
                 || self.piece(c1, a1, b, alpha, beta),
             );
-        } else if n >= 4 * SPLIT_ALIGN {
+        } else if m == 1 && n >= 4 * SPLIT_ALIGN && macs >= SPLIT_MIN_MACS_ROW {
             let q = cut(n);
             let (c0, c1) = c.split_at_col_mut(q);
             let (b0, b1) = b.split_at_col(q);

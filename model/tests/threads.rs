@@ -5,7 +5,7 @@
 
 mod common;
 
-use joyra_model::backend::{Backend, CpuBackend, View, ViewMut, SPLIT_MIN_MACS};
+use joyra_model::backend::{Backend, CpuBackend, View, ViewMut, SPLIT_MIN_MACS_ROW};
 use joyra_model::config::ModelConfig;
 use joyra_model::loss::StageLoss;
 use joyra_model::vla::Vla;
@@ -27,13 +27,14 @@ fn gemm_pieces_give_the_same_bits_on_one_and_two_threads() {
     // Row cuts, column cuts (few rows, and the single-row GEMV), transposed operands.
     for &(m, k, n, ta, tb) in &[
         (185, 192, 192, false, false),
-        (131, 48, 131, false, true),
+        (131, 256, 131, false, true),
         (25, 192, 768, false, false),
         (1, 256, 2048, false, true),
         (1, 256, 1024, false, false),
         (100, 300, 77, true, false),
+        (131, 256, 1024, true, true),
     ] {
-        assert!(m * n * k >= SPLIT_MIN_MACS, "shape {m}×{k}×{n} must be cut");
+        assert!(m * n * k >= SPLIT_MIN_MACS_ROW, "shape {m}×{k}×{n} is big");
         let a: Vec<f32> = (0..m * k)
             .map(|i| ((i * 7919 % 1009) as f32 - 504.0) / 317.0)
             .collect();

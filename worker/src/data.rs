@@ -115,7 +115,9 @@ fn io(what: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> DataErr
 
 /// Writes `bytes` to `path` atomically (a temporary file of this process, then a rename).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
-    let tmp = path.with_extension(format!("tmp-{}", std::process::id()));
+    static SERIAL: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = SERIAL.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = path.with_extension(format!("tmp-{}-{n}", std::process::id()));
     std::fs::write(&tmp, bytes).map_err(io("write", &tmp))?;
     std::fs::rename(&tmp, path).map_err(io("rename into", path))
 }
@@ -182,7 +184,14 @@ fn gather(sources: &[(String, PathBuf)], combined: &Path) -> Result<(), DataErro
                 continue;
             }
             // Another filesystem: copy under a temporary name, then rename.
-            let tmp = combined.join(format!(".{n}.tmp-{}", std::process::id()));
+            let tmp = combined.join(
+                format!(
+                    ".{n}.tmp-{}-{:?}",
+                    std::process::id(),
+                    std::thread::current().id()
+                )
+                .replace(['(', ')'], ""),
+            );
             std::fs::copy(src, &tmp).map_err(io("copy", src))?;
             std::fs::rename(&tmp, &dst).map_err(io("rename into", &dst))?;
         }
@@ -304,7 +313,19 @@ pub fn prepare(
     let prepared = run_dir.join("prepared");
     let combined = prepared.join("data");
     gather(sources, &combined)?;
-    let index = DatasetIndex::build(&combined, false)?;
+    // Ranks sharing the run directory index it at once; the index's cache file is renamed
+    // into place, so a rank that loses that race tries again.
+    let mut attempt = 0;
+    let index = loop {
+        match DatasetIndex::build(&combined, false) {
+            Ok(i) => break i,
+            Err(joyra_sampler::IndexError::Io { .. }) if attempt < 5 => {
+                attempt += 1;
+                std::thread::sleep(std::time::Duration::from_millis(50 * attempt));
+            }
+            Err(e) => return Err(e.into()),
+        }
+    };
     let specs: Vec<SourceSpec> = sources
         .iter()
         .zip(&kinds)

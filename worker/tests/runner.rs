@@ -278,3 +278,59 @@ fn resume_mid_stage_gives_the_same_bits() {
         "resumed parameters equal bit for bit"
     );
 }
+
+#[test]
+fn two_ranks_on_one_host_match_one_rank_bit_for_bit() {
+    let t = tempfile::tempdir().expect("temp dir");
+    let one = order(
+        plan(2, 3, 0, &t.path().join("ckpt-1")),
+        &t.path().join("run-1"),
+        None,
+    );
+    let (r, _) = run(&one, None);
+    let single = r.expect("W = 1 run");
+
+    let mut two = order(
+        plan(2, 3, 0, &t.path().join("ckpt-2")),
+        &t.path().join("run-2"),
+        None,
+    );
+    two.job = JobId(format!("tiny-w2-{}", std::process::id()));
+    two.peers = (0..2)
+        .map(|r| Peer {
+            rank: r,
+            worker: format!("w{r}"),
+            host: "one-host".into(),
+        })
+        .collect();
+    let handles: Vec<_> = (0..2u32)
+        .map(|rank| {
+            let mut o = two.clone();
+            o.rank = rank;
+            std::thread::Builder::new()
+                .name(format!("rank-{rank}"))
+                .spawn(move || run(&o, None))
+                .expect("spawn rank")
+        })
+        .collect();
+    let mut paths = Vec::new();
+    for (rank, h) in handles.into_iter().enumerate() {
+        let (r, events) = h.join().expect("rank thread");
+        paths.push(r.expect("W = 2 run"));
+        let steps = step_losses(&events).len();
+        assert_eq!(
+            steps,
+            if rank == 0 { 3 } else { 0 },
+            "only rank 0 reports steps"
+        );
+    }
+    assert_eq!(
+        paths[0], paths[1],
+        "both ranks name rank 0's final checkpoint"
+    );
+    assert_eq!(
+        params(&single),
+        params(&paths[0]),
+        "W = 2 over iceoryx2 gives W = 1's parameters"
+    );
+}

@@ -188,6 +188,12 @@ fn main() {
     if infer_only {
         return;
     }
+    #[cfg(target_arch = "x86_64")]
+    println!(
+        "CPU: avx512f {} | avx2+fma {} (faer's micro-kernels follow: on AVX2 alone the FMA peak is about half the AVX-512 one)",
+        std::arch::is_x86_feature_detected!("avx512f"),
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    );
     println!("GEMM GFLOP/s at the model's shapes (faer, one call, 1-thread pool; peak ≈ 166 GF/s/core AVX-512 FMA):");
     let shapes = [
         ("small qkv/o   [8·~140, 256]·[256, 256]", 1120, 256, 256),

@@ -6,7 +6,7 @@
 //! (the backend's fixed GEMM pieces; identical bits either way), with the speed-up printed.
 //!
 //! Run: `cargo bench -p joyra-model --bench train_step` (add `-- quick` for fewer repeats,
-//! `-- gemm` for the GEMM table only).
+//! `-- gemm` for the GEMM table only, `-- infer` for the `small` inference figures only).
 
 #[path = "../tests/common/mod.rs"]
 mod common;

@@ -5,7 +5,9 @@
 //! digests, then the action space against the robot) and loaded in a background thread; the
 //! verified policy is swapped in at a tick boundary. Anything that does not verify is refused
 //! with the reason logged and the old policy keeps running. A rollback notice returns to the
-//! previous policy.
+//! previous policy. A queryable on `joyra/robot/<name>/status` answers a [`RobotStatus`]
+//! (tick counter, active digest, every swap with its tick, refusal reasons) so other processes
+//! can watch it.
 //!
 //! It must not train, and must not stop the control loop for a promotion.
 
@@ -403,6 +405,80 @@ pub fn send_notice(name: &str, connect: &str, notice: &PromotionNotice) -> Resul
     session.close().wait().map_err(|e| e.to_string())
 }
 
+/// Zenoh key of a robot's status queryable.
+pub fn status_key(name: &str) -> String {
+    format!("joyra/robot/{name}/status")
+}
+
+/// One policy change the control loop applied, at a tick boundary.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SwapEvent {
+    /// The robot's tick counter (over all episodes) of the first tick the new policy ran.
+    pub tick: u64,
+    /// The episode it happened in.
+    pub episode: u64,
+    /// The tick within that episode.
+    pub episode_tick: u64,
+    /// The digest running from then on.
+    pub digest: String,
+}
+
+/// Most refusals a status keeps (the oldest are dropped).
+pub const STATUS_REFUSALS: usize = 64;
+
+/// What a running robot answers on [`status_key`]: its tick counter, the active policy, every
+/// swap it applied and the reasons of the promotions it refused.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct RobotStatus {
+    /// The robot's name.
+    pub name: String,
+    /// Ticks run so far, over all episodes.
+    pub ticks: u64,
+    /// The current episode.
+    pub episode: u64,
+    /// Ticks whose in-episode number was not the one after the previous tick's (0 when no
+    /// tick was missed or repeated).
+    pub tick_gaps: u64,
+    /// The active policy's digest.
+    pub digest: String,
+    /// Swaps applied (promotions and rollbacks), oldest first.
+    pub swap_log: Vec<SwapEvent>,
+    /// Why promotions were refused, oldest first (at most [`STATUS_REFUSALS`]).
+    pub refusals: Vec<String>,
+}
+
+fn lock_status(s: &std::sync::Mutex<RobotStatus>) -> std::sync::MutexGuard<'_, RobotStatus> {
+    // Every critical section only assigns plain fields; a poisoned lock holds a usable state.
+    s.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Asks the robot `name` for its [`RobotStatus`] over an open session.
+pub fn query_status_on(session: &zenoh::Session, name: &str) -> Result<RobotStatus, String> {
+    let key = status_key(name);
+    let bytes = query_bytes(session, &key)?;
+    serde_json::from_slice(&bytes).map_err(|e| format!("{key}: {e}"))
+}
+
+/// Asks the robot `name` for its [`RobotStatus`] through a peer connected to `connect`
+/// (a few tries while the link comes up).
+pub fn query_status(name: &str, connect: &str) -> Result<RobotStatus, String> {
+    let cfg = zenoh_config(&[], &[connect.to_string()])?;
+    let session = zenoh::open(cfg).wait().map_err(|e| e.to_string())?;
+    let mut last = String::new();
+    for _ in 0..10 {
+        match query_status_on(&session, name) {
+            Ok(s) => {
+                let _ = session.close().wait();
+                return Ok(s);
+            }
+            Err(e) => last = e,
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let _ = session.close().wait();
+    Err(last)
+}
+
 /// How the robot process runs.
 #[derive(Debug, Clone)]
 pub struct RobotOptions {
@@ -456,8 +532,29 @@ pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotRepo
     let session = zenoh::open(zenoh_config(std::slice::from_ref(&opts.listen), &[])?)
         .wait()
         .map_err(|e| e.to_string())?;
+    let status = Arc::new(std::sync::Mutex::new(RobotStatus {
+        name: opts.name.clone(),
+        digest: slot.active_digest(),
+        ..RobotStatus::default()
+    }));
+    let status_q = status.clone();
+    let _status_queryable = session
+        .declare_queryable(status_key(&opts.name))
+        .callback(move |query| {
+            let body = serde_json::to_vec(&*lock_status(&status_q));
+            let sent = match body {
+                Ok(b) => query.reply(query.key_expr().clone(), b).wait(),
+                Err(e) => query.reply_err(e.to_string()).wait(),
+            };
+            if let Err(e) = sent {
+                tracing::warn!(reason = %e, "status reply failed");
+            }
+        })
+        .wait()
+        .map_err(|e| e.to_string())?;
     let (s2, key, emb) = (slot.clone(), opts.key, opts.embodiment);
     let (sess2, cache) = (session.clone(), opts.cache_dir.clone());
+    let status_l = status.clone();
     let _sub = session
         .declare_subscriber(promote_key(&opts.name))
         .callback(move |sample| {
@@ -470,11 +567,18 @@ pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotRepo
                 }
             };
             let (s3, sess3, cache3) = (s2.clone(), sess2.clone(), cache.clone());
+            let status3 = status_l.clone();
             // Load in the background: the control loop never waits for a load.
             let spawned = std::thread::Builder::new()
                 .name("policy-loader".into())
                 .spawn(move || {
-                    let _ = handle_any(&s3, &notice, &key, emb, &sess3, &cache3);
+                    if let Err(e) = handle_any(&s3, &notice, &key, emb, &sess3, &cache3) {
+                        let mut st = lock_status(&status3);
+                        if st.refusals.len() >= STATUS_REFUSALS {
+                            st.refusals.remove(0);
+                        }
+                        st.refusals.push(e.to_string());
+                    }
                 });
             if let Err(e) = spawned {
                 tracing::warn!(reason = %e, "could not start the policy loader");
@@ -499,7 +603,27 @@ pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotRepo
             record: false,
             max_ticks: opts.max_ticks,
         };
+        let mut next_tick = 0u64;
         let out = run_episode(&mut env, &slot, &copts, &mut renderer, &mut |t| {
+            {
+                let mut st = lock_status(&status);
+                if t.tick != next_tick {
+                    st.tick_gaps += 1;
+                }
+                if t.digest != st.digest {
+                    tracing::info!(tick = ticks, episode, episode_tick = t.tick, digest = %t.digest, "policy swapped at a tick boundary");
+                    st.digest = t.digest.clone();
+                    st.swap_log.push(SwapEvent {
+                        tick: ticks,
+                        episode,
+                        episode_tick: t.tick,
+                        digest: t.digest.clone(),
+                    });
+                }
+                st.ticks = ticks + 1;
+                st.episode = episode;
+            }
+            next_tick = t.tick + 1;
             ticks += 1;
             if opts.realtime {
                 let due = start + period * ticks as u32;

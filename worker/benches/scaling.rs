@@ -1,0 +1,222 @@
+//! Data-parallel scaling: samples/s of training with W = 1 against W = 2 worker processes on
+//! this host (iceoryx2 collective, one thread each, the same global batch), and the fraction
+//! of step time spent in communication. Medians over the timed steps after warm-up; the W = 1
+//! peer is measured in the same run, also as its own process.
+//!
+//! Run: `cargo bench -p joyra-worker --bench scaling`. `JOYRA_SCALING_CONFIGS=tiny,small`
+//! (the default), `JOYRA_SCALING_STEPS=8` (timed steps), `JOYRA_SCALING_WARMUP=2`.
+//! The bench re-executes itself as the ranks (`JOYRA_SCALING_CHILD` set): it must not be
+//! used as a test.
+
+use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use joyra_model::config::ModelConfig;
+use joyra_model::loss::StageLoss;
+use joyra_model::optim::{AdamW, AdamWConfig, LrSchedule};
+use joyra_model::vla::Vla;
+use joyra_sampler::{ExhaustPolicy, MixtureSampler, SourceSpec, StageMixture, Weight};
+use joyra_worker::peer::{GroupArgs, Transport};
+use joyra_worker::rank::RankStep;
+use joyra_worker::train::SyntheticExamples;
+
+/// Micro-batches of the global batch (both W share them: W = 2 computes two each).
+const MICRO: usize = 4;
+
+fn env_or<T: std::str::FromStr>(key: &str, default: T) -> T {
+    std::env::var(key)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v[v.len() / 2]
+}
+
+fn config(name: &str) -> Option<(ModelConfig, usize)> {
+    // (config, global batch): 2 samples per micro-batch for `small`, 4 for `tiny`.
+    match name {
+        "tiny" => Some((ModelConfig::tiny(), 4 * MICRO)),
+        "small" => Some((ModelConfig::small(), 2 * MICRO)),
+        _ => None,
+    }
+}
+
+/// One rank: trains `steps` steps and prints `step <s> <elapsed s> <comm s>` per step.
+fn child() -> Result<(), String> {
+    let name = std::env::var("JOYRA_SCALING_CFG").map_err(|e| e.to_string())?;
+    let rank: usize = env_or("JOYRA_SCALING_RANK", 0);
+    let world: usize = env_or("JOYRA_SCALING_WORLD", 1);
+    let steps: u64 = env_or("JOYRA_SCALING_TOTAL", 4);
+    let group = std::env::var("JOYRA_SCALING_GROUP").map_err(|e| e.to_string())?;
+    let (cfg, batch) = config(&name).ok_or_else(|| format!("unknown config {name}"))?;
+    let sources = vec![
+        SourceSpec {
+            name: "web".into(),
+            len: 400,
+            policy: ExhaustPolicy::Repeat,
+            fingerprint: "synthetic-web".into(),
+        },
+        SourceSpec {
+            name: "sim".into(),
+            len: 600,
+            policy: ExhaustPolicy::Repeat,
+            fingerprint: "synthetic-sim".into(),
+        },
+    ];
+    let stage = StageMixture {
+        name: "stage2".into(),
+        steps,
+        batch_size: batch,
+        micro_batches: MICRO,
+        weights: BTreeMap::from([
+            ("web".to_string(), Weight::Constant(0.25)),
+            ("sim".to_string(), Weight::Constant(0.75)),
+        ]),
+    };
+    let sampler = MixtureSampler::new(1234, sources, vec![stage]).map_err(|e| e.to_string())?;
+    let mut vla = Vla::new(cfg.clone(), 7).map_err(|e| e.to_string())?;
+    let optim_cfg = AdamWConfig {
+        schedule: LrSchedule {
+            peak_lr: 1e-3,
+            min_lr: 1e-4,
+            warmup_steps: 1,
+            total_steps: steps,
+        },
+        ..AdamWConfig::default()
+    };
+    let mut optim = AdamW::new(optim_cfg, vla.params().decay_mask());
+    let n = vla.param_count();
+    let args = GroupArgs {
+        transport: Transport::Iceoryx2,
+        group,
+        rank,
+        world,
+        local_world: 1,
+        base_port: 0,
+        max_len: n,
+        setup_timeout_ms: 30_000,
+    };
+    let mut coll = joyra_worker::peer::connect(&args).map_err(|e| e.to_string())?;
+    let examples = SyntheticExamples { cfg };
+    let loss = StageLoss::Stage2 { alpha: 0.5 };
+    let mut buf = RankStep::new(n);
+    for step in 0..steps {
+        let out = buf
+            .run(
+                &mut vla,
+                &mut optim,
+                &sampler,
+                &examples,
+                coll.as_mut(),
+                0,
+                step,
+                &loss,
+                99,
+                1 << 16,
+                Duration::from_secs(120),
+            )
+            .map_err(|e| format!("step {step}: {e}"))?;
+        println!(
+            "step {step} {} {}",
+            out.elapsed.as_secs_f64(),
+            out.comm.elapsed.as_secs_f64()
+        );
+    }
+    println!("params {n}");
+    Ok(())
+}
+
+/// Per-step (max over ranks of elapsed, rank 0's comm) of a W-rank run, and the param count.
+fn run_group(name: &str, world: usize, total: u64) -> (Vec<(f64, f64)>, usize) {
+    let exe = std::env::current_exe().expect("the bench knows its own path");
+    let group = format!("scal{}-{name}{world}", std::process::id());
+    let children: Vec<_> = (0..world)
+        .map(|r| {
+            Command::new(&exe)
+                .env("JOYRA_SCALING_CHILD", "1")
+                .env("JOYRA_SCALING_CFG", name)
+                .env("JOYRA_SCALING_RANK", r.to_string())
+                .env("JOYRA_SCALING_WORLD", world.to_string())
+                .env("JOYRA_SCALING_TOTAL", total.to_string())
+                .env("JOYRA_SCALING_GROUP", &group)
+                .env("RAYON_NUM_THREADS", "1")
+                .stdout(Stdio::piped())
+                .spawn()
+                .expect("rank process starts")
+        })
+        .collect();
+    let mut per_rank: Vec<Vec<(f64, f64)>> = Vec::new();
+    let mut params = 0;
+    for (r, mut c) in children.into_iter().enumerate() {
+        let out = c.stdout.take().expect("stdout was piped");
+        let mut rows = Vec::new();
+        for line in BufReader::new(out).lines().map_while(Result::ok) {
+            let f: Vec<&str> = line.split_whitespace().collect();
+            match f.as_slice() {
+                ["step", _, e, m] => {
+                    rows.push((e.parse().unwrap_or(f64::NAN), m.parse().unwrap_or(f64::NAN)))
+                }
+                ["params", p] => params = p.parse().unwrap_or(0),
+                _ => {}
+            }
+        }
+        let status = c.wait().expect("wait for rank");
+        assert!(status.success(), "{name} W={world} rank {r}: {status}");
+        per_rank.push(rows);
+    }
+    let steps = per_rank.iter().map(Vec::len).min().unwrap_or(0);
+    let rows = (0..steps)
+        .map(|s| {
+            let e = per_rank.iter().map(|r| r[s].0).fold(0.0, f64::max);
+            (e, per_rank[0][s].1)
+        })
+        .collect();
+    (rows, params)
+}
+
+fn main() {
+    if std::env::var_os("JOYRA_SCALING_CHILD").is_some() {
+        if let Err(e) = child() {
+            eprintln!("scaling rank: {e}");
+            std::process::exit(1);
+        }
+        return;
+    }
+    let configs = std::env::var("JOYRA_SCALING_CONFIGS").unwrap_or_else(|_| "tiny,small".into());
+    let timed: u64 = env_or("JOYRA_SCALING_STEPS", 8);
+    let warmup: u64 = env_or("JOYRA_SCALING_WARMUP", 2);
+    println!(
+        "scaling: iceoryx2, one thread per rank, {MICRO} micro-batches, {warmup} warm-up + {timed} timed steps, medians"
+    );
+    for name in configs.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+        let Some((_, batch)) = config(name) else {
+            eprintln!("unknown config {name}, skipped");
+            continue;
+        };
+        let mut sps = Vec::new();
+        for world in [1usize, 2] {
+            let (rows, params) = run_group(name, world, warmup + timed);
+            let rows = &rows[(warmup as usize).min(rows.len())..];
+            let step = median(rows.iter().map(|r| r.0).collect());
+            let frac = median(rows.iter().map(|r| r.1 / r.0.max(1e-12)).collect());
+            let rate = batch as f64 / step;
+            println!(
+                "{name:>6} W={world}: {params} params, batch {batch}, step {:.1} ms, {rate:.2} samples/s, comm {:.1}% of step",
+                step * 1e3,
+                frac * 100.0
+            );
+            sps.push(rate);
+        }
+        if let [one, two] = sps.as_slice() {
+            println!("{name:>6} W=2 / W=1: {:.2}x (goal >= 1.8x)", two / one);
+        }
+    }
+}

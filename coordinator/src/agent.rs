@@ -1,6 +1,7 @@
 //! The worker agent: the zenoh side of one `joyra worker` process. It answers the
 //! coordinator's [`WorkerCommand`]s on [`Keys::worker_control`], holds the worker's liveliness
-//! token, runs each ordered stage on a [`StageRunner`] (the worker crate's training loop, or
+//! token, runs each ordered stage on a [`StageRunner`] (the worker crate's training loop,
+//! [`model_runner`], or
 //! [`crate::synthetic::SyntheticRunner`]) on its own thread, and `put`s every event the
 //! runner reports on [`Keys::events`], followed by how the run ended.
 //!
@@ -40,6 +41,16 @@ struct Current {
     job: JobId,
     generation: u64,
     stop: Arc<AtomicBool>,
+}
+
+/// The worker crate's model runner for an agent on `session`: the VLA trained on the job's
+/// MCAP data; a group spread over several hosts all-reduces over this same session under
+/// `keys.collective(job, generation)`, ranks of one host over iceoryx2.
+pub fn model_runner(session: &Session, keys: &Keys) -> Box<dyn StageRunner> {
+    Box::new(joyra_worker::runner::ModelRunner::with_session(
+        session.clone(),
+        keys.clone(),
+    ))
 }
 
 /// Serves the worker protocol for `worker` on `session` until `shutdown` is set, running

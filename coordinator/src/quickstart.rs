@@ -1,18 +1,17 @@
 //! `joyra quickstart [--tiny]`, README's main command: the deploy crate's quickstart
 //! ([`joyra_deploy::quickstart`]: data → train → evaluate → promote) with training done by
 //! this crate's local mode ([`crate::local::train_local`]: the coordinator service and one
-//! worker in this process).
+//! worker in this process) on the worker crate's real model runner
+//! ([`joyra_worker::runner::ModelRunner`]).
 //!
 //! It must not add steps of its own: it only wires local training into the deploy side.
 
 use std::path::PathBuf;
-use std::time::Duration;
 
 use joyra_deploy::quickstart::{self, QuickstartOptions, QuickstartSummary};
 use joyra_wire::StageRunner;
 
 use crate::local::{train_local, LocalOptions};
-use crate::synthetic::SyntheticRunner;
 
 /// `joyra quickstart [--tiny] [--out DIR]`.
 #[derive(Debug, Clone, clap::Args)]
@@ -32,12 +31,10 @@ pub struct QuickstartArgs {
     pub robot_endpoint: String,
 }
 
-/// The stage runner local training uses. Only the synthetic runner exists in this crate
-/// today; when the worker crate's model runner lands it goes here.
+/// The stage runner local training uses: the worker crate's model runner (the VLA trained
+/// on the job's MCAP data; W = 1, so it needs no zenoh session of its own).
 pub fn local_runner() -> Box<dyn StageRunner> {
-    Box::new(SyntheticRunner {
-        step_delay: Duration::ZERO,
-    })
+    Box::new(joyra_worker::runner::ModelRunner::local())
 }
 
 /// Runs the quickstart and prints its summary.

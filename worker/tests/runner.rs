@@ -334,3 +334,72 @@ fn two_ranks_on_one_host_match_one_rank_bit_for_bit() {
         "W = 2 over iceoryx2 gives W = 1's parameters"
     );
 }
+
+/// A peer session for the two-host test: `listen` or `connect` on loopback, nothing else.
+fn session(listen: Option<&str>, connect: Option<&str>) -> zenoh::Session {
+    use zenoh::Wait;
+    let s = joyra_wire::ZenohSettings {
+        listen: listen.map(|e| vec![e.to_string()]).unwrap_or_default(),
+        connect: connect.map(|e| vec![e.to_string()]).unwrap_or_default(),
+        ..Default::default()
+    };
+    let cfg = zenoh::Config::from_json5(&s.to_json5()).expect("zenoh config");
+    zenoh::open(cfg).wait().expect("open zenoh session")
+}
+
+#[test]
+fn two_hosts_over_the_agents_zenoh_sessions_match_one_rank() {
+    let t = tempfile::tempdir().expect("temp dir");
+    let one = order(
+        plan(2, 2, 0, &t.path().join("ckpt-1")),
+        &t.path().join("run-1"),
+        None,
+    );
+    let (r, _) = run(&one, None);
+    let single = r.expect("W = 1 run");
+
+    let endpoint = format!("tcp/127.0.0.1:{}", 23000 + std::process::id() % 2000);
+    let sessions = [
+        session(Some(&endpoint), None),
+        session(None, Some(&endpoint)),
+    ];
+    let mut two = order(
+        plan(2, 2, 0, &t.path().join("ckpt-2")),
+        &t.path().join("run-2"),
+        None,
+    );
+    two.peers = (0..2)
+        .map(|r| Peer {
+            rank: r,
+            worker: format!("w{r}"),
+            host: format!("host-{r}"),
+        })
+        .collect();
+    let keys = joyra_wire::Keys::new(format!("joyra/test-{}", std::process::id()));
+    let handles: Vec<_> = sessions
+        .into_iter()
+        .enumerate()
+        .map(|(rank, s)| {
+            let mut o = two.clone();
+            o.rank = rank as u32;
+            let keys = keys.clone();
+            std::thread::Builder::new()
+                .name(format!("host-rank-{rank}"))
+                .spawn(move || {
+                    let stop = AtomicBool::new(false);
+                    let mut runner = ModelRunner::with_session(s, keys);
+                    runner.run_stage(&o, &stop, &mut |_| {})
+                })
+                .expect("spawn rank")
+        })
+        .collect();
+    let paths: Vec<PathBuf> = handles
+        .into_iter()
+        .map(|h| h.join().expect("rank thread").expect("W = 2 run"))
+        .collect();
+    assert_eq!(
+        params(&single),
+        params(&paths[0]),
+        "W = 2 over zenoh gives W = 1's parameters"
+    );
+}

@@ -92,6 +92,8 @@ pub struct ClientArgs {
 /// Which training loop a worker runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum RunnerArg {
+    /// The VLA model on the job's MCAP data (`joyra_worker::runner::ModelRunner`).
+    Model,
     /// The synthetic objective (control-plane rehearsal; see `joyra_coordinator::synthetic`).
     Synthetic,
 }
@@ -155,7 +157,7 @@ pub enum Command {
         #[arg(long)]
         host: Option<String>,
         /// The training loop.
-        #[arg(long, value_enum, default_value_t = RunnerArg::Synthetic)]
+        #[arg(long, value_enum, default_value_t = RunnerArg::Model)]
         runner: RunnerArg,
         /// Synthetic runner: sleep this long per step (ms).
         #[arg(long, default_value_t = 0)]
@@ -172,7 +174,7 @@ pub enum Command {
         #[arg(long)]
         state_dir: Option<PathBuf>,
         /// The training loop.
-        #[arg(long, value_enum, default_value_t = RunnerArg::Synthetic)]
+        #[arg(long, value_enum, default_value_t = RunnerArg::Model)]
         runner: RunnerArg,
         /// Synthetic runner: sleep this long per step (ms).
         #[arg(long, default_value_t = 0)]
@@ -185,8 +187,17 @@ pub enum Command {
     },
 }
 
-fn runner(kind: RunnerArg, step_delay_ms: u64) -> Box<dyn StageRunner> {
+/// The worker's training loop; `session` and `keys` are the worker's own (None: local mode).
+fn runner(
+    kind: RunnerArg,
+    step_delay_ms: u64,
+    session: Option<(&zenoh::Session, &joyra_wire::Keys)>,
+) -> Box<dyn StageRunner> {
     match kind {
+        RunnerArg::Model => match session {
+            Some((session, keys)) => crate::agent::model_runner(session, keys),
+            None => crate::quickstart::local_runner(),
+        },
         RunnerArg::Synthetic => Box::new(SyntheticRunner {
             step_delay: Duration::from_millis(step_delay_ms),
         }),
@@ -310,7 +321,7 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
                 &zenoh.keys(),
                 id,
                 host,
-                runner(kind, step_delay_ms),
+                runner(kind, step_delay_ms, Some((&session, &zenoh.keys()))),
                 &shutdown,
             )?;
         }
@@ -325,7 +336,7 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
                 &spec,
                 LocalOptions {
                     state_dir,
-                    runner: runner(kind, step_delay_ms),
+                    runner: runner(kind, step_delay_ms, None),
                     progress: true,
                 },
             )?;

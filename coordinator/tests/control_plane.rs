@@ -85,6 +85,8 @@ impl World {
                 id,
                 "--host",
                 "testhost",
+                "--runner",
+                "synthetic",
                 "--step-delay-ms",
                 &delay,
             ],
@@ -236,7 +238,13 @@ fn reference_params(world: &World, spec: &Path) -> Vec<u8> {
     let copy = local_dir.join("job.toml");
     std::fs::copy(spec, &copy).expect("copy spec");
     let out = Command::new(JOYRA)
-        .args(["train", "--local", copy.to_str().expect("utf-8")])
+        .args([
+            "train",
+            "--local",
+            "--runner",
+            "synthetic",
+            copy.to_str().expect("utf-8"),
+        ])
         .env("RUST_LOG", "warn")
         .output()
         .expect("train --local");

@@ -23,7 +23,12 @@ pub enum Surface {
     /// A checkerboard of two colours with squares of `cell` metres (world xy), for Hard textures.
     Checker { a: [f32; 3], b: [f32; 3], cell: f64 },
     /// One colour with seeded per-cell brightness noise of `amplitude` (0..1), cells of `cell` metres.
-    Noise { base: [f32; 3], amplitude: f32, cell: f64, seed: u64 },
+    Noise {
+        base: [f32; 3],
+        amplitude: f32,
+        cell: f64,
+        seed: u64,
+    },
 }
 
 /// One thing to draw.

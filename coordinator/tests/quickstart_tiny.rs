@@ -22,7 +22,11 @@ fn the_tiny_quickstart_passes_end_to_end() {
         .as_ref()
         .expect("training committed a final checkpoint");
     assert!(ck.to_string_lossy().contains("stage3"), "{}", ck.display());
-    assert!(s.trained, "the evaluated policy holds the trained weights: {}", s.note);
+    assert!(
+        s.trained,
+        "the evaluated policy holds the trained weights: {}",
+        s.note
+    );
     for p in &s.report {
         assert!(p.exists(), "{}", p.display());
     }

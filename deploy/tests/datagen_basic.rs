@@ -419,3 +419,32 @@ fn wrist_cameras_are_rendered_and_described() {
     let first = &g1.frames[0].images[2].rgb;
     assert!(g1.frames.iter().any(|f| &f.images[2].rgb != first));
 }
+
+/// Regression: `joyra quickstart` (all tasks) failed at training because the human source
+/// wrote an empty MCAP file for each two-arm task it cannot do, which the dataset index
+/// refuses. A source that cannot do a task now writes no file, and the directory indexes.
+#[test]
+fn a_source_that_cannot_do_a_task_writes_no_file_and_the_directory_indexes() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    // A stale file of an earlier run must not survive either.
+    let stale = file_path(dir.path(), Source::Human, "food_scraps", Setting::Hard);
+    std::fs::write(&stale, b"stale").expect("write stale file");
+    let report = datagen::generate(
+        &GenerateOptions::new(Source::Human, dir.path().to_path_buf())
+            .tasks(&["food_scraps", "mouse"])
+            .episodes(1)
+            .seed(5)
+            .settings(&[Setting::Hard])
+            .image_size(SIZE)
+            .progress(false),
+    )
+    .expect("generate");
+    assert_eq!(
+        report.files,
+        vec![file_path(dir.path(), Source::Human, "mouse", Setting::Hard)]
+    );
+    assert!(!stale.exists(), "no file for the two-arm task");
+    let index = joyra_sampler::index::DatasetIndex::build(dir.path(), false)
+        .expect("the directory indexes without --skip-bad");
+    assert!(index.source_len(Source::Human) > 0);
+}

@@ -296,7 +296,10 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateReport, DatagenError> 
     for &task in &tasks {
         for &setting in &opts.settings {
             let path = file_path(&opts.out_dir, opts.source, task, setting);
-            let mut writer = EpisodeWriter::create(&path)?;
+            // The file is created with its first episode: a source that cannot do a task (the
+            // human hand and the two-arm tasks) writes no file rather than an empty one,
+            // which the dataset index would rightly refuse as "not a joyra episode file".
+            let mut writer: Option<EpisodeWriter> = None;
             for i in 0..opts.episodes {
                 let seed = opts.seed.wrapping_add(i as u64);
                 for g in generate_one(opts.source, task, setting, seed, opts)? {
@@ -308,13 +311,31 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateReport, DatagenError> 
                     report.episodes += 1;
                     report.frames += g.episode.frames.len();
                     report.vqa_pairs += g.episode.vqa.len();
-                    writer.write_episode(&g.episode)?;
+                    let w = match writer.as_mut() {
+                        Some(w) => w,
+                        None => writer.insert(EpisodeWriter::create(&path)?),
+                    };
+                    w.write_episode(&g.episode)?;
                 }
                 bar.inc(1);
             }
-            writer.finish()?;
-            tracing::debug!(file = %path.display(), "wrote");
-            report.files.push(path);
+            match writer {
+                Some(w) => {
+                    w.finish()?;
+                    tracing::debug!(file = %path.display(), "wrote");
+                    report.files.push(path);
+                }
+                None => {
+                    // Nothing to write: leave no stale file of an earlier run behind either.
+                    if path.exists() {
+                        std::fs::remove_file(&path).map_err(|source| DatagenError::Output {
+                            path: path.clone(),
+                            source,
+                        })?;
+                    }
+                    tracing::debug!(task = %task, setting = setting.name(), "no episodes for this source");
+                }
+            }
         }
     }
     bar.finish_and_clear();

@@ -20,7 +20,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use joyra_checkpoint::{ManifestFields, Retention, Store, TensorRef};
+use joyra_checkpoint::{ManifestFields, Retention, Store};
 use joyra_model::config::ModelConfig;
 use joyra_model::loss::StageLoss;
 use joyra_model::optim::{AdamW, AdamWConfig, LrSchedule};
@@ -36,7 +36,7 @@ use crate::collective::zenoh::ZenohLink;
 use crate::collective::{partners, Collective, Local, RecursiveHalving};
 use crate::data::{self, DataError, DatasetExamples, Prepared, StageNeeds};
 use crate::rank::RankStep;
-use crate::train::{checkpoint_id, resume, TrainError};
+use crate::train::{checkpoint_id, commit_state, resume, TrainError};
 
 /// Elements per gradient bucket of the all-reduce.
 pub const BUCKET_LEN: usize = 1 << 16;
@@ -249,32 +249,6 @@ fn commit(
     metrics: &BTreeMap<String, f64>,
     parent: Option<String>,
 ) -> Result<String, RunError> {
-    let params = vla.params();
-    let owned: Vec<(String, Vec<usize>, &[f32])> = params
-        .iter()
-        .map(|(n, s, d)| (n.to_string(), s.to_vec(), d))
-        .collect();
-    let model: Vec<TensorRef> = owned
-        .iter()
-        .map(|(n, s, d)| TensorRef {
-            name: n,
-            shape: s,
-            data: d,
-        })
-        .collect();
-    let n = [optim.m().len()];
-    let optim_t = [
-        TensorRef {
-            name: "adamw.m",
-            shape: &n,
-            data: optim.m(),
-        },
-        TensorRef {
-            name: "adamw.v",
-            shape: &n,
-            data: optim.v(),
-        },
-    ];
     let plan = &order.plan;
     let fields = ManifestFields {
         job: order.job.to_string(),
@@ -315,8 +289,7 @@ fn commit(
             prepared.tokenizers_json.as_bytes(),
         ),
     ];
-    store
-        .commit(&id, &model, &optim_t, &fields, &extras)
+    commit_state(store, &id, vla, optim, &fields, &extras)
         .map_err(|e| RunError::Retryable(format!("commit checkpoint {id}: {e}")))?;
     let final_id = checkpoint_id(plan.stage, plan.steps);
     let retention = Retention {

@@ -119,6 +119,44 @@ pub fn commit_checkpoint(
     metrics: BTreeMap<String, f64>,
     parent: Option<String>,
 ) -> Result<String, TrainError> {
+    let fields = ManifestFields {
+        job: spec.job.clone(),
+        stage: spec.loss.number(),
+        step: next_step,
+        model_config: serde_json::to_value(vla.config()).unwrap_or(serde_json::Value::Null),
+        data_fingerprint: sampler.fingerprint().to_string(),
+        sampler_state: serde_json::json!({
+            "stage_index": spec.stage_index,
+            "next_step": next_step,
+            "seed": sampler.seed(),
+            "fingerprint": sampler.fingerprint(),
+        }),
+        rng_state: serde_json::json!({
+            "job_seed": spec.seed,
+            "noise": "micro_noise_seed(job_seed, stage, step, micro)",
+            "adamw_step": optim.step_count(),
+        }),
+        world_size: world as u32,
+        metrics: metrics.into_iter().filter(|(_, v)| v.is_finite()).collect(),
+        parent,
+    };
+    let id = checkpoint_id(spec.loss.number(), next_step);
+    commit_state(store, &id, vla, optim, &fields, &[])?;
+    Ok(id)
+}
+
+/// Commits `vla`'s parameters (named tensors) and `optim`'s AdamW moments (`adamw.m`,
+/// `adamw.v`) as checkpoint `id` with `fields` and `extras`: the one place that lays the
+/// training state out as checkpoint tensors, shared by [`commit_checkpoint`] and the
+/// model runner.
+pub fn commit_state(
+    store: &Store,
+    id: &str,
+    vla: &Vla,
+    optim: &AdamW,
+    fields: &ManifestFields,
+    extras: &[(&str, &[u8])],
+) -> Result<(), joyra_checkpoint::Error> {
     let params = vla.params();
     let shapes: Vec<(String, Vec<usize>, &[f32])> = params
         .iter()
@@ -145,30 +183,8 @@ pub fn commit_checkpoint(
             data: optim.v(),
         },
     ];
-    let fields = ManifestFields {
-        job: spec.job.clone(),
-        stage: spec.loss.number(),
-        step: next_step,
-        model_config: serde_json::to_value(vla.config()).unwrap_or(serde_json::Value::Null),
-        data_fingerprint: sampler.fingerprint().to_string(),
-        sampler_state: serde_json::json!({
-            "stage_index": spec.stage_index,
-            "next_step": next_step,
-            "seed": sampler.seed(),
-            "fingerprint": sampler.fingerprint(),
-        }),
-        rng_state: serde_json::json!({
-            "job_seed": spec.seed,
-            "noise": "micro_noise_seed(job_seed, stage, step, micro)",
-            "adamw_step": optim.step_count(),
-        }),
-        world_size: world as u32,
-        metrics: metrics.into_iter().filter(|(_, v)| v.is_finite()).collect(),
-        parent,
-    };
-    let id = checkpoint_id(spec.loss.number(), next_step);
-    store.commit(&id, &model, &optim_t, &fields, &[])?;
-    Ok(id)
+    store.commit(id, &model, &optim_t, fields, extras)?;
+    Ok(())
 }
 
 /// Loads checkpoint `id` into `vla` and `optim`; returns the step to continue from.

@@ -1,14 +1,19 @@
 //! Per-embodiment, per-dimension normalisation of states and actions (openpi-style quantile
 //! normalisation): the 1st and 99th percentiles of each realised dimension map to −1 and +1,
-//! and everything is clipped to `[−1, 1]`.
+//! linearly, and the result is bounded to `[−NORM_BOUND, NORM_BOUND]`.
 //!
 //! This module holds the statistics type ([`NormStats`], serialised as JSON, travelling with
 //! every checkpoint and policy export) and the transforms. It must not compute the statistics
 //! from data sets: the sampler crate walks the episodes and fills [`DimStats`].
 //!
 //! Rules:
-//! - **Clipping loses the tails**: a value outside `[q01, q99]` normalises to ±1 and
-//!   denormalises to q01/q99, not to itself. Round trips are exact only inside the quantiles.
+//! - **The tails are kept**: a value outside `[q01, q99]` normalises beyond ±1 (as openpi's
+//!   quantile normalisation, which does not clip). Clipping at ±1 was tried first and broke the
+//!   demonstrations themselves: the 1% of targets beyond q99 are exactly the deepest reach of
+//!   a grasp or the highest lift, and a recorded demo replayed through a ±1 clip failed its
+//!   task (deploy/tests/action_pipeline.rs). Only values beyond [`NORM_BOUND`] (far outside
+//!   anything the data holds) are bounded, so that no input can feed the model a huge number;
+//!   round trips are exact inside `q01 ∓ (NORM_BOUND−1)/2·(q99−q01)`.
 //! - **Degenerate dimensions** (`q99 − q01 ≤ DEGENERATE_RANGE`, e.g. a gripper that never
 //!   moves) normalise to 0 and denormalise to the constant `mean`.
 //! - **Unrealised dimensions** (not in the embodiment's mask) are 0 both ways, whatever the
@@ -19,6 +24,9 @@ use std::path::{Path, PathBuf};
 
 use crate::action_space::{Embodiment, ACTION_DIM};
 use serde::{Deserialize, Serialize};
+
+/// Normalised values are bounded to `[−NORM_BOUND, NORM_BOUND]` (the quantiles map to ±1).
+pub const NORM_BOUND: f32 = 4.0;
 
 /// A quantile range at or below this is treated as a constant dimension.
 pub const DEGENERATE_RANGE: f32 = 1e-6;
@@ -55,7 +63,8 @@ impl DimStats {
         (self.q99 - self.q01).is_nan() || self.q99 - self.q01 <= DEGENERATE_RANGE
     }
 
-    /// Map `x` so that q01 → −1 and q99 → +1, clipped to `[−1, 1]` (degenerate: 0).
+    /// Map `x` so that q01 → −1 and q99 → +1, bounded to `[−NORM_BOUND, NORM_BOUND]`
+    /// (degenerate: 0).
     pub fn normalize(&self, x: f32) -> f32 {
         if self.is_degenerate() {
             return 0.0;
@@ -64,17 +73,22 @@ impl DimStats {
         if y.is_nan() {
             0.0
         } else {
-            y.clamp(-1.0, 1.0)
+            y.clamp(-NORM_BOUND, NORM_BOUND)
         }
     }
 
-    /// Inverse of [`DimStats::normalize`] on `[−1, 1]` (inputs outside are clipped first);
+    /// Inverse of [`DimStats::normalize`] on `[−NORM_BOUND, NORM_BOUND]` (inputs outside are
+    /// bounded first);
     /// degenerate dimensions return `mean`.
     pub fn denormalize(&self, y: f32) -> f32 {
         if self.is_degenerate() {
             return self.mean;
         }
-        let y = if y.is_nan() { 0.0 } else { y.clamp(-1.0, 1.0) };
+        let y = if y.is_nan() {
+            0.0
+        } else {
+            y.clamp(-NORM_BOUND, NORM_BOUND)
+        };
         (y + 1.0) * 0.5 * (self.q99 - self.q01) + self.q01
     }
 }

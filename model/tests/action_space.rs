@@ -2,7 +2,9 @@
 //! axis-angle continuity, group helpers, and the normalisation rules.
 
 use joyra_model::action_space::*;
-use joyra_model::normalize::{DimStats, EmbodimentStats, NormError, NormStats, Quantity};
+use joyra_model::normalize::{
+    DimStats, EmbodimentStats, NormError, NormStats, Quantity, NORM_BOUND,
+};
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 use proptest::prelude::*;
 
@@ -177,13 +179,13 @@ fn stats_for_test() -> NormStats {
 
 proptest! {
     #[test]
-    fn normalisation_round_trip_within_clip(values in prop::collection::vec(-1.0f32..1.5, ACTION_DIM * 2)) {
+    fn normalisation_round_trip_within_bound(values in prop::collection::vec(-30.0f32..30.0, ACTION_DIM * 2)) {
         let stats = stats_for_test();
         let e = Embodiment::SingleArmGripper;
         let table = &stats.embodiments[&e].action;
         let mut x = values.clone();
         stats.normalize(e, Quantity::Action, &mut x).unwrap();
-        prop_assert!(x.iter().all(|v| (-1.0..=1.0).contains(v)));
+        prop_assert!(x.iter().all(|v| (-NORM_BOUND..=NORM_BOUND).contains(v)));
         stats.denormalize(e, Quantity::Action, &mut x).unwrap();
         let mask = e.mask();
         for (i, (orig, back)) in values.iter().zip(&x).enumerate() {
@@ -194,8 +196,11 @@ proptest! {
             } else if s.is_degenerate() {
                 prop_assert_eq!(*back, s.mean);
             } else {
-                let clipped = orig.clamp(s.q01, s.q99);
-                prop_assert!((clipped - back).abs() < 1e-5, "dim {}: {} -> {}", d, orig, back);
+                let half = 0.5 * (s.q99 - s.q01);
+                let lo = s.q01 - (NORM_BOUND - 1.0) * half;
+                let hi = s.q99 + (NORM_BOUND - 1.0) * half;
+                let clipped = orig.clamp(lo, hi);
+                prop_assert!((clipped - back).abs() < 1e-5 * (1.0 + orig.abs()), "dim {}: {} -> {}", d, orig, back);
             }
         }
     }
@@ -212,8 +217,10 @@ fn normalisation_maps_quantiles_to_unit_range() {
     assert_eq!(s.normalize(2.0), -1.0);
     assert_eq!(s.normalize(6.0), 1.0);
     assert_eq!(s.normalize(4.0), 0.0);
-    assert_eq!(s.normalize(100.0), 1.0); // the tail is clipped ...
-    assert_eq!(s.denormalize(1.0), 6.0); // ... and comes back as q99
+    assert_eq!(s.normalize(7.0), 1.5); // the tail is kept ...
+    assert_eq!(s.denormalize(1.5), 7.0); // ... and comes back as itself
+    assert_eq!(s.normalize(100.0), NORM_BOUND); // only far outliers are bounded
+    assert_eq!(s.denormalize(NORM_BOUND), 2.0 + (NORM_BOUND + 1.0) * 2.0);
     let flat = DimStats {
         q01: 0.4,
         q99: 0.4,

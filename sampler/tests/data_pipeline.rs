@@ -3,6 +3,7 @@
 mod common;
 
 use joyra_model::action_space::{Embodiment, ACTION_DIM};
+use joyra_model::normalize::NORM_BOUND;
 use joyra_sampler::episode::Source;
 use joyra_sampler::index::compute_stats;
 use joyra_sampler::{
@@ -242,7 +243,7 @@ fn loader_content_independent_of_threads_and_masks_right() {
                 .state
                 .iter()
                 .chain(&s.actions)
-                .all(|v| (-1.0..=1.0).contains(v)));
+                .all(|v| (-NORM_BOUND..=NORM_BOUND).contains(v)));
             assert_eq!(s.subtask, format!("subtask {}", s.frame / 3));
         }
     }

@@ -5,6 +5,9 @@
 //!    cos(π (n + ½) k / H)`, `s_0 = √(1/H)`, `s_k = √(2/H)`.
 //! 2. Scale (default 10) and round to integers; clamp to `±R`, `R = ⌈scale · √H⌉`, which no
 //!    chunk inside `[−1, 1]` reaches (an orthonormal transform keeps `‖C‖₂ = ‖x‖₂ ≤ √H`).
+//!    Normalisation keeps the 1% tails beyond ±1 (see `normalize`); those few chunks lose
+//!    their excess here and in the decoder's clip, which costs nothing at run time: FAST is
+//!    the backbone's auxiliary target, the robot's actions come from the flow expert.
 //! 3. Flatten low frequencies first: all dimensions' coefficient 0, then coefficient 1, ….
 //! 4. Byte-pair encoding over the `2R + 1` integer symbols, trained on action chunks
 //!    (vocabulary size configurable, default 1024), the whole chunk one word.

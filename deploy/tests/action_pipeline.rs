@@ -1,0 +1,83 @@
+//! The action pipeline end to end, without a learned model: what a policy trained on the
+//! generated data would have to output, pushed through the same path a policy's output takes
+//! (normalise with the data set's statistics → the model's [−1, 1] → denormalise → the robot's
+//! QP IK through `Env::step`), must still solve every task. If this fails, no amount of
+//! training can succeed, so it guards the data ↔ evaluation contract: the recorded state is
+//! what the evaluation env reports at the same tick, and the recorded actions, after the
+//! normalisation round trip, drive the robot to success.
+
+use joyra_deploy::datagen::{self, GenerateOptions, Setting};
+use joyra_deploy::sim::env::{Env, EnvConfig};
+use joyra_deploy::sim::tasks::Task;
+use joyra_model::action_space::{Embodiment, ACTION_DIM};
+use joyra_model::normalize::{Quantity, NORM_BOUND};
+use joyra_sampler::episode::Source;
+use joyra_sampler::index::{compute_stats, DatasetIndex};
+use joyra_sampler::mcap_io::EpisodeFile;
+
+const SIZE: u32 = 16;
+const EPISODES: usize = 3;
+
+#[test]
+fn recorded_actions_through_the_normalisation_round_trip_solve_every_task() {
+    let dir = tempfile::tempdir().expect("dir");
+    for source in [Source::Sim, Source::Real] {
+        let o = GenerateOptions::new(source, dir.path().to_path_buf())
+            .tasks_all()
+            .episodes(EPISODES)
+            .seed(11)
+            .settings(&[Setting::Easy])
+            .image_size(SIZE)
+            .progress(false);
+        datagen::generate(&o).expect("generate");
+    }
+    let index = DatasetIndex::build(dir.path(), false).expect("index");
+    let stats = compute_stats(&index).expect("stats");
+    let mut replayed = 0;
+    for task in Task::ALL {
+        let path = datagen::file_path(dir.path(), Source::Sim, task.name(), Setting::Easy);
+        let file = EpisodeFile::open(&path).expect("open");
+        for ep in file.read_all().expect("read") {
+            if ep.meta.embodiment != Embodiment::G1Gripper {
+                continue;
+            }
+            let mut cfg = EnvConfig::new(task, Setting::Easy, ep.meta.seed, Embodiment::G1Gripper);
+            cfg.image_size = SIZE;
+            let mut env = Env::new(cfg).expect("env");
+            let mut worst_state = 0.0f32;
+            for (k, frame) in ep.frames.iter().enumerate() {
+                let obs = env.observation();
+                for (i, (a, b)) in obs.state.iter().zip(&frame.state).enumerate() {
+                    let d = (a - b).abs();
+                    assert!(
+                        d < 1e-4,
+                        "{task} seed {}: tick {k} state dim {i}: env {a}, recorded {b}",
+                        ep.meta.seed
+                    );
+                    worst_state = worst_state.max(d);
+                }
+                let mut a = frame.action.clone();
+                stats
+                    .normalize(Embodiment::G1Gripper, Quantity::Action, &mut a)
+                    .expect("normalise");
+                assert!(a.iter().all(|v| (-NORM_BOUND..=NORM_BOUND).contains(v)));
+                stats
+                    .denormalize(Embodiment::G1Gripper, Quantity::Action, &mut a)
+                    .expect("denormalise");
+                let mut act = [0.0f32; ACTION_DIM];
+                act.copy_from_slice(&a);
+                if env.step(&act).expect("step").done {
+                    break;
+                }
+            }
+            assert!(
+                env.success(),
+                "{task} seed {}: the recorded demo after the normalisation round trip fails: {:?}",
+                ep.meta.seed,
+                env.rubric()
+            );
+            replayed += 1;
+        }
+    }
+    assert_eq!(replayed, Task::ALL.len() * EPISODES);
+}

@@ -37,6 +37,8 @@ enum Command {
     Robot(joyra_deploy::runtime::cli::RobotArgs),
     /// Write a signed export of a freshly initialised policy.
     PolicyInit(joyra_deploy::runtime::cli::PolicyInitArgs),
+    /// Export a trained checkpoint as a signed policy (for eval, promote and the robot).
+    PolicyExport(joyra_deploy::runtime::cli::PolicyExportArgs),
     /// Data → train stages 1–3 locally → evaluate → promote, in one command.
     Quickstart(joyra_coordinator::quickstart::QuickstartArgs),
 }
@@ -108,6 +110,9 @@ fn main() -> std::process::ExitCode {
         Command::Rollback(a) => joyra_deploy::runtime::cli::run_rollback(&a).map_err(Into::into),
         Command::Robot(a) => joyra_deploy::runtime::cli::run_robot(&a).map_err(Into::into),
         Command::PolicyInit(a) => joyra_deploy::runtime::cli::run_policy_init(&a)
+            .map(|_| ())
+            .map_err(Into::into),
+        Command::PolicyExport(a) => joyra_deploy::runtime::cli::run_policy_export(&a)
             .map(|_| ())
             .map_err(Into::into),
         Command::Quickstart(a) => joyra_coordinator::quickstart::run(&a).map(|_| ()),

@@ -344,3 +344,40 @@ pub fn run_policy_init(args: &PolicyInitArgs) -> Result<String, CliError> {
     println!("{} {}", args.out.display(), d);
     Ok(d)
 }
+
+/// `joyra policy-export CKPT_DIR OUT --signing-key KEY`: a trained checkpoint (a directory of
+/// a checkpoint store, e.g. `<run_dir>/checkpoints/s3-002000`) as a signed policy export that
+/// `joyra eval`, `joyra promote` and the robot runtime load.
+#[derive(Debug, Clone, clap::Args)]
+pub struct PolicyExportArgs {
+    /// The checkpoint directory.
+    pub checkpoint: PathBuf,
+    /// Output directory (must not exist).
+    pub out: PathBuf,
+    /// Private key (PKCS#8 PEM) to sign with.
+    #[arg(long)]
+    pub signing_key: PathBuf,
+    /// Embodiments the policy may drive (comma-separated).
+    #[arg(long, default_value = "g1_gripper,g1_dexterous")]
+    pub embodiments: String,
+}
+
+/// Runs `joyra policy-export`; returns the policy's digest.
+pub fn run_policy_export(args: &PolicyExportArgs) -> Result<String, CliError> {
+    let embodiments = args
+        .embodiments
+        .split(',')
+        .map(|e| parse_embodiment(e.trim()))
+        .collect::<Result<Vec<_>, _>>()?;
+    let key = joyra_checkpoint::signing::load_signing_key(&args.signing_key)?;
+    let (digest, own) =
+        crate::runtime::policy::export_checkpoint(&args.checkpoint, &args.out, &embodiments, &key)?;
+    if !own {
+        tracing::warn!(
+            checkpoint = %args.checkpoint.display(),
+            "the checkpoint carries no normalisation statistics or tokenizer; exported identity statistics and plain tokenizers"
+        );
+    }
+    println!("{} {}", args.out.display(), digest);
+    Ok(digest)
+}

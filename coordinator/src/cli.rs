@@ -13,9 +13,9 @@ use joyra_wire::{
     ClientRequest, ClientResponse, JobId, JobStatus, Keys, StageRunner, ZenohMode, ZenohSettings,
 };
 
-use crate::client::{open_session, request};
+use crate::client::{open_session, request, submit};
 use crate::local::{host_name, train_local, LocalOptions};
-use crate::service::{Service, ServiceConfig};
+use crate::service::{default_submission_key, spec_digest, Service, ServiceConfig};
 use crate::spec::Job;
 use crate::synthetic::SyntheticRunner;
 
@@ -113,10 +113,16 @@ pub enum Command {
         #[arg(long, default_value_t = 3000)]
         replacement_grace_ms: u64,
     },
-    /// Submit a job spec to the coordinator.
+    /// Submit a job spec to the coordinator. Idempotent: submitting the same spec again
+    /// (a retry after a timeout) answers with the job the first submit created.
     Submit {
         /// The job spec (TOML).
         spec: PathBuf,
+        /// The submission's idempotency key: every submit under one key gets the one job it
+        /// first created. Default: the job name and the SHA-256 of the spec text and its
+        /// directory. Pass a new key to run a finished job's spec again.
+        #[arg(long)]
+        idempotency_key: Option<String>,
         /// Client settings.
         #[command(flatten)]
         client: ClientArgs,
@@ -259,17 +265,39 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
             let stop = AtomicBool::new(false);
             service.run(&stop)?;
         }
-        Command::Submit { spec, client } => {
+        Command::Submit {
+            spec,
+            idempotency_key,
+            client,
+        } => {
             // Validate here first: the error names the user's file, not "<submitted>".
             let job = Job::load(&spec)?;
             let text = std::fs::read_to_string(&spec)?;
-            let resp = client_call(
-                &client,
-                ClientRequest::Submit {
-                    spec_toml: text,
-                    base_dir: job.base_dir.clone(),
-                },
+            let key = idempotency_key.unwrap_or_else(|| {
+                default_submission_key(&job.name, &spec_digest(&text, &job.base_dir))
+            });
+            let session = open_session(&client.zenoh.settings())?;
+            let (resp, receipt) = submit(
+                &session,
+                &client.zenoh.keys(),
+                text,
+                job.base_dir.clone(),
+                &key,
+                Duration::from_millis(client.timeout_ms),
             )?;
+            if client.json {
+                println!("{}", serde_json::to_string_pretty(&resp)?);
+            }
+            match (&resp, &receipt) {
+                (ClientResponse::Error { message }, _) => anyhow::bail!("{message}"),
+                (ClientResponse::Submitted { job }, Some(r)) if r.existing => eprintln!(
+                    "{job} was already submitted under idempotency key {:?} ({}): \
+                     answered with it, nothing new started",
+                    r.idempotency_key,
+                    format!("{:?}", r.state).to_lowercase()
+                ),
+                _ => {}
+            }
             if let (ClientResponse::Submitted { job }, false) = (&resp, client.json) {
                 println!("{job}");
             }

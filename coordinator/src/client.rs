@@ -2,13 +2,43 @@
 //! [`ClientRequest`], retried until the coordinator is reachable or the timeout passes
 //! (declarations propagate a moment after a session connects).
 //!
+//! A submit carries a [`SubmitTicket`] (its idempotency key) as the zenoh attachment of the
+//! query, and the coordinator answers with a [`SubmitReceipt`] as the reply's attachment, so
+//! that a submit repeated after a lost reply is answered with the job it already created;
+//! both ride beside the `joyra-wire` payload, which stays unchanged (a coordinator that
+//! predates them ignores the ticket and sends no receipt).
+//!
 //! It must not interpret answers beyond decoding them; `joyra submit|status|cancel|logs`
 //! print them.
 
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use joyra_wire::{decode, encode, ClientRequest, ClientResponse, Keys, ZenohSettings};
+use joyra_wire::{decode, encode, ClientRequest, ClientResponse, JobState, Keys, ZenohSettings};
+use serde::{Deserialize, Serialize};
 use zenoh::{Session, Wait};
+
+/// The attachment of a submit query: the key that makes the submit idempotent.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SubmitTicket {
+    /// The idempotency key: every submit under one key gets the one job it first created
+    /// (default [`crate::service::default_submission_key`]: the job name and the spec's
+    /// digest).
+    pub idempotency_key: String,
+}
+
+/// The attachment of the coordinator's answer to a submit: whether it created the job now
+/// or answered with the one an earlier submit under the same key created.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SubmitReceipt {
+    /// The key the submission is journalled under.
+    pub idempotency_key: String,
+    /// True when the job existed already (nothing new was started).
+    pub existing: bool,
+    /// The job's state when the coordinator answered.
+    pub state: JobState,
+}
 
 /// An error reaching the coordinator; names the endpoint or key.
 #[derive(Debug, thiserror::Error)]
@@ -55,13 +85,60 @@ pub fn open_session(settings: &ZenohSettings) -> Result<Session, ClientError> {
 
 /// Waits until the coordinator's liveliness token is visible (so its queryable is routed),
 /// then sends `req` once and returns the answer; all within `timeout`. The request is sent
-/// once only, so a slow coordinator never receives a submission twice.
+/// once only; a submit is idempotent anyway ([`submit`]), so a caller may retry one whose
+/// answer was lost.
 pub fn request(
     session: &Session,
     keys: &Keys,
     req: &ClientRequest,
     timeout: Duration,
 ) -> Result<ClientResponse, ClientError> {
+    request_with(session, keys, req, None, timeout).map(|(resp, _)| resp)
+}
+
+/// Submits a job spec under `idempotency_key` and returns the coordinator's answer and its
+/// receipt (`None` from a coordinator that sends none). A repeated submit under the same key
+/// — a retry after a timeout — is answered with the job the first one created.
+pub fn submit(
+    session: &Session,
+    keys: &Keys,
+    spec_toml: String,
+    base_dir: PathBuf,
+    idempotency_key: &str,
+    timeout: Duration,
+) -> Result<(ClientResponse, Option<SubmitReceipt>), ClientError> {
+    let garbage = |message: String| ClientError::Garbage {
+        key: keys.api(),
+        message,
+    };
+    let ticket = encode(&SubmitTicket {
+        idempotency_key: idempotency_key.to_string(),
+    })
+    .map_err(|e| garbage(e.to_string()))?;
+    let req = ClientRequest::Submit {
+        spec_toml,
+        base_dir,
+    };
+    let (resp, attachment) = request_with(session, keys, &req, Some(ticket), timeout)?;
+    let receipt = match attachment {
+        Some(bytes) => Some(
+            decode::<SubmitReceipt>(&bytes)
+                .map_err(|e| garbage(format!("the submit receipt: {e}")))?,
+        ),
+        None => None,
+    };
+    Ok((resp, receipt))
+}
+
+/// [`request`] with an optional attachment on the query; returns the answer and the reply's
+/// attachment.
+fn request_with(
+    session: &Session,
+    keys: &Keys,
+    req: &ClientRequest,
+    attachment: Option<Vec<u8>>,
+    timeout: Duration,
+) -> Result<(ClientResponse, Option<Vec<u8>>), ClientError> {
     let key = keys.api();
     let no_answer = || ClientError::NoAnswer {
         key: key.clone(),
@@ -94,15 +171,21 @@ pub fn request(
     let replies = session
         .get(&key)
         .payload(payload)
+        .attachment(attachment)
         .timeout(left)
         .wait()
         .map_err(|_| no_answer())?;
     match replies.recv_timeout(left + Duration::from_millis(100)) {
         Ok(Some(reply)) => match reply.result() {
-            Ok(sample) => decode(&sample.payload().to_bytes()).map_err(|e| ClientError::Garbage {
-                key: key.clone(),
-                message: e.to_string(),
-            }),
+            Ok(sample) => {
+                let resp =
+                    decode(&sample.payload().to_bytes()).map_err(|e| ClientError::Garbage {
+                        key: key.clone(),
+                        message: e.to_string(),
+                    })?;
+                let att = sample.attachment().map(|a| a.to_bytes().into_owned());
+                Ok((resp, att))
+            }
             Err(err) => Err(ClientError::Garbage {
                 key: key.clone(),
                 message: String::from_utf8_lossy(&err.payload().to_bytes()).into_owned(),

@@ -24,6 +24,9 @@ const JOBS: TableDefinition<&str, &[u8]> = TableDefinition::new("jobs");
 const LOG: TableDefinition<(&str, u64), &[u8]> = TableDefinition::new("log");
 /// Counters (`next_job`).
 const META: TableDefinition<&str, u64> = TableDefinition::new("meta");
+/// Idempotency key → JSON [`Submission`]: which job a submission created, so that a repeated
+/// submit (a client retrying after a lost reply) is answered with it instead of a second job.
+const SUBMISSIONS: TableDefinition<&str, &[u8]> = TableDefinition::new("submissions");
 
 /// An error of the journal; names the database file.
 #[derive(Debug, thiserror::Error)]
@@ -68,6 +71,18 @@ pub struct CheckpointRef {
     pub path: PathBuf,
 }
 
+/// What one accepted submission created, under its idempotency key.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Submission {
+    /// The job it created.
+    pub job: JobId,
+    /// The SHA-256 (hex) of the submitted spec text and base directory
+    /// ([`crate::service::spec_digest`]): a key re-used with another spec is refused.
+    pub spec_sha256: String,
+    /// When it was accepted (ms since the Unix epoch).
+    pub unix_ms: u64,
+}
+
 /// Everything the coordinator knows about one job, as of its last transition.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct JobRecord {
@@ -97,6 +112,10 @@ pub struct JobRecord {
     pub stage_finals: Vec<PathBuf>,
     /// A note for people: why it waits, why it failed.
     pub message: String,
+    /// The idempotency key it was submitted under (none for local mode's direct submission
+    /// and for records written before keys existed).
+    #[serde(default)]
+    pub submission_key: Option<String>,
 }
 
 impl JobRecord {
@@ -116,6 +135,7 @@ impl JobRecord {
             last_checkpoint: None,
             stage_finals: Vec::new(),
             message: "waiting for workers".into(),
+            submission_key: None,
         }
     }
 
@@ -125,6 +145,40 @@ impl JobRecord {
         match &self.last_checkpoint {
             Some(c) if c.stage == self.stage => Some(c.path.clone()),
             _ => self.stage_start.clone(),
+        }
+    }
+
+    /// Where a (re-)formed group of the current stage really starts, in words for the job's
+    /// log ("resumes at step 4 from its checkpoint …", "starts at step 0 from stage 1's final
+    /// checkpoint …"): what [`JobRecord::resume_point`] orders, and what the runners make of
+    /// it. They prefer a newer verified checkpoint of the stage in the stage's store (one the
+    /// coordinator may not have heard of); with no checkpoint of this stage they load the
+    /// previous stage's final weights at step 0; only stage 1 starts from initialisation.
+    pub fn resume_description(&self) -> String {
+        let stage = self.stage;
+        match (&self.last_checkpoint, &self.stage_start) {
+            (Some(c), _) if c.stage == stage => format!(
+                "resumes at step {} from its checkpoint {} (or from a newer verified \
+                 stage-{stage} checkpoint the workers wrote unreported)",
+                c.step,
+                c.path.display()
+            ),
+            (_, Some(start)) => format!(
+                "starts at step 0 from stage {}'s final checkpoint {} (stage {stage} has no \
+                 checkpoint yet, unless the workers wrote one unreported)",
+                stage.saturating_sub(1),
+                start.display()
+            ),
+            _ if stage <= 1 => format!(
+                "starts at step 0 from a fresh initialisation (seed {}; stage {stage} has no \
+                 checkpoint yet, unless the workers wrote one unreported)",
+                self.job.spec.seed
+            ),
+            _ => format!(
+                "starts at step 0 from stage {}'s newest verified checkpoint in its store (the \
+                 journal names none), else from a fresh initialisation",
+                stage - 1
+            ),
         }
     }
 
@@ -153,6 +207,30 @@ impl JobRecord {
             message: self.message.clone(),
         }
     }
+}
+
+/// Writes a job's record and appends its log line, inside `tx`.
+fn put_record(
+    tx: &redb::WriteTransaction,
+    rec: &JobRecord,
+    bytes: &[u8],
+    log_bytes: &[u8],
+) -> Result<(), redb::Error> {
+    tx.open_table(JOBS)?.insert(rec.id.0.as_str(), bytes)?;
+    append_log(tx, &rec.id.0, log_bytes)
+}
+
+/// Appends one JSON log line to `job`'s log, inside `tx`.
+fn append_log(tx: &redb::WriteTransaction, job: &str, log_bytes: &[u8]) -> Result<(), redb::Error> {
+    let mut t = tx.open_table(LOG)?;
+    let next = t
+        .range((job, 0)..=(job, u64::MAX))?
+        .next_back()
+        .transpose()?
+        .map(|(k, _)| k.value().1 + 1)
+        .unwrap_or(0);
+    t.insert((job, next), log_bytes)?;
+    Ok(())
 }
 
 /// Milliseconds since the Unix epoch (0 if the clock is before it).
@@ -191,6 +269,7 @@ impl Journal {
             tx.open_table(JOBS)?;
             tx.open_table(LOG)?;
             tx.open_table(META)?;
+            tx.open_table(SUBMISSIONS)?;
             Ok(())
         })?;
         Ok(j)
@@ -232,6 +311,55 @@ impl Journal {
     /// Commits one transition: the job's new record and one log line saying what happened,
     /// in one transaction.
     pub fn record(&self, rec: &JobRecord, line: &str) -> Result<(), JournalError> {
+        let (bytes, log_bytes) = self.encode_record(rec, line)?;
+        self.write(|tx| put_record(tx, rec, &bytes, &log_bytes))
+    }
+
+    /// Commits a new job's first record, its first log line and its idempotency key in one
+    /// transaction: a submission is either wholly remembered or not at all.
+    pub fn submit(
+        &self,
+        rec: &JobRecord,
+        key: &str,
+        submission: &Submission,
+        line: &str,
+    ) -> Result<(), JournalError> {
+        let (bytes, log_bytes) = self.encode_record(rec, line)?;
+        let sub_bytes = serde_json::to_vec(submission).map_err(|source| JournalError::Decode {
+            path: self.path.clone(),
+            key: key.to_string(),
+            source,
+        })?;
+        self.write(|tx| {
+            put_record(tx, rec, &bytes, &log_bytes)?;
+            tx.open_table(SUBMISSIONS)?
+                .insert(key, sub_bytes.as_slice())?;
+            Ok(())
+        })
+    }
+
+    /// The submission made under idempotency key `key`, if any.
+    pub fn submission(&self, key: &str) -> Result<Option<Submission>, JournalError> {
+        let tx = self.db.begin_read().map_err(|e| self.db_err(e))?;
+        let t = tx.open_table(SUBMISSIONS).map_err(|e| self.db_err(e))?;
+        let Some(v) = t.get(key).map_err(|e| self.db_err(e))? else {
+            return Ok(None);
+        };
+        serde_json::from_slice(v.value())
+            .map(Some)
+            .map_err(|source| JournalError::Decode {
+                path: self.path.clone(),
+                key: key.to_string(),
+                source,
+            })
+    }
+
+    /// A record and its log line as JSON.
+    fn encode_record(
+        &self,
+        rec: &JobRecord,
+        line: &str,
+    ) -> Result<(Vec<u8>, Vec<u8>), JournalError> {
         let bytes = serde_json::to_vec(rec).map_err(|source| JournalError::Decode {
             path: self.path.clone(),
             key: rec.id.0.clone(),
@@ -246,19 +374,7 @@ impl Journal {
             key: rec.id.0.clone(),
             source,
         })?;
-        self.write(|tx| {
-            tx.open_table(JOBS)?
-                .insert(rec.id.0.as_str(), bytes.as_slice())?;
-            let mut t = tx.open_table(LOG)?;
-            let next = t
-                .range((rec.id.0.as_str(), 0)..=(rec.id.0.as_str(), u64::MAX))?
-                .next_back()
-                .transpose()?
-                .map(|(k, _)| k.value().1 + 1)
-                .unwrap_or(0);
-            t.insert((rec.id.0.as_str(), next), log_bytes.as_slice())?;
-            Ok(())
-        })
+        Ok((bytes, log_bytes))
     }
 
     /// Appends a log line without changing the record (worker log lines).
@@ -272,17 +388,7 @@ impl Journal {
             key: job.0.clone(),
             source,
         })?;
-        self.write(|tx| {
-            let mut t = tx.open_table(LOG)?;
-            let next = t
-                .range((job.0.as_str(), 0)..=(job.0.as_str(), u64::MAX))?
-                .next_back()
-                .transpose()?
-                .map(|(k, _)| k.value().1 + 1)
-                .unwrap_or(0);
-            t.insert((job.0.as_str(), next), log_bytes.as_slice())?;
-            Ok(())
-        })
+        self.write(|tx| append_log(tx, &job.0, &log_bytes))
     }
 
     /// Every job, oldest id first.
@@ -371,5 +477,100 @@ mod tests {
         let (lines, _) = j.logs(&id, 2).expect("logs");
         assert_eq!(lines.len(), 1);
         assert_eq!(j.next_job_id("tiny").expect("id").0, "tiny-2");
+    }
+
+    #[test]
+    fn a_submission_is_remembered_with_its_job_across_reopening() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let path = tmp.path().join("journal.redb");
+        let id;
+        {
+            let j = Journal::open(&path).expect("open");
+            assert_eq!(j.submission("k1").expect("read"), None);
+            id = j.next_job_id("tiny").expect("id");
+            let mut rec = JobRecord::new(id.clone(), tiny_job());
+            rec.submission_key = Some("k1".into());
+            let sub = Submission {
+                job: id.clone(),
+                spec_sha256: "ab".into(),
+                unix_ms: 7,
+            };
+            j.submit(&rec, "k1", &sub, "submitted").expect("submit");
+        }
+        let j = Journal::open(&path).expect("reopen");
+        let sub = j.submission("k1").expect("read").expect("remembered");
+        assert_eq!((sub.job, sub.spec_sha256.as_str()), (id.clone(), "ab"));
+        assert_eq!(j.submission("k2").expect("read"), None);
+        let jobs = j.jobs().expect("jobs");
+        assert_eq!(jobs[0].submission_key.as_deref(), Some("k1"));
+        let (lines, _) = j.logs(&id, 0).expect("logs");
+        assert_eq!(lines.len(), 1);
+        assert_eq!(lines[0].text, "submitted");
+    }
+
+    #[test]
+    fn a_record_without_a_submission_key_still_decodes() {
+        let rec = JobRecord::new(JobId("tiny-1".into()), tiny_job());
+        let mut v = serde_json::to_value(&rec).expect("to json");
+        v.as_object_mut()
+            .expect("an object")
+            .remove("submission_key");
+        let back: JobRecord = serde_json::from_value(v).expect("an older record decodes");
+        assert_eq!(back.submission_key, None);
+    }
+
+    /// Regression: the re-forming line said "will resume stage N from the start" for a stage
+    /// with no checkpoint of its own, though stages 2 and 3 start from the previous stage's
+    /// final checkpoint.
+    #[test]
+    fn the_resume_description_names_what_the_stage_really_starts_from() {
+        let mut rec = JobRecord::new(JobId("tiny-1".into()), tiny_job());
+        let seed = rec.job.spec.seed;
+        assert_eq!(
+            rec.resume_description(),
+            format!(
+                "starts at step 0 from a fresh initialisation (seed {seed}; stage 1 has no \
+                 checkpoint yet, unless the workers wrote one unreported)"
+            )
+        );
+        rec.stage = 2;
+        rec.stage_start = Some("/ck/stage1/s1-final".into());
+        // A checkpoint of the previous stage is not this stage's resume point.
+        rec.last_checkpoint = Some(CheckpointRef {
+            stage: 1,
+            step: 6,
+            path: "/ck/stage1/s1-000006".into(),
+        });
+        assert_eq!(
+            rec.resume_point(),
+            Some(PathBuf::from("/ck/stage1/s1-final"))
+        );
+        assert_eq!(
+            rec.resume_description(),
+            "starts at step 0 from stage 1's final checkpoint /ck/stage1/s1-final (stage 2 \
+             has no checkpoint yet, unless the workers wrote one unreported)"
+        );
+        assert!(!rec.resume_description().contains("the start"));
+        rec.last_checkpoint = Some(CheckpointRef {
+            stage: 2,
+            step: 4,
+            path: "/ck/stage2/s2-000004".into(),
+        });
+        assert_eq!(
+            rec.resume_point(),
+            Some(PathBuf::from("/ck/stage2/s2-000004"))
+        );
+        assert_eq!(
+            rec.resume_description(),
+            "resumes at step 4 from its checkpoint /ck/stage2/s2-000004 (or from a newer \
+             verified stage-2 checkpoint the workers wrote unreported)"
+        );
+        rec.stage = 3;
+        rec.stage_start = None;
+        assert_eq!(
+            rec.resume_description(),
+            "starts at step 0 from stage 2's newest verified checkpoint in its store (the \
+             journal names none), else from a fresh initialisation"
+        );
     }
 }

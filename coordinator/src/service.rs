@@ -25,7 +25,8 @@ use zenoh::query::{Query, Queryable};
 use zenoh::sample::Sample;
 use zenoh::{Session, Wait};
 
-use crate::journal::{unix_ms, CheckpointRef, JobRecord, Journal, JournalError};
+use crate::client::{SubmitReceipt, SubmitTicket};
+use crate::journal::{unix_ms, CheckpointRef, JobRecord, Journal, JournalError, Submission};
 use crate::membership::{command, Change, Membership, MembershipError};
 use crate::metrics::{self, MetricsRecord};
 use crate::spec::Job;
@@ -105,6 +106,52 @@ pub struct Service {
     /// Workers that failed a command recently, skipped until the instant.
     suspect: BTreeMap<WorkerId, Instant>,
     last_busy_check: Instant,
+}
+
+/// The SHA-256 (hex) of a submission: the spec text, a NUL, and the base directory its
+/// relative paths resolve against (the same text elsewhere is another job).
+pub fn spec_digest(spec_toml: &str, base_dir: &Path) -> String {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    h.update(spec_toml.as_bytes());
+    h.update([0u8]);
+    h.update(base_dir.as_os_str().as_encoded_bytes());
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The idempotency key of a submit that names none: `<job name>@sha256:<spec digest>`, so
+/// re-running `joyra submit` on the same file (a retry after a lost reply) finds the job the
+/// first run created.
+pub fn default_submission_key(job_name: &str, spec_digest: &str) -> String {
+    format!("{job_name}@sha256:{spec_digest}")
+}
+
+/// The longest idempotency key accepted, in bytes.
+pub const MAX_KEY_BYTES: usize = 256;
+
+/// An idempotency key must be 1 to [`MAX_KEY_BYTES`] bytes without control characters.
+fn check_key(key: &str) -> Result<(), String> {
+    if key.is_empty() || key.len() > MAX_KEY_BYTES || key.chars().any(char::is_control) {
+        return Err(format!(
+            "idempotency key {key:?}: must be 1 to {MAX_KEY_BYTES} bytes without control characters"
+        ));
+    }
+    Ok(())
+}
+
+/// The journal line of a re-forming job: why, and where its stage will start again
+/// ([`JobRecord::resume_description`]).
+fn reforming_line(rec: &JobRecord, reason: &str) -> String {
+    format!(
+        "re-forming after {reason}; stage {} {}",
+        rec.stage,
+        rec.resume_description()
+    )
+}
+
+/// A job state as `joyra status` prints it.
+fn state_name(state: JobState) -> String {
+    format!("{state:?}").to_lowercase()
 }
 
 fn zerr(key: &str) -> impl FnOnce(zenoh::Error) -> ServiceError + '_ {
@@ -211,17 +258,151 @@ impl Service {
         Ok(self.journal.jobs()?.iter().map(JobRecord::status).collect())
     }
 
-    /// Validates and queues a job from spec text (the same path as a client's submit).
+    /// Validates and queues a job from spec text, idempotently under the default key
+    /// ([`default_submission_key`]): the same path as a client's submit without a key.
     pub fn submit(&mut self, spec_toml: &str, base_dir: &Path) -> ClientResponse {
-        match Job::from_toml(spec_toml, Path::new("<submitted>"), base_dir) {
-            Ok(job) => self.submit_job(job),
-            Err(e) => ClientResponse::Error {
-                message: e.to_string(),
-            },
+        self.submit_keyed(spec_toml, base_dir, None).0
+    }
+
+    /// Validates and queues a job from spec text under an idempotency key (`None`: the
+    /// default, the job name and the spec's digest), and says whether it is new:
+    /// - a key seen before, with the same spec, is answered with the job it created (in
+    ///   whatever state it is now) and nothing starts; with another spec it is refused;
+    /// - a new key for a job name that is still queued, running or re-forming is refused
+    ///   (two runs of one job would share its run directory), naming the job and whether
+    ///   the spec differs;
+    /// - otherwise the job is created, and its record, first log line and key are journalled
+    ///   in one transaction (so the key survives a coordinator restart).
+    pub fn submit_keyed(
+        &mut self,
+        spec_toml: &str,
+        base_dir: &Path,
+        key: Option<&str>,
+    ) -> (ClientResponse, Option<SubmitReceipt>) {
+        let refuse = |message: String| (ClientResponse::Error { message }, None);
+        let job = match Job::from_toml(spec_toml, Path::new("<submitted>"), base_dir) {
+            Ok(job) => job,
+            Err(e) => return refuse(e.to_string()),
+        };
+        let digest = spec_digest(spec_toml, base_dir);
+        let key = match key {
+            Some(k) => k.to_string(),
+            None => default_submission_key(&job.name, &digest),
+        };
+        if let Err(why) = check_key(&key) {
+            return refuse(why);
+        }
+        match self.submit_checked(job, &key, &digest) {
+            Ok(Ok((id, existing, state))) => {
+                if existing {
+                    tracing::info!(job = %id, key, "a repeated submit: answered with the existing job");
+                } else {
+                    tracing::info!(job = %id, key, "submitted");
+                }
+                let receipt = SubmitReceipt {
+                    idempotency_key: key,
+                    existing,
+                    state,
+                };
+                (ClientResponse::Submitted { job: id }, Some(receipt))
+            }
+            Ok(Err(why)) => refuse(why),
+            Err(e) => refuse(e.to_string()),
         }
     }
 
-    /// Queues an already validated job.
+    /// The decisions of [`Service::submit_keyed`] for a validated job: `Ok(Ok((job,
+    /// existing, state)))`, `Ok(Err(why))` when refused, `Err` when the journal fails.
+    #[allow(clippy::type_complexity)]
+    fn submit_checked(
+        &mut self,
+        job: Job,
+        key: &str,
+        digest: &str,
+    ) -> Result<Result<(JobId, bool, JobState), String>, JournalError> {
+        if let Some(prior) = self.journal.submission(key)? {
+            if prior.spec_sha256 != digest {
+                return Ok(Err(format!(
+                    "idempotency key {key:?} was used for job {} with another spec (sha256 {}); \
+                     this spec has sha256 {digest}: submit it under another key",
+                    prior.job, prior.spec_sha256
+                )));
+            }
+            let state = match self.jobs.get(&prior.job) {
+                Some(live) => live.rec.state,
+                None => self
+                    .journal
+                    .jobs()?
+                    .into_iter()
+                    .find(|r| r.id == prior.job)
+                    .map(|r| r.state)
+                    .unwrap_or(JobState::Failed),
+            };
+            self.journal.log(
+                &prior.job,
+                &format!(
+                    "a repeated submit (idempotency key {key:?}) was answered with this job \
+                     ({}); nothing new started",
+                    state_name(state)
+                ),
+            )?;
+            return Ok(Ok((prior.job, true, state)));
+        }
+        // `jobs` holds the unfinished jobs only.
+        if let Some(active) = self.jobs.values().find(|l| l.rec.job.name == job.name) {
+            let (id, state) = (&active.rec.id, state_name(active.rec.state));
+            let why = if active.rec.job != job {
+                format!(
+                    "a different spec under job name {:?}, which is already {state} as {id} \
+                     (stage {}): refused; cancel {id} first, or give the new job another name",
+                    job.name, active.rec.stage
+                )
+            } else {
+                format!(
+                    "job name {:?} is already {state} as {id}, submitted under idempotency key \
+                     {:?}, not {key:?}: refused (two runs of one job would share {}); cancel \
+                     {id} first, or give the new job another name",
+                    job.name,
+                    active.rec.submission_key.as_deref().unwrap_or("(none)"),
+                    active.rec.job.run_dir.display()
+                )
+            };
+            return Ok(Err(why));
+        }
+        let id = self.journal.next_job_id(&job.name)?;
+        let mut rec = JobRecord::new(id.clone(), job);
+        rec.submission_key = Some(key.to_string());
+        let submission = Submission {
+            job: id.clone(),
+            spec_sha256: digest.to_string(),
+            unix_ms: unix_ms(),
+        };
+        let line = format!(
+            "submitted: {} stage(s), {} worker(s); idempotency key {key:?}",
+            rec.job.stages.len(),
+            rec.job.workers
+        );
+        self.journal.submit(&rec, key, &submission, &line)?;
+        self.queue(rec);
+        Ok(Ok((id, false, JobState::Queued)))
+    }
+
+    /// Starts following a just-journalled job.
+    fn queue(&mut self, rec: JobRecord) {
+        let now = Instant::now();
+        self.jobs.insert(
+            rec.id.clone(),
+            Live {
+                rec,
+                last_progress: now,
+                waiting_since: now,
+                verify_at: None,
+            },
+        );
+    }
+
+    /// Queues an already validated job, without an idempotency key (local mode: its caller
+    /// looks for an unfinished run of the job itself).
     pub fn submit_job(&mut self, job: Job) -> ClientResponse {
         let result = (|| -> Result<JobId, JournalError> {
             let id = self.journal.next_job_id(&job.name)?;
@@ -234,16 +415,7 @@ impl Service {
                     rec.job.workers
                 ),
             )?;
-            let now = Instant::now();
-            self.jobs.insert(
-                id.clone(),
-                Live {
-                    rec,
-                    last_progress: now,
-                    waiting_since: now,
-                    verify_at: None,
-                },
-            );
+            self.queue(rec);
             Ok(id)
         })();
         match result {
@@ -262,12 +434,35 @@ impl Service {
             Some(b) => decode::<ClientRequest>(&b).map_err(|e| e.to_string()),
             None => Err("empty request".to_string()),
         };
+        let mut attachment = None;
         let resp = match req {
             Err(message) => ClientResponse::Error { message },
             Ok(ClientRequest::Submit {
                 spec_toml,
                 base_dir,
-            }) => self.submit(&spec_toml, &base_dir),
+            }) => {
+                let ticket = q
+                    .attachment()
+                    .map(|a| decode::<SubmitTicket>(&a.to_bytes()))
+                    .transpose();
+                match ticket {
+                    Err(e) => ClientResponse::Error {
+                        message: format!("the submit's ticket (its attachment): {e}"),
+                    },
+                    Ok(ticket) => {
+                        let key = ticket.as_ref().map(|t| t.idempotency_key.as_str());
+                        let (resp, receipt) = self.submit_keyed(&spec_toml, &base_dir, key);
+                        attachment = receipt.and_then(|r| match encode(&r) {
+                            Ok(b) => Some(b),
+                            Err(e) => {
+                                tracing::warn!(error = %e, "cannot encode a submit receipt");
+                                None
+                            }
+                        });
+                        resp
+                    }
+                }
+            }
             Ok(ClientRequest::Status { job }) => {
                 let all = self.statuses()?;
                 match job {
@@ -298,7 +493,11 @@ impl Service {
         };
         match encode(&resp) {
             Ok(b) => {
-                if let Err(e) = q.reply(q.key_expr().clone(), b).wait() {
+                if let Err(e) = q
+                    .reply(q.key_expr().clone(), b)
+                    .attachment(attachment)
+                    .wait()
+                {
                     tracing::warn!(error = %e, "cannot reply to a client");
                 }
             }
@@ -323,9 +522,21 @@ impl Service {
         };
         live.rec.state = JobState::Cancelled;
         live.rec.message = "cancelled by a client".into();
-        let group = std::mem::take(&mut live.rec.group);
+        let mut group = std::mem::take(&mut live.rec.group);
         let generation = live.rec.generation;
         self.journal.record(&live.rec, "cancelled")?;
+        // Also the workers of an earlier generation still busy with the job (a re-forming
+        // job's old group, whose stop may not have been acknowledged). A worker stops any
+        // generation up to the one named.
+        for (w, (job, _)) in &self.busy {
+            if job == id && !group.iter().any(|p| &p.worker == w) {
+                group.push(Peer {
+                    rank: 0,
+                    worker: w.clone(),
+                    host: String::new(),
+                });
+            }
+        }
         self.stop_group(id, generation, &group, "job cancelled");
         self.jobs.remove(id);
         Ok(ClientResponse::Cancelled {
@@ -340,20 +551,43 @@ impl Service {
                 self.busy.remove(&p.worker);
                 continue;
             }
-            let cmd = WorkerCommand::Stop {
-                job: job.clone(),
-                generation,
-                reason: reason.to_string(),
-            };
-            if let Err(e) = command(
-                &self.session,
-                &self.cfg.keys,
-                &p.worker,
-                &cmd,
-                self.cfg.control_timeout,
-            ) {
-                tracing::warn!(worker = %p.worker, error = %e, "stop not acknowledged");
+            self.send_stop(&p.worker, job, generation, reason);
+        }
+    }
+
+    /// Orders `worker` to stop its run of `job` (any generation up to `generation`); the
+    /// worker's agent raises the stop flag its runner polls. An unacknowledged stop is said
+    /// again by [`Service::release_idle_workers`] while the worker reports the run.
+    fn send_stop(&self, worker: &WorkerId, job: &JobId, generation: u64, reason: &str) {
+        let cmd = WorkerCommand::Stop {
+            job: job.clone(),
+            generation,
+            reason: reason.to_string(),
+        };
+        if let Err(e) = command(
+            &self.session,
+            &self.cfg.keys,
+            worker,
+            &cmd,
+            self.cfg.control_timeout,
+        ) {
+            tracing::warn!(%worker, error = %e, "stop not acknowledged");
+        }
+    }
+
+    /// Why a worker's run of `job` generation `generation` outside every running group must
+    /// stop, or `None` when it may finish (a stage's other ranks ending after rank 0).
+    fn stale_run(&self, job: &JobId, generation: u64) -> Option<String> {
+        match self.jobs.get(job) {
+            None => Some(format!("job {job} has ended")),
+            Some(l) if l.rec.state == JobState::Reforming => {
+                Some(format!("job {job} is re-forming"))
             }
+            Some(l) if generation < l.rec.generation => Some(format!(
+                "generation {generation} of job {job} is superseded by {}",
+                l.rec.generation
+            )),
+            Some(_) => None,
         }
     }
 
@@ -582,17 +816,8 @@ impl Service {
         live.waiting_since = Instant::now();
         let group = std::mem::take(&mut live.rec.group);
         let generation = live.rec.generation;
-        let from = live.rec.resume_point();
-        self.journal.record(
-            &live.rec,
-            &format!(
-                "re-forming after {reason}; will resume stage {} from {}",
-                live.rec.stage,
-                from.as_deref()
-                    .map(|p| p.display().to_string())
-                    .unwrap_or_else(|| "the start".into())
-            ),
-        )?;
+        self.journal
+            .record(&live.rec, &reforming_line(&live.rec, reason))?;
         tracing::warn!(job = %id, reason, "re-forming");
         self.stop_group(id, generation, &group, reason);
         Ok(())
@@ -671,8 +896,17 @@ impl Service {
                 .members
                 .describe(&self.session, &w, self.cfg.control_timeout)
             {
-                if info.busy.is_none() {
-                    self.busy.remove(&w);
+                match info.busy {
+                    None => {
+                        self.busy.remove(&w);
+                    }
+                    Some((job, generation)) => {
+                        if let Some(why) = self.stale_run(&job, generation) {
+                            // Its stop was lost (or sent by a coordinator that died before
+                            // it could): say it again until the worker is free.
+                            self.send_stop(&w, &job, generation, &why);
+                        }
+                    }
                 }
             }
         }
@@ -770,12 +1004,9 @@ impl Service {
         self.journal.record(
             &live.rec,
             &format!(
-                "stage {} generation {generation}: ranks {names:?} from {}",
+                "stage {} generation {generation}: ranks {names:?}; it {}",
                 live.rec.stage,
-                resume_from
-                    .as_deref()
-                    .map(|p| p.display().to_string())
-                    .unwrap_or_else(|| "the start".into())
+                live.rec.resume_description()
             ),
         )?;
         let run_dir = live.rec.job.run_dir.clone();
@@ -829,5 +1060,157 @@ impl Service {
             self.stop_group(id, generation, &started, "group abandoned");
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::journal::CheckpointRef;
+
+    fn tiny_record() -> JobRecord {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/tiny_local.toml");
+        let job = Job::load(&path).expect("the tiny example is valid");
+        JobRecord::new(JobId("tiny-local-1".into()), job)
+    }
+
+    /// Regression: a re-forming job whose stage had no checkpoint of its own was logged as
+    /// "will resume stage 2 from the start", though stage 2 restarts from stage 1's final
+    /// checkpoint (only stage 1 starts from initialisation).
+    #[test]
+    fn the_reforming_line_says_where_the_stage_starts_again() {
+        let mut rec = tiny_record();
+        assert_eq!(
+            reforming_line(&rec, "worker w0 lost"),
+            "re-forming after worker w0 lost; stage 1 starts at step 0 from a fresh \
+             initialisation (seed 7; stage 1 has no checkpoint yet, unless the workers wrote \
+             one unreported)"
+        );
+        rec.stage = 2;
+        rec.stage_start = Some("/run/checkpoints/tiny-local-1/stage1/s1-final".into());
+        let line = reforming_line(&rec, "worker w0 lost");
+        assert_eq!(
+            line,
+            "re-forming after worker w0 lost; stage 2 starts at step 0 from stage 1's final \
+             checkpoint /run/checkpoints/tiny-local-1/stage1/s1-final (stage 2 has no \
+             checkpoint yet, unless the workers wrote one unreported)"
+        );
+        assert!(!line.contains("from the start"), "{line}");
+        rec.last_checkpoint = Some(CheckpointRef {
+            stage: 2,
+            step: 4,
+            path: "/run/checkpoints/tiny-local-1/stage2/s2-000004".into(),
+        });
+        assert_eq!(
+            reforming_line(&rec, "no progress for 9000 ms"),
+            "re-forming after no progress for 9000 ms; stage 2 resumes at step 4 from its \
+             checkpoint /run/checkpoints/tiny-local-1/stage2/s2-000004 (or from a newer \
+             verified stage-2 checkpoint the workers wrote unreported)"
+        );
+    }
+
+    #[test]
+    fn the_default_key_follows_the_name_the_text_and_the_directory() {
+        let a = spec_digest("name = \"x\"", Path::new("/a"));
+        assert_eq!(a.len(), 64);
+        assert_eq!(a, spec_digest("name = \"x\"", Path::new("/a")));
+        assert_ne!(a, spec_digest("name = \"x\" ", Path::new("/a")));
+        assert_ne!(a, spec_digest("name = \"x\"", Path::new("/b")));
+        assert_eq!(default_submission_key("x", &a), format!("x@sha256:{a}"));
+        assert!(check_key(&default_submission_key("x", &a)).is_ok());
+        assert!(check_key("").is_err());
+        assert!(check_key("a\nb").is_err());
+        assert!(check_key(&"k".repeat(MAX_KEY_BYTES + 1)).is_err());
+    }
+
+    /// A service on a zenoh session of its own (no endpoints, no scouting) over `state_dir`.
+    fn service(state_dir: &Path, n: u32) -> Service {
+        let settings = joyra_wire::ZenohSettings {
+            mode: joyra_wire::ZenohMode::Peer,
+            listen: Vec::new(),
+            connect: Vec::new(),
+            multicast_scouting: false,
+            lease_ms: 2000,
+        };
+        let session = crate::client::open_session(&settings).expect("a local zenoh session");
+        let keys = Keys::new(format!("joyra/unit-{}-{n}", std::process::id()));
+        Service::new(session, ServiceConfig::new(keys, state_dir.to_path_buf()))
+            .expect("the service opens its journal")
+    }
+
+    fn submitted(r: (ClientResponse, Option<SubmitReceipt>)) -> (String, SubmitReceipt) {
+        match r {
+            (ClientResponse::Submitted { job }, Some(receipt)) => (job.0, receipt),
+            other => panic!("not submitted: {other:?}"),
+        }
+    }
+
+    fn refused(r: (ClientResponse, Option<SubmitReceipt>)) -> String {
+        match r {
+            (ClientResponse::Error { message }, None) => message,
+            other => panic!("not refused: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_repeated_submit_gets_the_first_job_also_after_a_restart() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let base = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples");
+        let text = std::fs::read_to_string(base.join("tiny_local.toml")).expect("the example");
+        let other_text = text.replacen("steps = 8", "steps = 9", 1);
+        assert_ne!(text, other_text);
+        {
+            let mut s = service(tmp.path(), 0);
+            let (id, r) = submitted(s.submit_keyed(&text, &base, None));
+            assert_eq!(id, "tiny-local-1");
+            assert!(!r.existing);
+            assert_eq!(r.state, JobState::Queued);
+            // The retry after a lost reply.
+            let (again, r) = submitted(s.submit_keyed(&text, &base, None));
+            assert_eq!(again, id);
+            assert!(r.existing, "{r:?}");
+            assert_eq!(s.statuses().expect("statuses").len(), 1);
+            // Another spec under the running name, under its own (default) key.
+            let why = refused(s.submit_keyed(&other_text, &base, None));
+            assert!(
+                why.contains("a different spec under job name \"tiny-local\"")
+                    && why.contains("already queued as tiny-local-1"),
+                "{why}"
+            );
+            // The same spec under another key while the first run is unfinished.
+            let why = refused(s.submit_keyed(&text, &base, Some("again")));
+            assert!(
+                why.contains("already queued as tiny-local-1") && why.contains("\"again\""),
+                "{why}"
+            );
+            // A key re-used with another spec.
+            let why = refused(s.submit_keyed(&other_text, &base, Some(&r.idempotency_key)));
+            assert!(
+                why.contains("was used for job tiny-local-1 with another spec"),
+                "{why}"
+            );
+        }
+        // A restarted coordinator remembers the key.
+        let mut s = service(tmp.path(), 1);
+        let (id, r) = submitted(s.submit_keyed(&text, &base, None));
+        assert_eq!((id.as_str(), r.existing), ("tiny-local-1", true));
+        let job = JobId(id.clone());
+        assert!(matches!(
+            s.cancel(&job).expect("cancel"),
+            ClientResponse::Cancelled { .. }
+        ));
+        // The name is free again: a new key makes a new job, the old key the old one.
+        let (second, r) = submitted(s.submit_keyed(&text, &base, Some("again")));
+        assert_eq!((second.as_str(), r.existing), ("tiny-local-2", false));
+        let (first, r) = submitted(s.submit_keyed(&text, &base, None));
+        assert_eq!(first, "tiny-local-1");
+        assert_eq!((r.existing, r.state), (true, JobState::Cancelled));
+        assert_eq!(s.statuses().expect("statuses").len(), 2);
+        let (lines, _) = s.journal.logs(&job, 0).expect("logs");
+        let repeats = lines
+            .iter()
+            .filter(|l| l.text.starts_with("a repeated submit"))
+            .count();
+        assert_eq!(repeats, 3, "{lines:?}");
     }
 }

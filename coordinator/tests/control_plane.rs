@@ -4,283 +4,17 @@
 //!
 //! New tests of the service go here; tests of one module go in that module.
 
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
-use std::time::{Duration, Instant};
+mod common;
 
-use joyra_wire::{ClientResponse, JobState, JobStatus};
+use std::process::Command;
+use std::time::Duration;
 
-const JOYRA: &str = env!("CARGO_BIN_EXE_joyra");
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .expect("a free loopback port")
-}
-
-/// One test's world: a namespace, an endpoint, a directory, and the processes it started.
-struct World {
-    ns: String,
-    endpoint: String,
-    dir: tempfile::TempDir,
-    children: Vec<(String, Child)>,
-}
-
-impl World {
-    fn new(name: &str) -> World {
-        World {
-            ns: format!("joyra/test-{name}-{}", std::process::id()),
-            endpoint: format!("tcp/127.0.0.1:{}", free_port()),
-            dir: tempfile::tempdir().expect("tempdir"),
-            children: Vec::new(),
-        }
-    }
-
-    fn spawn(&mut self, label: &str, args: &[&str]) {
-        let log =
-            std::fs::File::create(self.dir.path().join(format!("{label}.log"))).expect("log file");
-        let child = Command::new(JOYRA)
-            .args(args)
-            .env("RUST_LOG", "info")
-            .stdout(Stdio::null())
-            .stderr(log)
-            .spawn()
-            .expect("spawn joyra");
-        self.children.push((label.to_string(), child));
-    }
-
-    fn coordinator(&mut self) {
-        let state = self.dir.path().join("state");
-        let state = state.to_str().expect("utf-8 path").to_string();
-        let (ns, ep) = (self.ns.clone(), self.endpoint.clone());
-        self.spawn(
-            "coordinator",
-            &[
-                "coordinator",
-                "--namespace",
-                &ns,
-                "--listen",
-                &ep,
-                "--state-dir",
-                &state,
-                "--replacement-grace-ms",
-                "500",
-            ],
-        );
-    }
-
-    fn worker(&mut self, id: &str, step_delay_ms: u64) {
-        let (ns, ep) = (self.ns.clone(), self.endpoint.clone());
-        let delay = step_delay_ms.to_string();
-        self.spawn(
-            id,
-            &[
-                "worker",
-                "--namespace",
-                &ns,
-                "--connect",
-                &ep,
-                "--id",
-                id,
-                "--host",
-                "testhost",
-                "--runner",
-                "synthetic",
-                "--step-delay-ms",
-                &delay,
-            ],
-        );
-    }
-
-    /// kill −9 of a process this world started.
-    fn kill(&mut self, label: &str) {
-        let (_, child) = self
-            .children
-            .iter_mut()
-            .find(|(l, _)| l == label)
-            .expect("a process with that label");
-        child.kill().expect("SIGKILL");
-        let _ = child.wait();
-        self.children.retain(|(l, _)| l != label);
-    }
-
-    /// Sends `signal` (e.g. `-STOP`) to a process this world started.
-    fn signal(&self, label: &str, signal: &str) {
-        let (_, child) = self
-            .children
-            .iter()
-            .find(|(l, _)| l == label)
-            .expect("a process with that label");
-        let ok = Command::new("kill")
-            .args([signal, &child.id().to_string()])
-            .status()
-            .expect("kill(1)")
-            .success();
-        assert!(ok, "kill {signal} {label}");
-    }
-
-    fn client(&self, args: &[&str]) -> Output {
-        let mut all: Vec<&str> = args.to_vec();
-        all.extend(["--namespace", &self.ns, "--connect", &self.endpoint]);
-        Command::new(JOYRA)
-            .args(&all)
-            .env("RUST_LOG", "warn")
-            .output()
-            .expect("run joyra client")
-    }
-
-    fn submit(&self, spec: &Path) -> String {
-        let out = self.client(&["submit", spec.to_str().expect("utf-8")]);
-        assert!(
-            out.status.success(),
-            "submit: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8_lossy(&out.stdout).trim().to_string()
-    }
-
-    fn status(&self, job: &str) -> JobStatus {
-        let out = self.client(&["status", job, "--json"]);
-        assert!(
-            out.status.success(),
-            "status: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        match serde_json::from_slice::<ClientResponse>(&out.stdout) {
-            Ok(ClientResponse::Status { mut jobs }) if jobs.len() == 1 => jobs.remove(0),
-            other => panic!("status answer {other:?}"),
-        }
-    }
-
-    fn wait_for(
-        &self,
-        job: &str,
-        what: &str,
-        limit: Duration,
-        f: impl Fn(&JobStatus) -> bool,
-    ) -> JobStatus {
-        let start = Instant::now();
-        loop {
-            let s = self.status(job);
-            if f(&s) {
-                return s;
-            }
-            if start.elapsed() > limit {
-                self.dump_logs();
-                panic!("waited {limit:?} for {what}; last status {s:?}");
-            }
-            std::thread::sleep(Duration::from_millis(100));
-        }
-    }
-
-    fn logs(&self, job: &str) -> String {
-        let out = self.client(&["logs", job]);
-        assert!(
-            out.status.success(),
-            "logs: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8_lossy(&out.stdout).into_owned()
-    }
-
-    fn dump_logs(&self) {
-        for (label, _) in &self.children {
-            let p = self.dir.path().join(format!("{label}.log"));
-            eprintln!(
-                "---- {label} ----\n{}",
-                std::fs::read_to_string(p).unwrap_or_default()
-            );
-        }
-    }
-
-    /// Writes a job spec: `stages` stages of `steps` steps, `workers` wanted, `min` allowed.
-    fn spec(&self, name: &str, stages: usize, steps: u64, workers: u32, min: u32) -> PathBuf {
-        let mut s = format!(
-            "name = \"{name}\"\nseed = 3\nrun_dir = \"run-{name}\"\n[model]\nconfig = \"tiny\"\n\
-             [data]\nroot = \"data\"\nsources = [{{ name = \"sim\" }}, {{ name = \"real\" }}]\n\
-             [checkpoint]\nevery_steps = 3\nkeep_last = 2\n\
-             [workers]\ncount = {workers}\nmin_count = {min}\nstep_timeout_ms = 120000\n"
-        );
-        for i in 0..stages {
-            s.push_str(&format!(
-                "[[stages]]\nsteps = {steps}\nglobal_batch = 8\nmicro_batches = 2\n\
-                 lr = {{ peak = 0.05, warmup_steps = 2 }}\n\
-                 mixture = {{ weights = {{ sim = {}, real = 1.0 }} }}\n",
-                1.0 + i as f64
-            ));
-        }
-        let path = self.dir.path().join(format!("{name}.toml"));
-        std::fs::write(&path, s).expect("write spec");
-        path
-    }
-}
-
-impl Drop for World {
-    fn drop(&mut self) {
-        for (_, c) in &mut self.children {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-/// The final parameters of a finished job (its last stage's final checkpoint).
-fn final_params(status: &JobStatus) -> Vec<u8> {
-    let ck = status.last_checkpoint.as_ref().expect("a final checkpoint");
-    std::fs::read(ck.join("params.bin")).expect("params.bin")
-}
-
-/// The same job, uninterrupted, in local mode: the reference every resumed run must match.
-fn reference_params(world: &World, spec: &Path) -> Vec<u8> {
-    let local_dir = world.dir.path().join("reference");
-    std::fs::create_dir_all(&local_dir).expect("dir");
-    let copy = local_dir.join("job.toml");
-    std::fs::copy(spec, &copy).expect("copy spec");
-    let out = Command::new(JOYRA)
-        .args([
-            "train",
-            "--local",
-            "--runner",
-            "synthetic",
-            copy.to_str().expect("utf-8"),
-        ])
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("train --local");
-    assert!(
-        out.status.success(),
-        "train --local: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let run = local_dir.join(format!(
-        "run-{}",
-        spec.file_stem().expect("stem").to_string_lossy()
-    ));
-    let stages = std::fs::read_dir(run.join("checkpoints"))
-        .expect("checkpoints")
-        .flatten()
-        .next()
-        .expect("a job directory")
-        .path();
-    let mut last = None;
-    for s in 1..=3 {
-        let p = stages.join(format!("stage{s}/s{s}-final/params.bin"));
-        if p.exists() {
-            last = Some(p);
-        }
-    }
-    std::fs::read(last.expect("a final checkpoint")).expect("params")
-}
+use common::{final_params, reference_params, World, JOYRA};
+use joyra_wire::JobState;
 
 #[test]
 fn submit_status_cancel_and_logs_between_processes() {
-    let mut w = World::new("cancel");
-    w.coordinator();
-    w.worker("w0", 200);
-    let spec = w.spec("long", 1, 1000, 1, 1);
-    let job = w.submit(&spec);
-    assert!(job.starts_with("long-"), "{job}");
+    let (w, _, job) = World::with_long_job("long");
     let s = w.wait_for(&job, "running", Duration::from_secs(30), |s| {
         s.state == JobState::Running && s.step >= 1
     });
@@ -298,6 +32,17 @@ fn submit_status_cancel_and_logs_between_processes() {
     assert!(
         logs.contains("submitted") && logs.contains("cancelled"),
         "{logs}"
+    );
+    // The cancel reached the worker as a stop: it let go of the run and takes the next job.
+    let next = w.submit(&w.spec("next", 1, 2, 1, 1));
+    let s = w.wait_for(&next, "the next job on w0", Duration::from_secs(30), |s| {
+        s.state.is_terminal()
+    });
+    assert_eq!(s.state, JobState::Succeeded, "{s:?}");
+    let worker_log = w.process_log("w0");
+    assert!(
+        worker_log.contains("stopping") && worker_log.contains("job cancelled"),
+        "{worker_log}"
     );
     // An unknown job is a clear error, not a hang.
     let out = w.client(&["status", "nope-9"]);
@@ -429,4 +174,72 @@ fn a_hung_worker_is_declared_lost_by_the_lease_and_the_job_goes_on() {
         "{logs}"
     );
     assert_eq!(final_params(&s), reference_params(&w, &spec));
+}
+
+/// Regression: `joyra submit` retried after a lost reply started a second job.
+#[test]
+fn a_repeated_submit_is_answered_with_the_same_job_also_after_a_restart() {
+    let (mut w, spec, job) = World::with_long_job("idem");
+    // The retry: the same spec again, through a second client process.
+    let out = w.client(&["submit", spec.to_str().expect("utf-8")]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(String::from_utf8_lossy(&out.stdout).trim(), job);
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        said.contains(&format!("{job} was already submitted")) && said.contains("nothing new"),
+        "{said}"
+    );
+    w.wait_for(&job, "running", Duration::from_secs(30), |s| {
+        s.state == JobState::Running && s.step >= 1
+    });
+    // The key is journalled: a restarted coordinator answers the same.
+    w.kill("coordinator");
+    std::thread::sleep(Duration::from_millis(300));
+    w.coordinator();
+    assert_eq!(w.submit(&spec), job);
+    let jobs: Vec<_> = w.statuses().into_iter().map(|s| s.job.0).collect();
+    assert_eq!(jobs, vec![job.clone()], "one job only");
+    // Another spec under the running job's name is refused, naming the job.
+    let text = std::fs::read_to_string(&spec).expect("read spec");
+    std::fs::write(&spec, text.replacen("steps = 1000", "steps = 999", 1)).expect("write");
+    let out = w.client(&["submit", spec.to_str().expect("utf-8")]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("a different spec under job name \"idem\"")
+            && err.contains(&format!("as {job}")),
+        "{err}"
+    );
+    std::fs::write(&spec, &text).expect("write");
+    // So is the same spec under another key while the job is unfinished.
+    let out = w.client(&[
+        "submit",
+        spec.to_str().expect("utf-8"),
+        "--idempotency-key",
+        "rerun",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains(&format!("as {job}")), "{err}");
+    // Once it has ended, a new key runs the spec again; the old key still names the old job.
+    let out = w.client(&["cancel", &job]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let rerun = w.submit_with(&spec, &["--idempotency-key", "rerun"]);
+    assert_ne!(rerun, job);
+    assert_eq!(w.submit(&spec), job);
+    assert_eq!(w.statuses().len(), 2);
+    let logs = w.logs(&job);
+    assert_eq!(
+        logs.matches("a repeated submit").count(),
+        3,
+        "each repeat is journalled on the job:\n{logs}"
+    );
 }

@@ -55,14 +55,14 @@ job:
     config = "base"
     [data]
     root = "/data/datasets/joyra"
-    sources = [{ name = "web_vqa" }, { name = "human" }, { name = "sim" }, { name = "real" }]
+    sources = [{ name = "web" }, { name = "human" }, { name = "sim" }, { name = "real" }]
     [[stages]]
     loss = "nll"
     steps = 20000
     global_batch = 256
     micro_batches = 8
     lr = { peak = 3e-4, warmup_steps = 1000, floor = 3e-5 }
-    mixture = { weights = { web_vqa = 0.3, human = 0.2, sim = 0.5 } }
+    mixture = { weights = { web = 0.3, human = 0.2, sim = 0.5 } }
     [workers]
     count = 2
     min_count = 1

@@ -424,7 +424,7 @@ impl LrSchedule {
     }
 }
 
-/// One data source the job reads: a name (`web_vqa`, `human`, `sim`, `real`, or any) and
+/// One data source the job reads: a name (`web`, `human`, `sim`, `real`, or any) and
 /// the directory of its MCAP files.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct SourcePlan {

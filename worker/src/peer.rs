@@ -7,7 +7,7 @@ use std::io::Write;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use crate::collective::iceoryx2::IceLink;
+use crate::collective::iceoryx2::{IceLink, IceOptions};
 use crate::collective::tree::{synthetic_leaf, TreeAccumulator};
 use crate::collective::zenoh::{ZenohLink, ZenohOptions};
 use crate::collective::{hier::HierLink, partners, Collective, CollectiveError, RecursiveHalving};
@@ -50,6 +50,9 @@ pub struct GroupArgs {
     /// How long to wait for partners to appear, in milliseconds.
     #[arg(long, default_value_t = 20_000)]
     pub setup_timeout_ms: u64,
+    /// Elements per piece of a round, iceoryx2 and zenoh (0: each link's default).
+    #[arg(long, default_value_t = 0)]
+    pub chunk_len: usize,
 }
 
 /// Connects `args.rank` and returns its collective (W = 1 gives [`crate::collective::Local`]).
@@ -64,23 +67,41 @@ pub fn connect(args: &GroupArgs) -> Result<Box<dyn Collective>, CollectiveError>
             .collect(),
         lease_ms: 1000,
     };
+    let ice = if args.chunk_len == 0 {
+        IceOptions::default()
+    } else {
+        IceOptions {
+            chunk_len: args.chunk_len,
+        }
+    };
     Ok(match args.transport {
         Transport::Iceoryx2 => {
-            let l = IceLink::connect(&args.group, args.rank, args.world, args.max_len, setup)?;
+            let l = IceLink::connect_with(
+                &args.group,
+                args.rank,
+                args.world,
+                args.max_len,
+                &ice,
+                setup,
+            )?;
             Box::new(RecursiveHalving::new(l, args.rank, args.world)?)
         }
         Transport::Zenoh => {
             let ps = partners(args.rank, args.world);
-            let l = ZenohLink::connect(&args.group, args.rank, &ps, &zenoh, setup)?;
+            let mut l = ZenohLink::connect(&args.group, args.rank, &ps, &zenoh, setup)?;
+            if args.chunk_len > 0 {
+                l.set_piece_len(args.chunk_len);
+            }
             Box::new(RecursiveHalving::new(l, args.rank, args.world)?)
         }
         Transport::Hier => {
-            let l = HierLink::connect(
+            let l = HierLink::connect_with(
                 &args.group,
                 args.rank,
                 args.world,
                 args.local_world,
                 args.max_len,
+                &ice,
                 &zenoh,
                 setup,
             )?;
@@ -224,6 +245,9 @@ pub fn run(args: &PeerArgs) -> Result<(), PeerError> {
             let mut wait = Vec::with_capacity(args.iters);
             // Warm-up calls fault in the shared-memory segments and socket buffers.
             for i in 0..args.iters + WARMUP_CALLS {
+                // A one-element all-reduce lines the ranks up, so that the time of a call
+                // is not the partner's lag at finishing the previous iteration's scaling.
+                coll.all_reduce_sum(&mut [0.0], deadline)?;
                 let t = Instant::now();
                 let stats = coll.all_reduce_sum(&mut buf, deadline)?;
                 if i >= WARMUP_CALLS {

@@ -7,6 +7,7 @@
 //! (parameters, micro-batch m, noise seed of m), and the sum is the fixed tree over m.
 //! This module must not read files or talk to the coordinator.
 
+use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 use joyra_model::batch::Example;
@@ -87,6 +88,33 @@ impl RankStep {
         bucket_len: usize,
         deadline: Duration,
     ) -> Result<StepOutcome, TrainError> {
+        let never = AtomicBool::new(false);
+        self.run_cancellable(
+            vla, optim, sampler, examples, coll, stage, step, loss, job_seed, bucket_len, deadline,
+            &never,
+        )
+    }
+
+    /// [`run`](Self::run) whose all-reduce waits also end, with
+    /// [`CollectiveError::Cancelled`](crate::collective::CollectiveError::Cancelled) inside
+    /// [`TrainError::Collective`], soon after `stop` is set (the rank loop's stop flag, set by
+    /// a coordinator cancel or re-form from another thread).
+    #[allow(clippy::too_many_arguments)]
+    pub fn run_cancellable(
+        &mut self,
+        vla: &mut Vla,
+        optim: &mut AdamW,
+        sampler: &MixtureSampler,
+        examples: &dyn ExampleSource,
+        coll: &mut dyn Collective,
+        stage: usize,
+        step: u64,
+        loss: &StageLoss,
+        job_seed: u64,
+        bucket_len: usize,
+        deadline: Duration,
+        stop: &AtomicBool,
+    ) -> Result<StepOutcome, TrainError> {
         let start = Instant::now();
         let (rank, world) = (coll.rank(), coll.world());
         let spec = sampler.stage(stage)?;
@@ -117,8 +145,9 @@ impl RankStep {
         }
         self.acc.finish_into(&mut self.grad)?;
         coll.set_step(step);
-        let mut comm = coll.all_reduce_sum_bucketed(&mut self.grad, bucket_len, deadline)?;
-        let small = coll.all_reduce_sum(&mut sums, deadline)?;
+        let mut comm =
+            coll.all_reduce_sum_bucketed_cancellable(&mut self.grad, bucket_len, deadline, stop)?;
+        let small = coll.all_reduce_sum_cancellable(&mut sums, deadline, stop)?;
         comm.merge(&small);
         let count = micro_total as f32;
         for g in self.grad.iter_mut() {

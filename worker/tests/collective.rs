@@ -8,10 +8,14 @@
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicU16, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU16, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use joyra_worker::collective::iceoryx2::IceLink;
 use joyra_worker::collective::tree::{synthetic_leaf, tree_sum};
+use joyra_worker::collective::zenoh::{ZenohLink, ZenohOptions};
+use joyra_worker::collective::{Collective, CollectiveError, RecursiveHalving};
 
 const PEER: &str = env!("CARGO_BIN_EXE_joyra-allreduce-peer");
 
@@ -36,6 +40,8 @@ struct Run<'a> {
     calls: u64,
     bucket: usize,
     port: u16,
+    /// iceoryx2 elements per piece of a round (0: the library's default).
+    chunk_len: usize,
 }
 
 fn spawn(run: &Run, rank: usize, out: &Path, extra: &[&str]) -> Child {
@@ -65,6 +71,8 @@ fn spawn(run: &Run, rank: usize, out: &Path, extra: &[&str]) -> Child {
             &run.bucket.to_string(),
             "--seed",
             "11",
+            "--chunk-len",
+            &run.chunk_len.to_string(),
             "--out",
         ])
         .arg(out)
@@ -170,6 +178,7 @@ fn iceoryx2_two_ranks_bit_identical_to_the_tree() {
         calls: 3,
         bucket: 0,
         port: base_port(),
+        chunk_len: 0,
     });
 }
 
@@ -185,6 +194,7 @@ fn iceoryx2_four_ranks_bucketed_bit_identical_to_the_tree() {
         calls: 2,
         bucket: 1000,
         port: base_port(),
+        chunk_len: 0,
     });
 }
 
@@ -200,6 +210,7 @@ fn zenoh_two_ranks_bit_identical_to_the_tree() {
         calls: 3,
         bucket: 0,
         port: base_port(),
+        chunk_len: 0,
     });
 }
 
@@ -215,6 +226,7 @@ fn zenoh_four_ranks_bit_identical_to_the_tree() {
         calls: 2,
         bucket: 0,
         port: base_port(),
+        chunk_len: 0,
     });
 }
 
@@ -230,6 +242,7 @@ fn hierarchical_four_ranks_two_per_host_bit_identical_to_the_tree() {
         calls: 2,
         bucket: 0,
         port: base_port(),
+        chunk_len: 0,
     });
 }
 
@@ -246,6 +259,7 @@ fn killed_peer_is_reported(transport: &str, name: &str) {
         calls: 1,
         bucket: 0,
         port: base_port(),
+        chunk_len: 0,
     };
     let dir = tempfile::tempdir().expect("tempdir");
     let mut victim = spawn(&run, 1, &dir.path().join("r1"), &["--stall"]);
@@ -286,4 +300,175 @@ fn iceoryx2_killed_peer_gives_an_error_not_a_hang() {
 #[test]
 fn zenoh_killed_peer_gives_an_error_not_a_hang() {
     killed_peer_is_reported("zenoh", "zenkill");
+}
+
+/// Rounds cut into many pieces (64 elements, so a 4099-element buffer's halves are 33
+/// pieces, the last one short, and the window of pieces in flight wraps many times).
+#[test]
+fn iceoryx2_pieces_of_a_round_bit_identical_to_the_tree() {
+    check_all_ranks_match_the_tree(Run {
+        transport: "iceoryx2",
+        group: group("icepieces2"),
+        world: 2,
+        local_world: 1,
+        len: 4099,
+        micro: 8,
+        calls: 3,
+        bucket: 0,
+        port: base_port(),
+        chunk_len: 64,
+    });
+    check_all_ranks_match_the_tree(Run {
+        transport: "iceoryx2",
+        group: group("icepieces4"),
+        world: 4,
+        local_world: 1,
+        len: 3001,
+        micro: 8,
+        calls: 2,
+        bucket: 1000,
+        port: base_port(),
+        chunk_len: 37,
+    });
+    check_all_ranks_match_the_tree(Run {
+        transport: "hier",
+        group: group("hierpieces4"),
+        world: 4,
+        local_world: 2,
+        len: 2053,
+        micro: 8,
+        calls: 2,
+        bucket: 0,
+        port: base_port(),
+        chunk_len: 50,
+    });
+}
+
+/// The same over zenoh: many pieces per round, the stash holding pieces of later rounds.
+#[test]
+fn zenoh_pieces_of_a_round_bit_identical_to_the_tree() {
+    check_all_ranks_match_the_tree(Run {
+        transport: "zenoh",
+        group: group("zenpieces2"),
+        world: 2,
+        local_world: 1,
+        len: 4099,
+        micro: 8,
+        calls: 3,
+        bucket: 0,
+        port: base_port(),
+        chunk_len: 64,
+    });
+    check_all_ranks_match_the_tree(Run {
+        transport: "zenoh",
+        group: group("zenpieces4"),
+        world: 4,
+        local_world: 1,
+        len: 3001,
+        micro: 8,
+        calls: 2,
+        bucket: 1000,
+        port: base_port(),
+        chunk_len: 37,
+    });
+}
+
+/// Starts rank 1 as a peer that joins the group and never takes part, and waits until it has.
+fn stalled_partner(run: &Run, dir: &Path) -> Child {
+    let mut child = spawn(run, 1, &dir.join("r1"), &["--stall"]);
+    let mut line = String::new();
+    let stdout = child.stdout.take().expect("piped stdout");
+    // `ready` is printed once the partner is connected, which needs this rank too: read it
+    // on a thread while the caller connects.
+    std::thread::spawn(move || {
+        let _ = BufReader::new(stdout).read_line(&mut line);
+    });
+    child
+}
+
+/// Rank 0 (in this process) waits in an all-reduce on a partner that never sends; another
+/// thread sets the stop flag, and the call must end with `Cancelled` naming the partner —
+/// long before its deadline, which would give `Timeout` instead.
+fn blocked_all_reduce_is_cancelled(run: &Run, coll: &mut dyn Collective) {
+    let stop = Arc::new(AtomicBool::new(false));
+    let setter = {
+        let stop = stop.clone();
+        std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(300));
+            stop.store(true, Ordering::Relaxed);
+        })
+    };
+    coll.set_step(7);
+    let mut buf = synthetic_leaf(3, 0, run.len);
+    let got = coll.all_reduce_sum_cancellable(&mut buf, Duration::from_secs(90), &stop);
+    setter.join().expect("setter thread");
+    assert!(
+        matches!(
+            got,
+            Err(CollectiveError::Cancelled {
+                peer: 1,
+                step: 7,
+                ..
+            })
+        ),
+        "{} all-reduce on a stalled partner: {got:?}",
+        run.transport
+    );
+}
+
+#[test]
+fn iceoryx2_stop_flag_cancels_a_blocked_all_reduce() {
+    let run = Run {
+        transport: "iceoryx2",
+        group: group("icecancel"),
+        world: 2,
+        local_world: 1,
+        len: 1000,
+        micro: 2,
+        calls: 1,
+        bucket: 0,
+        port: base_port(),
+        chunk_len: 0,
+    };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut partner = stalled_partner(&run, dir.path());
+    let link = IceLink::connect(&run.group, 0, 2, run.len, Duration::from_secs(30))
+        .expect("rank 0 joins the stalled partner");
+    let mut coll = RecursiveHalving::new(link, 0, 2).expect("W = 2");
+    blocked_all_reduce_is_cancelled(&run, &mut coll);
+    drop(coll);
+    partner.kill().expect("kill the stalled partner");
+    let _ = partner.wait();
+    joyra_worker::collective::iceoryx2::cleanup_dead_nodes(&run.group);
+}
+
+#[test]
+fn zenoh_stop_flag_cancels_a_blocked_all_reduce() {
+    let run = Run {
+        transport: "zenoh",
+        group: group("zencancel"),
+        world: 2,
+        local_world: 1,
+        len: 1000,
+        micro: 2,
+        calls: 1,
+        bucket: 0,
+        port: base_port(),
+        chunk_len: 0,
+    };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut partner = stalled_partner(&run, dir.path());
+    let options = ZenohOptions {
+        endpoints: (0..2)
+            .map(|r| format!("tcp/127.0.0.1:{}", run.port as usize + r))
+            .collect(),
+        lease_ms: 1000,
+    };
+    let link = ZenohLink::connect(&run.group, 0, &[1], &options, Duration::from_secs(30))
+        .expect("rank 0 joins the stalled partner");
+    let mut coll = RecursiveHalving::new(link, 0, 2).expect("W = 2");
+    blocked_all_reduce_is_cancelled(&run, &mut coll);
+    drop(coll);
+    partner.kill().expect("kill the stalled partner");
+    let _ = partner.wait();
 }

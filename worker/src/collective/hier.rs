@@ -6,11 +6,11 @@
 //! The tree is the same whichever transport carries a level, so the bits are the same as
 //! with one transport. This module must not choose the layout: the coordinator assigns ranks.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use super::iceoryx2::IceLink;
+use super::iceoryx2::{IceLink, IceOptions};
 use super::zenoh::{ZenohLink, ZenohOptions};
-use super::{check_world, CollectiveError, Link, RecvOp, Tag};
+use super::{check_world, CollectiveError, Exchanged, Link, RecvOp, Tag, Until};
 
 /// A link whose same-host levels use iceoryx2 and whose cross-host levels use zenoh.
 #[derive(Debug)]
@@ -33,6 +33,30 @@ impl HierLink {
         zenoh: &ZenohOptions,
         setup_timeout: Duration,
     ) -> Result<Self, CollectiveError> {
+        Self::connect_with(
+            group,
+            rank,
+            world,
+            local_world,
+            max_len,
+            &IceOptions::default(),
+            zenoh,
+            setup_timeout,
+        )
+    }
+
+    /// [`connect`](Self::connect) with explicit [`IceOptions`] for the same-host levels.
+    #[allow(clippy::too_many_arguments)]
+    pub fn connect_with(
+        group: &str,
+        rank: usize,
+        world: usize,
+        local_world: usize,
+        max_len: usize,
+        ice: &IceOptions,
+        zenoh: &ZenohOptions,
+        setup_timeout: Duration,
+    ) -> Result<Self, CollectiveError> {
         check_world(rank, world)?;
         check_world(0, local_world)?;
         if local_world > world {
@@ -45,11 +69,12 @@ impl HierLink {
         let host = rank / local_world;
         let local = if local_world > 1 {
             let g = format!("{group}-h{host}");
-            Some(IceLink::connect(
+            Some(IceLink::connect_with(
                 &g,
                 rank % local_world,
                 local_world,
                 max_len,
+                ice,
                 setup_timeout,
             )?)
         } else {
@@ -108,31 +133,63 @@ impl Link for HierLink {
         peer: usize,
         tag: Tag,
         step: u64,
-        deadline: Instant,
+        until: &Until<'_>,
         op: RecvOp,
         dst: &mut [f32],
     ) -> Result<Duration, CollectiveError> {
         let (link, p) = self.route(peer)?;
-        link.recv(p, tag, step, deadline, op, dst)
-            .map_err(|e| match e {
-                // Errors name global ranks.
-                CollectiveError::Timeout {
-                    step,
-                    round,
-                    phase,
-                    waited_ms,
-                    ..
-                } => CollectiveError::Timeout {
-                    peer,
-                    step,
-                    round,
-                    phase,
-                    waited_ms,
-                },
-                CollectiveError::PeerLost { step, detail, .. } => {
-                    CollectiveError::PeerLost { peer, step, detail }
-                }
-                other => other,
-            })
+        link.recv(p, tag, step, until, op, dst)
+            .map_err(|e| global_peer(e, peer))
+    }
+
+    fn exchange(
+        &mut self,
+        peer: usize,
+        tag: Tag,
+        step: u64,
+        until: &Until<'_>,
+        data: &[f32],
+        op: RecvOp,
+        dst: &mut [f32],
+    ) -> Result<Exchanged, CollectiveError> {
+        let (link, p) = self.route(peer)?;
+        link.exchange(p, tag, step, until, data, op, dst)
+            .map_err(|e| global_peer(e, peer))
+    }
+}
+
+/// Renames the peer of a wait error to its global rank (the iceoryx2 link counts local ranks).
+fn global_peer(e: CollectiveError, peer: usize) -> CollectiveError {
+    match e {
+        CollectiveError::Timeout {
+            step,
+            round,
+            phase,
+            waited_ms,
+            ..
+        } => CollectiveError::Timeout {
+            peer,
+            step,
+            round,
+            phase,
+            waited_ms,
+        },
+        CollectiveError::Cancelled {
+            step,
+            round,
+            phase,
+            waited_ms,
+            ..
+        } => CollectiveError::Cancelled {
+            peer,
+            step,
+            round,
+            phase,
+            waited_ms,
+        },
+        CollectiveError::PeerLost { step, detail, .. } => {
+            CollectiveError::PeerLost { peer, step, detail }
+        }
+        other => other,
     }
 }

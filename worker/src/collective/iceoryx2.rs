@@ -1,18 +1,29 @@
 //! The same-host link: iceoryx2 shared memory.
 //!
 //! One publish-subscribe service per directed pair of partners (`{group}/ar/{src}-{dst}`,
-//! payload `[f32]` dynamic slices, a two-word user header carrying the [`Tag`]), and one event
-//! service per rank (`{group}/ev/{rank}`) on which partners signal "a segment is waiting". A
-//! segment is written once into a loaned shared-memory sample and the receiver adds (or
-//! copies) straight out of the sample: no socket, no serialisation.
+//! payload `[f32]` dynamic slices, a three-word user header carrying the [`Tag`] and the piece
+//! index), and one event service per rank (`{group}/ev/{rank}`) on which partners signal "a
+//! segment is waiting". Bytes are written once, straight into a loaned shared-memory sample,
+//! and the receiver adds (or copies) straight out of the sample into its buffer: no socket,
+//! no serialisation, no buffer in between.
+//!
+//! A round ([`Link::exchange`]) cuts the segment into pieces of [`IceOptions::chunk_len`]
+//! elements and interleaves sending its own pieces with consuming the partner's, never more
+//! than [`WINDOW`] pieces ahead of what it has consumed. The pieces in flight then stay in the
+//! shared last-level cache: the partner reads what this rank just wrote from cache, not from
+//! memory, and the few samples of a pair are reused round after round (hot pages, no faults).
+//! One piece per message, one sample per segment, would send every byte through memory twice.
 //!
 //! Gradients must never be dropped, so safe overflow is **off** (iceoryx2's default is on)
-//! and the publisher retries until delivered. That cannot block forever: the protocol is in
-//! lockstep per pair, so at most two of a partner's messages are ever unread (W = 2; a few more at larger W), below the
-//! subscriber buffer of [`SUBSCRIBER_BUFFER`]. Waits poll the partner's node liveness, so a
-//! killed partner gives [`CollectiveError::PeerLost`] (and its stale resources are removed),
-//! a stalled one [`CollectiveError::Timeout`]. This module must not allocate per message
-//! beyond what iceoryx2 does, nor block without a deadline.
+//! and the publisher retries until delivered. That cannot block: a rank sends piece `i` only
+//! once it has consumed `i − WINDOW` of its partner's pieces, and its partner does the same,
+//! so at most `3·WINDOW + 1` of a rank's pieces are ever unread (two rounds overlap at most),
+//! below the subscriber buffer [`SUBSCRIBER_BUFFER`]. The plain [`Link::send`] /
+//! [`Link::recv`] pair sends a segment as one sample instead (both ranks of a round must use
+//! the same form). Waits poll the partner's node liveness, so a killed partner gives
+//! [`CollectiveError::PeerLost`] (and its stale resources are removed), a stalled one
+//! [`CollectiveError::Timeout`], a set stop flag [`CollectiveError::Cancelled`]. This module
+//! must not allocate per message beyond what iceoryx2 does, nor block without a deadline.
 
 use std::fmt;
 use std::time::{Duration, Instant};
@@ -23,24 +34,41 @@ use ::iceoryx2::port::listener::Listener;
 use ::iceoryx2::port::notifier::Notifier;
 use ::iceoryx2::port::publisher::Publisher;
 use ::iceoryx2::port::subscriber::Subscriber;
+use ::iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use ::iceoryx2::prelude::{
     ipc, set_log_level, AllocationStrategy, BackpressureStrategy, CallbackProgression, LogLevel,
     NodeName, PortFactory, ServiceName,
 };
 use ::iceoryx2::service::port_factory::{event, publish_subscribe};
 
-use super::{partners, tree, CollectiveError, Link, RecvOp, Tag};
+use super::{partners, tree, CollectiveError, Exchanged, Link, RecvOp, Tag, Until};
+
+/// Pieces a rank may send ahead of the partner's pieces it has consumed, in one round.
+pub const WINDOW: usize = 4;
 
 /// Subscriber queue depth per directed pair (see the module doc for why it suffices).
-pub const SUBSCRIBER_BUFFER: usize = 4;
+pub const SUBSCRIBER_BUFFER: usize = 3 * WINDOW + 4;
+
+/// Elements per piece of a round by default (256 KiB: a window of them in flight each way
+/// fits the last-level cache of a small host).
+pub const DEFAULT_CHUNK_LEN: usize = 1 << 16;
 
 /// How often a waiting rank checks whether its partner's process is still alive.
 const LIVENESS_PERIOD: Duration = Duration::from_millis(100);
 
-/// The longest single blocking wait on the event listener.
-const WAIT_SLICE: Duration = Duration::from_millis(20);
+/// How long a rank spins on its subscriber before it blocks on the event listener: about
+/// the time a partner takes to write one piece, so that a partner running in step is waited
+/// for without a wake-up.
+const SPIN: Duration = Duration::from_micros(40);
 
-type Header = [u64; 2];
+/// The longest a send waits for room in a partner's queue before it fails.
+const BACKPRESSURE_LIMIT: Duration = Duration::from_secs(10);
+
+/// The piece index of a message sent whole by [`Link::send`].
+const WHOLE: u64 = u64::MAX;
+
+/// User header: the tag's two words and the piece index.
+type Header = [u64; 3];
 type PubSub = publish_subscribe::PortFactory<ipc::Service, [f32], Header>;
 
 fn err(op: impl Into<String>, e: impl fmt::Debug) -> CollectiveError {
@@ -66,10 +94,26 @@ struct Partner {
     event_service: event::PortFactory<ipc::Service>,
 }
 
+/// How an [`IceLink`] cuts rounds into pieces.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct IceOptions {
+    /// Elements per piece of a round ([`DEFAULT_CHUNK_LEN`]); at least 1.
+    pub chunk_len: usize,
+}
+
+impl Default for IceOptions {
+    fn default() -> Self {
+        Self {
+            chunk_len: DEFAULT_CHUNK_LEN,
+        }
+    }
+}
+
 /// A connected iceoryx2 link of one rank to its recursive-halving partners on this host.
 pub struct IceLink {
     group: String,
     rank: usize,
+    chunk_len: usize,
     partners: Vec<Partner>,
     listener: Listener<ipc::Service>,
     _own_events: event::PortFactory<ipc::Service>,
@@ -111,8 +155,8 @@ fn service_name(s: &str) -> Result<ServiceName, CollectiveError> {
 impl IceLink {
     /// Opens this rank's services and waits (at most `setup_timeout`) until every partner's
     /// ports exist. `group` must be unique per training group (it names the services);
-    /// `max_len` is the largest buffer, in elements, that will be all-reduced (larger ones
-    /// still work: the publisher reallocates).
+    /// `max_len` is the largest buffer, in elements, that will be all-reduced (it bounds the
+    /// size of a piece; larger buffers still work). Pieces of [`DEFAULT_CHUNK_LEN`].
     pub fn connect(
         group: &str,
         rank: usize,
@@ -120,7 +164,27 @@ impl IceLink {
         max_len: usize,
         setup_timeout: Duration,
     ) -> Result<Self, CollectiveError> {
+        Self::connect_with(
+            group,
+            rank,
+            world,
+            max_len,
+            &IceOptions::default(),
+            setup_timeout,
+        )
+    }
+
+    /// [`connect`](Self::connect) with explicit [`IceOptions`].
+    pub fn connect_with(
+        group: &str,
+        rank: usize,
+        world: usize,
+        max_len: usize,
+        options: &IceOptions,
+        setup_timeout: Duration,
+    ) -> Result<Self, CollectiveError> {
         super::check_world(rank, world)?;
+        let chunk_len = options.chunk_len.max(1);
         set_log_level(LogLevel::Error);
         let until = Instant::now() + setup_timeout;
         let name = node_name(group, rank);
@@ -164,7 +228,9 @@ impl IceLink {
                     .open_or_create()
             })
         };
-        let slice_len = max_len.div_ceil(2).max(1);
+        // A piece is the largest slice sent in a round; a larger whole-segment send grows
+        // the segment (power-of-two allocation).
+        let slice_len = max_len.div_ceil(2).clamp(1, chunk_len);
         let mut ps = Vec::new();
         for peer in partners(rank, world) {
             let out_service = open_pubsub(rank, peer)?;
@@ -174,6 +240,15 @@ impl IceLink {
                 .initial_max_slice_len(slice_len)
                 .allocation_strategy(AllocationStrategy::PowerOfTwo)
                 .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+                // The window keeps queues short, so this never runs in a working group; it
+                // turns a wedged partner into an error instead of a publisher spinning forever.
+                .set_backpressure_handler(|info: &BackpressureInfo| {
+                    if info.elapsed_time >= BACKPRESSURE_LIMIT {
+                        BackpressureAction::DiscardDataAndFail
+                    } else {
+                        BackpressureAction::Retry
+                    }
+                })
                 .max_loaned_samples(2)
                 .create()
                 .map_err(|e| err(format!("create publisher {rank}-{peer}"), e))?;
@@ -224,6 +299,7 @@ impl IceLink {
         Ok(Self {
             group: group.to_string(),
             rank,
+            chunk_len,
             partners: ps,
             listener,
             _own_events: own_events,
@@ -302,72 +378,42 @@ pub fn cleanup_dead_nodes(group: &str) -> usize {
     n
 }
 
-impl Link for IceLink {
-    fn send(&mut self, peer: usize, tag: Tag, data: &[f32]) -> Result<u64, CollectiveError> {
-        let i = self.partner(peer)?;
-        let p = &self.partners[i];
-        let mut sample = p
-            .publisher
-            .loan_slice_uninit(data.len())
-            .map_err(|e| err(format!("loan {} floats for rank {peer}", data.len()), e))?;
-        *sample.user_header_mut() = tag.to_words();
-        let sample = sample.write_from_slice(data);
-        sample
-            .send()
-            .map_err(|e| err(format!("send {tag} to rank {peer}"), e))?;
-        p.notifier
-            .notify()
-            .map_err(|e| err(format!("notify rank {peer}"), e))?;
-        Ok((data.len() * 4) as u64)
-    }
+type Received = ::iceoryx2::sample::Sample<ipc::Service, [f32], Header>;
 
-    fn recv(
-        &mut self,
+impl IceLink {
+    /// The next sample from partner `i`: spins for [`SPIN`], then blocks on the listener in
+    /// slices, looking at the stop flag, the deadline and (every [`LIVENESS_PERIOD`]) the
+    /// partner's liveness. Returns the sample and how long this rank waited for it.
+    fn next_sample(
+        &self,
+        i: usize,
         peer: usize,
         tag: Tag,
         step: u64,
-        deadline: Instant,
-        op: RecvOp,
-        dst: &mut [f32],
-    ) -> Result<Duration, CollectiveError> {
-        let i = self.partner(peer)?;
+        until: &Until<'_>,
+    ) -> Result<(Received, Duration), CollectiveError> {
+        let subscriber = &self.partners[i].subscriber;
+        let receive = || {
+            subscriber
+                .receive()
+                .map_err(|e| err(format!("receive from rank {peer}"), e))
+        };
+        if let Some(sample) = receive()? {
+            return Ok((sample, Duration::ZERO));
+        }
         let start = Instant::now();
+        let spin_until = start + SPIN;
         let mut last_check = start;
         loop {
-            let received = self.partners[i]
-                .subscriber
-                .receive()
-                .map_err(|e| err(format!("receive from rank {peer}"), e))?;
-            if let Some(sample) = received {
-                let got = Tag::from_words(*sample.user_header()).ok_or_else(|| {
-                    err(
-                        format!("header from rank {peer}"),
-                        sample.user_header().to_vec(),
-                    )
-                })?;
-                if got != tag {
-                    return Err(CollectiveError::Protocol {
-                        peer,
-                        expected: tag,
-                        got,
-                    });
-                }
-                let payload = sample.payload();
-                if payload.len() != dst.len() {
-                    return Err(CollectiveError::Length {
-                        what: "iceoryx2 segment from rank",
-                        index: peer,
-                        expected: dst.len(),
-                        got: payload.len(),
-                    });
-                }
-                match op {
-                    RecvOp::Add => tree::add_assign(dst, payload),
-                    RecvOp::Copy => dst.copy_from_slice(payload),
-                }
-                return Ok(start.elapsed());
+            if let Some(sample) = receive()? {
+                return Ok((sample, start.elapsed()));
             }
             let now = Instant::now();
+            if now < spin_until {
+                std::hint::spin_loop();
+                continue;
+            }
+            until.check(peer, tag, step, start)?;
             if now.duration_since(last_check) >= LIVENESS_PERIOD {
                 last_check = now;
                 if self.peer_is_dead(peer) {
@@ -381,19 +427,146 @@ impl Link for IceLink {
                     });
                 }
             }
-            if now >= deadline {
-                return Err(CollectiveError::Timeout {
-                    peer,
-                    step,
-                    round: tag.round,
-                    phase: tag.phase,
-                    waited_ms: start.elapsed().as_millis() as u64,
-                });
-            }
-            let slice = deadline.saturating_duration_since(now).min(WAIT_SLICE);
             self.listener
-                .timed_wait(|_| {}, slice)
+                .timed_wait(|_| {}, until.slice())
                 .map_err(|e| err(format!("wait for rank {peer}"), e))?;
         }
+    }
+
+    /// Loans a sample of `data.len()` floats from partner `i`'s publisher, writes `data`
+    /// into it (the only copy) and sends it with `tag` and piece index `piece`.
+    fn send_piece(
+        &self,
+        i: usize,
+        tag: Tag,
+        piece: u64,
+        data: &[f32],
+    ) -> Result<(), CollectiveError> {
+        let p = &self.partners[i];
+        let mut sample = p
+            .publisher
+            .loan_slice_uninit(data.len())
+            .map_err(|e| err(format!("loan {} floats for rank {}", data.len(), p.rank), e))?;
+        let [w0, w1] = tag.to_words();
+        *sample.user_header_mut() = [w0, w1, piece];
+        sample
+            .write_from_slice(data)
+            .send()
+            .map_err(|e| err(format!("send {tag} piece {piece} to rank {}", p.rank), e))?;
+        Ok(())
+    }
+
+    fn notify(&self, i: usize) -> Result<(), CollectiveError> {
+        let p = &self.partners[i];
+        p.notifier
+            .notify()
+            .map_err(|e| err(format!("notify rank {}", p.rank), e))?;
+        Ok(())
+    }
+}
+
+/// Checks that `sample` is piece `piece` of `tag` from `peer` with `len` floats, and applies
+/// it to `dst` by `op`, straight out of shared memory.
+fn apply_sample(
+    peer: usize,
+    tag: Tag,
+    piece: u64,
+    sample: &Received,
+    op: RecvOp,
+    dst: &mut [f32],
+) -> Result<(), CollectiveError> {
+    let [w0, w1, got_piece] = *sample.user_header();
+    let got = Tag::from_words([w0, w1])
+        .ok_or_else(|| err(format!("header from rank {peer}"), [w0, w1, got_piece]))?;
+    if got != tag {
+        return Err(CollectiveError::Protocol {
+            peer,
+            expected: tag,
+            got,
+        });
+    }
+    if got_piece != piece {
+        return Err(err(
+            format!("piece order from rank {peer} ({tag})"),
+            format!("expected piece {piece}, got {got_piece}"),
+        ));
+    }
+    let payload = sample.payload();
+    if payload.len() != dst.len() {
+        return Err(CollectiveError::Length {
+            what: "iceoryx2 segment from rank",
+            index: peer,
+            expected: dst.len(),
+            got: payload.len(),
+        });
+    }
+    match op {
+        RecvOp::Add => tree::add_assign(dst, payload),
+        RecvOp::Copy => dst.copy_from_slice(payload),
+    }
+    Ok(())
+}
+
+impl Link for IceLink {
+    fn send(&mut self, peer: usize, tag: Tag, data: &[f32]) -> Result<u64, CollectiveError> {
+        let i = self.partner(peer)?;
+        self.send_piece(i, tag, WHOLE, data)?;
+        self.notify(i)?;
+        Ok((data.len() * 4) as u64)
+    }
+
+    fn recv(
+        &mut self,
+        peer: usize,
+        tag: Tag,
+        step: u64,
+        until: &Until<'_>,
+        op: RecvOp,
+        dst: &mut [f32],
+    ) -> Result<Duration, CollectiveError> {
+        let i = self.partner(peer)?;
+        let (sample, waited) = self.next_sample(i, peer, tag, step, until)?;
+        apply_sample(peer, tag, WHOLE, &sample, op, dst)?;
+        Ok(waited)
+    }
+
+    fn exchange(
+        &mut self,
+        peer: usize,
+        tag: Tag,
+        step: u64,
+        until: &Until<'_>,
+        data: &[f32],
+        op: RecvOp,
+        dst: &mut [f32],
+    ) -> Result<Exchanged, CollectiveError> {
+        let i = self.partner(peer)?;
+        let c = self.chunk_len;
+        let (n_send, n_recv) = (data.len().div_ceil(c), dst.len().div_ceil(c));
+        let mut out = Exchanged::default();
+        let (mut sent, mut got) = (0usize, 0usize);
+        while sent < n_send || got < n_recv {
+            // Send what the window allows (the partner's lengths are ours swapped, so the
+            // counts differ by at most one and this never stalls once all is received).
+            let before = sent;
+            while sent < n_send && sent < got + WINDOW {
+                let piece = &data[sent * c..((sent + 1) * c).min(data.len())];
+                self.send_piece(i, tag, sent as u64, piece)?;
+                out.bytes_sent += (piece.len() * 4) as u64;
+                out.messages += 1;
+                sent += 1;
+            }
+            if sent > before {
+                self.notify(i)?;
+            }
+            if got < n_recv {
+                let (sample, waited) = self.next_sample(i, peer, tag, step, until)?;
+                out.wait += waited;
+                let range = got * c..((got + 1) * c).min(dst.len());
+                apply_sample(peer, tag, got as u64, &sample, op, &mut dst[range])?;
+                got += 1;
+            }
+        }
+        Ok(out)
     }
 }

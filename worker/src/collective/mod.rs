@@ -10,8 +10,11 @@
 //! levels over iceoryx2, the rest over zenoh). [`Local`] is the W = 1 collective.
 //!
 //! Every wait is bounded: a lost or stalled peer gives [`CollectiveError::Timeout`] or
-//! [`CollectiveError::PeerLost`], never a hang. This module must not decide membership or
-//! retry: the rank loop reports the error and the coordinator re-forms the group.
+//! [`CollectiveError::PeerLost`], never a hang; and every wait slice looks at the rank's stop
+//! flag (the `_cancellable` calls), so a rank told to stop mid-collective returns
+//! [`CollectiveError::Cancelled`] within a slice instead of waiting out its deadline. This
+//! module must not decide membership or retry: the rank loop reports the error and the
+//! coordinator re-forms the group.
 
 pub mod hier;
 pub mod iceoryx2;
@@ -19,6 +22,7 @@ pub mod tree;
 pub mod zenoh;
 
 use std::fmt;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 /// What went wrong in a collective, naming the peer, step and round where it did.
@@ -28,6 +32,20 @@ pub enum CollectiveError {
     /// A peer's segment did not arrive before the deadline.
     #[error("timed out after {waited_ms} ms waiting for rank {peer} at step {step} ({phase} round {round})")]
     Timeout {
+        /// The rank waited for.
+        peer: usize,
+        /// The training step label set with [`Collective::set_step`].
+        step: u64,
+        /// The tree level (0 = partner distance 1).
+        round: u8,
+        /// Reduce-scatter or all-gather.
+        phase: Phase,
+        /// How long this wait lasted, in milliseconds.
+        waited_ms: u64,
+    },
+    /// The rank's stop flag was set (coordinator cancel or re-form) while it waited.
+    #[error("cancelled at step {step} after {waited_ms} ms waiting for rank {peer} ({phase} round {round})")]
+    Cancelled {
         /// The rank waited for.
         peer: usize,
         /// The training step label set with [`Collective::set_step`].
@@ -189,6 +207,72 @@ impl CommStats {
     }
 }
 
+/// When a wait must end: at `deadline`, or as soon as `stop` is seen set. Links look at it
+/// once per wait slice ([`WAIT_SLICE`] at most), so a set flag ends a wait within a slice.
+#[derive(Debug, Clone, Copy)]
+pub struct Until<'a> {
+    /// The instant after which a wait gives [`CollectiveError::Timeout`].
+    pub deadline: Instant,
+    /// The rank's stop flag; `None` for a call that cannot be cancelled.
+    pub stop: Option<&'a AtomicBool>,
+}
+
+/// The longest a link blocks between two looks at the deadline and the stop flag.
+pub const WAIT_SLICE: Duration = Duration::from_millis(20);
+
+impl<'a> Until<'a> {
+    /// A bound with no stop flag.
+    pub fn deadline(deadline: Instant) -> Self {
+        Self {
+            deadline,
+            stop: None,
+        }
+    }
+
+    /// True when the stop flag is set.
+    pub fn stopped(&self) -> bool {
+        self.stop.is_some_and(|s| s.load(Ordering::Relaxed))
+    }
+
+    /// `Err(Cancelled)` if the stop flag is set, else `Err(Timeout)` if the deadline has
+    /// passed, else `Ok`: the check every wait slice makes. `started` is when the wait began.
+    pub fn check(
+        &self,
+        peer: usize,
+        tag: Tag,
+        step: u64,
+        started: Instant,
+    ) -> Result<(), CollectiveError> {
+        let waited_ms = started.elapsed().as_millis() as u64;
+        if self.stopped() {
+            return Err(CollectiveError::Cancelled {
+                peer,
+                step,
+                round: tag.round,
+                phase: tag.phase,
+                waited_ms,
+            });
+        }
+        if Instant::now() >= self.deadline {
+            return Err(CollectiveError::Timeout {
+                peer,
+                step,
+                round: tag.round,
+                phase: tag.phase,
+                waited_ms,
+            });
+        }
+        Ok(())
+    }
+
+    /// How long the next blocking wait may last: until the deadline, at most [`WAIT_SLICE`].
+    pub fn slice(&self) -> Duration {
+        self.deadline
+            .saturating_duration_since(Instant::now())
+            .min(WAIT_SLICE)
+    }
+}
+
 /// An all-reduce over the ranks of one group.
 pub trait Collective {
     /// This rank, in `0..world()`.
@@ -213,6 +297,40 @@ pub trait Collective {
         bucket_len: usize,
         deadline: Duration,
     ) -> Result<CommStats, CollectiveError>;
+    /// [`all_reduce_sum_bucketed`](Self::all_reduce_sum_bucketed) that also ends, with
+    /// [`CollectiveError::Cancelled`], within a wait slice of `stop` being set (from another
+    /// thread: the rank loop's stop flag). A group whose call was cancelled is out of step and
+    /// must be re-formed. The default looks at `stop` only before the call; the collectives
+    /// of this module look at it in every wait.
+    fn all_reduce_sum_bucketed_cancellable(
+        &mut self,
+        buf: &mut [f32],
+        bucket_len: usize,
+        deadline: Duration,
+        stop: &AtomicBool,
+    ) -> Result<CommStats, CollectiveError> {
+        if stop.load(Ordering::Relaxed) {
+            return Err(CollectiveError::Cancelled {
+                peer: self.rank(),
+                step: 0,
+                round: 0,
+                phase: Phase::ReduceScatter,
+                waited_ms: 0,
+            });
+        }
+        self.all_reduce_sum_bucketed(buf, bucket_len, deadline)
+    }
+    /// [`all_reduce_sum`](Self::all_reduce_sum), cancellable by `stop` as
+    /// [`all_reduce_sum_bucketed_cancellable`](Self::all_reduce_sum_bucketed_cancellable).
+    fn all_reduce_sum_cancellable(
+        &mut self,
+        buf: &mut [f32],
+        deadline: Duration,
+        stop: &AtomicBool,
+    ) -> Result<CommStats, CollectiveError> {
+        let len = buf.len().max(1);
+        self.all_reduce_sum_bucketed_cancellable(buf, len, deadline, stop)
+    }
 }
 
 /// The collective of a single rank (W = 1): the sum is the buffer itself.
@@ -242,6 +360,16 @@ impl Collective for Local {
     ) -> Result<CommStats, CollectiveError> {
         Ok(CommStats::default())
     }
+    fn all_reduce_sum_bucketed_cancellable(
+        &mut self,
+        _buf: &mut [f32],
+        _bucket_len: usize,
+        _deadline: Duration,
+        _stop: &AtomicBool,
+    ) -> Result<CommStats, CollectiveError> {
+        // Nothing to wait for, so nothing to cancel: the rank loop looks at its flag itself.
+        Ok(CommStats::default())
+    }
 }
 
 /// What a receiver does with an arriving segment.
@@ -253,21 +381,56 @@ pub enum RecvOp {
     Copy,
 }
 
+/// What one [`Link::exchange`] moved.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Exchanged {
+    /// Payload bytes sent.
+    pub bytes_sent: u64,
+    /// Messages sent (a link may cut a segment into several).
+    pub messages: u64,
+    /// Time blocked waiting for the partner.
+    pub wait: Duration,
+}
+
 /// Moves segments between this rank and its partners: the transport under [`RecursiveHalving`].
 pub trait Link {
     /// Sends `data` to `peer` under `tag`; returns the payload bytes sent.
     fn send(&mut self, peer: usize, tag: Tag, data: &[f32]) -> Result<u64, CollectiveError>;
-    /// Waits (until `deadline`) for `peer`'s message `tag`, and applies it to `dst` by `op`.
-    /// Returns how long it blocked. `step` labels errors.
+    /// Waits (until `until` says stop) for `peer`'s message `tag`, and applies it to `dst` by
+    /// `op`. Returns how long it blocked. `step` labels errors.
     fn recv(
         &mut self,
         peer: usize,
         tag: Tag,
         step: u64,
-        deadline: Instant,
+        until: &Until<'_>,
         op: RecvOp,
         dst: &mut [f32],
     ) -> Result<Duration, CollectiveError>;
+    /// One round with `peer`: sends `data` and applies `peer`'s segment of the same round to
+    /// `dst` by `op` (both ranks call it with each other's lengths: my `data.len()` is the
+    /// partner's `dst.len()`). The default is [`send`](Self::send) then
+    /// [`recv`](Self::recv); a link may interleave the two in pieces (iceoryx2 does, so that
+    /// the bytes pass through the shared cache instead of memory).
+    #[allow(clippy::too_many_arguments)]
+    fn exchange(
+        &mut self,
+        peer: usize,
+        tag: Tag,
+        step: u64,
+        until: &Until<'_>,
+        data: &[f32],
+        op: RecvOp,
+        dst: &mut [f32],
+    ) -> Result<Exchanged, CollectiveError> {
+        let bytes_sent = self.send(peer, tag, data)?;
+        let wait = self.recv(peer, tag, step, until, op, dst)?;
+        Ok(Exchanged {
+            bytes_sent,
+            messages: 1,
+            wait,
+        })
+    }
 }
 
 /// The partner ranks of `rank` in a world of `world` ranks: `rank ⊕ 2^k` for every level.
@@ -334,7 +497,7 @@ impl<L: Link> RecursiveHalving<L> {
         &mut self,
         buf: &mut [f32],
         bucket: u32,
-        deadline: Instant,
+        until: &Until<'_>,
         stats: &mut CommStats,
     ) -> Result<(), CollectiveError> {
         let seq = self.seq;
@@ -344,56 +507,85 @@ impl<L: Link> RecursiveHalving<L> {
             let d = 1usize << k;
             let peer = self.rank ^ d;
             let mid = lo + (hi - lo) / 2;
-            let (keep, give) = if self.rank & d == 0 {
-                (lo..mid, mid..hi)
-            } else {
-                (mid..hi, lo..mid)
-            };
+            let (low, high) = buf[lo..hi].split_at_mut(mid - lo);
+            // Keep the lower half when this rank's bit for distance d is 0.
+            let keep_low = self.rank & d == 0;
+            let (keep, give) = if keep_low { (low, high) } else { (high, low) };
             let tag = Tag {
                 seq,
                 phase: Phase::ReduceScatter,
                 round: k as u8,
                 bucket,
             };
-            stats.bytes_sent += self.link.send(peer, tag, &buf[give.clone()])?;
-            stats.messages += 1;
-            stats.wait += self.link.recv(
-                peer,
-                tag,
-                self.step,
-                deadline,
-                RecvOp::Add,
-                &mut buf[keep.clone()],
-            )?;
-            stats.bytes_received += (keep.len() * 4) as u64;
+            let x = self
+                .link
+                .exchange(peer, tag, self.step, until, give, RecvOp::Add, keep)?;
+            stats.bytes_sent += x.bytes_sent;
+            stats.messages += x.messages;
+            stats.wait += x.wait;
+            stats.bytes_received += (if keep_low { mid - lo } else { hi - mid } * 4) as u64;
             ranges.push((lo, hi));
-            (lo, hi) = (keep.start, keep.end);
+            (lo, hi) = if keep_low { (lo, mid) } else { (mid, hi) };
         }
         for k in (0..self.levels).rev() {
             let d = 1usize << k;
             let peer = self.rank ^ d;
             let (plo, phi) = ranges[k as usize];
-            let other = if lo == plo { hi..phi } else { plo..lo };
             let tag = Tag {
                 seq,
                 phase: Phase::AllGather,
                 round: k as u8,
                 bucket,
             };
-            stats.bytes_sent += self.link.send(peer, tag, &buf[lo..hi])?;
-            stats.messages += 1;
-            stats.wait += self.link.recv(
-                peer,
-                tag,
-                self.step,
-                deadline,
-                RecvOp::Copy,
-                &mut buf[other.clone()],
-            )?;
-            stats.bytes_received += (other.len() * 4) as u64;
+            // This rank's finished range [lo, hi) and the partner's, its other side in [plo, phi).
+            let (mine, other) = if lo == plo {
+                let (a, b) = buf[plo..phi].split_at_mut(hi - plo);
+                (&a[..], b)
+            } else {
+                let (a, b) = buf[plo..phi].split_at_mut(lo - plo);
+                (&b[..], a)
+            };
+            let received = other.len();
+            let x = self
+                .link
+                .exchange(peer, tag, self.step, until, mine, RecvOp::Copy, other)?;
+            stats.bytes_sent += x.bytes_sent;
+            stats.messages += x.messages;
+            stats.wait += x.wait;
+            stats.bytes_received += (received * 4) as u64;
             (lo, hi) = (plo, phi);
         }
         Ok(())
+    }
+
+    fn run(
+        &mut self,
+        buf: &mut [f32],
+        bucket_len: usize,
+        deadline: Duration,
+        stop: Option<&AtomicBool>,
+    ) -> Result<CommStats, CollectiveError> {
+        let start = Instant::now();
+        let until = Until {
+            deadline: start + deadline,
+            stop,
+        };
+        let mut stats = CommStats::default();
+        // The sequence number advances even when the call fails, so that a late message of a
+        // failed call is never taken for one of the next.
+        let seq_done = self.seq + 1;
+        let result = (|| {
+            if self.world > 1 && !buf.is_empty() {
+                for (b, chunk) in buf.chunks_mut(bucket_len.max(1)).enumerate() {
+                    self.reduce_one(chunk, b as u32, &until, &mut stats)?;
+                }
+            }
+            Ok(())
+        })();
+        self.seq = seq_done;
+        result?;
+        stats.elapsed = start.elapsed();
+        Ok(stats)
     }
 }
 
@@ -413,7 +605,7 @@ impl<L: Link> Collective for RecursiveHalving<L> {
         deadline: Duration,
     ) -> Result<CommStats, CollectiveError> {
         let len = buf.len().max(1);
-        self.all_reduce_sum_bucketed(buf, len, deadline)
+        self.run(buf, len, deadline, None)
     }
     fn all_reduce_sum_bucketed(
         &mut self,
@@ -421,17 +613,16 @@ impl<L: Link> Collective for RecursiveHalving<L> {
         bucket_len: usize,
         deadline: Duration,
     ) -> Result<CommStats, CollectiveError> {
-        let start = Instant::now();
-        let until = start + deadline;
-        let mut stats = CommStats::default();
-        if self.world > 1 && !buf.is_empty() {
-            for (b, chunk) in buf.chunks_mut(bucket_len.max(1)).enumerate() {
-                self.reduce_one(chunk, b as u32, until, &mut stats)?;
-            }
-        }
-        self.seq += 1;
-        stats.elapsed = start.elapsed();
-        Ok(stats)
+        self.run(buf, bucket_len, deadline, None)
+    }
+    fn all_reduce_sum_bucketed_cancellable(
+        &mut self,
+        buf: &mut [f32],
+        bucket_len: usize,
+        deadline: Duration,
+        stop: &AtomicBool,
+    ) -> Result<CommStats, CollectiveError> {
+        self.run(buf, bucket_len, deadline, Some(stop))
     }
 }
 
@@ -465,7 +656,7 @@ mod tests {
             peer: usize,
             tag: Tag,
             step: u64,
-            deadline: Instant,
+            until: &Until<'_>,
             op: RecvOp,
             dst: &mut [f32],
         ) -> Result<Duration, CollectiveError> {
@@ -473,7 +664,7 @@ mod tests {
                 if let Some(m) = self.stash.remove(&(peer, tag)) {
                     break m;
                 }
-                let left = deadline.saturating_duration_since(Instant::now());
+                let left = until.deadline.saturating_duration_since(Instant::now());
                 match self.rx.recv_timeout(left) {
                     Ok((src, t, m)) => {
                         self.stash.insert((src, t), m);

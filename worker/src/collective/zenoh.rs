@@ -4,16 +4,21 @@
 //! lower-ranked partners (explicit endpoints; multicast scouting and gossip off, so nothing
 //! outside the group is discovered; [`ZenohLink::with_session`] instead rides an existing session, prefix `{prefix}`). A rank subscribes to `{prefix}/ar/{rank}/*` and
 //! publishes to each partner on `{prefix}/ar/{peer}/{rank}` with congestion control
-//! `Block` (reliable, never dropped). A message is a 24-byte header (sender, [`Tag`]) followed
-//! by the segment's f32 values in the host's byte order. Messages that arrive before they are
+//! `Block` (reliable, never dropped). A message is a 32-byte header (sender, [`Tag`], piece
+//! index) followed by f32 values in the host's byte order. A round ([`Link::exchange`]) goes
+//! in pieces of [`PIECE_LEN`] elements, interleaving this rank's puts with applying the
+//! partner's pieces, at most [`WINDOW`] ahead; values are applied straight out of the slices
+//! zenoh reassembled, without a contiguous copy. Messages that arrive before they are
 //! wanted wait in a small stash. Each rank declares a liveliness token
 //! `{prefix}/alive/{rank}`; its deletion (the process or link died) turns a wait into
-//! [`CollectiveError::PeerLost`]. This module must not wait without a deadline.
+//! [`CollectiveError::PeerLost`]; a set stop flag ends a wait with
+//! [`CollectiveError::Cancelled`] within a slice. This module must not wait without a deadline.
 
 use std::collections::HashMap;
 use std::fmt;
 use std::time::{Duration, Instant};
 
+use ::zenoh::bytes::ZBytes;
 use ::zenoh::handlers::FifoChannelHandler;
 use ::zenoh::liveliness::LivelinessToken;
 use ::zenoh::pubsub::{Publisher, Subscriber};
@@ -21,9 +26,21 @@ use ::zenoh::qos::CongestionControl;
 use ::zenoh::sample::{Sample, SampleKind};
 use ::zenoh::{Config, Session, Wait};
 
-use super::{tree, CollectiveError, Link, RecvOp, Tag};
+use super::{tree, CollectiveError, Exchanged, Link, RecvOp, Tag, Until};
 
-const HEADER_BYTES: usize = 24;
+/// Message header: sender, the tag's two words, the piece index (native-order u64s).
+const HEADER_BYTES: usize = 32;
+
+/// The piece index of a message sent whole by [`Link::send`].
+const WHOLE: u64 = u64::MAX;
+
+/// Pieces a rank may put ahead of the partner's pieces it has consumed, in one round.
+pub const WINDOW: usize = 4;
+
+/// Elements per piece of a round (1 MiB): big enough for the socket, small enough that
+/// applying piece `i` overlaps the transfer of the next and no message needs a large
+/// allocation.
+pub const PIECE_LEN: usize = 1 << 18;
 
 fn err(op: impl Into<String>, e: impl fmt::Display) -> CollectiveError {
     CollectiveError::Transport {
@@ -77,7 +94,8 @@ pub struct ZenohLink {
     subscriber: Subscriber<FifoChannelHandler<Sample>>,
     liveliness: Subscriber<FifoChannelHandler<Sample>>,
     _token: LivelinessToken,
-    stash: HashMap<(usize, Tag), Vec<u8>>,
+    stash: HashMap<(usize, Tag, u64), ZBytes>,
+    piece_len: usize,
     lost: Vec<usize>,
     // Dropped last.
     session: Session,
@@ -207,9 +225,16 @@ impl ZenohLink {
             liveliness,
             _token: token,
             stash: HashMap::new(),
+            piece_len: PIECE_LEN,
             lost: Vec::new(),
             session,
         })
+    }
+
+    /// Sets the elements per piece of a round (default [`PIECE_LEN`]; at least 1). Both ranks
+    /// of a pair must use the same value.
+    pub fn set_piece_len(&mut self, piece_len: usize) {
+        self.piece_len = piece_len.max(1);
     }
 
     /// The zenoh session (for the control plane to share, if it wishes).
@@ -229,18 +254,161 @@ impl ZenohLink {
         }
     }
 
-    fn decode(bytes: &[u8]) -> Option<(usize, Tag)> {
-        if bytes.len() < HEADER_BYTES {
+    /// The 32-byte header of a message: sender, tag and piece index.
+    fn decode(payload: &ZBytes) -> Option<(usize, Tag, u64)> {
+        let mut head = [0u8; HEADER_BYTES];
+        let mut n = 0;
+        for s in payload.slices() {
+            let k = (HEADER_BYTES - n).min(s.len());
+            head[n..n + k].copy_from_slice(&s[..k]);
+            n += k;
+            if n == HEADER_BYTES {
+                break;
+            }
+        }
+        if n < HEADER_BYTES {
             return None;
         }
         let word = |i: usize| {
             let mut w = [0u8; 8];
-            w.copy_from_slice(&bytes[i * 8..i * 8 + 8]);
+            w.copy_from_slice(&head[i * 8..i * 8 + 8]);
             u64::from_ne_bytes(w)
         };
         let tag = Tag::from_words([word(1), word(2)])?;
-        Some((word(0) as usize, tag))
+        Some((word(0) as usize, tag, word(3)))
     }
+
+    /// Puts piece `piece` of `tag` (`data`) to `peer`: header and values copied once into
+    /// the message, which zenoh then owns (no second copy on the way to the socket).
+    fn put_piece(
+        &self,
+        peer: usize,
+        tag: Tag,
+        piece: u64,
+        data: &[f32],
+    ) -> Result<(), CollectiveError> {
+        let publisher = self.publishers.get(&peer).ok_or(CollectiveError::World {
+            world: 0,
+            rank: peer,
+            reason: "not a partner of this rank on the zenoh link",
+        })?;
+        let mut msg = Vec::with_capacity(HEADER_BYTES + data.len() * 4);
+        let [w0, w1] = tag.to_words();
+        for w in [self.rank as u64, w0, w1, piece] {
+            msg.extend_from_slice(&w.to_ne_bytes());
+        }
+        msg.extend_from_slice(bytemuck::cast_slice(data));
+        publisher
+            .put(msg)
+            .wait()
+            .map_err(|e| err(format!("put {tag} piece {piece} to rank {peer}"), e))
+    }
+
+    /// Waits for `peer`'s piece `piece` of `tag` (from the stash, or the subscriber in wait
+    /// slices that look at the stop flag, the deadline and the partner's liveliness),
+    /// stashing messages that belong to later rounds. Returns the payload and the wait.
+    fn take(
+        &mut self,
+        peer: usize,
+        tag: Tag,
+        piece: u64,
+        step: u64,
+        until: &Until<'_>,
+    ) -> Result<(ZBytes, Duration), CollectiveError> {
+        let start = Instant::now();
+        if let Some(msg) = self.stash.remove(&(peer, tag, piece)) {
+            return Ok((msg, Duration::ZERO));
+        }
+        loop {
+            until.check(peer, tag, step, start)?;
+            let slice_end = Instant::now() + until.slice();
+            let got = self
+                .subscriber
+                .recv_deadline(slice_end)
+                .map_err(|e| err(format!("receive from rank {peer}"), e))?;
+            let Some(sample) = got else {
+                self.poll_liveliness();
+                if self.lost.contains(&peer) {
+                    return Err(CollectiveError::PeerLost {
+                        peer,
+                        step,
+                        detail: format!(
+                            "zenoh liveliness token {}/alive/{peer} was dropped (waiting for {tag})",
+                            self.group
+                        ),
+                    });
+                }
+                continue;
+            };
+            let payload = sample.payload().clone();
+            let Some((src, got, got_piece)) = Self::decode(&payload) else {
+                return Err(err(
+                    format!("decode message on {}", sample.key_expr()),
+                    "shorter than its header or unknown phase",
+                ));
+            };
+            if src == peer && got == tag && got_piece == piece {
+                return Ok((payload, start.elapsed()));
+            }
+            if src == peer && (got.seq < tag.seq || (got == tag && got_piece < piece)) {
+                return Err(CollectiveError::Protocol {
+                    peer,
+                    expected: tag,
+                    got,
+                });
+            }
+            self.stash.insert((src, got, got_piece), payload);
+        }
+    }
+}
+
+/// Applies a message's values (after its header) to `dst` by `op`, slice by slice as zenoh
+/// reassembled them: no contiguous copy of the message first.
+fn apply_payload(
+    peer: usize,
+    op: RecvOp,
+    dst: &mut [f32],
+    payload: &ZBytes,
+) -> Result<(), CollectiveError> {
+    let body = payload.len().saturating_sub(HEADER_BYTES);
+    if body != dst.len() * 4 {
+        return Err(CollectiveError::Length {
+            what: "zenoh segment from rank",
+            index: peer,
+            expected: dst.len(),
+            got: body / 4,
+        });
+    }
+    let mut skip = HEADER_BYTES;
+    let mut pos = 0usize;
+    // A value split across two slices.
+    let mut carry = [0u8; 4];
+    let mut carried = 0usize;
+    for s in payload.slices() {
+        let mut s = s;
+        let k = skip.min(s.len());
+        s = &s[k..];
+        skip -= k;
+        if carried > 0 {
+            let k = (4 - carried).min(s.len());
+            carry[carried..carried + k].copy_from_slice(&s[..k]);
+            carried += k;
+            s = &s[k..];
+            if carried < 4 {
+                // This slice ended inside the value: the next one completes it.
+                continue;
+            }
+            apply(op, &mut dst[pos..pos + 1], &carry);
+            pos += 1;
+        }
+        let whole = s.len() / 4;
+        apply(op, &mut dst[pos..pos + whole], &s[..whole * 4]);
+        pos += whole;
+        let rest = &s[whole * 4..];
+        carry[..rest.len()].copy_from_slice(rest);
+        carried = rest.len();
+    }
+    Ok(())
 }
 
 fn apply(op: RecvOp, dst: &mut [f32], body: &[u8]) {
@@ -261,21 +429,7 @@ fn apply(op: RecvOp, dst: &mut [f32], body: &[u8]) {
 
 impl Link for ZenohLink {
     fn send(&mut self, peer: usize, tag: Tag, data: &[f32]) -> Result<u64, CollectiveError> {
-        let publisher = self.publishers.get(&peer).ok_or(CollectiveError::World {
-            world: 0,
-            rank: peer,
-            reason: "not a partner of this rank on the zenoh link",
-        })?;
-        let mut msg = Vec::with_capacity(HEADER_BYTES + data.len() * 4);
-        let [w0, w1] = tag.to_words();
-        for w in [self.rank as u64, w0, w1] {
-            msg.extend_from_slice(&w.to_ne_bytes());
-        }
-        msg.extend_from_slice(bytemuck::cast_slice(data));
-        publisher
-            .put(msg)
-            .wait()
-            .map_err(|e| err(format!("put {tag} to rank {peer}"), e))?;
+        self.put_piece(peer, tag, WHOLE, data)?;
         Ok((data.len() * 4) as u64)
     }
 
@@ -284,79 +438,85 @@ impl Link for ZenohLink {
         peer: usize,
         tag: Tag,
         step: u64,
-        deadline: Instant,
+        until: &Until<'_>,
         op: RecvOp,
         dst: &mut [f32],
     ) -> Result<Duration, CollectiveError> {
-        let start = Instant::now();
-        let check_len = |body: &[u8]| {
-            if body.len() != dst.len() * 4 {
-                Err(CollectiveError::Length {
-                    what: "zenoh segment from rank",
-                    index: peer,
-                    expected: dst.len(),
-                    got: body.len() / 4,
-                })
-            } else {
-                Ok(())
+        let (payload, waited) = self.take(peer, tag, WHOLE, step, until)?;
+        apply_payload(peer, op, dst, &payload)?;
+        Ok(waited)
+    }
+
+    fn exchange(
+        &mut self,
+        peer: usize,
+        tag: Tag,
+        step: u64,
+        until: &Until<'_>,
+        data: &[f32],
+        op: RecvOp,
+        dst: &mut [f32],
+    ) -> Result<Exchanged, CollectiveError> {
+        let c = self.piece_len;
+        let (n_send, n_recv) = (data.len().div_ceil(c), dst.len().div_ceil(c));
+        let mut out = Exchanged::default();
+        let (mut sent, mut got) = (0usize, 0usize);
+        while sent < n_send || got < n_recv {
+            while sent < n_send && sent < got + WINDOW {
+                let piece = &data[sent * c..((sent + 1) * c).min(data.len())];
+                self.put_piece(peer, tag, sent as u64, piece)?;
+                out.bytes_sent += (piece.len() * 4) as u64;
+                out.messages += 1;
+                sent += 1;
             }
-        };
-        if let Some(msg) = self.stash.remove(&(peer, tag)) {
-            check_len(&msg[HEADER_BYTES..])?;
-            apply(op, dst, &msg[HEADER_BYTES..]);
-            return Ok(start.elapsed());
+            if got < n_recv {
+                let (payload, waited) = self.take(peer, tag, got as u64, step, until)?;
+                out.wait += waited;
+                let range = got * c..((got + 1) * c).min(dst.len());
+                apply_payload(peer, op, &mut dst[range], &payload)?;
+                got += 1;
+            }
         }
-        loop {
-            let now = Instant::now();
-            if now >= deadline {
-                return Err(CollectiveError::Timeout {
-                    peer,
-                    step,
-                    round: tag.round,
-                    phase: tag.phase,
-                    waited_ms: start.elapsed().as_millis() as u64,
-                });
-            }
-            let slice_end = deadline.min(now + Duration::from_millis(50));
-            let got = self
-                .subscriber
-                .recv_deadline(slice_end)
-                .map_err(|e| err(format!("receive from rank {peer}"), e))?;
-            let Some(sample) = got else {
-                self.poll_liveliness();
-                if self.lost.contains(&peer) {
-                    return Err(CollectiveError::PeerLost {
-                        peer,
-                        step,
-                        detail: format!(
-                            "zenoh liveliness token {}/alive/{peer} was dropped (waiting for {tag})",
-                            self.group
-                        ),
-                    });
-                }
-                continue;
-            };
-            let bytes = sample.payload().to_bytes();
-            let Some((src, got)) = Self::decode(&bytes) else {
-                return Err(err(
-                    format!("decode message on {}", sample.key_expr()),
-                    "shorter than its header or unknown phase",
-                ));
-            };
-            if src == peer && got == tag {
-                let body = &bytes[HEADER_BYTES..];
-                check_len(body)?;
-                apply(op, dst, body);
-                return Ok(start.elapsed());
-            }
-            if src == peer && got.seq < tag.seq {
-                return Err(CollectiveError::Protocol {
-                    peer,
-                    expected: tag,
-                    got,
-                });
-            }
-            self.stash.insert((src, got), bytes.into_owned());
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A message cut into slices at awkward byte offsets (inside the header, inside values),
+    /// as zenoh's reassembly of fragments may hand it over.
+    fn sliced(values: &[f32], cuts: &[usize]) -> ZBytes {
+        let mut bytes = vec![0u8; HEADER_BYTES];
+        bytes.extend_from_slice(bytemuck::cast_slice(values));
+        let mut w = ZBytes::writer();
+        let mut at = 0;
+        for &c in cuts.iter().chain(std::iter::once(&bytes.len())) {
+            w.append(ZBytes::from(bytes[at..c].to_vec()));
+            at = c;
         }
+        let z = w.finish();
+        assert!(z.slices().count() > 1, "the test needs a sliced message");
+        z
+    }
+
+    #[test]
+    fn sliced_payloads_apply_like_contiguous_ones() {
+        let values: Vec<f32> = (0..37).map(|i| i as f32 * 0.37 - 3.0).collect();
+        let cuts = [5, 33, 34, 35, 51, 51, 90, 141];
+        let z = sliced(&values, &cuts);
+        let mut copied = vec![0.0f32; values.len()];
+        apply_payload(1, RecvOp::Copy, &mut copied, &z).expect("lengths match");
+        assert_eq!(copied, values);
+        let mut added = vec![1.0f32; values.len()];
+        apply_payload(1, RecvOp::Add, &mut added, &z).expect("lengths match");
+        let want: Vec<f32> = values.iter().map(|v| 1.0 + v).collect();
+        assert_eq!(added, want);
+        let mut short = vec![0.0f32; values.len() - 1];
+        assert!(matches!(
+            apply_payload(1, RecvOp::Copy, &mut short, &z),
+            Err(CollectiveError::Length { got: 37, .. })
+        ));
     }
 }

@@ -863,6 +863,19 @@ impl Tape {
         grads: &mut [f32],
         on_ready: &mut dyn FnMut(std::ops::Range<usize>),
     ) {
+        self.backward_with_values(store, loss, grads, &mut |r, _| on_ready(r));
+    }
+
+    /// [`Tape::backward`], handing `on_ready` the final gradient values of each range too
+    /// (`&grads[range]`, while the rest of `grads` is still being written), so the caller can
+    /// copy a finished bucket out without waiting for backward to return.
+    pub fn backward_with_values(
+        &mut self,
+        store: &ParamStore,
+        loss: NodeId,
+        grads: &mut [f32],
+        on_ready: &mut dyn FnMut(std::ops::Range<usize>, &[f32]),
+    ) {
         let params = store.flat();
         assert_eq!(
             grads.len(),
@@ -885,7 +898,8 @@ impl Tape {
         }
         for (vid, &f) in first_leaf.iter().enumerate() {
             if f == usize::MAX || f > loss.0 {
-                on_ready(store.views()[vid].range());
+                let r = store.views()[vid].range();
+                on_ready(r.clone(), &grads[r]);
             }
         }
         for i in 0..=loss.0 {
@@ -904,7 +918,8 @@ impl Tape {
             self.backward_node(&node, params, grads, &mut scratch);
             if let Op::Param { id, .. } = node.op {
                 if first_leaf[id.0] == i {
-                    on_ready(store.views()[id.0].range());
+                    let r = store.views()[id.0].range();
+                    on_ready(r.clone(), &grads[r]);
                 }
             }
             self.nodes[i] = node;

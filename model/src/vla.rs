@@ -487,6 +487,20 @@ impl Vla {
         grads: &mut [f32],
         on_ready: &mut dyn FnMut(std::ops::Range<usize>),
     ) -> Result<LossReport, ModelError> {
+        self.loss_and_grad_with_values(examples, stage, noise_seed, grads, &mut |r, _| on_ready(r))
+    }
+
+    /// [`Vla::loss_and_grad_with_hook`], handing `on_ready` the range's final gradient values
+    /// too (`&grads[range]`), so a bucketed all-reduce can copy a finished bucket out while
+    /// backward still writes the rest of `grads`. Same ranges, same order, same bits.
+    pub fn loss_and_grad_with_values(
+        &mut self,
+        examples: &[Example],
+        stage: &StageLoss,
+        noise_seed: u64,
+        grads: &mut [f32],
+        on_ready: &mut dyn FnMut(std::ops::Range<usize>, &[f32]),
+    ) -> Result<LossReport, ModelError> {
         if grads.len() != self.store.len() {
             return Err(ModelError::BufferLen {
                 what: "gradient buffer",
@@ -496,11 +510,13 @@ impl Vla {
         }
         let (total, report) = self.forward(examples, stage, noise_seed)?;
         match total {
-            Some(t) => self.tape.backward(&self.store, t, grads, on_ready),
+            Some(t) => self
+                .tape
+                .backward_with_values(&self.store, t, grads, on_ready),
             None => {
                 grads.iter_mut().for_each(|g| *g = 0.0);
                 for v in self.store.views() {
-                    on_ready(v.range());
+                    on_ready(v.range(), &grads[v.range()]);
                 }
             }
         }

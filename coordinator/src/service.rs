@@ -351,7 +351,16 @@ impl Service {
         // `jobs` holds the unfinished jobs only.
         if let Some(active) = self.jobs.values().find(|l| l.rec.job.name == job.name) {
             let (id, state) = (&active.rec.id, state_name(active.rec.state));
-            let why = if active.rec.job != job {
+            // The digests when both are known (exact), else the validated jobs.
+            let prior_digest = match &active.rec.submission_key {
+                Some(k) => self.journal.submission(k)?.map(|p| p.spec_sha256),
+                None => None,
+            };
+            let same_spec = match prior_digest {
+                Some(d) => d == digest,
+                None => active.rec.job == job,
+            };
+            let why = if !same_spec {
                 format!(
                     "a different spec under job name {:?}, which is already {state} as {id} \
                      (stage {}): refused; cancel {id} first, or give the new job another name",

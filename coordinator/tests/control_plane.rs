@@ -243,3 +243,37 @@ fn a_repeated_submit_is_answered_with_the_same_job_also_after_a_restart() {
         "each repeat is journalled on the job:\n{logs}"
     );
 }
+
+/// A worker that could not be told to stop (its session was gone past the lease when its
+/// job was cancelled) is told once it is back, and lets go of the cancelled run to take the
+/// next job (it used to run the ended job to its last step).
+#[test]
+fn a_worker_back_from_a_partition_is_stopped_from_its_cancelled_run() {
+    let (w, _, job) = World::with_long_job("loststop");
+    w.wait_for(&job, "running", Duration::from_secs(30), |s| {
+        s.state == JobState::Running && s.step >= 1
+    });
+    // A hung worker: past the transport lease (2 s) it is lost and the job re-forms.
+    w.signal("w0", "-STOP");
+    w.wait_for(&job, "re-forming", Duration::from_secs(30), |s| {
+        s.state == JobState::Reforming
+    });
+    let out = w.client(&["cancel", &job]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // Back: it rejoins still running the cancelled job's stage.
+    w.signal("w0", "-CONT");
+    let next = w.submit(&w.spec("after", 1, 2, 1, 1));
+    let s = w.wait_for(&next, "the next job on w0", Duration::from_secs(60), |s| {
+        s.state.is_terminal()
+    });
+    assert_eq!(s.state, JobState::Succeeded, "{s:?}");
+    let worker_log = w.process_log("w0");
+    assert!(
+        worker_log.contains(&format!("job {job} has ended")),
+        "the stop came for the ended job:\n{worker_log}"
+    );
+}

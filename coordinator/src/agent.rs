@@ -5,6 +5,14 @@
 //! [`crate::synthetic::SyntheticRunner`]) on its own thread, and `put`s every event the
 //! runner reports on [`Keys::events`], followed by how the run ended.
 //!
+//! A [`WorkerCommand::Stop`] (a cancel, a re-form, or the coordinator finding the worker
+//! still on a run that has ended or been superseded) raises the stop flag handed to
+//! [`StageRunner::run_stage`], for the run's job and any generation up to the one named. The
+//! control loop answers on its own thread, so a stop is heard while the stage is inside a
+//! collective; a runner must look at the flag before every step and pass it to every
+//! collective that can wait on a peer, return [`RunError::Stopped`] when it is raised, and
+//! commit no checkpoint after it (the group is out of step).
+//!
 //! It must not train, schedule or retry: a runner trains, the coordinator decides.
 
 use std::path::PathBuf;

@@ -2,8 +2,13 @@
 //! MCAP data with the VLA model — prepare the data ([`crate::data::prepare`]), build or
 //! resume the model and AdamW, build the [`MixtureSampler`] from the plan's mixture, connect
 //! the collective for the world (W = 1: [`Local`]; all ranks on one host: iceoryx2; otherwise
-//! zenoh over the agent's session), then run the steps of [`RankStep`], reporting each step
-//! and checkpoint and looking at `stop` before every step.
+//! zenoh over the agent's session), then run the steps, reporting each step and checkpoint
+//! and looking at `stop` before every step. By default the gradient is all-reduced in
+//! [`ModelRunner::bucket_len`] buckets on a communication thread (which builds the collective
+//! itself: iceoryx2's ports are not `Send`), each bucket as soon as backward of the last
+//! micro-batch has finished it ([`crate::train::overlap`]); `overlap = false` reduces inline
+//! after backward. Both give the same bits; the step metrics' `comm_fraction` is the exposed
+//! (not overlapped) communication time over the step time.
 //!
 //! Checkpoints (rank 0) live in one store per stage, `<checkpoint.dir>/<job>/stage<S>`, with
 //! ids `s<S>-<step:06>`; besides the model, the AdamW moments and the manifest (model
@@ -33,13 +38,15 @@ use joyra_wire::{
 
 use crate::collective::iceoryx2::IceLink;
 use crate::collective::zenoh::ZenohLink;
-use crate::collective::{partners, Collective, Local, RecursiveHalving};
+use crate::collective::{partners, Collective, CollectiveError, Local, RecursiveHalving};
 use crate::data::{self, DataError, DatasetExamples, Prepared, StageNeeds};
-use crate::rank::RankStep;
-use crate::train::{checkpoint_id, commit_state, resume, TrainError};
+use crate::train::overlap::{CommThread, DEFAULT_BUCKET_LEN};
+use crate::train::{
+    checkpoint_id, commit_state, resume, ReducedStep, Reducer, Stepper, TrainError,
+};
 
-/// Elements per gradient bucket of the all-reduce.
-pub const BUCKET_LEN: usize = 1 << 16;
+/// Elements per gradient bucket of the all-reduce by default (4 MB of `f32`).
+pub const BUCKET_LEN: usize = DEFAULT_BUCKET_LEN;
 /// How long a rank waits for its partners to appear when the collective is set up.
 pub const SETUP_TIMEOUT: Duration = Duration::from_secs(60);
 
@@ -49,6 +56,11 @@ pub struct ModelRunner {
     keys: Keys,
     /// Draw a progress bar on stderr (rank 0).
     pub progress: bool,
+    /// Elements per gradient bucket ([`BUCKET_LEN`] by default).
+    pub bucket_len: usize,
+    /// Reduce each bucket on a communication thread while backward runs (the default);
+    /// `false`: inline after backward.
+    pub overlap: bool,
 }
 
 impl ModelRunner {
@@ -58,6 +70,8 @@ impl ModelRunner {
             session: None,
             keys: Keys::default(),
             progress: false,
+            bucket_len: BUCKET_LEN,
+            overlap: true,
         }
     }
 
@@ -68,6 +82,8 @@ impl ModelRunner {
             session: Some(session),
             keys,
             progress: false,
+            bucket_len: BUCKET_LEN,
+            overlap: true,
         }
     }
 }
@@ -318,41 +334,66 @@ fn ice_group(order: &RunStage) -> String {
     format!("joyra_{job}_g{}", order.generation)
 }
 
+/// How a rank reaches its group: everything [`connect_collective`] needs, `Send`, so that the
+/// communication thread can connect by itself.
+#[derive(Clone)]
+struct GroupPlan {
+    group: String,
+    rank: usize,
+    world: usize,
+    one_host: bool,
+    session: Option<zenoh::Session>,
+    prefix: String,
+    n_params: usize,
+}
+
 impl ModelRunner {
-    fn collective(
-        &self,
-        order: &RunStage,
-        n_params: usize,
-    ) -> Result<Box<dyn Collective>, RunError> {
+    fn group_plan(&self, order: &RunStage, n_params: usize) -> Result<GroupPlan, RunError> {
         let (rank, world) = (order.rank as usize, order.peers.len());
-        if world <= 1 {
-            return Ok(Box::new(Local));
-        }
-        let transport = |e: crate::collective::CollectiveError| RunError::Retryable(e.to_string());
         let one_host = order.peers.windows(2).all(|p| p[0].host == p[1].host);
-        if one_host {
-            let link = IceLink::connect(&ice_group(order), rank, world, n_params, SETUP_TIMEOUT)
-                .map_err(transport)?;
-            return Ok(Box::new(
-                RecursiveHalving::new(link, rank, world).map_err(transport)?,
+        if world > 1 && !one_host && self.session.is_none() {
+            return Err(fatal(
+                "ranks on several hosts need a zenoh session (ModelRunner::with_session)",
             ));
         }
-        let session = self.session.clone().ok_or_else(|| {
-            fatal("ranks on several hosts need a zenoh session (ModelRunner::with_session)")
-        })?;
-        let prefix = self.keys.collective(&order.job, order.generation);
-        let link = ZenohLink::with_session(
-            session,
-            &prefix,
+        Ok(GroupPlan {
+            group: ice_group(order),
             rank,
-            &partners(rank, world),
-            SETUP_TIMEOUT,
-        )
-        .map_err(transport)?;
-        Ok(Box::new(
-            RecursiveHalving::new(link, rank, world).map_err(transport)?,
-        ))
+            world,
+            one_host,
+            session: self.session.clone(),
+            prefix: self.keys.collective(&order.job, order.generation),
+            n_params,
+        })
     }
+}
+
+/// Connects the collective of `plan` (W = 1: [`Local`]; one host: iceoryx2; else zenoh).
+fn connect_collective(plan: &GroupPlan) -> Result<Box<dyn Collective>, CollectiveError> {
+    let (rank, world) = (plan.rank, plan.world);
+    if world <= 1 {
+        return Ok(Box::new(Local));
+    }
+    if plan.one_host {
+        let link = IceLink::connect(&plan.group, rank, world, plan.n_params, SETUP_TIMEOUT)?;
+        return Ok(Box::new(RecursiveHalving::new(link, rank, world)?));
+    }
+    let session = plan
+        .session
+        .clone()
+        .ok_or_else(|| CollectiveError::Transport {
+            transport: "zenoh",
+            op: format!("connect rank {rank} of {world}"),
+            detail: "ranks on several hosts need a zenoh session".into(),
+        })?;
+    let link = ZenohLink::with_session(
+        session,
+        &plan.prefix,
+        rank,
+        &partners(rank, world),
+        SETUP_TIMEOUT,
+    )?;
+    Ok(Box::new(RecursiveHalving::new(link, rank, world)?))
 }
 
 impl StageRunner for ModelRunner {
@@ -419,8 +460,18 @@ impl StageRunner for ModelRunner {
         if start_step >= plan.steps {
             return Ok(final_dir);
         }
-        let mut coll = self.collective(order, vla.param_count())?;
-        let mut step_buf = RankStep::new(vla.param_count());
+        let group = self.group_plan(order, vla.param_count())?;
+        let transport = |e: CollectiveError| RunError::Retryable(e.to_string());
+        let mut inline;
+        let mut thread;
+        let mut reducer = if self.overlap {
+            thread = CommThread::spawn(move || connect_collective(&group)).map_err(transport)?;
+            Reducer::Overlapped(&mut thread)
+        } else {
+            inline = connect_collective(&group).map_err(transport)?;
+            Reducer::Inline(inline.as_mut())
+        };
+        let mut step_buf = Stepper::new();
         let deadline = Duration::from_millis(order.collective_deadline_ms.max(1));
         let names: Vec<String> = sampler.sources().iter().map(|s| s.name.clone()).collect();
         let rank = order.rank;
@@ -436,18 +487,21 @@ impl StageRunner for ModelRunner {
                 bar.finish_and_clear();
                 return Err(RunError::Stopped);
             }
-            let out = step_buf
+            let ReducedStep {
+                outcome: out,
+                exposed,
+            } = step_buf
                 .run(
                     &mut vla,
                     &mut optim,
                     &sampler,
                     &examples,
-                    coll.as_mut(),
+                    &mut reducer,
                     0,
                     step,
                     &loss,
                     plan.seed,
-                    BUCKET_LEN,
+                    self.bucket_len,
                     deadline,
                 )
                 .map_err(train_err)?;
@@ -474,7 +528,7 @@ impl StageRunner for ModelRunner {
                     grad_norm: f64::from(out.optim.grad_norm),
                     lr: f64::from(out.optim.lr),
                     samples_per_sec: f64::from(plan.global_batch) / secs,
-                    comm_fraction: (out.comm.elapsed.as_secs_f64() / secs).min(1.0),
+                    comm_fraction: (exposed.as_secs_f64() / secs).min(1.0),
                     world_size: order.world_size(),
                 }));
             }

@@ -1,7 +1,13 @@
-//! One rank's stage loop: steps of [`crate::rank::RankStep`] from a start step to the stage's
-//! end, per-step metrics as JSONL ([`joyra_wire::StepMetrics`]), and — on rank 0 — checkpoints
-//! at the cadence (manifest: step, sampler state, RNG state, world size), plus resuming from
-//! one. A progress bar on stderr while it runs.
+//! One rank's stage loop: steps from a start step to the stage's end, per-step metrics as
+//! JSONL ([`joyra_wire::StepMetrics`]), and — on rank 0 — checkpoints at the cadence
+//! (manifest: step, sampler state, RNG state, world size), plus resuming from one. A progress
+//! bar on stderr while it runs.
+//!
+//! A step reduces its gradient one of two ways ([`Reducer`]): inline after backward
+//! ([`crate::rank::RankStep`] on a borrowed [`Collective`]), or bucket by bucket on a
+//! communication thread while backward of the last micro-batch still runs
+//! ([`overlap::OverlapStep`] on an [`overlap::CommThread`]); both give the same bits. The
+//! metrics' `comm_fraction` is the *exposed* communication: the step's time blocked on it.
 //!
 //! It must not decide membership or retry a failed collective: an error ends the stage and
 //! the coordinator re-forms the group and resumes from the last checkpoint.
@@ -22,7 +28,11 @@ use joyra_sampler::{ExhaustPolicy, MixtureSampler, SampleRef, SourceSpec, StageM
 use joyra_wire::StepMetrics;
 
 use crate::collective::{Collective, CollectiveError};
-use crate::rank::{ExampleSource, RankStep};
+use crate::rank::{ExampleSource, RankStep, StepOutcome};
+
+pub mod overlap;
+
+use overlap::{CommThread, OverlapStep, StepEvent};
 
 /// Why training stopped.
 #[derive(Debug, thiserror::Error)]
@@ -56,6 +66,14 @@ pub enum TrainError {
         /// Why.
         what: String,
     },
+    /// The bucketed reduce saw a gradient bucket that backward did not finish exactly once.
+    #[error("gradient bucket {bucket}: {what}")]
+    Bucket {
+        /// The bucket index.
+        bucket: usize,
+        /// What was wrong.
+        what: String,
+    },
     /// Writing metrics failed.
     #[error("write {path}: {source}")]
     Io {
@@ -80,7 +98,8 @@ pub struct TrainSpec {
     /// Rank 0 commits a checkpoint after every this many steps and at the stage's end
     /// (0: only at the end).
     pub checkpoint_every: u64,
-    /// Elements per gradient bucket.
+    /// Elements per gradient bucket (the inline reduce's exchanges, the overlapped reduce's
+    /// units of overlap; [`overlap::DEFAULT_BUCKET_LEN`] is 4 MB).
     pub bucket_len: usize,
     /// Deadline of every collective call.
     pub collective_deadline: Duration,
@@ -225,7 +244,121 @@ pub fn resume(
     Ok(next_step)
 }
 
-/// Runs the stage from `start_step` to its end as `coll`'s rank.
+/// How a rank's steps all-reduce their gradient.
+pub enum Reducer<'a> {
+    /// On the step's thread, after the last backward, in `bucket_len` exchanges
+    /// ([`RankStep`]): no overlap.
+    Inline(&'a mut dyn Collective),
+    /// On a communication thread, each bucket as soon as backward of the last micro-batch
+    /// has finished it ([`OverlapStep`]).
+    Overlapped(&'a mut CommThread),
+}
+
+impl Reducer<'_> {
+    /// This rank.
+    pub fn rank(&self) -> usize {
+        match self {
+            Reducer::Inline(c) => c.rank(),
+            Reducer::Overlapped(t) => t.rank(),
+        }
+    }
+
+    /// The number of ranks.
+    pub fn world(&self) -> usize {
+        match self {
+            Reducer::Inline(c) => c.world(),
+            Reducer::Overlapped(t) => t.world(),
+        }
+    }
+}
+
+/// One step's outcome and its exposed (not overlapped) communication time.
+#[derive(Debug, Clone)]
+pub struct ReducedStep {
+    /// What the step produced.
+    pub outcome: StepOutcome,
+    /// Communication time the step's thread was blocked on: all of it inline; queueing the
+    /// buckets and the wait after backward when overlapped.
+    pub exposed: std::time::Duration,
+}
+
+/// The reusable buffers of a rank's steps, for either [`Reducer`] (built on first use).
+#[derive(Debug, Default)]
+pub struct Stepper {
+    inline: Option<RankStep>,
+    overlapped: Option<OverlapStep>,
+}
+
+impl Stepper {
+    /// No buffers yet.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Runs `step` of sampler stage `stage` as `reducer`'s rank, in buckets of `bucket_len`
+    /// elements.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run(
+        &mut self,
+        vla: &mut Vla,
+        optim: &mut AdamW,
+        sampler: &MixtureSampler,
+        examples: &dyn ExampleSource,
+        reducer: &mut Reducer<'_>,
+        stage: usize,
+        step: u64,
+        loss: &StageLoss,
+        job_seed: u64,
+        bucket_len: usize,
+        deadline: Duration,
+    ) -> Result<ReducedStep, TrainError> {
+        let n = vla.param_count();
+        match reducer {
+            Reducer::Inline(coll) => {
+                let buf = self.inline.get_or_insert_with(|| RankStep::new(n));
+                let outcome = buf.run(
+                    vla, optim, sampler, examples, *coll, stage, step, loss, job_seed, bucket_len,
+                    deadline,
+                )?;
+                Ok(ReducedStep {
+                    exposed: outcome.comm.elapsed,
+                    outcome,
+                })
+            }
+            Reducer::Overlapped(comm) => {
+                let stale = self
+                    .overlapped
+                    .as_ref()
+                    .is_some_and(|b| b.buckets() != overlap::Buckets::new(n, bucket_len));
+                if stale {
+                    self.overlapped = None;
+                }
+                let buf = self
+                    .overlapped
+                    .get_or_insert_with(|| OverlapStep::new(n, bucket_len));
+                let out = buf.run(
+                    vla,
+                    optim,
+                    sampler,
+                    examples,
+                    comm,
+                    stage,
+                    step,
+                    loss,
+                    job_seed,
+                    deadline,
+                    &mut |_: StepEvent| {},
+                )?;
+                Ok(ReducedStep {
+                    outcome: out.step,
+                    exposed: out.exposed,
+                })
+            }
+        }
+    }
+}
+
+/// Runs the stage from `start_step` to its end as `coll`'s rank, reducing inline.
 #[allow(clippy::too_many_arguments)]
 pub fn train_stage(
     vla: &mut Vla,
@@ -237,9 +370,33 @@ pub fn train_stage(
     store: Option<&Store>,
     start_step: u64,
 ) -> Result<StageReport, TrainError> {
+    train_stage_with(
+        vla,
+        optim,
+        sampler,
+        examples,
+        Reducer::Inline(coll),
+        spec,
+        store,
+        start_step,
+    )
+}
+
+/// Runs the stage from `start_step` to its end as `reducer`'s rank.
+#[allow(clippy::too_many_arguments)]
+pub fn train_stage_with(
+    vla: &mut Vla,
+    optim: &mut AdamW,
+    sampler: &MixtureSampler,
+    examples: &dyn ExampleSource,
+    mut reducer: Reducer<'_>,
+    spec: &TrainSpec,
+    store: Option<&Store>,
+    start_step: u64,
+) -> Result<StageReport, TrainError> {
     let stage = sampler.stage(spec.stage_index)?.clone();
-    let (rank, world) = (coll.rank(), coll.world());
-    let mut step_buf = RankStep::new(vla.param_count());
+    let (rank, world) = (reducer.rank(), reducer.world());
+    let mut step_buf = Stepper::new();
     let mut report = StageReport {
         next_step: start_step,
         checkpoints: Vec::new(),
@@ -267,12 +424,15 @@ pub fn train_stage(
     let names: Vec<String> = sampler.sources().iter().map(|s| s.name.clone()).collect();
     let mut parent: Option<String> = None;
     for step in start_step..stage.steps {
-        let out = step_buf.run(
+        let ReducedStep {
+            outcome: out,
+            exposed,
+        } = step_buf.run(
             vla,
             optim,
             sampler,
             examples,
-            coll,
+            &mut reducer,
             spec.stage_index,
             step,
             &spec.loss,
@@ -299,7 +459,7 @@ pub fn train_stage(
                 grad_norm: out.optim.grad_norm as f64,
                 lr: out.optim.lr as f64,
                 samples_per_sec: stage.batch_size as f64 / secs,
-                comm_fraction: (out.comm.elapsed.as_secs_f64() / secs).min(1.0),
+                comm_fraction: (exposed.as_secs_f64() / secs).min(1.0),
                 world_size: world as u32,
             };
             let line = serde_json::to_string(&m).unwrap_or_default();
@@ -472,9 +632,15 @@ pub struct TrainPeerArgs {
     /// Resume from this checkpoint id in `--ckpt-dir`.
     #[arg(long)]
     pub resume: Option<String>,
+    /// Reduce inline after backward instead of overlapping the buckets with it.
+    #[arg(long)]
+    pub no_overlap: bool,
+    /// Elements per gradient bucket (default: the tiny job's).
+    #[arg(long)]
+    pub bucket_len: Option<usize>,
 }
 
-/// Runs one rank of the tiny job; returns its final parameters.
+/// Runs one rank of the tiny job, reducing inline; returns its final parameters.
 pub fn run_tiny(
     coll: &mut dyn Collective,
     steps: u64,
@@ -482,8 +648,31 @@ pub fn run_tiny(
     checkpoint_every: u64,
     resume_id: Option<&str>,
 ) -> Result<(Vec<f32>, StageReport), TrainError> {
+    run_tiny_with(
+        Reducer::Inline(coll),
+        steps,
+        None,
+        store,
+        checkpoint_every,
+        resume_id,
+    )
+}
+
+/// Runs one rank of the tiny job with `reducer`, in buckets of `bucket_len` elements (`None`:
+/// the tiny job's); returns its final parameters.
+pub fn run_tiny_with(
+    reducer: Reducer<'_>,
+    steps: u64,
+    bucket_len: Option<usize>,
+    store: Option<&Store>,
+    checkpoint_every: u64,
+    resume_id: Option<&str>,
+) -> Result<(Vec<f32>, StageReport), TrainError> {
     let (cfg, sampler, mut spec, optim_cfg) = tiny_job(steps)?;
     spec.checkpoint_every = checkpoint_every;
+    if let Some(b) = bucket_len {
+        spec.bucket_len = b;
+    }
     let mut vla = Vla::new(cfg.clone(), 7)?;
     let mut optim = AdamW::new(optim_cfg, vla.params().decay_mask());
     let start = match (store, resume_id) {
@@ -491,22 +680,33 @@ pub fn run_tiny(
         _ => 0,
     };
     let examples = SyntheticExamples { cfg };
-    let report = train_stage(
-        &mut vla, &mut optim, &sampler, &examples, coll, &spec, store, start,
+    let report = train_stage_with(
+        &mut vla, &mut optim, &sampler, &examples, reducer, &spec, store, start,
     )?;
     Ok((vla.params().flat().to_vec(), report))
 }
 
-/// The `joyra-train-peer` process: connect, train, write the final parameters.
+/// The `joyra-train-peer` process: connect (on the communication thread unless
+/// `--no-overlap`), train, write the final parameters.
 pub fn run_train_peer(args: &TrainPeerArgs) -> Result<(), crate::peer::PeerError> {
-    let mut coll = crate::peer::connect(&args.group_args)?;
     let store = match &args.ckpt_dir {
         Some(d) => Some(Store::open(d).map_err(|e| crate::peer::PeerError::Args(e.to_string()))?),
         None => None,
     };
-    let (params, _) = run_tiny(
-        coll.as_mut(),
+    let mut inline;
+    let mut thread;
+    let reducer = if args.no_overlap {
+        inline = crate::peer::connect(&args.group_args)?;
+        Reducer::Inline(inline.as_mut())
+    } else {
+        let group = args.group_args.clone();
+        thread = CommThread::spawn(move || crate::peer::connect(&group))?;
+        Reducer::Overlapped(&mut thread)
+    };
+    let (params, _) = run_tiny_with(
+        reducer,
         args.steps,
+        args.bucket_len,
         store.as_ref(),
         args.checkpoint_every,
         args.resume.as_deref(),

@@ -131,9 +131,17 @@ fn run(
     o: &RunStage,
     stop_after_checkpoint: Option<u64>,
 ) -> (Result<PathBuf, RunError>, Vec<EventKind>) {
+    run_with(o, stop_after_checkpoint, ModelRunner::local())
+}
+
+/// [`run`] on a given runner.
+fn run_with(
+    o: &RunStage,
+    stop_after_checkpoint: Option<u64>,
+    mut runner: ModelRunner,
+) -> (Result<PathBuf, RunError>, Vec<EventKind>) {
     let stop = AtomicBool::new(false);
     let mut events = Vec::new();
-    let mut runner = ModelRunner::local();
     let r = runner.run_stage(o, &stop, &mut |e| {
         if let (EventKind::Checkpoint { step, .. }, Some(at)) = (&e, stop_after_checkpoint) {
             if *step == at {
@@ -332,6 +340,75 @@ fn two_ranks_on_one_host_match_one_rank_bit_for_bit() {
         params(&single),
         params(&paths[0]),
         "W = 2 over iceoryx2 gives W = 1's parameters"
+    );
+}
+
+#[test]
+fn two_ranks_overlapping_small_buckets_match_one_rank_reducing_inline() {
+    let t = tempfile::tempdir().expect("temp dir");
+    let one = order(
+        plan(2, 3, 0, &t.path().join("ckpt-1")),
+        &t.path().join("run-1"),
+        None,
+    );
+    let mut inline = ModelRunner::local();
+    inline.overlap = false;
+    let (r, _) = run_with(&one, None, inline);
+    let single = r.expect("W = 1 inline run");
+
+    let mut two = order(
+        plan(2, 3, 0, &t.path().join("ckpt-2")),
+        &t.path().join("run-2"),
+        None,
+    );
+    two.job = JobId(format!("tiny-w2-buckets-{}", std::process::id()));
+    two.peers = (0..2)
+        .map(|r| Peer {
+            rank: r,
+            worker: format!("w{r}"),
+            host: "one-host".into(),
+        })
+        .collect();
+    let handles: Vec<_> = (0..2u32)
+        .map(|rank| {
+            let mut o = two.clone();
+            o.rank = rank;
+            std::thread::Builder::new()
+                .name(format!("rank-{rank}"))
+                .spawn(move || {
+                    let mut runner = ModelRunner::local();
+                    runner.bucket_len = 1000;
+                    run_with(&o, None, runner)
+                })
+                .expect("spawn rank")
+        })
+        .collect();
+    let mut results = Vec::new();
+    for h in handles {
+        let (r, events) = h.join().expect("rank thread");
+        results.push((r.expect("W = 2 overlapped run"), events));
+    }
+    let steps: Vec<&joyra_wire::StepMetrics> = results[0]
+        .1
+        .iter()
+        .filter_map(|e| match e {
+            EventKind::Step(m) => Some(m),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(steps.len(), 3);
+    for m in steps {
+        assert!(
+            (0.0..=1.0).contains(&m.comm_fraction),
+            "exposed communication is a fraction of the step: {}",
+            m.comm_fraction
+        );
+        assert_eq!(m.world_size, 2);
+    }
+    assert_eq!(
+        params(&single),
+        params(&results[0].0),
+        "W = 2 overlapped in 1000-element buckets gives W = 1 inline's parameters"
     );
 }
 

@@ -4,11 +4,17 @@
 //! the metrics and the manifest fields the coordinator relies on.
 
 use std::process::{Command, Stdio};
+use std::sync::{mpsc, Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use joyra_checkpoint::Store;
-use joyra_worker::collective::Local;
-use joyra_worker::train::{run_tiny, tiny_job, train_stage, SyntheticExamples};
+use joyra_model::optim::AdamW;
+use joyra_worker::collective::{Collective, CollectiveError, CommStats, Local};
+use joyra_worker::rank::RankStep;
+use joyra_worker::train::overlap::{CommThread, OverlapStep, StepEvent};
+use joyra_worker::train::{
+    run_tiny, run_tiny_with, tiny_job, train_stage, Reducer, SyntheticExamples,
+};
 
 const PEER: &str = env!("CARGO_BIN_EXE_joyra-train-peer");
 const STEPS: u64 = 3;
@@ -24,8 +30,19 @@ fn one_rank() -> Vec<f32> {
 }
 
 fn ranks(transport: &str, world: usize, port: u16) -> Vec<Vec<f32>> {
+    ranks_with(transport, world, port, "", &[])
+}
+
+/// W rank processes of the tiny job with `extra` peer options; their final parameters.
+fn ranks_with(
+    transport: &str,
+    world: usize,
+    port: u16,
+    tag: &str,
+    extra: &[&str],
+) -> Vec<Vec<f32>> {
     let dir = tempfile::tempdir().expect("tempdir");
-    let group = format!("train{}-{transport}{world}", std::process::id());
+    let group = format!("train{}-{transport}{world}{tag}", std::process::id());
     let mut children: Vec<_> = (0..world)
         .map(|r| {
             Command::new(PEER)
@@ -33,6 +50,7 @@ fn ranks(transport: &str, world: usize, port: u16) -> Vec<Vec<f32>> {
                 .args(["--rank", &r.to_string(), "--world", &world.to_string()])
                 .args(["--base-port", &port.to_string(), "--max-len", "200000"])
                 .args(["--steps", &STEPS.to_string()])
+                .args(extra)
                 .arg("--out")
                 .arg(dir.path().join(format!("r{r}.f32")))
                 .stdout(Stdio::null())
@@ -163,5 +181,204 @@ fn rank_zero_writes_one_metrics_line_per_step() {
             );
         }
         assert!(m.grad_norm > 0.0 && m.lr > 0.0);
+    }
+}
+
+/// A W = 1 collective that logs when each all-reduce starts and signals it.
+struct Recording {
+    log: Arc<Mutex<Vec<Event>>>,
+    started: mpsc::Sender<()>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+enum Event {
+    Queued(usize),
+    ReduceStart(usize),
+    LastBackwardDone,
+}
+
+impl Collective for Recording {
+    fn rank(&self) -> usize {
+        0
+    }
+    fn world(&self) -> usize {
+        1
+    }
+    fn set_step(&mut self, _step: u64) {}
+    fn all_reduce_sum(
+        &mut self,
+        buf: &mut [f32],
+        _deadline: Duration,
+    ) -> Result<CommStats, CollectiveError> {
+        self.log
+            .lock()
+            .expect("log lock")
+            .push(Event::ReduceStart(buf.len()));
+        let _ = self.started.send(());
+        Ok(CommStats::default())
+    }
+    fn all_reduce_sum_bucketed(
+        &mut self,
+        buf: &mut [f32],
+        _bucket_len: usize,
+        deadline: Duration,
+    ) -> Result<CommStats, CollectiveError> {
+        self.all_reduce_sum(buf, deadline)
+    }
+}
+
+#[test]
+fn the_first_bucket_is_reduced_while_the_last_backward_still_runs() {
+    let (cfg, sampler, spec, optim_cfg) = tiny_job(1).expect("tiny job");
+    let examples = SyntheticExamples { cfg: cfg.clone() };
+    let fresh = || joyra_model::vla::Vla::new(cfg.clone(), 7).expect("init");
+    let n = fresh().param_count();
+    let deadline = Duration::from_secs(30);
+    // Inline reference of step 0.
+    let mut vla = fresh();
+    let mut optim = AdamW::new(optim_cfg, vla.params().decay_mask());
+    let mut inline = RankStep::new(n);
+    inline
+        .run(
+            &mut vla, &mut optim, &sampler, &examples, &mut Local, 0, 0, &spec.loss, spec.seed,
+            4096, deadline,
+        )
+        .expect("inline step");
+    let want = bits(vla.params().flat());
+    // Overlapped, recorded: the step's thread waits (bounded) at the first queued bucket for
+    // the communication thread to start reducing it, so the order below is deterministic
+    // when overlap works, and the wait times out (start after backward) when it does not.
+    let log = Arc::new(Mutex::new(Vec::new()));
+    let (tx, rx) = mpsc::channel();
+    let mut comm = CommThread::with(Recording {
+        log: log.clone(),
+        started: tx,
+    })
+    .expect("comm thread");
+    let mut vla = fresh();
+    let mut optim = AdamW::new(optim_cfg, vla.params().decay_mask());
+    let bucket_len = 256;
+    let mut step = OverlapStep::new(n, bucket_len);
+    let mut first = true;
+    let out = step
+        .run(
+            &mut vla,
+            &mut optim,
+            &sampler,
+            &examples,
+            &mut comm,
+            0,
+            0,
+            &spec.loss,
+            spec.seed,
+            deadline,
+            &mut |e| match e {
+                StepEvent::BucketQueued { bucket, .. } => {
+                    log.lock().expect("log lock").push(Event::Queued(bucket));
+                    if std::mem::take(&mut first) {
+                        let _ = rx.recv_timeout(Duration::from_secs(20));
+                    }
+                }
+                StepEvent::BackwardDone { last: true, .. } => {
+                    log.lock().expect("log lock").push(Event::LastBackwardDone)
+                }
+                _ => {}
+            },
+        )
+        .expect("overlapped step");
+    let log = log.lock().expect("log lock").clone();
+    let buckets = step.buckets();
+    assert_eq!(out.buckets, n.div_ceil(bucket_len));
+    assert!(out.buckets > 8, "the test needs several buckets");
+    let done = log
+        .iter()
+        .position(|e| *e == Event::LastBackwardDone)
+        .expect("backward ended");
+    let first_start = log
+        .iter()
+        .position(|e| matches!(e, Event::ReduceStart(_)))
+        .expect("a reduce started");
+    assert!(
+        first_start < done,
+        "the first all-reduce must start before the last backward ends: {:?}",
+        &log[..done.min(8)]
+    );
+    // Buckets go in the fixed order, highest first, several of them during backward.
+    let queued: Vec<usize> = log
+        .iter()
+        .filter_map(|e| match e {
+            Event::Queued(b) => Some(*b),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(queued, (0..out.buckets).rev().collect::<Vec<_>>());
+    assert!(log[..done]
+        .iter()
+        .any(|e| *e == Event::Queued(buckets.queued(1))));
+    // Every bucket and the loss sums were reduced once, with their lengths.
+    let starts: Vec<usize> = log
+        .iter()
+        .filter_map(|e| match e {
+            Event::ReduceStart(l) => Some(*l),
+            _ => None,
+        })
+        .collect();
+    let mut want_lens: Vec<usize> = (0..out.buckets)
+        .rev()
+        .map(|b| buckets.range(b).len())
+        .collect();
+    want_lens.push(5);
+    assert_eq!(starts, want_lens);
+    assert!(
+        bits(vla.params().flat()) == want,
+        "overlap changed the bits"
+    );
+    assert!(out.exposed <= out.step.elapsed);
+}
+
+#[test]
+fn overlapped_buckets_of_every_size_keep_the_bits() {
+    let want = one_rank();
+    let n = want.len();
+    for bucket in [1, 97, 4096, n, usize::MAX] {
+        let mut comm = CommThread::with(Local).expect("comm thread");
+        let (got, report) = run_tiny_with(
+            Reducer::Overlapped(&mut comm),
+            STEPS,
+            Some(bucket),
+            None,
+            0,
+            None,
+        )
+        .expect("overlapped run");
+        assert_eq!(report.next_step, STEPS);
+        assert!(
+            bits(&got) == bits(&want),
+            "bucket {bucket} differs from inline"
+        );
+    }
+}
+
+#[test]
+fn two_ranks_overlapped_with_tiny_and_whole_buckets_match_one_rank() {
+    let want = one_rank();
+    let n = want.len().to_string();
+    for (i, extra) in [
+        vec!["--bucket-len", "61"],
+        vec!["--bucket-len", n.as_str()],
+        vec!["--no-overlap"],
+    ]
+    .iter()
+    .enumerate()
+    {
+        for (r, got) in ranks_with("iceoryx2", 2, 0, &format!("b{i}"), extra)
+            .iter()
+            .enumerate()
+        {
+            assert!(
+                bits(got) == bits(&want),
+                "iceoryx2 W=2 {extra:?} rank {r} differs from W=1"
+            );
+        }
     }
 }

@@ -1,0 +1,791 @@
+//! Bucketed gradient all-reduce overlapped with backward: the step of one rank whose last
+//! micro-batch hands each finished gradient bucket to a communication thread while backward
+//! goes on ([`OverlapStep`] over a [`CommThread`]).
+//!
+//! The bits are those of [`crate::rank::RankStep`] (and so of one rank running the whole
+//! global batch):
+//! - Buckets are fixed, contiguous ranges of the flat parameter buffer, `bucket_len` elements
+//!   each (the last may be shorter).
+//! - The micro-batches before the last are pushed into [`LeafTree`], the same fixed tree
+//!   ([`crate::collective::tree`]) `RankStep` uses. On the last one the model's ready hook
+//!   ([`Vla::loss_and_grad_with_values`]) hands over each parameter's final gradient; the
+//!   rank's subtree for that range is finished there ([`LeafTree::finish_range`]: the same
+//!   additions, on the same elements, in the same order as [`TreeAccumulator`]'s push and
+//!   finish), so no element's bits change.
+//! - A bucket whose every element is final is copied into a message and queued on the
+//!   communication thread, which runs the collective's `all_reduce_sum` on it. The
+//!   cross-rank tree is per element, so reducing a bucket alone gives the bits of reducing the
+//!   whole buffer.
+//! - Every rank must issue the same collective calls in the same order, but backward finishes
+//!   parameters in an order that depends on the micro-batch (a batch without flow examples
+//!   has no expert graph): buckets are therefore queued in one fixed order, the highest index
+//!   first (the layout is creation order, so the last layers, which backward finishes first),
+//!   a finished bucket waiting until those above it are queued. The loss sums go last.
+//!
+//! The collectives may not be `Send` (iceoryx2 ports are not): [`CommThread::spawn`] builds
+//! the collective inside the thread from a `Send` closure, and the step talks to it through
+//! channels. Exposed communication — the step's time blocked on communication, not hidden
+//! behind backward — is measured on the step's thread: queueing the buckets plus the wait for
+//! the replies after backward ([`OverlapOutcome::exposed`]).
+//!
+//! This module must not decide membership or retry a failed collective: the first error ends
+//! the step, and the thread refuses every later step ([`CommThread::is_broken`]).
+//!
+//! [`TreeAccumulator`]: crate::collective::tree::TreeAccumulator
+
+use std::ops::Range;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use joyra_model::batch::Example;
+use joyra_model::loss::{LossReport, StageLoss};
+use joyra_model::optim::AdamW;
+use joyra_model::vla::Vla;
+use joyra_sampler::MixtureSampler;
+
+use crate::collective::tree::add_assign;
+use crate::collective::{Collective, CollectiveError, CommStats};
+use crate::rank::{micro_noise_seed, ExampleSource, StepOutcome};
+use crate::train::TrainError;
+
+/// The default bucket: 4 MB of `f32` gradients.
+pub const DEFAULT_BUCKET_BYTES: usize = 4 << 20;
+
+/// [`DEFAULT_BUCKET_BYTES`] in elements.
+pub const DEFAULT_BUCKET_LEN: usize = DEFAULT_BUCKET_BYTES / std::mem::size_of::<f32>();
+
+/// How long the step waits for one reply beyond the collective deadline before it calls the
+/// communication thread lost (each queued call is bounded by the deadline itself).
+const REPLY_SLACK: Duration = Duration::from_secs(5);
+
+fn thread_error(op: String, detail: impl Into<String>) -> CollectiveError {
+    CollectiveError::Transport {
+        transport: "communication thread",
+        op,
+        detail: detail.into(),
+    }
+}
+
+/// The fixed tree of one rank's micro-batch gradients ([`crate::collective::tree`]'s rule),
+/// whose last leaf can be finished range by range while backward still produces it.
+#[derive(Debug)]
+pub struct LeafTree {
+    len: usize,
+    /// (number of leaves, partial sum) from the leftmost subtree to the rightmost.
+    stack: Vec<(usize, Vec<f32>)>,
+    /// Retired buffers reused for later leaves.
+    spare: Vec<Vec<f32>>,
+    leaves: usize,
+}
+
+impl LeafTree {
+    /// An empty tree for leaves of `len` elements.
+    pub fn new(len: usize) -> Self {
+        Self {
+            len,
+            stack: Vec::new(),
+            spare: Vec::new(),
+            leaves: 0,
+        }
+    }
+
+    /// The number of whole leaves pushed since the last [`reset`](Self::reset).
+    pub fn leaves(&self) -> usize {
+        self.leaves
+    }
+
+    /// Adds the next whole leaf, exactly as `TreeAccumulator::push` does.
+    pub fn push(&mut self, leaf: &[f32]) -> Result<(), CollectiveError> {
+        if leaf.len() != self.len {
+            return Err(CollectiveError::Length {
+                what: "tree leaf",
+                index: self.leaves,
+                expected: self.len,
+                got: leaf.len(),
+            });
+        }
+        let mut buf = self.spare.pop().unwrap_or_default();
+        buf.clear();
+        buf.extend_from_slice(leaf);
+        self.leaves += 1;
+        let mut node = (1usize, buf);
+        while let Some((count, _)) = self.stack.last() {
+            if *count != node.0 {
+                break;
+            }
+            let (count, mut left) = self.stack.pop().expect("the loop saw a last element");
+            add_assign(&mut left, &node.1);
+            self.spare.push(node.1);
+            node = (count * 2, left);
+        }
+        self.stack.push(node);
+        Ok(())
+    }
+
+    /// Writes into `out` the total over `range` of the pushed leaves and one more, final leaf
+    /// whose values on `range` are `last`: the bits `TreeAccumulator` gives after pushing that
+    /// leaf whole and finishing (the push merges equal subtrees left + right, the finish folds
+    /// the rest right to left; every addition is per element). The tree is left as it was.
+    pub fn finish_range(
+        &self,
+        range: Range<usize>,
+        last: &[f32],
+        out: &mut [f32],
+    ) -> Result<(), CollectiveError> {
+        if range.end > self.len || range.start > range.end {
+            return Err(CollectiveError::Length {
+                what: "tree range end",
+                index: self.leaves,
+                expected: self.len,
+                got: range.end,
+            });
+        }
+        for (what, got) in [
+            ("last leaf range", last.len()),
+            ("tree range output", out.len()),
+        ] {
+            if got != range.len() {
+                return Err(CollectiveError::Length {
+                    what,
+                    index: self.leaves,
+                    expected: range.len(),
+                    got,
+                });
+            }
+        }
+        out.copy_from_slice(last);
+        // The push of the last leaf: merge with the rightmost subtrees of equal size.
+        let mut count = 1usize;
+        let mut top = self.stack.len();
+        while top > 0 && self.stack[top - 1].0 == count {
+            // left + right; addition commutes, so `+=` gives the same bits.
+            add_assign(out, &self.stack[top - 1].1[range.clone()]);
+            count *= 2;
+            top -= 1;
+        }
+        // The finish: fold the remaining subtrees right to left (left + right).
+        for (_, left) in self.stack[..top].iter().rev() {
+            add_assign(out, &left[range.clone()]);
+        }
+        Ok(())
+    }
+
+    /// Forgets the pushed leaves (their buffers are kept for the next step).
+    pub fn reset(&mut self) {
+        while let Some((_, b)) = self.stack.pop() {
+            self.spare.push(b);
+        }
+        self.leaves = 0;
+    }
+}
+
+/// The fixed bucket layout of a flat buffer: `bucket_len` elements each, the last shorter.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Buckets {
+    len: usize,
+    bucket_len: usize,
+}
+
+impl Buckets {
+    /// The buckets of a buffer of `len` elements (`bucket_len` 0 is taken as 1).
+    pub fn new(len: usize, bucket_len: usize) -> Self {
+        Self {
+            len,
+            bucket_len: bucket_len.max(1),
+        }
+    }
+
+    /// The number of buckets.
+    pub fn count(&self) -> usize {
+        self.len.div_ceil(self.bucket_len)
+    }
+
+    /// The elements per bucket (the last may hold fewer).
+    pub fn bucket_len(&self) -> usize {
+        self.bucket_len
+    }
+
+    /// The range of bucket `b` in the flat buffer.
+    pub fn range(&self, b: usize) -> Range<usize> {
+        let lo = b.saturating_mul(self.bucket_len).min(self.len);
+        lo..lo.saturating_add(self.bucket_len).min(self.len)
+    }
+
+    /// The `k`-th bucket of the order every rank queues them in: the highest index first.
+    pub fn queued(&self, k: usize) -> usize {
+        self.count() - 1 - k
+    }
+}
+
+/// What the step tells an observer while it runs (tests record these to check overlap).
+#[derive(Debug, Clone, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum StepEvent {
+    /// Bucket `bucket` (its `range` of the flat buffer) was queued on the communication
+    /// thread, during the backward of the step's last micro-batch.
+    BucketQueued {
+        /// The bucket index.
+        bucket: usize,
+        /// Its elements.
+        range: Range<usize>,
+    },
+    /// Backward of global micro-batch `micro` returned; `last` for the rank's last one.
+    BackwardDone {
+        /// The global micro-batch index.
+        micro: usize,
+        /// Whether it was this rank's last micro-batch of the step.
+        last: bool,
+    },
+}
+
+enum Job {
+    Step(u64),
+    Reduce {
+        id: usize,
+        data: Vec<f32>,
+        deadline: Duration,
+    },
+}
+
+struct Done {
+    id: usize,
+    data: Vec<f32>,
+    result: Result<CommStats, CollectiveError>,
+}
+
+/// A thread that owns one rank's collective and runs its all-reduce calls in the order they
+/// are queued (see the module docs). Dropping it lets the call in progress end (bounded by
+/// its deadline), skips the rest and joins the thread.
+pub struct CommThread {
+    jobs: Option<mpsc::Sender<Job>>,
+    done: mpsc::Receiver<Done>,
+    closing: Arc<AtomicBool>,
+    handle: Option<JoinHandle<()>>,
+    rank: usize,
+    world: usize,
+    broken: bool,
+}
+
+impl std::fmt::Debug for CommThread {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CommThread")
+            .field("rank", &self.rank)
+            .field("world", &self.world)
+            .field("broken", &self.broken)
+            .finish()
+    }
+}
+
+impl CommThread {
+    /// Starts the thread and builds the collective there with `connect` (so that a collective
+    /// which is not `Send` never crosses threads); returns once it is connected, or with
+    /// `connect`'s error.
+    pub fn spawn<F>(connect: F) -> Result<Self, CollectiveError>
+    where
+        F: FnOnce() -> Result<Box<dyn Collective>, CollectiveError> + Send + 'static,
+    {
+        let (jobs_tx, jobs_rx) = mpsc::channel::<Job>();
+        let (done_tx, done_rx) = mpsc::channel::<Done>();
+        let (ready_tx, ready_rx) = mpsc::channel::<Result<(usize, usize), CollectiveError>>();
+        let closing = Arc::new(AtomicBool::new(false));
+        let flag = closing.clone();
+        let handle = std::thread::Builder::new()
+            .name("joyra-comm".into())
+            .spawn(move || {
+                let mut coll = match connect() {
+                    Ok(c) => c,
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e));
+                        return;
+                    }
+                };
+                if ready_tx.send(Ok((coll.rank(), coll.world()))).is_err() {
+                    return;
+                }
+                serve(coll.as_mut(), &jobs_rx, &done_tx, &flag);
+            })
+            .map_err(|e| thread_error("spawn".into(), e.to_string()))?;
+        let (rank, world) = match ready_rx.recv() {
+            Ok(Ok(rw)) => rw,
+            Ok(Err(e)) => {
+                let _ = handle.join();
+                return Err(e);
+            }
+            Err(_) => {
+                let _ = handle.join();
+                return Err(thread_error(
+                    "connect".into(),
+                    "the thread ended while connecting",
+                ));
+            }
+        };
+        Ok(Self {
+            jobs: Some(jobs_tx),
+            done: done_rx,
+            closing,
+            handle: Some(handle),
+            rank,
+            world,
+            broken: false,
+        })
+    }
+
+    /// [`spawn`](Self::spawn) with a collective that is already connected and `Send`
+    /// ([`crate::collective::Local`], test collectives).
+    pub fn with<C: Collective + Send + 'static>(coll: C) -> Result<Self, CollectiveError> {
+        Self::spawn(move || Ok(Box::new(coll) as Box<dyn Collective>))
+    }
+
+    /// This rank.
+    pub fn rank(&self) -> usize {
+        self.rank
+    }
+
+    /// The number of ranks.
+    pub fn world(&self) -> usize {
+        self.world
+    }
+
+    /// Whether a step failed on this thread; a broken thread refuses every later step (its
+    /// collective's call sequence no longer matches its peers').
+    pub fn is_broken(&self) -> bool {
+        self.broken
+    }
+
+    fn submit(&mut self, job: Job) -> Result<(), CollectiveError> {
+        let sent = match &self.jobs {
+            Some(tx) => tx.send(job).is_ok(),
+            None => false,
+        };
+        if sent {
+            Ok(())
+        } else {
+            self.broken = true;
+            Err(thread_error("queue".into(), "the thread has ended"))
+        }
+    }
+
+    fn reply(&mut self, deadline: Duration, step: u64) -> Result<Done, CollectiveError> {
+        match self.done.recv_timeout(deadline + REPLY_SLACK) {
+            Ok(d) => Ok(d),
+            Err(e) => {
+                self.broken = true;
+                Err(thread_error(
+                    format!("reply at step {step}"),
+                    match e {
+                        mpsc::RecvTimeoutError::Timeout => "no reply within the deadline",
+                        mpsc::RecvTimeoutError::Disconnected => "the thread has ended",
+                    },
+                ))
+            }
+        }
+    }
+}
+
+/// The thread's loop: run the queued calls in order until the queue closes.
+fn serve(
+    coll: &mut dyn Collective,
+    jobs: &mpsc::Receiver<Job>,
+    done: &mpsc::Sender<Done>,
+    closing: &AtomicBool,
+) {
+    let mut failed: Option<String> = None;
+    while let Ok(job) = jobs.recv() {
+        if closing.load(Ordering::Relaxed) {
+            return;
+        }
+        match job {
+            Job::Step(step) => coll.set_step(step),
+            Job::Reduce {
+                id,
+                mut data,
+                deadline,
+            } => {
+                let result = match &failed {
+                    Some(first) => Err(thread_error(
+                        format!("call {id}"),
+                        format!("an earlier call failed: {first}"),
+                    )),
+                    None => coll.all_reduce_sum(&mut data, deadline),
+                };
+                if let Err(e) = &result {
+                    failed.get_or_insert_with(|| e.to_string());
+                }
+                if done.send(Done { id, data, result }).is_err() {
+                    return;
+                }
+            }
+        }
+    }
+}
+
+impl Drop for CommThread {
+    fn drop(&mut self) {
+        self.closing.store(true, Ordering::Relaxed);
+        self.jobs = None;
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+/// What one overlapped step produced.
+#[derive(Debug, Clone)]
+pub struct OverlapOutcome {
+    /// Losses, optimiser report, the collective calls' merged cost (`comm.elapsed` is the
+    /// communication thread's busy time) and the step's wall time.
+    pub step: StepOutcome,
+    /// Communication time NOT hidden behind backward, measured on the step's thread: copying
+    /// and queueing the buckets, and waiting for the replies after backward returned.
+    pub exposed: Duration,
+    /// The number of gradient buckets reduced.
+    pub buckets: usize,
+}
+
+/// Reusable buffers of one rank's overlapped step (see the module docs).
+#[derive(Debug)]
+pub struct OverlapStep {
+    grad: Vec<f32>,
+    micro_grad: Vec<f32>,
+    tree: LeafTree,
+    buckets: Buckets,
+    remaining: Vec<usize>,
+    pool: Vec<Vec<f32>>,
+}
+
+impl OverlapStep {
+    /// Buffers for a model of `n_params` parameters, reduced in buckets of `bucket_len`
+    /// elements (0 is taken as 1).
+    pub fn new(n_params: usize, bucket_len: usize) -> Self {
+        let buckets = Buckets::new(n_params, bucket_len);
+        Self {
+            grad: vec![0.0; n_params],
+            micro_grad: vec![0.0; n_params],
+            tree: LeafTree::new(n_params),
+            buckets,
+            remaining: vec![0; buckets.count()],
+            pool: Vec::new(),
+        }
+    }
+
+    /// The bucket layout.
+    pub fn buckets(&self) -> Buckets {
+        self.buckets
+    }
+
+    /// The reduced, divided gradient of the last step (identical on every rank).
+    pub fn gradient(&self) -> &[f32] {
+        &self.grad
+    }
+
+    /// Runs `step` of sampler stage `stage` as `comm`'s rank, telling `observe` what happens.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run(
+        &mut self,
+        vla: &mut Vla,
+        optim: &mut AdamW,
+        sampler: &MixtureSampler,
+        examples: &dyn ExampleSource,
+        comm: &mut CommThread,
+        stage: usize,
+        step: u64,
+        loss: &StageLoss,
+        job_seed: u64,
+        deadline: Duration,
+        observe: &mut dyn FnMut(StepEvent),
+    ) -> Result<OverlapOutcome, TrainError> {
+        if comm.broken {
+            return Err(TrainError::Collective(thread_error(
+                format!("step {step}"),
+                "an earlier step failed on this communication thread",
+            )));
+        }
+        let result = self.run_inner(
+            vla, optim, sampler, examples, comm, stage, step, loss, job_seed, deadline, observe,
+        );
+        if result.is_err() {
+            // The queued calls no longer match the peers': no later step may use the thread.
+            comm.broken = true;
+        }
+        self.tree.reset();
+        result
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn run_inner(
+        &mut self,
+        vla: &mut Vla,
+        optim: &mut AdamW,
+        sampler: &MixtureSampler,
+        examples: &dyn ExampleSource,
+        comm: &mut CommThread,
+        stage: usize,
+        step: u64,
+        loss: &StageLoss,
+        job_seed: u64,
+        deadline: Duration,
+        observe: &mut dyn FnMut(StepEvent),
+    ) -> Result<OverlapOutcome, TrainError> {
+        let start = Instant::now();
+        let (rank, world) = (comm.rank(), comm.world());
+        let spec = sampler.stage(stage)?;
+        let micro_total = spec.micro_batches;
+        let per_micro = spec.batch_size / micro_total;
+        let (lo, hi) = sampler.micro_batch_range(stage, rank, world)?;
+        if hi <= lo {
+            return Err(TrainError::Collective(CollectiveError::NoLeaves));
+        }
+        let slice = sampler.rank_slice(stage, step, rank, world)?;
+        let n = self.grad.len();
+        if vla.param_count() != n {
+            return Err(TrainError::Model(
+                joyra_model::error::ModelError::BufferLen {
+                    what: "overlapped step gradient buffer",
+                    expected: vla.param_count(),
+                    got: n,
+                },
+            ));
+        }
+        comm.submit(Job::Step(step))?;
+        let buckets = self.buckets;
+        let n_buckets = buckets.count();
+        for (b, r) in self.remaining.iter_mut().enumerate() {
+            *r = buckets.range(b).len();
+        }
+        let mut exposed = Duration::ZERO;
+        let mut queued = 0usize;
+        // Loss sums over this rank's micro-batches: total, nll, count(nll), flow, count(flow).
+        let mut sums = [0.0f32; 5];
+        for m in lo..hi {
+            let refs = &slice[(m - lo) * per_micro..(m - lo + 1) * per_micro];
+            let batch: Vec<Example> = refs
+                .iter()
+                .map(|r| examples.example(r))
+                .collect::<Result<_, _>>()?;
+            let seed = micro_noise_seed(job_seed, stage, step, m);
+            let last = m + 1 == hi;
+            let report: LossReport = if !last {
+                let r = vla.loss_and_grad(&batch, loss, seed, &mut self.micro_grad)?;
+                self.tree.push(&self.micro_grad)?;
+                r
+            } else {
+                let Self {
+                    grad,
+                    micro_grad,
+                    tree,
+                    remaining,
+                    pool,
+                    ..
+                } = self;
+                let mut failure: Option<TrainError> = None;
+                let mut hook = |r: Range<usize>, values: &[f32]| {
+                    if failure.is_some() || r.is_empty() {
+                        return;
+                    }
+                    if let Err(e) = tree.finish_range(r.clone(), values, &mut grad[r.clone()]) {
+                        failure = Some(e.into());
+                        return;
+                    }
+                    let bl = buckets.bucket_len();
+                    let first = r.start / bl;
+                    let touched = remaining
+                        .iter_mut()
+                        .enumerate()
+                        .take(r.end.div_ceil(bl))
+                        .skip(first);
+                    for (b, rem) in touched {
+                        let br = buckets.range(b);
+                        let overlap = br.end.min(r.end) - br.start.max(r.start);
+                        match rem.checked_sub(overlap) {
+                            Some(left) => *rem = left,
+                            None => {
+                                failure = Some(TrainError::Bucket {
+                                    bucket: b,
+                                    what: format!("range {r:?} was reported twice"),
+                                });
+                                return;
+                            }
+                        }
+                    }
+                    while queued < n_buckets && remaining[buckets.queued(queued)] == 0 {
+                        let t = Instant::now();
+                        let b = buckets.queued(queued);
+                        let br = buckets.range(b);
+                        let mut data = pool.pop().unwrap_or_default();
+                        data.clear();
+                        data.extend_from_slice(&grad[br.clone()]);
+                        if let Err(e) = comm.submit(Job::Reduce {
+                            id: b,
+                            data,
+                            deadline,
+                        }) {
+                            failure = Some(e.into());
+                            return;
+                        }
+                        exposed += t.elapsed();
+                        queued += 1;
+                        observe(StepEvent::BucketQueued {
+                            bucket: b,
+                            range: br,
+                        });
+                    }
+                };
+                let r = vla.loss_and_grad_with_values(&batch, loss, seed, micro_grad, &mut hook)?;
+                if let Some(e) = failure {
+                    return Err(e);
+                }
+                r
+            };
+            observe(StepEvent::BackwardDone { micro: m, last });
+            sums[0] += report.total;
+            if let Some(nll) = report.nll {
+                sums[1] += nll;
+                sums[2] += 1.0;
+            }
+            if let Some(flow) = report.flow {
+                sums[3] += flow;
+                sums[4] += 1.0;
+            }
+        }
+        if queued != n_buckets {
+            let b = buckets.queued(queued);
+            return Err(TrainError::Bucket {
+                bucket: b,
+                what: format!(
+                    "backward left {} of its {} elements unreported",
+                    self.remaining[b],
+                    buckets.range(b).len()
+                ),
+            });
+        }
+        let wait = Instant::now();
+        comm.submit(Job::Reduce {
+            id: n_buckets,
+            data: sums.to_vec(),
+            deadline,
+        })?;
+        let mut stats = CommStats::default();
+        for _ in 0..=n_buckets {
+            let done = comm.reply(deadline, step)?;
+            stats.merge(&done.result?);
+            if done.id == n_buckets {
+                if done.data.len() != sums.len() {
+                    return Err(TrainError::Collective(CollectiveError::Length {
+                        what: "reduced loss sums",
+                        index: done.id,
+                        expected: sums.len(),
+                        got: done.data.len(),
+                    }));
+                }
+                sums.copy_from_slice(&done.data);
+            } else {
+                let br = buckets.range(done.id);
+                if done.data.len() != br.len() {
+                    return Err(TrainError::Collective(CollectiveError::Length {
+                        what: "reduced bucket",
+                        index: done.id,
+                        expected: br.len(),
+                        got: done.data.len(),
+                    }));
+                }
+                self.grad[br].copy_from_slice(&done.data);
+                self.pool.push(done.data);
+            }
+        }
+        exposed += wait.elapsed();
+        let count = micro_total as f32;
+        for g in self.grad.iter_mut() {
+            *g /= count;
+        }
+        let optim_stats = optim.step(vla.params_mut().flat_mut(), &self.grad)?;
+        let mut losses = vec![("total", sums[0] as f64 / micro_total as f64)];
+        if sums[2] > 0.0 {
+            losses.push(("nll", (sums[1] / sums[2]) as f64));
+        }
+        if sums[4] > 0.0 {
+            losses.push(("flow", (sums[3] / sums[4]) as f64));
+        }
+        Ok(OverlapOutcome {
+            step: StepOutcome {
+                losses,
+                optim: optim_stats,
+                comm: stats,
+                elapsed: start.elapsed(),
+            },
+            exposed,
+            buckets: n_buckets,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::collective::tree::{synthetic_leaf, TreeAccumulator};
+    use crate::collective::Local;
+
+    #[test]
+    fn ranged_finish_equals_the_accumulator_bit_for_bit() {
+        let len = 301;
+        for leaves in 1..=9u64 {
+            let data: Vec<Vec<f32>> = (0..leaves).map(|i| synthetic_leaf(5, i, len)).collect();
+            let mut acc = TreeAccumulator::new(len);
+            for d in &data {
+                acc.push(d).expect("length");
+            }
+            let mut want = vec![0.0; len];
+            acc.finish_into(&mut want).expect("leaves");
+            let mut tree = LeafTree::new(len);
+            for d in &data[..data.len() - 1] {
+                tree.push(d).expect("length");
+            }
+            let last = &data[data.len() - 1];
+            let mut got = vec![0.0; len];
+            // Ranges out of order and of odd sizes, as backward hands them over.
+            for r in [200..301, 0..1, 1..57, 57..200] {
+                tree.finish_range(r.clone(), &last[r.clone()], &mut got[r])
+                    .expect("range");
+            }
+            assert!(
+                got.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{leaves} leaves"
+            );
+            tree.reset();
+            assert_eq!(tree.leaves(), 0);
+        }
+    }
+
+    #[test]
+    fn bad_ranges_are_errors_not_panics() {
+        let tree = LeafTree::new(10);
+        let mut out = [0.0; 4];
+        assert!(tree.finish_range(8..12, &[0.0; 4], &mut out).is_err());
+        assert!(tree.finish_range(0..4, &[0.0; 3], &mut out).is_err());
+    }
+
+    #[test]
+    fn buckets_cover_the_buffer_highest_first() {
+        let b = Buckets::new(10, 4);
+        assert_eq!(b.count(), 3);
+        assert_eq!(
+            (0..3).map(|k| b.range(b.queued(k))).collect::<Vec<_>>(),
+            vec![8..10, 4..8, 0..4]
+        );
+        assert_eq!(Buckets::new(10, 0).count(), 10);
+        assert_eq!(Buckets::new(10, 100).count(), 1);
+    }
+
+    #[test]
+    fn a_failed_connect_is_returned_by_spawn() {
+        let r = CommThread::spawn(|| Err(CollectiveError::NoLeaves));
+        assert!(matches!(r, Err(CollectiveError::NoLeaves)));
+        let t = CommThread::with(Local).expect("local");
+        assert_eq!((t.rank(), t.world()), (0, 1));
+        assert!(!t.is_broken());
+    }
+}

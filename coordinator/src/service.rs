@@ -329,14 +329,22 @@ impl Service {
                 )));
             }
             let state = match self.jobs.get(&prior.job) {
-                Some(live) => live.rec.state,
+                Some(live) => Some(live.rec.state),
                 None => self
                     .journal
                     .jobs()?
                     .into_iter()
                     .find(|r| r.id == prior.job)
-                    .map(|r| r.state)
-                    .unwrap_or(JobState::Failed),
+                    .map(|r| r.state),
+            };
+            // The key and the record are committed together, so this is a damaged journal.
+            let Some(state) = state else {
+                return Ok(Err(format!(
+                    "idempotency key {key:?} names job {}, which the journal {} has no record \
+                     of",
+                    prior.job,
+                    self.journal.path().display()
+                )));
             };
             self.journal.log(
                 &prior.job,

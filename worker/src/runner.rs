@@ -503,8 +503,16 @@ impl StageRunner for ModelRunner {
                     plan.seed,
                     self.bucket_len,
                     deadline,
+                    stop,
                 )
-                .map_err(train_err)?;
+                .map_err(|e| match e {
+                    TrainError::Collective(CollectiveError::Cancelled { .. })
+                        if stop.load(Ordering::Relaxed) =>
+                    {
+                        RunError::Stopped
+                    }
+                    e => train_err(e),
+                })?;
             let losses: BTreeMap<String, f64> = out
                 .losses
                 .iter()

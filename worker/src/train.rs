@@ -15,6 +15,7 @@
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
 use joyra_checkpoint::{ManifestFields, Store, TensorRef};
@@ -296,7 +297,7 @@ impl Stepper {
     }
 
     /// Runs `step` of sampler stage `stage` as `reducer`'s rank, in buckets of `bucket_len`
-    /// elements.
+    /// elements; the reduce ends with `CollectiveError::Cancelled` soon after `stop` is set.
     #[allow(clippy::too_many_arguments)]
     pub fn run(
         &mut self,
@@ -311,14 +312,15 @@ impl Stepper {
         job_seed: u64,
         bucket_len: usize,
         deadline: Duration,
+        stop: &AtomicBool,
     ) -> Result<ReducedStep, TrainError> {
         let n = vla.param_count();
         match reducer {
             Reducer::Inline(coll) => {
                 let buf = self.inline.get_or_insert_with(|| RankStep::new(n));
-                let outcome = buf.run(
+                let outcome = buf.run_cancellable(
                     vla, optim, sampler, examples, *coll, stage, step, loss, job_seed, bucket_len,
-                    deadline,
+                    deadline, stop,
                 )?;
                 Ok(ReducedStep {
                     exposed: outcome.comm.elapsed,
@@ -336,7 +338,7 @@ impl Stepper {
                 let buf = self
                     .overlapped
                     .get_or_insert_with(|| OverlapStep::new(n, bucket_len));
-                let out = buf.run(
+                let out = buf.run_cancellable(
                     vla,
                     optim,
                     sampler,
@@ -348,6 +350,7 @@ impl Stepper {
                     job_seed,
                     deadline,
                     &mut |_: StepEvent| {},
+                    stop,
                 )?;
                 Ok(ReducedStep {
                     outcome: out.step,
@@ -397,6 +400,7 @@ pub fn train_stage_with(
     let stage = sampler.stage(spec.stage_index)?.clone();
     let (rank, world) = (reducer.rank(), reducer.world());
     let mut step_buf = Stepper::new();
+    let never = AtomicBool::new(false);
     let mut report = StageReport {
         next_step: start_step,
         checkpoints: Vec::new(),
@@ -439,6 +443,7 @@ pub fn train_stage_with(
             spec.seed,
             spec.bucket_len,
             spec.collective_deadline,
+            &never,
         )?;
         let losses: BTreeMap<String, f64> = out
             .losses

@@ -382,3 +382,85 @@ fn two_ranks_overlapped_with_tiny_and_whole_buckets_match_one_rank() {
         }
     }
 }
+
+#[test]
+fn a_stop_flag_cancels_an_overlapped_step_waiting_for_a_silent_peer() {
+    use joyra_worker::collective::iceoryx2::IceLink;
+    use joyra_worker::collective::RecursiveHalving;
+    use std::sync::atomic::{AtomicBool, Ordering};
+
+    let (cfg, sampler, spec, optim_cfg) = tiny_job(1).expect("tiny job");
+    let mut vla = joyra_model::vla::Vla::new(cfg.clone(), 7).expect("init");
+    let mut optim = AdamW::new(optim_cfg, vla.params().decay_mask());
+    let n = vla.param_count();
+    let group = format!("trainstop{}", std::process::id());
+    let setup = Duration::from_secs(30);
+    // Rank 1 joins the group and then never takes part.
+    let (release_tx, release_rx) = mpsc::channel::<()>();
+    let g1 = group.clone();
+    let silent = std::thread::Builder::new()
+        .name("silent-rank-1".into())
+        .spawn(move || {
+            let link = IceLink::connect(&g1, 1, 2, n, setup).expect("rank 1 connects");
+            let _coll = RecursiveHalving::new(link, 1, 2).expect("pow2");
+            let _ = release_rx.recv_timeout(Duration::from_secs(120));
+        })
+        .expect("spawn rank 1");
+    let mut comm = CommThread::spawn(move || {
+        let link = IceLink::connect(&group, 0, 2, n, setup)?;
+        Ok(Box::new(RecursiveHalving::new(link, 0, 2)?) as Box<dyn Collective>)
+    })
+    .expect("rank 0 connects");
+    let stop = Arc::new(AtomicBool::new(false));
+    let examples = SyntheticExamples { cfg };
+    let mut step = OverlapStep::new(n, 4096);
+    let setter = stop.clone();
+    let mut observe = move |e: StepEvent| {
+        if matches!(e, StepEvent::BackwardDone { last: true, .. }) {
+            setter.store(true, Ordering::Relaxed);
+        }
+    };
+    // A deadline far beyond the test: only the stop flag can end the wait.
+    let r = step.run_cancellable(
+        &mut vla,
+        &mut optim,
+        &sampler,
+        &examples,
+        &mut comm,
+        0,
+        0,
+        &spec.loss,
+        spec.seed,
+        Duration::from_secs(600),
+        &mut observe,
+        &stop,
+    );
+    assert!(
+        matches!(
+            r,
+            Err(joyra_worker::train::TrainError::Collective(
+                CollectiveError::Cancelled { .. }
+            ))
+        ),
+        "{r:?}"
+    );
+    assert!(comm.is_broken());
+    // A broken thread refuses the next step at once.
+    let again = step.run(
+        &mut vla,
+        &mut optim,
+        &sampler,
+        &examples,
+        &mut comm,
+        0,
+        1,
+        &spec.loss,
+        spec.seed,
+        Duration::from_secs(600),
+        &mut |_| {},
+    );
+    assert!(again.is_err());
+    drop(comm);
+    let _ = release_tx.send(());
+    silent.join().expect("rank 1 thread");
+}

@@ -28,6 +28,11 @@
 //! behind backward — is measured on the step's thread: queueing the buckets plus the wait for
 //! the replies after backward ([`OverlapOutcome::exposed`]).
 //!
+//! A stop flag ([`OverlapStep::run_cancellable`]) cancels the queued calls: the step, waiting
+//! for its replies, passes it on to the thread's own flag, which the collective's waits look
+//! at ([`Collective::all_reduce_sum_cancellable`]); dropping the thread sets that flag too, so
+//! a failed step never waits out the deadline of calls still queued.
+//!
 //! This module must not decide membership or retry a failed collective: the first error ends
 //! the step, and the thread refuses every later step ([`CommThread::is_broken`]).
 //!
@@ -60,6 +65,9 @@ pub const DEFAULT_BUCKET_LEN: usize = DEFAULT_BUCKET_BYTES / std::mem::size_of::
 /// How long the step waits for one reply beyond the collective deadline before it calls the
 /// communication thread lost (each queued call is bounded by the deadline itself).
 const REPLY_SLACK: Duration = Duration::from_secs(5);
+
+/// How often a step waiting for replies looks at its stop flag.
+const STOP_POLL: Duration = Duration::from_millis(20);
 
 fn thread_error(op: String, detail: impl Into<String>) -> CollectiveError {
     CollectiveError::Transport {
@@ -262,7 +270,7 @@ struct Done {
 pub struct CommThread {
     jobs: Option<mpsc::Sender<Job>>,
     done: mpsc::Receiver<Done>,
-    closing: Arc<AtomicBool>,
+    cancel: Arc<AtomicBool>,
     handle: Option<JoinHandle<()>>,
     rank: usize,
     world: usize,
@@ -290,8 +298,8 @@ impl CommThread {
         let (jobs_tx, jobs_rx) = mpsc::channel::<Job>();
         let (done_tx, done_rx) = mpsc::channel::<Done>();
         let (ready_tx, ready_rx) = mpsc::channel::<Result<(usize, usize), CollectiveError>>();
-        let closing = Arc::new(AtomicBool::new(false));
-        let flag = closing.clone();
+        let cancel = Arc::new(AtomicBool::new(false));
+        let flag = cancel.clone();
         let handle = std::thread::Builder::new()
             .name("joyra-comm".into())
             .spawn(move || {
@@ -325,7 +333,7 @@ impl CommThread {
         Ok(Self {
             jobs: Some(jobs_tx),
             done: done_rx,
-            closing,
+            cancel,
             handle: Some(handle),
             rank,
             world,
@@ -368,18 +376,41 @@ impl CommThread {
         }
     }
 
-    fn reply(&mut self, deadline: Duration, step: u64) -> Result<Done, CollectiveError> {
-        match self.done.recv_timeout(deadline + REPLY_SLACK) {
-            Ok(d) => Ok(d),
-            Err(e) => {
-                self.broken = true;
-                Err(thread_error(
-                    format!("reply at step {step}"),
-                    match e {
-                        mpsc::RecvTimeoutError::Timeout => "no reply within the deadline",
-                        mpsc::RecvTimeoutError::Disconnected => "the thread has ended",
-                    },
-                ))
+    /// Cancels the queued and running calls: each ends with [`CollectiveError::Cancelled`]
+    /// within a wait slice, and the thread is broken from then on.
+    pub fn cancel(&mut self) {
+        self.cancel.store(true, Ordering::Relaxed);
+        self.broken = true;
+    }
+
+    /// The next reply, passing `stop` on to the thread while it waits.
+    fn reply(
+        &mut self,
+        deadline: Duration,
+        step: u64,
+        stop: &AtomicBool,
+    ) -> Result<Done, CollectiveError> {
+        let until = Instant::now() + deadline + REPLY_SLACK;
+        loop {
+            if stop.load(Ordering::Relaxed) && !self.cancel.load(Ordering::Relaxed) {
+                self.cancel();
+            }
+            let slice = until
+                .saturating_duration_since(Instant::now())
+                .min(STOP_POLL);
+            match self.done.recv_timeout(slice) {
+                Ok(d) => return Ok(d),
+                Err(mpsc::RecvTimeoutError::Timeout) if Instant::now() < until => continue,
+                Err(e) => {
+                    self.broken = true;
+                    return Err(thread_error(
+                        format!("reply at step {step}"),
+                        match e {
+                            mpsc::RecvTimeoutError::Timeout => "no reply within the deadline",
+                            mpsc::RecvTimeoutError::Disconnected => "the thread has ended",
+                        },
+                    ));
+                }
             }
         }
     }
@@ -390,13 +421,10 @@ fn serve(
     coll: &mut dyn Collective,
     jobs: &mpsc::Receiver<Job>,
     done: &mpsc::Sender<Done>,
-    closing: &AtomicBool,
+    cancel: &AtomicBool,
 ) {
     let mut failed: Option<String> = None;
     while let Ok(job) = jobs.recv() {
-        if closing.load(Ordering::Relaxed) {
-            return;
-        }
         match job {
             Job::Step(step) => coll.set_step(step),
             Job::Reduce {
@@ -409,7 +437,7 @@ fn serve(
                         format!("call {id}"),
                         format!("an earlier call failed: {first}"),
                     )),
-                    None => coll.all_reduce_sum(&mut data, deadline),
+                    None => coll.all_reduce_sum_cancellable(&mut data, deadline, cancel),
                 };
                 if let Err(e) = &result {
                     failed.get_or_insert_with(|| e.to_string());
@@ -424,7 +452,7 @@ fn serve(
 
 impl Drop for CommThread {
     fn drop(&mut self) {
-        self.closing.store(true, Ordering::Relaxed);
+        self.cancel.store(true, Ordering::Relaxed);
         self.jobs = None;
         if let Some(h) = self.handle.take() {
             let _ = h.join();
@@ -497,6 +525,32 @@ impl OverlapStep {
         deadline: Duration,
         observe: &mut dyn FnMut(StepEvent),
     ) -> Result<OverlapOutcome, TrainError> {
+        let never = AtomicBool::new(false);
+        self.run_cancellable(
+            vla, optim, sampler, examples, comm, stage, step, loss, job_seed, deadline, observe,
+            &never,
+        )
+    }
+
+    /// [`run`](Self::run) whose reduce also ends, with [`CollectiveError::Cancelled`] inside
+    /// [`TrainError::Collective`], soon after `stop` is set (the rank loop's stop flag, set by
+    /// a coordinator cancel or re-form from another thread); the thread is broken then.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run_cancellable(
+        &mut self,
+        vla: &mut Vla,
+        optim: &mut AdamW,
+        sampler: &MixtureSampler,
+        examples: &dyn ExampleSource,
+        comm: &mut CommThread,
+        stage: usize,
+        step: u64,
+        loss: &StageLoss,
+        job_seed: u64,
+        deadline: Duration,
+        observe: &mut dyn FnMut(StepEvent),
+        stop: &AtomicBool,
+    ) -> Result<OverlapOutcome, TrainError> {
         if comm.broken {
             return Err(TrainError::Collective(thread_error(
                 format!("step {step}"),
@@ -505,6 +559,7 @@ impl OverlapStep {
         }
         let result = self.run_inner(
             vla, optim, sampler, examples, comm, stage, step, loss, job_seed, deadline, observe,
+            stop,
         );
         if result.is_err() {
             // The queued calls no longer match the peers': no later step may use the thread.
@@ -528,6 +583,7 @@ impl OverlapStep {
         job_seed: u64,
         deadline: Duration,
         observe: &mut dyn FnMut(StepEvent),
+        stop: &AtomicBool,
     ) -> Result<OverlapOutcome, TrainError> {
         let start = Instant::now();
         let (rank, world) = (comm.rank(), comm.world());
@@ -669,7 +725,7 @@ impl OverlapStep {
         })?;
         let mut stats = CommStats::default();
         for _ in 0..=n_buckets {
-            let done = comm.reply(deadline, step)?;
+            let done = comm.reply(deadline, step, stop)?;
             stats.merge(&done.result?);
             if done.id == n_buckets {
                 if done.data.len() != sums.len() {

@@ -113,7 +113,7 @@ pub struct DataSpec {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SourceSpec {
-    /// Its name (`web_vqa`, `human`, `sim`, `real`, ...).
+    /// Its name: `web`, `human`, `sim` or `real`.
     pub name: String,
     /// Its directory of MCAP files (default: `<root>/<name>`).
     #[serde(default)]
@@ -430,6 +430,15 @@ impl Job {
             if s.name.is_empty() {
                 return Err(bad(format!("data.sources[{i}].name"), "empty".into()));
             }
+            if joyra_sampler::episode::Source::from_name(&s.name).is_none() {
+                return Err(bad(
+                    format!("data.sources[{i}].name"),
+                    format!(
+                        "{:?} is not a data source; the sources are web, human, sim and real",
+                        s.name
+                    ),
+                ));
+            }
             if sources.iter().any(|p: &SourcePlan| p.name == s.name) {
                 return Err(bad(
                     format!("data.sources[{i}].name"),
@@ -572,8 +581,18 @@ impl Job {
                     if !(wj.is_finite() && wj >= 0.0) {
                         return Err(bad(kk, format!("weight {wj} must be finite and ≥ 0")));
                     }
-                    if step > s.steps {
-                        return Err(bad(kk, format!("step {step} beyond steps = {}", s.steps)));
+                    // Steps count from 0, so the stage's last step is `steps − 1` (the
+                    // sampler refuses a knot at `steps` when the stage starts; refuse it here,
+                    // at submission, instead).
+                    if step >= s.steps {
+                        return Err(bad(
+                            kk,
+                            format!(
+                                "step {step} is past the stage's last step {} (steps = {})",
+                                s.steps.saturating_sub(1),
+                                s.steps
+                            ),
+                        ));
                     }
                     if j > 0 && step <= schedule[j - 1].0 {
                         return Err(bad(kk, "steps must strictly increase".into()));
@@ -825,15 +844,45 @@ weights = { sim = 0.5, real = 0.5 }
             }
             other => panic!("wrong result {other:?}"),
         }
+        // Steps count from 0: a knot at `steps` (10) is past the stage's last step, and is
+        // refused at submission rather than when the stage starts.
+        let bad = format!("{GOOD}schedules = {{ real = [[0, 0.0], [10, 0.5]] }}\n");
+        match job(&bad) {
+            Err(SpecError::Invalid { key, message, .. }) => {
+                assert_eq!(key, "stages[1].mixture.schedules.real[1]");
+                assert!(message.contains("last step 9"), "{message}");
+            }
+            other => panic!("wrong result {other:?}"),
+        }
+        let ok = format!("{GOOD}schedules = {{ real = [[0, 0.0], [9, 0.5]] }}\n");
+        job(&ok).expect("a knot at the last step is valid");
         let ok = format!("{GOOD}schedules = {{ real = [[0, 0.0], [5, 0.5]] }}\n");
         let j = job(&ok).expect("valid schedule");
         assert_eq!(j.stages[1].mixture[0].schedule, vec![(0, 0.0), (5, 0.5)]);
     }
 
     #[test]
+    fn a_source_must_be_one_the_workers_read() {
+        let bad = GOOD.replacen(r#"{ name = "sim" }"#, r#"{ name = "web_vqa" }"#, 1);
+        match job(&bad) {
+            Err(SpecError::Invalid { key, message, .. }) => {
+                assert_eq!(key, "data.sources[0].name");
+                assert!(message.contains("web, human, sim and real"), "{message}");
+            }
+            other => panic!("wrong result {other:?}"),
+        }
+    }
+
+    #[test]
     fn examples_are_valid() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples");
-        for name in ["tiny_local.toml", "small_local.toml", "cluster.toml"] {
+        for name in [
+            "tiny_local.toml",
+            "small_local.toml",
+            "cluster.toml",
+            "recipe/small_123.toml",
+            "recipe/small_3.toml",
+        ] {
             let j = Job::load(&dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert!(!j.stages.is_empty(), "{name}");
         }

@@ -184,7 +184,7 @@ fn rank_zero_writes_one_metrics_line_per_step() {
     }
 }
 
-/// A W = 1 collective that logs when each all-reduce starts and signals it.
+/// A W = 1 collective that logs when each all-reduce starts (and its length) and signals it.
 struct Recording {
     log: Arc<Mutex<Vec<Event>>>,
     started: mpsc::Sender<()>,
@@ -323,11 +323,11 @@ fn the_first_bucket_is_reduced_while_the_last_backward_still_runs() {
             _ => None,
         })
         .collect();
-    let mut want_lens: Vec<usize> = (0..out.buckets)
+    // Bucket 0, the last, carries the five loss sums.
+    let want_lens: Vec<usize> = (0..out.buckets)
         .rev()
-        .map(|b| buckets.range(b).len())
+        .map(|b| buckets.range(b).len() + if b == 0 { 5 } else { 0 })
         .collect();
-    want_lens.push(5);
     assert_eq!(starts, want_lens);
     assert!(
         bits(vla.params().flat()) == want,

@@ -20,7 +20,8 @@
 //!   parameters in an order that depends on the micro-batch (a batch without flow examples
 //!   has no expert graph): buckets are therefore queued in one fixed order, the highest index
 //!   first (the layout is creation order, so the last layers, which backward finishes first),
-//!   a finished bucket waiting until those above it are queued. The loss sums go last.
+//!   a finished bucket waiting until those above it are queued. The last of the order,
+//!   bucket 0, goes when backward returns, with the five loss sums appended (one call fewer).
 //!
 //! The collectives may not be `Send` (iceoryx2 ports are not): [`CommThread::spawn`] builds
 //! the collective inside the thread from a `Send` closure, and the step talks to it through
@@ -233,7 +234,8 @@ impl Buckets {
 #[non_exhaustive]
 pub enum StepEvent {
     /// Bucket `bucket` (its `range` of the flat buffer) was queued on the communication
-    /// thread, during the backward of the step's last micro-batch.
+    /// thread: during the backward of the step's last micro-batch, or (bucket 0, with the
+    /// loss sums) just after it.
     BucketQueued {
         /// The bucket index.
         bucket: usize,
@@ -666,7 +668,9 @@ impl OverlapStep {
                             }
                         }
                     }
-                    while queued < n_buckets && remaining[buckets.queued(queued)] == 0 {
+                    // The last bucket of the order waits for backward to return: it carries
+                    // the loss sums (one call fewer).
+                    while queued + 1 < n_buckets && remaining[buckets.queued(queued)] == 0 {
                         let t = Instant::now();
                         let b = buckets.queued(queued);
                         let br = buckets.range(b);
@@ -706,50 +710,58 @@ impl OverlapStep {
                 sums[4] += 1.0;
             }
         }
-        if queued != n_buckets {
-            let b = buckets.queued(queued);
+        // Bucket 0 (the last of the order) goes now, with the five loss sums appended: the
+        // tree is per element, so neither its gradient nor the sums change bits.
+        if queued + 1 != n_buckets.max(1) || self.remaining.first().is_some_and(|&r| r > 0) {
+            let b = if queued + 1 < n_buckets {
+                buckets.queued(queued)
+            } else {
+                0
+            };
             return Err(TrainError::Bucket {
                 bucket: b,
                 what: format!(
                     "backward left {} of its {} elements unreported",
-                    self.remaining[b],
+                    self.remaining.get(b).copied().unwrap_or(0),
                     buckets.range(b).len()
                 ),
             });
         }
         let wait = Instant::now();
+        let last = buckets.range(0);
+        let mut data = self.pool.pop().unwrap_or_default();
+        data.clear();
+        data.extend_from_slice(&self.grad[last.clone()]);
+        data.extend_from_slice(&sums);
         comm.submit(Job::Reduce {
-            id: n_buckets,
-            data: sums.to_vec(),
+            id: 0,
+            data,
             deadline,
         })?;
+        observe(StepEvent::BucketQueued {
+            bucket: 0,
+            range: last,
+        });
         let mut stats = CommStats::default();
-        for _ in 0..=n_buckets {
+        for _ in 0..n_buckets.max(1) {
             let done = comm.reply(deadline, step, stop)?;
             stats.merge(&done.result?);
-            if done.id == n_buckets {
-                if done.data.len() != sums.len() {
-                    return Err(TrainError::Collective(CollectiveError::Length {
-                        what: "reduced loss sums",
-                        index: done.id,
-                        expected: sums.len(),
-                        got: done.data.len(),
-                    }));
-                }
-                sums.copy_from_slice(&done.data);
-            } else {
-                let br = buckets.range(done.id);
-                if done.data.len() != br.len() {
-                    return Err(TrainError::Collective(CollectiveError::Length {
-                        what: "reduced bucket",
-                        index: done.id,
-                        expected: br.len(),
-                        got: done.data.len(),
-                    }));
-                }
-                self.grad[br].copy_from_slice(&done.data);
-                self.pool.push(done.data);
+            let br = buckets.range(done.id);
+            let tail = if done.id == 0 { sums.len() } else { 0 };
+            if done.data.len() != br.len() + tail {
+                return Err(TrainError::Collective(CollectiveError::Length {
+                    what: "reduced bucket",
+                    index: done.id,
+                    expected: br.len() + tail,
+                    got: done.data.len(),
+                }));
             }
+            let (g, s) = done.data.split_at(br.len());
+            self.grad[br].copy_from_slice(g);
+            if tail > 0 {
+                sums.copy_from_slice(s);
+            }
+            self.pool.push(done.data);
         }
         exposed += wait.elapsed();
         let count = micro_total as f32;

@@ -185,6 +185,27 @@ pub enum Command {
         /// Synthetic runner: sleep this long per step (ms).
         #[arg(long, default_value_t = 0)]
         step_delay_ms: u64,
+        /// Skip the spec's `[evaluation]` of the final checkpoint.
+        #[arg(long)]
+        no_evaluate: bool,
+        /// After evaluating, run the spec's `[promotion]` gate and promote to this robot.
+        #[arg(long)]
+        robot: Option<String>,
+        /// Secret key to sign the policy export with (default <run_dir>/keys, generated).
+        #[arg(long)]
+        signing_key: Option<PathBuf>,
+        /// The promotion log directory (default <run_dir>/promotions).
+        #[arg(long)]
+        promotions: Option<PathBuf>,
+        /// Tell the robot runtime listening at this zenoh endpoint about a promotion.
+        #[arg(long)]
+        robot_endpoint: Option<String>,
+        /// Evaluation: actions executed per chunk before re-planning.
+        #[arg(long, default_value_t = 8)]
+        replan_every: usize,
+        /// Evaluation threads (results do not depend on it).
+        #[arg(long, default_value_t = 2)]
+        eval_jobs: usize,
     },
     /// Validate a job spec and print its stage plans.
     Validate {
@@ -359,6 +380,13 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
             state_dir,
             runner: kind,
             step_delay_ms,
+            no_evaluate,
+            robot,
+            signing_key,
+            promotions,
+            robot_endpoint,
+            replan_every,
+            eval_jobs,
         } => {
             let status = train_local(
                 &spec,
@@ -368,7 +396,41 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
                     progress: true,
                 },
             )?;
-            print_status(&[status]);
+            print_status(&[status.clone()]);
+            let job = crate::spec::Job::load(&spec)?;
+            match (
+                &status.last_checkpoint,
+                no_evaluate || job.evaluation.is_none(),
+            ) {
+                (_, true) => {}
+                (None, false) => tracing::warn!("no final checkpoint: nothing to evaluate"),
+                (Some(_), false) if kind == RunnerArg::Synthetic => {
+                    tracing::info!("synthetic runner: no model checkpoint to evaluate")
+                }
+                (Some(ckpt), false) => {
+                    let opts = crate::job_end::JobEndOptions {
+                        signing_key,
+                        robot,
+                        promotions_dir: promotions,
+                        robot_endpoint,
+                        replan_every,
+                        jobs: eval_jobs,
+                    };
+                    if let Some(s) = crate::job_end::run(&job, ckpt, &opts)? {
+                        println!(
+                            "evaluation: {:.1}% average success; report {}; policy {}",
+                            100.0 * s.average_success,
+                            s.report_dir.display(),
+                            s.policy_dir.display()
+                        );
+                        match s.promoted {
+                            Some(true) => println!("promotion: passed the gate, promoted"),
+                            Some(false) => println!("promotion: did not pass the gate"),
+                            None => {}
+                        }
+                    }
+                }
+            }
         }
         Command::Validate { spec } => {
             let job = Job::load(&spec)?;

@@ -3,7 +3,8 @@
 //! coordinator service that validates jobs, forms groups and runs stages 1→2→3 ([`service`]),
 //! its clients ([`client`]), the worker side of the protocol ([`agent`]) with a synthetic
 //! training loop for rehearsals and tests ([`synthetic`]), per-step metrics and plots
-//! ([`metrics`]), local mode ([`local`]) and the subcommands ([`cli`]).
+//! ([`metrics`]), local mode ([`local`]), the job's end — evaluation and promotion of the
+//! final checkpoint through the deploy crate ([`job_end`]) — and the subcommands ([`cli`]).
 //!
 //! It must not compute gradients or touch model parameters: workers train; the coordinator
 //! decides who trains what, from which checkpoint, and remembers it across restarts.
@@ -12,6 +13,7 @@
 pub mod agent;
 pub mod cli;
 pub mod client;
+pub mod job_end;
 pub mod journal;
 pub mod local;
 pub mod membership;

@@ -2,8 +2,11 @@
 //! over zenoh (loopback TCP), beside memcpy bandwidth measured in the same run.
 //!
 //! busbw = algbw · 2(W−1)/W with algbw = bytes / time, as nccl-tests define it; medians of
-//! the timed iterations. Run: `cargo bench -p joyra-worker --bench allreduce`
-//! (`JOYRA_BENCH_MIB=1,16` and `JOYRA_BENCH_ITERS=3` shorten it).
+//! the timed iterations. iceoryx2 runs twice: as the link is by default (each segment one
+//! sample) and with rounds cut into 256 KiB pieces through a window of 4 (`ice pieces`), so
+//! that the two compare under the same machine load. Run:
+//! `cargo bench -p joyra-worker --bench allreduce` (`JOYRA_BENCH_MIB=1,16` and
+//! `JOYRA_BENCH_ITERS=3` shorten it).
 
 use std::process::Command;
 use std::time::Instant;
@@ -36,7 +39,13 @@ fn memcpy_seconds(mib: usize, iters: usize) -> f64 {
 }
 
 /// Median seconds per all-reduce for each size, from two peer processes.
-fn allreduce_seconds(transport: &str, sizes: &[usize], iters: usize, port: u16) -> Vec<f64> {
+fn allreduce_seconds(
+    transport: &str,
+    sizes: &[usize],
+    iters: usize,
+    port: u16,
+    extra: &[String],
+) -> Vec<f64> {
     let dir = tempfile::tempdir().expect("tempdir");
     let group = format!("bench{}-{transport}", std::process::id());
     let max_len = sizes.iter().max().copied().unwrap_or(1) * (1 << 20) / 4;
@@ -54,6 +63,7 @@ fn allreduce_seconds(transport: &str, sizes: &[usize], iters: usize, port: u16) 
                 .args(["--max-len", &max_len.to_string()])
                 .args(["--bench-mib", &sizes_arg, "--iters", &iters.to_string()])
                 .args(["--deadline-ms", "120000"])
+                .args(extra)
                 .arg("--out")
                 .arg(dir.path().join(format!("r{rank}.jsonl")))
                 .stdout(std::process::Stdio::null())
@@ -92,41 +102,56 @@ fn main() {
     // One pair of processes per size, their segments sized to it (as in training, where the
     // gradient buffer's length is fixed): oversized shared-memory slots cost page faults.
     let mut ice = Vec::new();
+    let mut ice_pieces = Vec::new();
     let mut zen = Vec::new();
     for (i, &mib) in sizes.iter().enumerate() {
-        ice.extend(allreduce_seconds("iceoryx2", &[mib], iters, 0));
+        ice.extend(allreduce_seconds("iceoryx2", &[mib], iters, 0, &[]));
+        // 256 KiB pieces, four in flight: the cache-resident alternative.
+        let pieces = [
+            "--chunk-len".to_string(),
+            (1usize << 16).to_string(),
+            "--window".to_string(),
+            "4".to_string(),
+        ];
+        ice_pieces.extend(allreduce_seconds("iceoryx2", &[mib], iters, 0, &pieces));
         zen.extend(allreduce_seconds(
             "zenoh",
             &[mib],
             iters,
             27447 + 8 * i as u16,
+            &[],
         ));
     }
     println!("all-reduce W=2, {iters} timed iterations, medians; GB/s = 1e9 bytes/s");
     println!(
-        "{:>8} {:>12} {:>14} {:>12} {:>14} {:>12} {:>10}",
+        "{:>8} {:>12} {:>14} {:>12} {:>14} {:>12} {:>10} {:>14} {:>12}",
         "MiB",
         "memcpy GB/s",
         "iceoryx2 busbw",
         "ice/memcpy",
         "zenoh busbw",
         "zenoh/memcpy",
-        "ice ms"
+        "ice ms",
+        "ice pieces",
+        "pieces/mc"
     );
     for (i, &mib) in sizes.iter().enumerate() {
         let bytes = (mib * (1 << 20)) as f64;
         let mc = bytes / memcpy_seconds(mib, iters) / 1e9;
         let ib = bytes / ice[i] * factor / 1e9;
         let zb = bytes / zen[i] * factor / 1e9;
+        let wb = bytes / ice_pieces[i] * factor / 1e9;
         println!(
-            "{:>8} {:>12.2} {:>14.2} {:>11.0}% {:>14.2} {:>11.0}% {:>10.2}",
+            "{:>8} {:>12.2} {:>14.2} {:>11.0}% {:>14.2} {:>11.0}% {:>10.2} {:>14.2} {:>11.0}%",
             mib,
             mc,
             ib,
             100.0 * ib / mc,
             zb,
             100.0 * zb / mc,
-            ice[i] * 1e3
+            ice[i] * 1e3,
+            wb,
+            100.0 * wb / mc
         );
     }
 }

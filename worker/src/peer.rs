@@ -53,6 +53,9 @@ pub struct GroupArgs {
     /// Elements per piece of a round, iceoryx2 and zenoh (0: each link's default).
     #[arg(long, default_value_t = 0)]
     pub chunk_len: usize,
+    /// iceoryx2: pieces sent ahead of those consumed (0: the library's default).
+    #[arg(long, default_value_t = 0)]
+    pub window: usize,
 }
 
 /// Connects `args.rank` and returns its collective (W = 1 gives [`crate::collective::Local`]).
@@ -67,13 +70,13 @@ pub fn connect(args: &GroupArgs) -> Result<Box<dyn Collective>, CollectiveError>
             .collect(),
         lease_ms: 1000,
     };
-    let ice = if args.chunk_len == 0 {
-        IceOptions::default()
-    } else {
-        IceOptions {
-            chunk_len: args.chunk_len,
-        }
-    };
+    let mut ice = IceOptions::default();
+    if args.chunk_len > 0 {
+        ice.chunk_len = args.chunk_len;
+    }
+    if args.window > 0 {
+        ice.window = args.window;
+    }
     Ok(match args.transport {
         Transport::Iceoryx2 => {
             let l = IceLink::connect_with(

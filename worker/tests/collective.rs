@@ -40,8 +40,10 @@ struct Run<'a> {
     calls: u64,
     bucket: usize,
     port: u16,
-    /// iceoryx2 elements per piece of a round (0: the library's default).
+    /// Elements per piece of a round (0: the link's default).
     chunk_len: usize,
+    /// iceoryx2 pieces in flight (0: the library's default).
+    window: usize,
 }
 
 fn spawn(run: &Run, rank: usize, out: &Path, extra: &[&str]) -> Child {
@@ -73,6 +75,8 @@ fn spawn(run: &Run, rank: usize, out: &Path, extra: &[&str]) -> Child {
             "11",
             "--chunk-len",
             &run.chunk_len.to_string(),
+            "--window",
+            &run.window.to_string(),
             "--out",
         ])
         .arg(out)
@@ -179,6 +183,7 @@ fn iceoryx2_two_ranks_bit_identical_to_the_tree() {
         bucket: 0,
         port: base_port(),
         chunk_len: 0,
+        window: 0,
     });
 }
 
@@ -195,6 +200,7 @@ fn iceoryx2_four_ranks_bucketed_bit_identical_to_the_tree() {
         bucket: 1000,
         port: base_port(),
         chunk_len: 0,
+        window: 0,
     });
 }
 
@@ -211,6 +217,7 @@ fn zenoh_two_ranks_bit_identical_to_the_tree() {
         bucket: 0,
         port: base_port(),
         chunk_len: 0,
+        window: 0,
     });
 }
 
@@ -227,6 +234,7 @@ fn zenoh_four_ranks_bit_identical_to_the_tree() {
         bucket: 0,
         port: base_port(),
         chunk_len: 0,
+        window: 0,
     });
 }
 
@@ -243,6 +251,7 @@ fn hierarchical_four_ranks_two_per_host_bit_identical_to_the_tree() {
         bucket: 0,
         port: base_port(),
         chunk_len: 0,
+        window: 0,
     });
 }
 
@@ -260,6 +269,7 @@ fn killed_peer_is_reported(transport: &str, name: &str) {
         bucket: 0,
         port: base_port(),
         chunk_len: 0,
+        window: 0,
     };
     let dir = tempfile::tempdir().expect("tempdir");
     let mut victim = spawn(&run, 1, &dir.path().join("r1"), &["--stall"]);
@@ -317,6 +327,7 @@ fn iceoryx2_pieces_of_a_round_bit_identical_to_the_tree() {
         bucket: 0,
         port: base_port(),
         chunk_len: 64,
+        window: 3,
     });
     check_all_ranks_match_the_tree(Run {
         transport: "iceoryx2",
@@ -329,6 +340,7 @@ fn iceoryx2_pieces_of_a_round_bit_identical_to_the_tree() {
         bucket: 1000,
         port: base_port(),
         chunk_len: 37,
+        window: 3,
     });
     check_all_ranks_match_the_tree(Run {
         transport: "hier",
@@ -341,6 +353,7 @@ fn iceoryx2_pieces_of_a_round_bit_identical_to_the_tree() {
         bucket: 0,
         port: base_port(),
         chunk_len: 50,
+        window: 2,
     });
 }
 
@@ -358,6 +371,7 @@ fn zenoh_pieces_of_a_round_bit_identical_to_the_tree() {
         bucket: 0,
         port: base_port(),
         chunk_len: 64,
+        window: 3,
     });
     check_all_ranks_match_the_tree(Run {
         transport: "zenoh",
@@ -370,6 +384,7 @@ fn zenoh_pieces_of_a_round_bit_identical_to_the_tree() {
         bucket: 1000,
         port: base_port(),
         chunk_len: 37,
+        window: 3,
     });
 }
 
@@ -429,6 +444,7 @@ fn iceoryx2_stop_flag_cancels_a_blocked_all_reduce() {
         bucket: 0,
         port: base_port(),
         chunk_len: 0,
+        window: 0,
     };
     let dir = tempfile::tempdir().expect("tempdir");
     let mut partner = stalled_partner(&run, dir.path());
@@ -455,6 +471,7 @@ fn zenoh_stop_flag_cancels_a_blocked_all_reduce() {
         bucket: 0,
         port: base_port(),
         chunk_len: 0,
+        window: 0,
     };
     let dir = tempfile::tempdir().expect("tempdir");
     let mut partner = stalled_partner(&run, dir.path());

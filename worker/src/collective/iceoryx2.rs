@@ -7,18 +7,19 @@
 //! and the receiver adds (or copies) straight out of the sample into its buffer: no socket,
 //! no serialisation, no buffer in between.
 //!
-//! A round ([`Link::exchange`]) cuts the segment into pieces of [`IceOptions::chunk_len`]
-//! elements and interleaves sending its own pieces with consuming the partner's, never more
-//! than [`WINDOW`] pieces ahead of what it has consumed. The pieces in flight then stay in the
-//! shared last-level cache: the partner reads what this rank just wrote from cache, not from
-//! memory, and the few samples of a pair are reused round after round (hot pages, no faults).
-//! One piece per message, one sample per segment, would send every byte through memory twice.
+//! A round ([`Link::exchange`]) may cut the segment into pieces of [`IceOptions::chunk_len`]
+//! elements, interleaving sending its own pieces with consuming the partner's, never more
+//! than [`IceOptions::window`] pieces ahead of what it has consumed (so that pieces in flight
+//! could stay in the shared cache). The default is one piece per segment — one sample, one
+//! copy in, one pass out: on the loaded 2-core bench host, 256 KiB–16 MiB pieces with windows
+//! of 2–600 were 25–45% slower than one sample per 128 MiB segment (the peer's
+//! `--chunk-len`/`--window`; the `allreduce` bench's `ice pieces` column keeps the comparison).
 //!
 //! Gradients must never be dropped, so safe overflow is **off** (iceoryx2's default is on)
 //! and the publisher retries until delivered. That cannot block: a rank sends piece `i` only
-//! once it has consumed `i − WINDOW` of its partner's pieces, and its partner does the same,
-//! so at most `3·WINDOW + 1` of a rank's pieces are ever unread (two rounds overlap at most),
-//! below the subscriber buffer [`SUBSCRIBER_BUFFER`]. The plain [`Link::send`] /
+//! once it has consumed `i − window` of its partner's pieces, and its partner does the same,
+//! so at most `3·window + 1` of a rank's pieces are ever unread (two rounds overlap at most),
+//! below the subscriber buffer of `3·window + 2` ([`SUBSCRIBER_BUFFER`] by default). The plain [`Link::send`] /
 //! [`Link::recv`] pair sends a segment as one sample instead (both ranks of a round must use
 //! the same form). Waits poll the partner's node liveness, so a killed partner gives
 //! [`CollectiveError::PeerLost`] (and its stale resources are removed), a stalled one
@@ -43,15 +44,22 @@ use ::iceoryx2::service::port_factory::{event, publish_subscribe};
 
 use super::{partners, tree, CollectiveError, Exchanged, Link, RecvOp, Tag, Until};
 
-/// Pieces a rank may send ahead of the partner's pieces it has consumed, in one round.
-pub const WINDOW: usize = 4;
+/// Pieces a rank may send ahead of the partner's pieces it has consumed, in one round, by
+/// default (one: with one piece per segment, the window only sizes the queue).
+pub const WINDOW: usize = 1;
 
-/// Subscriber queue depth per directed pair (see the module doc for why it suffices).
-pub const SUBSCRIBER_BUFFER: usize = 3 * WINDOW + 4;
+/// Subscriber queue depth per directed pair with the default window (see the module doc for
+/// why it suffices).
+pub const SUBSCRIBER_BUFFER: usize = buffer_for(WINDOW);
 
-/// Elements per piece of a round by default (256 KiB: a window of them in flight each way
-/// fits the last-level cache of a small host).
-pub const DEFAULT_CHUNK_LEN: usize = 1 << 16;
+/// The subscriber queue depth a window needs (the module doc's bound, plus one).
+const fn buffer_for(window: usize) -> usize {
+    3 * window + 2
+}
+
+/// Elements per piece of a round by default: unbounded, so a segment is one sample (see the
+/// module doc for the measurement behind it).
+pub const DEFAULT_CHUNK_LEN: usize = usize::MAX;
 
 /// How often a waiting rank checks whether its partner's process is still alive.
 const LIVENESS_PERIOD: Duration = Duration::from_millis(100);
@@ -99,12 +107,16 @@ struct Partner {
 pub struct IceOptions {
     /// Elements per piece of a round ([`DEFAULT_CHUNK_LEN`]); at least 1.
     pub chunk_len: usize,
+    /// Pieces sent ahead of those consumed ([`WINDOW`]); at least 1. Every rank of a group
+    /// must use the same value (it sizes the shared queues).
+    pub window: usize,
 }
 
 impl Default for IceOptions {
     fn default() -> Self {
         Self {
             chunk_len: DEFAULT_CHUNK_LEN,
+            window: WINDOW,
         }
     }
 }
@@ -114,6 +126,7 @@ pub struct IceLink {
     group: String,
     rank: usize,
     chunk_len: usize,
+    window: usize,
     partners: Vec<Partner>,
     listener: Listener<ipc::Service>,
     _own_events: event::PortFactory<ipc::Service>,
@@ -185,6 +198,8 @@ impl IceLink {
     ) -> Result<Self, CollectiveError> {
         super::check_world(rank, world)?;
         let chunk_len = options.chunk_len.max(1);
+        let window = options.window.max(1);
+        let queue = buffer_for(window);
         set_log_level(LogLevel::Error);
         let until = Instant::now() + setup_timeout;
         let name = node_name(group, rank);
@@ -219,7 +234,7 @@ impl IceLink {
                     .publish_subscribe::<[f32]>()
                     .user_header::<Header>()
                     .enable_safe_overflow(false)
-                    .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
+                    .subscriber_max_buffer_size(queue)
                     .subscriber_max_borrowed_samples(2)
                     .history_size(0)
                     .max_publishers(1)
@@ -254,7 +269,7 @@ impl IceLink {
                 .map_err(|e| err(format!("create publisher {rank}-{peer}"), e))?;
             let subscriber = in_service
                 .subscriber_builder()
-                .buffer_size(SUBSCRIBER_BUFFER)
+                .buffer_size(queue)
                 .create()
                 .map_err(|e| err(format!("create subscriber {peer}-{rank}"), e))?;
             let event_service = open_events(peer)?;
@@ -300,6 +315,7 @@ impl IceLink {
             group: group.to_string(),
             rank,
             chunk_len,
+            window,
             partners: ps,
             listener,
             _own_events: own_events,
@@ -549,8 +565,8 @@ impl Link for IceLink {
             // Send what the window allows (the partner's lengths are ours swapped, so the
             // counts differ by at most one and this never stalls once all is received).
             let before = sent;
-            while sent < n_send && sent < got + WINDOW {
-                let piece = &data[sent * c..((sent + 1) * c).min(data.len())];
+            while sent < n_send && sent < got + self.window {
+                let piece = &data[sent * c..(sent + 1).saturating_mul(c).min(data.len())];
                 self.send_piece(i, tag, sent as u64, piece)?;
                 out.bytes_sent += (piece.len() * 4) as u64;
                 out.messages += 1;
@@ -562,7 +578,7 @@ impl Link for IceLink {
             if got < n_recv {
                 let (sample, waited) = self.next_sample(i, peer, tag, step, until)?;
                 out.wait += waited;
-                let range = got * c..((got + 1) * c).min(dst.len());
+                let range = got * c..(got + 1).saturating_mul(c).min(dst.len());
                 apply_sample(peer, tag, got as u64, &sample, op, &mut dst[range])?;
                 got += 1;
             }

@@ -37,10 +37,10 @@ const WHOLE: u64 = u64::MAX;
 /// Pieces a rank may put ahead of the partner's pieces it has consumed, in one round.
 pub const WINDOW: usize = 4;
 
-/// Elements per piece of a round (1 MiB): big enough for the socket, small enough that
-/// applying piece `i` overlaps the transfer of the next and no message needs a large
-/// allocation.
-pub const PIECE_LEN: usize = 1 << 18;
+/// Elements per piece of a round (256 KiB; measured against 64 KiB–4 MiB and whole
+/// segments on loopback): big enough for the socket, small enough that applying piece `i`
+/// overlaps the transfer of the next and no message needs a large allocation.
+pub const PIECE_LEN: usize = 1 << 16;
 
 fn err(op: impl Into<String>, e: impl fmt::Display) -> CollectiveError {
     CollectiveError::Transport {
@@ -463,7 +463,7 @@ impl Link for ZenohLink {
         let (mut sent, mut got) = (0usize, 0usize);
         while sent < n_send || got < n_recv {
             while sent < n_send && sent < got + WINDOW {
-                let piece = &data[sent * c..((sent + 1) * c).min(data.len())];
+                let piece = &data[sent * c..(sent + 1).saturating_mul(c).min(data.len())];
                 self.put_piece(peer, tag, sent as u64, piece)?;
                 out.bytes_sent += (piece.len() * 4) as u64;
                 out.messages += 1;
@@ -472,7 +472,7 @@ impl Link for ZenohLink {
             if got < n_recv {
                 let (payload, waited) = self.take(peer, tag, got as u64, step, until)?;
                 out.wait += waited;
-                let range = got * c..((got + 1) * c).min(dst.len());
+                let range = got * c..(got + 1).saturating_mul(c).min(dst.len());
                 apply_payload(peer, op, &mut dst[range], &payload)?;
                 got += 1;
             }

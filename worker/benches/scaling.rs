@@ -8,7 +8,8 @@
 //! Run: `cargo bench -p joyra-worker --bench scaling`. `JOYRA_SCALING_CONFIGS=tiny,small`
 //! (the default), `JOYRA_SCALING_STEPS=8` (timed steps), `JOYRA_SCALING_WARMUP=2`,
 //! `JOYRA_SCALING_BUCKETS=1048576,65536` (elements per bucket of the overlapped runs; the
-//! inline runs keep 65536-element exchanges).
+//! inline runs keep 65536-element exchanges), `JOYRA_SCALING_ROUNDS=1` (the runs repeated in
+//! turn, their steps pooled: on a shared machine the load drifts between runs).
 //! The bench re-executes itself as the ranks (`JOYRA_SCALING_CHILD` set): it must not be
 //! used as a test.
 
@@ -255,6 +256,7 @@ fn main() {
     let configs = std::env::var("JOYRA_SCALING_CONFIGS").unwrap_or_else(|_| "tiny,small".into());
     let timed: u64 = env_or("JOYRA_SCALING_STEPS", 8);
     let warmup: u64 = env_or("JOYRA_SCALING_WARMUP", 2);
+    let rounds: usize = env_or("JOYRA_SCALING_ROUNDS", 1);
     let buckets: Vec<usize> = std::env::var("JOYRA_SCALING_BUCKETS")
         .unwrap_or_else(|_| "1048576,65536".into())
         .split(',')
@@ -262,7 +264,7 @@ fn main() {
         .filter(|&b| b > 0)
         .collect();
     println!(
-        "scaling: iceoryx2, one compute thread per rank, {MICRO} micro-batches, {warmup} warm-up + {timed} timed steps, medians"
+        "scaling: iceoryx2, one compute thread per rank, {MICRO} micro-batches, {warmup} warm-up + {timed} timed steps x {rounds} rounds, medians"
     );
     for name in configs.split(',').map(str::trim).filter(|s| !s.is_empty()) {
         let Some((_, batch)) = config(name) else {
@@ -271,12 +273,22 @@ fn main() {
         };
         let mut sps = Vec::new();
         let mut inline_step = f64::NAN;
-        let runs = [(1usize, 0usize), (2, 0)]
+        let runs: Vec<(usize, usize)> = [(1usize, 0usize), (2, 0)]
             .into_iter()
-            .chain(buckets.iter().map(|&b| (2, b)));
-        for (world, overlap) in runs {
-            let (rows, params, n_buckets) = run_group(name, world, warmup + timed, overlap);
-            let rows = &rows[(warmup as usize).min(rows.len())..];
+            .chain(buckets.iter().map(|&b| (2, b)))
+            .collect();
+        let mut pooled: Vec<(Vec<Row>, usize, usize)> = vec![(Vec::new(), 0, 0); runs.len()];
+        for _ in 0..rounds {
+            for (i, &(world, overlap)) in runs.iter().enumerate() {
+                let (rows, params, n_buckets) = run_group(name, world, warmup + timed, overlap);
+                pooled[i]
+                    .0
+                    .extend_from_slice(&rows[(warmup as usize).min(rows.len())..]);
+                pooled[i].1 = params;
+                pooled[i].2 = n_buckets;
+            }
+        }
+        for (&(world, overlap), (rows, params, n_buckets)) in runs.iter().zip(&pooled) {
             let step = median(rows.iter().map(|r| r.elapsed).collect());
             let frac = median(rows.iter().map(|r| r.comm / r.elapsed.max(1e-12)).collect());
             let exposed = median(

@@ -396,7 +396,7 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
                     progress: true,
                 },
             )?;
-            print_status(&[status.clone()]);
+            print_status(std::slice::from_ref(&status));
             let job = crate::spec::Job::load(&spec)?;
             match (
                 &status.last_checkpoint,

@@ -80,6 +80,62 @@ impl TreeAccumulator {
         Ok(())
     }
 
+    /// Writes into `out` the total over `range` of the pushed leaves and one more, final leaf
+    /// whose values on `range` are `last`: the bits [`push`](Self::push) of that leaf whole and
+    /// [`finish_into`](Self::finish_into) give (the push merges equal subtrees left + right, the finish folds
+    /// the rest right to left; every addition is per element). The tree is left as it was.
+    pub fn finish_range(
+        &self,
+        range: std::ops::Range<usize>,
+        last: &[f32],
+        out: &mut [f32],
+    ) -> Result<(), CollectiveError> {
+        if range.end > self.len || range.start > range.end {
+            return Err(CollectiveError::Length {
+                what: "tree range end",
+                index: self.leaves,
+                expected: self.len,
+                got: range.end,
+            });
+        }
+        for (what, got) in [
+            ("last leaf range", last.len()),
+            ("tree range output", out.len()),
+        ] {
+            if got != range.len() {
+                return Err(CollectiveError::Length {
+                    what,
+                    index: self.leaves,
+                    expected: range.len(),
+                    got,
+                });
+            }
+        }
+        out.copy_from_slice(last);
+        // The push of the last leaf: merge with the rightmost subtrees of equal size.
+        let mut count = 1usize;
+        let mut top = self.stack.len();
+        while top > 0 && self.stack[top - 1].0 == count {
+            // left + right; addition commutes, so `+=` gives the same bits.
+            add_assign(out, &self.stack[top - 1].1[range.clone()]);
+            count *= 2;
+            top -= 1;
+        }
+        // The finish: fold the remaining subtrees right to left (left + right).
+        for (_, left) in self.stack[..top].iter().rev() {
+            add_assign(out, &left[range.clone()]);
+        }
+        Ok(())
+    }
+
+    /// Forgets the pushed leaves (their buffers are kept for the next step).
+    pub fn reset(&mut self) {
+        while let Some((_, b)) = self.stack.pop() {
+            self.spare.push(b);
+        }
+        self.leaves = 0;
+    }
+
     /// Writes the total of all pushed leaves into `out` and resets for the next step.
     pub fn finish_into(&mut self, out: &mut [f32]) -> Result<(), CollectiveError> {
         if out.len() != self.len {

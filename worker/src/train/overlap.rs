@@ -6,10 +6,10 @@
 //! global batch):
 //! - Buckets are fixed, contiguous ranges of the flat parameter buffer, `bucket_len` elements
 //!   each (the last may be shorter).
-//! - The micro-batches before the last are pushed into [`LeafTree`], the same fixed tree
+//! - The micro-batches before the last are pushed into [`TreeAccumulator`], the same fixed tree
 //!   ([`crate::collective::tree`]) `RankStep` uses. On the last one the model's ready hook
 //!   ([`Vla::loss_and_grad_with_values`]) hands over each parameter's final gradient; the
-//!   rank's subtree for that range is finished there ([`LeafTree::finish_range`]: the same
+//!   rank's subtree for that range is finished there ([`TreeAccumulator::finish_range`]: the same
 //!   additions, on the same elements, in the same order as [`TreeAccumulator`]'s push and
 //!   finish), so no element's bits change.
 //! - A bucket whose every element is final is copied into a message and queued on the
@@ -37,7 +37,6 @@
 //! This module must not decide membership or retry a failed collective: the first error ends
 //! the step, and the thread refuses every later step ([`CommThread::is_broken`]).
 //!
-//! [`TreeAccumulator`]: crate::collective::tree::TreeAccumulator
 
 use std::ops::Range;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -52,7 +51,7 @@ use joyra_model::optim::AdamW;
 use joyra_model::vla::Vla;
 use joyra_sampler::MixtureSampler;
 
-use crate::collective::tree::add_assign;
+use crate::collective::tree::TreeAccumulator;
 use crate::collective::{Collective, CollectiveError, CommStats};
 use crate::rank::{micro_noise_seed, ExampleSource, StepOutcome};
 use crate::train::TrainError;
@@ -75,119 +74,6 @@ fn thread_error(op: String, detail: impl Into<String>) -> CollectiveError {
         transport: "communication thread",
         op,
         detail: detail.into(),
-    }
-}
-
-/// The fixed tree of one rank's micro-batch gradients ([`crate::collective::tree`]'s rule),
-/// whose last leaf can be finished range by range while backward still produces it.
-#[derive(Debug)]
-pub struct LeafTree {
-    len: usize,
-    /// (number of leaves, partial sum) from the leftmost subtree to the rightmost.
-    stack: Vec<(usize, Vec<f32>)>,
-    /// Retired buffers reused for later leaves.
-    spare: Vec<Vec<f32>>,
-    leaves: usize,
-}
-
-impl LeafTree {
-    /// An empty tree for leaves of `len` elements.
-    pub fn new(len: usize) -> Self {
-        Self {
-            len,
-            stack: Vec::new(),
-            spare: Vec::new(),
-            leaves: 0,
-        }
-    }
-
-    /// The number of whole leaves pushed since the last [`reset`](Self::reset).
-    pub fn leaves(&self) -> usize {
-        self.leaves
-    }
-
-    /// Adds the next whole leaf, exactly as `TreeAccumulator::push` does.
-    pub fn push(&mut self, leaf: &[f32]) -> Result<(), CollectiveError> {
-        if leaf.len() != self.len {
-            return Err(CollectiveError::Length {
-                what: "tree leaf",
-                index: self.leaves,
-                expected: self.len,
-                got: leaf.len(),
-            });
-        }
-        let mut buf = self.spare.pop().unwrap_or_default();
-        buf.clear();
-        buf.extend_from_slice(leaf);
-        self.leaves += 1;
-        let mut node = (1usize, buf);
-        while let Some((count, _)) = self.stack.last() {
-            if *count != node.0 {
-                break;
-            }
-            let (count, mut left) = self.stack.pop().expect("the loop saw a last element");
-            add_assign(&mut left, &node.1);
-            self.spare.push(node.1);
-            node = (count * 2, left);
-        }
-        self.stack.push(node);
-        Ok(())
-    }
-
-    /// Writes into `out` the total over `range` of the pushed leaves and one more, final leaf
-    /// whose values on `range` are `last`: the bits `TreeAccumulator` gives after pushing that
-    /// leaf whole and finishing (the push merges equal subtrees left + right, the finish folds
-    /// the rest right to left; every addition is per element). The tree is left as it was.
-    pub fn finish_range(
-        &self,
-        range: Range<usize>,
-        last: &[f32],
-        out: &mut [f32],
-    ) -> Result<(), CollectiveError> {
-        if range.end > self.len || range.start > range.end {
-            return Err(CollectiveError::Length {
-                what: "tree range end",
-                index: self.leaves,
-                expected: self.len,
-                got: range.end,
-            });
-        }
-        for (what, got) in [
-            ("last leaf range", last.len()),
-            ("tree range output", out.len()),
-        ] {
-            if got != range.len() {
-                return Err(CollectiveError::Length {
-                    what,
-                    index: self.leaves,
-                    expected: range.len(),
-                    got,
-                });
-            }
-        }
-        out.copy_from_slice(last);
-        // The push of the last leaf: merge with the rightmost subtrees of equal size.
-        let mut count = 1usize;
-        let mut top = self.stack.len();
-        while top > 0 && self.stack[top - 1].0 == count {
-            // left + right; addition commutes, so `+=` gives the same bits.
-            add_assign(out, &self.stack[top - 1].1[range.clone()]);
-            count *= 2;
-            top -= 1;
-        }
-        // The finish: fold the remaining subtrees right to left (left + right).
-        for (_, left) in self.stack[..top].iter().rev() {
-            add_assign(out, &left[range.clone()]);
-        }
-        Ok(())
-    }
-
-    /// Forgets the pushed leaves (their buffers are kept for the next step).
-    pub fn reset(&mut self) {
-        while let Some((_, b)) = self.stack.pop() {
-            self.spare.push(b);
-        }
-        self.leaves = 0;
     }
 }
 
@@ -480,7 +366,7 @@ pub struct OverlapOutcome {
 pub struct OverlapStep {
     grad: Vec<f32>,
     micro_grad: Vec<f32>,
-    tree: LeafTree,
+    tree: TreeAccumulator,
     buckets: Buckets,
     remaining: Vec<usize>,
     pool: Vec<Vec<f32>>,
@@ -494,7 +380,7 @@ impl OverlapStep {
         Self {
             grad: vec![0.0; n_params],
             micro_grad: vec![0.0; n_params],
-            tree: LeafTree::new(n_params),
+            tree: TreeAccumulator::new(n_params),
             buckets,
             remaining: vec![0; buckets.count()],
             pool: Vec::new(),
@@ -806,7 +692,7 @@ mod tests {
             }
             let mut want = vec![0.0; len];
             acc.finish_into(&mut want).expect("leaves");
-            let mut tree = LeafTree::new(len);
+            let mut tree = TreeAccumulator::new(len);
             for d in &data[..data.len() - 1] {
                 tree.push(d).expect("length");
             }
@@ -830,7 +716,7 @@ mod tests {
 
     #[test]
     fn bad_ranges_are_errors_not_panics() {
-        let tree = LeafTree::new(10);
+        let tree = TreeAccumulator::new(10);
         let mut out = [0.0; 4];
         assert!(tree.finish_range(8..12, &[0.0; 4], &mut out).is_err());
         assert!(tree.finish_range(0..4, &[0.0; 3], &mut out).is_err());

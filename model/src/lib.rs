@@ -14,7 +14,9 @@
 //!   `loss_and_grad(&examples, &stage, noise_seed, &mut grads) -> Result<LossReport, _>`
 //!   OVERWRITES the flat `grads` (same layout as the parameters) with d loss / d params;
 //!   `loss_and_grad_with_hook(…, &mut |range| …)` also reports each parameter's gradient range
-//!   as soon as it is final during backward (bucketed all-reduce overlap); `loss(…)` is the
+//!   as soon as it is final during backward, and `loss_and_grad_with_values(…, &mut |range,
+//!   values| …)` hands over those final values too (the worker's bucketed all-reduce overlapped
+//!   with backward reduces them while backward goes on); `loss(…)` is the
 //!   forward only; `infer(&example, max_subtask_tokens, eos, noise_seed) -> Inference
 //!   { subtask_tokens, actions }` generates the subtask greedily from the KV-cached prefix, then
 //!   the `horizon × ACTION_DIM` chunk by `flow_steps` Euler steps from noise (τ = 0) to data.

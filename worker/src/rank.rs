@@ -133,15 +133,7 @@ impl RankStep {
             let seed = micro_noise_seed(job_seed, stage, step, m);
             let report: LossReport = vla.loss_and_grad(&batch, loss, seed, &mut self.micro_grad)?;
             self.acc.push(&self.micro_grad)?;
-            sums[0] += report.total;
-            if let Some(nll) = report.nll {
-                sums[1] += nll;
-                sums[2] += 1.0;
-            }
-            if let Some(flow) = report.flow {
-                sums[3] += flow;
-                sums[4] += 1.0;
-            }
+            add_report(&mut sums, &report);
         }
         self.acc.finish_into(&mut self.grad)?;
         coll.set_step(step);
@@ -149,18 +141,7 @@ impl RankStep {
             coll.all_reduce_sum_bucketed_cancellable(&mut self.grad, bucket_len, deadline, stop)?;
         let small = coll.all_reduce_sum_cancellable(&mut sums, deadline, stop)?;
         comm.merge(&small);
-        let count = micro_total as f32;
-        for g in self.grad.iter_mut() {
-            *g /= count;
-        }
-        let optim_stats = optim.step(vla.params_mut().flat_mut(), &self.grad)?;
-        let mut losses = vec![("total", sums[0] as f64 / micro_total as f64)];
-        if sums[2] > 0.0 {
-            losses.push(("nll", (sums[1] / sums[2]) as f64));
-        }
-        if sums[4] > 0.0 {
-            losses.push(("flow", (sums[3] / sums[4]) as f64));
-        }
+        let (losses, optim_stats) = apply_reduced(vla, optim, &mut self.grad, &sums, micro_total)?;
         Ok(StepOutcome {
             losses,
             optim: optim_stats,
@@ -168,4 +149,45 @@ impl RankStep {
             elapsed: start.elapsed(),
         })
     }
+}
+
+/// Each loss term's global mean, by name (`total`, `nll`, `flow`).
+pub(crate) type LossTerms = Vec<(&'static str, f64)>;
+
+/// Adds one micro-batch's [`LossReport`] to a rank's loss sums: total, nll, count(nll), flow,
+/// count(flow) (the five values reduced beside the gradient).
+pub(crate) fn add_report(sums: &mut [f32; 5], report: &LossReport) {
+    sums[0] += report.total;
+    if let Some(nll) = report.nll {
+        sums[1] += nll;
+        sums[2] += 1.0;
+    }
+    if let Some(flow) = report.flow {
+        sums[3] += flow;
+        sums[4] += 1.0;
+    }
+}
+
+/// The end of a step once gradient and loss sums are reduced over the group: divide the
+/// gradient by the global micro-batch count, AdamW, and each loss term's global mean.
+pub(crate) fn apply_reduced(
+    vla: &mut Vla,
+    optim: &mut AdamW,
+    grad: &mut [f32],
+    sums: &[f32; 5],
+    micro_total: usize,
+) -> Result<(LossTerms, StepStats), TrainError> {
+    let count = micro_total as f32;
+    for g in grad.iter_mut() {
+        *g /= count;
+    }
+    let optim_stats = optim.step(vla.params_mut().flat_mut(), grad)?;
+    let mut losses = vec![("total", sums[0] as f64 / micro_total as f64)];
+    if sums[2] > 0.0 {
+        losses.push(("nll", (sums[1] / sums[2]) as f64));
+    }
+    if sums[4] > 0.0 {
+        losses.push(("flow", (sums[3] / sums[4]) as f64));
+    }
+    Ok((losses, optim_stats))
 }

@@ -53,7 +53,7 @@ use joyra_sampler::MixtureSampler;
 
 use crate::collective::tree::TreeAccumulator;
 use crate::collective::{Collective, CollectiveError, CommStats};
-use crate::rank::{micro_noise_seed, ExampleSource, StepOutcome};
+use crate::rank::{add_report, apply_reduced, micro_noise_seed, ExampleSource, StepOutcome};
 use crate::train::TrainError;
 
 /// The default bucket: 4 MB of `f32` gradients.
@@ -586,15 +586,7 @@ impl OverlapStep {
                 r
             };
             observe(StepEvent::BackwardDone { micro: m, last });
-            sums[0] += report.total;
-            if let Some(nll) = report.nll {
-                sums[1] += nll;
-                sums[2] += 1.0;
-            }
-            if let Some(flow) = report.flow {
-                sums[3] += flow;
-                sums[4] += 1.0;
-            }
+            add_report(&mut sums, &report);
         }
         // Bucket 0 (the last of the order) goes now, with the five loss sums appended: the
         // tree is per element, so neither its gradient nor the sums change bits.
@@ -650,18 +642,7 @@ impl OverlapStep {
             self.pool.push(done.data);
         }
         exposed += wait.elapsed();
-        let count = micro_total as f32;
-        for g in self.grad.iter_mut() {
-            *g /= count;
-        }
-        let optim_stats = optim.step(vla.params_mut().flat_mut(), &self.grad)?;
-        let mut losses = vec![("total", sums[0] as f64 / micro_total as f64)];
-        if sums[2] > 0.0 {
-            losses.push(("nll", (sums[1] / sums[2]) as f64));
-        }
-        if sums[4] > 0.0 {
-            losses.push(("flow", (sums[3] / sums[4]) as f64));
-        }
+        let (losses, optim_stats) = apply_reduced(vla, optim, &mut self.grad, &sums, micro_total)?;
         Ok(OverlapOutcome {
             step: StepOutcome {
                 losses,

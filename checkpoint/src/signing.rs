@@ -53,6 +53,18 @@ pub fn key_id(key: &VerifyingKey) -> String {
     hex::encode(&d[..8])
 }
 
+/// The key pair in `dir` (`joyra-signing.key` / `.pub`), generated there first if `dir` holds
+/// no secret key yet: what a local job or the quickstart signs its policies with.
+pub fn load_or_generate_keypair(dir: &Path) -> Result<(SigningKey, VerifyingKey)> {
+    if !dir.join(SECRET_KEY_FILE).exists() {
+        generate_keypair(dir)?;
+    }
+    Ok((
+        load_signing_key(&dir.join(SECRET_KEY_FILE))?,
+        load_verifying_key(&dir.join(PUBLIC_KEY_FILE))?,
+    ))
+}
+
 /// Generates an ed25519 key pair into `dir` (created if needed): the secret key with mode
 /// 0600, the public key world-readable. Refuses to overwrite existing keys.
 pub fn generate_keypair(dir: &Path) -> Result<GeneratedKeys> {

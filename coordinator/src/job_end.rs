@@ -10,7 +10,7 @@
 use std::path::{Path, PathBuf};
 
 use joyra_checkpoint::signing::{
-    generate_keypair, load_signing_key, load_verifying_key, PUBLIC_KEY_FILE, SECRET_KEY_FILE,
+    load_or_generate_keypair, load_signing_key, load_verifying_key, PUBLIC_KEY_FILE,
 };
 use joyra_deploy::eval::{self, report, EvalOptions};
 use joyra_deploy::promote::{evaluate_and_promote, Gate};
@@ -72,17 +72,10 @@ fn keys(
     job: &Job,
     opts: &JobEndOptions,
 ) -> Result<(ed25519_dalek::SigningKey, ed25519_dalek::VerifyingKey), JobEndError> {
-    let secret = match &opts.signing_key {
-        Some(p) => p.clone(),
-        None => {
-            let dir = job.run_dir.join("keys");
-            if !dir.join(SECRET_KEY_FILE).exists() {
-                generate_keypair(&dir).map_err(fail("keys"))?;
-            }
-            dir.join(SECRET_KEY_FILE)
-        }
+    let Some(secret) = &opts.signing_key else {
+        return load_or_generate_keypair(&job.run_dir.join("keys")).map_err(fail("keys"));
     };
-    let sk = load_signing_key(&secret).map_err(fail("keys"))?;
+    let sk = load_signing_key(secret).map_err(fail("keys"))?;
     let public = secret.with_file_name(PUBLIC_KEY_FILE);
     let pk = if public.exists() {
         load_verifying_key(&public).map_err(fail("keys"))?

@@ -190,16 +190,7 @@ step_timeout_ms = 60000
 fn keys(
     dir: &Path,
 ) -> Result<(ed25519_dalek::SigningKey, ed25519_dalek::VerifyingKey), QuickstartError> {
-    use joyra_checkpoint::signing::{
-        generate_keypair, load_signing_key, load_verifying_key, PUBLIC_KEY_FILE, SECRET_KEY_FILE,
-    };
-    if !dir.join(SECRET_KEY_FILE).exists() {
-        generate_keypair(dir).map_err(step("generate keys"))?;
-    }
-    Ok((
-        load_signing_key(&dir.join(SECRET_KEY_FILE)).map_err(step("load keys"))?,
-        load_verifying_key(&dir.join(PUBLIC_KEY_FILE)).map_err(step("load keys"))?,
-    ))
+    joyra_checkpoint::signing::load_or_generate_keypair(dir).map_err(step("load keys"))
 }
 
 /// Runs the quickstart. `train` gets the job spec's path and returns the final checkpoint's

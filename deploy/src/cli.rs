@@ -115,9 +115,17 @@ pub struct GenerateArgs {
     /// Also render the wrist cameras (sim and real).
     #[arg(long)]
     pub wrist_cameras: bool,
+    /// Comma-separated embodiments of the sim source (g1_gripper, g1_dexterous,
+    /// single_arm_gripper), or `all`.
+    #[arg(long, default_value = "all")]
+    pub embodiments: String,
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,
+}
+
+fn is_sim_embodiment(e: Embodiment) -> bool {
+    crate::datagen::sim::EMBODIMENTS.contains(&e)
 }
 
 fn parse_embodiment(name: &str) -> Result<Embodiment, DatagenError> {
@@ -274,6 +282,30 @@ pub fn generate_options(args: &GenerateArgs) -> Result<GenerateOptions, DatagenE
     opts.settings = settings;
     opts.image_size = args.size;
     opts.wrist_cameras = args.wrist_cameras;
+    if args.embodiments.trim() != "all" {
+        if source != Source::Sim {
+            return Err(DatagenError::BadOption {
+                option: "--embodiments",
+                reason: format!(
+                    "only the sim source has a choice of embodiments, not {}",
+                    source.name()
+                ),
+            });
+        }
+        opts.embodiments = args
+            .embodiments
+            .split(',')
+            .map(str::trim)
+            .filter(|e| !e.is_empty())
+            .map(parse_embodiment)
+            .collect::<Result<_, _>>()?;
+        if let Some(e) = opts.embodiments.iter().find(|e| !is_sim_embodiment(**e)) {
+            return Err(DatagenError::BadOption {
+                option: "--embodiments",
+                reason: format!("{} is not an embodiment of the sim source", e.name()),
+            });
+        }
+    }
     opts.progress = !args.quiet;
     Ok(opts)
 }

@@ -4,15 +4,16 @@
 //! QP IK through `Env::step`), must still solve every task. If this fails, no amount of
 //! training can succeed, so it guards the data ↔ evaluation contract: the recorded state is
 //! what the evaluation env reports at the same tick, and the recorded actions, after the
-//! normalisation round trip, drive the robot to success.
+//! normalisation round trip, drive the robot to success. Both action forms are checked: absolute,
+//! and relative arm poses (offsets from the frame's state, what training prepares).
 
 use joyra_deploy::datagen::{self, GenerateOptions, Setting};
 use joyra_deploy::sim::env::{Env, EnvConfig};
 use joyra_deploy::sim::tasks::Task;
 use joyra_model::action_space::{Embodiment, ACTION_DIM};
-use joyra_model::normalize::{Quantity, NORM_BOUND};
+use joyra_model::normalize::NORM_BOUND;
 use joyra_sampler::episode::Source;
-use joyra_sampler::index::{compute_stats, DatasetIndex};
+use joyra_sampler::index::{compute_stats, compute_stats_with, DatasetIndex};
 use joyra_sampler::mcap_io::EpisodeFile;
 
 const SIZE: u32 = 16;
@@ -32,9 +33,19 @@ fn recorded_actions_through_the_normalisation_round_trip_solve_every_task() {
         datagen::generate(&o).expect("generate");
     }
     let index = DatasetIndex::build(dir.path(), false).expect("index");
-    let stats = compute_stats(&index).expect("stats");
+    let absolute = compute_stats(&index).expect("stats");
+    let relative = compute_stats_with(&index, Some(16)).expect("relative stats");
+    assert!(!absolute.relative_actions && relative.relative_actions);
     let mut replayed = 0;
-    for task in Task::ALL {
+    for (stats, task) in [&absolute, &relative]
+        .into_iter()
+        .flat_map(|s| Task::ALL.into_iter().map(move |t| (s, t)))
+    {
+        let form = if stats.relative_actions {
+            "relative"
+        } else {
+            "absolute"
+        };
         let path = datagen::file_path(dir.path(), Source::Sim, task.name(), Setting::Easy);
         let file = EpisodeFile::open(&path).expect("open");
         for ep in file.read_all().expect("read") {
@@ -58,12 +69,12 @@ fn recorded_actions_through_the_normalisation_round_trip_solve_every_task() {
                 }
                 let mut a = frame.action.clone();
                 stats
-                    .normalize(Embodiment::G1Gripper, Quantity::Action, &mut a)
-                    .expect("normalise");
+                    .encode_actions(Embodiment::G1Gripper, &obs.state, &mut a)
+                    .expect("encode");
                 assert!(a.iter().all(|v| (-NORM_BOUND..=NORM_BOUND).contains(v)));
                 stats
-                    .denormalize(Embodiment::G1Gripper, Quantity::Action, &mut a)
-                    .expect("denormalise");
+                    .decode_actions(Embodiment::G1Gripper, &obs.state, &mut a)
+                    .expect("decode");
                 let mut act = [0.0f32; ACTION_DIM];
                 act.copy_from_slice(&a);
                 if env.step(&act).expect("step").done {
@@ -72,12 +83,12 @@ fn recorded_actions_through_the_normalisation_round_trip_solve_every_task() {
             }
             assert!(
                 env.success(),
-                "{task} seed {}: the recorded demo after the normalisation round trip fails: {:?}",
+                "{task} seed {} ({form}): the recorded demo after the normalisation round trip fails: {:?}",
                 ep.meta.seed,
                 env.rubric()
             );
             replayed += 1;
         }
     }
-    assert_eq!(replayed, Task::ALL.len() * EPISODES);
+    assert_eq!(replayed, 2 * Task::ALL.len() * EPISODES);
 }

@@ -239,6 +239,7 @@ fn gen_args(source: &str, tasks: &str, setting: &str, out: &Path) -> GenerateArg
         setting: setting.into(),
         size: SIZE,
         wrist_cameras: false,
+        embodiments: "all".into(),
         quiet: true,
     }
 }
@@ -269,6 +270,23 @@ fn bad_input_is_a_clear_error() {
         ),
         "{e}"
     );
+    let mut a = gen_args("real", "cup", "easy", dir.path());
+    a.embodiments = "g1_gripper".into();
+    let e = generate_options(&a).unwrap_err();
+    assert!(
+        e.to_string().contains("--embodiments") && e.to_string().contains("real"),
+        "{e}"
+    );
+    let mut a = gen_args("sim", "cup", "easy", dir.path());
+    a.embodiments = "g1_gripper,human_hand".into();
+    let e = generate_options(&a).unwrap_err();
+    assert!(e.to_string().contains("human_hand"), "{e}");
+    a.embodiments = "g1_gripper,tentacle".into();
+    let e = generate_options(&a).unwrap_err();
+    assert!(e.to_string().contains("tentacle"), "{e}");
+    a.embodiments = "g1_gripper".into();
+    let only = generate_options(&a).expect("options");
+    assert_eq!(only.embodiments, vec![Embodiment::G1Gripper]);
     let mut a = gen_args("sim", "cup", "easy", dir.path());
     a.episodes = 0;
     let e = datagen::generate(&generate_options(&a).expect("options")).unwrap_err();

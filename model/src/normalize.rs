@@ -18,6 +18,14 @@
 //!   moves) normalise to 0 and denormalise to the constant `mean`.
 //! - **Unrealised dimensions** (not in the embodiment's mask) are 0 both ways, whatever the
 //!   input holds.
+//! - **Relative arm poses** (when [`NormStats::relative_actions`] is set): the action chunk's
+//!   end-effector pose dimensions ([`RELATIVE_DIMS`]) are stored as the offset from the
+//!   frame's *raw* state, `a_{t+k} − s_t`, before normalisation, and their statistics are those
+//!   of the offsets (openpi's `DeltaActions`; grippers and hands stay absolute). A chunk then
+//!   says "where to go from here", which the model learns far sooner than where the arm ends
+//!   up in the camera frame: a 1 cm error is a larger share of an offset's range than of the
+//!   workspace's. [`NormStats::encode_actions`] and [`NormStats::decode_actions`] are the two
+//!   directions; training and the runtime both call them, so they cannot disagree.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -27,6 +35,10 @@ use serde::{Deserialize, Serialize};
 
 /// Normalised values are bounded to `[−NORM_BOUND, NORM_BOUND]` (the quantiles map to ±1).
 pub const NORM_BOUND: f32 = 4.0;
+
+/// The unified dimensions held relative to the state when [`NormStats::relative_actions`] is
+/// set: both end-effector poses (xyz and axis-angle).
+pub const RELATIVE_DIMS: std::ops::Range<usize> = 0..12;
 
 /// A quantile range at or below this is treated as a constant dimension.
 pub const DEGENERATE_RANGE: f32 = 1e-6;
@@ -186,6 +198,28 @@ pub enum NormError {
     },
 }
 
+/// `chunk[k][d] += sign · state[d]` for every row `k` and `d` in [`RELATIVE_DIMS`].
+fn shift_relative(state: &[f32], chunk: &mut [f32], sign: f32) -> Result<(), NormError> {
+    if state.len() != ACTION_DIM {
+        return Err(NormError::ValuesLength {
+            quantity: "state",
+            got: state.len(),
+        });
+    }
+    if !chunk.len().is_multiple_of(ACTION_DIM) {
+        return Err(NormError::ValuesLength {
+            quantity: "action",
+            got: chunk.len(),
+        });
+    }
+    for row in chunk.chunks_exact_mut(ACTION_DIM) {
+        for d in RELATIVE_DIMS {
+            row[d] += sign * state[d];
+        }
+    }
+    Ok(())
+}
+
 /// Normalisation statistics of every embodiment in a data set, keyed by embodiment. The JSON
 /// form is `{"version": 1, "embodiments": {"g1_gripper": {"state": [{"q01":…,"q99":…,
 /// "mean":…,"std":…}, …32], "action": [...]}, …}}`.
@@ -195,6 +229,10 @@ pub struct NormStats {
     pub version: u32,
     /// Per-embodiment statistics.
     pub embodiments: BTreeMap<Embodiment, EmbodimentStats>,
+    /// Whether action chunks hold [`RELATIVE_DIMS`] as offsets from the frame's state (see
+    /// the module doc). Absent in older files: absolute.
+    #[serde(default)]
+    pub relative_actions: bool,
 }
 
 impl NormStats {
@@ -203,6 +241,7 @@ impl NormStats {
         NormStats {
             version: 1,
             embodiments: BTreeMap::new(),
+            relative_actions: false,
         }
     }
 
@@ -312,6 +351,45 @@ impl NormStats {
         self.apply(embodiment, quantity, values, DimStats::denormalize)
     }
 
+    /// A raw action chunk (`H × ACTION_DIM`, robot units) as the model learns it: the
+    /// [`RELATIVE_DIMS`] made offsets from `raw_state` (the frame's state, not normalised) when
+    /// [`NormStats::relative_actions`] is set, then normalised.
+    pub fn encode_actions(
+        &self,
+        embodiment: Embodiment,
+        raw_state: &[f32],
+        chunk: &mut [f32],
+    ) -> Result<(), NormError> {
+        if self.relative_actions {
+            shift_relative(raw_state, chunk, -1.0)?;
+        }
+        self.normalize(embodiment, Quantity::Action, chunk)
+    }
+
+    /// Inverse of [`NormStats::encode_actions`]: the model's chunk back in robot units, the
+    /// relative dimensions added to `raw_state` again.
+    pub fn decode_actions(
+        &self,
+        embodiment: Embodiment,
+        raw_state: &[f32],
+        chunk: &mut [f32],
+    ) -> Result<(), NormError> {
+        self.denormalize(embodiment, Quantity::Action, chunk)?;
+        if self.relative_actions {
+            let mask = embodiment.mask();
+            shift_relative(raw_state, chunk, 1.0)?;
+            // Unrealised dimensions stay exactly 0, as `denormalize` left them.
+            for row in chunk.chunks_exact_mut(ACTION_DIM) {
+                for d in RELATIVE_DIMS {
+                    if !mask[d] {
+                        row[d] = 0.0;
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// The JSON form (pretty-printed).
     pub fn to_json(&self) -> Result<String, NormError> {
         serde_json::to_string_pretty(self).map_err(|source| NormError::Json { path: None, source })
@@ -346,5 +424,80 @@ impl NormStats {
         })?;
         stats.validate()?;
         Ok(stats)
+    }
+}
+
+#[cfg(test)]
+mod relative_tests {
+    use super::*;
+
+    fn stats(relative: bool) -> NormStats {
+        let mut s = NormStats::new();
+        s.relative_actions = relative;
+        let dim = DimStats {
+            q01: -0.5,
+            q99: 1.5,
+            mean: 0.5,
+            std: 0.4,
+        };
+        s.insert(
+            Embodiment::G1Gripper,
+            EmbodimentStats {
+                state: vec![dim; ACTION_DIM],
+                action: vec![dim; ACTION_DIM],
+            },
+        );
+        s
+    }
+
+    #[test]
+    fn relative_chunks_are_offsets_from_the_raw_state_and_decode_back() {
+        let emb = Embodiment::G1Gripper;
+        let mask = emb.mask();
+        let state: Vec<f32> = (0..ACTION_DIM).map(|d| 0.1 * d as f32 - 0.7).collect();
+        let raw: Vec<f32> = (0..2 * ACTION_DIM)
+            .map(|i| 0.05 * (i % 13) as f32 + state[i % ACTION_DIM])
+            .collect();
+        let (abs, rel) = (stats(false), stats(true));
+        let (mut a, mut r) = (raw.clone(), raw.clone());
+        abs.encode_actions(emb, &state, &mut a).expect("absolute");
+        rel.encode_actions(emb, &state, &mut r).expect("relative");
+        for (i, (&x, &y)) in a.iter().zip(&r).enumerate() {
+            let d = i % ACTION_DIM;
+            if !mask[d] {
+                assert_eq!((x, y), (0.0, 0.0), "unrealised dim {d}");
+            } else if RELATIVE_DIMS.contains(&d) {
+                // The relative form normalises raw − state: 0.05·(i mod 13).
+                let want = DimStats {
+                    q01: -0.5,
+                    q99: 1.5,
+                    mean: 0.5,
+                    std: 0.4,
+                }
+                .normalize(raw[i] - state[d]);
+                assert!((y - want).abs() < 1e-6, "dim {d}: {y} vs {want}");
+            } else {
+                assert_eq!(x, y, "gripper/hand dim {d} stays absolute");
+            }
+        }
+        rel.decode_actions(emb, &state, &mut r).expect("decode");
+        for (i, (&x, &y)) in raw.iter().zip(&r).enumerate() {
+            let d = i % ACTION_DIM;
+            let want = if mask[d] { x } else { 0.0 };
+            assert!((y - want).abs() < 1e-5, "element {i}: {y} vs {want}");
+        }
+        let e = rel.encode_actions(emb, &state[..3], &mut r).unwrap_err();
+        assert!(e.to_string().contains("state"), "{e}");
+    }
+
+    #[test]
+    fn older_stats_files_without_the_flag_are_absolute() {
+        let json = stats(false).to_json().expect("json");
+        let stripped = json.replace("\"relative_actions\": false", "\"_\": 0");
+        assert!(
+            !NormStats::from_json(&stripped)
+                .expect("parse")
+                .relative_actions
+        );
     }
 }

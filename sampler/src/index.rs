@@ -466,8 +466,24 @@ pub fn quantile(sorted: &[f32], q: f64) -> f32 {
 }
 
 /// Per-embodiment, per-dimension q01/q99/mean/std of state and action over every non-web
-/// episode of the index, in one pass.
+/// episode of the index, in one pass; actions absolute.
 pub fn compute_stats(index: &DatasetIndex) -> Result<NormStats, IndexError> {
+    compute_stats_with(index, None)
+}
+
+/// Every frame `t` with this stride contributes its whole chunk's offsets to the relative
+/// statistics (one in four keeps the value buffers at the size of the absolute pass's ×4).
+const RELATIVE_FRAME_STRIDE: usize = 4;
+
+/// As [`compute_stats`]; with `relative_horizon = Some(H)` the statistics are those of
+/// [`NormStats::relative_actions`] chunks: on the arm-pose dimensions
+/// ([`joyra_model::normalize::RELATIVE_DIMS`]) the offsets `a_{t+k} − s_t` for `k < H` (every
+/// [`RELATIVE_FRAME_STRIDE`]th frame `t`), the other action dimensions as they are.
+pub fn compute_stats_with(
+    index: &DatasetIndex,
+    relative_horizon: Option<usize>,
+) -> Result<NormStats, IndexError> {
+    let relative = joyra_model::normalize::RELATIVE_DIMS;
     let mut acc: BTreeMap<Embodiment, (Vec<DimAcc>, Vec<DimAcc>)> = BTreeMap::new();
     let total: u64 = index.files.iter().map(|f| f.size).sum();
     let bar = indicatif::ProgressBar::new(total);
@@ -499,9 +515,30 @@ pub fn compute_stats(index: &DatasetIndex) -> Result<NormStats, IndexError> {
                     state_acc[d].push(row[d]);
                 }
             }
-            for row in low.action.chunks_exact(ACTION_DIM) {
-                for d in (0..ACTION_DIM).filter(|&d| mask[d]) {
-                    action_acc[d].push(row[d]);
+            match relative_horizon {
+                None => {
+                    for row in low.action.chunks_exact(ACTION_DIM) {
+                        for d in (0..ACTION_DIM).filter(|&d| mask[d]) {
+                            action_acc[d].push(row[d]);
+                        }
+                    }
+                }
+                Some(h) => {
+                    let rows: Vec<&[f32]> = low.action.chunks_exact(ACTION_DIM).collect();
+                    let states: Vec<&[f32]> = low.state.chunks_exact(ACTION_DIM).collect();
+                    for (t, row) in rows.iter().enumerate() {
+                        for d in (0..ACTION_DIM).filter(|&d| mask[d] && !relative.contains(&d)) {
+                            action_acc[d].push(row[d]);
+                        }
+                        if !t.is_multiple_of(RELATIVE_FRAME_STRIDE) || t >= states.len() {
+                            continue;
+                        }
+                        for later in rows.iter().skip(t).take(h) {
+                            for d in relative.clone().filter(|&d| mask[d]) {
+                                action_acc[d].push(later[d] - states[t][d]);
+                            }
+                        }
+                    }
                 }
             }
         }
@@ -512,6 +549,7 @@ pub fn compute_stats(index: &DatasetIndex) -> Result<NormStats, IndexError> {
         return Err(IndexError::NoData(index.root.clone()));
     }
     let mut stats = NormStats::new();
+    stats.relative_actions = relative_horizon.is_some();
     for (emb, (s, a)) in acc {
         stats.insert(
             emb,

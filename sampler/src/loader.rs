@@ -237,7 +237,8 @@ impl SampleReader {
             step,
             what: e.to_string(),
         };
-        let mut state = low.state[t * VECTOR_LEN..(t + 1) * VECTOR_LEN].to_vec();
+        let raw_state = &low.state[t * VECTOR_LEN..(t + 1) * VECTOR_LEN];
+        let mut state = raw_state.to_vec();
         let (mut actions, mut action_mask) = (Vec::new(), Vec::new());
         if source != Source::Web {
             self.stats
@@ -263,7 +264,7 @@ impl SampleReader {
                 }
             }
             self.stats
-                .normalize(emb, Quantity::Action, &mut actions)
+                .encode_actions(emb, raw_state, &mut actions)
                 .map_err(norm)?;
             // Padded rows stay exactly zero (normalisation of 0 may not be 0).
             for k in 0..h {

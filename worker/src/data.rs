@@ -20,13 +20,13 @@ use std::sync::{Arc, Mutex};
 use joyra_model::action_space::ACTION_DIM;
 use joyra_model::batch::Example;
 use joyra_model::config::ModelConfig;
-use joyra_model::normalize::{NormStats, Quantity};
+use joyra_model::normalize::NormStats;
 use joyra_model::tokens::{
     ExampleInput, ExampleLimits, FastConfig, FastTokenizer, ImageInput, LocationTokenizer,
     TextTokenizer, Tokenizers,
 };
 use joyra_sampler::episode::Source;
-use joyra_sampler::index::compute_stats;
+use joyra_sampler::index::compute_stats_with;
 use joyra_sampler::loader::SampleReader;
 use joyra_sampler::{
     DatasetIndex, EpisodeFile, ExhaustPolicy, MixtureSampler, SampleRef, SourceSpec,
@@ -36,8 +36,9 @@ use sha2::Digest;
 use crate::rank::ExampleSource;
 use crate::train::TrainError;
 
-/// Version of the preparation recipe; bumping it invalidates cached preparations.
-pub const PREPARE_VERSION: u32 = 1;
+/// Version of the preparation recipe; bumping it invalidates cached preparations (2: the
+/// statistics are of relative arm-pose actions, [`NormStats::relative_actions`]).
+pub const PREPARE_VERSION: u32 = 2;
 /// The cached statistics' file name under `run_dir/prepared` (and the checkpoint extra name
 /// deploy's `export_checkpoint` reads).
 pub const NORM_STATS_FILE: &str = "norm_stats.json";
@@ -268,7 +269,12 @@ fn train_tokenizers(
                         chunk[j * ACTION_DIM..(j + 1) * ACTION_DIM].copy_from_slice(row);
                     }
                 }
-                stats.normalize(meta.embodiment, Quantity::Action, &mut chunk)?;
+                // A missing state row is refused by `encode_actions` (length 0).
+                let state = low
+                    .state
+                    .get(t * ACTION_DIM..(t + 1) * ACTION_DIM)
+                    .unwrap_or(&[]);
+                stats.encode_actions(meta.embodiment, state, &mut chunk)?;
                 for j in frames - t..h {
                     chunk[j * ACTION_DIM..(j + 1) * ACTION_DIM].fill(0.0);
                 }
@@ -369,7 +375,7 @@ pub fn prepare(
         }
         None => {
             tracing::info!(dir = %prepared.display(), "computing statistics and training tokenizers");
-            let stats = compute_stats(&index)?;
+            let stats = compute_stats_with(&index, Some(cfg.horizon))?;
             let tok = train_tokenizers(&index, &stats, cfg)?;
             let (n, t) = (stats.to_json()?, tok.to_json()?);
             write_atomic(&norm_path, n.as_bytes())?;

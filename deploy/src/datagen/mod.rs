@@ -117,6 +117,9 @@ pub struct GenerateOptions {
     pub image_size: u32,
     /// Whether to render wrist cameras too (sim and real G1).
     pub wrist_cameras: bool,
+    /// The sim source's embodiments to generate; empty means all of [`sim::EMBODIMENTS`]
+    /// (e.g. only the G1 gripper for a target-robot post-training set).
+    pub embodiments: Vec<joyra_model::action_space::Embodiment>,
     /// Show an indicatif progress bar on stderr.
     pub progress: bool,
 }
@@ -133,6 +136,7 @@ impl GenerateOptions {
             settings: vec![Setting::Easy, Setting::Hard],
             image_size: 64,
             wrist_cameras: false,
+            embodiments: Vec::new(),
             progress: true,
         }
     }
@@ -295,7 +299,19 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateReport, DatagenError> 
     };
     for &task in &tasks {
         for &setting in &opts.settings {
-            let path = file_path(&opts.out_dir, opts.source, task, setting);
+            let mut path = file_path(&opts.out_dir, opts.source, task, setting);
+            if !opts.embodiments.is_empty() {
+                // A set of chosen embodiments is named apart, so that it can share a source
+                // directory with the full set (e.g. a target-robot post-training set).
+                let names: Vec<&str> = opts.embodiments.iter().map(|e| e.name()).collect();
+                path.set_extension("");
+                let stem = path.file_name().map(|n| n.to_string_lossy().into_owned());
+                path.set_file_name(format!(
+                    "{}_{}.mcap",
+                    stem.unwrap_or_default(),
+                    names.join("_")
+                ));
+            }
             // The file is created with its first episode: a source that cannot do a task (the
             // human hand and the two-arm tasks) writes no file rather than an empty one,
             // which the dataset index would rightly refuse as "not a joyra episode file".

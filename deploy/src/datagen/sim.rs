@@ -71,7 +71,8 @@ pub fn episode_from(traj: &Trajectory, source: Source) -> Episode {
     }
 }
 
-/// One episode per embodiment of [`EMBODIMENTS`] for this task, setting and seed.
+/// One episode per embodiment of [`EMBODIMENTS`] (those of `opts.embodiments` when it names
+/// some) for this task, setting and seed.
 pub fn generate(
     task: &'static str,
     setting: Setting,
@@ -82,6 +83,7 @@ pub fn generate(
     EMBODIMENTS
         .iter()
         .filter(|&&e| supports(t, e))
+        .filter(|e| opts.embodiments.is_empty() || opts.embodiments.contains(e))
         .map(|&e| {
             let traj = rollout(
                 task,

@@ -319,7 +319,7 @@ impl Policy {
         let subtask = self.tokenizers.decode_text(&text);
         let mut chunk = inf.actions;
         self.norm
-            .denormalize(embodiment, Quantity::Action, &mut chunk)?;
+            .decode_actions(embodiment, obs.state, &mut chunk)?;
         let actions = chunk
             .chunks_exact(ACTION_DIM)
             .map(|row| {

@@ -416,6 +416,18 @@ impl Job {
             })?;
             overrides.insert(k.clone(), j);
         }
+        // A job with no NLL stage never teaches the policy its subtask text, so the policy is
+        // built without it (ModelConfig::subtask_text) unless the spec says otherwise.
+        let any_text = spec
+            .stages
+            .iter()
+            .enumerate()
+            .any(|(i, st)| stage_loss_kind(st, i) != LossKind::Flow);
+        if !any_text {
+            overrides
+                .entry("subtask_text".to_string())
+                .or_insert(serde_json::Value::Bool(false));
+        }
         let model = ModelPlan {
             config: spec.model.config.clone(),
             overrides,
@@ -503,11 +515,7 @@ impl Job {
         let mut stages = Vec::new();
         for (i, s) in spec.stages.iter().enumerate() {
             let key = |k: &str| format!("stages[{i}].{k}");
-            let loss = s.loss.unwrap_or(match i {
-                0 => LossKind::Nll,
-                1 => LossKind::NllFlow,
-                _ => LossKind::Flow,
-            });
+            let loss = stage_loss_kind(s, i);
             if s.steps == 0 {
                 return Err(bad(key("steps"), "must be at least 1".into()));
             }
@@ -737,6 +745,15 @@ fn resolve(base: &Path, rel: &Path) -> PathBuf {
     clean(&base.join(rel))
 }
 
+/// The loss of stage `i`: as written, or by position (`nll`, `nll_flow`, `flow`).
+fn stage_loss_kind(s: &StageSpec, i: usize) -> LossKind {
+    s.loss.unwrap_or(match i {
+        0 => LossKind::Nll,
+        1 => LossKind::NllFlow,
+        _ => LossKind::Flow,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -784,6 +801,44 @@ weights = { sim = 0.5, real = 0.5 }
         assert_eq!(j.total_steps(), 20);
         let up = job(&GOOD.replace("runs/t", "../runs/./t")).expect("valid");
         assert_eq!(up.run_dir, PathBuf::from("/runs/t"));
+    }
+
+    #[test]
+    fn a_job_without_an_nll_stage_builds_its_policy_without_subtask_text() {
+        let text = |j: &Job| j.stages[0].model.overrides.get("subtask_text").cloned();
+        assert_eq!(
+            text(&job(GOOD).expect("valid")),
+            None,
+            "stage 1 teaches text"
+        );
+        let flow_only = GOOD
+            .replacen(
+                "[[stages]]\nsteps = 10",
+                "[[stages]]\nloss = \"flow\"\nsteps = 10",
+                1,
+            )
+            .replacen(
+                "[[stages]]\nsteps = 10",
+                "[[stages]]\nloss = \"flow\"\nsteps = 10",
+                1,
+            );
+        let j = job(&flow_only).expect("valid");
+        assert_eq!(j.stages[1].loss, LossKind::Flow);
+        for st in &j.stages {
+            assert_eq!(
+                st.model.overrides.get("subtask_text"),
+                Some(&serde_json::Value::Bool(false))
+            );
+        }
+        // The spec's own word wins.
+        let forced = flow_only.replace(
+            "config = \"tiny\"",
+            "config = \"tiny\"\noverrides = { subtask_text = true }",
+        );
+        assert_eq!(
+            text(&job(&forced).expect("valid")),
+            Some(serde_json::Value::Bool(true))
+        );
     }
 
     #[test]

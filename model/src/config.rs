@@ -59,6 +59,17 @@ pub struct ModelConfig {
     pub tau_beta_a: f32,
     /// Largest τ sampled in training (keeps τ = 1, pure data, out as openpi does).
     pub tau_max: f32,
+    /// Whether the policy states its subtask before acting (the paper's inference: text,
+    /// then the chunk conditioned on it). A policy never trained on text (post-training
+    /// only: no NLL stage) is built without it, so that training and inference show the
+    /// expert the same context: `[BOS, SEP]` in place of `[BOS, subtask…, SEP]`, nothing
+    /// decoded. Absent in older configs: true.
+    #[serde(default = "yes")]
+    pub subtask_text: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 impl ModelConfig {
@@ -88,6 +99,7 @@ impl ModelConfig {
             init_std: 0.02,
             tau_beta_a: 1.5,
             tau_max: 0.999,
+            subtask_text: true,
         }
     }
 
@@ -117,6 +129,7 @@ impl ModelConfig {
             init_std: 0.02,
             tau_beta_a: 1.5,
             tau_max: 0.999,
+            subtask_text: true,
         }
     }
 
@@ -146,6 +159,7 @@ impl ModelConfig {
             init_std: 0.02,
             tau_beta_a: 1.5,
             tau_max: 0.999,
+            subtask_text: true,
         }
     }
 

@@ -5,7 +5,7 @@ mod common;
 use joyra_model::action_space::{Embodiment, ACTION_DIM};
 use joyra_model::normalize::NORM_BOUND;
 use joyra_sampler::episode::Source;
-use joyra_sampler::index::compute_stats;
+use joyra_sampler::index::{compute_stats, compute_stats_with};
 use joyra_sampler::{
     DatasetIndex, EpisodeWriter, IndexError, Loader, LoaderConfig, LoaderError, MixtureSampler,
     StageMixture, Weight,
@@ -159,6 +159,46 @@ fn stats_match_direct_computation() {
     assert!(stats
         .embodiments
         .contains_key(&Embodiment::SingleArmGripper));
+}
+
+#[test]
+fn relative_stats_are_those_of_the_offsets_from_each_frames_state() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    write_dataset(dir.path());
+    let idx = DatasetIndex::build(dir.path(), false).expect("index");
+    let h = 4;
+    let stats = compute_stats_with(&idx, Some(h)).expect("stats");
+    let absolute = compute_stats(&idx).expect("absolute stats");
+    assert!(stats.relative_actions && !absolute.relative_actions);
+    let g1 = &stats.embodiments[&Embodiment::G1Gripper];
+    let eps = [
+        common::episode("sim-1", Source::Sim, Embodiment::G1Gripper, 12, 1, 4, 4),
+        common::episode("real-1", Source::Real, Embodiment::G1Gripper, 15, 2, 4, 4),
+    ];
+    // An arm-pose dimension: a_{t+k} − s_t for every 4th frame t and k < h inside the episode.
+    let d = 3;
+    let mut offsets = Vec::new();
+    for e in &eps {
+        for t in (0..e.frames.len()).step_by(4) {
+            for f in e.frames.iter().skip(t).take(h) {
+                offsets.push(f.action[d] as f64 - e.frames[t].state[d] as f64);
+            }
+        }
+    }
+    let mean = offsets.iter().sum::<f64>() / offsets.len() as f64;
+    assert!(
+        (g1.action[d].mean as f64 - mean).abs() < 1e-5,
+        "{} vs {mean}",
+        g1.action[d].mean
+    );
+    assert_ne!(
+        g1.action[d],
+        absolute.embodiments[&Embodiment::G1Gripper].action[d]
+    );
+    // The right gripper (dim 13) and the state stay as in the absolute pass.
+    let abs_g1 = &absolute.embodiments[&Embodiment::G1Gripper];
+    assert_eq!(g1.action[13], abs_g1.action[13]);
+    assert_eq!(g1.state, abs_g1.state);
 }
 
 fn sampler_for(idx: &DatasetIndex, steps: u64) -> MixtureSampler {

@@ -411,6 +411,7 @@ pub struct DatasetExamples {
     tokenizers: Arc<Tokenizers>,
     limits: ExampleLimits,
     n_cameras: usize,
+    subtask_text: bool,
 }
 
 impl DatasetExamples {
@@ -437,6 +438,7 @@ impl DatasetExamples {
                 max_target: cfg.max_target_tokens.max(3),
             },
             n_cameras: cfg.n_cameras,
+            subtask_text: cfg.subtask_text,
         })
     }
 }
@@ -480,7 +482,9 @@ impl ExampleSource for DatasetExamples {
         } else {
             Some((sample.actions.as_slice(), sample.action_mask.as_slice()))
         };
-        let subtask = (!sample.subtask.is_empty()).then_some(sample.subtask.as_str());
+        // A policy without subtask text (`ModelConfig::subtask_text`) never sees one.
+        let subtask =
+            (self.subtask_text && !sample.subtask.is_empty()).then_some(sample.subtask.as_str());
         let state_zero;
         let state: &[f32] = if sample.state.len() == ACTION_DIM {
             &sample.state

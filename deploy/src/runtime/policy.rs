@@ -290,9 +290,15 @@ impl Policy {
             actions: None,
         };
         let mut ex = self.tokenizers.build_example(&input, &limits)?;
-        ex.target_tokens = vec![self.tokenizers.bos_id()];
-        ex.target_mask = vec![0.0];
-        ex.expert_visible_targets = 1;
+        // With subtask text the policy decodes it after BOS; without (a policy never trained
+        // on text), the expert sees what training showed it: BOS and SEP, nothing between.
+        ex.target_tokens = if cfg.subtask_text {
+            vec![self.tokenizers.bos_id()]
+        } else {
+            vec![self.tokenizers.bos_id(), self.tokenizers.sep_id()]
+        };
+        ex.target_mask = vec![0.0; ex.target_tokens.len()];
+        ex.expert_visible_targets = ex.target_tokens.len();
         Ok(ex)
     }
 
@@ -307,7 +313,12 @@ impl Policy {
         noise_seed: u64,
     ) -> Result<PolicyOutput, PolicyError> {
         let ex = self.example(obs, embodiment)?;
-        let budget = self.vla.config().max_target_tokens.saturating_sub(1);
+        let cfg = self.vla.config();
+        let budget = if cfg.subtask_text {
+            cfg.max_target_tokens.saturating_sub(1)
+        } else {
+            0
+        };
         let sep = self.tokenizers.sep_id();
         let inf = self.vla.infer(&ex, budget, sep, noise_seed)?;
         let text: Vec<u32> = inf

@@ -399,3 +399,45 @@ fn schedule_and_clipping() {
     );
     assert!(opt.step(&mut p, &[1.0]).is_err());
 }
+
+/// Training and inference must agree on the flow: after overfitting four examples with the
+/// flow loss alone, `infer` (prefix once, context projected once, 10 Euler steps from noise)
+/// must land each example's chunk near its own actions, much nearer than the other examples'.
+#[test]
+fn inference_reproduces_the_overfit_action_chunks() {
+    let (cfg, mut vla) = tiny();
+    let ex: Vec<_> = (0..4).map(|i| common::example(&cfg, 700 + i, 0)).collect();
+    // 2,000 steps take the flow loss from 1.39 to ≈ 0.006; at 600 (loss ≈ 0.27) the chunks
+    // are still 0.29 off, which is what an under-trained policy looks like.
+    let losses = train(&mut vla, &ex, StageLoss::Stage3, 2000, 5e-3);
+    eprintln!("flow loss {} → {}", losses[0], losses[losses.len() - 1]);
+    let m = Embodiment::G1Gripper.mask();
+    let dist = |a: &[f32], b: &[f32]| {
+        let (mut s, mut n) = (0.0f32, 0);
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            if m[i % ACTION_DIM] {
+                s += (x - y).abs();
+                n += 1;
+            }
+        }
+        s / n as f32
+    };
+    for (i, e) in ex.iter().enumerate() {
+        let mut q = e.clone();
+        q.target_tokens.truncate(e.expert_visible_targets);
+        q.target_mask.truncate(e.expert_visible_targets);
+        let inf = vla.infer(&q, 0, common::EOS, 31 + i as u64).expect("valid");
+        let own = dist(&inf.actions, &e.actions);
+        let others = ex
+            .iter()
+            .enumerate()
+            .filter(|&(j, _)| j != i)
+            .map(|(_, o)| dist(&inf.actions, &o.actions))
+            .fold(f32::INFINITY, f32::min);
+        eprintln!("example {i}: |inferred − own| {own:.4}, nearest other {others:.4}");
+        assert!(
+            own * 4.0 < others,
+            "example {i}: own {own}, others {others}"
+        );
+    }
+}

@@ -1,0 +1,101 @@
+//! Open-loop check of a policy against recorded demonstrations (LeRobot's and openpi's
+//! "replay the data set through the policy" check): for every `--every`th frame of each episode
+//! in an MCAP file, the policy sees the recorded cameras, state and instruction, and its chunk's
+//! first `--rows` actions are compared with the recorded ones. Prints the median and 90th
+//! percentile error of the right arm's xyz (cm) and gripper per episode and overall. A policy
+//! that is far off here cannot work closed-loop; one that is close here but fails closed-loop
+//! is compounding its errors.
+//!
+//! Run: `cargo run --release -p joyra-deploy --example openloop -- POLICY_DIR KEY.pub FILE.mcap`
+//! `[--every 8] [--rows 8] [--episodes 3]`.
+
+use joyra_checkpoint::signing::load_verifying_key;
+use joyra_deploy::runtime::policy::{Policy, PolicyObservation};
+use joyra_model::action_space::ACTION_DIM;
+use joyra_model::tokens::ImageInput;
+use joyra_sampler::mcap_io::EpisodeFile;
+use std::path::PathBuf;
+
+fn flag(args: &[String], name: &str, default: usize) -> usize {
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+fn pct(v: &mut [f32], q: f64) -> f32 {
+    if v.is_empty() {
+        return f32::NAN;
+    }
+    v.sort_by(f32::total_cmp);
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.len() < 3 {
+        return Err(
+            "usage: openloop POLICY_DIR KEY.pub FILE.mcap [--every N] [--rows N] [--episodes N]"
+                .into(),
+        );
+    }
+    let key = load_verifying_key(&PathBuf::from(&args[1]))?;
+    let mut policy = Policy::load(&PathBuf::from(&args[0]), &key)?;
+    let file = EpisodeFile::open(&PathBuf::from(&args[2]))?;
+    let (every, rows, episodes) = (
+        flag(&args, "--every", 8).max(1),
+        flag(&args, "--rows", 8).max(1),
+        flag(&args, "--episodes", 3),
+    );
+    let (mut all_xyz, mut all_grip) = (Vec::new(), Vec::new());
+    for ep in file.read_all()?.into_iter().take(episodes) {
+        let (mut xyz, mut grip) = (Vec::new(), Vec::new());
+        for (t, frame) in ep.frames.iter().enumerate().step_by(every) {
+            let images: Vec<ImageInput<'_>> = frame
+                .images
+                .iter()
+                .map(|im| ImageInput {
+                    width: im.width,
+                    height: im.height,
+                    rgb: &im.rgb,
+                })
+                .collect();
+            let mut state = [0.0f32; ACTION_DIM];
+            state.copy_from_slice(&frame.state);
+            let obs = PolicyObservation {
+                images: &images,
+                state: &state,
+                instruction: &ep.meta.instruction,
+            };
+            let out = policy.act(&obs, ep.meta.embodiment, t as u64)?;
+            for (k, a) in out.actions.iter().take(rows).enumerate() {
+                let Some(rec) = ep.frames.get(t + k) else {
+                    break;
+                };
+                let d: f32 = (6..9).map(|i| (a[i] - rec.action[i]).powi(2)).sum();
+                xyz.push(100.0 * d.sqrt());
+                grip.push((a[13] - rec.action[13]).abs());
+            }
+        }
+        println!(
+            "{}: {} frames | right xyz error cm median {:.2} p90 {:.2} | gripper median {:.3} p90 {:.3}",
+            ep.meta.episode_id,
+            ep.frames.len(),
+            pct(&mut xyz.clone(), 0.5),
+            pct(&mut xyz.clone(), 0.9),
+            pct(&mut grip.clone(), 0.5),
+            pct(&mut grip.clone(), 0.9),
+        );
+        all_xyz.extend(xyz);
+        all_grip.extend(grip);
+    }
+    println!(
+        "all: right xyz error cm median {:.2} p90 {:.2} | gripper median {:.3} p90 {:.3}",
+        pct(&mut all_xyz.clone(), 0.5),
+        pct(&mut all_xyz.clone(), 0.9),
+        pct(&mut all_grip.clone(), 0.5),
+        pct(&mut all_grip.clone(), 0.9)
+    );
+    Ok(())
+}

@@ -42,7 +42,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     let key = load_verifying_key(&PathBuf::from(&args[1]))?;
     let mut policy = Policy::load(&PathBuf::from(&args[0]), &key)?;
-    let file = EpisodeFile::open(&PathBuf::from(&args[2]))?;
+    let file = EpisodeFile::open(PathBuf::from(&args[2]))?;
     let (every, rows, episodes) = (
         flag(&args, "--every", 8).max(1),
         flag(&args, "--rows", 8).max(1),

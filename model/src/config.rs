@@ -66,10 +66,20 @@ pub struct ModelConfig {
     /// decoded. Absent in older configs: true.
     #[serde(default = "yes")]
     pub subtask_text: bool,
+    /// (τ, noise) draws per example in a flow loss: the backbone's context is computed once
+    /// and the (cheap) expert is trained on `flow_samples` noisy versions of the chunk, so one
+    /// backbone forward gives the expert that many targets (the flow loss is their mean).
+    /// Inference is unaffected. Absent in older configs: 1 (the paper's one draw).
+    #[serde(default = "one")]
+    pub flow_samples: usize,
 }
 
 fn yes() -> bool {
     true
+}
+
+fn one() -> usize {
+    1
 }
 
 impl ModelConfig {
@@ -100,6 +110,7 @@ impl ModelConfig {
             tau_beta_a: 1.5,
             tau_max: 0.999,
             subtask_text: true,
+            flow_samples: 1,
         }
     }
 
@@ -130,6 +141,7 @@ impl ModelConfig {
             tau_beta_a: 1.5,
             tau_max: 0.999,
             subtask_text: true,
+            flow_samples: 1,
         }
     }
 
@@ -160,6 +172,7 @@ impl ModelConfig {
             tau_beta_a: 1.5,
             tau_max: 0.999,
             subtask_text: true,
+            flow_samples: 1,
         }
     }
 
@@ -236,6 +249,7 @@ impl ModelConfig {
             ("expert_d_ff", self.expert_d_ff),
             ("time_embed_dim", self.time_embed_dim),
             ("flow_steps", self.flow_steps),
+            ("flow_samples", self.flow_samples),
         ];
         for (k, v) in positive {
             if v == 0 {

@@ -63,6 +63,6 @@ pub struct LossReport {
     pub flow: Option<f32>,
     /// Σ M over the micro-batch (counted target tokens), for weighting across micro-batches.
     pub nll_tokens: f32,
-    /// Σ m over the micro-batch (counted action elements).
+    /// Σ m over the micro-batch (counted action elements, every flow draw counted).
     pub flow_elements: f32,
 }

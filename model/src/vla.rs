@@ -368,10 +368,11 @@ impl Vla {
             if !flow_ex.is_empty() {
                 let h = self.cfg.horizon;
                 let chunk = self.cfg.chunk_len();
+                let draws = self.cfg.flow_samples;
                 let mut z_rows = Vec::new();
-                let mut erows = Vec::with_capacity(flow_ex.len());
-                let mut taus = Vec::with_capacity(flow_ex.len());
-                let nb = flow_ex.len();
+                let nb = flow_ex.len() * draws;
+                let mut erows = Vec::with_capacity(nb);
+                let mut taus = Vec::with_capacity(nb);
                 let (mut state, mut noisy, mut target, mut mask) = (
                     Vec::with_capacity(nb * ACTION_DIM),
                     vec![0.0; nb * chunk],
@@ -380,18 +381,11 @@ impl Vla {
                 );
                 let mut noise = vec![0.0; chunk];
                 let mut masked_actions = Vec::with_capacity(chunk);
-                for (k, &i) in flow_ex.iter().enumerate() {
+                let mut k = 0;
+                for &i in &flow_ex {
                     let e = &examples[i];
                     let l = self.input.layout[i];
                     let zl = l.prefix_len() + e.expert_visible_targets;
-                    erows.push(ExpertRows {
-                        z_off: z_rows.len(),
-                        z_len: zl,
-                    });
-                    z_rows.extend(l.off..l.off + zl);
-                    let mut rng = flow::example_rng(noise_seed, i);
-                    let tau = flow::sample_tau(&mut rng, self.cfg.tau_beta_a, self.cfg.tau_max);
-                    flow::sample_noise(&mut rng, &mut noise);
                     // Masked elements (unrealised dimensions, padded steps) carry no data: their
                     // action is taken as 0, so whatever the example holds there changes nothing.
                     masked_actions.clear();
@@ -402,16 +396,31 @@ impl Vla {
                             0.0
                         }
                     }));
-                    flow::interpolate(
-                        tau,
-                        &masked_actions,
-                        &noise,
-                        &mut noisy[k * chunk..(k + 1) * chunk],
-                        &mut target[k * chunk..(k + 1) * chunk],
-                    );
-                    taus.push(tau);
-                    state.extend_from_slice(&e.state);
-                    mask.extend_from_slice(&e.action_mask);
+                    // Every draw of one example comes from its own stream, in order, so one
+                    // draw gives exactly the single-draw loss.
+                    let mut rng = flow::example_rng(noise_seed, i);
+                    for _ in 0..draws {
+                        erows.push(ExpertRows {
+                            z_off: z_rows.len(),
+                            z_len: zl,
+                        });
+                        // Each draw gets its own copy of the context rows (the expert modulates
+                        // them by its τ); the gather's backward sums the copies' gradients.
+                        z_rows.extend(l.off..l.off + zl);
+                        let tau = flow::sample_tau(&mut rng, self.cfg.tau_beta_a, self.cfg.tau_max);
+                        flow::sample_noise(&mut rng, &mut noise);
+                        flow::interpolate(
+                            tau,
+                            &masked_actions,
+                            &noise,
+                            &mut noisy[k * chunk..(k + 1) * chunk],
+                            &mut target[k * chunk..(k + 1) * chunk],
+                        );
+                        taus.push(tau);
+                        state.extend_from_slice(&e.state);
+                        mask.extend_from_slice(&e.action_mask);
+                        k += 1;
+                    }
                 }
                 report.flow_elements = mask.iter().sum();
                 let z = g.gather_rows(out.hidden, &z_rows);

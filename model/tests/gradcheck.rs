@@ -293,11 +293,22 @@ fn randomise(vla: &mut Vla, seed: u64, std: f32) {
 
 #[test]
 fn whole_tiny_model_matches_finite_differences() {
-    let cfg = ModelConfig::tiny();
+    whole_model_matches_finite_differences(ModelConfig::tiny(), StageLoss::Stage2 { alpha: 0.7 });
+}
+
+/// Several (τ, noise) draws per example share the backbone's context rows: the gradients of
+/// the copies must add up through the gather.
+#[test]
+fn several_flow_draws_per_example_match_finite_differences() {
+    let mut cfg = ModelConfig::tiny();
+    cfg.flow_samples = 3;
+    whole_model_matches_finite_differences(cfg, StageLoss::Stage2 { alpha: 0.7 });
+}
+
+fn whole_model_matches_finite_differences(cfg: ModelConfig, stage: StageLoss) {
     let mut vla = Vla::new(cfg.clone(), 11).expect("tiny is valid");
     randomise(&mut vla, 12, 0.15);
     let ex = common::batch(&cfg, 100, 3);
-    let stage = StageLoss::Stage2 { alpha: 0.7 };
     let mut grads = vec![0.0; vla.param_count()];
     vla.loss_and_grad(&ex, &stage, 5, &mut grads)
         .expect("valid batch");

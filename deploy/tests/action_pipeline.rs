@@ -4,8 +4,9 @@
 //! QP IK through `Env::step`), must still solve every task. If this fails, no amount of
 //! training can succeed, so it guards the data ↔ evaluation contract: the recorded state is
 //! what the evaluation env reports at the same tick, and the recorded actions, after the
-//! normalisation round trip, drive the robot to success. Both action forms are checked: absolute,
-//! and relative arm poses (offsets from the frame's state, what training prepares).
+//! normalisation round trip, drive the robot to success. Every action form is checked: absolute,
+//! relative arm poses (offsets from the frame's state, what training prepares) with pooled
+//! statistics, and relative with per-step statistics.
 
 use joyra_deploy::datagen::{self, GenerateOptions, Setting};
 use joyra_deploy::sim::env::{Env, EnvConfig};
@@ -13,7 +14,9 @@ use joyra_deploy::sim::tasks::Task;
 use joyra_model::action_space::{Embodiment, ACTION_DIM};
 use joyra_model::normalize::NORM_BOUND;
 use joyra_sampler::episode::Source;
-use joyra_sampler::index::{compute_stats, compute_stats_with, DatasetIndex};
+use joyra_sampler::index::{
+    compute_stats, compute_stats_per_step, compute_stats_with, DatasetIndex,
+};
 use joyra_sampler::mcap_io::EpisodeFile;
 
 const SIZE: u32 = 16;
@@ -35,17 +38,23 @@ fn recorded_actions_through_the_normalisation_round_trip_solve_every_task() {
     let index = DatasetIndex::build(dir.path(), false).expect("index");
     let absolute = compute_stats(&index).expect("stats");
     let relative = compute_stats_with(&index, Some(16)).expect("relative stats");
+    let per_step = compute_stats_per_step(&index, 16).expect("per-step stats");
     assert!(!absolute.relative_actions && relative.relative_actions);
+    assert!(
+        per_step.embodiments[&Embodiment::G1Gripper]
+            .action_steps
+            .len()
+            == 16
+    );
     let mut replayed = 0;
-    for (stats, task) in [&absolute, &relative]
-        .into_iter()
-        .flat_map(|s| Task::ALL.into_iter().map(move |t| (s, t)))
+    for ((form, stats), task) in [
+        ("absolute", &absolute),
+        ("relative", &relative),
+        ("relative per step", &per_step),
+    ]
+    .into_iter()
+    .flat_map(|s| Task::ALL.into_iter().map(move |t| (s, t)))
     {
-        let form = if stats.relative_actions {
-            "relative"
-        } else {
-            "absolute"
-        };
         let path = datagen::file_path(dir.path(), Source::Sim, task.name(), Setting::Easy);
         let file = EpisodeFile::open(&path).expect("open");
         for ep in file.read_all().expect("read") {
@@ -67,7 +76,12 @@ fn recorded_actions_through_the_normalisation_round_trip_solve_every_task() {
                     );
                     worst_state = worst_state.max(d);
                 }
-                let mut a = frame.action.clone();
+                // The chunk training prepares at this frame (the next 16 recorded actions,
+                // fewer at the episode's end), through the round trip; its first row drives.
+                let mut a: Vec<f32> = ep.frames[k..(k + 16).min(ep.frames.len())]
+                    .iter()
+                    .flat_map(|f| f.action.iter().copied())
+                    .collect();
                 stats
                     .encode_actions(Embodiment::G1Gripper, &obs.state, &mut a)
                     .expect("encode");
@@ -76,7 +90,7 @@ fn recorded_actions_through_the_normalisation_round_trip_solve_every_task() {
                     .decode_actions(Embodiment::G1Gripper, &obs.state, &mut a)
                     .expect("decode");
                 let mut act = [0.0f32; ACTION_DIM];
-                act.copy_from_slice(&a);
+                act.copy_from_slice(&a[..ACTION_DIM]);
                 if env.step(&act).expect("step").done {
                     break;
                 }
@@ -90,5 +104,5 @@ fn recorded_actions_through_the_normalisation_round_trip_solve_every_task() {
             replayed += 1;
         }
     }
-    assert_eq!(replayed, 2 * Task::ALL.len() * EPISODES);
+    assert_eq!(replayed, 3 * Task::ALL.len() * EPISODES);
 }

@@ -72,6 +72,13 @@ pub struct ModelConfig {
     /// Inference is unaffected. Absent in older configs: 1 (the paper's one draw).
     #[serde(default = "one")]
     pub flow_samples: usize,
+    /// Whether relative arm-pose actions are normalised with the statistics of each chunk
+    /// step alone (`crate::normalize::EmbodimentStats::action_steps`) rather than pooled over
+    /// the chunk: the first actions, the ones executed before a re-plan, then get their own
+    /// range (see the normalize module). The statistics travel with the policy, so the
+    /// runtime needs no flag. Absent in older configs: false (pooled, openpi's form).
+    #[serde(default)]
+    pub per_step_action_stats: bool,
 }
 
 fn yes() -> bool {
@@ -111,6 +118,7 @@ impl ModelConfig {
             tau_max: 0.999,
             subtask_text: true,
             flow_samples: 1,
+            per_step_action_stats: false,
         }
     }
 
@@ -142,6 +150,7 @@ impl ModelConfig {
             tau_max: 0.999,
             subtask_text: true,
             flow_samples: 1,
+            per_step_action_stats: false,
         }
     }
 
@@ -173,6 +182,7 @@ impl ModelConfig {
             tau_max: 0.999,
             subtask_text: true,
             flow_samples: 1,
+            per_step_action_stats: false,
         }
     }
 

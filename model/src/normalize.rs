@@ -26,6 +26,14 @@
 //!   up in the camera frame: a 1 cm error is a larger share of an offset's range than of the
 //!   workspace's. [`NormStats::encode_actions`] and [`NormStats::decode_actions`] are the two
 //!   directions; training and the runtime both call them, so they cannot disagree.
+//! - **Per-step statistics of relative poses** (when [`EmbodimentStats::action_steps`] is
+//!   filled, [`crate::config::ModelConfig::per_step_action_stats`]): row `k` of a relative
+//!   chunk is normalised with the statistics of the offsets `a_{t+k} − s_t` at that `k` alone.
+//!   Pooled over `k`, the 1st–99th percentile range of the offsets is set by the chunk's far
+//!   end (on the sim G1's Mouse demos the right hand's x offset has a std of 0.85 cm at k = 0
+//!   and 11.5 cm at k = 15, 7.5 cm pooled), so an error that is small in normalised units is
+//!   several centimetres on the first actions, the ones a robot executes before re-planning.
+//!   Per step, every row's range is its own.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -113,6 +121,11 @@ pub struct EmbodimentStats {
     pub state: Vec<DimStats>,
     /// Per-dimension action statistics, [`ACTION_DIM`] entries.
     pub action: Vec<DimStats>,
+    /// Per chunk step `k`, per-dimension statistics of relative actions ([`ACTION_DIM`]
+    /// entries each; only the [`RELATIVE_DIMS`] are used, the others follow `action`). Empty:
+    /// every step uses `action` (the pooled form, and every older file).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub action_steps: Vec<Vec<DimStats>>,
 }
 
 impl Default for EmbodimentStats {
@@ -120,6 +133,7 @@ impl Default for EmbodimentStats {
         EmbodimentStats {
             state: vec![DimStats::default(); ACTION_DIM],
             action: vec![DimStats::default(); ACTION_DIM],
+            action_steps: Vec::new(),
         }
     }
 }
@@ -171,6 +185,16 @@ pub enum NormError {
         dim: usize,
         /// What is wrong.
         reason: &'static str,
+    },
+    /// A relative chunk has more steps than the per-step statistics describe.
+    #[error("a relative action chunk of {got} steps for `{}`, whose per-step statistics cover {steps}", embodiment.name())]
+    ChunkLonger {
+        /// The embodiment.
+        embodiment: Embodiment,
+        /// Steps in the chunk.
+        got: usize,
+        /// Steps with statistics.
+        steps: usize,
     },
     /// The values are not a whole number of [`ACTION_DIM`]-vectors.
     #[error("{quantity} values have length {got}, not a multiple of {ACTION_DIM}")]
@@ -253,11 +277,9 @@ impl NormStats {
     /// Check every table: [`ACTION_DIM`] entries, finite values, q01 ≤ q99.
     pub fn validate(&self) -> Result<(), NormError> {
         for (&embodiment, stats) in &self.embodiments {
-            for (quantity, table) in [
-                (Quantity::State, &stats.state),
-                (Quantity::Action, &stats.action),
-            ] {
-                let quantity = quantity.name();
+            let tables = [("state", &stats.state), ("action", &stats.action)];
+            let steps = stats.action_steps.iter().map(|t| ("per-step action", t));
+            for (quantity, table) in tables.into_iter().chain(steps) {
                 if table.len() != ACTION_DIM {
                     return Err(NormError::StatsLength {
                         embodiment,
@@ -351,9 +373,10 @@ impl NormStats {
         self.apply(embodiment, quantity, values, DimStats::denormalize)
     }
 
-    /// A raw action chunk (`H × ACTION_DIM`, robot units) as the model learns it: the
-    /// [`RELATIVE_DIMS`] made offsets from `raw_state` (the frame's state, not normalised) when
-    /// [`NormStats::relative_actions`] is set, then normalised.
+    /// A raw action chunk (`H × ACTION_DIM`, robot units, row `k` the action at `t + k`) as
+    /// the model learns it: the [`RELATIVE_DIMS`] made offsets from `raw_state` (the frame's
+    /// state, not normalised) when [`NormStats::relative_actions`] is set, then normalised
+    /// (row `k` of the relative dimensions by the step-`k` statistics where there are some).
     pub fn encode_actions(
         &self,
         embodiment: Embodiment,
@@ -362,8 +385,54 @@ impl NormStats {
     ) -> Result<(), NormError> {
         if self.relative_actions {
             shift_relative(raw_state, chunk, -1.0)?;
+            return self.apply_steps(embodiment, chunk, DimStats::normalize);
         }
         self.normalize(embodiment, Quantity::Action, chunk)
+    }
+
+    /// The action transform `f` on a relative chunk: pooled statistics, except the relative
+    /// dimensions of row `k` when the embodiment has per-step statistics.
+    fn apply_steps(
+        &self,
+        embodiment: Embodiment,
+        chunk: &mut [f32],
+        f: fn(&DimStats, f32) -> f32,
+    ) -> Result<(), NormError> {
+        let steps = self
+            .embodiments
+            .get(&embodiment)
+            .map(|s| s.action_steps.as_slice())
+            .unwrap_or_default();
+        if steps.is_empty() {
+            return self.apply(embodiment, Quantity::Action, chunk, f);
+        }
+        if !chunk.len().is_multiple_of(ACTION_DIM) {
+            return Err(NormError::ValuesLength {
+                quantity: "action",
+                got: chunk.len(),
+            });
+        }
+        let rows = chunk.len() / ACTION_DIM;
+        if rows > steps.len() {
+            return Err(NormError::ChunkLonger {
+                embodiment,
+                got: rows,
+                steps: steps.len(),
+            });
+        }
+        let pooled = self.table(embodiment, Quantity::Action)?;
+        let mask = embodiment.mask();
+        for (row, step) in chunk.chunks_exact_mut(ACTION_DIM).zip(steps) {
+            for (d, v) in row.iter_mut().enumerate() {
+                let s = if RELATIVE_DIMS.contains(&d) {
+                    &step[d]
+                } else {
+                    &pooled[d]
+                };
+                *v = if mask[d] { f(s, *v) } else { 0.0 };
+            }
+        }
+        Ok(())
     }
 
     /// Inverse of [`NormStats::encode_actions`]: the model's chunk back in robot units, the
@@ -374,7 +443,11 @@ impl NormStats {
         raw_state: &[f32],
         chunk: &mut [f32],
     ) -> Result<(), NormError> {
-        self.denormalize(embodiment, Quantity::Action, chunk)?;
+        if self.relative_actions {
+            self.apply_steps(embodiment, chunk, DimStats::denormalize)?;
+        } else {
+            self.denormalize(embodiment, Quantity::Action, chunk)?;
+        }
         if self.relative_actions {
             let mask = embodiment.mask();
             shift_relative(raw_state, chunk, 1.0)?;
@@ -445,9 +518,63 @@ mod relative_tests {
             EmbodimentStats {
                 state: vec![dim; ACTION_DIM],
                 action: vec![dim; ACTION_DIM],
+                action_steps: Vec::new(),
             },
         );
         s
+    }
+
+    #[test]
+    fn per_step_statistics_scale_each_row_of_a_relative_chunk_by_its_own() {
+        let emb = Embodiment::G1Gripper;
+        let mut s = stats(true);
+        // Step k's offsets span ±(k + 1)·0.1 around 0.
+        let step = |k: usize| {
+            let r = 0.1 * (k + 1) as f32;
+            DimStats {
+                q01: -r,
+                q99: r,
+                mean: 0.0,
+                std: r / 2.0,
+            }
+        };
+        s.embodiments.get_mut(&emb).expect("g1").action_steps =
+            (0..3).map(|k| vec![step(k); ACTION_DIM]).collect();
+        s.validate().expect("valid");
+        let state = vec![0.2f32; ACTION_DIM];
+        // Every row's relative dims sit at the top of their step's range: all normalise to 1.
+        let raw: Vec<f32> = (0..3 * ACTION_DIM)
+            .map(|i| 0.2 + 0.1 * (i / ACTION_DIM + 1) as f32)
+            .collect();
+        let mut c = raw.clone();
+        s.encode_actions(emb, &state, &mut c).expect("encode");
+        let mask = emb.mask();
+        for (i, &y) in c.iter().enumerate() {
+            let d = i % ACTION_DIM;
+            if mask[d] && RELATIVE_DIMS.contains(&d) {
+                assert!((y - 1.0).abs() < 1e-5, "element {i}: {y}");
+            } else if mask[d] {
+                // Gripper dims: the pooled table, absolute.
+                let want = stats(true).embodiments[&emb].action[d].normalize(raw[i]);
+                assert!((y - want).abs() < 1e-6, "element {i}: {y} vs {want}");
+            }
+        }
+        s.decode_actions(emb, &state, &mut c).expect("decode");
+        for (i, (&x, &y)) in raw.iter().zip(&c).enumerate() {
+            let want = if mask[i % ACTION_DIM] { x } else { 0.0 };
+            assert!((y - want).abs() < 1e-5, "element {i}: {y} vs {want}");
+        }
+        // A chunk longer than the statistics is refused, naming both lengths.
+        let mut long = vec![0.2f32; 4 * ACTION_DIM];
+        let e = s.encode_actions(emb, &state, &mut long).unwrap_err();
+        assert!(
+            e.to_string().contains("4 steps") && e.to_string().contains("cover 3"),
+            "{e}"
+        );
+        // A per-step table of the wrong width does not validate.
+        s.embodiments.get_mut(&emb).expect("g1").action_steps[1].pop();
+        let e = s.validate().unwrap_err();
+        assert!(e.to_string().contains("per-step action"), "{e}");
     }
 
     #[test]

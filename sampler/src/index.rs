@@ -483,8 +483,34 @@ pub fn compute_stats_with(
     index: &DatasetIndex,
     relative_horizon: Option<usize>,
 ) -> Result<NormStats, IndexError> {
+    stats_pass(index, relative_horizon, false)
+}
+
+/// As [`compute_stats_with`]`(index, Some(horizon))`, plus the statistics of the offsets at
+/// each chunk step `k < horizon` alone ([`joyra_model::normalize::EmbodimentStats::action_steps`],
+/// the normalisation of [`joyra_model::config::ModelConfig::per_step_action_stats`]).
+pub fn compute_stats_per_step(
+    index: &DatasetIndex,
+    horizon: usize,
+) -> Result<NormStats, IndexError> {
+    stats_pass(index, Some(horizon), true)
+}
+
+/// One pass over the episodes: state, action (pooled) and, with `per_step`, per-step
+/// relative statistics.
+fn stats_pass(
+    index: &DatasetIndex,
+    relative_horizon: Option<usize>,
+    per_step: bool,
+) -> Result<NormStats, IndexError> {
     let relative = joyra_model::normalize::RELATIVE_DIMS;
-    let mut acc: BTreeMap<Embodiment, (Vec<DimAcc>, Vec<DimAcc>)> = BTreeMap::new();
+    type Accs = (Vec<DimAcc>, Vec<DimAcc>, Vec<Vec<DimAcc>>);
+    let mut acc: BTreeMap<Embodiment, Accs> = BTreeMap::new();
+    let steps = if per_step {
+        relative_horizon.unwrap_or(0)
+    } else {
+        0
+    };
     let total: u64 = index.files.iter().map(|f| f.size).sum();
     let bar = indicatif::ProgressBar::new(total);
     bar.set_style(
@@ -504,10 +530,11 @@ pub fn compute_stats_with(
             }
             let mask = e.embodiment.mask();
             let low = file.read_lowdim(ei)?;
-            let (state_acc, action_acc) = acc.entry(e.embodiment).or_insert_with(|| {
+            let (state_acc, action_acc, step_acc) = acc.entry(e.embodiment).or_insert_with(|| {
                 (
                     vec![DimAcc::default(); ACTION_DIM],
                     vec![DimAcc::default(); ACTION_DIM],
+                    vec![vec![DimAcc::default(); ACTION_DIM]; steps],
                 )
             });
             for row in low.state.chunks_exact(ACTION_DIM) {
@@ -533,9 +560,13 @@ pub fn compute_stats_with(
                         if !t.is_multiple_of(RELATIVE_FRAME_STRIDE) || t >= states.len() {
                             continue;
                         }
-                        for later in rows.iter().skip(t).take(h) {
+                        for (k, later) in rows.iter().skip(t).take(h).enumerate() {
                             for d in relative.clone().filter(|&d| mask[d]) {
-                                action_acc[d].push(later[d] - states[t][d]);
+                                let offset = later[d] - states[t][d];
+                                action_acc[d].push(offset);
+                                if let Some(step) = step_acc.get_mut(k) {
+                                    step[d].push(offset);
+                                }
                             }
                         }
                     }
@@ -550,12 +581,31 @@ pub fn compute_stats_with(
     }
     let mut stats = NormStats::new();
     stats.relative_actions = relative_horizon.is_some();
-    for (emb, (s, a)) in acc {
+    for (emb, (s, a, steps)) in acc {
+        let action: Vec<DimStats> = a.into_iter().map(DimAcc::finish).collect();
+        // A step no frame reached (an episode shorter than the chunk everywhere) keeps the
+        // pooled statistics; so do the dimensions that are not relative.
+        let action_steps = steps
+            .into_iter()
+            .map(|step| {
+                step.into_iter()
+                    .enumerate()
+                    .map(|(d, acc)| {
+                        if acc.n == 0 || !relative.contains(&d) {
+                            action[d]
+                        } else {
+                            acc.finish()
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
         stats.insert(
             emb,
             EmbodimentStats {
                 state: s.into_iter().map(DimAcc::finish).collect(),
-                action: a.into_iter().map(DimAcc::finish).collect(),
+                action,
+                action_steps,
             },
         );
     }

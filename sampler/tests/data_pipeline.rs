@@ -5,7 +5,7 @@ mod common;
 use joyra_model::action_space::{Embodiment, ACTION_DIM};
 use joyra_model::normalize::NORM_BOUND;
 use joyra_sampler::episode::Source;
-use joyra_sampler::index::{compute_stats, compute_stats_with};
+use joyra_sampler::index::{compute_stats, compute_stats_per_step, compute_stats_with};
 use joyra_sampler::{
     DatasetIndex, EpisodeWriter, IndexError, Loader, LoaderConfig, LoaderError, MixtureSampler,
     StageMixture, Weight,
@@ -199,6 +199,44 @@ fn relative_stats_are_those_of_the_offsets_from_each_frames_state() {
     let abs_g1 = &absolute.embodiments[&Embodiment::G1Gripper];
     assert_eq!(g1.action[13], abs_g1.action[13]);
     assert_eq!(g1.state, abs_g1.state);
+    assert!(g1.action_steps.is_empty(), "pooled unless asked");
+}
+
+#[test]
+fn per_step_stats_are_those_of_the_offsets_at_each_chunk_step() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    write_dataset(dir.path());
+    let idx = DatasetIndex::build(dir.path(), false).expect("index");
+    let h = 4;
+    let pooled = compute_stats_with(&idx, Some(h)).expect("pooled");
+    let stats = compute_stats_per_step(&idx, h).expect("per step");
+    assert!(stats.relative_actions);
+    let g1 = &stats.embodiments[&Embodiment::G1Gripper];
+    // The pooled tables are unchanged; there is one table per step.
+    assert_eq!(g1.action, pooled.embodiments[&Embodiment::G1Gripper].action);
+    assert_eq!(g1.action_steps.len(), h);
+    let eps = [
+        common::episode("sim-1", Source::Sim, Embodiment::G1Gripper, 12, 1, 4, 4),
+        common::episode("real-1", Source::Real, Embodiment::G1Gripper, 15, 2, 4, 4),
+    ];
+    let d = 3;
+    for k in 0..h {
+        let mut offsets = Vec::new();
+        for e in &eps {
+            for t in (0..e.frames.len()).step_by(4) {
+                if let Some(f) = e.frames.get(t + k) {
+                    offsets.push(f.action[d] as f64 - e.frames[t].state[d] as f64);
+                }
+            }
+        }
+        let mean = offsets.iter().sum::<f64>() / offsets.len() as f64;
+        let got = g1.action_steps[k][d].mean as f64;
+        assert!((got - mean).abs() < 1e-5, "step {k}: {got} vs {mean}");
+        // The gripper is absolute: its per-step entry is the pooled one.
+        assert_eq!(g1.action_steps[k][13], g1.action[13]);
+    }
+    assert_ne!(g1.action_steps[0][d], g1.action_steps[h - 1][d]);
+    stats.validate().expect("valid");
 }
 
 fn sampler_for(idx: &DatasetIndex, steps: u64) -> MixtureSampler {

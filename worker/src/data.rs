@@ -26,7 +26,7 @@ use joyra_model::tokens::{
     TextTokenizer, Tokenizers,
 };
 use joyra_sampler::episode::Source;
-use joyra_sampler::index::compute_stats_with;
+use joyra_sampler::index::{compute_stats_per_step, compute_stats_with};
 use joyra_sampler::loader::SampleReader;
 use joyra_sampler::{
     DatasetIndex, EpisodeFile, ExhaustPolicy, MixtureSampler, SampleRef, SourceSpec,
@@ -345,6 +345,10 @@ pub fn prepare(
     let mut h = sha2::Sha256::new();
     h.update(PREPARE_VERSION.to_le_bytes());
     h.update(cfg.horizon.to_le_bytes());
+    if cfg.per_step_action_stats {
+        // Only then, so that the fingerprints of pooled preparations stay as they were.
+        h.update(b"per-step action stats");
+    }
     h.update(text_vocab(cfg).to_le_bytes());
     h.update(fast_config(cfg).vocab_size.to_le_bytes());
     for s in &specs {
@@ -375,7 +379,11 @@ pub fn prepare(
         }
         None => {
             tracing::info!(dir = %prepared.display(), "computing statistics and training tokenizers");
-            let stats = compute_stats_with(&index, Some(cfg.horizon))?;
+            let stats = if cfg.per_step_action_stats {
+                compute_stats_per_step(&index, cfg.horizon)?
+            } else {
+                compute_stats_with(&index, Some(cfg.horizon))?
+            };
             let tok = train_tokenizers(&index, &stats, cfg)?;
             let (n, t) = (stats.to_json()?, tok.to_json()?);
             write_atomic(&norm_path, n.as_bytes())?;

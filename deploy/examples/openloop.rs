@@ -2,7 +2,8 @@
 //! "replay the data set through the policy" check): for every `--every`th frame of each episode
 //! in an MCAP file, the policy sees the recorded cameras, state and instruction, and its chunk's
 //! first `--rows` actions are compared with the recorded ones. Prints the median and 90th
-//! percentile error of the right arm's xyz (cm) and gripper per episode and overall. A policy
+//! percentile error of the right arm's xyz (cm) and gripper per episode and overall, and the
+//! median by chunk step (a well-fitted policy's error grows along the chunk). A policy
 //! that is far off here cannot work closed-loop; one that is close here but fails closed-loop
 //! is compounding its errors.
 //!
@@ -49,6 +50,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         flag(&args, "--episodes", 3),
     );
     let (mut all_xyz, mut all_grip) = (Vec::new(), Vec::new());
+    // Right-arm xyz error by chunk step k, over every episode.
+    let mut by_step: Vec<Vec<f32>> = vec![Vec::new(); rows];
     for ep in file.read_all()?.into_iter().take(episodes) {
         let (mut xyz, mut grip) = (Vec::new(), Vec::new());
         for (t, frame) in ep.frames.iter().enumerate().step_by(every) {
@@ -75,6 +78,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 };
                 let d: f32 = (6..9).map(|i| (a[i] - rec.action[i]).powi(2)).sum();
                 xyz.push(100.0 * d.sqrt());
+                by_step[k].push(100.0 * d.sqrt());
                 grip.push((a[13] - rec.action[13]).abs());
             }
         }
@@ -96,6 +100,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         pct(&mut all_xyz.clone(), 0.9),
         pct(&mut all_grip.clone(), 0.5),
         pct(&mut all_grip.clone(), 0.9)
+    );
+    let steps: Vec<String> = by_step
+        .iter_mut()
+        .enumerate()
+        .map(|(k, v)| format!("k{k} {:.2}", pct(v, 0.5)))
+        .collect();
+    println!(
+        "right xyz error cm median by chunk step: {}",
+        steps.join(" | ")
     );
     Ok(())
 }

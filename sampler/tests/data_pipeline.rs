@@ -162,7 +162,7 @@ fn stats_match_direct_computation() {
 }
 
 #[test]
-fn relative_stats_are_those_of_the_offsets_from_each_frames_state() {
+fn relative_stats_pooled_and_per_step_are_those_of_the_offsets_from_each_frames_state() {
     let dir = tempfile::tempdir().expect("tempdir");
     write_dataset(dir.path());
     let idx = DatasetIndex::build(dir.path(), false).expect("index");
@@ -200,26 +200,15 @@ fn relative_stats_are_those_of_the_offsets_from_each_frames_state() {
     assert_eq!(g1.action[13], abs_g1.action[13]);
     assert_eq!(g1.state, abs_g1.state);
     assert!(g1.action_steps.is_empty(), "pooled unless asked");
-}
 
-#[test]
-fn per_step_stats_are_those_of_the_offsets_at_each_chunk_step() {
-    let dir = tempfile::tempdir().expect("tempdir");
-    write_dataset(dir.path());
-    let idx = DatasetIndex::build(dir.path(), false).expect("index");
-    let h = 4;
-    let pooled = compute_stats_with(&idx, Some(h)).expect("pooled");
-    let stats = compute_stats_per_step(&idx, h).expect("per step");
-    assert!(stats.relative_actions);
-    let g1 = &stats.embodiments[&Embodiment::G1Gripper];
-    // The pooled tables are unchanged; there is one table per step.
-    assert_eq!(g1.action, pooled.embodiments[&Embodiment::G1Gripper].action);
+    // Per step: the pooled tables are unchanged and each step k has the statistics of the
+    // offsets a_{t+k} − s_t at that k alone.
+    let per_step = compute_stats_per_step(&idx, h).expect("per step");
+    assert!(per_step.relative_actions);
+    let g1_pooled = g1;
+    let g1 = &per_step.embodiments[&Embodiment::G1Gripper];
+    assert_eq!(&g1.action, &g1_pooled.action);
     assert_eq!(g1.action_steps.len(), h);
-    let eps = [
-        common::episode("sim-1", Source::Sim, Embodiment::G1Gripper, 12, 1, 4, 4),
-        common::episode("real-1", Source::Real, Embodiment::G1Gripper, 15, 2, 4, 4),
-    ];
-    let d = 3;
     for k in 0..h {
         let mut offsets = Vec::new();
         for e in &eps {
@@ -236,7 +225,7 @@ fn per_step_stats_are_those_of_the_offsets_at_each_chunk_step() {
         assert_eq!(g1.action_steps[k][13], g1.action[13]);
     }
     assert_ne!(g1.action_steps[0][d], g1.action_steps[h - 1][d]);
-    stats.validate().expect("valid");
+    per_step.validate().expect("valid");
 }
 
 fn sampler_for(idx: &DatasetIndex, steps: u64) -> MixtureSampler {

@@ -937,6 +937,8 @@ weights = { sim = 0.5, real = 0.5 }
             "cluster.toml",
             "recipe/small_123.toml",
             "recipe/small_3.toml",
+            "recipe/small_123_ps.toml",
+            "recipe/small_3_ps.toml",
         ] {
             let j = Job::load(&dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert!(!j.stages.is_empty(), "{name}");

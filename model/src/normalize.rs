@@ -443,20 +443,17 @@ impl NormStats {
         raw_state: &[f32],
         chunk: &mut [f32],
     ) -> Result<(), NormError> {
-        if self.relative_actions {
-            self.apply_steps(embodiment, chunk, DimStats::denormalize)?;
-        } else {
-            self.denormalize(embodiment, Quantity::Action, chunk)?;
+        if !self.relative_actions {
+            return self.denormalize(embodiment, Quantity::Action, chunk);
         }
-        if self.relative_actions {
-            let mask = embodiment.mask();
-            shift_relative(raw_state, chunk, 1.0)?;
-            // Unrealised dimensions stay exactly 0, as `denormalize` left them.
-            for row in chunk.chunks_exact_mut(ACTION_DIM) {
-                for d in RELATIVE_DIMS {
-                    if !mask[d] {
-                        row[d] = 0.0;
-                    }
+        self.apply_steps(embodiment, chunk, DimStats::denormalize)?;
+        shift_relative(raw_state, chunk, 1.0)?;
+        // Unrealised dimensions stay exactly 0, as `denormalize` left them.
+        let mask = embodiment.mask();
+        for row in chunk.chunks_exact_mut(ACTION_DIM) {
+            for d in RELATIVE_DIMS {
+                if !mask[d] {
+                    row[d] = 0.0;
                 }
             }
         }

@@ -107,6 +107,12 @@ pub struct DataSpec {
     pub root: PathBuf,
     /// The sources.
     pub sources: Vec<SourceSpec>,
+    /// The sources whose episodes the normalisation statistics are taken from, for each
+    /// embodiment they cover (e.g. `["sim"]`: a post-training run normalised by its target
+    /// data, as openpi does); an embodiment they do not cover, and every embodiment when
+    /// this is empty (the default), takes the statistics of all the sources.
+    #[serde(default)]
+    pub stats_from: Vec<String>,
 }
 
 /// `[[data.sources]]`: one source.
@@ -464,7 +470,21 @@ impl Job {
             sources.push(SourcePlan {
                 name: s.name.clone(),
                 dir,
+                stats: true,
             });
+        }
+        for (i, name) in spec.data.stats_from.iter().enumerate() {
+            if !sources.iter().any(|p| &p.name == name) {
+                return Err(bad(
+                    format!("data.stats_from[{i}]"),
+                    format!("unknown source {name:?}; not in data.sources"),
+                ));
+            }
+        }
+        if !spec.data.stats_from.is_empty() {
+            for p in &mut sources {
+                p.stats = spec.data.stats_from.contains(&p.name);
+            }
         }
         let w = &spec.workers;
         if w.count == 0 {
@@ -891,6 +911,36 @@ weights = { sim = 0.5, real = 0.5 }
     }
 
     #[test]
+    fn statistics_sources_are_named_sources_and_mark_the_plan() {
+        let with = |list: &str| {
+            GOOD.replacen(
+                "sources = [{ name = \"sim\" }, { name = \"real\" }]",
+                &format!(
+                    "sources = [{{ name = \"sim\" }}, {{ name = \"real\" }}]\nstats_from = {list}"
+                ),
+                1,
+            )
+        };
+        let j = job(&with("[\"sim\"]")).expect("valid");
+        let flags: Vec<(&str, bool)> = j.stages[0]
+            .sources
+            .iter()
+            .map(|s| (s.name.as_str(), s.stats))
+            .collect();
+        assert_eq!(flags, [("sim", true), ("real", false)]);
+        // Unset: every source counts.
+        let j = job(GOOD).expect("valid");
+        assert!(j.stages[1].sources.iter().all(|s| s.stats));
+        match job(&with("[\"sim\", \"web\"]")) {
+            Err(SpecError::Invalid { key, message, .. }) => {
+                assert_eq!(key, "data.stats_from[1]");
+                assert!(message.contains("\"web\""), "{message}");
+            }
+            other => panic!("wrong result {other:?}"),
+        }
+    }
+
+    #[test]
     fn schedules_must_increase_and_stay_in_the_stage() {
         let bad = format!("{GOOD}schedules = {{ real = [[0, 0.0], [0, 0.5]] }}\n");
         match job(&bad) {
@@ -939,6 +989,7 @@ weights = { sim = 0.5, real = 0.5 }
             "recipe/small_3.toml",
             "recipe/small_123_ps.toml",
             "recipe/small_3_ps.toml",
+            "recipe/small_3_sim_stats.toml",
         ] {
             let j = Job::load(&dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert!(!j.stages.is_empty(), "{name}");

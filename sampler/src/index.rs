@@ -483,7 +483,7 @@ pub fn compute_stats_with(
     index: &DatasetIndex,
     relative_horizon: Option<usize>,
 ) -> Result<NormStats, IndexError> {
-    stats_pass(index, relative_horizon, false)
+    stats_pass(index, relative_horizon, false, None)
 }
 
 /// As [`compute_stats_with`]`(index, Some(horizon))`, plus the statistics of the offsets at
@@ -493,15 +493,47 @@ pub fn compute_stats_per_step(
     index: &DatasetIndex,
     horizon: usize,
 ) -> Result<NormStats, IndexError> {
-    stats_pass(index, Some(horizon), true)
+    stats_pass(index, Some(horizon), true, None)
 }
 
-/// One pass over the episodes: state, action (pooled) and, with `per_step`, per-step
-/// relative statistics.
+/// As [`compute_stats_with`] (or, with `per_step`, [`compute_stats_per_step`]), but each
+/// embodiment that episodes of `sources` cover takes its statistics from those episodes alone;
+/// an embodiment they do not cover keeps the statistics of every source. This is openpi's
+/// practice of normalising by the target data's statistics: the G1 gripper's clean sim
+/// demonstrations move the hand ≈ 2.4 cm (1st–99th percentile) in the first step of a chunk,
+/// the operator-driven real episodes of the same robot ≈ 9.8 cm, and pooled statistics would
+/// scale a post-training run's first actions by the real data's spread.
+pub fn compute_stats_from(
+    index: &DatasetIndex,
+    relative_horizon: Option<usize>,
+    per_step: bool,
+    sources: &[Source],
+) -> Result<NormStats, IndexError> {
+    let mut all = stats_pass(index, relative_horizon, per_step, None)?;
+    let only = match stats_pass(index, relative_horizon, per_step, Some(sources)) {
+        Err(IndexError::NoData(_)) => {
+            let names: Vec<&str> = sources.iter().map(|s| s.name()).collect();
+            return Err(IndexError::Stats(format!(
+                "no episodes of the statistics sources [{}] under {}",
+                names.join(", "),
+                index.root.display()
+            )));
+        }
+        other => other?,
+    };
+    for (emb, s) in only.embodiments {
+        all.insert(emb, s);
+    }
+    Ok(all)
+}
+
+/// One pass over the episodes (those of `only`'s sources, when given): state, action
+/// (pooled) and, with `per_step`, per-step relative statistics.
 fn stats_pass(
     index: &DatasetIndex,
     relative_horizon: Option<usize>,
     per_step: bool,
+    only: Option<&[Source]>,
 ) -> Result<NormStats, IndexError> {
     let relative = joyra_model::normalize::RELATIVE_DIMS;
     type Accs = (Vec<DimAcc>, Vec<DimAcc>, Vec<Vec<DimAcc>>);
@@ -525,7 +557,7 @@ fn stats_pass(
         let path = index.root.join(&entry.name);
         let file = EpisodeFile::open(&path)?;
         for (ei, e) in entry.episodes.iter().enumerate() {
-            if e.source == Source::Web {
+            if e.source == Source::Web || only.is_some_and(|o| !o.contains(&e.source)) {
                 continue;
             }
             let mask = e.embodiment.mask();

@@ -5,7 +5,9 @@ mod common;
 use joyra_model::action_space::{Embodiment, ACTION_DIM};
 use joyra_model::normalize::NORM_BOUND;
 use joyra_sampler::episode::Source;
-use joyra_sampler::index::{compute_stats, compute_stats_per_step, compute_stats_with};
+use joyra_sampler::index::{
+    compute_stats, compute_stats_from, compute_stats_per_step, compute_stats_with,
+};
 use joyra_sampler::{
     DatasetIndex, EpisodeWriter, IndexError, Loader, LoaderConfig, LoaderError, MixtureSampler,
     StageMixture, Weight,
@@ -226,6 +228,44 @@ fn relative_stats_pooled_and_per_step_are_those_of_the_offsets_from_each_frames_
     }
     assert_ne!(g1.action_steps[0][d], g1.action_steps[h - 1][d]);
     per_step.validate().expect("valid");
+}
+
+#[test]
+fn statistics_from_one_source_are_that_sources_for_the_embodiments_it_covers() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    write_dataset(dir.path());
+    let idx = DatasetIndex::build(dir.path(), false).expect("index");
+    let h = 4;
+    // The G1 gripper is in sim and real; the single arm only in sim.
+    let from_real = compute_stats_from(&idx, Some(h), true, &[Source::Real]).expect("from real");
+    let pooled = compute_stats_per_step(&idx, h).expect("pooled");
+    // The real source alone, indexed by itself: its G1 statistics must be exactly these.
+    let real_dir = tempfile::tempdir().expect("tempdir");
+    std::fs::copy(
+        dir.path().join("b_real.mcap"),
+        real_dir.path().join("b_real.mcap"),
+    )
+    .expect("copy");
+    let real_idx = DatasetIndex::build(real_dir.path(), false).expect("real index");
+    let real_only = compute_stats_per_step(&real_idx, h).expect("real only");
+    let g1 = Embodiment::G1Gripper;
+    assert_eq!(from_real.embodiments[&g1], real_only.embodiments[&g1]);
+    assert_ne!(from_real.embodiments[&g1], pooled.embodiments[&g1]);
+    // An embodiment the real source does not cover keeps the statistics of all sources.
+    let arm = Embodiment::SingleArmGripper;
+    assert_eq!(from_real.embodiments[&arm], pooled.embodiments[&arm]);
+    assert!(from_real.relative_actions);
+    assert_eq!(from_real.embodiments[&g1].action_steps.len(), h);
+    // Pooled per-step form off: no per-step tables.
+    let plain = compute_stats_from(&idx, Some(h), false, &[Source::Real]).expect("plain");
+    assert!(plain.embodiments[&g1].action_steps.is_empty());
+    assert_eq!(
+        plain.embodiments[&g1].action,
+        real_only.embodiments[&g1].action
+    );
+    // A source with no episodes to take statistics from is refused by name.
+    let err = compute_stats_from(&idx, Some(h), true, &[Source::Human]).expect_err("no human");
+    assert!(err.to_string().contains("human"), "{err}");
 }
 
 fn sampler_for(idx: &DatasetIndex, steps: u64) -> MixtureSampler {

@@ -432,6 +432,14 @@ pub struct SourcePlan {
     pub name: String,
     /// The directory holding its MCAP files (absolute).
     pub dir: PathBuf,
+    /// Whether its episodes count toward the normalisation statistics (`[data] stats_from`;
+    /// when every source does, the statistics are those of all the data).
+    #[serde(default = "stats_default")]
+    pub stats: bool,
+}
+
+fn stats_default() -> bool {
+    true
 }
 
 /// One source's share of a stage's mixture: a constant weight, or a piecewise-linear

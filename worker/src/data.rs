@@ -26,7 +26,7 @@ use joyra_model::tokens::{
     TextTokenizer, Tokenizers,
 };
 use joyra_sampler::episode::Source;
-use joyra_sampler::index::{compute_stats_per_step, compute_stats_with};
+use joyra_sampler::index::{compute_stats_from, compute_stats_per_step, compute_stats_with};
 use joyra_sampler::loader::SampleReader;
 use joyra_sampler::{
     DatasetIndex, EpisodeFile, ExhaustPolicy, MixtureSampler, SampleRef, SourceSpec,
@@ -72,6 +72,14 @@ pub enum DataError {
         name: String,
         /// Its directory.
         dir: PathBuf,
+    },
+    /// A statistics source is not one of the plan's sources.
+    #[error("statistics source {name:?}: not one of the job's sources [{sources}]")]
+    StatsSource {
+        /// The name.
+        name: String,
+        /// The job's sources, comma-separated.
+        sources: String,
     },
     /// The dataset index could not be built.
     #[error("index: {0}")]
@@ -308,6 +316,19 @@ pub fn prepare(
     run_dir: &Path,
     cfg: &ModelConfig,
 ) -> Result<Prepared, DataError> {
+    let all: Vec<String> = sources.iter().map(|(n, _)| n.clone()).collect();
+    prepare_with(sources, &all, run_dir, cfg)
+}
+
+/// As [`prepare`], with the normalisation statistics of each embodiment the `stats_from`
+/// sources cover taken from their episodes alone
+/// ([`joyra_sampler::index::compute_stats_from`]; every source listed: all the data).
+pub fn prepare_with(
+    sources: &[(String, PathBuf)],
+    stats_from: &[String],
+    run_dir: &Path,
+    cfg: &ModelConfig,
+) -> Result<Prepared, DataError> {
     let mut kinds = Vec::with_capacity(sources.len());
     for (name, dir) in sources {
         let s = Source::from_name(name).ok_or_else(|| DataError::UnknownSource {
@@ -316,6 +337,25 @@ pub fn prepare(
         })?;
         kinds.push(s);
     }
+    let mut stats_kinds = Vec::with_capacity(stats_from.len());
+    for name in stats_from {
+        let s = sources
+            .iter()
+            .zip(&kinds)
+            .find(|((n, _), _)| n == name)
+            .map(|(_, &k)| k)
+            .ok_or_else(|| DataError::StatsSource {
+                name: name.clone(),
+                sources: sources
+                    .iter()
+                    .map(|(n, _)| n.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+            })?;
+        stats_kinds.push(s);
+    }
+    // Only a strict subset changes the statistics (and the fingerprint).
+    let stats_subset = stats_kinds.len() < kinds.len() && !stats_kinds.is_empty();
     let prepared = run_dir.join("prepared");
     let combined = prepared.join("data");
     gather(sources, &combined)?;
@@ -349,6 +389,13 @@ pub fn prepare(
         // Only then, so that the fingerprints of pooled preparations stay as they were.
         h.update(b"per-step action stats");
     }
+    if stats_subset {
+        h.update(b"statistics from");
+        for s in &stats_kinds {
+            h.update(s.name().as_bytes());
+            h.update([0]);
+        }
+    }
     h.update(text_vocab(cfg).to_le_bytes());
     h.update(fast_config(cfg).vocab_size.to_le_bytes());
     for s in &specs {
@@ -379,7 +426,14 @@ pub fn prepare(
         }
         None => {
             tracing::info!(dir = %prepared.display(), "computing statistics and training tokenizers");
-            let stats = if cfg.per_step_action_stats {
+            let stats = if stats_subset {
+                compute_stats_from(
+                    &index,
+                    Some(cfg.horizon),
+                    cfg.per_step_action_stats,
+                    &stats_kinds,
+                )?
+            } else if cfg.per_step_action_stats {
                 compute_stats_per_step(&index, cfg.horizon)?
             } else {
                 compute_stats_with(&index, Some(cfg.horizon))?

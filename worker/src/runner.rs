@@ -411,7 +411,13 @@ impl StageRunner for ModelRunner {
             .iter()
             .map(|s| (s.name.clone(), s.dir.clone()))
             .collect();
-        let prepared = data::prepare(&sources, &order.run_dir, &base_cfg)
+        let stats_from: Vec<String> = plan
+            .sources
+            .iter()
+            .filter(|s| s.stats)
+            .map(|s| s.name.clone())
+            .collect();
+        let prepared = data::prepare_with(&sources, &stats_from, &order.run_dir, &base_cfg)
             .map_err(|e: DataError| fatal(format!("prepare data: {e}")))?;
         let cfg = base_cfg.with_vocab_size(prepared.tokenizers.vocab_size());
         cfg.validate().map_err(fatal)?;

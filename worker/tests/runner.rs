@@ -77,6 +77,7 @@ fn plan(stage: u8, steps: u64, every: u64, ckpt: &Path) -> StagePlan {
             .map(|(_, n)| SourcePlan {
                 name: n.to_string(),
                 dir: data_dir().join(n),
+                stats: true,
             })
             .collect(),
         mixture: mixture
@@ -479,4 +480,37 @@ fn two_hosts_over_the_agents_zenoh_sessions_match_one_rank() {
         params(&paths[0]),
         "W = 2 over zenoh gives W = 1's parameters"
     );
+}
+
+#[test]
+fn statistics_from_the_target_source_are_its_own_and_change_the_fingerprint() {
+    use joyra_worker::data::{prepare, prepare_with, DataError};
+    let t = tempfile::tempdir().expect("temp dir");
+    let cfg = joyra_model::config::ModelConfig::tiny();
+    let all: Vec<(String, PathBuf)> = SOURCES
+        .iter()
+        .map(|(_, n)| (n.to_string(), data_dir().join(n)))
+        .collect();
+    let names: Vec<String> = all.iter().map(|(n, _)| n.clone()).collect();
+    let pooled = prepare(&all, &t.path().join("pooled"), &cfg).expect("pooled");
+    let listed = prepare_with(&all, &names, &t.path().join("listed"), &cfg).expect("listed");
+    assert_eq!(
+        pooled.fingerprint, listed.fingerprint,
+        "every source listed is the default"
+    );
+    let sim = prepare_with(&all, &["sim".into()], &t.path().join("sim"), &cfg).expect("sim");
+    assert_ne!(sim.fingerprint, pooled.fingerprint);
+    // The G1 gripper (in sim and real) takes the statistics of a job that reads sim alone.
+    let only: Vec<(String, PathBuf)> = vec![("sim".into(), data_dir().join("sim"))];
+    let sim_alone = prepare(&only, &t.path().join("alone"), &cfg).expect("sim alone");
+    let g1 = Embodiment::G1Gripper;
+    assert_eq!(sim.stats.embodiments[&g1], sim_alone.stats.embodiments[&g1]);
+    assert_ne!(sim.stats.embodiments[&g1], pooled.stats.embodiments[&g1]);
+    match prepare_with(&only, &["real".into()], &t.path().join("bad"), &cfg) {
+        Err(e @ DataError::StatsSource { .. }) => {
+            let m = e.to_string();
+            assert!(m.contains("\"real\"") && m.contains("[sim]"), "{m}");
+        }
+        other => panic!("wrong result {:?}", other.map(|p| p.fingerprint)),
+    }
 }

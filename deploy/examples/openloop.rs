@@ -37,12 +37,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.len() < 3 {
         return Err(
-            "usage: openloop POLICY_DIR KEY.pub FILE.mcap [--every N] [--rows N] [--episodes N]"
+            "usage: openloop POLICY_DIR KEY.pub FILE.mcap [--every N] [--rows N] [--episodes N] [--noise-scale X]"
                 .into(),
         );
     }
     let key = load_verifying_key(&PathBuf::from(&args[1]))?;
     let mut policy = Policy::load(&PathBuf::from(&args[0]), &key)?;
+    if let Some(i) = args.iter().position(|a| a == "--noise-scale") {
+        let v = args.get(i + 1).ok_or("--noise-scale needs a value")?;
+        let s: f32 = v.parse().map_err(|e| format!("--noise-scale {v:?}: {e}"))?;
+        policy.set_noise_scale(s)?;
+    }
     let file = EpisodeFile::open(PathBuf::from(&args[2]))?;
     let (every, rows, episodes) = (
         flag(&args, "--every", 8).max(1),

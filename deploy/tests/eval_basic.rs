@@ -66,6 +66,23 @@ fn evaluation_is_deterministic_and_writes_its_report() {
             .map(|t| t.ticks)
             .sum::<u64>()
     );
+    // Without starting noise the same trials run and the scale is reported; a negative
+    // scale is refused before any trial.
+    let mut o = opts(11, 1, None);
+    o.noise_scale = 0.0;
+    let (r0, _) = eval::evaluate(&p, &f.key, &o).expect("eval without noise");
+    assert_eq!(r0.noise_scale, 0.0);
+    let seeds = |r: &eval::EvalResults| -> Vec<u64> {
+        r.tasks
+            .iter()
+            .flat_map(|t| &t.trials)
+            .map(|t| t.seed)
+            .collect()
+    };
+    assert_eq!(seeds(&r0), seeds(&r1));
+    o.noise_scale = -1.0;
+    let err = eval::evaluate(&p, &f.key, &o).expect_err("negative scale");
+    assert!(err.to_string().contains("noise_scale"), "{err}");
     // Another seed gives other scenes.
     let (r3, _) = eval::evaluate(&p, &f.key, &opts(12, 1, None)).expect("eval 3");
     assert_ne!(
@@ -86,6 +103,12 @@ fn evaluation_is_deterministic_and_writes_its_report() {
     let back: eval::EvalResults =
         serde_json::from_slice(&std::fs::read(&paths.json).expect("json")).expect("parse");
     assert_eq!(back, r1);
+    // Reports written before the starting-noise scale existed read as scale 1.
+    assert_eq!(r1.noise_scale, 1.0);
+    let mut old = serde_json::to_value(&r1).expect("value");
+    old.as_object_mut().expect("object").remove("noise_scale");
+    let old: eval::EvalResults = serde_json::from_value(old).expect("old report parses");
+    assert_eq!(old, r1);
     let md = std::fs::read_to_string(&paths.table).expect("md");
     assert!(
         md.contains("| Metric | Mouse Picking and Placing | Remedy Packaging | Avg. |"),

@@ -53,6 +53,7 @@ pub struct Vla {
     input: BackboneInput,
     cache: KvCache,
     host: Vec<f32>,
+    noise_scale: f32,
 }
 
 /// Parameter count of a config (builds it once).
@@ -95,6 +96,7 @@ impl Vla {
             input: BackboneInput::default(),
             cache: KvCache::default(),
             host: Vec::new(),
+            noise_scale: 1.0,
         })
     }
 
@@ -532,6 +534,26 @@ impl Vla {
         Ok(report)
     }
 
+    /// The scale of [`Vla::infer`]'s starting noise (1, the default, samples the learned
+    /// distribution of chunks; 0 integrates the flow from the noise's mean, the chunk at the
+    /// centre of that distribution, as diffusion and flow policies' "temperature" does).
+    /// Training is unaffected. Refused unless finite and non-negative.
+    pub fn set_noise_scale(&mut self, scale: f32) -> Result<(), ModelError> {
+        if !scale.is_finite() || scale < 0.0 {
+            return Err(ModelError::InvalidConfig {
+                key: "noise_scale",
+                reason: format!("{scale} (must be finite and >= 0)"),
+            });
+        }
+        self.noise_scale = scale;
+        Ok(())
+    }
+
+    /// The current starting-noise scale ([`Vla::set_noise_scale`]).
+    pub fn noise_scale(&self) -> f32 {
+        self.noise_scale
+    }
+
     /// Inference as the paper runs it. The example's `target_tokens` are a forced start (the
     /// tokenizer's BOS, typically); then up to `max_subtask_tokens` tokens are generated
     /// greedily from the KV-cached prefix, stopping after `eos`. The expert then sees the
@@ -602,6 +624,9 @@ impl Vla {
         let mut a = vec![0.0; chunk];
         let mut rng = flow::example_rng(noise_seed, 0);
         flow::sample_noise(&mut rng, &mut a);
+        if self.noise_scale != 1.0 {
+            a.iter_mut().for_each(|x| *x *= self.noise_scale);
+        }
         let noise0 = a.clone();
         let mask = (example.action_mask.len() == chunk).then(|| example.action_mask.clone());
         let steps = self.cfg.flow_steps;

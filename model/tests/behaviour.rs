@@ -227,6 +227,36 @@ fn kv_cached_decoding_matches_the_full_forward() {
 }
 
 #[test]
+fn zero_starting_noise_gives_the_same_chunk_for_every_seed() {
+    let (cfg, mut vla) = tiny();
+    let mut e = common::example(&cfg, 502, 0);
+    let m = Embodiment::SingleArmGripper.mask();
+    e.action_mask = (0..cfg.horizon)
+        .flat_map(|_| m.iter().map(|&b| if b { 1.0 } else { 0.0 }))
+        .collect();
+    let sampled = vla.infer(&e, 2, common::EOS, 3).expect("valid");
+    assert_eq!(vla.noise_scale(), 1.0);
+    for bad in [-0.5, f32::NAN, f32::INFINITY] {
+        assert!(vla.set_noise_scale(bad).is_err(), "{bad} refused");
+    }
+    assert_eq!(vla.noise_scale(), 1.0, "a refused scale changes nothing");
+    vla.set_noise_scale(0.0).expect("valid");
+    let a = vla.infer(&e, 2, common::EOS, 3).expect("valid");
+    let b = vla.infer(&e, 2, common::EOS, 4).expect("valid");
+    assert_eq!(a.actions, b.actions, "no noise: the seed does not matter");
+    assert_ne!(a.actions, sampled.actions);
+    assert!(a.actions.iter().all(|x| x.is_finite()));
+    for (i, &x) in a.actions.iter().enumerate() {
+        if !m[i % ACTION_DIM] {
+            assert_eq!(x, 0.0, "unrealised element {i} stays 0");
+        }
+    }
+    // Scale 1 is the sampling of before, bit for bit.
+    vla.set_noise_scale(1.0).expect("valid");
+    assert_eq!(vla.infer(&e, 2, common::EOS, 3).expect("valid"), sampled);
+}
+
+#[test]
 fn inference_zeroes_unrealised_dimensions() {
     let (cfg, mut vla) = tiny();
     let mut e = common::example(&cfg, 501, 0);

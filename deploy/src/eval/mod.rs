@@ -97,6 +97,9 @@ pub struct EvalOptions {
     pub max_ticks: Option<u64>,
     /// Actions executed per chunk before re-planning.
     pub replan_every: usize,
+    /// The scale of the flow's starting noise ([`Policy::set_noise_scale`]; 1 samples the
+    /// learned distribution of chunks, 0 takes its centre).
+    pub noise_scale: f32,
     /// Worker threads (each loads its own copy of the policy); results do not depend on it.
     pub jobs: usize,
     /// Where to write the MCAP recordings (one file per task), if anywhere.
@@ -116,6 +119,7 @@ impl EvalOptions {
             embodiment: Embodiment::G1Gripper,
             max_ticks: None,
             replan_every: 4,
+            noise_scale: 1.0,
             jobs: 1,
             record_dir: None,
             progress: false,
@@ -153,6 +157,10 @@ pub struct TaskResult {
     pub mean_score: f64,
 }
 
+fn unit_noise() -> f32 {
+    1.0
+}
+
 /// A whole evaluation's deterministic results (the report's JSON).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvalResults {
@@ -172,6 +180,9 @@ pub struct EvalResults {
     pub max_ticks: Option<u64>,
     /// Re-plan interval.
     pub replan_every: usize,
+    /// The flow's starting-noise scale (reports written before it existed: 1).
+    #[serde(default = "unit_noise")]
+    pub noise_scale: f32,
     /// Per task.
     pub tasks: Vec<TaskResult>,
     /// Mean of the per-task success rates.
@@ -355,7 +366,12 @@ pub fn evaluate(
             "trials, tasks, replan_every and jobs must be at least 1".into(),
         ));
     }
-    let first = Policy::load(policy_dir, key)?;
+    let load = || -> Result<Policy, EvalError> {
+        let mut p = Policy::load(policy_dir, key)?;
+        p.set_noise_scale(opts.noise_scale)?;
+        Ok(p)
+    };
+    let first = load()?;
     first.check_fits(opts.embodiment)?;
     let digest = first.digest().to_string();
     let source = first.source_checkpoint().to_string();
@@ -385,7 +401,7 @@ pub fn evaluate(
     let n_workers = opts.jobs.min(jobs.len()).max(1);
     let mut slots = vec![PolicySlot::new(first)];
     for _ in 1..n_workers {
-        slots.push(PolicySlot::new(Policy::load(policy_dir, key)?));
+        slots.push(PolicySlot::new(load()?));
     }
     let mut done: Vec<Result<Done, EvalError>> = Vec::new();
     std::thread::scope(|scope| {
@@ -458,6 +474,7 @@ pub fn evaluate(
         embodiment: opts.embodiment.name().to_string(),
         max_ticks: opts.max_ticks,
         replan_every: opts.replan_every,
+        noise_scale: opts.noise_scale,
         average_success: tasks.iter().map(|t| t.success_rate).sum::<f64>() / nt,
         average_score: tasks.iter().map(|t| t.mean_score).sum::<f64>() / nt,
         tasks,

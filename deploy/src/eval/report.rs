@@ -50,13 +50,16 @@ pub fn display_name(task: &str) -> &str {
 /// The Markdown table: columns = tasks + Avg., rows = success (%) and rubric score (%).
 pub fn markdown_table(r: &EvalResults) -> String {
     let mut s = format!(
-        "Policy `{}` (from `{}`), setting **{}**, {} trials per task, seed {}, embodiment {}.\n\n",
+        "Policy `{}` (from `{}`), setting **{}**, {} trials per task, seed {}, embodiment {}, \
+         re-planning every {} actions, starting-noise scale {}.\n\n",
         &r.policy_digest[..r.policy_digest.len().min(12)],
         r.source_checkpoint,
         r.setting,
         r.trials,
         r.seed,
-        r.embodiment
+        r.embodiment,
+        r.replan_every,
+        r.noise_scale
     );
     s.push_str("| Metric |");
     for t in &r.tasks {

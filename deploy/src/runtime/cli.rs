@@ -102,6 +102,10 @@ pub struct EvalArgs {
     /// Actions executed per chunk before re-planning.
     #[arg(long, default_value_t = 4)]
     pub replan_every: usize,
+    /// Scale of the flow's starting noise: 1 samples the learned distribution of chunks,
+    /// 0 takes its centre.
+    #[arg(long, default_value_t = 1.0)]
+    pub noise_scale: f32,
     /// Worker threads (results do not depend on it).
     #[arg(long, default_value_t = 1)]
     pub jobs: usize,
@@ -122,6 +126,7 @@ impl EvalArgs {
         o.embodiment = parse_embodiment(&self.embodiment)?;
         o.max_ticks = self.max_ticks;
         o.replan_every = self.replan_every;
+        o.noise_scale = self.noise_scale;
         o.jobs = self.jobs;
         o.record_dir = (!self.no_record).then(|| self.out.join("rollouts"));
         o.progress = true;

@@ -302,6 +302,12 @@ impl Policy {
         Ok(ex)
     }
 
+    /// Scale the flow's starting noise ([`Vla::set_noise_scale`]: 1 samples, 0 takes the
+    /// centre of the learned distribution of chunks).
+    pub fn set_noise_scale(&mut self, scale: f32) -> Result<(), PolicyError> {
+        Ok(self.vla.set_noise_scale(scale)?)
+    }
+
     /// One inference: the subtask greedily (up to the config's target budget, stopping at
     /// SEP, which ends the subtask in training), then the chunk, denormalised for
     /// `embodiment`. `noise_seed` seeds the flow's starting noise: the same observation and

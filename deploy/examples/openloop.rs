@@ -57,6 +57,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let (mut all_xyz, mut all_grip) = (Vec::new(), Vec::new());
     // Right-arm xyz error by chunk step k, over every episode.
     let mut by_step: Vec<Vec<f32>> = vec![Vec::new(); rows];
+    // Per window: the policy's displacement of the right hand over the compared steps over
+    // the expert's (1: as far; < 1: a chunk that moves too little).
+    let mut reach: Vec<f32> = Vec::new();
     for ep in file.read_all()?.into_iter().take(episodes) {
         let (mut xyz, mut grip) = (Vec::new(), Vec::new());
         for (t, frame) in ep.frames.iter().enumerate().step_by(every) {
@@ -77,6 +80,21 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 instruction: &ep.meta.instruction,
             };
             let out = policy.act(&obs, ep.meta.embodiment, t as u64)?;
+            // How far the chunk's last compared action moves the hand from the frame's state,
+            // against how far the recorded one does (windows where the expert moves ≥ 2 cm).
+            let last = rows.min(out.actions.len()).saturating_sub(1);
+            if let (Some(a), Some(rec)) = (out.actions.get(last), ep.frames.get(t + last)) {
+                let dist = |x: &[f32]| -> f32 {
+                    (6..9)
+                        .map(|i| (x[i] - frame.state[i]).powi(2))
+                        .sum::<f32>()
+                        .sqrt()
+                };
+                let expert = dist(&rec.action);
+                if expert >= 0.02 {
+                    reach.push(dist(a) / expert);
+                }
+            }
             for (k, a) in out.actions.iter().take(rows).enumerate() {
                 let Some(rec) = ep.frames.get(t + k) else {
                     break;
@@ -114,6 +132,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!(
         "right xyz error cm median by chunk step: {}",
         steps.join(" | ")
+    );
+    let n = reach.len();
+    println!(
+        "right hand displacement by step {}, policy / expert (windows moving >= 2 cm, n {n}): median {:.2} p10 {:.2} p90 {:.2}",
+        rows - 1,
+        pct(&mut reach.clone(), 0.5),
+        pct(&mut reach.clone(), 0.1),
+        pct(&mut reach, 0.9)
     );
     Ok(())
 }

@@ -62,6 +62,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut reach: Vec<f32> = Vec::new();
     for ep in file.read_all()?.into_iter().take(episodes) {
         let (mut xyz, mut grip) = (Vec::new(), Vec::new());
+        // Every frame's state, for a policy that sees past states (`history`).
+        let states: Vec<[f32; ACTION_DIM]> = ep
+            .frames
+            .iter()
+            .map(|f| {
+                let mut s = [0.0f32; ACTION_DIM];
+                s.copy_from_slice(&f.state);
+                s
+            })
+            .collect();
         for (t, frame) in ep.frames.iter().enumerate().step_by(every) {
             let images: Vec<ImageInput<'_>> = frame
                 .images
@@ -77,6 +87,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let obs = PolicyObservation {
                 images: &images,
                 state: &state,
+                history: &states[..t],
                 instruction: &ep.meta.instruction,
             };
             let out = policy.act(&obs, ep.meta.embodiment, t as u64)?;

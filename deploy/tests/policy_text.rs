@@ -17,22 +17,38 @@ use joyra_model::vla::Vla;
 const G1: Embodiment = Embodiment::G1Gripper;
 
 fn export(dir: &std::path::Path, subtask_text: bool, relative: bool) -> Policy {
-    let keys = generate_keypair(&dir.join("keys")).expect("keys");
-    let sk = load_signing_key(&keys.secret_path).expect("secret key");
-    let vk = load_verifying_key(&keys.public_path).expect("public key");
     let mut base = ModelConfig::tiny();
     base.subtask_text = subtask_text;
-    let tokenizers = plain_tokenizers(base.horizon).expect("tokenizers");
-    let vla = Vla::new(base.with_vocab_size(tokenizers.vocab_size()), 3).expect("vla");
     let mut norm = NormStats::new();
     norm.relative_actions = relative;
     norm.insert(G1, EmbodimentStats::default());
+    export_with(dir, base, &norm)
+}
+
+fn export_with(dir: &std::path::Path, base: ModelConfig, norm: &NormStats) -> Policy {
+    let keys = generate_keypair(&dir.join("keys")).expect("keys");
+    let sk = load_signing_key(&keys.secret_path).expect("secret key");
+    let vk = load_verifying_key(&keys.public_path).expect("public key");
+    let tokenizers = plain_tokenizers(base.horizon).expect("tokenizers");
+    let perturb = base.state_history > 0;
+    let mut vla = Vla::new(base.with_vocab_size(tokenizers.vocab_size()), 3).expect("vla");
+    if perturb {
+        // Zero-initialised output layers make a fresh model deaf to its inputs: perturb every
+        // parameter (a fixed LCG) so that a changed input changes the chunk.
+        let mut x = 12345u64;
+        for v in vla.params_mut().flat_mut() {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            *v += ((x >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.2;
+        }
+    }
     let out = dir.join("policy");
     export_vla(
         &out,
         &vla,
         &ExportParts {
-            norm: &norm,
+            norm,
             tokenizers: &tokenizers,
             action_space: &ActionSpaceSpec::unified(&[G1]),
             source_checkpoint: "test",
@@ -65,6 +81,7 @@ fn a_policy_without_subtask_text_sees_bos_sep_and_decodes_nothing() {
     let obs = PolicyObservation {
         images: &images,
         state: &state,
+        history: &[],
         instruction: "hang the headphones",
     };
     for (subtask_text, relative) in [(false, false), (true, false), (false, true)] {
@@ -102,4 +119,101 @@ fn a_policy_without_subtask_text_sees_bos_sep_and_decodes_nothing() {
             }
         }
     }
+}
+
+#[test]
+fn a_policy_with_state_history_sees_the_motion_since_earlier_ticks() {
+    let rgb = vec![90u8; 16 * 16 * 3];
+    let images = [
+        ImageInput {
+            width: 16,
+            height: 16,
+            rgb: &rgb,
+        },
+        ImageInput {
+            width: 16,
+            height: 16,
+            rgb: &rgb,
+        },
+    ];
+    let mut base = ModelConfig::tiny();
+    base.state_history = 2;
+    base.state_history_stride = 3;
+    let dim = joyra_model::normalize::DimStats {
+        q01: -1.0,
+        q99: 1.0,
+        mean: 0.0,
+        std: 0.5,
+    };
+    let mut norm = NormStats::new();
+    norm.relative_actions = true;
+    norm.insert(
+        G1,
+        EmbodimentStats {
+            state: vec![dim; ACTION_DIM],
+            action: vec![dim; ACTION_DIM],
+            action_steps: Vec::new(),
+        },
+    );
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut p = export_with(dir.path(), base, &norm);
+    assert_eq!(p.config().state_history, 2, "the export keeps the history");
+    let state = [0.2f32; ACTION_DIM];
+    let obs = |history: &[[f32; ACTION_DIM]]| -> Vec<f32> {
+        let o = PolicyObservation {
+            images: &images,
+            state: &state,
+            history,
+            instruction: "pick up the mouse",
+        };
+        p.example(&o, G1).expect("example").state
+    };
+    // The first tick (no history) and a robot that has stood still: no motion, same input.
+    let still = obs(&[]);
+    assert_eq!(still.len(), 3 * ACTION_DIM);
+    assert_eq!(obs(&[state; 10]), still);
+    // Ticks t−3 and t−6 are what count: 10 ticks of history, the hand 0.1 lower 3 ticks ago
+    // and 0.3 lower 6 ticks ago (index 10 − 3 = 7 and 10 − 6 = 4).
+    let mut moving = [state; 10];
+    for (i, s) in moving.iter_mut().enumerate() {
+        s[6] = if i <= 4 {
+            -0.1
+        } else if i <= 7 {
+            0.1
+        } else {
+            0.2
+        };
+    }
+    let seen = obs(&moving);
+    assert_eq!(
+        &seen[..ACTION_DIM],
+        &still[..ACTION_DIM],
+        "s_t is unchanged"
+    );
+    assert!(
+        (seen[ACTION_DIM + 6] - 0.1).abs() < 1e-6,
+        "{}",
+        seen[ACTION_DIM + 6]
+    );
+    assert!(
+        (seen[2 * ACTION_DIM + 6] - 0.3).abs() < 1e-6,
+        "{}",
+        seen[2 * ACTION_DIM + 6]
+    );
+    // A history shorter than a span takes its first state, as training pads with frame 0.
+    let short = obs(&[moving[0], moving[9]]);
+    assert!((short[ACTION_DIM + 6] - 0.3).abs() < 1e-6);
+    assert!((short[2 * ACTION_DIM + 6] - 0.3).abs() < 1e-6);
+    // And the motion reaches the chunk.
+    let act = |history: &[[f32; ACTION_DIM]], p: &mut Policy| {
+        let o = PolicyObservation {
+            images: &images,
+            state: &state,
+            history,
+            instruction: "pick up the mouse",
+        };
+        p.act(&o, G1, 5).expect("act").actions
+    };
+    let (a, b) = (act(&[], &mut p), act(&moving, &mut p));
+    assert_ne!(a, b, "a moving hand plans another chunk");
 }

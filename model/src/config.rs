@@ -79,6 +79,21 @@ pub struct ModelConfig {
     /// runtime needs no flag. Absent in older configs: false (pooled, openpi's form).
     #[serde(default)]
     pub per_step_action_stats: bool,
+    /// Past states the expert sees besides `s_t`, as motions: feature `j` (1..=n) is
+    /// `s_t − s_{t − j·state_history_stride}` normalised as a relative chunk row of the same
+    /// span ([`crate::normalize::NormStats::encode_state`]). One frame shows where the hand is,
+    /// not where it is going; a policy without them averages the speeds of every demo that
+    /// passed the same spot (LeRobot's `n_obs_steps` gives diffusion policy the same).
+    /// Absent in older configs: 0 (the state alone).
+    #[serde(default)]
+    pub state_history: usize,
+    /// Ticks between the past states of `state_history`. Absent in older configs: 4.
+    #[serde(default = "four")]
+    pub state_history_stride: usize,
+}
+
+fn four() -> usize {
+    4
 }
 
 fn yes() -> bool {
@@ -119,6 +134,8 @@ impl ModelConfig {
             subtask_text: true,
             flow_samples: 1,
             per_step_action_stats: false,
+            state_history: 0,
+            state_history_stride: 4,
         }
     }
 
@@ -151,6 +168,8 @@ impl ModelConfig {
             subtask_text: true,
             flow_samples: 1,
             per_step_action_stats: false,
+            state_history: 0,
+            state_history_stride: 4,
         }
     }
 
@@ -183,6 +202,8 @@ impl ModelConfig {
             subtask_text: true,
             flow_samples: 1,
             per_step_action_stats: false,
+            state_history: 0,
+            state_history_stride: 4,
         }
     }
 
@@ -234,6 +255,12 @@ impl ModelConfig {
         1 + self.n_future_tokens + self.horizon
     }
 
+    /// Values of the expert's state input: `s_t` and the `state_history` motions, each
+    /// [`ACTION_DIM`] long.
+    pub fn state_len(&self) -> usize {
+        (1 + self.state_history) * ACTION_DIM
+    }
+
     /// Values in one action chunk (`horizon × ACTION_DIM`).
     pub fn chunk_len(&self) -> usize {
         self.horizon * ACTION_DIM
@@ -260,6 +287,7 @@ impl ModelConfig {
             ("time_embed_dim", self.time_embed_dim),
             ("flow_steps", self.flow_steps),
             ("flow_samples", self.flow_samples),
+            ("state_history_stride", self.state_history_stride),
         ];
         for (k, v) in positive {
             if v == 0 {

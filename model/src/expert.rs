@@ -79,7 +79,7 @@ impl Expert {
     pub fn new(bld: &mut Builder<'_>, cfg: &ModelConfig) -> Self {
         let d = cfg.expert_d_model;
         let std = bld.std;
-        let state_enc = Linear::new(bld, "expert.state_enc", ACTION_DIM, d, true);
+        let state_enc = Linear::new(bld, "expert.state_enc", cfg.state_len(), d, true);
         let act_in = Linear::new(bld, "expert.action_enc.w1", ACTION_DIM, d, true);
         let act_time = Linear::new(bld, "expert.action_enc.w2", d, d, false);
         let act_out = Linear::new(bld, "expert.action_enc.w3", d, d, true);
@@ -146,7 +146,7 @@ impl Expert {
     }
 
     /// The velocity `v = f_θ(z, a^τ, τ)` for B examples: `z` is `Nz × d_model` (context rows of
-    /// all examples), `state` `B × 32`, `noisy` `(B·H) × 32`, `tau` one per example. Returns the
+    /// all examples), `state` `B × cfg.state_len()`, `noisy` `(B·H) × 32`, `tau` one per example. Returns the
     /// velocity node, `(B·H) × 32`, rows in (example, step) order.
     pub fn forward(
         &self,

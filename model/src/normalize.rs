@@ -435,6 +435,51 @@ impl NormStats {
         Ok(())
     }
 
+    /// The expert's state input (`ModelConfig::state_history`): `s_t` normalised as a state,
+    /// then for each past state `s_{t − j·stride}` (`past`, raw, nearest first, j = 1, 2, …)
+    /// the motion `s_t − s_{t − j·stride}`. A relative dimension's motion is normalised as
+    /// row `j·stride − 1` of a relative chunk (that step's statistics when the table has
+    /// them, else the pooled ones): the hand's last `j·stride` ticks are scaled like its next
+    /// ones. Any other dimension (and every one, with absolute actions) gets the difference
+    /// of the normalised states. Unrealised dimensions are 0.
+    pub fn encode_state(
+        &self,
+        embodiment: Embodiment,
+        raw_now: &[f32],
+        past: &[&[f32]],
+        stride: usize,
+    ) -> Result<Vec<f32>, NormError> {
+        let mut out = raw_now.to_vec();
+        self.normalize(embodiment, Quantity::State, &mut out)?;
+        if past.is_empty() {
+            return Ok(out);
+        }
+        let now_norm = out.clone();
+        let pooled = self.table(embodiment, Quantity::Action)?;
+        let steps = &self.embodiments[&embodiment].action_steps;
+        let mask = embodiment.mask();
+        for (j, p) in past.iter().enumerate() {
+            let mut p_norm = p.to_vec();
+            self.normalize(embodiment, Quantity::State, &mut p_norm)?;
+            let span = (j + 1) * stride.max(1);
+            let table: &[DimStats] = steps
+                .get(span - 1)
+                .or(steps.last())
+                .map(|s| s.as_slice())
+                .unwrap_or(pooled);
+            for d in 0..ACTION_DIM {
+                out.push(if !mask[d] {
+                    0.0
+                } else if self.relative_actions && RELATIVE_DIMS.contains(&d) {
+                    table[d].normalize(raw_now[d] - p[d])
+                } else {
+                    now_norm[d] - p_norm[d]
+                });
+            }
+        }
+        Ok(out)
+    }
+
     /// Inverse of [`NormStats::encode_actions`]: the model's chunk back in robot units, the
     /// relative dimensions added to `raw_state` again.
     pub fn decode_actions(
@@ -519,6 +564,59 @@ mod relative_tests {
             },
         );
         s
+    }
+
+    #[test]
+    fn state_motions_are_scaled_like_the_chunk_row_of_the_same_span() {
+        let emb = Embodiment::G1Gripper;
+        let mask = emb.mask();
+        let mut s = stats(true);
+        // Step k's offsets span ±(k + 1)·0.1 around 0; 8 steps.
+        let step = |k: usize| {
+            let r = 0.1 * (k + 1) as f32;
+            DimStats {
+                q01: -r,
+                q99: r,
+                mean: 0.0,
+                std: r / 2.0,
+            }
+        };
+        s.embodiments.get_mut(&emb).expect("g1").action_steps =
+            (0..8).map(|k| vec![step(k); ACTION_DIM]).collect();
+        let now = vec![0.3f32; ACTION_DIM];
+        let p1 = vec![0.2f32; ACTION_DIM];
+        let p2 = vec![0.1f32; ACTION_DIM];
+        // No past: the normalised state alone, exactly as `normalize` gives it.
+        let alone = s.encode_state(emb, &now, &[], 2).expect("encode");
+        let mut want = now.clone();
+        s.normalize(emb, Quantity::State, &mut want).expect("norm");
+        assert_eq!(alone, want);
+        let out = s.encode_state(emb, &now, &[&p1, &p2], 2).expect("encode");
+        assert_eq!(out.len(), 3 * ACTION_DIM);
+        assert_eq!(&out[..ACTION_DIM], want.as_slice());
+        for d in 0..ACTION_DIM {
+            let (m1, m2) = (out[ACTION_DIM + d], out[2 * ACTION_DIM + d]);
+            if !mask[d] {
+                assert_eq!((m1, m2), (0.0, 0.0), "unrealised {d}");
+            } else if RELATIVE_DIMS.contains(&d) {
+                // Motion 0.1 over 2 ticks: row 1's range ±0.2 → 0.5; 0.2 over 4: row 3's ±0.4.
+                assert!((m1 - 0.5).abs() < 1e-5, "dim {d}: {m1}");
+                assert!((m2 - 0.5).abs() < 1e-5, "dim {d}: {m2}");
+            } else {
+                // The difference of normalised states (range 2 → scale 1 per unit).
+                assert!((m1 - 0.1).abs() < 1e-5, "dim {d}: {m1}");
+                assert!((m2 - 0.2).abs() < 1e-5, "dim {d}: {m2}");
+            }
+        }
+        // A span past the table takes its last step; absolute actions difference everything.
+        let far = s.encode_state(emb, &now, &[&p2], 10).expect("encode");
+        assert!((far[ACTION_DIM] - 0.25).abs() < 1e-5, "{}", far[ACTION_DIM]);
+        let abs = stats(false)
+            .encode_state(emb, &now, &[&p1], 2)
+            .expect("encode");
+        assert!((abs[ACTION_DIM] - 0.1).abs() < 1e-5, "{}", abs[ACTION_DIM]);
+        // A past state of the wrong length is refused.
+        assert!(s.encode_state(emb, &now, &[&p1[..5]], 2).is_err());
     }
 
     #[test]

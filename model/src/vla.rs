@@ -226,10 +226,15 @@ impl Vla {
                 ),
             );
         }
-        if e.state.len() != ACTION_DIM || !is_finite(&e.state) {
+        if e.state.len() != c.state_len() || !is_finite(&e.state) {
             return bad(
                 "state",
-                format!("{} values (must be {ACTION_DIM}, finite)", e.state.len()),
+                format!(
+                    "{} values (must be {}: s_t and {} motions of {ACTION_DIM}, finite)",
+                    e.state.len(),
+                    c.state_len(),
+                    c.state_history
+                ),
             );
         }
         if !e.actions.is_empty() && e.actions.len() != c.chunk_len() {
@@ -376,7 +381,7 @@ impl Vla {
                 let mut erows = Vec::with_capacity(nb);
                 let mut taus = Vec::with_capacity(nb);
                 let (mut state, mut noisy, mut target, mut mask) = (
-                    Vec::with_capacity(nb * ACTION_DIM),
+                    Vec::with_capacity(nb * self.cfg.state_len()),
                     vec![0.0; nb * chunk],
                     vec![0.0; nb * chunk],
                     Vec::with_capacity(nb * chunk),
@@ -426,7 +431,7 @@ impl Vla {
                 }
                 report.flow_elements = mask.iter().sum();
                 let z = g.gather_rows(out.hidden, &z_rows);
-                let s = g.input(nb, ACTION_DIM, &state);
+                let s = g.input(nb, self.cfg.state_len(), &state);
                 let x = g.input(nb * h, ACTION_DIM, &noisy);
                 let v = self.expert.forward(&mut g, z, &erows, s, x, &taus);
                 let t = g.input(nb * h, ACTION_DIM, &target);
@@ -652,7 +657,7 @@ impl Vla {
                 store: &self.store,
             };
             let zn = g.input(nz, de, &ze_host);
-            let s = g.input(1, ACTION_DIM, &example.state);
+            let s = g.input(1, self.cfg.state_len(), &example.state);
             let x = g.input(self.cfg.horizon, ACTION_DIM, &a);
             let vn = self.expert.forward_projected(
                 &mut g,

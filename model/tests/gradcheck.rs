@@ -305,6 +305,13 @@ fn several_flow_draws_per_example_match_finite_differences() {
     whole_model_matches_finite_differences(cfg, StageLoss::Stage2 { alpha: 0.7 });
 }
 
+#[test]
+fn past_state_motions_match_finite_differences() {
+    let mut cfg = ModelConfig::tiny();
+    cfg.state_history = 2;
+    whole_model_matches_finite_differences(cfg, StageLoss::Stage2 { alpha: 0.7 });
+}
+
 fn whole_model_matches_finite_differences(cfg: ModelConfig, stage: StageLoss) {
     let mut vla = Vla::new(cfg.clone(), 11).expect("tiny is valid");
     randomise(&mut vla, 12, 0.15);

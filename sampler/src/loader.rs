@@ -25,7 +25,7 @@ use crate::mcap_io::{EpisodeFile, LowDim, McapIoError};
 use crate::mixture::{MixtureSampler, SampleRef, SamplerError};
 use crossbeam_channel::{bounded, Receiver, RecvTimeoutError};
 use joyra_model::action_space::Embodiment;
-use joyra_model::normalize::{NormStats, Quantity};
+use joyra_model::normalize::NormStats;
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -46,7 +46,8 @@ pub struct Sample {
     pub frame: usize,
     /// The images at t, one per camera.
     pub images: Vec<Image>,
-    /// s_t, normalised, `VECTOR_LEN` values.
+    /// s_t, normalised, `VECTOR_LEN` values, then any motions
+    /// ([`SampleReader::with_state_history`]); web samples: the raw (empty) state row.
     pub state: Vec<f32>,
     /// a_{t:t+H}, normalised, `H × VECTOR_LEN` row-major; empty for web samples.
     pub actions: Vec<f32>,
@@ -142,6 +143,9 @@ pub struct SampleReader {
     stats: Arc<NormStats>,
     sources: Vec<Source>,
     horizon: usize,
+    /// Past states as motions after `s_t` ([`SampleReader::with_state_history`]).
+    state_history: usize,
+    state_stride: usize,
     files: HashMap<usize, EpisodeFile>,
     lowdim: HashMap<(usize, usize), Arc<LowDim>>,
 }
@@ -168,9 +172,21 @@ impl SampleReader {
             stats,
             sources,
             horizon,
+            state_history: 0,
+            state_stride: 1,
             files: HashMap::new(),
             lowdim: HashMap::new(),
         })
+    }
+
+    /// Samples whose state is `s_t` followed by `n` motions `s_t − s_{t − j·stride}`
+    /// ([`NormStats::encode_state`]; `ModelConfig::state_history`). Before the episode's
+    /// first frame the past state is that frame's (no motion), as LeRobot pads observation
+    /// history with the first frame.
+    pub fn with_state_history(mut self, n: usize, stride: usize) -> Self {
+        self.state_history = n;
+        self.state_stride = stride.max(1);
+        self
     }
 
     /// Decode one sample.
@@ -241,8 +257,15 @@ impl SampleReader {
         let mut state = raw_state.to_vec();
         let (mut actions, mut action_mask) = (Vec::new(), Vec::new());
         if source != Source::Web {
-            self.stats
-                .normalize(emb, Quantity::State, &mut state)
+            let past: Vec<&[f32]> = (1..=self.state_history)
+                .map(|j| {
+                    let f = t.saturating_sub(j * self.state_stride);
+                    &low.state[f * VECTOR_LEN..(f + 1) * VECTOR_LEN]
+                })
+                .collect();
+            state = self
+                .stats
+                .encode_state(emb, raw_state, &past, self.state_stride)
                 .map_err(norm)?;
             let h = self.horizon;
             actions = vec![0.0f32; h * VECTOR_LEN];

@@ -475,3 +475,60 @@ fn cli_index_and_stats_through_the_library() {
     })
     .expect("skip-bad");
 }
+
+#[test]
+fn state_history_appends_the_motions_since_earlier_frames() {
+    use joyra_sampler::loader::SampleReader;
+    use joyra_sampler::mixture::SampleRef;
+    let dir = tempfile::tempdir().expect("tempdir");
+    write_dataset(dir.path());
+    let idx = Arc::new(DatasetIndex::build(dir.path(), false).expect("index"));
+    let stats = Arc::new(compute_stats_per_step(&idx, 8).expect("stats"));
+    let sampler = sampler_for(&idx, 2);
+    let real = sampler
+        .sources()
+        .iter()
+        .position(|s| s.name == "real")
+        .expect("real source") as u16;
+    let (n, stride) = (2, 3);
+    let mut plain = SampleReader::new(idx.clone(), stats.clone(), &sampler, 4).expect("reader");
+    let mut with = SampleReader::new(idx.clone(), stats.clone(), &sampler, 4)
+        .expect("reader")
+        .with_state_history(n, stride);
+    let raw = common::episode("real-1", Source::Real, Embodiment::G1Gripper, 15, 2, 4, 4);
+    for t in [0usize, 2, 4, 10] {
+        let r = SampleRef {
+            source: real,
+            index: t as u64,
+            epoch: 0,
+        };
+        let (a, b) = (
+            plain.read(0, r).expect("plain"),
+            with.read(0, r).expect("with"),
+        );
+        assert_eq!(b.frame, t);
+        assert_eq!(b.state.len(), (1 + n) * ACTION_DIM);
+        assert_eq!(
+            &b.state[..ACTION_DIM],
+            a.state.as_slice(),
+            "s_t first, as before"
+        );
+        assert_eq!(b.actions, a.actions, "the chunk is unchanged");
+        // Past frames before the episode's start are its first frame.
+        let past: Vec<&[f32]> = (1..=n)
+            .map(|j| raw.frames[t.saturating_sub(j * stride)].state.as_slice())
+            .collect();
+        let want = stats
+            .encode_state(Embodiment::G1Gripper, &raw.frames[t].state, &past, stride)
+            .expect("encode");
+        assert_eq!(b.state, want, "frame {t}");
+    }
+    // The motions are not all zero somewhere inside the episode.
+    let r = SampleRef {
+        source: real,
+        index: 10,
+        epoch: 0,
+    };
+    let b = with.read(0, r).expect("with");
+    assert!(b.state[ACTION_DIM..].iter().any(|&m| m != 0.0));
+}

@@ -474,6 +474,7 @@ pub struct DatasetExamples {
     limits: ExampleLimits,
     n_cameras: usize,
     subtask_text: bool,
+    state_len: usize,
 }
 
 impl DatasetExamples {
@@ -489,7 +490,8 @@ impl DatasetExamples {
             prepared.stats.clone(),
             sampler,
             cfg.horizon,
-        )?;
+        )?
+        .with_state_history(cfg.state_history, cfg.state_history_stride);
         Ok(DatasetExamples {
             reader: Mutex::new(reader),
             tokenizers: prepared.tokenizers.clone(),
@@ -501,6 +503,7 @@ impl DatasetExamples {
             },
             n_cameras: cfg.n_cameras,
             subtask_text: cfg.subtask_text,
+            state_len: cfg.state_len(),
         })
     }
 }
@@ -548,10 +551,11 @@ impl ExampleSource for DatasetExamples {
         let subtask =
             (self.subtask_text && !sample.subtask.is_empty()).then_some(sample.subtask.as_str());
         let state_zero;
-        let state: &[f32] = if sample.state.len() == ACTION_DIM {
+        // A sample without a full state (web, with motions asked for) gets zeros.
+        let state: &[f32] = if sample.state.len() == self.state_len {
             &sample.state
         } else {
-            state_zero = vec![0.0f32; ACTION_DIM];
+            state_zero = vec![0.0f32; self.state_len];
             &state_zero
         };
         let input = ExampleInput {

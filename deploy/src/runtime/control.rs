@@ -250,6 +250,8 @@ pub fn run_episode(
     let mut rgb: Vec<Vec<u8>> = Vec::new();
     let mut policy = slot.active();
     let mut digest = slot.active_digest();
+    // The episode's states so far, for a policy that sees past states as motions.
+    let mut history: Vec<[f32; ACTION_DIM]> = Vec::new();
     while env.tick() < max_ticks {
         let t0 = Instant::now();
         if let Some(d) = slot.at_tick_boundary() {
@@ -281,6 +283,7 @@ pub fn run_episode(
             let pobs = PolicyObservation {
                 images: &images,
                 state: &obs.state,
+                history: &history,
                 instruction: &obs.instruction,
             };
             let out = lock(&policy)
@@ -306,6 +309,7 @@ pub fn run_episode(
         let action = queue[next];
         next += 1;
         executed += 1;
+        history.push(obs.state);
         let result = env.step(&action)?;
         let latency_us = t0.elapsed().as_micros() as u64;
         latencies.push(latency_us);

@@ -138,6 +138,10 @@ pub struct PolicyObservation<'a> {
     pub images: &'a [ImageInput<'a>],
     /// Unified state, physical units, [`ACTION_DIM`] values.
     pub state: &'a [f32; ACTION_DIM],
+    /// The states of this episode's earlier ticks, oldest first (empty at its first tick).
+    /// A policy with `state_history` takes `s_{t − j·stride}` from it, the first one where
+    /// the episode is younger than that, as training does.
+    pub history: &'a [[f32; ACTION_DIM]],
     /// The task's instruction.
     pub instruction: &'a str,
 }
@@ -272,9 +276,20 @@ impl Policy {
                 cfg.n_cameras
             )));
         }
-        let mut state = obs.state.to_vec();
-        self.norm
-            .normalize(embodiment, Quantity::State, &mut state)?;
+        let stride = cfg.state_history_stride.max(1);
+        let past: Vec<&[f32]> = (1..=cfg.state_history)
+            .map(|j| {
+                let back = j * stride;
+                let h = obs.history;
+                match h.len().checked_sub(back) {
+                    Some(i) => h[i].as_slice(),
+                    None => h.first().unwrap_or(obs.state).as_slice(),
+                }
+            })
+            .collect();
+        let state = self
+            .norm
+            .encode_state(embodiment, obs.state, &past, stride)?;
         let limits = ExampleLimits {
             image_size: cfg.image_size,
             with_fast: false,

@@ -54,7 +54,8 @@ pub struct ExampleInput<'a> {
     pub subtask: Option<&'a str>,
     /// A (question, answer) pair: the question joins the prefix, the answer becomes the targets.
     pub vqa: Option<(&'a str, &'a str)>,
-    /// Normalised state, [`ACTION_DIM`] values.
+    /// Normalised state, [`ACTION_DIM`] values, then `ModelConfig::state_history` motions
+    /// of [`ACTION_DIM`] each ([`crate::normalize::NormStats::encode_state`]).
     pub state: &'a [f32],
     /// Normalised action chunk `H × ACTION_DIM` and its mask (same shape), or `None` (web VQA).
     pub actions: Option<(&'a [f32], &'a [f32])>,
@@ -239,7 +240,7 @@ impl Tokenizers {
     ///   pads the rest, so a truncated chunk loses detail, not shape.
     /// - **target_mask**: 0 for the leading BOS (given, never predicted), 1 elsewhere.
     ///
-    /// Errors: wrong image byte counts, a state that is not [`ACTION_DIM`] long, a chunk or
+    /// Errors: wrong image byte counts, a state that is not a multiple of [`ACTION_DIM`] long, a chunk or
     /// mask of the wrong shape (FAST needs exactly `H × D`), non-finite values, limits below
     /// their minimum.
     pub fn build_example(
@@ -263,7 +264,8 @@ impl Tokenizers {
         for (index, im) in input.images.iter().enumerate() {
             images.push(resize_to_chw(index, im, limits.image_size)?);
         }
-        if input.state.len() != ACTION_DIM {
+        // s_t, then any motions (`ModelConfig::state_history`); the model checks how many.
+        if input.state.is_empty() || !input.state.len().is_multiple_of(ACTION_DIM) {
             return Err(TokenError::Shape {
                 what: "state",
                 expected: ACTION_DIM,

@@ -33,7 +33,9 @@ pub fn example(cfg: &ModelConfig, seed: u64, padded_steps: usize) -> Example {
     target_tokens.extend((0..nf).map(|_| r.gen_range(3..v)));
     let mut target_mask = vec![1.0; target_tokens.len()];
     target_mask[0] = 0.0;
-    let state = (0..ACTION_DIM).map(|_| r.gen_range(-1.0..1.0)).collect();
+    let state = (0..cfg.state_len())
+        .map(|_| r.gen_range(-1.0..1.0))
+        .collect();
     let emb = Embodiment::G1Gripper.mask();
     let h = cfg.horizon;
     let phase: f32 = r.gen_range(0.0..std::f32::consts::TAU);

@@ -152,8 +152,11 @@ fn a_replacement_worker_takes_the_lost_ones_place() {
 fn a_hung_worker_is_declared_lost_by_the_lease_and_the_job_goes_on() {
     let mut w = World::new("hung");
     w.coordinator();
-    w.worker("w0", 40);
-    w.worker("w1", 40);
+    // 150 ms a step: 40 steps last ≈ 6 s, so that the window in which both workers are in
+    // and a checkpoint exists is seen by the poll also on a loaded machine (at 40 ms the job
+    // could finish before the second worker's process had joined).
+    w.worker("w0", 150);
+    w.worker("w1", 150);
     let spec = w.spec("hung", 1, 40, 2, 1);
     let job = w.submit(&spec);
     let s = w.wait_for(&job, "a checkpoint", Duration::from_secs(60), |s| {

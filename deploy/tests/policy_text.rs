@@ -60,21 +60,20 @@ fn export_with(dir: &std::path::Path, base: ModelConfig, norm: &NormStats) -> Po
     Policy::load(&out, &vk).expect("load")
 }
 
+/// Two 16×16 views of `rgb`.
+fn two_cameras(rgb: &[u8]) -> [ImageInput<'_>; 2] {
+    let view = || ImageInput {
+        width: 16,
+        height: 16,
+        rgb,
+    };
+    [view(), view()]
+}
+
 #[test]
 fn a_policy_without_subtask_text_sees_bos_sep_and_decodes_nothing() {
     let rgb = vec![90u8; 16 * 16 * 3];
-    let images = [
-        ImageInput {
-            width: 16,
-            height: 16,
-            rgb: &rgb,
-        },
-        ImageInput {
-            width: 16,
-            height: 16,
-            rgb: &rgb,
-        },
-    ];
+    let images = two_cameras(&rgb);
     let mut state = [0.0f32; ACTION_DIM];
     state[0] = 0.3;
     state[6] = -0.2;
@@ -124,18 +123,7 @@ fn a_policy_without_subtask_text_sees_bos_sep_and_decodes_nothing() {
 #[test]
 fn a_policy_with_state_history_sees_the_motion_since_earlier_ticks() {
     let rgb = vec![90u8; 16 * 16 * 3];
-    let images = [
-        ImageInput {
-            width: 16,
-            height: 16,
-            rgb: &rgb,
-        },
-        ImageInput {
-            width: 16,
-            height: 16,
-            rgb: &rgb,
-        },
-    ];
+    let images = two_cameras(&rgb);
     let mut base = ModelConfig::tiny();
     base.state_history = 2;
     base.state_history_stride = 3;

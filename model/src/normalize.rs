@@ -566,12 +566,10 @@ mod relative_tests {
         s
     }
 
-    #[test]
-    fn state_motions_are_scaled_like_the_chunk_row_of_the_same_span() {
-        let emb = Embodiment::G1Gripper;
-        let mask = emb.mask();
+    /// Relative statistics with `n` per-step tables: step k's offsets span ±(k + 1)·0.1
+    /// around 0.
+    fn with_steps(n: usize) -> NormStats {
         let mut s = stats(true);
-        // Step k's offsets span ±(k + 1)·0.1 around 0; 8 steps.
         let step = |k: usize| {
             let r = 0.1 * (k + 1) as f32;
             DimStats {
@@ -581,8 +579,18 @@ mod relative_tests {
                 std: r / 2.0,
             }
         };
-        s.embodiments.get_mut(&emb).expect("g1").action_steps =
-            (0..8).map(|k| vec![step(k); ACTION_DIM]).collect();
+        s.embodiments
+            .get_mut(&Embodiment::G1Gripper)
+            .expect("g1")
+            .action_steps = (0..n).map(|k| vec![step(k); ACTION_DIM]).collect();
+        s
+    }
+
+    #[test]
+    fn state_motions_are_scaled_like_the_chunk_row_of_the_same_span() {
+        let emb = Embodiment::G1Gripper;
+        let mask = emb.mask();
+        let s = with_steps(8);
         let now = vec![0.3f32; ACTION_DIM];
         let p1 = vec![0.2f32; ACTION_DIM];
         let p2 = vec![0.1f32; ACTION_DIM];
@@ -622,19 +630,7 @@ mod relative_tests {
     #[test]
     fn per_step_statistics_scale_each_row_of_a_relative_chunk_by_its_own() {
         let emb = Embodiment::G1Gripper;
-        let mut s = stats(true);
-        // Step k's offsets span ±(k + 1)·0.1 around 0.
-        let step = |k: usize| {
-            let r = 0.1 * (k + 1) as f32;
-            DimStats {
-                q01: -r,
-                q99: r,
-                mean: 0.0,
-                std: r / 2.0,
-            }
-        };
-        s.embodiments.get_mut(&emb).expect("g1").action_steps =
-            (0..3).map(|k| vec![step(k); ACTION_DIM]).collect();
+        let mut s = with_steps(3);
         s.validate().expect("valid");
         let state = vec![0.2f32; ACTION_DIM];
         // Every row's relative dims sit at the top of their step's range: all normalise to 1.

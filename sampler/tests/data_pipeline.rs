@@ -523,12 +523,14 @@ fn state_history_appends_the_motions_since_earlier_frames() {
             .expect("encode");
         assert_eq!(b.state, want, "frame {t}");
     }
-    // The motions are not all zero somewhere inside the episode.
-    let r = SampleRef {
-        source: real,
-        index: 10,
-        epoch: 0,
+    // Inside the episode the motions are not those of a hand standing still (frame 0's).
+    let at = |t: u64, with: &mut SampleReader| {
+        let r = SampleRef {
+            source: real,
+            index: t,
+            epoch: 0,
+        };
+        with.read(0, r).expect("with").state[ACTION_DIM..].to_vec()
     };
-    let b = with.read(0, r).expect("with");
-    assert!(b.state[ACTION_DIM..].iter().any(|&m| m != 0.0));
+    assert_ne!(at(10, &mut with), at(0, &mut with));
 }

@@ -1,7 +1,7 @@
 //! The VLM backbone (paper §Model Architecture): a patch embedding of each camera view into
 //! vision tokens, token embeddings of the joint vocabulary (text + location + FAST), learned
 //! absolute positions (one table over the whole sequence, so each camera's patches have their
-//! own positions), pre-norm transformer blocks under a prefix-LM mask (images + prefix tokens
+//! own positions; optionally started at 2-D sin-cos values, [`sincos_table`]), pre-norm transformer blocks under a prefix-LM mask (images + prefix tokens
 //! bidirectional, targets causal), a final RMSNorm, and an LM head tied to the token
 //! embedding. Training packs the micro-batch's sequences row-wise (no padding; attention runs
 //! per segment). Inference uses a [`KvCache`]: the prefix runs once, then one row per token.
@@ -84,6 +84,57 @@ pub struct BackboneOut {
     pub kv: Vec<KvNodes>,
 }
 
+/// RMS of the sin-cos position table: that of a patch embedding at init (weights of std
+/// `init_std` over `3·p²` inputs of RMS ≈ 0.4), so neither swamps the other at step 0.
+const SINCOS_RMS: f32 = 0.1;
+
+/// `dims` values of the 1-D sin-cos code of `pos` (sin, cos pairs at frequencies
+/// `1 / 10000^(2i/dims)`), written to `out`; an odd last value stays 0.
+fn sincos_1d(pos: f32, out: &mut [f32]) {
+    let half = out.len() / 2;
+    for i in 0..half {
+        let w = 1.0 / 10000f32.powf(2.0 * i as f32 / out.len() as f32);
+        out[2 * i] = (pos * w).sin();
+        out[2 * i + 1] = (pos * w).cos();
+    }
+}
+
+/// The starting position table of `cfg.sincos_positions`, `[max_seq, d_model]` row-major.
+/// Sequence position `c·g² + r·g + k` (camera `c`, patch row `r`, column `k` of a `g × g`
+/// grid) gets the camera code in the first quarter of the width and the row and column codes
+/// in three-eighths each (MAE's 2-D table, plus the camera); the positions after the images
+/// (prefix and target tokens) get a 1-D code of their index among the tokens. An example
+/// with fewer cameras than the config (a web image) starts its tokens earlier, at rows coded
+/// as patches: the table is learned from there.
+pub fn sincos_table(cfg: &ModelConfig) -> Vec<f32> {
+    let d = cfg.d_model;
+    let g = cfg.image_size / cfg.patch_size.max(1);
+    let per_image = g * g;
+    let n_img = cfg.image_tokens();
+    let d_cam = d / 4;
+    let d_row = (d - d_cam) / 2;
+    let mut t = vec![0f32; cfg.max_seq() * d];
+    for (p, row) in t.chunks_exact_mut(d).enumerate() {
+        if p < n_img {
+            let (c, rest) = (p / per_image, p % per_image);
+            let (r, k) = (rest / g, rest % g);
+            let (cam, grid) = row.split_at_mut(d_cam);
+            let (rows, cols) = grid.split_at_mut(d_row);
+            sincos_1d(c as f32, cam);
+            sincos_1d(r as f32, rows);
+            sincos_1d(k as f32, cols);
+        } else {
+            sincos_1d((p - n_img) as f32, row);
+        }
+    }
+    let rms = (t.iter().map(|v| v * v).sum::<f32>() / t.len().max(1) as f32).sqrt();
+    if rms > 0.0 {
+        let s = SINCOS_RMS / rms;
+        t.iter_mut().for_each(|v| *v *= s);
+    }
+    t
+}
+
 /// Cut a CHW image (`3 × s × s`) into `(s/p)²` patches of `3·p²` values each (channel, then
 /// row, then column within the patch), appended to `out`.
 pub fn patchify(img: &[f32], s: usize, p: usize, out: &mut Vec<f32>) {
@@ -112,12 +163,21 @@ impl Backbone {
             Init::Normal(std),
             false,
         );
-        let pos = bld.reg(
-            "backbone.pos_embed",
-            &[cfg.max_seq(), d],
-            Init::Normal(std),
-            false,
-        );
+        let pos = if cfg.sincos_positions {
+            bld.reg_values(
+                "backbone.pos_embed",
+                &[cfg.max_seq(), d],
+                sincos_table(cfg),
+                false,
+            )
+        } else {
+            bld.reg(
+                "backbone.pos_embed",
+                &[cfg.max_seq(), d],
+                Init::Normal(std),
+                false,
+            )
+        };
         let blocks = (0..cfg.n_layers)
             .map(|i| {
                 TransformerBlock::new(

@@ -90,6 +90,14 @@ pub struct ModelConfig {
     /// Ticks between the past states of `state_history`. Absent in older configs: 4.
     #[serde(default = "four")]
     pub state_history_stride: usize,
+    /// Whether the backbone's position table starts at fixed sin-cos values (MAE's 2-D
+    /// sin-cos for the image patches: camera, row and column each get a share of the width;
+    /// 1-D for the tokens after them) instead of Normal(0, init_std²). The table stays a
+    /// learned parameter; only its start changes. A from-scratch ViT's learned positions
+    /// know nothing of the patch grid, so where an object is in the image (what a grasp
+    /// needs) has to be learned before it can be used. Absent in older configs: false.
+    #[serde(default)]
+    pub sincos_positions: bool,
 }
 
 fn four() -> usize {
@@ -136,6 +144,7 @@ impl ModelConfig {
             per_step_action_stats: false,
             state_history: 0,
             state_history_stride: 4,
+            sincos_positions: false,
         }
     }
 
@@ -170,6 +179,7 @@ impl ModelConfig {
             per_step_action_stats: false,
             state_history: 0,
             state_history_stride: 4,
+            sincos_positions: false,
         }
     }
 
@@ -204,6 +214,7 @@ impl ModelConfig {
             per_step_action_stats: false,
             state_history: 0,
             state_history_stride: 4,
+            sincos_positions: false,
         }
     }
 

@@ -102,6 +102,30 @@ impl<'a> Builder<'a> {
     pub fn reg(&mut self, name: &str, shape: &[usize], init: Init, decay: bool) -> ParamId {
         self.store.register(name, shape, init, decay, self.rng)
     }
+
+    /// Register a parameter that starts at `values` (row-major, `shape`'s length). A wrong
+    /// length is a model construction bug and panics.
+    pub fn reg_values(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        values: Vec<f32>,
+        decay: bool,
+    ) -> ParamId {
+        let id = self
+            .store
+            .register(name, shape, Init::Zeros, decay, self.rng);
+        let range = self.store.view(id).range();
+        assert_eq!(
+            range.len(),
+            values.len(),
+            "parameter `{name}`: {} start values for {} slots (a model construction bug)",
+            values.len(),
+            range.len()
+        );
+        self.store.flat_mut()[range].copy_from_slice(&values);
+        id
+    }
 }
 
 /// `y = x·W + b`, `W: [d_in, d_out]`.

@@ -471,3 +471,54 @@ fn inference_reproduces_the_overfit_action_chunks() {
         );
     }
 }
+
+/// `sincos_positions` starts the position table at the sin-cos code: the policy's
+/// `backbone.pos_embed` is that table, neighbouring patches are coded closer than far ones,
+/// the same cell of two cameras differs only in the camera share, and the default start is
+/// unchanged (random, not the table).
+#[test]
+fn sincos_positions_start_the_table_at_a_2d_code() {
+    use joyra_model::backbone::sincos_table;
+    let mut cfg = ModelConfig::tiny();
+    cfg.sincos_positions = true;
+    let vla = Vla::new(cfg.clone(), 21).expect("valid");
+    let table = sincos_table(&cfg);
+    let d = cfg.d_model;
+    assert_eq!(table.len(), cfg.max_seq() * d);
+    let got = vla
+        .params()
+        .get_named("backbone.pos_embed")
+        .expect("exists");
+    assert_eq!(got, &table[..]);
+    let rms = (table.iter().map(|v| v * v).sum::<f32>() / table.len() as f32).sqrt();
+    assert!((rms - 0.1).abs() < 1e-4, "rms {rms}");
+
+    let g = cfg.image_size / cfg.patch_size;
+    assert!(g >= 2, "tiny has a grid to test on");
+    let row = |p: usize| &table[p * d..(p + 1) * d];
+    let dist = |a: usize, b: usize| -> f32 {
+        row(a)
+            .iter()
+            .zip(row(b))
+            .map(|(x, y)| (x - y).powi(2))
+            .sum::<f32>()
+    };
+    // Patch (0,0) is nearer (0,1) than (g-1,g-1), and no two patches share a code.
+    assert!(dist(0, 1) < dist(0, g * g - 1));
+    for a in 0..cfg.image_tokens() {
+        for b in 0..a {
+            assert!(dist(a, b) > 1e-6, "positions {a} and {b} coded alike");
+        }
+    }
+    // The same cell in cameras 0 and 1: equal outside the camera quarter.
+    let (c0, c1) = (row(1), row(g * g + 1));
+    assert_ne!(&c0[..d / 4], &c1[..d / 4]);
+    assert_eq!(&c0[d / 4..], &c1[d / 4..]);
+
+    let plain = Vla::new(ModelConfig::tiny(), 21).expect("valid");
+    let p = plain
+        .params()
+        .get_named("backbone.pos_embed")
+        .expect("exists");
+    assert_ne!(p, &table[..]);
+}

@@ -218,7 +218,8 @@ impl DatasetIndex {
         let mut names: Vec<String> = std::fs::read_dir(&root)
             .map_err(io(&root))?
             .filter_map(|e| e.ok())
-            .filter(|e| e.file_type().map(|t| t.is_file()).unwrap_or(false))
+            // A symbolic link counts as the file it points to.
+            .filter(|e| std::fs::metadata(e.path()).is_ok_and(|m| m.is_file()))
             .filter_map(|e| e.file_name().into_string().ok())
             .filter(|n| n.ends_with(".mcap"))
             .collect();

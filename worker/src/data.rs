@@ -131,13 +131,14 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
     std::fs::rename(&tmp, path).map_err(io("rename into", path))
 }
 
-/// The `.mcap` files of `dir`, sorted by name.
+/// The `.mcap` files of `dir`, sorted by name. A symbolic link counts as the file it points
+/// to (a data set assembled from links to other directories' files is read, not skipped).
 fn mcap_files(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
     let mut out: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(io("read directory", dir))?
         .filter_map(|e| e.ok())
-        .filter(|e| e.file_type().map(|t| t.is_file()).unwrap_or(false))
         .map(|e| e.path())
+        .filter(|p| std::fs::metadata(p).map(|m| m.is_file()).unwrap_or(false))
         .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
         .collect();
     out.sort();
@@ -161,6 +162,9 @@ fn gather(sources: &[(String, PathBuf)], combined: &Path) -> Result<(), DataErro
                 .file_name()
                 .map(|n| n.to_string_lossy().into_owned())
                 .unwrap_or_default();
+            // Link the file a symbolic link points to, not the link (whose relative target
+            // would not resolve from `combined`).
+            let f = std::fs::canonicalize(&f).map_err(io("resolve", &f))?;
             wanted.insert(format!("{name}--{file}"), f);
         }
     }

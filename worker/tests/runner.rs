@@ -514,3 +514,35 @@ fn statistics_from_the_target_source_are_its_own_and_change_the_fingerprint() {
         other => panic!("wrong result {:?}", other.map(|p| p.fingerprint)),
     }
 }
+
+/// A source directory made of symbolic links to another's MCAP files (a subset picked by
+/// hand, as `data/small_easy` is) is read as those files, not skipped as "no episodes".
+#[test]
+fn a_source_of_symbolic_links_reads_the_files_they_point_to() {
+    use joyra_worker::data::prepare;
+    let t = tempfile::tempdir().expect("temp dir");
+    let cfg = joyra_model::config::ModelConfig::tiny();
+    let linked = t.path().join("linked").join("sim");
+    std::fs::create_dir_all(&linked).expect("mkdir");
+    let real_dir = data_dir().join("sim");
+    let mut n = 0;
+    for e in std::fs::read_dir(&real_dir).expect("read sim") {
+        let p = e.expect("entry").path();
+        if p.extension().is_some_and(|x| x == "mcap") {
+            std::os::unix::fs::symlink(&p, linked.join(p.file_name().expect("name")))
+                .expect("symlink");
+            n += 1;
+        }
+    }
+    assert!(n > 0, "the tiny sim source has files");
+    let direct = prepare(
+        &[("sim".into(), real_dir.clone())],
+        &t.path().join("direct"),
+        &cfg,
+    )
+    .expect("direct");
+    let via_links = prepare(&[("sim".into(), linked)], &t.path().join("via"), &cfg)
+        .expect("a source of links prepares");
+    assert_eq!(direct.stats, via_links.stats);
+    assert_eq!(direct.fingerprint, via_links.fingerprint);
+}

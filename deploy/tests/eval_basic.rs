@@ -115,6 +115,28 @@ fn evaluation_is_deterministic_and_writes_its_report() {
         "{md}"
     );
     assert!(md.contains("| Success (%) |"));
+    // How near each trial got: every trial has a distance, the table its medians.
+    for tr in r1.tasks.iter().flat_map(|t| &t.trials) {
+        let d = tr.closest_grasp_cm.expect("a free object to reach for");
+        assert!(d > 0.0 && d.is_finite(), "{d}");
+    }
+    assert!(
+        md.contains("| Closest to a grasp site (cm, median) |"),
+        "{md}"
+    );
+    assert!(md.contains("| Trials with a grasp (%) |"), "{md}");
+    // Reports written before the distance existed read as none and no grasps.
+    let mut older = serde_json::to_value(&r1).expect("value");
+    for t in older["tasks"].as_array_mut().expect("tasks") {
+        for tr in t["trials"].as_array_mut().expect("trials") {
+            let o = tr.as_object_mut().expect("trial");
+            o.remove("closest_grasp_cm");
+            o.remove("grasps");
+        }
+    }
+    let older: eval::EvalResults = serde_json::from_value(older).expect("older report parses");
+    assert!(older.tasks[0].trials[0].closest_grasp_cm.is_none());
+    assert!(report::markdown_table(&older).contains("| – |"));
     let svg = std::fs::read_to_string(&paths.chart).expect("svg");
     assert!(
         svg.starts_with("<svg") && svg.contains("rect"),

@@ -103,3 +103,28 @@ fn failed_seeds_are_listed() {
     let failed = expert_failed_seeds(Task::Mouse, Setting::Easy, Embodiment::G1Gripper, 3).unwrap();
     assert!(failed.iter().all(|s| *s < 3));
 }
+
+/// The grasp-distance diagnostic: replaying the Mouse expert's actions, the hand starts far
+/// from every grasp site, comes within the capture radius, and grasps once the gripper closes
+/// there; before the first tick the world has seen no grasp.
+#[test]
+fn the_expert_comes_within_the_capture_radius_and_grasps() {
+    use joyra_deploy::sim::env::Env;
+    use joyra_deploy::sim::world::CAPTURE_RADIUS_M;
+    let cfg = EnvConfig::new(Task::Mouse, Setting::Easy, 3, Embodiment::G1Gripper);
+    let demo = rollout(&cfg, &ExpertOptions::default()).expect("expert runs");
+    assert!(demo.success);
+    let mut env = Env::new(cfg).expect("env");
+    let start = env.nearest_grasp_site_m().expect("the mouse is free");
+    assert!(start > 2.0 * CAPTURE_RADIUS_M, "start {start}");
+    assert_eq!(env.world.grasps(), 0);
+    let mut closest = start;
+    for f in &demo.frames {
+        env.step(&f.action).expect("step");
+        if let Some(d) = env.nearest_grasp_site_m() {
+            closest = closest.min(d);
+        }
+    }
+    assert!(closest <= CAPTURE_RADIUS_M, "closest {closest}");
+    assert!(env.world.grasps() >= 1);
+}

@@ -140,6 +140,13 @@ pub struct TrialResult {
     pub ticks: u64,
     /// Each rubric item's flag.
     pub rubric: Vec<bool>,
+    /// The closest a hand came to a free grasp site, cm (a grasp needs 3); how near a
+    /// failing policy gets. Reports written before it existed: none.
+    #[serde(default)]
+    pub closest_grasp_cm: Option<f64>,
+    /// Grasps made. Reports written before it existed: 0.
+    #[serde(default)]
+    pub grasps: usize,
 }
 
 /// One task's results.
@@ -340,6 +347,8 @@ fn run_trial(
             score: out.score,
             ticks: out.ticks,
             rubric: out.rubric.iter().map(|(_, d)| *d).collect(),
+            closest_grasp_cm: out.closest_grasp_site_m.map(|m| m * 100.0),
+            grasps: out.grasps,
         },
         latencies: out.latencies_us,
         episode,

@@ -81,7 +81,46 @@ pub fn markdown_table(r: &EvalResults) -> String {
         s.push_str(&format!(" {:.1} |", 100.0 * t.mean_score));
     }
     s.push_str(&format!(" **{:.1}** |\n", 100.0 * r.average_score));
+    // How near the policy got, for the trials that fail before any rubric item.
+    s.push_str("| Closest to a grasp site (cm, median) |");
+    let mut all = Vec::new();
+    for t in &r.tasks {
+        let mut d: Vec<f64> = t.trials.iter().filter_map(|x| x.closest_grasp_cm).collect();
+        all.extend_from_slice(&d);
+        s.push_str(&format!(" {} |", median_cell(&mut d)));
+    }
+    s.push_str(&format!(
+        " {} |\n| Trials with a grasp (%) |",
+        median_cell(&mut all)
+    ));
+    let mut rates = Vec::new();
+    for t in &r.tasks {
+        let n = t.trials.len().max(1) as f64;
+        let rate = 100.0 * t.trials.iter().filter(|x| x.grasps > 0).count() as f64 / n;
+        rates.push(rate);
+        s.push_str(&format!(" {rate:.1} |"));
+    }
+    let avg = rates.iter().sum::<f64>() / rates.len().max(1) as f64;
+    s.push_str(&format!(
+        " {avg:.1} |\n\nA grasp needs the hand's tool centre within {:.0} cm of an object's \
+         grasp site when the gripper closes.\n",
+        100.0 * crate::sim::world::CAPTURE_RADIUS_M
+    ));
     s
+}
+
+/// The median of `v` to one decimal, or "–" when empty (reports from before the figure).
+fn median_cell(v: &mut [f64]) -> String {
+    if v.is_empty() {
+        return "–".into();
+    }
+    v.sort_by(f64::total_cmp);
+    let m = if v.len() % 2 == 1 {
+        v[v.len() / 2]
+    } else {
+        0.5 * (v[v.len() / 2 - 1] + v[v.len() / 2])
+    };
+    format!("{m:.1}")
 }
 
 /// Draws the grouped bar chart (success and score per task, and the average) as SVG.

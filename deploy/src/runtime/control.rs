@@ -212,6 +212,11 @@ pub struct EpisodeOutcome {
     pub latencies_us: Vec<u64>,
     /// Every tick, when recording.
     pub frames: Vec<Frame>,
+    /// The closest a hand came to a free grasp site over the episode, m
+    /// ([`Env::nearest_grasp_site_m`], before every tick and after the last).
+    pub closest_grasp_site_m: Option<f64>,
+    /// Grasps made (a hand closing on an object).
+    pub grasps: usize,
 }
 
 /// SplitMix64 step: the seed of re-plan `r` from a base seed.
@@ -252,7 +257,14 @@ pub fn run_episode(
     let mut digest = slot.active_digest();
     // The episode's states so far, for a policy that sees past states as motions.
     let mut history: Vec<[f32; ACTION_DIM]> = Vec::new();
+    let mut closest: Option<f64> = None;
+    let mut near = |env: &Env| {
+        if let Some(d) = env.nearest_grasp_site_m() {
+            closest = Some(closest.map_or(d, |c: f64| c.min(d)));
+        }
+    };
     while env.tick() < max_ticks {
+        near(env);
         let t0 = Instant::now();
         if let Some(d) = slot.at_tick_boundary() {
             policy = slot.active();
@@ -342,7 +354,10 @@ pub fn run_episode(
             break;
         }
     }
+    near(env);
     Ok(EpisodeOutcome {
+        closest_grasp_site_m: closest,
+        grasps: env.world.grasps(),
         success: env.success(),
         score: env.rubric_score(),
         rubric: env.rubric(),

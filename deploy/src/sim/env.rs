@@ -250,6 +250,21 @@ impl Env {
         })
     }
 
+    /// Distance, m, from the nearer hand's tool centre to the nearest grasp site of an object
+    /// no hand holds (what a grasp needs within `CAPTURE_RADIUS_M`); `None` when every such
+    /// object is held or there is none. A diagnostic of how close a failing policy gets.
+    pub fn nearest_grasp_site_m(&self) -> Option<f64> {
+        self.robot
+            .arms
+            .iter()
+            .filter_map(|a| {
+                let t = a.world_from_tool().translation.vector;
+                self.world
+                    .nearest_free_grasp_site_m(&nalgebra::Point3::from(t))
+            })
+            .min_by(f64::total_cmp)
+    }
+
     /// Each rubric item with its flag.
     pub fn rubric(&self) -> Vec<(String, bool)> {
         self.config

@@ -192,6 +192,32 @@ impl World {
         o.grasp_sites.get(site).map(|p| o.world_from_object * p)
     }
 
+    /// Distance, m, from `point` to the nearest grasp site of an object a hand could take
+    /// (movable or articulated) that no hand holds now; `None` when there is none.
+    pub fn nearest_free_grasp_site_m(&self, point: &Point3<f64>) -> Option<f64> {
+        self.objects
+            .iter()
+            .enumerate()
+            .filter(|(id, o)| {
+                (o.movable || matches!(o.attach, Attach::Articulated(_)))
+                    && self.holder(*id).is_none()
+            })
+            .flat_map(|(_, o)| {
+                o.grasp_sites
+                    .iter()
+                    .map(move |s| (o.world_from_object * s - point).norm())
+            })
+            .min_by(f64::total_cmp)
+    }
+
+    /// Grasps so far (a hand closing on an object; hand-overs not counted).
+    pub fn grasps(&self) -> usize {
+        self.events
+            .iter()
+            .filter(|e| matches!(e, WorldEvent::Grasped { .. }))
+            .count()
+    }
+
     /// Advance the world by one tick after the robot moved: grasps and releases, articulated
     /// parts, dependent poses, pouring.
     pub fn update(&mut self, robot: &mut Robot) {

@@ -118,13 +118,15 @@ fn evaluation_is_deterministic_and_writes_its_report() {
     // How near each trial got: every trial has a distance, the table its medians.
     for tr in r1.tasks.iter().flat_map(|t| &t.trials) {
         let d = tr.closest_grasp_cm.expect("a free object to reach for");
-        assert!(d > 0.0 && d.is_finite(), "{d}");
+        let s = tr.start_grasp_cm.expect("and at the start");
+        assert!(d > 0.0 && d.is_finite() && d <= s, "closest {d}, start {s}");
     }
     assert!(
         md.contains("| Closest to a grasp site (cm, median) |"),
         "{md}"
     );
     assert!(md.contains("| Trials with a grasp (%) |"), "{md}");
+    assert!(md.contains("| … at the start (cm, median) |"), "{md}");
     // Reports written before the distance existed read as none and no grasps.
     let mut older = serde_json::to_value(&r1).expect("value");
     for t in older["tasks"].as_array_mut().expect("tasks") {
@@ -132,6 +134,7 @@ fn evaluation_is_deterministic_and_writes_its_report() {
             let o = tr.as_object_mut().expect("trial");
             o.remove("closest_grasp_cm");
             o.remove("grasps");
+            o.remove("start_grasp_cm");
         }
     }
     let older: eval::EvalResults = serde_json::from_value(older).expect("older report parses");

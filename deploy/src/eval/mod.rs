@@ -144,6 +144,10 @@ pub struct TrialResult {
     /// failing policy gets. Reports written before it existed: none.
     #[serde(default)]
     pub closest_grasp_cm: Option<f64>,
+    /// The same at tick 0, before the policy moves (what holding still would get), cm.
+    /// Reports written before it existed: none.
+    #[serde(default)]
+    pub start_grasp_cm: Option<f64>,
     /// Grasps made. Reports written before it existed: 0.
     #[serde(default)]
     pub grasps: usize,
@@ -348,6 +352,7 @@ fn run_trial(
             ticks: out.ticks,
             rubric: out.rubric.iter().map(|(_, d)| *d).collect(),
             closest_grasp_cm: out.closest_grasp_site_m.map(|m| m * 100.0),
+            start_grasp_cm: out.start_grasp_site_m.map(|m| m * 100.0),
             grasps: out.grasps,
         },
         latencies: out.latencies_us,

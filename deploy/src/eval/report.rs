@@ -90,6 +90,16 @@ pub fn markdown_table(r: &EvalResults) -> String {
         s.push_str(&format!(" {} |", median_cell(&mut d)));
     }
     s.push_str(&format!(
+        " {} |\n| … at the start (cm, median) |",
+        median_cell(&mut all)
+    ));
+    let mut all = Vec::new();
+    for t in &r.tasks {
+        let mut d: Vec<f64> = t.trials.iter().filter_map(|x| x.start_grasp_cm).collect();
+        all.extend_from_slice(&d);
+        s.push_str(&format!(" {} |", median_cell(&mut d)));
+    }
+    s.push_str(&format!(
         " {} |\n| Trials with a grasp (%) |",
         median_cell(&mut all)
     ));
@@ -103,7 +113,9 @@ pub fn markdown_table(r: &EvalResults) -> String {
     let avg = rates.iter().sum::<f64>() / rates.len().max(1) as f64;
     s.push_str(&format!(
         " {avg:.1} |\n\nA grasp needs the hand's tool centre within {:.0} cm of an object's \
-         grasp site when the gripper closes.\n",
+         grasp site when the gripper closes. The distances are to the nearest grasp site of any \
+         object no hand holds (handles of articulated parts included); \"at the start\" is what \
+         holding still gets.\n",
         100.0 * crate::sim::world::CAPTURE_RADIUS_M
     ));
     s

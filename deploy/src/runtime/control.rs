@@ -215,6 +215,8 @@ pub struct EpisodeOutcome {
     /// The closest a hand came to a free grasp site over the episode, m
     /// ([`Env::nearest_grasp_site_m`], before every tick and after the last).
     pub closest_grasp_site_m: Option<f64>,
+    /// The same before the first tick (the hand at rest): what holding still would score.
+    pub start_grasp_site_m: Option<f64>,
     /// Grasps made (a hand closing on an object).
     pub grasps: usize,
 }
@@ -257,6 +259,7 @@ pub fn run_episode(
     let mut digest = slot.active_digest();
     // The episode's states so far, for a policy that sees past states as motions.
     let mut history: Vec<[f32; ACTION_DIM]> = Vec::new();
+    let start = env.nearest_grasp_site_m();
     let mut closest: Option<f64> = None;
     let mut near = |env: &Env| {
         if let Some(d) = env.nearest_grasp_site_m() {
@@ -357,6 +360,7 @@ pub fn run_episode(
     near(env);
     Ok(EpisodeOutcome {
         closest_grasp_site_m: closest,
+        start_grasp_site_m: start,
         grasps: env.world.grasps(),
         success: env.success(),
         score: env.rubric_score(),

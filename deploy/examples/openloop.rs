@@ -8,7 +8,9 @@
 //! is compounding its errors.
 //!
 //! Run: `cargo run --release -p joyra-deploy --example openloop -- POLICY_DIR KEY.pub FILE.mcap`
-//! `[--every 8] [--rows 8] [--episodes 3]`.
+//! `[--every 8] [--rows 8] [--episodes 3] [--noise-scale 1] [--trace]`; `--trace` prints every
+//! window's right-hand motion (xyz, cm), the expert's against the policy's; `--blind` shows
+//! the policy mid-grey images (a policy that ignores its cameras scores the same).
 
 use joyra_checkpoint::signing::load_verifying_key;
 use joyra_deploy::runtime::policy::{Policy, PolicyObservation};
@@ -37,7 +39,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.len() < 3 {
         return Err(
-            "usage: openloop POLICY_DIR KEY.pub FILE.mcap [--every N] [--rows N] [--episodes N] [--noise-scale X]"
+            "usage: openloop POLICY_DIR KEY.pub FILE.mcap [--every N] [--rows N] [--episodes N] [--noise-scale X] [--trace] [--blind]"
                 .into(),
         );
     }
@@ -54,6 +56,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         flag(&args, "--rows", 8).max(1),
         flag(&args, "--episodes", 3),
     );
+    let trace = args.iter().any(|a| a == "--trace");
+    let blind = args.iter().any(|a| a == "--blind");
     let (mut all_xyz, mut all_grip) = (Vec::new(), Vec::new());
     // Right-arm xyz error by chunk step k, over every episode.
     let mut by_step: Vec<Vec<f32>> = vec![Vec::new(); rows];
@@ -73,13 +77,21 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             })
             .collect();
         for (t, frame) in ep.frames.iter().enumerate().step_by(every) {
+            // `--blind`: every camera shows mid-grey, to see how much the chunk depends on
+            // what the policy sees.
+            let grey: Vec<Vec<u8>> = frame
+                .images
+                .iter()
+                .map(|im| vec![128; im.rgb.len()])
+                .collect();
             let images: Vec<ImageInput<'_>> = frame
                 .images
                 .iter()
-                .map(|im| ImageInput {
+                .zip(&grey)
+                .map(|(im, g)| ImageInput {
                     width: im.width,
                     height: im.height,
-                    rgb: &im.rgb,
+                    rgb: if blind { g } else { &im.rgb },
                 })
                 .collect();
             let mut state = [0.0f32; ACTION_DIM];
@@ -104,6 +116,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 let expert = dist(&rec.action);
                 if expert >= 0.02 {
                     reach.push(dist(a) / expert);
+                }
+                if trace {
+                    let d = |x: &[f32]| -> String {
+                        (6..9)
+                            .map(|i| format!("{:+6.1}", 100.0 * (x[i] - frame.state[i])))
+                            .collect::<Vec<_>>()
+                            .join(" ")
+                    };
+                    println!(
+                        "  {} t {t:4}: hand motion by step {last}, cm: expert {} | policy {}",
+                        ep.meta.episode_id,
+                        d(&rec.action),
+                        d(a)
+                    );
                 }
             }
             for (k, a) in out.actions.iter().take(rows).enumerate() {

@@ -98,6 +98,14 @@ pub struct ModelConfig {
     /// needs) has to be learned before it can be used. Absent in older configs: false.
     #[serde(default)]
     pub sincos_positions: bool,
+    /// Whether the expert sees the robot's state `s_t` (and its `state_history` motions).
+    /// Off, its state token is fed zeros, so where the hand is relative to the objects must
+    /// be read from the cameras; actions stay relative to `s_t` (the runtime adds it back), so
+    /// nothing else changes. A policy that can fit the demonstrations from the state alone
+    /// may never learn to look (`openloop --blind` shows whether it does). Absent in older
+    /// configs: true.
+    #[serde(default = "yes")]
+    pub proprioception: bool,
 }
 
 fn four() -> usize {
@@ -145,6 +153,7 @@ impl ModelConfig {
             state_history: 0,
             state_history_stride: 4,
             sincos_positions: false,
+            proprioception: true,
         }
     }
 
@@ -180,6 +189,7 @@ impl ModelConfig {
             state_history: 0,
             state_history_stride: 4,
             sincos_positions: false,
+            proprioception: true,
         }
     }
 
@@ -215,6 +225,7 @@ impl ModelConfig {
             state_history: 0,
             state_history_stride: 4,
             sincos_positions: false,
+            proprioception: true,
         }
     }
 

@@ -424,7 +424,12 @@ impl Vla {
                             &mut target[k * chunk..(k + 1) * chunk],
                         );
                         taus.push(tau);
-                        state.extend_from_slice(&e.state);
+                        // Without proprioception the expert's state token sees zeros.
+                        if self.cfg.proprioception {
+                            state.extend_from_slice(&e.state);
+                        } else {
+                            state.resize(state.len() + e.state.len(), 0.0);
+                        }
                         mask.extend_from_slice(&e.action_mask);
                         k += 1;
                     }
@@ -635,6 +640,14 @@ impl Vla {
         let noise0 = a.clone();
         let mask = (example.action_mask.len() == chunk).then(|| example.action_mask.clone());
         let steps = self.cfg.flow_steps;
+        // Without proprioception the expert's state token sees zeros.
+        let blank_state;
+        let expert_state: &[f32] = if self.cfg.proprioception {
+            &example.state
+        } else {
+            blank_state = vec![0.0; example.state.len()];
+            &blank_state
+        };
         let dtau = 1.0 / steps as f32;
         let mut v = vec![0.0; chunk];
         // The context's projection does not depend on τ: once per chunk.
@@ -657,7 +670,7 @@ impl Vla {
                 store: &self.store,
             };
             let zn = g.input(nz, de, &ze_host);
-            let s = g.input(1, self.cfg.state_len(), &example.state);
+            let s = g.input(1, self.cfg.state_len(), expert_state);
             let x = g.input(self.cfg.horizon, ACTION_DIM, &a);
             let vn = self.expert.forward_projected(
                 &mut g,

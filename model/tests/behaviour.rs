@@ -522,3 +522,42 @@ fn sincos_positions_start_the_table_at_a_2d_code() {
         .expect("exists");
     assert_ne!(p, &table[..]);
 }
+
+/// Without proprioception the state does not reach the expert: two examples that differ only
+/// in their state give the same flow loss, the same gradient and the same chunk; with it
+/// (the default) they differ.
+#[test]
+fn without_proprioception_the_state_changes_nothing() {
+    let check = |proprioception: bool| -> (bool, bool, bool) {
+        let mut cfg = ModelConfig::tiny();
+        cfg.proprioception = proprioception;
+        let mut vla = Vla::new(cfg.clone(), 21).expect("valid");
+        // The velocity head starts at zero (the chunk ignores every input then): give it
+        // values, so that what reaches the expert shows in the output.
+        let head = vla.params().id("expert.velocity_head.w").expect("exists");
+        let range = vla.params().view(head).range();
+        for (i, w) in vla.params_mut().flat_mut()[range].iter_mut().enumerate() {
+            *w = 0.05 * ((i as f32) * 0.37).sin();
+        }
+        let a = common::example(&cfg, 40, 1);
+        let mut b = a.clone();
+        for (i, s) in b.state.iter_mut().enumerate() {
+            *s += 0.5 + 0.1 * i as f32;
+        }
+        let (mut ga, mut gb) = (vec![0.0; vla.param_count()], vec![0.0; vla.param_count()]);
+        let la = vla
+            .loss_and_grad(std::slice::from_ref(&a), &StageLoss::Stage3, 5, &mut ga)
+            .expect("valid")
+            .flow;
+        let lb = vla
+            .loss_and_grad(std::slice::from_ref(&b), &StageLoss::Stage3, 5, &mut gb)
+            .expect("valid")
+            .flow;
+        let ia = vla.infer(&a, 6, common::EOS, 3).expect("valid").actions;
+        let ib = vla.infer(&b, 6, common::EOS, 3).expect("valid").actions;
+        (la == lb, ga == gb, ia == ib)
+    };
+    assert_eq!(check(false), (true, true, true));
+    let (l, g, i) = check(true);
+    assert!(!l && !g && !i, "with proprioception the state matters");
+}

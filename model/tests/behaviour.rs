@@ -561,3 +561,88 @@ fn without_proprioception_the_state_changes_nothing() {
     let (l, g, i) = check(true);
     assert!(!l && !g && !i, "with proprioception the state matters");
 }
+
+/// Fit two examples that differ only in their images (blank state, no proprioception) to
+/// opposite chunks; the mean chunk value each gets afterwards (noise 0).
+fn fit_by_images(cfg: &ModelConfig, a_img: Vec<f32>, b_img: Vec<f32>, steps: u64) -> (f32, f32) {
+    let mut cfg = cfg.clone();
+    cfg.proprioception = false;
+    let mut vla = Vla::new(cfg.clone(), 21).expect("valid");
+    let base = common::example(&cfg, 40, 0);
+    let make = |img: &Vec<f32>, sign: f32| {
+        let mut e = base.clone();
+        e.images = vec![img.clone(); cfg.n_cameras];
+        for (a, m) in e.actions.iter_mut().zip(&e.action_mask) {
+            *a = if *m > 0.0 { sign * 0.8 } else { 0.0 };
+        }
+        e
+    };
+    let ex = vec![make(&a_img, 1.0), make(&b_img, -1.0)];
+    train(&mut vla, &ex, StageLoss::Stage3, steps, 3e-3);
+    vla.set_noise_scale(0.0).expect("valid");
+    let mut mean = |e: &joyra_model::batch::Example| -> f32 {
+        let a = vla.infer(e, 6, common::EOS, 3).expect("valid").actions;
+        let (s, n) = a
+            .iter()
+            .zip(&e.action_mask)
+            .filter(|(_, m)| **m > 0.0)
+            .fold((0.0, 0.0), |(s, n), (x, _)| (s + x, n + 1.0));
+        s / n
+    };
+    (mean(&ex[0]), mean(&ex[1]))
+}
+
+/// A `3 × s × s` image of `bg` with the `p × p` patch at grid cell (`row`, `col`) set to `fg`.
+fn spot(s: usize, p: usize, bg: f32, fg: f32, cell: Option<(usize, usize)>) -> Vec<f32> {
+    let mut im = vec![bg; 3 * s * s];
+    if let Some((r, c)) = cell {
+        for ch in 0..3 {
+            for y in r * p..(r + 1) * p {
+                for x in c * p..(c + 1) * p {
+                    im[ch * s * s + y * s + x] = fg;
+                }
+            }
+        }
+    }
+    im
+}
+
+/// What the cameras show reaches the chunk: two examples with the same tokens and a blank
+/// state whose images differ in content (all bright against all dark) are fitted to opposite
+/// chunks and told apart. A model whose image path were cut would give both the same chunk.
+#[test]
+fn the_chunk_can_be_learned_from_what_the_images_show() {
+    let cfg = ModelConfig::tiny();
+    let (s, p) = (cfg.image_size, cfg.patch_size);
+    let (a, b) = fit_by_images(
+        &cfg,
+        spot(s, p, 0.8, 0.0, None),
+        spot(s, p, -0.6, 0.0, None),
+        150,
+    );
+    assert!(a > 0.4 && b < -0.4, "bright {a}, dark {b} (want ±0.8)");
+}
+
+/// KNOWN TO FAIL (2026-12-14), kept as the measure of the open learning problem of issue 7:
+/// the same bright patch at grid cell (0, 0) in one example and (1, 1) in the other (the same
+/// content, only *where* differs) is not told apart even after 2,500 steps, with learned or
+/// sin-cos positions and with a 7× larger init; both examples get the same chunk to 1e-4. A
+/// grasp needs exactly this (where the object is), and the `small` policies of recipes 3–5
+/// score the same with their cameras replaced by grey (`openloop --blind`). Run it with
+/// `cargo test --release -p joyra-model --test behaviour -- --ignored where_the_images`.
+#[test]
+#[ignore = "known limitation: the model does not learn where things are in its images"]
+fn the_chunk_can_be_learned_from_where_the_images_show_something() {
+    let cfg = ModelConfig::tiny();
+    let (s, p) = (cfg.image_size, cfg.patch_size);
+    let (a, b) = fit_by_images(
+        &cfg,
+        spot(s, p, -0.3, 0.9, Some((0, 0))),
+        spot(s, p, -0.3, 0.9, Some((1, 1))),
+        600,
+    );
+    assert!(
+        a > 0.4 && b < -0.4,
+        "spot top-left {a}, bottom-right {b} (want ±0.8)"
+    );
+}

@@ -995,6 +995,7 @@ weights = { sim = 0.5, real = 0.5 }
             "recipe/small_3_sincos_clean.toml",
             "recipe/small_3_clean.toml",
             "recipe/small_3_vision.toml",
+            "recipe/small_3_keypoints.toml",
         ] {
             let j = Job::load(&dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert!(!j.stages.is_empty(), "{name}");

@@ -106,6 +106,16 @@ pub struct ModelConfig {
     /// configs: true.
     #[serde(default = "yes")]
     pub proprioception: bool,
+    /// Spatial-softmax keypoints per camera added to the expert's state token (0: none).
+    /// Keypoint `k` of a camera is `Σ_i softmax_i(w_k · z_i) · (x_i, y_i)` over that camera's
+    /// patch rows `z_i` of the backbone, `(x_i, y_i)` the patch centre in [−1, 1]: the expected
+    /// image position of what `w_k` responds to (robomimic's and diffusion policy's
+    /// SpatialSoftmax, on ViT patches). Attention pooling alone starts at a saddle for
+    /// *where* something is (content and position must interact before either helps; the
+    /// ignored test `the_chunk_can_be_learned_from_where_the_images_show_something`), while
+    /// here the gradient of `w_k` is first-order from step 0. Absent in older configs: 0.
+    #[serde(default)]
+    pub keypoints: usize,
 }
 
 fn four() -> usize {
@@ -154,6 +164,7 @@ impl ModelConfig {
             state_history_stride: 4,
             sincos_positions: false,
             proprioception: true,
+            keypoints: 0,
         }
     }
 
@@ -190,6 +201,7 @@ impl ModelConfig {
             state_history_stride: 4,
             sincos_positions: false,
             proprioception: true,
+            keypoints: 0,
         }
     }
 
@@ -226,6 +238,7 @@ impl ModelConfig {
             state_history_stride: 4,
             sincos_positions: false,
             proprioception: true,
+            keypoints: 0,
         }
     }
 

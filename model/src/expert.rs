@@ -12,6 +12,7 @@
 
 use crate::action_space::ACTION_DIM;
 use crate::config::ModelConfig;
+use crate::keypoints::SpatialKeypoints;
 use crate::layers::{Builder, Graph, Linear, PerceiverBlock, PerceiverRows, RmsNorm};
 use crate::params::{Init, ParamId};
 use crate::tape::NodeId;
@@ -43,6 +44,8 @@ pub struct Expert {
     pub final_norm: RmsNorm,
     /// Velocity head `d_e → ACTION_DIM`.
     pub head: Linear,
+    /// The spatial-softmax keypoints added to the state token (`ModelConfig::keypoints`).
+    pub keypoints: Option<SpatialKeypoints>,
     /// Expert width.
     pub d: usize,
     /// Sinusoid width.
@@ -120,6 +123,8 @@ impl Expert {
             true,
             Init::Zeros,
         );
+        // Registered last, so that a config without keypoints keeps the older layout.
+        let keypoints = SpatialKeypoints::new(bld, cfg);
         Expert {
             state_enc,
             act_in,
@@ -133,6 +138,7 @@ impl Expert {
             blocks,
             final_norm,
             head,
+            keypoints,
             d,
             time_dim: cfg.time_embed_dim,
             n_future: cfg.n_future_tokens,
@@ -146,29 +152,34 @@ impl Expert {
     }
 
     /// The velocity `v = f_θ(z, a^τ, τ)` for B examples: `z` is `Nz × d_model` (context rows of
-    /// all examples), `state` `B × cfg.state_len()`, `noisy` `(B·H) × 32`, `tau` one per example. Returns the
+    /// all examples), `state` `B × cfg.state_len()`, `noisy` `(B·H) × 32`, `tau` one per
+    /// example, `extra` (`B × d_e`, the keypoint token) added to the state token. Returns the
     /// velocity node, `(B·H) × 32`, rows in (example, step) order.
+    #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
         g: &mut Graph<'_>,
         z: NodeId,
         rows: &[ExpertRows],
         state: NodeId,
+        extra: Option<NodeId>,
         noisy: NodeId,
         tau: &[f32],
     ) -> NodeId {
         let ze = self.project_context(g, z);
-        self.forward_projected(g, ze, rows, state, noisy, tau)
+        self.forward_projected(g, ze, rows, state, extra, noisy, tau)
     }
 
     /// [`Expert::forward`] on a context already through [`Expert::project_context`]
     /// (`Nz × d_e`).
+    #[allow(clippy::too_many_arguments)]
     pub fn forward_projected(
         &self,
         g: &mut Graph<'_>,
         ze: NodeId,
         rows: &[ExpertRows],
         state: NodeId,
+        extra: Option<NodeId>,
         noisy: NodeId,
         tau: &[f32],
     ) -> NodeId {
@@ -187,6 +198,10 @@ impl Expert {
         let cond = g.silu(temb);
         // φ_s, φ_a.
         let s_tok = self.state_enc.forward(g, state);
+        let s_tok = match extra {
+            Some(x) => g.add(s_tok, x),
+            None => s_tok,
+        };
         let a1 = self.act_in.forward(g, noisy);
         let tt = self.act_time.forward(g, temb);
         let per_row: Vec<usize> = (0..b * h).map(|r| r / h).collect();

@@ -40,6 +40,7 @@ pub mod error;
 pub mod expert;
 pub mod flow;
 pub mod kernels;
+pub mod keypoints;
 pub mod layers;
 pub mod loss;
 pub mod normalize;

@@ -438,7 +438,15 @@ impl Vla {
                 let z = g.gather_rows(out.hidden, &z_rows);
                 let s = g.input(nb, self.cfg.state_len(), &state);
                 let x = g.input(nb * h, ACTION_DIM, &noisy);
-                let v = self.expert.forward(&mut g, z, &erows, s, x, &taus);
+                // The keypoint token of each flow example, one copy per draw.
+                let extra = self.expert.keypoints.as_ref().map(|kp| {
+                    let image_rows: Vec<usize> =
+                        flow_ex.iter().map(|&i| self.input.layout[i].off).collect();
+                    let tok = kp.forward(&mut g, out.hidden, &image_rows);
+                    let per_draw: Vec<usize> = (0..nb).map(|j| j / draws).collect();
+                    g.gather_rows(tok, &per_draw)
+                });
+                let v = self.expert.forward(&mut g, z, &erows, s, extra, x, &taus);
                 let t = g.input(nb * h, ACTION_DIM, &target);
                 let m = g.input(nb * h, ACTION_DIM, &mask);
                 let fl = g.masked_mse(v, t, m);
@@ -662,6 +670,17 @@ impl Vla {
             let ze = self.expert.project_context(&mut g, zn);
             g.tape.value(g.store.flat(), ze).to_vec()
         };
+        // The keypoint token (τ-independent too), from the image rows at the start of z.
+        let kp_host = self.expert.keypoints.as_ref().map(|kp| {
+            self.tape.reset();
+            let mut g = Graph {
+                tape: &mut self.tape,
+                store: &self.store,
+            };
+            let zn = g.input(nz, d, &z);
+            let tok = kp.forward(&mut g, zn, &[0]);
+            g.tape.value(g.store.flat(), tok).to_vec()
+        });
         for k in 0..steps {
             let tau = k as f32 * dtau;
             self.tape.reset();
@@ -672,6 +691,7 @@ impl Vla {
             let zn = g.input(nz, de, &ze_host);
             let s = g.input(1, self.cfg.state_len(), expert_state);
             let x = g.input(self.cfg.horizon, ACTION_DIM, &a);
+            let extra = kp_host.as_ref().map(|t| g.input(1, de, t));
             let vn = self.expert.forward_projected(
                 &mut g,
                 zn,
@@ -680,6 +700,7 @@ impl Vla {
                     z_len: nz,
                 }],
                 s,
+                extra,
                 x,
                 &[tau],
             );

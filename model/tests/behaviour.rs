@@ -646,3 +646,23 @@ fn the_chunk_can_be_learned_from_where_the_images_show_something() {
         "spot top-left {a}, bottom-right {b} (want ±0.8)"
     );
 }
+
+/// With spatial-softmax keypoints (`ModelConfig::keypoints`) the same bright patch at grid
+/// cell (0, 0) in one example and (1, 1) in the other is told apart: the readout the test
+/// above shows missing.
+#[test]
+fn keypoints_learn_where_the_images_show_something() {
+    let mut cfg = ModelConfig::tiny();
+    cfg.keypoints = 4;
+    let (s, p) = (cfg.image_size, cfg.patch_size);
+    let (a, b) = fit_by_images(
+        &cfg,
+        spot(s, p, -0.3, 0.9, Some((0, 0))),
+        spot(s, p, -0.3, 0.9, Some((1, 1))),
+        600,
+    );
+    assert!(
+        a > 0.4 && b < -0.4,
+        "spot top-left {a}, bottom-right {b} (want ±0.8)"
+    );
+}

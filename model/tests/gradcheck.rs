@@ -312,6 +312,15 @@ fn past_state_motions_match_finite_differences() {
     whole_model_matches_finite_differences(cfg, StageLoss::Stage2 { alpha: 0.7 });
 }
 
+/// The spatial-softmax keypoint readout (`ModelConfig::keypoints`) against central
+/// differences, through the whole tiny model.
+#[test]
+fn spatial_keypoints_match_finite_differences() {
+    let mut cfg = ModelConfig::tiny();
+    cfg.keypoints = 2;
+    whole_model_matches_finite_differences(cfg, StageLoss::Stage2 { alpha: 0.7 });
+}
+
 fn whole_model_matches_finite_differences(cfg: ModelConfig, stage: StageLoss) {
     let mut vla = Vla::new(cfg.clone(), 11).expect("tiny is valid");
     randomise(&mut vla, 12, 0.15);

@@ -607,6 +607,17 @@ fn spot(s: usize, p: usize, bg: f32, fg: f32, cell: Option<(usize, usize)>) -> V
     im
 }
 
+/// [`fit_by_images`] on the same bright patch at grid cell (0, 0) and at (1, 1).
+fn fit_where(cfg: &ModelConfig, steps: u64) -> (f32, f32) {
+    let (s, p) = (cfg.image_size, cfg.patch_size);
+    fit_by_images(
+        cfg,
+        spot(s, p, -0.3, 0.9, Some((0, 0))),
+        spot(s, p, -0.3, 0.9, Some((1, 1))),
+        steps,
+    )
+}
+
 /// What the cameras show reaches the chunk: two examples with the same tokens and a blank
 /// state whose images differ in content (all bright against all dark) are fitted to opposite
 /// chunks and told apart. A model whose image path were cut would give both the same chunk.
@@ -634,13 +645,7 @@ fn the_chunk_can_be_learned_from_what_the_images_show() {
 #[ignore = "known limitation: the model does not learn where things are in its images"]
 fn the_chunk_can_be_learned_from_where_the_images_show_something() {
     let cfg = ModelConfig::tiny();
-    let (s, p) = (cfg.image_size, cfg.patch_size);
-    let (a, b) = fit_by_images(
-        &cfg,
-        spot(s, p, -0.3, 0.9, Some((0, 0))),
-        spot(s, p, -0.3, 0.9, Some((1, 1))),
-        600,
-    );
+    let (a, b) = fit_where(&cfg, 600);
     assert!(
         a > 0.4 && b < -0.4,
         "spot top-left {a}, bottom-right {b} (want ±0.8)"
@@ -654,13 +659,7 @@ fn the_chunk_can_be_learned_from_where_the_images_show_something() {
 fn keypoints_learn_where_the_images_show_something() {
     let mut cfg = ModelConfig::tiny();
     cfg.keypoints = 4;
-    let (s, p) = (cfg.image_size, cfg.patch_size);
-    let (a, b) = fit_by_images(
-        &cfg,
-        spot(s, p, -0.3, 0.9, Some((0, 0))),
-        spot(s, p, -0.3, 0.9, Some((1, 1))),
-        600,
-    );
+    let (a, b) = fit_where(&cfg, 600);
     assert!(
         a > 0.4 && b < -0.4,
         "spot top-left {a}, bottom-right {b} (want ±0.8)"

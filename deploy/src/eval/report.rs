@@ -82,27 +82,13 @@ pub fn markdown_table(r: &EvalResults) -> String {
     }
     s.push_str(&format!(" **{:.1}** |\n", 100.0 * r.average_score));
     // How near the policy got, for the trials that fail before any rubric item.
-    s.push_str("| Closest to a grasp site (cm, median) |");
-    let mut all = Vec::new();
-    for t in &r.tasks {
-        let mut d: Vec<f64> = t.trials.iter().filter_map(|x| x.closest_grasp_cm).collect();
-        all.extend_from_slice(&d);
-        s.push_str(&format!(" {} |", median_cell(&mut d)));
-    }
-    s.push_str(&format!(
-        " {} |\n| … at the start (cm, median) |",
-        median_cell(&mut all)
-    ));
-    let mut all = Vec::new();
-    for t in &r.tasks {
-        let mut d: Vec<f64> = t.trials.iter().filter_map(|x| x.start_grasp_cm).collect();
-        all.extend_from_slice(&d);
-        s.push_str(&format!(" {} |", median_cell(&mut d)));
-    }
-    s.push_str(&format!(
-        " {} |\n| Trials with a grasp (%) |",
-        median_cell(&mut all)
-    ));
+    median_row(&mut s, r, "Closest to a grasp site (cm, median)", |x| {
+        x.closest_grasp_cm
+    });
+    median_row(&mut s, r, "… at the start (cm, median)", |x| {
+        x.start_grasp_cm
+    });
+    s.push_str("| Trials with a grasp (%) |");
     let mut rates = Vec::new();
     for t in &r.tasks {
         let n = t.trials.len().max(1) as f64;
@@ -119,6 +105,23 @@ pub fn markdown_table(r: &EvalResults) -> String {
         100.0 * crate::sim::world::CAPTURE_RADIUS_M
     ));
     s
+}
+
+/// A table row: per task the median of `f` over its trials, then over every trial.
+fn median_row(
+    s: &mut String,
+    r: &EvalResults,
+    label: &str,
+    f: impl Fn(&super::TrialResult) -> Option<f64>,
+) {
+    s.push_str(&format!("| {label} |"));
+    let mut all = Vec::new();
+    for t in &r.tasks {
+        let mut d: Vec<f64> = t.trials.iter().filter_map(&f).collect();
+        all.extend_from_slice(&d);
+        s.push_str(&format!(" {} |", median_cell(&mut d)));
+    }
+    s.push_str(&format!(" {} |\n", median_cell(&mut all)));
 }
 
 /// The median of `v` to one decimal, or "–" when empty (reports from before the figure).

@@ -645,7 +645,7 @@ fn the_chunk_can_be_learned_from_what_the_images_show() {
 #[ignore = "known limitation: the model does not learn where things are in its images"]
 fn the_chunk_can_be_learned_from_where_the_images_show_something() {
     let cfg = ModelConfig::tiny();
-    let (a, b) = fit_where(&cfg, 600);
+    let (a, b) = fit_where(&cfg, 2500);
     assert!(
         a > 0.4 && b < -0.4,
         "spot top-left {a}, bottom-right {b} (want ±0.8)"

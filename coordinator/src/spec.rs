@@ -996,6 +996,8 @@ weights = { sim = 0.5, real = 0.5 }
             "recipe/small_3_clean.toml",
             "recipe/small_3_vision.toml",
             "recipe/small_3_keypoints.toml",
+            "recipe/small_3_keypoints_long.toml",
+            "recipe/small_3_keypoints_nohist.toml",
         ] {
             let j = Job::load(&dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert!(!j.stages.is_empty(), "{name}");

@@ -999,6 +999,8 @@ weights = { sim = 0.5, real = 0.5 }
             "recipe/small_3_keypoints_long.toml",
             "recipe/small_3_keypoints_nohist.toml",
             "recipe/small_3_keypoints_4k.toml",
+            "recipe/small_3_keypoints_seed7.toml",
+            "recipe/small_3_keypoints_dart.toml",
             "recipe/small_123_keypoints.toml",
         ] {
             let j = Job::load(&dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));

@@ -119,6 +119,11 @@ pub struct GenerateArgs {
     /// single_arm_gripper), or `all`.
     #[arg(long, default_value = "all")]
     pub embodiments: String,
+    /// DART noise of the sim source's expert, metres (e.g. 0.02): the robot executes the
+    /// command plus a slowly varying offset of this standard deviation during transport moves,
+    /// while the clean command is recorded. 0 = clean demonstrations.
+    #[arg(long, default_value_t = 0.0)]
+    pub dart_noise: f64,
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,
@@ -282,6 +287,25 @@ pub fn generate_options(args: &GenerateArgs) -> Result<GenerateOptions, DatagenE
     opts.settings = settings;
     opts.image_size = args.size;
     opts.wrist_cameras = args.wrist_cameras;
+    if !(args.dart_noise.is_finite() && (0.0..=0.1).contains(&args.dart_noise)) {
+        return Err(DatagenError::BadOption {
+            option: "--dart-noise",
+            reason: format!(
+                "{} is not a noise level in metres between 0 and 0.1",
+                args.dart_noise
+            ),
+        });
+    }
+    if args.dart_noise > 0.0 && source != Source::Sim {
+        return Err(DatagenError::BadOption {
+            option: "--dart-noise",
+            reason: format!(
+                "only the sim source's expert takes DART noise, not {}",
+                source.name()
+            ),
+        });
+    }
+    opts.dart_noise_m = args.dart_noise;
     if args.embodiments.trim() != "all" {
         if source != Source::Sim {
             return Err(DatagenError::BadOption {
@@ -316,7 +340,7 @@ pub fn run_data(args: &DataArgs) -> Result<GenerateReport, DatagenError> {
         DataCommand::Generate(a) => {
             let report = datagen::generate(&generate_options(a)?)?;
             println!(
-                "{}: {} episodes, {} frames, {} VQA pairs in {} files, {:.1} s, {:.1} episodes/min; expert failures: {}",
+                "{}: {} episodes, {} frames, {} VQA pairs in {} files, {:.1} s, {:.1} episodes/min; expert failures: {}{}",
                 report.source.name(),
                 report.episodes,
                 report.frames,
@@ -324,7 +348,12 @@ pub fn run_data(args: &DataArgs) -> Result<GenerateReport, DatagenError> {
                 report.files.len(),
                 report.seconds,
                 report.episodes_per_minute(),
-                report.expert_failures.len()
+                report.expert_failures.len(),
+                if a.dart_noise > 0.0 {
+                    " (not written: DART noise)"
+                } else {
+                    ""
+                }
             );
             Ok(report)
         }

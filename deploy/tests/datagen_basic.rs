@@ -240,6 +240,7 @@ fn gen_args(source: &str, tasks: &str, setting: &str, out: &Path) -> GenerateArg
         size: SIZE,
         wrist_cameras: false,
         embodiments: "all".into(),
+        dart_noise: 0.0,
         quiet: true,
     }
 }
@@ -287,6 +288,24 @@ fn bad_input_is_a_clear_error() {
     a.embodiments = "g1_gripper".into();
     let only = generate_options(&a).expect("options");
     assert_eq!(only.embodiments, vec![Embodiment::G1Gripper]);
+    let mut a = gen_args("sim", "cup", "easy", dir.path());
+    a.dart_noise = 0.5;
+    let e = generate_options(&a).unwrap_err();
+    assert!(
+        e.to_string().contains("--dart-noise") && e.to_string().contains("0.5"),
+        "{e}"
+    );
+    a.dart_noise = f64::NAN;
+    assert!(generate_options(&a).is_err());
+    a.dart_noise = 0.02;
+    assert_eq!(generate_options(&a).expect("options").dart_noise_m, 0.02);
+    let mut a = gen_args("real", "cup", "easy", dir.path());
+    a.dart_noise = 0.02;
+    let e = generate_options(&a).unwrap_err();
+    assert!(
+        e.to_string().contains("--dart-noise") && e.to_string().contains("real"),
+        "{e}"
+    );
     let mut a = gen_args("sim", "cup", "easy", dir.path());
     a.episodes = 0;
     let e = datagen::generate(&generate_options(&a).expect("options")).unwrap_err();

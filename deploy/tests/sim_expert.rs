@@ -128,3 +128,46 @@ fn the_expert_comes_within_the_capture_radius_and_grasps() {
     assert!(closest <= CAPTURE_RADIUS_M, "closest {closest}");
     assert!(env.world.grasps() >= 1);
 }
+
+/// DART noise: the robot is pushed off the expert's path during transport moves while the
+/// frames keep the clean command. On the first move (the reach above the mouse) the recorded
+/// actions are the clean rollout's, bit for bit, while the states drift from the clean ones;
+/// the demonstration still succeeds on most seeds, and it is deterministic.
+#[test]
+fn dart_noise_moves_the_robot_and_records_the_clean_command() {
+    let dart = ExpertOptions {
+        dart_noise_m: 0.03,
+        ..quiet()
+    };
+    let mut successes = 0;
+    for seed in 0..4 {
+        let cfg = EnvConfig::new(Task::Mouse, Setting::Easy, seed, Embodiment::G1Gripper);
+        let clean = rollout(&cfg, &quiet()).unwrap();
+        let noisy = rollout(&cfg, &dart).unwrap();
+        assert_eq!(
+            noisy,
+            rollout(&cfg, &dart).unwrap(),
+            "seed {seed}: not deterministic"
+        );
+        // The reach above the mouse takes more than 8 ticks at the expert's speed.
+        for t in 0..8 {
+            assert_eq!(
+                clean.frames[t].action, noisy.frames[t].action,
+                "seed {seed}, tick {t}: the recorded action is not the clean command"
+            );
+        }
+        let drift = (4..8)
+            .map(|t| {
+                clean.frames[t]
+                    .state
+                    .iter()
+                    .zip(&noisy.frames[t].state)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0f32, f32::max)
+            })
+            .fold(0.0f32, f32::max);
+        assert!(drift > 0.003, "seed {seed}: the state drifted only {drift}");
+        successes += usize::from(noisy.success);
+    }
+    assert!(successes >= 3, "{successes} of 4 DART demos succeed");
+}

@@ -120,6 +120,9 @@ pub struct GenerateOptions {
     /// The sim source's embodiments to generate; empty means all of [`sim::EMBODIMENTS`]
     /// (e.g. only the G1 gripper for a target-robot post-training set).
     pub embodiments: Vec<joyra_model::action_space::Embodiment>,
+    /// DART noise of the sim source's expert (metres; 0 = clean demonstrations): see
+    /// [`crate::sim::expert::ExpertOptions::dart_noise_m`].
+    pub dart_noise_m: f64,
     /// Show an indicatif progress bar on stderr.
     pub progress: bool,
 }
@@ -137,6 +140,7 @@ impl GenerateOptions {
             image_size: 64,
             wrist_cameras: false,
             embodiments: Vec::new(),
+            dart_noise_m: 0.0,
             progress: true,
         }
     }
@@ -206,7 +210,9 @@ pub struct GenerateReport {
     /// The files written.
     pub files: Vec<PathBuf>,
     /// Seeds whose expert did not succeed (task, setting, seed); their episodes are still
-    /// written (a failed demo is data too) and flagged here, as RoboTwin records them.
+    /// written (a failed demo is data too) and flagged here, as RoboTwin records them. With
+    /// DART noise on they are not written: a failure there is the noise's doing, not the
+    /// operator's, and would teach the policy the noise.
     pub expert_failures: Vec<(String, &'static str, u64)>,
     /// Wall time, seconds.
     pub seconds: f64,
@@ -323,6 +329,9 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateReport, DatagenError> 
                         report
                             .expert_failures
                             .push((task.to_string(), setting.name(), seed));
+                        if opts.dart_noise_m > 0.0 {
+                            continue;
+                        }
                     }
                     report.episodes += 1;
                     report.frames += g.episode.frames.len();

@@ -94,6 +94,7 @@ pub fn generate(
                 opts.wrist_cameras,
                 &ExpertOptions {
                     seed,
+                    dart_noise_m: opts.dart_noise_m,
                     ..ExpertOptions::default()
                 },
             )?;

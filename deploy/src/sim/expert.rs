@@ -16,6 +16,13 @@
 //! latency (the robot executes the action of `latency_ticks` ago). With the defaults the
 //! expert is the clean "sim" source.
 //!
+//! [`ExpertOptions::dart_noise_m`] injects noise the DART way (Laskey et al., 2017, "DART:
+//! Noise Injection for Robust Imitation Learning"): during the expert's transport moves the
+//! robot executes the command plus a slowly varying offset, while the frame records the clean
+//! command. The demonstrations then visit states beside the expert's path and label them with
+//! the way back, which is what a cloned policy needs once its own errors take it off the path.
+//! Final approaches, grasps and releases stay clean, so the demonstrations still succeed.
+//!
 //! It must not render and must not change the world's rules.
 
 use std::collections::VecDeque;
@@ -24,6 +31,7 @@ use joyra_model::action_space::{self, Embodiment, ACTION_DIM};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
 
 use super::env::{Env, EnvConfig, SimError};
 use super::kinematics::{pose_distance, pose_from_axes};
@@ -54,6 +62,10 @@ pub struct ExpertOptions {
     pub latency_ticks: usize,
     /// Record a scene snapshot per frame (turn off to measure rollouts alone).
     pub record_scenes: bool,
+    /// DART noise: the stationary standard deviation, per axis, of the tool-position offset
+    /// (metres) the robot executes on top of the recorded command during transport moves.
+    /// 0 turns it off.
+    pub dart_noise_m: f64,
 }
 
 impl Default for ExpertOptions {
@@ -64,6 +76,7 @@ impl Default for ExpertOptions {
             correction_prob: 0.0,
             latency_ticks: 0,
             record_scenes: true,
+            dart_noise_m: 0.0,
         }
     }
 }
@@ -78,6 +91,7 @@ impl ExpertOptions {
             correction_prob: 0.25,
             latency_ticks: 2,
             record_scenes: true,
+            dart_noise_m: 0.0,
         }
     }
 }
@@ -222,7 +236,18 @@ struct Driver {
     opts: ExpertOptions,
     queue: VecDeque<[f32; ACTION_DIM]>,
     prev_action: [f32; ACTION_DIM],
+    /// DART's offset per arm (world frame, metres), left then right.
+    dart: Vec<(ArmSide, Vector3<f64>)>,
+    /// DART's own randomness (apart from the operator's, so a noise level leaves the operator's
+    /// pauses and corrections as they were).
+    dart_rng: ChaCha8Rng,
+    /// Whether the current ticks belong to a transport move (DART noise applies).
+    transport: bool,
 }
+
+/// DART's offset is an Ornstein–Uhlenbeck process: it relaxes towards 0 by this fraction per
+/// tick (a time constant of 10 ticks, 0.5 s), slow enough for the arm to follow it.
+const DART_RELAX_PER_TICK: f64 = 0.1;
 
 /// Tool rotation for a top-down grasp whose fingers close along world direction `yaw`.
 fn down(yaw: f64) -> UnitQuaternion<f64> {
@@ -273,6 +298,12 @@ impl Driver {
             .map(|a| (a.side, a.world_from_tool()))
             .collect();
         let closed = env.robot.arms.iter().map(|a| (a.side, false)).collect();
+        let dart = env
+            .robot
+            .arms
+            .iter()
+            .map(|a| (a.side, Vector3::zeros()))
+            .collect();
         let mut d = Driver {
             env,
             cmd,
@@ -283,6 +314,9 @@ impl Driver {
             opts: opts.clone(),
             queue: VecDeque::new(),
             prev_action: [0.0; ACTION_DIM],
+            dart,
+            dart_rng: ChaCha8Rng::seed_from_u64(opts.seed ^ 0xda27_0015),
+            transport: false,
         };
         d.prev_action = d.env.state();
         d
@@ -331,12 +365,23 @@ impl Driver {
         }
     }
 
+    /// The command as a unified action vector.
     fn action(&self) -> [f32; ACTION_DIM] {
+        self.action_offset(false)
+    }
+
+    /// The command, with DART's offsets added to the tool positions when `with_dart`.
+    fn action_offset(&self, with_dart: bool) -> [f32; ACTION_DIM] {
         let mut a = [0.0f32; ACTION_DIM];
         let base_from_camera = self.env.robot.head_camera.world_from_camera;
         for arm in &self.env.robot.arms {
             let g = arm.side.pose_group();
-            let cmd = self.cmd_of(arm.side);
+            let mut cmd = self.cmd_of(arm.side);
+            if with_dart {
+                if let Some((_, off)) = self.dart.iter().find(|(s, _)| *s == arm.side) {
+                    cmd.translation.vector += off;
+                }
+            }
             let prev = self.prev_action[g.range()].to_vec();
             // The vector has ACTION_DIM entries and g is a pose group: this cannot fail.
             let _ = action_space::write_arm_pose(&mut a, g, &base_from_camera, &cmd, Some(&prev));
@@ -361,12 +406,36 @@ impl Driver {
         a
     }
 
+    /// Advance DART's offsets by one tick (they relax to 0 outside transport moves).
+    fn step_dart(&mut self) {
+        let sigma = self.opts.dart_noise_m;
+        let transport = self.transport;
+        // Stationary std `sigma` for x' = (1 - θ) x + s·n: s = sigma·sqrt(1 - (1 - θ)²).
+        let keep = 1.0 - DART_RELAX_PER_TICK;
+        let s = sigma * (1.0 - keep * keep).sqrt();
+        for (_, off) in self.dart.iter_mut() {
+            if transport {
+                let n = Vector3::from_fn(|_, _| self.dart_rng.sample::<f64, _>(StandardNormal));
+                *off = *off * keep + n * s;
+            } else {
+                // Back on the path quickly (3 ticks to a third) before a grasp or release.
+                *off *= 0.7;
+            }
+        }
+    }
+
     fn tick(&mut self) -> Step {
         let action = self.action();
         self.prev_action = action;
-        self.queue.push_back(action);
+        let executed = if self.opts.dart_noise_m > 0.0 {
+            self.step_dart();
+            self.action_offset(true)
+        } else {
+            action
+        };
+        self.queue.push_back(executed);
         let applied = if self.queue.len() > self.opts.latency_ticks {
-            self.queue.pop_front().unwrap_or(action)
+            self.queue.pop_front().unwrap_or(executed)
         } else {
             self.queue[0]
         };
@@ -424,6 +493,8 @@ impl Driver {
             self.set_cmd(side, Isometry3::from_parts(Translation3::from(t), r));
             self.tick()?;
         }
+        // DART's noise stops once the command is at the target: settling stays clean.
+        self.transport = false;
         self.set_cmd(side, target);
         for _ in 0..40 {
             let (p, r) = pose_distance(&self.tool(side), &target);
@@ -435,10 +506,13 @@ impl Driver {
         Ok(())
     }
 
-    /// A move, with the operator's hesitation.
+    /// A transport move, with the operator's hesitation (and DART's noise, when on).
     fn go(&mut self, side: ArmSide, target: Isometry3<f64>) -> Step {
         self.maybe_hesitate()?;
-        self.glide(side, target)
+        self.transport = true;
+        let r = self.glide(side, target);
+        self.transport = false;
+        r
     }
 
     /// A final approach (before a grasp or release), with the operator's corrections.

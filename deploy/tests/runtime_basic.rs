@@ -153,6 +153,7 @@ fn a_hot_swap_misses_no_tick() {
         max_ticks: Some(300),
         noise_seed: 5,
         record: false,
+        ensemble: None,
     };
     let mut seen: Vec<(u64, String)> = Vec::new();
     let mut loader = None;
@@ -260,4 +261,56 @@ fn a_promotion_over_zenoh_reaches_a_running_robot() {
         .join(&c_digest)
         .join("weights.safetensors")
         .exists());
+}
+
+/// Temporal ensembling: tick 1's action is the ACT-weighted mean of plan 0's second action and
+/// plan 1's first (weights 1 and exp(-m)); with plans that never overlap it changes nothing;
+/// a negative weight is refused.
+#[test]
+fn temporal_ensembling_averages_overlapping_plans() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let keys = generate_keypair(&tmp.path().join("keys")).expect("keys");
+    let sk = load_signing_key(&keys.secret_path).expect("secret key");
+    let key = load_verifying_key(&keys.public_path).expect("public key");
+    let p = tmp.path().join("policy");
+    initial_policy(&p, "tiny", 3, &[G1], &sk).expect("export");
+    let run = |replan_every: usize, ensemble: Option<f64>| {
+        let slot = PolicySlot::new(Policy::load(&p, &key).expect("load"));
+        let mut cfg = EnvConfig::new(Task::Mouse, Setting::Easy, 1, G1);
+        cfg.image_size = 16;
+        cfg.wrist_cameras = true;
+        let mut env = Env::new(cfg).expect("env");
+        let opts = ControlOptions {
+            replan_every,
+            max_ticks: Some(12),
+            noise_seed: 9,
+            record: true,
+            ensemble,
+        };
+        run_episode(&mut env, &slot, &opts, &mut Renderer::new(), &mut |_| {}).map(|o| {
+            o.frames
+                .into_iter()
+                .map(|f| f.action)
+                .collect::<Vec<Vec<f32>>>()
+        })
+    };
+    let m = std::f64::consts::LN_2;
+    let whole = run(4, None).expect("replan 4"); // the tiny chunk is 4 long: no overlap
+    let each = run(1, None).expect("replan 1");
+    let ens = run(1, Some(m)).expect("ensembled");
+    assert_eq!(ens[0], each[0], "one plan covers tick 0");
+    let mut differs = false;
+    for (i, e) in ens[1].iter().enumerate() {
+        let want = (whole[1][i] + 0.5 * each[1][i]) / 1.5;
+        assert!((e - want).abs() < 1e-5, "tick 1, entry {i}: {e} vs {want}");
+        differs |= (whole[1][i] - each[1][i]).abs() > 1e-4;
+    }
+    assert!(
+        differs,
+        "plans 0 and 1 agree at tick 1: the check shows nothing"
+    );
+    assert_eq!(run(4, Some(m)).expect("no overlap"), whole);
+    assert_eq!(run(1, Some(m)).expect("again"), ens, "deterministic");
+    let e = run(1, Some(-1.0)).unwrap_err();
+    assert!(e.to_string().contains("ensemble"), "{e}");
 }

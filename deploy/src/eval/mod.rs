@@ -100,6 +100,8 @@ pub struct EvalOptions {
     /// The scale of the flow's starting noise ([`Policy::set_noise_scale`]; 1 samples the
     /// learned distribution of chunks, 0 takes its centre).
     pub noise_scale: f32,
+    /// Temporal ensembling's `m` ([`ControlOptions::ensemble`]); `None`: the newest chunk only.
+    pub ensemble: Option<f64>,
     /// Worker threads (each loads its own copy of the policy); results do not depend on it.
     pub jobs: usize,
     /// Where to write the MCAP recordings (one file per task), if anywhere.
@@ -120,6 +122,7 @@ impl EvalOptions {
             max_ticks: None,
             replan_every: 4,
             noise_scale: 1.0,
+            ensemble: None,
             jobs: 1,
             record_dir: None,
             progress: false,
@@ -194,6 +197,9 @@ pub struct EvalResults {
     /// The flow's starting-noise scale (reports written before it existed: 1).
     #[serde(default = "unit_noise")]
     pub noise_scale: f32,
+    /// Temporal ensembling's `m`, if on (reports written before it existed: off).
+    #[serde(default)]
+    pub ensemble: Option<f64>,
     /// Per task.
     pub tasks: Vec<TaskResult>,
     /// Mean of the per-task success rates.
@@ -311,6 +317,7 @@ fn run_trial(
         max_ticks: opts.max_ticks,
         noise_seed: mix_seed(opts.seed ^ job.seed, job.task as u64 + 1),
         record: opts.record_dir.is_some(),
+        ensemble: opts.ensemble,
     };
     let out = run_episode(&mut env, slot, &copts, renderer, &mut |_| {}).map_err(trial_err)?;
     let episode = opts.record_dir.as_ref().map(|_| {
@@ -489,6 +496,7 @@ pub fn evaluate(
         max_ticks: opts.max_ticks,
         replan_every: opts.replan_every,
         noise_scale: opts.noise_scale,
+        ensemble: opts.ensemble,
         average_success: tasks.iter().map(|t| t.success_rate).sum::<f64>() / nt,
         average_score: tasks.iter().map(|t| t.mean_score).sum::<f64>() / nt,
         tasks,

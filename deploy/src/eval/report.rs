@@ -51,7 +51,7 @@ pub fn display_name(task: &str) -> &str {
 pub fn markdown_table(r: &EvalResults) -> String {
     let mut s = format!(
         "Policy `{}` (from `{}`), setting **{}**, {} trials per task, seed {}, embodiment {}, \
-         re-planning every {} actions, starting-noise scale {}.\n\n",
+         re-planning every {} actions{}, starting-noise scale {}.\n\n",
         &r.policy_digest[..r.policy_digest.len().min(12)],
         r.source_checkpoint,
         r.setting,
@@ -59,6 +59,9 @@ pub fn markdown_table(r: &EvalResults) -> String {
         r.seed,
         r.embodiment,
         r.replan_every,
+        r.ensemble
+            .map(|m| format!(" with temporal ensembling (m = {m})"))
+            .unwrap_or_default(),
         r.noise_scale
     );
     s.push_str("| Metric |");

@@ -106,6 +106,10 @@ pub struct EvalArgs {
     /// 0 takes its centre.
     #[arg(long, default_value_t = 1.0)]
     pub noise_scale: f32,
+    /// Temporal ensembling (ACT): execute the weighted mean of every chunk planned for a tick,
+    /// the k-th plan weighted exp(-M·k), oldest first. Off unless given.
+    #[arg(long, value_name = "M")]
+    pub ensemble: Option<f64>,
     /// Worker threads (results do not depend on it).
     #[arg(long, default_value_t = 1)]
     pub jobs: usize,
@@ -127,6 +131,15 @@ impl EvalArgs {
         o.max_ticks = self.max_ticks;
         o.replan_every = self.replan_every;
         o.noise_scale = self.noise_scale;
+        if let Some(m) = self.ensemble {
+            if !(m.is_finite() && m >= 0.0) {
+                return Err(CliError::Arg {
+                    arg: "--ensemble",
+                    why: format!("{m}: the weight m must be a finite number ≥ 0"),
+                });
+            }
+        }
+        o.ensemble = self.ensemble;
         o.jobs = self.jobs;
         o.record_dir = (!self.no_record).then(|| self.out.join("rollouts"));
         o.progress = true;

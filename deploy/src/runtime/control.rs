@@ -169,6 +169,11 @@ pub struct ControlOptions {
     pub noise_seed: u64,
     /// Keep every tick's rendered images, state, action and subtask (for MCAP).
     pub record: bool,
+    /// Temporal ensembling (ACT, Zhao et al., 2023) with this `m`: each tick executes the
+    /// weighted mean of every chunk planned for it, the k-th plan (oldest first) weighted
+    /// `exp(-m·k)`, instead of the newest chunk alone. `None`: the newest chunk only. It only
+    /// matters when plans overlap (`replan_every` shorter than the chunk).
+    pub ensemble: Option<f64>,
 }
 
 impl Default for ControlOptions {
@@ -178,6 +183,7 @@ impl Default for ControlOptions {
             max_ticks: None,
             noise_seed: 0,
             record: false,
+            ensemble: None,
         }
     }
 }
@@ -221,6 +227,37 @@ pub struct EpisodeOutcome {
     pub grasps: usize,
 }
 
+/// One future tick's ensemble: the weighted sum of the actions planned for it so far.
+struct Ensembled {
+    sum: [f64; ACTION_DIM],
+    weight: f64,
+    plans: i32,
+}
+
+impl Ensembled {
+    fn new(a: &[f32; ACTION_DIM]) -> Ensembled {
+        Ensembled {
+            sum: a.map(f64::from),
+            weight: 1.0,
+            plans: 1,
+        }
+    }
+
+    /// Adds the `plans`-th plan for this tick with ACT's weight `exp(-m·plans)`.
+    fn add(&mut self, a: &[f32; ACTION_DIM], m: f64) {
+        let w = (-m * f64::from(self.plans)).exp();
+        for (s, x) in self.sum.iter_mut().zip(a) {
+            *s += w * f64::from(*x);
+        }
+        self.weight += w;
+        self.plans += 1;
+    }
+
+    fn mean(&self) -> [f32; ACTION_DIM] {
+        self.sum.map(|s| (s / self.weight) as f32)
+    }
+}
+
 /// SplitMix64 step: the seed of re-plan `r` from a base seed.
 pub fn mix_seed(base: u64, r: u64) -> u64 {
     let mut z = base ^ r.wrapping_mul(0x9E37_79B9_7F4A_7C15);
@@ -244,10 +281,19 @@ pub fn run_episode(
             "replan_every must be at least 1".into(),
         ));
     }
+    if let Some(m) = opts.ensemble {
+        if !(m.is_finite() && m >= 0.0) {
+            return Err(ControlError::Options(format!(
+                "ensemble weight m = {m} must be a finite number ≥ 0"
+            )));
+        }
+    }
     let embodiment = env.config().embodiment;
     let budget = env.config().task.max_ticks();
     let max_ticks = opts.max_ticks.map_or(budget, |m| m.min(budget));
     let mut queue: Vec<[f32; ACTION_DIM]> = Vec::new();
+    // Temporal ensembling's running sums for the ticks ahead (aligned with `queue`).
+    let mut ensemble: Vec<Ensembled> = Vec::new();
     let mut next = 0usize;
     let mut executed = 0usize;
     let mut subtask = String::new();
@@ -274,6 +320,7 @@ pub fn run_episode(
             digest = d;
             // A new policy plans from this tick on; the old chunk is dropped.
             queue.clear();
+            ensemble.clear();
         }
         let tick = env.tick();
         let replan = next >= queue.len() || executed >= opts.replan_every;
@@ -315,7 +362,20 @@ pub fn run_episode(
                     source: PolicyError::Observation("the policy returned an empty chunk".into()),
                 });
             }
-            queue = out.actions;
+            queue = match opts.ensemble {
+                None => out.actions,
+                Some(m) => {
+                    // The ticks already executed leave the sums; the new chunk joins the rest.
+                    ensemble.drain(..next.min(ensemble.len()));
+                    for (i, a) in out.actions.iter().enumerate() {
+                        match ensemble.get_mut(i) {
+                            Some(e) => e.add(a, m),
+                            None => ensemble.push(Ensembled::new(a)),
+                        }
+                    }
+                    ensemble.iter().map(Ensembled::mean).collect()
+                }
+            };
             subtask = out.subtask;
             next = 0;
             executed = 0;

@@ -602,6 +602,7 @@ pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotRepo
             noise_seed: episode,
             record: false,
             max_ticks: opts.max_ticks,
+            ensemble: None,
         };
         let mut next_tick = 0u64;
         let out = run_episode(&mut env, &slot, &copts, &mut renderer, &mut |t| {

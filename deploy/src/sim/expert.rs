@@ -21,7 +21,8 @@
 //! robot executes the command plus a slowly varying offset, while the frame records the clean
 //! command. The demonstrations then visit states beside the expert's path and label them with
 //! the way back, which is what a cloned policy needs once its own errors take it off the path.
-//! Final approaches, grasps and releases stay clean, so the demonstrations still succeed.
+//! Final approaches, grasps and releases stay clean, so most demonstrations still succeed
+//! (data generation drops the rest).
 //!
 //! It must not render and must not change the world's rules.
 

@@ -132,12 +132,10 @@ impl EvalArgs {
         o.replan_every = self.replan_every;
         o.noise_scale = self.noise_scale;
         if let Some(m) = self.ensemble {
-            if !(m.is_finite() && m >= 0.0) {
-                return Err(CliError::Arg {
-                    arg: "--ensemble",
-                    why: format!("{m}: the weight m must be a finite number ≥ 0"),
-                });
-            }
+            crate::runtime::control::check_ensemble(m).map_err(|why| CliError::Arg {
+                arg: "--ensemble",
+                why,
+            })?;
         }
         o.ensemble = self.ensemble;
         o.jobs = self.jobs;

@@ -227,6 +227,17 @@ pub struct EpisodeOutcome {
     pub grasps: usize,
 }
 
+/// Whether `m` is a usable temporal-ensembling weight ([`ControlOptions::ensemble`]).
+pub fn check_ensemble(m: f64) -> Result<(), String> {
+    if m.is_finite() && m >= 0.0 {
+        Ok(())
+    } else {
+        Err(format!(
+            "ensemble weight m = {m} must be a finite number ≥ 0"
+        ))
+    }
+}
+
 /// One future tick's ensemble: the weighted sum of the actions planned for it so far.
 struct Ensembled {
     sum: [f64; ACTION_DIM],
@@ -282,11 +293,7 @@ pub fn run_episode(
         ));
     }
     if let Some(m) = opts.ensemble {
-        if !(m.is_finite() && m >= 0.0) {
-            return Err(ControlError::Options(format!(
-                "ensemble weight m = {m} must be a finite number ≥ 0"
-            )));
-        }
+        check_ensemble(m).map_err(ControlError::Options)?;
     }
     let embodiment = env.config().embodiment;
     let budget = env.config().task.max_ticks();

@@ -56,3 +56,8 @@ pub use store::{
     BestBy, CheckpointId, Entry, Loaded, Retention, Store, Validity, LATEST_FILE, MANIFEST_FILE,
     MODEL_FILE, OPTIM_FILE, PROMOTIONS_DIR, SIGNATURE_FILE,
 };
+
+/// The tensor of the optimiser file that holds the moving average of the weights (EMA), flat
+/// in the parameters' layout, when training keeps one. Written by the trainer; a policy export
+/// prefers it to the raw weights.
+pub const EMA_TENSOR: &str = "ema.weights";

@@ -150,6 +150,10 @@ pub struct StageSpec {
     /// Gradient-norm clip (0 = none).
     #[serde(default = "default_clip")]
     pub clip_grad_norm: f64,
+    /// Decay of the moving average of the weights (EMA) that checkpoints carry and a policy
+    /// export uses, in [0, 1) (0, the default: none; 0.999 is the usual choice).
+    #[serde(default)]
+    pub ema_decay: f64,
     /// α, the weight of the NLL term in stage 2's α·NLL + flow matching.
     #[serde(default = "default_alpha")]
     pub alpha: f64,
@@ -586,6 +590,12 @@ impl Job {
                     return Err(bad(key(k), format!("{v} must be finite and ≥ 0")));
                 }
             }
+            if !(s.ema_decay.is_finite() && (0.0..1.0).contains(&s.ema_decay)) {
+                return Err(bad(
+                    key("ema_decay"),
+                    format!("{} must be in [0, 1)", s.ema_decay),
+                ));
+            }
             if s.mixture.weights.is_empty() {
                 return Err(bad(key("mixture.weights"), "no sources".into()));
             }
@@ -668,6 +678,7 @@ impl Job {
                 },
                 weight_decay: s.weight_decay,
                 clip_grad_norm: s.clip_grad_norm,
+                ema_decay: s.ema_decay,
                 alpha: s.alpha,
                 loss,
                 checkpoint: checkpoint.clone(),
@@ -885,6 +896,24 @@ weights = { sim = 0.5, real = 0.5 }
     }
 
     #[test]
+    fn ema_decay_is_planned_and_checked() {
+        let j = job(GOOD).expect("valid");
+        assert_eq!(j.stages[0].ema_decay, 0.0, "off by default");
+        let on = GOOD.replacen("steps = 10\n", "steps = 10\nema_decay = 0.999\n", 1);
+        assert_eq!(job(&on).expect("valid").stages[0].ema_decay, 0.999);
+        for v in ["1.0", "-0.5", "nan"] {
+            let bad = GOOD.replacen("steps = 10\n", &format!("steps = 10\nema_decay = {v}\n"), 1);
+            match job(&bad) {
+                Err(SpecError::Invalid { key, message, .. }) => {
+                    assert_eq!(key, "stages[0].ema_decay");
+                    assert!(message.contains("[0, 1)"), "{message}");
+                }
+                other => panic!("ema_decay = {v}: wrong result {other:?}"),
+            }
+        }
+    }
+
+    #[test]
     fn unknown_source_in_mixture_is_refused() {
         let bad = GOOD.replace("weights = { sim = 1.0 }", "weights = { simm = 1.0 }");
         match job(&bad) {
@@ -1000,6 +1029,8 @@ weights = { sim = 0.5, real = 0.5 }
             "recipe/small_3_keypoints_nohist.toml",
             "recipe/small_3_keypoints_4k.toml",
             "recipe/small_3_keypoints_seed7.toml",
+            "recipe/small_3_keypoints_ema.toml",
+            "recipe/small_3_keypoints_ema_seed7.toml",
             "recipe/small_3_keypoints_dart.toml",
             "recipe/small_123_keypoints.toml",
         ] {

@@ -48,6 +48,14 @@ pub enum ModelError {
         /// Why it is invalid.
         reason: String,
     },
+    /// A training hyperparameter out of its range (the EMA's decay).
+    #[error("`{name}`: {reason}")]
+    BadHyperparameter {
+        /// The hyperparameter.
+        name: &'static str,
+        /// Why it is refused.
+        reason: String,
+    },
     /// An example that does not fit the model's config.
     #[error("example {index}: `{field}`: {reason}")]
     BadExample {

@@ -25,7 +25,8 @@
 //! - [`loss::StageLoss`] (`Stage1`, `Stage2 { alpha }`, `Stage3`) and [`loss::LossReport`]
 //!   (`total`, `nll`, `flow`, `nll_tokens`, `flow_elements`).
 //! - [`optim::AdamW`] with [`optim::LrSchedule`] (warm-up + cosine) and global-norm clipping,
-//!   on flat slices: `adamw.step(params.flat_mut(), &grads)`.
+//!   on flat slices: `adamw.step(params.flat_mut(), &grads)`; [`ema::Ema`], the moving average
+//!   of the weights a policy is exported with.
 //! - Below them: [`tape`] (reverse-mode autodiff, a Wengert list), [`backend`] (the GEMM seam,
 //!   faer on the CPU), [`layers`], [`backbone`], [`expert`], [`flow`], [`kernels`].
 //!
@@ -36,6 +37,7 @@ pub mod backbone;
 pub mod backend;
 pub mod batch;
 pub mod config;
+pub mod ema;
 pub mod error;
 pub mod expert;
 pub mod flow;

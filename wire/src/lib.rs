@@ -532,6 +532,10 @@ pub struct StagePlan {
     pub weight_decay: f64,
     /// Global gradient-norm clip (0 = none).
     pub clip_grad_norm: f64,
+    /// Decay of the moving average of the weights that checkpoints carry and policies are
+    /// exported with (0 = none; `joyra_model::ema`).
+    #[serde(default)]
+    pub ema_decay: f64,
     /// The weight α of the NLL term in stage 2 (ignored by other losses).
     pub alpha: f64,
     /// The loss.

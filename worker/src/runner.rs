@@ -14,8 +14,10 @@
 //! ids `s<S>-<step:06>`; besides the model, the AdamW moments and the manifest (model
 //! config with the trained vocabulary size, sampler and RNG state) each carries
 //! `norm_stats.json` and `tokenizer.json`, what `joyra_deploy`'s `export_checkpoint` reads to
-//! export a policy. Stages 2 and 3 start from the previous stage's final weights with a
-//! **fresh** optimiser state (the moments belong to another loss and schedule).
+//! export a policy. With the plan's `ema_decay` > 0 every step also updates a moving average
+//! of the weights ([`Ema`]), checkpointed beside the moments and exported instead of the raw
+//! weights. Stages 2 and 3 start from the previous stage's final weights with a **fresh**
+//! optimiser state and average (the moments belong to another loss and schedule).
 //!
 //! It must not decide membership or retry: an error ends the stage (retryable for transport
 //! failures, fatal for bad data or plans) and the coordinator re-forms the group.
@@ -27,6 +29,7 @@ use std::time::Duration;
 
 use joyra_checkpoint::{ManifestFields, Retention, Store};
 use joyra_model::config::ModelConfig;
+use joyra_model::ema::Ema;
 use joyra_model::loss::StageLoss;
 use joyra_model::optim::{AdamW, AdamWConfig, LrSchedule};
 use joyra_model::vla::Vla;
@@ -258,6 +261,7 @@ fn commit(
     store: &Store,
     vla: &Vla,
     optim: &AdamW,
+    ema: Option<&Ema>,
     sampler: &MixtureSampler,
     order: &RunStage,
     prepared: &Prepared,
@@ -305,7 +309,7 @@ fn commit(
             prepared.tokenizers_json.as_bytes(),
         ),
     ];
-    commit_state(store, &id, vla, optim, &fields, &extras)
+    commit_state(store, &id, vla, optim, ema, &fields, &extras)
         .map_err(|e| RunError::Retryable(format!("commit checkpoint {id}: {e}")))?;
     let final_id = checkpoint_id(plan.stage, plan.steps);
     let retention = Retention {
@@ -435,11 +439,17 @@ impl StageRunner for ModelRunner {
         let store = Store::open(stage_store_dir(plan, &job, plan.stage)).map_err(fatal)?;
         let mut vla = Vla::new(cfg.clone(), plan.seed).map_err(fatal)?;
         let mut optim = AdamW::new(adamw_config(plan), vla.params().decay_mask());
+        let mut ema = if plan.ema_decay > 0.0 {
+            Some(Ema::new(plan.ema_decay as f32, vla.params().flat()).map_err(fatal)?)
+        } else {
+            None
+        };
         let mut start_step = 0;
         match choose_start(order, &store)? {
             Start::Fresh => {}
             Start::Resume(s, id) => {
-                start_step = resume(&s, &id, &mut vla, &mut optim, &sampler).map_err(train_err)?;
+                start_step = resume(&s, &id, &mut vla, &mut optim, ema.as_mut(), &sampler)
+                    .map_err(train_err)?;
                 tracing::info!(id, start_step, "resuming the stage");
             }
             Start::Weights(s, id) => {
@@ -454,6 +464,9 @@ impl StageRunner for ModelRunner {
                     vla.params_mut()
                         .load_named(&name, t.data)
                         .map_err(|e| fatal(format!("checkpoint {id}: {e}")))?;
+                }
+                if let Some(e) = ema.as_mut() {
+                    *e = Ema::new(e.decay(), vla.params().flat()).map_err(fatal)?;
                 }
                 tracing::info!(id, "starting from the previous stage's weights");
             }
@@ -519,6 +532,9 @@ impl StageRunner for ModelRunner {
                     }
                     e => train_err(e),
                 })?;
+            if let Some(e) = ema.as_mut() {
+                e.update(vla.params().flat()).map_err(fatal)?;
+            }
             let losses: BTreeMap<String, f64> = out
                 .losses
                 .iter()
@@ -553,6 +569,7 @@ impl StageRunner for ModelRunner {
                     &store,
                     &vla,
                     &optim,
+                    ema.as_ref(),
                     &sampler,
                     order,
                     &prepared,

@@ -21,6 +21,7 @@ use std::time::Duration;
 use joyra_checkpoint::{ManifestFields, Store, TensorRef};
 use joyra_model::batch::Example;
 use joyra_model::config::ModelConfig;
+use joyra_model::ema::Ema;
 use joyra_model::loss::StageLoss;
 use joyra_model::optim::{AdamW, AdamWConfig, LrSchedule};
 use joyra_model::vla::Vla;
@@ -161,19 +162,25 @@ pub fn commit_checkpoint(
         parent,
     };
     let id = checkpoint_id(spec.loss.number(), next_step);
-    commit_state(store, &id, vla, optim, &fields, &[])?;
+    commit_state(store, &id, vla, optim, None, &fields, &[])?;
     Ok(id)
 }
 
-/// Commits `vla`'s parameters (named tensors) and `optim`'s AdamW moments (`adamw.m`,
-/// `adamw.v`) as checkpoint `id` with `fields` and `extras`: the one place that lays the
-/// training state out as checkpoint tensors, shared by [`commit_checkpoint`] and the
-/// model runner.
+/// The optimiser-file tensor that holds the moving average of the weights, flat in the
+/// parameters' layout (what a policy export prefers to the raw weights).
+pub const EMA_TENSOR: &str = joyra_checkpoint::EMA_TENSOR;
+
+/// Commits `vla`'s parameters (named tensors), `optim`'s AdamW moments (`adamw.m`,
+/// `adamw.v`) and, with `ema`, the moving average of the weights ([`EMA_TENSOR`]; its update
+/// count goes in `fields.rng_state.ema_updates`) as checkpoint `id` with `fields` and
+/// `extras`: the one place that lays the training state out as checkpoint tensors, shared by
+/// [`commit_checkpoint`] and the model runner.
 pub fn commit_state(
     store: &Store,
     id: &str,
     vla: &Vla,
     optim: &AdamW,
+    ema: Option<&Ema>,
     fields: &ManifestFields,
     extras: &[(&str, &[u8])],
 ) -> Result<(), joyra_checkpoint::Error> {
@@ -191,7 +198,7 @@ pub fn commit_state(
         })
         .collect();
     let n = [optim.m().len()];
-    let optim_t = [
+    let mut optim_t = vec![
         TensorRef {
             name: "adamw.m",
             shape: &n,
@@ -203,16 +210,31 @@ pub fn commit_state(
             data: optim.v(),
         },
     ];
-    store.commit(id, &model, &optim_t, fields, extras)?;
+    let mut fields = fields.clone();
+    if let Some(ema) = ema {
+        optim_t.push(TensorRef {
+            name: EMA_TENSOR,
+            shape: &n,
+            data: ema.shadow(),
+        });
+        if let Some(obj) = fields.rng_state.as_object_mut() {
+            obj.insert("ema_updates".into(), ema.updates().into());
+            obj.insert("ema_decay".into(), f64::from(ema.decay()).into());
+        }
+    }
+    store.commit(id, &model, &optim_t, &fields, extras)?;
     Ok(())
 }
 
-/// Loads checkpoint `id` into `vla` and `optim`; returns the step to continue from.
+/// Loads checkpoint `id` into `vla`, `optim` and (when training keeps one) `ema`; returns the
+/// step to continue from. A checkpoint without an average restarts `ema` from the loaded
+/// weights.
 pub fn resume(
     store: &Store,
     id: &str,
     vla: &mut Vla,
     optim: &mut AdamW,
+    ema: Option<&mut Ema>,
     sampler: &MixtureSampler,
 ) -> Result<u64, TrainError> {
     let loaded = store.load(id)?;
@@ -242,6 +264,20 @@ pub fn resume(
     let m = loaded.optim().get("adamw.m")?;
     let v = loaded.optim().get("adamw.v")?;
     optim.load_state(m.data, v.data, adam_step)?;
+    if let Some(ema) = ema {
+        match loaded.optim().get(EMA_TENSOR) {
+            Ok(t) => {
+                let updates = loaded
+                    .manifest()
+                    .rng_state
+                    .get("ema_updates")
+                    .and_then(|v| v.as_u64())
+                    .ok_or_else(|| bad("rng_state.ema_updates is missing".into()))?;
+                ema.load_state(t.data, updates)?;
+            }
+            Err(_) => *ema = Ema::new(ema.decay(), vla.params().flat())?,
+        }
+    }
     Ok(next_step)
 }
 
@@ -681,7 +717,7 @@ pub fn run_tiny_with(
     let mut vla = Vla::new(cfg.clone(), 7)?;
     let mut optim = AdamW::new(optim_cfg, vla.params().decay_mask());
     let start = match (store, resume_id) {
-        (Some(s), Some(id)) => resume(s, id, &mut vla, &mut optim, &sampler)?,
+        (Some(s), Some(id)) => resume(s, id, &mut vla, &mut optim, None, &sampler)?,
         _ => 0,
     };
     let examples = SyntheticExamples { cfg };

@@ -98,6 +98,7 @@ fn plan(stage: u8, steps: u64, every: u64, ckpt: &Path) -> StagePlan {
         },
         weight_decay: 0.01,
         clip_grad_norm: 1.0,
+        ema_decay: 0.0,
         alpha: 0.5,
         loss,
         checkpoint: CheckpointPlan {
@@ -545,4 +546,100 @@ fn a_source_of_symbolic_links_reads_the_files_they_point_to() {
         .expect("a source of links prepares");
     assert_eq!(direct.stats, via_links.stats);
     assert_eq!(direct.fingerprint, via_links.fingerprint);
+}
+
+/// The moving average of the weights (`ema_decay`): committed beside the moments, resumed bit
+/// for bit, distinct from the raw weights, and what a policy export takes by default
+/// (`ExportWeights::Raw` takes the raw ones).
+#[test]
+fn the_weight_average_is_checkpointed_resumed_and_exported() {
+    use joyra_deploy::runtime::policy::{export_checkpoint_with, ExportWeights};
+    let t = tempfile::tempdir().expect("temp dir");
+    let ema_plan = |dir: &str| {
+        let mut p = plan(2, 8, 4, &t.path().join(dir));
+        p.ema_decay = 0.9;
+        p
+    };
+    let ema_of = |ckpt: &Path| -> (Vec<u32>, u64) {
+        let store = Store::open(ckpt.parent().expect("store")).expect("open store");
+        let id = ckpt.file_name().and_then(|n| n.to_str()).expect("id");
+        let loaded = store.load(id).expect("load");
+        let t = loaded
+            .optim()
+            .get(joyra_checkpoint::EMA_TENSOR)
+            .expect("the EMA tensor");
+        let updates = loaded.manifest().rng_state["ema_updates"]
+            .as_u64()
+            .expect("ema_updates");
+        (t.data.iter().map(|v| v.to_bits()).collect(), updates)
+    };
+    let straight = order(ema_plan("ckpt-a"), &t.path().join("run-a"), None);
+    let a = run(&straight, None).0.expect("uninterrupted run");
+    let o = order(ema_plan("ckpt-b"), &t.path().join("run-b"), None);
+    assert_eq!(run(&o, Some(4)).0, Err(RunError::Stopped));
+    let b = run(&o, None).0.expect("resumed run");
+    let (ema_a, n_a) = ema_of(&a);
+    assert_eq!(n_a, 8, "one update per step");
+    assert_eq!(
+        (ema_a.clone(), n_a),
+        ema_of(&b),
+        "resumed EMA equals bit for bit"
+    );
+    assert_eq!(params(&a), params(&b));
+    let raw: Vec<u32> = {
+        let store = Store::open(a.parent().expect("store")).expect("store");
+        let loaded = store.load("s2-000008").expect("load");
+        let mut flat = Vec::new();
+        let cfg = serde_json::from_value(loaded.manifest().model_config.clone()).expect("cfg");
+        let vla = joyra_model::vla::Vla::new(cfg, 0).expect("vla");
+        for (name, _, _) in vla.params().iter() {
+            let t = loaded.model().get(name).expect("tensor");
+            flat.extend(t.data.iter().map(|v| v.to_bits()));
+        }
+        flat
+    };
+    assert_eq!(raw.len(), ema_a.len());
+    assert_ne!(raw, ema_a, "the average lags the raw weights");
+    // No EMA in a plan without ema_decay.
+    let plain = order(
+        plan(2, 2, 0, &t.path().join("ckpt-c")),
+        &t.path().join("run-c"),
+        None,
+    );
+    let c = run(&plain, None).0.expect("plain run");
+    let store = Store::open(c.parent().expect("store")).expect("store");
+    assert!(store
+        .load("s2-000002")
+        .expect("load")
+        .optim()
+        .get(joyra_checkpoint::EMA_TENSOR)
+        .is_err());
+
+    let keys = joyra_checkpoint::signing::generate_keypair(&t.path().join("keys")).expect("keys");
+    let sk = joyra_checkpoint::signing::load_signing_key(&keys.secret_path).expect("sk");
+    let vk = joyra_checkpoint::signing::load_verifying_key(&keys.public_path).expect("vk");
+    let emb = [Embodiment::G1Gripper, Embodiment::G1Dexterous];
+    for (weights, want, dir) in [
+        (ExportWeights::PreferEma, &ema_a, "policy-ema"),
+        (ExportWeights::Raw, &raw, "policy-raw"),
+    ] {
+        let out = t.path().join(dir);
+        export_checkpoint_with(&a, &out, &emb, &sk, weights).expect("export");
+        let p = joyra_checkpoint::policy::load_policy(&out, &vk).expect("load policy");
+        let cfg = serde_json::from_value(p.model_config.clone()).expect("cfg");
+        let vla = joyra_model::vla::Vla::new(cfg, 0).expect("vla");
+        let mut got = Vec::new();
+        for (name, _, _) in vla.params().iter() {
+            let t = p.weights.get(name).expect("tensor");
+            got.extend(t.data.iter().map(|v| v.to_bits()));
+        }
+        assert_eq!(&got, want, "{weights:?} exports the right weights");
+        let ema = weights == ExportWeights::PreferEma;
+        assert_eq!(
+            p.manifest.source_checkpoint.contains("(EMA 0.9"),
+            ema,
+            "{}",
+            p.manifest.source_checkpoint
+        );
+    }
 }

@@ -126,8 +126,9 @@ fn resume_from_a_checkpoint_equals_an_uninterrupted_run() {
     let (cfg, sampler, spec, optim_cfg) = tiny_job(STEPS).expect("tiny job");
     let mut vla = joyra_model::vla::Vla::new(cfg.clone(), 7).expect("init");
     let mut optim = joyra_model::optim::AdamW::new(optim_cfg, vla.params().decay_mask());
-    let next = joyra_worker::train::resume(&store, "s2-000002", &mut vla, &mut optim, &sampler)
-        .expect("resume");
+    let next =
+        joyra_worker::train::resume(&store, "s2-000002", &mut vla, &mut optim, None, &sampler)
+            .expect("resume");
     assert_eq!(next, 2);
     let other = tempfile::tempdir().expect("tempdir");
     let store2 = Store::open(other.path()).expect("store");

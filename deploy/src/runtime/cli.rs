@@ -376,6 +376,10 @@ pub struct PolicyExportArgs {
     /// Embodiments the policy may drive (comma-separated).
     #[arg(long, default_value = "g1_gripper,g1_dexterous")]
     pub embodiments: String,
+    /// Export the raw weights even where the checkpoint carries their moving average (EMA,
+    /// the stage's `ema_decay`), which is exported by default.
+    #[arg(long)]
+    pub raw_weights: bool,
 }
 
 /// Runs `joyra policy-export`; returns the policy's digest.
@@ -386,8 +390,14 @@ pub fn run_policy_export(args: &PolicyExportArgs) -> Result<String, CliError> {
         .map(|e| parse_embodiment(e.trim()))
         .collect::<Result<Vec<_>, _>>()?;
     let key = joyra_checkpoint::signing::load_signing_key(&args.signing_key)?;
+    use crate::runtime::policy::{export_checkpoint_with, ExportWeights};
+    let weights = if args.raw_weights {
+        ExportWeights::Raw
+    } else {
+        ExportWeights::PreferEma
+    };
     let (digest, own) =
-        crate::runtime::policy::export_checkpoint(&args.checkpoint, &args.out, &embodiments, &key)?;
+        export_checkpoint_with(&args.checkpoint, &args.out, &embodiments, &key, weights)?;
     if !own {
         tracing::warn!(
             checkpoint = %args.checkpoint.display(),

@@ -436,16 +436,45 @@ pub fn export_vla(
     Ok(hex::encode(sha2::Sha256::digest(&bytes)))
 }
 
-/// Exports the training checkpoint at `ckpt_dir` (a checkpoint-crate checkpoint: its parent is
-/// the store, its name the id) as a signed policy at `out_dir`: the model tensors, the
-/// manifest's model config, and the checkpoint's `norm_stats.json` / `tokenizer.json` extra
-/// files (identity statistics for `embodiments` and plain tokenizers where it has none).
-/// Returns the digest and whether the checkpoint carried its own statistics and tokenizer.
+/// Which of a checkpoint's weights a policy export takes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ExportWeights {
+    /// The moving average of the weights when the checkpoint carries one
+    /// ([`joyra_checkpoint::EMA_TENSOR`]), else the raw weights: the default.
+    PreferEma,
+    /// The raw weights (what training goes on from).
+    Raw,
+}
+
+/// [`export_checkpoint_with`] taking the moving average of the weights where there is one.
 pub fn export_checkpoint(
     ckpt_dir: &Path,
     out_dir: &Path,
     embodiments: &[Embodiment],
     key: &SigningKey,
+) -> Result<(String, bool), PolicyError> {
+    export_checkpoint_with(
+        ckpt_dir,
+        out_dir,
+        embodiments,
+        key,
+        ExportWeights::PreferEma,
+    )
+}
+
+/// Exports the training checkpoint at `ckpt_dir` (a checkpoint-crate checkpoint: its parent is
+/// the store, its name the id) as a signed policy at `out_dir`: the model tensors (the moving
+/// average's with [`ExportWeights::PreferEma`] where the checkpoint has one; the policy's
+/// source then reads `<id> (EMA <decay>)`), the manifest's model config, and the checkpoint's
+/// `norm_stats.json` / `tokenizer.json` extra files (identity statistics for `embodiments` and
+/// plain tokenizers where it has none). Returns the digest and whether the checkpoint carried
+/// its own statistics and tokenizer.
+pub fn export_checkpoint_with(
+    ckpt_dir: &Path,
+    out_dir: &Path,
+    embodiments: &[Embodiment],
+    key: &SigningKey,
+    weights: ExportWeights,
 ) -> Result<(String, bool), PolicyError> {
     let verify = |source| PolicyError::Verify {
         dir: ckpt_dir.display().to_string(),
@@ -476,6 +505,18 @@ pub fn export_checkpoint(
     for name in names {
         let t = loaded.model().get(&name).map_err(verify)?;
         vla.params_mut().load_named(&name, t.data)?;
+    }
+    let mut source = id.to_string();
+    if weights == ExportWeights::PreferEma {
+        if let Ok(t) = loaded.optim().get(joyra_checkpoint::EMA_TENSOR) {
+            vla.params_mut().load_flat(t.data)?;
+            let decay = loaded.manifest().rng_state.get("ema_decay");
+            source = match decay.and_then(|d| d.as_f64()) {
+                // Stored from the trainer's f32: print it the way it was written (0.999).
+                Some(d) => format!("{id} (EMA {})", d as f32),
+                None => format!("{id} (EMA)"),
+            };
+        }
     }
     let (norm, tokenizers, own) = match (
         loaded.extra("norm_stats.json"),
@@ -513,7 +554,7 @@ pub fn export_checkpoint(
             norm: &norm,
             tokenizers: &tokenizers,
             action_space: &spec,
-            source_checkpoint: id,
+            source_checkpoint: &source,
             source_manifest_sha256: loaded.manifest_sha256(),
         },
         key,

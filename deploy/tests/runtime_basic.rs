@@ -1,7 +1,8 @@
 //! The robot runtime: refusals (unsigned, tampered, wrong key, mismatched action space, wrong
 //! notice digest) keep the old policy; a verified promotion swaps at a tick boundary without
 //! missing a tick; rollback returns to the previous policy; a promotion over zenoh reaches a
-//! running robot.
+//! running robot; every policy the loop runs, a swapped-in one too, runs at the loop's
+//! starting-noise scale.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
@@ -154,6 +155,7 @@ fn a_hot_swap_misses_no_tick() {
         noise_seed: 5,
         record: false,
         ensemble: None,
+        noise_scale: None,
     };
     let mut seen: Vec<(u64, String)> = Vec::new();
     let mut loader = None;
@@ -211,6 +213,8 @@ fn a_promotion_over_zenoh_reaches_a_running_robot() {
         task: Task::Mouse,
         setting: Setting::Easy,
         replan_every: 4,
+        noise_scale: 1.0,
+        ensemble: None,
         episodes: Some(1),
         max_ticks: Some(120),
         realtime: true,
@@ -286,6 +290,7 @@ fn temporal_ensembling_averages_overlapping_plans() {
             noise_seed: 9,
             record: true,
             ensemble,
+            noise_scale: None,
         };
         run_episode(&mut env, &slot, &opts, &mut Renderer::new(), &mut |_| {}).map(|o| {
             o.frames
@@ -313,4 +318,89 @@ fn temporal_ensembling_averages_overlapping_plans() {
     assert_eq!(run(1, Some(m)).expect("again"), ens, "deterministic");
     let e = run(1, Some(-1.0)).unwrap_err();
     assert!(e.to_string().contains("ensemble"), "{e}");
+}
+
+#[test]
+fn every_policy_the_loop_runs_takes_its_noise_scale_a_swapped_in_one_too() {
+    let f = fixture();
+    let mut cfg = EnvConfig::new(Task::Mouse, Setting::Easy, 2, G1);
+    cfg.image_size = 16;
+    cfg.wrist_cameras = true;
+    let opts = |noise_scale: Option<f32>| ControlOptions {
+        replan_every: 2,
+        max_ticks: Some(8),
+        noise_seed: 4,
+        record: true,
+        ensemble: None,
+        noise_scale,
+    };
+    let actions = |slot: &PolicySlot, o: &ControlOptions| {
+        let mut env = Env::new(cfg.clone()).expect("env");
+        run_episode(&mut env, slot, o, &mut Renderer::new(), &mut |_| {})
+            .expect("episode")
+            .frames
+            .into_iter()
+            .map(|fr| fr.action)
+            .collect::<Vec<Vec<f32>>>()
+    };
+    let load = |dir: &Path, scale: f32| {
+        let mut p = Policy::load(dir, &f.key).expect("load");
+        p.set_noise_scale(scale).expect("scale");
+        p
+    };
+    // The loop's setting wins over the policy's: a policy left at 1 and run at 0 acts as one
+    // set to 0 by hand (as `joyra eval --noise-scale 0` loads it), and not as it would at 1.
+    let at_zero = actions(&PolicySlot::new(load(&f.a, 1.0)), &opts(Some(0.0)));
+    let by_hand = actions(&PolicySlot::new(load(&f.a, 0.0)), &opts(None));
+    let at_one = actions(&PolicySlot::new(load(&f.a, 1.0)), &opts(None));
+    assert_eq!(at_zero, by_hand);
+    assert_ne!(
+        at_zero, at_one,
+        "the noise scale changes nothing here: no check"
+    );
+    // A policy promoted mid-episode comes in at 1 (its own default) and runs at the loop's 0.
+    let slot = PolicySlot::new(load(&f.a, 1.0));
+    let b = load(&f.b, 1.0);
+    assert_eq!(b.noise_scale(), 1.0);
+    let mut staged = Some(b);
+    let mut env = Env::new(cfg.clone()).expect("env");
+    run_episode(
+        &mut env,
+        &slot,
+        &opts(Some(0.0)),
+        &mut Renderer::new(),
+        &mut |t| {
+            if t.tick == 3 {
+                if let Some(b) = staged.take() {
+                    slot.stage(b);
+                }
+            }
+        },
+    )
+    .expect("episode with a swap");
+    assert_eq!(slot.swaps(), 1);
+    let active = slot.active();
+    let active = active.lock().expect("lock");
+    assert_eq!(
+        active.digest(),
+        Policy::load(&f.b, &f.key).expect("b").digest()
+    );
+    assert_eq!(
+        active.noise_scale(),
+        0.0,
+        "the promoted policy runs at the loop's scale"
+    );
+    drop(active);
+    // A scale the model refuses is refused before the first tick.
+    let mut env = Env::new(cfg.clone()).expect("env");
+    let e = run_episode(
+        &mut env,
+        &slot,
+        &opts(Some(-1.0)),
+        &mut Renderer::new(),
+        &mut |_| {},
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("noise scale"), "{e}");
+    assert_eq!(env.tick(), 0);
 }

@@ -318,6 +318,7 @@ fn run_trial(
         noise_seed: mix_seed(opts.seed ^ job.seed, job.task as u64 + 1),
         record: opts.record_dir.is_some(),
         ensemble: opts.ensemble,
+        noise_scale: Some(opts.noise_scale),
     };
     let out = run_episode(&mut env, slot, &copts, renderer, &mut |_| {}).map_err(trial_err)?;
     let episode = opts.record_dir.as_ref().map(|_| {

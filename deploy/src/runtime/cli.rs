@@ -281,9 +281,16 @@ pub struct RobotArgs {
     /// `easy` or `hard`.
     #[arg(long, default_value = "easy")]
     pub setting: String,
-    /// Re-plan interval.
+    /// Actions executed per chunk before re-planning (as `joyra eval --replan-every`).
     #[arg(long, default_value_t = 4)]
     pub replan_every: usize,
+    /// Scale of the flow's starting noise for every policy the robot runs, the first and each
+    /// promoted one (as `joyra eval --noise-scale`): 1 samples, 0 takes the centre.
+    #[arg(long, default_value_t = 1.0)]
+    pub noise_scale: f32,
+    /// Temporal ensembling (as `joyra eval --ensemble`). Off unless given.
+    #[arg(long, value_name = "M")]
+    pub ensemble: Option<f64>,
     /// Stop after this many episodes.
     #[arg(long)]
     pub episodes: Option<u64>,
@@ -306,6 +313,16 @@ pub fn run_robot(args: &RobotArgs) -> Result<(), CliError> {
             why: format!("{:?}: only `g1` is simulated", args.sim),
         });
     }
+    crate::runtime::control::check_noise_scale(args.noise_scale).map_err(|why| CliError::Arg {
+        arg: "--noise-scale",
+        why,
+    })?;
+    if let Some(m) = args.ensemble {
+        crate::runtime::control::check_ensemble(m).map_err(|why| CliError::Arg {
+            arg: "--ensemble",
+            why,
+        })?;
+    }
     let opts = RobotOptions {
         name: args.name.clone(),
         listen: args.listen.clone(),
@@ -318,6 +335,8 @@ pub fn run_robot(args: &RobotArgs) -> Result<(), CliError> {
         })?,
         setting: parse_setting(&args.setting)?,
         replan_every: args.replan_every,
+        noise_scale: args.noise_scale,
+        ensemble: args.ensemble,
         episodes: args.episodes,
         max_ticks: args.max_ticks,
         realtime: !args.fast,

@@ -174,6 +174,12 @@ pub struct ControlOptions {
     /// `exp(-m·k)`, instead of the newest chunk alone. `None`: the newest chunk only. It only
     /// matters when plans overlap (`replan_every` shorter than the chunk).
     pub ensemble: Option<f64>,
+    /// The flow's starting-noise scale every policy the loop plans with runs at
+    /// ([`Policy::set_noise_scale`]: 1 samples, 0 takes the centre of the learned
+    /// distribution). It is set on the first policy and again on each one swapped in, so a
+    /// promoted policy runs as the one it replaced did, and as evaluation ran it. `None`:
+    /// each policy's own setting.
+    pub noise_scale: Option<f32>,
 }
 
 impl Default for ControlOptions {
@@ -184,6 +190,7 @@ impl Default for ControlOptions {
             noise_seed: 0,
             record: false,
             ensemble: None,
+            noise_scale: None,
         }
     }
 }
@@ -235,6 +242,15 @@ pub fn check_ensemble(m: f64) -> Result<(), String> {
         Err(format!(
             "ensemble weight m = {m} must be a finite number ≥ 0"
         ))
+    }
+}
+
+/// Whether `s` is a usable starting-noise scale ([`ControlOptions::noise_scale`]).
+pub fn check_noise_scale(s: f32) -> Result<(), String> {
+    if s.is_finite() && s >= 0.0 {
+        Ok(())
+    } else {
+        Err(format!("noise scale {s} must be a finite number ≥ 0"))
     }
 }
 
@@ -295,6 +311,9 @@ pub fn run_episode(
     if let Some(m) = opts.ensemble {
         check_ensemble(m).map_err(ControlError::Options)?;
     }
+    if let Some(s) = opts.noise_scale {
+        check_noise_scale(s).map_err(ControlError::Options)?;
+    }
     let embodiment = env.config().embodiment;
     let budget = env.config().task.max_ticks();
     let max_ticks = opts.max_ticks.map_or(budget, |m| m.min(budget));
@@ -310,6 +329,17 @@ pub fn run_episode(
     let mut rgb: Vec<Vec<u8>> = Vec::new();
     let mut policy = slot.active();
     let mut digest = slot.active_digest();
+    let at_noise_scale = |p: &SharedPolicy, digest: &str, tick: u64| match opts.noise_scale {
+        Some(s) => lock(p)
+            .set_noise_scale(s)
+            .map_err(|source| ControlError::Policy {
+                tick,
+                digest: digest.to_string(),
+                source,
+            }),
+        None => Ok(()),
+    };
+    at_noise_scale(&policy, &digest, env.tick())?;
     // The episode's states so far, for a policy that sees past states as motions.
     let mut history: Vec<[f32; ACTION_DIM]> = Vec::new();
     let start = env.nearest_grasp_site_m();
@@ -325,6 +355,7 @@ pub fn run_episode(
         if let Some(d) = slot.at_tick_boundary() {
             policy = slot.active();
             digest = d;
+            at_noise_scale(&policy, &digest, env.tick())?;
             // A new policy plans from this tick on; the old chunk is dropped.
             queue.clear();
             ensemble.clear();

@@ -323,6 +323,11 @@ impl Policy {
         Ok(self.vla.set_noise_scale(scale)?)
     }
 
+    /// The flow's starting-noise scale this policy runs at ([`Policy::set_noise_scale`]).
+    pub fn noise_scale(&self) -> f32 {
+        self.vla.noise_scale()
+    }
+
     /// One inference: the subtask greedily (up to the config's target budget, stopping at
     /// SEP, which ends the subtask in training), then the chunk, denormalised for
     /// `embodiment`. `noise_seed` seeds the flow's starting noise: the same observation and

@@ -498,6 +498,11 @@ pub struct RobotOptions {
     pub setting: Setting,
     /// Re-plan interval.
     pub replan_every: usize,
+    /// The flow's starting-noise scale every policy runs at, the first and each promoted one
+    /// ([`ControlOptions::noise_scale`]); evaluate with the same value to gate what will run.
+    pub noise_scale: f32,
+    /// Temporal ensembling's `m` ([`ControlOptions::ensemble`]); `None`: the newest chunk only.
+    pub ensemble: Option<f64>,
     /// Stop after this many episodes (None: run until stopped).
     pub episodes: Option<u64>,
     /// Cut each episode at this many ticks (None: the task's budget).
@@ -523,6 +528,10 @@ pub struct RobotReport {
 
 /// Runs the robot process until `stop` is set or the episodes are done.
 pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotReport, String> {
+    super::control::check_noise_scale(opts.noise_scale)?;
+    if let Some(m) = opts.ensemble {
+        super::control::check_ensemble(m)?;
+    }
     let first = Policy::load(&opts.policy, &opts.key).map_err(|e| e.to_string())?;
     first
         .check_fits(opts.embodiment)
@@ -586,7 +595,14 @@ pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotRepo
         })
         .wait()
         .map_err(|e| e.to_string())?;
-    tracing::info!(name = %opts.name, listen = %opts.listen, "robot runtime up");
+    tracing::info!(
+        name = %opts.name,
+        listen = %opts.listen,
+        replan_every = opts.replan_every,
+        noise_scale = opts.noise_scale,
+        ensemble = ?opts.ensemble,
+        "robot runtime up"
+    );
     let mut renderer = Renderer::new();
     let period = Duration::from_secs_f64(1.0 / CONTROL_HZ);
     let (mut ticks, mut late) = (0u64, 0u64);
@@ -602,7 +618,8 @@ pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotRepo
             noise_seed: episode,
             record: false,
             max_ticks: opts.max_ticks,
-            ensemble: None,
+            ensemble: opts.ensemble,
+            noise_scale: Some(opts.noise_scale),
         };
         let mut next_tick = 0u64;
         let out = run_episode(&mut env, &slot, &copts, &mut renderer, &mut |t| {

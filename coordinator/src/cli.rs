@@ -200,9 +200,10 @@ pub enum Command {
         /// Tell the robot runtime listening at this zenoh endpoint about a promotion.
         #[arg(long)]
         robot_endpoint: Option<String>,
-        /// Evaluation: actions executed per chunk before re-planning.
-        #[arg(long, default_value_t = 8)]
-        replan_every: usize,
+        /// Evaluation: actions executed per chunk before re-planning. Default: the policy's
+        /// `n_action_steps` (the model config's; a job sets it in `[model] overrides`), else 4.
+        #[arg(long, value_name = "N")]
+        replan_every: Option<usize>,
         /// Evaluation threads (results do not depend on it).
         #[arg(long, default_value_t = 2)]
         eval_jobs: usize,

@@ -49,8 +49,9 @@ pub struct JobEndOptions {
     pub promotions_dir: Option<PathBuf>,
     /// Tell a running robot runtime at this zenoh endpoint.
     pub robot_endpoint: Option<String>,
-    /// Actions executed per chunk before re-planning.
-    pub replan_every: usize,
+    /// Actions executed per chunk before re-planning; `None`: the exported policy's
+    /// `n_action_steps`, else 4.
+    pub replan_every: Option<usize>,
     /// Evaluation threads.
     pub jobs: usize,
 }
@@ -107,7 +108,7 @@ pub fn eval_options(job: &Job, opts: &JobEndOptions) -> Result<Option<EvalOption
         eo.tasks = parse_tasks(&e.tasks.join(",")).map_err(fail("[evaluation] tasks"))?;
     }
     eo.trials = e.trials as usize;
-    eo.replan_every = opts.replan_every.max(1);
+    eo.replan_every = opts.replan_every.map(|r| r.max(1));
     eo.jobs = opts.jobs.max(1);
     eo.progress = true;
     Ok(Some(eo))

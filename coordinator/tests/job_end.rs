@@ -33,7 +33,7 @@ fn a_job_ends_with_its_evaluation_and_gated_promotion() {
     let job = Job::load(&spec_path).expect("spec");
     let opts = JobEndOptions {
         robot: Some("g1-test".into()),
-        replan_every: 8,
+        replan_every: Some(8),
         jobs: 1,
         ..JobEndOptions::default()
     };
@@ -56,7 +56,7 @@ fn a_job_ends_with_its_evaluation_and_gated_promotion() {
 
     // Without a robot: evaluation only, no decision.
     let opts = JobEndOptions {
-        replan_every: 8,
+        replan_every: Some(8),
         jobs: 1,
         ..JobEndOptions::default()
     };

@@ -291,9 +291,10 @@ pub fn run(
         embodiment: Embodiment::G1Gripper,
         task: Task::Mouse,
         setting: Setting::Easy,
-        replan_every: eo.replan_every,
-        noise_scale: eo.noise_scale,
-        ensemble: eo.ensemble,
+        // The robot runs the baseline, then the promoted policy, as the gate evaluated it.
+        replan_every: Some(results.replan_every),
+        noise_scale: Some(results.noise_scale),
+        ensemble: results.ensemble,
         episodes: Some(1),
         max_ticks: Some(60),
         realtime: true,

@@ -69,7 +69,7 @@ fn evaluation_is_deterministic_and_writes_its_report() {
     // Without starting noise the same trials run and the scale is reported; a negative
     // scale is refused before any trial.
     let mut o = opts(11, 1, None);
-    o.noise_scale = 0.0;
+    o.noise_scale = Some(0.0);
     let (r0, _) = eval::evaluate(&p, &f.key, &o).expect("eval without noise");
     assert_eq!(r0.noise_scale, 0.0);
     let seeds = |r: &eval::EvalResults| -> Vec<u64> {
@@ -80,7 +80,7 @@ fn evaluation_is_deterministic_and_writes_its_report() {
             .collect()
     };
     assert_eq!(seeds(&r0), seeds(&r1));
-    o.noise_scale = -1.0;
+    o.noise_scale = Some(-1.0);
     let err = eval::evaluate(&p, &f.key, &o).expect_err("negative scale");
     assert!(err.to_string().contains("noise_scale"), "{err}");
     // Another seed gives other scenes.
@@ -271,5 +271,62 @@ fn a_job_can_end_with_automatic_evaluation_and_promotion() {
             .expect("log")
             .len(),
         2
+    );
+}
+
+/// A policy exported with `n_action_steps` and `inference_noise_scale` is evaluated at them
+/// when the options say nothing, exactly as when they name the same values; what the options
+/// name wins.
+#[test]
+fn evaluation_runs_a_policy_at_its_own_inference_settings_unless_told_otherwise() {
+    use joyra_deploy::runtime::plain_tokenizers;
+    use joyra_deploy::runtime::policy::{export_vla, ActionSpaceSpec, ExportParts};
+    use joyra_model::normalize::{EmbodimentStats, NormStats};
+    let f = fixture();
+    let mut cfg = joyra_model::config::ModelConfig::tiny();
+    let tokenizers = plain_tokenizers(cfg.horizon).expect("tokenizers");
+    cfg = cfg.with_vocab_size(tokenizers.vocab_size());
+    cfg.n_action_steps = Some(2);
+    cfg.inference_noise_scale = Some(0.0);
+    let vla = joyra_model::vla::Vla::new(cfg, 5).expect("vla");
+    let mut norm = NormStats::new();
+    norm.insert(Embodiment::G1Gripper, EmbodimentStats::default());
+    let p = f.root.join("policy-own-settings");
+    export_vla(
+        &p,
+        &vla,
+        &ExportParts {
+            norm: &norm,
+            tokenizers: &tokenizers,
+            action_space: &ActionSpaceSpec::unified(&[Embodiment::G1Gripper]),
+            source_checkpoint: "test",
+            source_manifest_sha256: &"0".repeat(64),
+        },
+        &f.sk,
+    )
+    .expect("export");
+    let mut o = opts(3, 1, None);
+    o.tasks = vec![Task::Mouse];
+    let (own, _) = eval::evaluate(&p, &f.key, &o).expect("the policy's settings");
+    assert_eq!((own.replan_every, own.noise_scale), (2, 0.0));
+    o.replan_every = Some(2);
+    o.noise_scale = Some(0.0);
+    let (named, _) = eval::evaluate(&p, &f.key, &o).expect("the same, named");
+    assert_eq!(own, named);
+    o.replan_every = Some(4);
+    o.noise_scale = Some(1.0);
+    let (over, _) = eval::evaluate(&p, &f.key, &o).expect("overridden");
+    assert_eq!((over.replan_every, over.noise_scale), (4, 1.0));
+    let closest = |r: &eval::EvalResults| -> Vec<Option<f64>> {
+        r.tasks[0]
+            .trials
+            .iter()
+            .map(|t| t.closest_grasp_cm)
+            .collect()
+    };
+    assert_ne!(
+        closest(&over),
+        closest(&own),
+        "the settings changed nothing: no check"
     );
 }

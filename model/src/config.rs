@@ -116,6 +116,18 @@ pub struct ModelConfig {
     /// here the gradient of `w_k` is first-order from step 0. Absent in older configs: 0.
     #[serde(default)]
     pub keypoints: usize,
+    /// Actions of each chunk a deployed policy executes before it plans again (LeRobot's
+    /// `n_action_steps`): what `joyra eval` and `joyra robot` use when not told otherwise.
+    /// Training ignores it, so it can be set on a trained checkpoint at export
+    /// (`joyra policy-export --n-action-steps`). Absent: the runtime's default, 4.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub n_action_steps: Option<usize>,
+    /// The flow's starting-noise scale a deployed policy runs at (`Vla::set_noise_scale`: 1
+    /// samples the learned distribution of chunks, 0 takes its centre); `joyra eval` and
+    /// `joyra robot` use it when not told otherwise. Training ignores it, like
+    /// `n_action_steps`. Absent: 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inference_noise_scale: Option<f32>,
 }
 
 fn four() -> usize {
@@ -165,6 +177,8 @@ impl ModelConfig {
             sincos_positions: false,
             proprioception: true,
             keypoints: 0,
+            n_action_steps: None,
+            inference_noise_scale: None,
         }
     }
 
@@ -202,6 +216,8 @@ impl ModelConfig {
             sincos_positions: false,
             proprioception: true,
             keypoints: 0,
+            n_action_steps: None,
+            inference_noise_scale: None,
         }
     }
 
@@ -239,6 +255,8 @@ impl ModelConfig {
             sincos_positions: false,
             proprioception: true,
             keypoints: 0,
+            n_action_steps: None,
+            inference_noise_scale: None,
         }
     }
 
@@ -327,6 +345,17 @@ impl ModelConfig {
         for (k, v) in positive {
             if v == 0 {
                 return bad(k, "must be positive".into());
+            }
+        }
+        if self.n_action_steps == Some(0) {
+            return bad("n_action_steps", "must be at least 1".into());
+        }
+        if let Some(s) = self.inference_noise_scale {
+            if !(s.is_finite() && s >= 0.0) {
+                return bad(
+                    "inference_noise_scale",
+                    format!("{s} must be finite and >= 0"),
+                );
             }
         }
         if !self.image_size.is_multiple_of(self.patch_size) {

@@ -553,7 +553,7 @@ fn a_source_of_symbolic_links_reads_the_files_they_point_to() {
 /// (`ExportWeights::Raw` takes the raw ones).
 #[test]
 fn the_weight_average_is_checkpointed_resumed_and_exported() {
-    use joyra_deploy::runtime::policy::{export_checkpoint_with, ExportWeights};
+    use joyra_deploy::runtime::policy::{export_checkpoint_with, ExportOptions, ExportWeights};
     let t = tempfile::tempdir().expect("temp dir");
     let ema_plan = |dir: &str| {
         let mut p = plan(2, 8, 4, &t.path().join(dir));
@@ -624,7 +624,11 @@ fn the_weight_average_is_checkpointed_resumed_and_exported() {
         (ExportWeights::Raw, &raw, "policy-raw"),
     ] {
         let out = t.path().join(dir);
-        export_checkpoint_with(&a, &out, &emb, &sk, weights).expect("export");
+        let opts = ExportOptions {
+            weights,
+            ..ExportOptions::default()
+        };
+        export_checkpoint_with(&a, &out, &emb, &sk, &opts).expect("export");
         let p = joyra_checkpoint::policy::load_policy(&out, &vk).expect("load policy");
         let cfg = serde_json::from_value(p.model_config.clone()).expect("cfg");
         let vla = joyra_model::vla::Vla::new(cfg, 0).expect("vla");
@@ -642,4 +646,45 @@ fn the_weight_average_is_checkpointed_resumed_and_exported() {
             p.manifest.source_checkpoint
         );
     }
+    // The inference settings an export may carry go into its model config, and nothing else
+    // changes: the same EMA bits, and the loaded policy runs at them.
+    let out = t.path().join("policy-deploy");
+    let opts = ExportOptions {
+        n_action_steps: Some(8),
+        noise_scale: Some(0.0),
+        ..ExportOptions::default()
+    };
+    export_checkpoint_with(&a, &out, &emb, &sk, &opts).expect("export with settings");
+    let p = joyra_checkpoint::policy::load_policy(&out, &vk).expect("load policy");
+    let cfg: joyra_model::config::ModelConfig =
+        serde_json::from_value(p.model_config.clone()).expect("cfg");
+    assert_eq!(
+        (cfg.n_action_steps, cfg.inference_noise_scale),
+        (Some(8), Some(0.0))
+    );
+    let vla = joyra_model::vla::Vla::new(cfg, 0).expect("vla");
+    let mut got = Vec::new();
+    for (name, _, _) in vla.params().iter() {
+        got.extend(
+            p.weights
+                .get(name)
+                .expect("tensor")
+                .data
+                .iter()
+                .map(|v| v.to_bits()),
+        );
+    }
+    assert_eq!(got, ema_a, "the settings do not touch the weights");
+    let policy = joyra_deploy::runtime::policy::Policy::load(&out, &vk).expect("policy");
+    assert_eq!(
+        (policy.n_action_steps(), policy.noise_scale()),
+        (Some(8), 0.0)
+    );
+    let bad = ExportOptions {
+        n_action_steps: Some(0),
+        ..ExportOptions::default()
+    };
+    let e = export_checkpoint_with(&a, &t.path().join("policy-bad"), &emb, &sk, &bad)
+        .expect_err("n_action_steps = 0");
+    assert!(e.to_string().contains("n_action_steps"), "{e}");
 }

@@ -17,7 +17,9 @@ use joyra_sampler::episode::{Episode, EpisodeMeta, Source};
 use serde::{Deserialize, Serialize};
 
 use crate::datagen::common::camera_info;
-use crate::runtime::control::{mix_seed, run_episode, ControlError, ControlOptions, PolicySlot};
+use crate::runtime::control::{
+    mix_seed, run_episode, ControlError, ControlOptions, PolicySlot, DEFAULT_REPLAN_EVERY,
+};
 use crate::runtime::policy::{Policy, PolicyError};
 use crate::sim::embodiment::{MAX_IMAGE_SIZE, MIN_IMAGE_SIZE};
 use crate::sim::env::{Env, EnvConfig};
@@ -95,11 +97,13 @@ pub struct EvalOptions {
     pub embodiment: Embodiment,
     /// Cut every trial at this many ticks (None: the task's own budget).
     pub max_ticks: Option<u64>,
-    /// Actions executed per chunk before re-planning.
-    pub replan_every: usize,
+    /// Actions executed per chunk before re-planning; `None`: the policy's own
+    /// (`ModelConfig::n_action_steps`, else [`DEFAULT_REPLAN_EVERY`]).
+    pub replan_every: Option<usize>,
     /// The scale of the flow's starting noise ([`Policy::set_noise_scale`]; 1 samples the
-    /// learned distribution of chunks, 0 takes its centre).
-    pub noise_scale: f32,
+    /// learned distribution of chunks, 0 takes its centre); `None`: the policy's own
+    /// (`ModelConfig::inference_noise_scale`, else 1).
+    pub noise_scale: Option<f32>,
     /// Temporal ensembling's `m` ([`ControlOptions::ensemble`]); `None`: the newest chunk only.
     pub ensemble: Option<f64>,
     /// Worker threads (each loads its own copy of the policy); results do not depend on it.
@@ -111,7 +115,9 @@ pub struct EvalOptions {
 }
 
 impl EvalOptions {
-    /// The paper's protocol: all six tasks, 20 trials, the G1 with grippers, re-plan every 4.
+    /// The paper's protocol: all six tasks, 20 trials, the G1 with grippers, re-planning and
+    /// starting noise as the policy was exported to run (re-plan every 4 and noise 1 where it
+    /// says nothing).
     pub fn new(setting: Setting, seed: u64) -> EvalOptions {
         EvalOptions {
             tasks: Task::ALL.to_vec(),
@@ -120,8 +126,8 @@ impl EvalOptions {
             seed,
             embodiment: Embodiment::G1Gripper,
             max_ticks: None,
-            replan_every: 4,
-            noise_scale: 1.0,
+            replan_every: None,
+            noise_scale: None,
             ensemble: None,
             jobs: 1,
             record_dir: None,
@@ -295,10 +301,18 @@ pub(crate) struct Done {
     pub(crate) episode: Option<Episode>,
 }
 
+/// The inference settings an evaluation runs at: the options' where given, else the policy's.
+#[derive(Debug, Clone, Copy)]
+struct Settings {
+    replan_every: usize,
+    noise_scale: f32,
+}
+
 fn run_trial(
     slot: &PolicySlot,
     job: &Job,
     opts: &EvalOptions,
+    settings: Settings,
     renderer: &mut Renderer,
 ) -> Result<Done, EvalError> {
     let active = slot.active();
@@ -313,12 +327,12 @@ fn run_trial(
     };
     let mut env = Env::new(cfg.clone()).map_err(|e| trial_err(ControlError::Sim(e)))?;
     let copts = ControlOptions {
-        replan_every: opts.replan_every,
+        replan_every: settings.replan_every,
         max_ticks: opts.max_ticks,
         noise_seed: mix_seed(opts.seed ^ job.seed, job.task as u64 + 1),
         record: opts.record_dir.is_some(),
         ensemble: opts.ensemble,
-        noise_scale: Some(opts.noise_scale),
+        noise_scale: Some(settings.noise_scale),
     };
     let out = run_episode(&mut env, slot, &copts, renderer, &mut |_| {}).map_err(trial_err)?;
     let episode = opts.record_dir.as_ref().map(|_| {
@@ -383,17 +397,25 @@ pub fn evaluate(
     opts: &EvalOptions,
 ) -> Result<(EvalResults, EvalTiming), EvalError> {
     let t0 = std::time::Instant::now();
-    if opts.trials == 0 || opts.tasks.is_empty() || opts.replan_every == 0 || opts.jobs == 0 {
+    if opts.trials == 0 || opts.tasks.is_empty() || opts.replan_every == Some(0) || opts.jobs == 0 {
         return Err(EvalError::Options(
             "trials, tasks, replan_every and jobs must be at least 1".into(),
         ));
     }
+    let mut first = Policy::load(policy_dir, key)?;
+    let settings = Settings {
+        replan_every: opts
+            .replan_every
+            .or(first.n_action_steps())
+            .unwrap_or(DEFAULT_REPLAN_EVERY),
+        noise_scale: opts.noise_scale.unwrap_or(first.noise_scale()),
+    };
+    first.set_noise_scale(settings.noise_scale)?;
     let load = || -> Result<Policy, EvalError> {
         let mut p = Policy::load(policy_dir, key)?;
-        p.set_noise_scale(opts.noise_scale)?;
+        p.set_noise_scale(settings.noise_scale)?;
         Ok(p)
     };
-    let first = load()?;
     first.check_fits(opts.embodiment)?;
     let digest = first.digest().to_string();
     let source = first.source_checkpoint().to_string();
@@ -437,7 +459,7 @@ pub fn evaluate(
                     let mut renderer = Renderer::new();
                     let mut out = Vec::new();
                     for job in mine {
-                        let r = run_trial(slot, job, opts, &mut renderer);
+                        let r = run_trial(slot, job, opts, settings, &mut renderer);
                         bar.inc(1);
                         let stop = r.is_err();
                         out.push(r);
@@ -495,8 +517,8 @@ pub fn evaluate(
         trials: opts.trials,
         embodiment: opts.embodiment.name().to_string(),
         max_ticks: opts.max_ticks,
-        replan_every: opts.replan_every,
-        noise_scale: opts.noise_scale,
+        replan_every: settings.replan_every,
+        noise_scale: settings.noise_scale,
         ensemble: opts.ensemble,
         average_success: tasks.iter().map(|t| t.success_rate).sum::<f64>() / nt,
         average_score: tasks.iter().map(|t| t.mean_score).sum::<f64>() / nt,

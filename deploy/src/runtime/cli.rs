@@ -99,13 +99,14 @@ pub struct EvalArgs {
     /// Cut trials at this many ticks.
     #[arg(long)]
     pub max_ticks: Option<u64>,
-    /// Actions executed per chunk before re-planning.
-    #[arg(long, default_value_t = 4)]
-    pub replan_every: usize,
+    /// Actions executed per chunk before re-planning. Default: the policy's
+    /// `n_action_steps` (`policy-export --n-action-steps`), else 4.
+    #[arg(long, value_name = "N")]
+    pub replan_every: Option<usize>,
     /// Scale of the flow's starting noise: 1 samples the learned distribution of chunks,
-    /// 0 takes its centre.
-    #[arg(long, default_value_t = 1.0)]
-    pub noise_scale: f32,
+    /// 0 takes its centre. Default: the policy's `inference_noise_scale`, else 1.
+    #[arg(long, value_name = "S")]
+    pub noise_scale: Option<f32>,
     /// Temporal ensembling (ACT): execute the weighted mean of every chunk planned for a tick,
     /// the k-th plan weighted exp(-M·k), oldest first. Off unless given.
     #[arg(long, value_name = "M")]
@@ -129,6 +130,18 @@ impl EvalArgs {
         o.trials = self.trials;
         o.embodiment = parse_embodiment(&self.embodiment)?;
         o.max_ticks = self.max_ticks;
+        if self.replan_every == Some(0) {
+            return Err(CliError::Arg {
+                arg: "--replan-every",
+                why: "must be at least 1".into(),
+            });
+        }
+        if let Some(s) = self.noise_scale {
+            crate::runtime::control::check_noise_scale(s).map_err(|why| CliError::Arg {
+                arg: "--noise-scale",
+                why,
+            })?;
+        }
         o.replan_every = self.replan_every;
         o.noise_scale = self.noise_scale;
         if let Some(m) = self.ensemble {
@@ -282,12 +295,14 @@ pub struct RobotArgs {
     #[arg(long, default_value = "easy")]
     pub setting: String,
     /// Actions executed per chunk before re-planning (as `joyra eval --replan-every`).
-    #[arg(long, default_value_t = 4)]
-    pub replan_every: usize,
+    /// Default: each episode takes its policy's `n_action_steps`, else 4.
+    #[arg(long, value_name = "N")]
+    pub replan_every: Option<usize>,
     /// Scale of the flow's starting noise for every policy the robot runs, the first and each
     /// promoted one (as `joyra eval --noise-scale`): 1 samples, 0 takes the centre.
-    #[arg(long, default_value_t = 1.0)]
-    pub noise_scale: f32,
+    /// Default: each policy's own `inference_noise_scale`, else 1.
+    #[arg(long, value_name = "S")]
+    pub noise_scale: Option<f32>,
     /// Temporal ensembling (as `joyra eval --ensemble`). Off unless given.
     #[arg(long, value_name = "M")]
     pub ensemble: Option<f64>,
@@ -313,10 +328,18 @@ pub fn run_robot(args: &RobotArgs) -> Result<(), CliError> {
             why: format!("{:?}: only `g1` is simulated", args.sim),
         });
     }
-    crate::runtime::control::check_noise_scale(args.noise_scale).map_err(|why| CliError::Arg {
-        arg: "--noise-scale",
-        why,
-    })?;
+    if args.replan_every == Some(0) {
+        return Err(CliError::Arg {
+            arg: "--replan-every",
+            why: "must be at least 1".into(),
+        });
+    }
+    if let Some(s) = args.noise_scale {
+        crate::runtime::control::check_noise_scale(s).map_err(|why| CliError::Arg {
+            arg: "--noise-scale",
+            why,
+        })?;
+    }
     if let Some(m) = args.ensemble {
         crate::runtime::control::check_ensemble(m).map_err(|why| CliError::Arg {
             arg: "--ensemble",
@@ -399,6 +422,15 @@ pub struct PolicyExportArgs {
     /// the stage's `ema_decay`), which is exported by default.
     #[arg(long)]
     pub raw_weights: bool,
+    /// Actions per chunk the policy executes before re-planning when `joyra eval` and
+    /// `joyra robot` are not given `--replan-every` (LeRobot's `n_action_steps`); default:
+    /// the checkpoint's, else 4.
+    #[arg(long, value_name = "N")]
+    pub n_action_steps: Option<usize>,
+    /// The starting-noise scale it runs at when they are not given `--noise-scale`;
+    /// default: the checkpoint's, else 1.
+    #[arg(long, value_name = "S")]
+    pub noise_scale: Option<f32>,
 }
 
 /// Runs `joyra policy-export`; returns the policy's digest.
@@ -409,14 +441,30 @@ pub fn run_policy_export(args: &PolicyExportArgs) -> Result<String, CliError> {
         .map(|e| parse_embodiment(e.trim()))
         .collect::<Result<Vec<_>, _>>()?;
     let key = joyra_checkpoint::signing::load_signing_key(&args.signing_key)?;
-    use crate::runtime::policy::{export_checkpoint_with, ExportWeights};
-    let weights = if args.raw_weights {
-        ExportWeights::Raw
-    } else {
-        ExportWeights::PreferEma
+    use crate::runtime::policy::{export_checkpoint_with, ExportOptions, ExportWeights};
+    if args.n_action_steps == Some(0) {
+        return Err(CliError::Arg {
+            arg: "--n-action-steps",
+            why: "must be at least 1".into(),
+        });
+    }
+    if let Some(s) = args.noise_scale {
+        crate::runtime::control::check_noise_scale(s).map_err(|why| CliError::Arg {
+            arg: "--noise-scale",
+            why,
+        })?;
+    }
+    let opts = ExportOptions {
+        weights: if args.raw_weights {
+            ExportWeights::Raw
+        } else {
+            ExportWeights::PreferEma
+        },
+        n_action_steps: args.n_action_steps,
+        noise_scale: args.noise_scale,
     };
     let (digest, own) =
-        export_checkpoint_with(&args.checkpoint, &args.out, &embodiments, &key, weights)?;
+        export_checkpoint_with(&args.checkpoint, &args.out, &embodiments, &key, &opts)?;
     if !own {
         tracing::warn!(
             checkpoint = %args.checkpoint.display(),

@@ -157,6 +157,10 @@ impl PolicySlot {
     }
 }
 
+/// Actions executed per chunk before re-planning when neither the caller nor the policy
+/// (`ModelConfig::n_action_steps`) says.
+pub const DEFAULT_REPLAN_EVERY: usize = 4;
+
 /// How the loop runs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ControlOptions {
@@ -185,7 +189,7 @@ pub struct ControlOptions {
 impl Default for ControlOptions {
     fn default() -> Self {
         ControlOptions {
-            replan_every: 4,
+            replan_every: DEFAULT_REPLAN_EVERY,
             max_ticks: None,
             noise_seed: 0,
             record: false,

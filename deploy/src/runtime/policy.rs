@@ -207,11 +207,16 @@ impl Policy {
             });
         }
         let spec: ActionSpaceSpec = part(dir, "action_space.json", loaded.action_space.clone())?;
+        let noise_scale = cfg.inference_noise_scale;
         let mut vla = Vla::new(cfg, 0)?;
         let names: Vec<String> = vla.params().iter().map(|(n, _, _)| n.to_string()).collect();
         for name in names {
             let t = loaded.weights.get(&name).map_err(verify)?;
             vla.params_mut().load_named(&name, t.data)?;
+        }
+        // The policy starts at the noise scale it was exported to run at.
+        if let Some(s) = noise_scale {
+            vla.set_noise_scale(s)?;
         }
         Ok(Policy {
             vla,
@@ -323,7 +328,14 @@ impl Policy {
         Ok(self.vla.set_noise_scale(scale)?)
     }
 
-    /// The flow's starting-noise scale this policy runs at ([`Policy::set_noise_scale`]).
+    /// Actions per chunk the policy was exported to execute before re-planning
+    /// ([`ModelConfig::n_action_steps`]); `None`: the runtime's default.
+    pub fn n_action_steps(&self) -> Option<usize> {
+        self.vla.config().n_action_steps
+    }
+
+    /// The flow's starting-noise scale this policy runs at ([`Policy::set_noise_scale`]; a
+    /// freshly loaded one runs at its config's `inference_noise_scale`, else 1).
     pub fn noise_scale(&self) -> f32 {
         self.vla.noise_scale()
     }
@@ -451,6 +463,28 @@ pub enum ExportWeights {
     Raw,
 }
 
+/// How [`export_checkpoint_with`] exports: which weights, and the inference settings written
+/// into the policy's model config (`None`: keep the checkpoint's).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExportOptions {
+    /// Which weights.
+    pub weights: ExportWeights,
+    /// [`ModelConfig::n_action_steps`] of the export.
+    pub n_action_steps: Option<usize>,
+    /// [`ModelConfig::inference_noise_scale`] of the export.
+    pub noise_scale: Option<f32>,
+}
+
+impl Default for ExportOptions {
+    fn default() -> Self {
+        ExportOptions {
+            weights: ExportWeights::PreferEma,
+            n_action_steps: None,
+            noise_scale: None,
+        }
+    }
+}
+
 /// [`export_checkpoint_with`] taking the moving average of the weights where there is one.
 pub fn export_checkpoint(
     ckpt_dir: &Path,
@@ -463,7 +497,7 @@ pub fn export_checkpoint(
         out_dir,
         embodiments,
         key,
-        ExportWeights::PreferEma,
+        &ExportOptions::default(),
     )
 }
 
@@ -473,13 +507,14 @@ pub fn export_checkpoint(
 /// source then reads `<id> (EMA <decay>)`), the manifest's model config, and the checkpoint's
 /// `norm_stats.json` / `tokenizer.json` extra files (identity statistics for `embodiments` and
 /// plain tokenizers where it has none). Returns the digest and whether the checkpoint carried
-/// its own statistics and tokenizer.
+/// its own statistics and tokenizer. `opts` may set the config's inference settings
+/// ([`ExportOptions`]); the weights do not depend on them.
 pub fn export_checkpoint_with(
     ckpt_dir: &Path,
     out_dir: &Path,
     embodiments: &[Embodiment],
     key: &SigningKey,
-    weights: ExportWeights,
+    opts: &ExportOptions,
 ) -> Result<(String, bool), PolicyError> {
     let verify = |source| PolicyError::Verify {
         dir: ckpt_dir.display().to_string(),
@@ -500,11 +535,17 @@ pub fn export_checkpoint_with(
     };
     let store = joyra_checkpoint::Store::open(store_dir).map_err(verify)?;
     let loaded = store.load(id).map_err(verify)?;
-    let cfg: ModelConfig = part(
+    let mut cfg: ModelConfig = part(
         ckpt_dir,
         "model_config",
         loaded.manifest().model_config.clone(),
     )?;
+    if let Some(n) = opts.n_action_steps {
+        cfg.n_action_steps = Some(n);
+    }
+    if let Some(s) = opts.noise_scale {
+        cfg.inference_noise_scale = Some(s);
+    }
     let mut vla = Vla::new(cfg.clone(), 0)?;
     let names: Vec<String> = vla.params().iter().map(|(n, _, _)| n.to_string()).collect();
     for name in names {
@@ -512,7 +553,7 @@ pub fn export_checkpoint_with(
         vla.params_mut().load_named(&name, t.data)?;
     }
     let mut source = id.to_string();
-    if weights == ExportWeights::PreferEma {
+    if opts.weights == ExportWeights::PreferEma {
         if let Ok(t) = loaded.optim().get(joyra_checkpoint::EMA_TENSOR) {
             vla.params_mut().load_flat(t.data)?;
             let decay = loaded.manifest().rng_state.get("ema_decay");

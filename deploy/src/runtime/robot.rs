@@ -496,11 +496,13 @@ pub struct RobotOptions {
     pub task: Task,
     /// Easy or hard scenes.
     pub setting: Setting,
-    /// Re-plan interval.
-    pub replan_every: usize,
+    /// Re-plan interval; `None`: each episode takes the policy active at its start's
+    /// `n_action_steps`, else [`super::control::DEFAULT_REPLAN_EVERY`].
+    pub replan_every: Option<usize>,
     /// The flow's starting-noise scale every policy runs at, the first and each promoted one
-    /// ([`ControlOptions::noise_scale`]); evaluate with the same value to gate what will run.
-    pub noise_scale: f32,
+    /// ([`ControlOptions::noise_scale`]); `None`: each policy's own. Evaluate with the same
+    /// settings to gate what will run.
+    pub noise_scale: Option<f32>,
     /// Temporal ensembling's `m` ([`ControlOptions::ensemble`]); `None`: the newest chunk only.
     pub ensemble: Option<f64>,
     /// Stop after this many episodes (None: run until stopped).
@@ -528,7 +530,12 @@ pub struct RobotReport {
 
 /// Runs the robot process until `stop` is set or the episodes are done.
 pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotReport, String> {
-    super::control::check_noise_scale(opts.noise_scale)?;
+    if let Some(s) = opts.noise_scale {
+        super::control::check_noise_scale(s)?;
+    }
+    if opts.replan_every == Some(0) {
+        return Err("replan_every must be at least 1".into());
+    }
     if let Some(m) = opts.ensemble {
         super::control::check_ensemble(m)?;
     }
@@ -598,8 +605,8 @@ pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotRepo
     tracing::info!(
         name = %opts.name,
         listen = %opts.listen,
-        replan_every = opts.replan_every,
-        noise_scale = opts.noise_scale,
+        replan_every = ?opts.replan_every,
+        noise_scale = ?opts.noise_scale,
         ensemble = ?opts.ensemble,
         "robot runtime up"
     );
@@ -613,13 +620,21 @@ pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotRepo
         cfg.image_size = (cfg0.0 as u32).clamp(8, 224);
         cfg.wrist_cameras = cfg0.1 > 1;
         let mut env = Env::new(cfg).map_err(|e| e.to_string())?;
+        let own = slot
+            .active()
+            .lock()
+            .map(|p| p.n_action_steps())
+            .unwrap_or_else(|e| e.into_inner().n_action_steps());
         let copts = ControlOptions {
-            replan_every: opts.replan_every,
+            replan_every: opts
+                .replan_every
+                .or(own)
+                .unwrap_or(super::control::DEFAULT_REPLAN_EVERY),
             noise_seed: episode,
             record: false,
             max_ticks: opts.max_ticks,
             ensemble: opts.ensemble,
-            noise_scale: Some(opts.noise_scale),
+            noise_scale: opts.noise_scale,
         };
         let mut next_tick = 0u64;
         let out = run_episode(&mut env, &slot, &copts, &mut renderer, &mut |t| {

@@ -99,18 +99,9 @@ pub struct EvalArgs {
     /// Cut trials at this many ticks.
     #[arg(long)]
     pub max_ticks: Option<u64>,
-    /// Actions executed per chunk before re-planning. Default: the policy's
-    /// `n_action_steps` (`policy-export --n-action-steps`), else 4.
-    #[arg(long, value_name = "N")]
-    pub replan_every: Option<usize>,
-    /// Scale of the flow's starting noise: 1 samples the learned distribution of chunks,
-    /// 0 takes its centre. Default: the policy's `inference_noise_scale`, else 1.
-    #[arg(long, value_name = "S")]
-    pub noise_scale: Option<f32>,
-    /// Temporal ensembling (ACT): execute the weighted mean of every chunk planned for a tick,
-    /// the k-th plan weighted exp(-M·k), oldest first. Off unless given.
-    #[arg(long, value_name = "M")]
-    pub ensemble: Option<f64>,
+    /// How the policy runs.
+    #[command(flatten)]
+    pub inference: InferenceArgs,
     /// Worker threads (results do not depend on it).
     #[arg(long, default_value_t = 1)]
     pub jobs: usize,
@@ -122,6 +113,54 @@ pub struct EvalArgs {
     pub no_record: bool,
 }
 
+/// How a policy runs: the flags `joyra eval` and `joyra robot` (and through eval, `joyra
+/// promote`) share. Each left out takes the policy's own setting (its model config's
+/// `n_action_steps` and `inference_noise_scale`, written by `policy-export`), else the
+/// runtime's default (re-plan every 4, noise scale 1, no ensembling).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct InferenceArgs {
+    /// Actions executed per chunk before re-planning. Default: the policy's
+    /// `n_action_steps` (`policy-export --n-action-steps`), else 4; on the robot, the policy
+    /// running when an episode starts.
+    #[arg(long, value_name = "N")]
+    pub replan_every: Option<usize>,
+    /// Scale of the flow's starting noise, for every policy run (on the robot, the first and
+    /// each promoted one): 1 samples the learned distribution of chunks, 0 takes its centre.
+    /// Default: each policy's `inference_noise_scale`, else 1.
+    #[arg(long, value_name = "S")]
+    pub noise_scale: Option<f32>,
+    /// Temporal ensembling (ACT): execute the weighted mean of every chunk planned for a tick,
+    /// the k-th plan weighted exp(-M·k), oldest first. Off unless given.
+    #[arg(long, value_name = "M")]
+    pub ensemble: Option<f64>,
+}
+
+impl InferenceArgs {
+    /// Checks the values, naming the flag that is wrong.
+    pub fn check(&self) -> Result<(), CliError> {
+        use crate::runtime::control::{check_ensemble, check_noise_scale};
+        if self.replan_every == Some(0) {
+            return Err(CliError::Arg {
+                arg: "--replan-every",
+                why: "must be at least 1".into(),
+            });
+        }
+        if let Some(s) = self.noise_scale {
+            check_noise_scale(s).map_err(|why| CliError::Arg {
+                arg: "--noise-scale",
+                why,
+            })?;
+        }
+        if let Some(m) = self.ensemble {
+            check_ensemble(m).map_err(|why| CliError::Arg {
+                arg: "--ensemble",
+                why,
+            })?;
+        }
+        Ok(())
+    }
+}
+
 impl EvalArgs {
     /// The evaluation options these arguments describe.
     pub fn options(&self) -> Result<EvalOptions, CliError> {
@@ -130,27 +169,10 @@ impl EvalArgs {
         o.trials = self.trials;
         o.embodiment = parse_embodiment(&self.embodiment)?;
         o.max_ticks = self.max_ticks;
-        if self.replan_every == Some(0) {
-            return Err(CliError::Arg {
-                arg: "--replan-every",
-                why: "must be at least 1".into(),
-            });
-        }
-        if let Some(s) = self.noise_scale {
-            crate::runtime::control::check_noise_scale(s).map_err(|why| CliError::Arg {
-                arg: "--noise-scale",
-                why,
-            })?;
-        }
-        o.replan_every = self.replan_every;
-        o.noise_scale = self.noise_scale;
-        if let Some(m) = self.ensemble {
-            crate::runtime::control::check_ensemble(m).map_err(|why| CliError::Arg {
-                arg: "--ensemble",
-                why,
-            })?;
-        }
-        o.ensemble = self.ensemble;
+        self.inference.check()?;
+        o.replan_every = self.inference.replan_every;
+        o.noise_scale = self.inference.noise_scale;
+        o.ensemble = self.inference.ensemble;
         o.jobs = self.jobs;
         o.record_dir = (!self.no_record).then(|| self.out.join("rollouts"));
         o.progress = true;
@@ -294,18 +316,9 @@ pub struct RobotArgs {
     /// `easy` or `hard`.
     #[arg(long, default_value = "easy")]
     pub setting: String,
-    /// Actions executed per chunk before re-planning (as `joyra eval --replan-every`).
-    /// Default: each episode takes its policy's `n_action_steps`, else 4.
-    #[arg(long, value_name = "N")]
-    pub replan_every: Option<usize>,
-    /// Scale of the flow's starting noise for every policy the robot runs, the first and each
-    /// promoted one (as `joyra eval --noise-scale`): 1 samples, 0 takes the centre.
-    /// Default: each policy's own `inference_noise_scale`, else 1.
-    #[arg(long, value_name = "S")]
-    pub noise_scale: Option<f32>,
-    /// Temporal ensembling (as `joyra eval --ensemble`). Off unless given.
-    #[arg(long, value_name = "M")]
-    pub ensemble: Option<f64>,
+    /// How the policy runs.
+    #[command(flatten)]
+    pub inference: InferenceArgs,
     /// Stop after this many episodes.
     #[arg(long)]
     pub episodes: Option<u64>,
@@ -328,24 +341,7 @@ pub fn run_robot(args: &RobotArgs) -> Result<(), CliError> {
             why: format!("{:?}: only `g1` is simulated", args.sim),
         });
     }
-    if args.replan_every == Some(0) {
-        return Err(CliError::Arg {
-            arg: "--replan-every",
-            why: "must be at least 1".into(),
-        });
-    }
-    if let Some(s) = args.noise_scale {
-        crate::runtime::control::check_noise_scale(s).map_err(|why| CliError::Arg {
-            arg: "--noise-scale",
-            why,
-        })?;
-    }
-    if let Some(m) = args.ensemble {
-        crate::runtime::control::check_ensemble(m).map_err(|why| CliError::Arg {
-            arg: "--ensemble",
-            why,
-        })?;
-    }
+    args.inference.check()?;
     let opts = RobotOptions {
         name: args.name.clone(),
         listen: args.listen.clone(),
@@ -357,9 +353,9 @@ pub fn run_robot(args: &RobotArgs) -> Result<(), CliError> {
             why: e.to_string(),
         })?,
         setting: parse_setting(&args.setting)?,
-        replan_every: args.replan_every,
-        noise_scale: args.noise_scale,
-        ensemble: args.ensemble,
+        replan_every: args.inference.replan_every,
+        noise_scale: args.inference.noise_scale,
+        ensemble: args.inference.ensemble,
         episodes: args.episodes,
         max_ticks: args.max_ticks,
         realtime: !args.fast,
@@ -448,12 +444,11 @@ pub fn run_policy_export(args: &PolicyExportArgs) -> Result<String, CliError> {
             why: "must be at least 1".into(),
         });
     }
-    if let Some(s) = args.noise_scale {
-        crate::runtime::control::check_noise_scale(s).map_err(|why| CliError::Arg {
-            arg: "--noise-scale",
-            why,
-        })?;
+    InferenceArgs {
+        noise_scale: args.noise_scale,
+        ..InferenceArgs::default()
     }
+    .check()?;
     let opts = ExportOptions {
         weights: if args.raw_weights {
             ExportWeights::Raw

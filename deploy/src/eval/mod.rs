@@ -410,12 +410,9 @@ pub fn evaluate(
             .unwrap_or(DEFAULT_REPLAN_EVERY),
         noise_scale: opts.noise_scale.unwrap_or(first.noise_scale()),
     };
+    // The control loop sets the scale on every policy it runs (`ControlOptions::noise_scale`);
+    // setting it here refuses a bad one before any trial.
     first.set_noise_scale(settings.noise_scale)?;
-    let load = || -> Result<Policy, EvalError> {
-        let mut p = Policy::load(policy_dir, key)?;
-        p.set_noise_scale(settings.noise_scale)?;
-        Ok(p)
-    };
     first.check_fits(opts.embodiment)?;
     let digest = first.digest().to_string();
     let source = first.source_checkpoint().to_string();
@@ -445,7 +442,7 @@ pub fn evaluate(
     let n_workers = opts.jobs.min(jobs.len()).max(1);
     let mut slots = vec![PolicySlot::new(first)];
     for _ in 1..n_workers {
-        slots.push(PolicySlot::new(load()?));
+        slots.push(PolicySlot::new(Policy::load(policy_dir, key)?));
     }
     let mut done: Vec<Result<Done, EvalError>> = Vec::new();
     std::thread::scope(|scope| {

@@ -1034,6 +1034,7 @@ weights = { sim = 0.5, real = 0.5 }
             "recipe/small_3_keypoints_ema_mix.toml",
             "recipe/small_3_keypoints_ema_5k.toml",
             "recipe/small_3_keypoints_ema_5k_seed7.toml",
+            "recipe/small_123_keypoints_text.toml",
             "recipe/small_3_keypoints_dart.toml",
             "recipe/small_123_keypoints.toml",
         ] {

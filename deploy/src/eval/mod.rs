@@ -17,9 +17,7 @@ use joyra_sampler::episode::{Episode, EpisodeMeta, Source};
 use serde::{Deserialize, Serialize};
 
 use crate::datagen::common::camera_info;
-use crate::runtime::control::{
-    mix_seed, run_episode, ControlError, ControlOptions, PolicySlot, DEFAULT_REPLAN_EVERY,
-};
+use crate::runtime::control::{mix_seed, run_episode, ControlError, ControlOptions, PolicySlot};
 use crate::runtime::policy::{Policy, PolicyError};
 use crate::sim::embodiment::{MAX_IMAGE_SIZE, MIN_IMAGE_SIZE};
 use crate::sim::env::{Env, EnvConfig};
@@ -98,7 +96,8 @@ pub struct EvalOptions {
     /// Cut every trial at this many ticks (None: the task's own budget).
     pub max_ticks: Option<u64>,
     /// Actions executed per chunk before re-planning; `None`: the policy's own
-    /// (`ModelConfig::n_action_steps`, else [`DEFAULT_REPLAN_EVERY`]).
+    /// (`ModelConfig::n_action_steps`, else
+    /// [`crate::runtime::control::DEFAULT_REPLAN_EVERY`]).
     pub replan_every: Option<usize>,
     /// The scale of the flow's starting noise ([`Policy::set_noise_scale`]; 1 samples the
     /// learned distribution of chunks, 0 takes its centre); `None`: the policy's own
@@ -404,10 +403,7 @@ pub fn evaluate(
     }
     let mut first = Policy::load(policy_dir, key)?;
     let settings = Settings {
-        replan_every: opts
-            .replan_every
-            .or(first.n_action_steps())
-            .unwrap_or(DEFAULT_REPLAN_EVERY),
+        replan_every: first.replan_every(opts.replan_every),
         noise_scale: opts.noise_scale.unwrap_or(first.noise_scale()),
     };
     // The control loop sets the scale on every policy it runs (`ControlOptions::noise_scale`);

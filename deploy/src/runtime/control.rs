@@ -46,7 +46,7 @@ pub enum ControlError {
 /// A shared policy: the control loop locks it once per re-plan.
 pub type SharedPolicy = Arc<Mutex<Policy>>;
 
-fn lock(p: &SharedPolicy) -> MutexGuard<'_, Policy> {
+pub(crate) fn lock(p: &SharedPolicy) -> MutexGuard<'_, Policy> {
     // A panic while holding the policy leaves it as it was before the call (inference only
     // reads the weights), so a poisoned lock is still usable.
     p.lock().unwrap_or_else(|e| e.into_inner())

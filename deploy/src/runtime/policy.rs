@@ -334,6 +334,14 @@ impl Policy {
         self.vla.config().n_action_steps
     }
 
+    /// The re-plan interval to run this policy at: `asked` where given, else its own
+    /// [`Policy::n_action_steps`], else [`super::control::DEFAULT_REPLAN_EVERY`].
+    pub fn replan_every(&self, asked: Option<usize>) -> usize {
+        asked
+            .or(self.n_action_steps())
+            .unwrap_or(super::control::DEFAULT_REPLAN_EVERY)
+    }
+
     /// The flow's starting-noise scale this policy runs at ([`Policy::set_noise_scale`]; a
     /// freshly loaded one runs at its config's `inference_noise_scale`, else 1).
     pub fn noise_scale(&self) -> f32 {

@@ -620,16 +620,8 @@ pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotRepo
         cfg.image_size = (cfg0.0 as u32).clamp(8, 224);
         cfg.wrist_cameras = cfg0.1 > 1;
         let mut env = Env::new(cfg).map_err(|e| e.to_string())?;
-        let own = slot
-            .active()
-            .lock()
-            .map(|p| p.n_action_steps())
-            .unwrap_or_else(|e| e.into_inner().n_action_steps());
         let copts = ControlOptions {
-            replan_every: opts
-                .replan_every
-                .or(own)
-                .unwrap_or(super::control::DEFAULT_REPLAN_EVERY),
+            replan_every: super::control::lock(&slot.active()).replan_every(opts.replan_every),
             noise_seed: episode,
             record: false,
             max_ticks: opts.max_ticks,

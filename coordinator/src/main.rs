@@ -33,6 +33,9 @@ enum Command {
     Promote(joyra_deploy::runtime::cli::PromoteArgs),
     /// Undo a robot's last promotion.
     Rollback(joyra_deploy::runtime::cli::RollbackArgs),
+    /// DAgger: a policy drives the sim G1, the scripted expert takes over; writes the
+    /// takeovers as `sim` episodes (recovery demonstrations to train on).
+    Dagger(joyra_deploy::runtime::cli::DaggerArgs),
     /// The robot runtime: a simulated G1 on zenoh that receives promotions.
     Robot(joyra_deploy::runtime::cli::RobotArgs),
     /// Write a signed export of a freshly initialised policy.
@@ -108,6 +111,9 @@ fn main() -> std::process::ExitCode {
             .map(|_| ())
             .map_err(Into::into),
         Command::Rollback(a) => joyra_deploy::runtime::cli::run_rollback(&a).map_err(Into::into),
+        Command::Dagger(a) => joyra_deploy::runtime::cli::run_dagger(&a)
+            .map(|_| ())
+            .map_err(Into::into),
         Command::Robot(a) => joyra_deploy::runtime::cli::run_robot(&a).map_err(Into::into),
         Command::PolicyInit(a) => joyra_deploy::runtime::cli::run_policy_init(&a)
             .map(|_| ())

@@ -97,6 +97,11 @@ pub struct ModelSpec {
     /// Field overrides, e.g. `{ d_model = 96 }`.
     #[serde(default)]
     pub overrides: BTreeMap<String, toml::Value>,
+    /// Fine-tune: start the first stage from this checkpoint directory (relative to the job
+    /// file) — its weights (the moving average where it has one), statistics and tokenizers
+    /// — as openpi's weight loader and LeRobot's `--policy.path` do.
+    #[serde(default)]
+    pub init_from: Option<PathBuf>,
 }
 
 /// `[data]`: where the sources live.
@@ -438,9 +443,17 @@ impl Job {
                 .entry("subtask_text".to_string())
                 .or_insert(serde_json::Value::Bool(false));
         }
+        let init_from = spec.model.init_from.as_ref().map(|p| resolve(&base_dir, p));
+        if init_from.is_some() && !spec.data.stats_from.is_empty() {
+            return Err(bad(
+                "data.stats_from".into(),
+                "model.init_from takes the statistics of its checkpoint; stats_from would be ignored".into(),
+            ));
+        }
         let model = ModelPlan {
             config: spec.model.config.clone(),
             overrides,
+            init_from,
         };
         let run_dir = resolve(&base_dir, &spec.run_dir);
         let data_root = resolve(&base_dir, &spec.data.root);
@@ -1008,6 +1021,30 @@ weights = { sim = 0.5, real = 0.5 }
     }
 
     #[test]
+    fn init_from_resolves_against_the_job_file_and_excludes_stats_from() {
+        let text = GOOD.replacen(
+            "[model]\nconfig = \"tiny\"\n",
+            "[model]\nconfig = \"tiny\"\ninit_from = \"../ckpts/s1-000010\"\n",
+            1,
+        );
+        assert_ne!(text, GOOD, "the fixture has a plain [model] table");
+        let j = Job::from_toml(&text, Path::new("job.toml"), Path::new("/base/jobs")).unwrap();
+        for st in &j.stages {
+            assert_eq!(
+                st.model.init_from.as_deref(),
+                Some(Path::new("/base/ckpts/s1-000010"))
+            );
+        }
+        let plain = Job::from_toml(GOOD, Path::new("job.toml"), Path::new("/base")).unwrap();
+        assert_eq!(plain.stages[0].model.init_from, None);
+        let both = text.replacen("sources = [", "stats_from = [\"sim\"]\nsources = [", 1);
+        match Job::from_toml(&both, Path::new("job.toml"), Path::new("/base")) {
+            Err(SpecError::Invalid { key, .. }) => assert_eq!(key, "data.stats_from"),
+            other => panic!("wrong result {other:?}"),
+        }
+    }
+
+    #[test]
     fn examples_are_valid() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples");
         for name in [
@@ -1037,6 +1074,7 @@ weights = { sim = 0.5, real = 0.5 }
             "recipe/small_123_keypoints_text.toml",
             "recipe/small_3_keypoints_dart.toml",
             "recipe/small_123_keypoints.toml",
+            "recipe/small_3_dagger.toml",
         ] {
             let j = Job::load(&dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert!(!j.stages.is_empty(), "{name}");

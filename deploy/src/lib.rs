@@ -6,6 +6,7 @@
 //! coordinator.
 
 pub mod cli;
+pub mod dagger;
 pub mod datagen;
 pub mod eval;
 pub mod promote;

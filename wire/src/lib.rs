@@ -504,6 +504,12 @@ pub struct ModelPlan {
     pub config: String,
     /// Field overrides (`d_model = 96`, ...), applied by the model crate's config.
     pub overrides: BTreeMap<String, serde_json::Value>,
+    /// Fine-tuning: a checkpoint directory (absolute) whose weights (its moving average where
+    /// it has one: what its policy export carries), normalisation statistics and tokenizers
+    /// the job's first stage starts from, instead of a fresh initialisation and statistics of
+    /// the job's own data. The model must have the checkpoint's shapes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_from: Option<PathBuf>,
 }
 
 /// Everything one stage needs, identical for every rank of the group.

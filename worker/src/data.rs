@@ -321,17 +321,30 @@ pub fn prepare(
     cfg: &ModelConfig,
 ) -> Result<Prepared, DataError> {
     let all: Vec<String> = sources.iter().map(|(n, _)| n.clone()).collect();
-    prepare_with(sources, &all, run_dir, cfg)
+    prepare_with(sources, &all, run_dir, cfg, None)
+}
+
+/// The statistics and tokenizers a fine-tuned job keeps from the checkpoint it starts from
+/// (`ModelPlan::init_from`), as the JSON the checkpoint carries: the weights were trained
+/// against them, so the job's own data must not re-derive them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Inherited {
+    /// `norm_stats.json`.
+    pub norm_json: String,
+    /// The tokenizers' JSON.
+    pub tokenizers_json: String,
 }
 
 /// As [`prepare`], with the normalisation statistics of each embodiment the `stats_from`
 /// sources cover taken from their episodes alone
-/// ([`joyra_sampler::index::compute_stats_from`]; every source listed: all the data).
+/// ([`joyra_sampler::index::compute_stats_from`]; every source listed: all the data), or,
+/// with `inherited`, the statistics and tokenizers given (the data is still indexed).
 pub fn prepare_with(
     sources: &[(String, PathBuf)],
     stats_from: &[String],
     run_dir: &Path,
     cfg: &ModelConfig,
+    inherited: Option<&Inherited>,
 ) -> Result<Prepared, DataError> {
     let mut kinds = Vec::with_capacity(sources.len());
     for (name, dir) in sources {
@@ -400,6 +413,11 @@ pub fn prepare_with(
             h.update([0]);
         }
     }
+    if let Some(i) = inherited {
+        h.update(b"inherited statistics and tokenizers");
+        h.update(sha2::Sha256::digest(i.norm_json.as_bytes()));
+        h.update(sha2::Sha256::digest(i.tokenizers_json.as_bytes()));
+    }
     h.update(text_vocab(cfg).to_le_bytes());
     h.update(fast_config(cfg).vocab_size.to_le_bytes());
     for s in &specs {
@@ -421,14 +439,23 @@ pub fn prepare_with(
             let t = std::fs::read_to_string(&tok_path).ok()?;
             Some((n, t))
         });
-    let (stats, tokenizers, norm_json, tokenizers_json) = match cached {
-        Some((n, t)) => {
+    let (stats, tokenizers, norm_json, tokenizers_json) = match (cached, inherited) {
+        (Some((n, t)), _) => {
             let stats = NormStats::from_json(&n)?;
             let tok = Tokenizers::from_json(&t)?;
             tracing::info!(dir = %prepared.display(), "reusing prepared statistics and tokenizers");
             (stats, tok, n, t)
         }
-        None => {
+        (None, Some(i)) => {
+            let stats = NormStats::from_json(&i.norm_json)?;
+            let tok = Tokenizers::from_json(&i.tokenizers_json)?;
+            tracing::info!(dir = %prepared.display(), "statistics and tokenizers inherited from the initial checkpoint");
+            write_atomic(&norm_path, i.norm_json.as_bytes())?;
+            write_atomic(&tok_path, i.tokenizers_json.as_bytes())?;
+            write_atomic(&fp_path, fingerprint.as_bytes())?;
+            (stats, tok, i.norm_json.clone(), i.tokenizers_json.clone())
+        }
+        (None, None) => {
             tracing::info!(dir = %prepared.display(), "computing statistics and training tokenizers");
             let stats = if stats_subset {
                 compute_stats_from(

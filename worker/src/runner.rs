@@ -198,6 +198,66 @@ fn split_checkpoint(dir: &Path) -> Result<(Store, String), RunError> {
     Ok((Store::open(parent).map_err(fatal)?, id.to_string()))
 }
 
+/// The checkpoint a fine-tuned job starts from (`ModelPlan::init_from`), verified.
+struct Init {
+    dir: PathBuf,
+    loaded: joyra_checkpoint::Loaded,
+    inherited: data::Inherited,
+    /// `"EMA"` or `"raw"`: which weights the first stage starts from.
+    weights: &'static str,
+}
+
+fn init_checkpoint(dir: &Path) -> Result<Init, RunError> {
+    let what = |e: String| fatal(format!("model.init_from {}: {e}", dir.display()));
+    let (store, id) = split_checkpoint(dir).map_err(|e| what(e.to_string()))?;
+    let loaded = store.load(&id).map_err(|e| what(e.to_string()))?;
+    let text = |name: &str| -> Result<String, RunError> {
+        let bytes = loaded
+            .extra(name)
+            .map_err(|e| what(format!("{name}: {e}")))?;
+        String::from_utf8(bytes).map_err(|e| what(format!("{name}: {e}")))
+    };
+    let inherited = data::Inherited {
+        norm_json: text(data::NORM_STATS_FILE)?,
+        tokenizers_json: text(data::CHECKPOINT_TOKENIZER_FILE)?,
+    };
+    let weights = if loaded.optim().get(joyra_checkpoint::EMA_TENSOR).is_ok() {
+        "EMA"
+    } else {
+        "raw"
+    };
+    Ok(Init {
+        dir: dir.to_path_buf(),
+        loaded,
+        inherited,
+        weights,
+    })
+}
+
+/// Loads the initial checkpoint's weights into `vla`: its moving average where it has one
+/// (what its policy export carries), else its raw weights. Every parameter must be there
+/// with its shape.
+fn load_init(init: &Init, vla: &mut Vla) -> Result<(), RunError> {
+    let what = |e: String| fatal(format!("model.init_from {}: {e}", init.dir.display()));
+    let names: Vec<String> = vla.params().iter().map(|(n, _, _)| n.to_string()).collect();
+    for name in names {
+        let t = init
+            .loaded
+            .model()
+            .get(&name)
+            .map_err(|e| what(e.to_string()))?;
+        vla.params_mut()
+            .load_named(&name, t.data)
+            .map_err(|e| what(e.to_string()))?;
+    }
+    if let Ok(t) = init.loaded.optim().get(joyra_checkpoint::EMA_TENSOR) {
+        vla.params_mut()
+            .load_flat(t.data)
+            .map_err(|e| what(format!("EMA weights: {e}")))?;
+    }
+    Ok(())
+}
+
 /// Where this stage starts: a checkpoint of this stage to resume (newest verified of the
 /// stage's store or the ordered one, whichever is further), or previous-stage weights.
 enum Start {
@@ -421,8 +481,18 @@ impl StageRunner for ModelRunner {
             .filter(|s| s.stats)
             .map(|s| s.name.clone())
             .collect();
-        let prepared = data::prepare_with(&sources, &stats_from, &order.run_dir, &base_cfg)
-            .map_err(|e: DataError| fatal(format!("prepare data: {e}")))?;
+        let init = match &plan.model.init_from {
+            Some(dir) => Some(init_checkpoint(dir)?),
+            None => None,
+        };
+        let prepared = data::prepare_with(
+            &sources,
+            &stats_from,
+            &order.run_dir,
+            &base_cfg,
+            init.as_ref().map(|i| &i.inherited),
+        )
+        .map_err(|e: DataError| fatal(format!("prepare data: {e}")))?;
         let cfg = base_cfg.with_vocab_size(prepared.tokenizers.vocab_size());
         cfg.validate().map_err(fatal)?;
         let sampler = stage_sampler(plan, &prepared)?;
@@ -446,7 +516,15 @@ impl StageRunner for ModelRunner {
         };
         let mut start_step = 0;
         match choose_start(order, &store)? {
-            Start::Fresh => {}
+            Start::Fresh => {
+                if let (Some(init), 1) = (&init, plan.stage) {
+                    load_init(init, &mut vla)?;
+                    if let Some(e) = ema.as_mut() {
+                        *e = Ema::new(e.decay(), vla.params().flat()).map_err(fatal)?;
+                    }
+                    tracing::info!(from = %init.dir.display(), weights = init.weights, "fine-tuning from a checkpoint");
+                }
+            }
             Start::Resume(s, id) => {
                 start_step = resume(&s, &id, &mut vla, &mut optim, ema.as_mut(), &sampler)
                     .map_err(train_err)?;

@@ -70,6 +70,7 @@ fn plan(stage: u8, steps: u64, every: u64, ckpt: &Path) -> StagePlan {
         model: ModelPlan {
             config: "tiny".into(),
             overrides: BTreeMap::new(),
+            init_from: None,
         },
         seed: 11,
         sources: SOURCES
@@ -494,12 +495,12 @@ fn statistics_from_the_target_source_are_its_own_and_change_the_fingerprint() {
         .collect();
     let names: Vec<String> = all.iter().map(|(n, _)| n.clone()).collect();
     let pooled = prepare(&all, &t.path().join("pooled"), &cfg).expect("pooled");
-    let listed = prepare_with(&all, &names, &t.path().join("listed"), &cfg).expect("listed");
+    let listed = prepare_with(&all, &names, &t.path().join("listed"), &cfg, None).expect("listed");
     assert_eq!(
         pooled.fingerprint, listed.fingerprint,
         "every source listed is the default"
     );
-    let sim = prepare_with(&all, &["sim".into()], &t.path().join("sim"), &cfg).expect("sim");
+    let sim = prepare_with(&all, &["sim".into()], &t.path().join("sim"), &cfg, None).expect("sim");
     assert_ne!(sim.fingerprint, pooled.fingerprint);
     // The G1 gripper (in sim and real) takes the statistics of a job that reads sim alone.
     let only: Vec<(String, PathBuf)> = vec![("sim".into(), data_dir().join("sim"))];
@@ -507,7 +508,7 @@ fn statistics_from_the_target_source_are_its_own_and_change_the_fingerprint() {
     let g1 = Embodiment::G1Gripper;
     assert_eq!(sim.stats.embodiments[&g1], sim_alone.stats.embodiments[&g1]);
     assert_ne!(sim.stats.embodiments[&g1], pooled.stats.embodiments[&g1]);
-    match prepare_with(&only, &["real".into()], &t.path().join("bad"), &cfg) {
+    match prepare_with(&only, &["real".into()], &t.path().join("bad"), &cfg, None) {
         Err(e @ DataError::StatsSource { .. }) => {
             let m = e.to_string();
             assert!(m.contains("\"real\"") && m.contains("[sim]"), "{m}");
@@ -687,4 +688,110 @@ fn the_weight_average_is_checkpointed_resumed_and_exported() {
     let e = export_checkpoint_with(&a, &t.path().join("policy-bad"), &emb, &sk, &bad)
         .expect_err("n_action_steps = 0");
     assert!(e.to_string().contains("n_action_steps"), "{e}");
+}
+
+/// Fine-tuning (`ModelPlan::init_from`): a job's first stage starts from another job's
+/// checkpoint — its moving average of the weights, its statistics and its tokenizers — not
+/// from a fresh initialisation and its own data's statistics. At learning rate 0 the weights
+/// it ends with are the ones it started from, bit for bit.
+#[test]
+fn a_fine_tuned_job_starts_from_the_checkpoints_weights_statistics_and_tokenizers() {
+    let t = tempfile::tempdir().expect("temp dir");
+    let mut base = plan(2, 4, 4, &t.path().join("ckpt-base"));
+    base.ema_decay = 0.9;
+    let a = run(&order(base, &t.path().join("run-base"), None), None)
+        .0
+        .expect("base run");
+    let store = Store::open(a.parent().expect("store")).expect("store");
+    let loaded = store.load("s2-000004").expect("load");
+    let ema_bits: Vec<u32> = loaded
+        .optim()
+        .get(joyra_checkpoint::EMA_TENSOR)
+        .expect("EMA")
+        .data
+        .iter()
+        .map(|v| v.to_bits())
+        .collect();
+    let base_stats = loaded.extra("norm_stats.json").expect("stats");
+
+    // A stage-1 job on the sim source alone (statistics of its own would differ), flow loss.
+    let tuned_plan = |dir: &str, init: Option<PathBuf>, peak: f64| {
+        let mut p = plan(3, 2, 2, &t.path().join(dir));
+        p.stage = 1;
+        p.sources.retain(|s| s.name == "sim");
+        p.mixture = vec![MixtureEntry {
+            source: "sim".into(),
+            weight: 1.0,
+            schedule: Vec::new(),
+        }];
+        p.lr = LrSchedule {
+            peak,
+            warmup_steps: 1,
+            floor: peak / 10.0,
+        };
+        p.weight_decay = 0.0;
+        p.model.init_from = init;
+        p
+    };
+    let job = order(
+        tuned_plan("ckpt-tuned", Some(a.clone()), 0.0),
+        &t.path().join("run-tuned"),
+        None,
+    );
+    let tuned = run(&job, None).0.expect("fine-tuned run");
+    let got: Vec<u32> = {
+        let store = Store::open(tuned.parent().expect("store")).expect("store");
+        let l = store.load("s1-000002").expect("load");
+        assert_eq!(
+            l.extra("norm_stats.json").expect("stats"),
+            base_stats,
+            "the statistics are the initial checkpoint's"
+        );
+        assert_eq!(
+            l.extra("tokenizer.json").expect("tokenizers"),
+            loaded.extra("tokenizer.json").expect("base tokenizers")
+        );
+        let cfg = serde_json::from_value(l.manifest().model_config.clone()).expect("cfg");
+        let vla = joyra_model::vla::Vla::new(cfg, 0).expect("vla");
+        vla.params()
+            .iter()
+            .flat_map(|(name, _, _)| {
+                let t = l.model().get(name).expect("tensor");
+                t.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+            })
+            .collect()
+    };
+    assert_eq!(got, ema_bits, "at lr 0 the weights stay the initial EMA's");
+
+    // Without init_from the same job starts fresh, with statistics of its own data.
+    let fresh = run(
+        &order(
+            tuned_plan("ckpt-fresh", None, 0.0),
+            &t.path().join("run-fresh"),
+            None,
+        ),
+        None,
+    )
+    .0
+    .expect("fresh run");
+    let store = Store::open(fresh.parent().expect("store")).expect("store");
+    let l = store.load("s1-000002").expect("load");
+    assert_ne!(l.extra("norm_stats.json").expect("stats"), base_stats);
+
+    // A directory that is no checkpoint is refused, naming the field and the path.
+    let missing = t.path().join("no-such-checkpoint");
+    let bad = order(
+        tuned_plan("ckpt-bad", Some(missing), 1e-3),
+        &t.path().join("run-bad"),
+        None,
+    );
+    match run(&bad, None).0 {
+        Err(RunError::Fatal(m)) => {
+            assert!(
+                m.contains("model.init_from") && m.contains("no-such-checkpoint"),
+                "{m}"
+            )
+        }
+        other => panic!("wrong result {other:?}"),
+    }
 }

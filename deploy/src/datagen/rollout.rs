@@ -257,22 +257,28 @@ pub fn rollout(
         seed,
         reason: e.to_string(),
     })?;
-    let arms = arm_sides(embodiment);
+    Ok(trajectory_of(r))
+}
+
+/// The [`Trajectory`] of an expert's recorded rollout (frames without a scene are left out:
+/// record with `record_scenes`).
+pub fn trajectory_of(r: expert::Rollout) -> Trajectory {
+    let arms = arm_sides(r.config.embodiment);
     let ticks: Vec<Tick> = r
         .frames
         .into_iter()
         .filter_map(|f| tick_of(f, arms))
         .collect();
-    Ok(Trajectory {
-        task: task.name(),
-        setting,
-        seed,
-        embodiment,
+    Trajectory {
+        task: r.config.task.name(),
+        setting: r.config.setting,
+        seed: r.config.seed,
+        embodiment: r.config.embodiment,
         instruction: r.instruction,
         plan: plan_of(&ticks),
         ticks,
         success: r.success,
-    })
+    }
 }
 
 /// The objects of the world at each of `at` (tick indices, ascending), found by replaying the

@@ -1,5 +1,5 @@
 //! The command lines of the robot side: `joyra eval`, `joyra promote`, `joyra rollback`,
-//! `joyra robot` and `joyra policy init` (clap derive structs plus `run_*` functions the
+//! `joyra robot`, `joyra dagger` and `joyra policy init` (clap derive structs plus `run_*` functions the
 //! `joyra` binary calls).
 //!
 //! It must not hold logic of its own beyond parsing and printing.
@@ -42,6 +42,9 @@ pub enum CliError {
     /// The robot process or the notice failed.
     #[error("robot: {0}")]
     Robot(String),
+    /// A DAgger collection failed.
+    #[error(transparent)]
+    Dagger(#[from] crate::dagger::DaggerError),
 }
 
 /// Parses `all` or a comma-separated task list.
@@ -178,6 +181,100 @@ impl EvalArgs {
         o.progress = true;
         Ok(o)
     }
+}
+
+/// `joyra dagger POLICY --key KEY --out DIR`: the policy drives, the scripted expert takes
+/// over, and every takeover the expert finishes is written as a `sim` episode
+/// ([`crate::dagger`]).
+#[derive(Debug, Clone, clap::Args)]
+pub struct DaggerArgs {
+    /// The policy export directory.
+    pub policy: PathBuf,
+    /// Public key (SPKI PEM) the policy must be signed with.
+    #[arg(long)]
+    pub key: PathBuf,
+    /// `all` or a comma-separated list of tasks.
+    #[arg(long, default_value = "all")]
+    pub tasks: String,
+    /// `easy` or `hard`.
+    #[arg(long, default_value = "easy")]
+    pub setting: String,
+    /// Policy rollouts per task (rollout i runs scene seed seed + i).
+    #[arg(long, default_value_t = 16)]
+    pub rollouts: usize,
+    /// Base scene seed; keep it apart from the evaluation seeds (0, 1, …) and the
+    /// demonstrations' seeds.
+    #[arg(long, default_value_t = 60_000)]
+    pub seed: u64,
+    /// Takeovers per rollout.
+    #[arg(long, default_value_t = 3)]
+    pub takeovers: usize,
+    /// Takeover ticks fall in the first this fraction of the task's tick budget (0–1].
+    #[arg(long, default_value_t = 0.5)]
+    pub takeover_until: f64,
+    /// Embodiment.
+    #[arg(long, default_value = "g1_gripper")]
+    pub embodiment: String,
+    /// How the policy runs.
+    #[command(flatten)]
+    pub inference: InferenceArgs,
+    /// Worker threads (results do not depend on it).
+    #[arg(long, default_value_t = 1)]
+    pub jobs: usize,
+    /// Output directory (a source directory: point a job's `sim` source at it).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Hide the progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+impl DaggerArgs {
+    /// The collection options these arguments describe.
+    pub fn options(&self) -> Result<crate::dagger::DaggerOptions, CliError> {
+        let mut o =
+            crate::dagger::DaggerOptions::new(parse_setting(&self.setting)?, self.out.clone());
+        o.tasks = parse_tasks(&self.tasks)?;
+        o.rollouts = self.rollouts;
+        o.seed = self.seed;
+        o.takeovers = self.takeovers;
+        if !(self.takeover_until > 0.0 && self.takeover_until <= 1.0) {
+            return Err(CliError::Arg {
+                arg: "--takeover-until",
+                why: format!("must be in (0, 1], got {}", self.takeover_until),
+            });
+        }
+        o.takeover_until = self.takeover_until;
+        o.embodiment = parse_embodiment(&self.embodiment)?;
+        self.inference.check()?;
+        o.replan_every = self.inference.replan_every;
+        o.noise_scale = self.inference.noise_scale;
+        o.ensemble = self.inference.ensemble;
+        o.jobs = self.jobs;
+        o.progress = !self.quiet;
+        Ok(o)
+    }
+}
+
+/// Runs `joyra dagger` and prints what it wrote.
+pub fn run_dagger(args: &DaggerArgs) -> Result<crate::dagger::DaggerReport, CliError> {
+    let key = joyra_checkpoint::signing::load_verifying_key(&args.key)?;
+    let r = crate::dagger::collect(&args.policy, &key, &args.options()?)?;
+    println!(
+        "dagger: {} rollouts, {} recovery episodes, {} frames in {} files, {:.1} s; takeovers not written: {} the expert did not finish, {} while holding, {} after the episode ended",
+        r.rollouts,
+        r.episodes,
+        r.frames,
+        r.files.len(),
+        r.seconds,
+        r.expert_failed,
+        r.skipped_holding,
+        r.after_end
+    );
+    for f in &r.files {
+        println!("  {}", f.display());
+    }
+    Ok(r)
 }
 
 /// Runs `joyra eval`; returns the results and the report paths.

@@ -307,6 +307,20 @@ pub fn run_episode(
     renderer: &mut Renderer,
     hook: &mut dyn FnMut(&TickInfo),
 ) -> Result<EpisodeOutcome, ControlError> {
+    run_episode_observed(env, slot, opts, renderer, hook, &mut |_| {})
+}
+
+/// As [`run_episode`], and `before_tick` sees the world before every tick is planned and
+/// executed (DAgger copies it there for the expert to take over: [`crate::datagen::dagger`]).
+/// It cannot change the episode.
+pub fn run_episode_observed(
+    env: &mut Env,
+    slot: &PolicySlot,
+    opts: &ControlOptions,
+    renderer: &mut Renderer,
+    hook: &mut dyn FnMut(&TickInfo),
+    before_tick: &mut dyn FnMut(&Env),
+) -> Result<EpisodeOutcome, ControlError> {
     if opts.replan_every == 0 {
         return Err(ControlError::Options(
             "replan_every must be at least 1".into(),
@@ -355,6 +369,7 @@ pub fn run_episode(
     };
     while env.tick() < max_ticks {
         near(env);
+        before_tick(env);
         let t0 = Instant::now();
         if let Some(d) = slot.at_tick_boundary() {
             policy = slot.active();

@@ -161,7 +161,27 @@ pub fn rollout(config: &EnvConfig, options: &ExpertOptions) -> Result<Rollout, E
             embodiment: config.embodiment.name(),
         });
     }
-    let env = Env::new(config.clone())?;
+    takeover(Env::new(config.clone())?, options)
+}
+
+/// Whether a hand of `env`'s robot holds something (an object or an articulated handle).
+pub fn holding(env: &Env) -> bool {
+    (0..env.world.objects.len()).any(|id| env.world.holder(id).is_some())
+}
+
+/// Run the scripted expert of `env`'s task from wherever the world is now (a policy may have
+/// driven it for a while: DAgger's takeover) to the end of the episode's budget, recording
+/// every tick from here on. The script reads the objects where they lie, so it recovers from a
+/// policy's misses; it starts with open hands, so a takeover while a hand holds something
+/// ([`holding`]) would drop it first: the caller decides whether to take over there.
+pub fn takeover(env: Env, options: &ExpertOptions) -> Result<Rollout, ExpertError> {
+    let config = env.config().clone();
+    if !supported(config.task, config.embodiment) {
+        return Err(ExpertError::Unsupported {
+            task: config.task.name(),
+            embodiment: config.embodiment.name(),
+        });
+    }
     let mut d = Driver::new(env, options);
     let outcome = match config.task {
         Task::Headphones => headphones(&mut d),
@@ -180,7 +200,7 @@ pub fn rollout(config: &EnvConfig, options: &ExpertOptions) -> Result<Rollout, E
     let _ = d.wait(3);
     let env = &d.env;
     Ok(Rollout {
-        config: config.clone(),
+        config,
         instruction: env.instruction().to_string(),
         frames: d.frames,
         success: env.success(),

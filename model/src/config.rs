@@ -143,6 +143,18 @@ fn one() -> usize {
 }
 
 impl ModelConfig {
+    /// Every field a config has, the optional ones (left out of its JSON while unset) too:
+    /// what a job's `[model] overrides` may name.
+    pub fn field_names() -> Vec<String> {
+        let mut c = ModelConfig::tiny();
+        // Each optional field set, so that it appears in the JSON.
+        c.n_action_steps = Some(1);
+        c.inference_noise_scale = Some(1.0);
+        match serde_json::to_value(&c) {
+            Ok(serde_json::Value::Object(m)) => m.keys().cloned().collect(),
+            _ => Vec::new(),
+        }
+    }
     /// The test config: a train step on 8 examples well under a second on one core.
     pub fn tiny() -> Self {
         ModelConfig {

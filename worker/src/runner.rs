@@ -114,8 +114,9 @@ pub fn model_config(plan: &StagePlan) -> Result<ModelConfig, RunError> {
     let obj = v
         .as_object_mut()
         .ok_or_else(|| fatal("model config is not an object"))?;
+    let known = ModelConfig::field_names();
     for (k, val) in &plan.model.overrides {
-        if !obj.contains_key(k) {
+        if !known.contains(k) {
             return Err(fatal(format!("model.overrides.{k}: no such config field")));
         }
         obj.insert(k.clone(), val.clone());

@@ -795,3 +795,29 @@ fn a_fine_tuned_job_starts_from_the_checkpoints_weights_statistics_and_tokenizer
         other => panic!("wrong result {other:?}"),
     }
 }
+
+/// `[model] overrides` may name every config field, the optional inference settings
+/// (`n_action_steps`, `inference_noise_scale`, absent from a config's JSON while unset) too;
+/// an unknown name is refused.
+#[test]
+fn overrides_reach_the_optional_inference_fields_and_refuse_unknown_ones() {
+    use joyra_worker::runner::model_config;
+    let t = tempfile::tempdir().expect("temp dir");
+    let mut p = plan(3, 1, 1, t.path());
+    p.model
+        .overrides
+        .insert("n_action_steps".into(), serde_json::json!(8));
+    p.model
+        .overrides
+        .insert("inference_noise_scale".into(), serde_json::json!(0.0));
+    let cfg = model_config(&p).expect("overrides apply");
+    assert_eq!(cfg.n_action_steps, Some(8));
+    assert_eq!(cfg.inference_noise_scale, Some(0.0));
+    p.model
+        .overrides
+        .insert("n_action_stepz".into(), serde_json::json!(8));
+    match model_config(&p) {
+        Err(RunError::Fatal(m)) => assert!(m.contains("n_action_stepz"), "{m}"),
+        other => panic!("wrong result {other:?}"),
+    }
+}

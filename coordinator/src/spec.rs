@@ -1075,6 +1075,7 @@ weights = { sim = 0.5, real = 0.5 }
             "recipe/small_3_keypoints_dart.toml",
             "recipe/small_123_keypoints.toml",
             "recipe/small_3_dagger.toml",
+            "recipe/small_3_dagger_2.toml",
         ] {
             let j = Job::load(&dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert!(!j.stages.is_empty(), "{name}");

@@ -157,6 +157,9 @@ fn a_hung_worker_is_declared_lost_by_the_lease_and_the_job_goes_on() {
     // could finish before the second worker's process had joined).
     w.worker("w0", 150);
     w.worker("w1", 150);
+    // Both in before the job starts: on a loaded machine a worker process can take longer to
+    // start than the whole job takes.
+    w.wait_log("coordinator", "worker joined", 2, Duration::from_secs(60));
     let spec = w.spec("hung", 1, 40, 2, 1);
     let job = w.submit(&spec);
     let s = w.wait_for(&job, "a checkpoint", Duration::from_secs(60), |s| {

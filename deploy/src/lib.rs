@@ -1,6 +1,7 @@
 //! joyra-deploy: where a policy meets a robot — the simulated AgiBot G1 world (kinematics,
 //! QP inverse kinematics, renderer, the six benchmark tasks and their scripted experts), the
-//! generator of the four data sources, the robot runtime and evaluation.
+//! generator of the four data sources, the robot runtime, evaluation and DAgger's recovery
+//! demonstrations (the policy drives, the scripted expert takes over).
 //!
 //! It must not contain the training loop: the robot runtime never pulls in the worker or the
 //! coordinator.

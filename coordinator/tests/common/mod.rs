@@ -254,6 +254,18 @@ impl World {
         String::from_utf8_lossy(&out.stdout).into_owned()
     }
 
+    /// Waits until the process labelled `label` has logged `needle` at least `n` times.
+    pub fn wait_log(&self, label: &str, needle: &str, n: usize, limit: Duration) {
+        let start = Instant::now();
+        while self.process_log(label).matches(needle).count() < n {
+            if start.elapsed() > limit {
+                self.dump_logs();
+                panic!("waited {limit:?} for {n} × {needle:?} in {label}'s log");
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
     /// What the process labelled `label` wrote to its stderr so far.
     pub fn process_log(&self, label: &str) -> String {
         std::fs::read_to_string(self.path().join(format!("{label}.log"))).unwrap_or_default()

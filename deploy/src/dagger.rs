@@ -395,20 +395,9 @@ pub fn collect(
                 report.frames += ep.frames.len();
             }
         }
-        match writer {
-            Some(w) => {
-                w.finish().map_err(DatagenError::from)?;
-                report.files.push(path);
-            }
-            None => {
-                // No takeover finished: leave no stale file of an earlier run behind.
-                if path.exists() {
-                    std::fs::remove_file(&path).map_err(|source| DatagenError::Output {
-                        path: path.clone(),
-                        source,
-                    })?;
-                }
-            }
+        // No takeover finished: no file (and none of an earlier run left behind).
+        if common::finish_or_remove(writer, &path)? {
+            report.files.push(path);
         }
     }
     bar.finish_and_clear();

@@ -119,3 +119,27 @@ pub fn write_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<(),
     w.write_image_data(rgb).map_err(png_err)?;
     w.finish().map_err(png_err)
 }
+
+/// Closes a per-file writer that may never have been opened: finishes `writer` (true), or,
+/// when nothing was written, removes a stale `path` of an earlier run (false). Files are
+/// created with their first episode, so that an empty one never reaches the dataset index.
+pub fn finish_or_remove(
+    writer: Option<joyra_sampler::mcap_io::EpisodeWriter>,
+    path: &Path,
+) -> Result<bool, DatagenError> {
+    match writer {
+        Some(w) => {
+            w.finish()?;
+            Ok(true)
+        }
+        None => {
+            if path.exists() {
+                std::fs::remove_file(path).map_err(|source| DatagenError::Output {
+                    path: path.to_path_buf(),
+                    source,
+                })?;
+            }
+            Ok(false)
+        }
+    }
+}

@@ -344,22 +344,11 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateReport, DatagenError> 
                 }
                 bar.inc(1);
             }
-            match writer {
-                Some(w) => {
-                    w.finish()?;
-                    tracing::debug!(file = %path.display(), "wrote");
-                    report.files.push(path);
-                }
-                None => {
-                    // Nothing to write: leave no stale file of an earlier run behind either.
-                    if path.exists() {
-                        std::fs::remove_file(&path).map_err(|source| DatagenError::Output {
-                            path: path.clone(),
-                            source,
-                        })?;
-                    }
-                    tracing::debug!(task = %task, setting = setting.name(), "no episodes for this source");
-                }
+            if common::finish_or_remove(writer, &path)? {
+                tracing::debug!(file = %path.display(), "wrote");
+                report.files.push(path);
+            } else {
+                tracing::debug!(task = %task, setting = setting.name(), "no episodes for this source");
             }
         }
     }

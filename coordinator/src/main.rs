@@ -126,8 +126,65 @@ fn main() -> std::process::ExitCode {
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", describe(&e));
             std::process::ExitCode::FAILURE
         }
+    }
+}
+
+/// The error and each of its causes once. Many of the crates' messages embed their source
+/// already (`"policy {dir}: {source}"`), so a plain `{:#}` chain would say it twice.
+fn describe(e: &anyhow::Error) -> String {
+    let mut out = e.to_string();
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if !out.contains(&c) {
+            out.push_str(": ");
+            out.push_str(&c);
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::describe;
+
+    #[derive(Debug, thiserror::Error)]
+    enum Inner {
+        #[error("x.json: listed in the manifest but missing")]
+        Missing,
+    }
+
+    #[derive(Debug, thiserror::Error)]
+    enum Outer {
+        #[error("policy p: {source}")]
+        Says {
+            #[source]
+            source: Inner,
+        },
+        #[error("cannot write p")]
+        Quiet {
+            #[source]
+            source: Inner,
+        },
+    }
+
+    #[test]
+    fn each_cause_is_said_once() {
+        let e = anyhow::Error::from(Outer::Says {
+            source: Inner::Missing,
+        });
+        assert_eq!(
+            describe(&e),
+            "policy p: x.json: listed in the manifest but missing"
+        );
+        let e = anyhow::Error::from(Outer::Quiet {
+            source: Inner::Missing,
+        });
+        assert_eq!(
+            describe(&e),
+            "cannot write p: x.json: listed in the manifest but missing"
+        );
     }
 }

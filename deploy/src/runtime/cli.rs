@@ -238,12 +238,7 @@ impl DaggerArgs {
         o.rollouts = self.rollouts;
         o.seed = self.seed;
         o.takeovers = self.takeovers;
-        if !(self.takeover_until > 0.0 && self.takeover_until <= 1.0) {
-            return Err(CliError::Arg {
-                arg: "--takeover-until",
-                why: format!("must be in (0, 1], got {}", self.takeover_until),
-            });
-        }
+        // Checked with the other collection options in `dagger::collect`.
         o.takeover_until = self.takeover_until;
         o.embodiment = parse_embodiment(&self.embodiment)?;
         self.inference.check()?;

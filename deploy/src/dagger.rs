@@ -215,8 +215,9 @@ fn collect_one(
     let mut env = Env::new(cfg).map_err(|e| rollout_err(ControlError::Sim(e)))?;
     let copts = ControlOptions {
         replan_every: settings.0,
-        // The policy drives up to the last takeover: what comes after is never used.
-        max_ticks: Some(last),
+        // The policy drives through the last takeover tick (`before_tick` sees the world
+        // before it): what comes after is never used.
+        max_ticks: Some(last + 1),
         // The seed of an evaluation trial of this scene with base seed `opts.seed`
         // (crate::eval), so the two visit the same states.
         noise_seed: mix_seed(opts.seed ^ scene_seed, task as u64 + 1),
@@ -232,18 +233,9 @@ fn collect_one(
     };
     run_episode_observed(&mut env, slot, &copts, renderer, &mut |_| {}, &mut snap)
         .map_err(rollout_err)?;
-    // The loop stops before executing tick `last`: the world after the last action is that
-    // tick's state (unless the policy solved the task on the way).
-    if env.tick() == last && !snapshots.iter().any(|s| s.tick() == last) && !env.success() {
-        snapshots.push(env.clone());
-    }
+    // The loop stops once the task is done: the ticks it never reached come after the end.
     let mut out = Collected {
-        after_end: ticks.len().saturating_sub(
-            ticks
-                .iter()
-                .filter(|t| snapshots.iter().any(|s| s.tick() == **t))
-                .count(),
-        ),
+        after_end: ticks.len() - snapshots.len(),
         ..Collected::default()
     };
     for world in snapshots {

@@ -1076,6 +1076,8 @@ weights = { sim = 0.5, real = 0.5 }
             "recipe/small_123_keypoints.toml",
             "recipe/small_3_dagger.toml",
             "recipe/small_3_dagger_2.toml",
+            "recipe/small_3_pixel_keypoints.toml",
+            "recipe/small_3_pixel_keypoints_seed7.toml",
         ] {
             let j = Job::load(&dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert!(!j.stages.is_empty(), "{name}");

@@ -116,6 +116,17 @@ pub struct ModelConfig {
     /// here the gradient of `w_k` is first-order from step 0. Absent in older configs: 0.
     #[serde(default)]
     pub keypoints: usize,
+    /// Pixel-resolution spatial-softmax keypoints per camera, also added to the expert's state
+    /// token (0: none): a two-layer convolution over each pixel's 5 × 5 neighbourhood, then
+    /// the softmax over every pixel of the image rather than over the backbone's patches
+    /// (`crate::pixel_keypoints`). The patch keypoints above can place a keypoint only as
+    /// finely as the 8-pixel patches' contents tell; these see the pixels. Absent in older
+    /// configs: 0.
+    #[serde(default)]
+    pub pixel_keypoints: usize,
+    /// Feature width of the pixel keypoints' convolution. Absent in older configs: 16.
+    #[serde(default = "sixteen")]
+    pub pixel_keypoint_width: usize,
     /// Actions of each chunk a deployed policy executes before it plans again (LeRobot's
     /// `n_action_steps`): what `joyra eval` and `joyra robot` use when not told otherwise.
     /// Training ignores it, so it can be set on a trained checkpoint at export
@@ -132,6 +143,10 @@ pub struct ModelConfig {
 
 fn four() -> usize {
     4
+}
+
+fn sixteen() -> usize {
+    16
 }
 
 fn yes() -> bool {
@@ -189,6 +204,8 @@ impl ModelConfig {
             sincos_positions: false,
             proprioception: true,
             keypoints: 0,
+            pixel_keypoints: 0,
+            pixel_keypoint_width: 16,
             n_action_steps: None,
             inference_noise_scale: None,
         }
@@ -228,6 +245,8 @@ impl ModelConfig {
             sincos_positions: false,
             proprioception: true,
             keypoints: 0,
+            pixel_keypoints: 0,
+            pixel_keypoint_width: 16,
             n_action_steps: None,
             inference_noise_scale: None,
         }
@@ -267,6 +286,8 @@ impl ModelConfig {
             sincos_positions: false,
             proprioception: true,
             keypoints: 0,
+            pixel_keypoints: 0,
+            pixel_keypoint_width: 16,
             n_action_steps: None,
             inference_noise_scale: None,
         }
@@ -353,6 +374,7 @@ impl ModelConfig {
             ("flow_steps", self.flow_steps),
             ("flow_samples", self.flow_samples),
             ("state_history_stride", self.state_history_stride),
+            ("pixel_keypoint_width", self.pixel_keypoint_width),
         ];
         for (k, v) in positive {
             if v == 0 {

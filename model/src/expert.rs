@@ -15,6 +15,7 @@ use crate::config::ModelConfig;
 use crate::keypoints::SpatialKeypoints;
 use crate::layers::{Builder, Graph, Linear, PerceiverBlock, PerceiverRows, RmsNorm};
 use crate::params::{Init, ParamId};
+use crate::pixel_keypoints::PixelKeypoints;
 use crate::tape::NodeId;
 
 /// The expert's parameters. See the module doc.
@@ -46,6 +47,8 @@ pub struct Expert {
     pub head: Linear,
     /// The spatial-softmax keypoints added to the state token (`ModelConfig::keypoints`).
     pub keypoints: Option<SpatialKeypoints>,
+    /// The pixel-resolution keypoints added to the state token (`ModelConfig::pixel_keypoints`).
+    pub pixel_keypoints: Option<PixelKeypoints>,
     /// Expert width.
     pub d: usize,
     /// Sinusoid width.
@@ -125,6 +128,8 @@ impl Expert {
         );
         // Registered last, so that a config without keypoints keeps the older layout.
         let keypoints = SpatialKeypoints::new(bld, cfg);
+        // … and the pixel keypoints after them, for the same reason.
+        let pixel_keypoints = PixelKeypoints::new(bld, cfg);
         Expert {
             state_enc,
             act_in,
@@ -139,6 +144,7 @@ impl Expert {
             final_norm,
             head,
             keypoints,
+            pixel_keypoints,
             d,
             time_dim: cfg.time_embed_dim,
             n_future: cfg.n_future_tokens,

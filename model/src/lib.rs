@@ -48,6 +48,7 @@ pub mod loss;
 pub mod normalize;
 pub mod optim;
 pub mod params;
+pub mod pixel_keypoints;
 pub mod tape;
 pub mod tokens;
 pub mod vla;

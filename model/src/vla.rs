@@ -438,11 +438,25 @@ impl Vla {
                 let z = g.gather_rows(out.hidden, &z_rows);
                 let s = g.input(nb, self.cfg.state_len(), &state);
                 let x = g.input(nb * h, ACTION_DIM, &noisy);
-                // The keypoint token of each flow example, one copy per draw.
-                let extra = self.expert.keypoints.as_ref().map(|kp| {
+                // The keypoint tokens of each flow example (patch and pixel keypoints,
+                // summed), one copy per draw.
+                let patch_tok = self.expert.keypoints.as_ref().map(|kp| {
                     let image_rows: Vec<usize> =
                         flow_ex.iter().map(|&i| self.input.layout[i].off).collect();
-                    let tok = kp.forward(&mut g, out.hidden, &image_rows);
+                    kp.forward(&mut g, out.hidden, &image_rows)
+                });
+                let pixel_tok = self.expert.pixel_keypoints.as_ref().map(|pk| {
+                    let images: Vec<&[Vec<f32>]> = flow_ex
+                        .iter()
+                        .map(|&i| examples[i].images.as_slice())
+                        .collect();
+                    pk.forward(&mut g, &images)
+                });
+                let tok = match (patch_tok, pixel_tok) {
+                    (Some(a), Some(b)) => Some(g.add(a, b)),
+                    (a, b) => a.or(b),
+                };
+                let extra = tok.map(|tok| {
                     let per_draw: Vec<usize> = (0..nb).map(|j| j / draws).collect();
                     g.gather_rows(tok, &per_draw)
                 });
@@ -671,16 +685,28 @@ impl Vla {
             g.tape.value(g.store.flat(), ze).to_vec()
         };
         // The keypoint token (τ-independent too), from the image rows at the start of z.
-        let kp_host = self.expert.keypoints.as_ref().map(|kp| {
+        // The pixel keypoints' token is added to it (both are summed in training too).
+        let kp_host = {
             self.tape.reset();
             let mut g = Graph {
                 tape: &mut self.tape,
                 store: &self.store,
             };
-            let zn = g.input(nz, d, &z);
-            let tok = kp.forward(&mut g, zn, &[0]);
-            g.tape.value(g.store.flat(), tok).to_vec()
-        });
+            let patch_tok = self.expert.keypoints.as_ref().map(|kp| {
+                let zn = g.input(nz, d, &z);
+                kp.forward(&mut g, zn, &[0])
+            });
+            let pixel_tok = self
+                .expert
+                .pixel_keypoints
+                .as_ref()
+                .map(|pk| pk.forward(&mut g, &[example.images.as_slice()]));
+            let tok = match (patch_tok, pixel_tok) {
+                (Some(a), Some(b)) => Some(g.add(a, b)),
+                (a, b) => a.or(b),
+            };
+            tok.map(|t| g.tape.value(g.store.flat(), t).to_vec())
+        };
         for k in 0..steps {
             let tau = k as f32 * dtau;
             self.tape.reset();

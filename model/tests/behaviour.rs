@@ -665,3 +665,18 @@ fn keypoints_learn_where_the_images_show_something() {
         "spot top-left {a}, bottom-right {b} (want ±0.8)"
     );
 }
+
+/// With pixel keypoints alone (`ModelConfig::pixel_keypoints`, no patch keypoints) the same
+/// bright patch at grid cell (0, 0) and at (1, 1) is told apart: the model without either
+/// readout is not (the ignored test above), so this passes only through the pixel readout.
+/// (Its pixel precision is the unit tests' in `model/src/pixel_keypoints.rs`.)
+#[test]
+fn pixel_keypoints_learn_where_the_images_show_something() {
+    let mut cfg = ModelConfig::tiny();
+    cfg.pixel_keypoints = 2;
+    let (a, b) = fit_where(&cfg, 400);
+    assert!(
+        a > 0.4 && b < -0.4,
+        "spot top-left {a}, bottom-right {b} (want ±0.8)"
+    );
+}

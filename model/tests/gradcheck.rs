@@ -321,6 +321,19 @@ fn spatial_keypoints_match_finite_differences() {
     whole_model_matches_finite_differences(cfg, StageLoss::Stage2 { alpha: 0.7 });
 }
 
+/// The pixel-resolution keypoints (`ModelConfig::pixel_keypoints`: a convolution over each
+/// pixel's neighbourhood, then the softmax over every pixel) against central differences,
+/// through the whole tiny model, beside the patch keypoints (their tokens are summed).
+#[test]
+fn pixel_keypoints_match_finite_differences() {
+    let mut cfg = ModelConfig::tiny();
+    cfg.pixel_keypoints = 2;
+    cfg.pixel_keypoint_width = 4;
+    whole_model_matches_finite_differences(cfg.clone(), StageLoss::Stage2 { alpha: 0.7 });
+    cfg.keypoints = 2;
+    whole_model_matches_finite_differences(cfg, StageLoss::Stage3);
+}
+
 fn whole_model_matches_finite_differences(cfg: ModelConfig, stage: StageLoss) {
     let mut vla = Vla::new(cfg.clone(), 11).expect("tiny is valid");
     randomise(&mut vla, 12, 0.15);

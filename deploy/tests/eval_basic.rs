@@ -115,6 +115,7 @@ fn evaluation_is_deterministic_and_writes_its_report() {
         "{md}"
     );
     assert!(md.contains("| Success (%) |"));
+    assert!(md.contains("| … at the first close (cm, median) |"), "{md}");
     // How near each trial got: every trial has a distance, the table its medians.
     for tr in r1.tasks.iter().flat_map(|t| &t.trials) {
         let d = tr.closest_grasp_cm.expect("a free object to reach for");

@@ -159,6 +159,14 @@ pub struct TrialResult {
     /// Grasps made. Reports written before it existed: 0.
     #[serde(default)]
     pub grasps: usize,
+    /// The tick the policy first commanded a gripper to close, if it did. Reports written
+    /// before it existed: none.
+    #[serde(default)]
+    pub first_close_tick: Option<u64>,
+    /// That hand's distance to the nearest free grasp site at that tick, cm (a grasp needs
+    /// 3): whether the policy closes where its hand is. Reports written before it existed: none.
+    #[serde(default)]
+    pub first_close_grasp_cm: Option<f64>,
 }
 
 /// One task's results.
@@ -375,6 +383,8 @@ fn run_trial(
             closest_grasp_cm: out.closest_grasp_site_m.map(|m| m * 100.0),
             start_grasp_cm: out.start_grasp_site_m.map(|m| m * 100.0),
             grasps: out.grasps,
+            first_close_tick: out.first_close.map(|(t, _)| t),
+            first_close_grasp_cm: out.first_close.and_then(|(_, d)| d).map(|m| m * 100.0),
         },
         latencies: out.latencies_us,
         episode,

@@ -91,6 +91,9 @@ pub fn markdown_table(r: &EvalResults) -> String {
     median_row(&mut s, r, "… at the start (cm, median)", |x| {
         x.start_grasp_cm
     });
+    median_row(&mut s, r, "… at the first close (cm, median)", |x| {
+        x.first_close_grasp_cm
+    });
     s.push_str("| Trials with a grasp (%) |");
     let mut rates = Vec::new();
     for t in &r.tasks {
@@ -104,7 +107,8 @@ pub fn markdown_table(r: &EvalResults) -> String {
         " {avg:.1} |\n\nA grasp needs the hand's tool centre within {:.0} cm of an object's \
          grasp site when the gripper closes. The distances are to the nearest grasp site of any \
          object no hand holds (handles of articulated parts included); \"at the start\" is what \
-         holding still gets.\n",
+         holding still gets; \"at the first close\" is that hand's when the policy first \
+         commands a gripper to close (trials that never close are left out).\n",
         100.0 * crate::sim::world::CAPTURE_RADIUS_M
     ));
     s

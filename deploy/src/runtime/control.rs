@@ -11,13 +11,14 @@
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Instant;
 
-use joyra_model::action_space::ACTION_DIM;
+use joyra_model::action_space::{self, ACTION_DIM};
 use joyra_model::tokens::ImageInput;
 use joyra_sampler::episode::{Frame, Image};
 
 use super::policy::{Policy, PolicyError, PolicyObservation};
 use crate::sim::env::{Env, SimError};
 use crate::sim::render::Renderer;
+use crate::sim::robot::ArmSide;
 use crate::sim::CONTROL_HZ;
 
 /// Errors of a control loop run.
@@ -236,6 +237,12 @@ pub struct EpisodeOutcome {
     pub start_grasp_site_m: Option<f64>,
     /// Grasps made (a hand closing on an object).
     pub grasps: usize,
+    /// The first time the policy commanded a gripper to close (its opening action crossing
+    /// below one half from open): the tick, and that hand's distance to the nearest free
+    /// grasp site then, m. `None` when no gripper closed (or the embodiment has none). A
+    /// policy that closes on the demonstrations' schedule rather than where its hand is shows
+    /// here as a close far from any site.
+    pub first_close: Option<(u64, Option<f64>)>,
 }
 
 /// Whether `m` is a usable temporal-ensembling weight ([`ControlOptions::ensemble`]).
@@ -286,6 +293,45 @@ impl Ensembled {
 
     fn mean(&self) -> [f32; ACTION_DIM] {
         self.sum.map(|s| (s / self.weight) as f32)
+    }
+}
+
+/// Watches the commanded gripper openings for the first close ([`EpisodeOutcome::first_close`]):
+/// an opening action crossing below one half from at or above it, on a gripper the embodiment
+/// realises (dexterous hands have none).
+struct FirstClose {
+    /// Each gripper's arm, action index and last commanded opening (at first, the state's).
+    grippers: Vec<(ArmSide, usize, f32)>,
+    /// The tick of the first close and that hand's distance to the nearest free grasp site.
+    first: Option<(u64, Option<f64>)>,
+}
+
+impl FirstClose {
+    fn new(env: &Env) -> Self {
+        let embodiment = env.config().embodiment;
+        let state = env.state();
+        let grippers = [
+            (ArmSide::Left, action_space::LEFT_GRIPPER),
+            (ArmSide::Right, action_space::RIGHT_GRIPPER),
+        ]
+        .into_iter()
+        .filter(|(_, g)| embodiment.groups().iter().any(|e| e.name == g.name))
+        .map(|(side, g)| (side, g.start, state[g.start]))
+        .collect();
+        FirstClose {
+            grippers,
+            first: None,
+        }
+    }
+
+    /// `action` is about to be executed at `tick`, from the world `env` shows.
+    fn observe(&mut self, env: &Env, tick: u64, action: &[f32; ACTION_DIM]) {
+        for (side, i, last) in self.grippers.iter_mut() {
+            if self.first.is_none() && *last >= 0.5 && action[*i] < 0.5 {
+                self.first = Some((tick, env.grasp_site_m_of(*side)));
+            }
+            *last = action[*i];
+        }
     }
 }
 
@@ -367,6 +413,7 @@ pub fn run_episode_observed(
             closest = Some(closest.map_or(d, |c: f64| c.min(d)));
         }
     };
+    let mut first_close = FirstClose::new(env);
     while env.tick() < max_ticks {
         near(env);
         before_tick(env);
@@ -442,6 +489,7 @@ pub fn run_episode_observed(
         next += 1;
         executed += 1;
         history.push(obs.state);
+        first_close.observe(env, tick, &action);
         let result = env.step(&action)?;
         let latency_us = t0.elapsed().as_micros() as u64;
         latencies.push(latency_us);
@@ -479,6 +527,7 @@ pub fn run_episode_observed(
         closest_grasp_site_m: closest,
         start_grasp_site_m: start,
         grasps: env.world.grasps(),
+        first_close: first_close.first,
         success: env.success(),
         score: env.rubric_score(),
         rubric: env.rubric(),
@@ -487,4 +536,61 @@ pub fn run_episode_observed(
         latencies_us: latencies,
         frames,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::env::EnvConfig;
+    use crate::sim::tasks::{Setting, Task};
+    use joyra_model::action_space::Embodiment;
+
+    fn env(embodiment: Embodiment) -> Env {
+        Env::new(EnvConfig::new(Task::Mouse, Setting::Easy, 3, embodiment)).expect("env")
+    }
+
+    #[test]
+    fn the_first_close_is_the_first_opening_command_below_one_half() {
+        let env = env(Embodiment::G1Gripper);
+        let mut w = FirstClose::new(&env);
+        let open = env.state();
+        let mut closing = open;
+        closing[action_space::RIGHT_GRIPPER.start] = 0.6;
+        w.observe(&env, 0, &open);
+        w.observe(&env, 1, &closing);
+        assert_eq!(w.first, None, "0.6 is still open");
+        let mut closed = open;
+        closed[action_space::RIGHT_GRIPPER.start] = 0.1;
+        w.observe(&env, 2, &closed);
+        let d = env.grasp_site_m_of(ArmSide::Right).expect("a free mouse");
+        assert!(d > 0.05, "the hand starts away from the mouse: {d}");
+        assert_eq!(w.first, Some((2, Some(d))));
+        // Later closes (the left hand, or the right again after opening) do not move it.
+        let mut both = closed;
+        both[action_space::LEFT_GRIPPER.start] = 0.0;
+        w.observe(&env, 3, &open);
+        w.observe(&env, 4, &both);
+        assert_eq!(w.first, Some((2, Some(d))));
+    }
+
+    #[test]
+    fn a_gripper_that_starts_closed_or_is_absent_never_closes() {
+        let env = env(Embodiment::G1Gripper);
+        let mut closed = env.state();
+        closed[action_space::RIGHT_GRIPPER.start] = 0.0;
+        let mut w = FirstClose::new(&env);
+        w.grippers.iter_mut().for_each(|g| g.2 = 0.0);
+        w.observe(&env, 0, &closed);
+        assert_eq!(w.first, None, "no crossing from open");
+        // Dexterous hands realise no gripper dimension: whatever is there is not a close.
+        let env = env_dexterous();
+        let mut w = FirstClose::new(&env);
+        assert!(w.grippers.is_empty());
+        w.observe(&env, 0, &closed);
+        assert_eq!(w.first, None);
+    }
+
+    fn env_dexterous() -> Env {
+        env(Embodiment::G1Dexterous)
+    }
 }

@@ -257,12 +257,17 @@ impl Env {
         self.robot
             .arms
             .iter()
-            .filter_map(|a| {
-                let t = a.world_from_tool().translation.vector;
-                self.world
-                    .nearest_free_grasp_site_m(&nalgebra::Point3::from(t))
-            })
+            .filter_map(|a| self.grasp_site_m_of(a.side))
             .min_by(f64::total_cmp)
+    }
+
+    /// The same for one arm: its tool centre's distance to the nearest free grasp site, m;
+    /// `None` for an arm the robot lacks or a world without free sites.
+    pub fn grasp_site_m_of(&self, side: super::robot::ArmSide) -> Option<f64> {
+        let a = self.robot.arms.iter().find(|a| a.side == side)?;
+        let t = a.world_from_tool().translation.vector;
+        self.world
+            .nearest_free_grasp_site_m(&nalgebra::Point3::from(t))
     }
 
     /// Each rubric item with its flag.

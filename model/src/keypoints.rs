@@ -44,17 +44,7 @@ impl SpatialKeypoints {
             return None;
         }
         let key = Linear::new(bld, "expert.keypoints.key", cfg.d_model, 2 * k, false);
-        let proj = (0..cfg.n_cameras)
-            .map(|c| {
-                Linear::new(
-                    bld,
-                    &format!("expert.keypoints.proj.{c}"),
-                    2 * k,
-                    cfg.expert_d_model,
-                    true,
-                )
-            })
-            .collect();
+        let proj = camera_projections(bld, "expert.keypoints", cfg, k);
         let grid = cfg.image_size / cfg.patch_size.max(1);
         Some(SpatialKeypoints {
             key,
@@ -93,16 +83,50 @@ impl SpatialKeypoints {
         let v = g.input(n * nc * p, w, &coords);
         let segs: Vec<Segment> = (0..n * nc).map(|j| Segment::full(j, 1, j * p, p)).collect();
         let kp = g.attention(q, keys, v, self.k, &segs);
-        let mut sum = None;
-        for (c, proj) in self.proj.iter().enumerate() {
-            let rows: Vec<usize> = (0..n).map(|e| e * nc + c).collect();
-            let x = g.gather_rows(kp, &rows);
-            let y = proj.forward(g, x);
-            sum = Some(match sum {
-                None => y,
-                Some(s) => g.add(s, y),
-            });
-        }
-        sum.expect("a config with keypoints has at least one camera")
+        sum_camera_projections(g, kp, &self.proj, n)
     }
+}
+
+/// Per camera, the map of its `2k` keypoint coordinates to the expert width:
+/// `{prefix}.proj.{c}` (shared by the patch and the pixel keypoints).
+pub(crate) fn camera_projections(
+    bld: &mut Builder<'_>,
+    prefix: &str,
+    cfg: &ModelConfig,
+    k: usize,
+) -> Vec<Linear> {
+    (0..cfg.n_cameras)
+        .map(|c| {
+            Linear::new(
+                bld,
+                &format!("{prefix}.proj.{c}"),
+                2 * k,
+                cfg.expert_d_model,
+                true,
+            )
+        })
+        .collect()
+}
+
+/// The keypoint token of each of `n` examples, `n × d_e`: `kp`'s rows, `n · proj.len()` in
+/// (example, camera) order, each through its camera's map, the cameras summed.
+pub(crate) fn sum_camera_projections(
+    g: &mut Graph<'_>,
+    kp: NodeId,
+    proj: &[Linear],
+    n: usize,
+) -> NodeId {
+    let nc = proj.len();
+    let mut sum = None;
+    for (c, p) in proj.iter().enumerate() {
+        let rows: Vec<usize> = (0..n).map(|e| e * nc + c).collect();
+        let x = g.gather_rows(kp, &rows);
+        let y = p.forward(g, x);
+        sum = Some(match sum {
+            None => y,
+            Some(s) => g.add(s, y),
+        });
+    }
+    // A validated config has at least one camera (`n_cameras` must be positive).
+    sum.expect("a config with keypoints has at least one camera")
 }

@@ -26,6 +26,7 @@
 //! It must not see the backbone or the text, and must not know about the flow or the loss.
 
 use crate::config::ModelConfig;
+use crate::keypoints::{camera_projections, sum_camera_projections};
 use crate::layers::{Builder, Graph, Linear};
 use crate::params::Init;
 use crate::tape::{NodeId, Segment};
@@ -96,17 +97,7 @@ impl PixelKeypoints {
                 )
             })
             .collect();
-        let proj = (0..cfg.n_cameras)
-            .map(|c| {
-                Linear::new(
-                    bld,
-                    &format!("expert.pixel_keypoints.proj.{c}"),
-                    2 * k,
-                    cfg.expert_d_model,
-                    true,
-                )
-            })
-            .collect();
+        let proj = camera_projections(bld, "expert.pixel_keypoints", cfg, k);
         Some(PixelKeypoints {
             fc1,
             fc2,
@@ -121,20 +112,8 @@ impl PixelKeypoints {
     /// The pixel keypoint token of each example, `n × d_e`: `images[e][c]` is example `e`'s
     /// camera `c`, `3 × side × side` CHW (the [`crate::batch::Example`] layout).
     pub fn forward(&self, g: &mut Graph<'_>, images: &[&[Vec<f32>]]) -> NodeId {
-        let n = images.len();
-        let nc = self.n_cameras;
         let kp = self.coordinates(g, images);
-        let mut sum = None;
-        for (c, proj) in self.proj.iter().enumerate() {
-            let rows: Vec<usize> = (0..n).map(|e| e * nc + c).collect();
-            let x = g.gather_rows(kp, &rows);
-            let y = proj.forward(g, x);
-            sum = Some(match sum {
-                None => y,
-                Some(s) => g.add(s, y),
-            });
-        }
-        sum.expect("a config with pixel keypoints has at least one camera")
+        sum_camera_projections(g, kp, &self.proj, images.len())
     }
 
     /// The keypoints themselves, `n · n_cameras` rows in (example, camera) order of `2K`

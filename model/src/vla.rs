@@ -686,7 +686,10 @@ impl Vla {
         };
         // The keypoint token (τ-independent too), from the image rows at the start of z.
         // The pixel keypoints' token is added to it (both are summed in training too).
-        let kp_host = {
+        let readouts = self.expert.keypoints.is_some() || self.expert.pixel_keypoints.is_some();
+        let kp_host = if !readouts {
+            None
+        } else {
             self.tape.reset();
             let mut g = Graph {
                 tape: &mut self.tape,

@@ -11,14 +11,14 @@
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Instant;
 
-use joyra_model::action_space::{self, ACTION_DIM};
+use joyra_model::action_space::ACTION_DIM;
 use joyra_model::tokens::ImageInput;
 use joyra_sampler::episode::{Frame, Image};
 
 use super::policy::{Policy, PolicyError, PolicyObservation};
 use crate::sim::env::{Env, SimError};
 use crate::sim::render::Renderer;
-use crate::sim::robot::ArmSide;
+use crate::sim::robot::{ArmSide, Effector, GRIPPER_CLOSED_BELOW};
 use crate::sim::CONTROL_HZ;
 
 /// Errors of a control loop run.
@@ -297,8 +297,8 @@ impl Ensembled {
 }
 
 /// Watches the commanded gripper openings for the first close ([`EpisodeOutcome::first_close`]):
-/// an opening action crossing below one half from at or above it, on a gripper the embodiment
-/// realises (dexterous hands have none).
+/// an opening action crossing below [`GRIPPER_CLOSED_BELOW`] from at or above it, on each arm
+/// of the robot that has a gripper (dexterous hands have none).
 struct FirstClose {
     /// Each gripper's arm, action index and last commanded opening (at first, the state's).
     grippers: Vec<(ArmSide, usize, f32)>,
@@ -308,16 +308,17 @@ struct FirstClose {
 
 impl FirstClose {
     fn new(env: &Env) -> Self {
-        let embodiment = env.config().embodiment;
         let state = env.state();
-        let grippers = [
-            (ArmSide::Left, action_space::LEFT_GRIPPER),
-            (ArmSide::Right, action_space::RIGHT_GRIPPER),
-        ]
-        .into_iter()
-        .filter(|(_, g)| embodiment.groups().iter().any(|e| e.name == g.name))
-        .map(|(side, g)| (side, g.start, state[g.start]))
-        .collect();
+        let grippers = env
+            .robot
+            .arms
+            .iter()
+            .filter(|a| matches!(a.effector, Effector::Gripper { .. }))
+            .map(|a| {
+                let i = a.side.gripper_index();
+                (a.side, i, state[i])
+            })
+            .collect();
         FirstClose {
             grippers,
             first: None,
@@ -326,8 +327,9 @@ impl FirstClose {
 
     /// `action` is about to be executed at `tick`, from the world `env` shows.
     fn observe(&mut self, env: &Env, tick: u64, action: &[f32; ACTION_DIM]) {
+        let closed = |v: f32| f64::from(v) < GRIPPER_CLOSED_BELOW;
         for (side, i, last) in self.grippers.iter_mut() {
-            if self.first.is_none() && *last >= 0.5 && action[*i] < 0.5 {
+            if self.first.is_none() && !closed(*last) && closed(action[*i]) {
                 self.first = Some((tick, env.grasp_site_m_of(*side)));
             }
             *last = action[*i];
@@ -555,19 +557,19 @@ mod tests {
         let mut w = FirstClose::new(&env);
         let open = env.state();
         let mut closing = open;
-        closing[action_space::RIGHT_GRIPPER.start] = 0.6;
+        closing[ArmSide::Right.gripper_index()] = 0.6;
         w.observe(&env, 0, &open);
         w.observe(&env, 1, &closing);
         assert_eq!(w.first, None, "0.6 is still open");
         let mut closed = open;
-        closed[action_space::RIGHT_GRIPPER.start] = 0.1;
+        closed[ArmSide::Right.gripper_index()] = 0.1;
         w.observe(&env, 2, &closed);
         let d = env.grasp_site_m_of(ArmSide::Right).expect("a free mouse");
         assert!(d > 0.05, "the hand starts away from the mouse: {d}");
         assert_eq!(w.first, Some((2, Some(d))));
         // Later closes (the left hand, or the right again after opening) do not move it.
         let mut both = closed;
-        both[action_space::LEFT_GRIPPER.start] = 0.0;
+        both[ArmSide::Left.gripper_index()] = 0.0;
         w.observe(&env, 3, &open);
         w.observe(&env, 4, &both);
         assert_eq!(w.first, Some((2, Some(d))));
@@ -577,7 +579,7 @@ mod tests {
     fn a_gripper_that_starts_closed_or_is_absent_never_closes() {
         let env = env(Embodiment::G1Gripper);
         let mut closed = env.state();
-        closed[action_space::RIGHT_GRIPPER.start] = 0.0;
+        closed[ArmSide::Right.gripper_index()] = 0.0;
         let mut w = FirstClose::new(&env);
         w.grippers.iter_mut().for_each(|g| g.2 = 0.0);
         w.observe(&env, 0, &closed);

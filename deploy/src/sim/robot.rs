@@ -152,11 +152,15 @@ pub enum Effector {
     },
 }
 
+/// A gripper opening below this is closed (holds what it closed on); the same threshold
+/// reads a commanded opening as a close (`runtime::control`'s first-close figure).
+pub const GRIPPER_CLOSED_BELOW: f64 = 0.5;
+
 impl Effector {
     /// True when the effector is closed enough to hold something.
     pub fn is_closed(&self) -> bool {
         match self {
-            Effector::Gripper { opening } => *opening < 0.5,
+            Effector::Gripper { opening } => *opening < GRIPPER_CLOSED_BELOW,
             Effector::Hand { closure, .. } => closure.iter().sum::<f64>() / 6.0 > 0.5,
         }
     }

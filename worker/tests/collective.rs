@@ -19,11 +19,14 @@ use joyra_worker::collective::{Collective, CollectiveError, RecursiveHalving};
 
 const PEER: &str = env!("CARGO_BIN_EXE_joyra-allreduce-peer");
 
-/// Ports for zenoh endpoints: distinct per test and per test-binary run.
+/// Ports for zenoh endpoints: distinct per test and per test-binary run, and all below
+/// Linux's ephemeral range (32768 on by default), where the outgoing sockets of the tests
+/// running beside them could already hold one ("Address already in use" in a CI run).
 fn base_port() -> u16 {
     static NEXT: AtomicU16 = AtomicU16::new(0);
     let slot = NEXT.fetch_add(1, Ordering::SeqCst);
-    20_000 + (std::process::id() % 2000) as u16 * 16 + slot * 8
+    // 20,000 + 699 · 16 + 16 slots · 8 = 31,312 at most.
+    20_000 + (std::process::id() % 700) as u16 * 16 + slot * 8
 }
 
 fn group(name: &str) -> String {

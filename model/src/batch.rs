@@ -27,4 +27,13 @@ pub struct Example {
     /// Flow-matching mask, same shape as `actions`: 1.0 where the dimension is realised by the
     /// embodiment AND the step lies inside the episode, else 0.0.
     pub action_mask: Vec<f32>,
+    /// The next keypose of each arm (left xyz, right xyz offsets from the state, in units of
+    /// 10 cm; the sampler's `next_keyposes`), the target of the auxiliary keypose head
+    /// (`ModelConfig::keypose_weight`); empty when the sample has none, or `KEYPOSE_DIM` values.
+    pub keypose: Vec<f32>,
+    /// Same shape as `keypose`: 1.0 where the arm has a labelled keypose.
+    pub keypose_mask: Vec<f32>,
 }
+
+/// Values of [`Example::keypose`]: xyz of the left and the right arm.
+pub const KEYPOSE_DIM: usize = 6;

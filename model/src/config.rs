@@ -127,6 +127,19 @@ pub struct ModelConfig {
     /// Feature width of the pixel keypoints' convolution. Absent in older configs: 16.
     #[serde(default = "sixteen")]
     pub pixel_keypoint_width: usize,
+    /// Weight of the auxiliary keypose loss (0: no head). A small MLP reads the keypoint token
+    /// and the state and regresses each arm's next keypose (`Example::keypose`: where the
+    /// demonstration next grasps or releases, as an offset from the hand), and its masked MSE
+    /// is added to the flow loss times this weight. The flow learns *where* only through
+    /// chunks whose far end is also *when*; the keypose is where alone, one dense target per
+    /// frame, which gives the keypoints a direct reason to find the object. Needs `keypoints`
+    /// or `pixel_keypoints`; training only (inference never runs the head). Absent in older
+    /// configs: 0.
+    #[serde(default)]
+    pub keypose_weight: f32,
+    /// Hidden width of the keypose head. Absent in older configs: 64.
+    #[serde(default = "sixty_four")]
+    pub keypose_hidden: usize,
     /// Actions of each chunk a deployed policy executes before it plans again (LeRobot's
     /// `n_action_steps`): what `joyra eval` and `joyra robot` use when not told otherwise.
     /// Training ignores it, so it can be set on a trained checkpoint at export
@@ -147,6 +160,10 @@ fn four() -> usize {
 
 fn sixteen() -> usize {
     16
+}
+
+fn sixty_four() -> usize {
+    64
 }
 
 fn yes() -> bool {
@@ -206,6 +223,8 @@ impl ModelConfig {
             keypoints: 0,
             pixel_keypoints: 0,
             pixel_keypoint_width: 16,
+            keypose_weight: 0.0,
+            keypose_hidden: 64,
             n_action_steps: None,
             inference_noise_scale: None,
         }
@@ -247,6 +266,8 @@ impl ModelConfig {
             keypoints: 0,
             pixel_keypoints: 0,
             pixel_keypoint_width: 16,
+            keypose_weight: 0.0,
+            keypose_hidden: 64,
             n_action_steps: None,
             inference_noise_scale: None,
         }
@@ -288,6 +309,8 @@ impl ModelConfig {
             keypoints: 0,
             pixel_keypoints: 0,
             pixel_keypoint_width: 16,
+            keypose_weight: 0.0,
+            keypose_hidden: 64,
             n_action_steps: None,
             inference_noise_scale: None,
         }
@@ -375,11 +398,25 @@ impl ModelConfig {
             ("flow_samples", self.flow_samples),
             ("state_history_stride", self.state_history_stride),
             ("pixel_keypoint_width", self.pixel_keypoint_width),
+            ("keypose_hidden", self.keypose_hidden),
         ];
         for (k, v) in positive {
             if v == 0 {
                 return bad(k, "must be positive".into());
             }
+        }
+        if !(self.keypose_weight.is_finite() && self.keypose_weight >= 0.0) {
+            return bad(
+                "keypose_weight",
+                format!("{} must be finite and >= 0", self.keypose_weight),
+            );
+        }
+        if self.keypose_weight > 0.0 && self.keypoints == 0 && self.pixel_keypoints == 0 {
+            return bad(
+                "keypose_weight",
+                "the keypose head reads the keypoint token: set keypoints or pixel_keypoints"
+                    .into(),
+            );
         }
         if self.n_action_steps == Some(0) {
             return bad("n_action_steps", "must be at least 1".into());

@@ -13,6 +13,7 @@
 use crate::action_space::ACTION_DIM;
 use crate::config::ModelConfig;
 use crate::keypoints::SpatialKeypoints;
+use crate::keypose::KeyposeHead;
 use crate::layers::{Builder, Graph, Linear, PerceiverBlock, PerceiverRows, RmsNorm};
 use crate::params::{Init, ParamId};
 use crate::pixel_keypoints::PixelKeypoints;
@@ -49,6 +50,8 @@ pub struct Expert {
     pub keypoints: Option<SpatialKeypoints>,
     /// The pixel-resolution keypoints added to the state token (`ModelConfig::pixel_keypoints`).
     pub pixel_keypoints: Option<PixelKeypoints>,
+    /// The auxiliary keypose head (`ModelConfig::keypose_weight`); training only.
+    pub keypose: Option<KeyposeHead>,
     /// Expert width.
     pub d: usize,
     /// Sinusoid width.
@@ -130,6 +133,8 @@ impl Expert {
         let keypoints = SpatialKeypoints::new(bld, cfg);
         // … and the pixel keypoints after them, for the same reason.
         let pixel_keypoints = PixelKeypoints::new(bld, cfg);
+        // … and the keypose head after those.
+        let keypose = KeyposeHead::new(bld, cfg);
         Expert {
             state_enc,
             act_in,
@@ -145,6 +150,7 @@ impl Expert {
             head,
             keypoints,
             pixel_keypoints,
+            keypose,
             d,
             time_dim: cfg.time_embed_dim,
             n_future: cfg.n_future_tokens,

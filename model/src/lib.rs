@@ -43,6 +43,7 @@ pub mod expert;
 pub mod flow;
 pub mod kernels;
 pub mod keypoints;
+pub mod keypose;
 pub mod layers;
 pub mod loss;
 pub mod normalize;

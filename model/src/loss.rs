@@ -6,6 +6,9 @@
 //! - Stage 2 (VLA co-pretraining): `α·NLL + flow`.
 //! - Stage 3 (post-training): flow only.
 //!
+//! With `ModelConfig::keypose_weight > 0` every stage with a flow term also adds the weight
+//! times the keypose head's masked MSE (`crate::keypose`).
+//!
 //! The flow term is the masked MSE `Σ m·(v − (ω − a))² / Σ m` over every action element of the
 //! micro-batch (unrealised dimensions and padded steps have m = 0), not a plain mean. A term
 //! whose mask sums to zero in a micro-batch is absent (None) and contributes nothing.
@@ -61,6 +64,10 @@ pub struct LossReport {
     pub nll: Option<f32>,
     /// Masked flow MSE, if the stage has it and an element counted.
     pub flow: Option<f32>,
+    /// Masked keypose MSE (the auxiliary head, `ModelConfig::keypose_weight`), if the model
+    /// has the head and a label counted; the total holds it times the weight.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub keypose: Option<f32>,
     /// Σ M over the micro-batch (counted target tokens), for weighting across micro-batches.
     pub nll_tokens: f32,
     /// Σ m over the micro-batch (counted action elements, every flow draw counted).

@@ -20,7 +20,7 @@
 use crate::action_space::ACTION_DIM;
 use crate::backbone::{patchify, Backbone, BackboneInput, KvCache, SeqLayout};
 use crate::backend::{Backend, CpuBackend, View, ViewMut};
-use crate::batch::Example;
+use crate::batch::{Example, KEYPOSE_DIM};
 use crate::config::ModelConfig;
 use crate::error::ModelError;
 use crate::expert::{Expert, ExpertRows};
@@ -267,6 +267,28 @@ impl Vla {
                 "values must be finite and non-negative".into(),
             );
         }
+        if !e.keypose.is_empty() && (e.keypose.len() != KEYPOSE_DIM || !is_finite(&e.keypose)) {
+            return bad(
+                "keypose",
+                format!(
+                    "{} values, expected 0 or {KEYPOSE_DIM}, finite",
+                    e.keypose.len()
+                ),
+            );
+        }
+        if e.keypose_mask.len() != e.keypose.len()
+            || !is_finite(&e.keypose_mask)
+            || e.keypose_mask.iter().any(|&m| m < 0.0)
+        {
+            return bad(
+                "keypose_mask",
+                format!(
+                    "{} values for {} keypose values (finite, non-negative)",
+                    e.keypose_mask.len(),
+                    e.keypose.len()
+                ),
+            );
+        }
         Ok(())
     }
 
@@ -456,6 +478,44 @@ impl Vla {
                     (Some(a), Some(b)) => Some(g.add(a, b)),
                     (a, b) => a.or(b),
                 };
+                // The auxiliary keypose head reads the same keypoint token, once per example.
+                if let (Some(head), Some(tok)) = (self.expert.keypose.as_ref(), tok) {
+                    let n = flow_ex.len();
+                    let (mut ks, mut ky, mut km) = (
+                        Vec::with_capacity(n * self.cfg.state_len()),
+                        vec![0.0f32; n * KEYPOSE_DIM],
+                        vec![0.0f32; n * KEYPOSE_DIM],
+                    );
+                    for (j, &i) in flow_ex.iter().enumerate() {
+                        let e = &examples[i];
+                        if self.cfg.proprioception {
+                            ks.extend_from_slice(&e.state);
+                        } else {
+                            ks.resize(ks.len() + e.state.len(), 0.0);
+                        }
+                        if e.keypose.len() == KEYPOSE_DIM && e.keypose_mask.len() == KEYPOSE_DIM {
+                            ky[j * KEYPOSE_DIM..(j + 1) * KEYPOSE_DIM].copy_from_slice(&e.keypose);
+                            km[j * KEYPOSE_DIM..(j + 1) * KEYPOSE_DIM]
+                                .copy_from_slice(&e.keypose_mask);
+                        }
+                    }
+                    if km.iter().any(|&m| m > 0.0) {
+                        let sn = g.input(n, self.cfg.state_len(), &ks);
+                        let pred = head.forward(&mut g, tok, sn);
+                        let yt = g.input(n, KEYPOSE_DIM, &ky);
+                        let ym = g.input(n, KEYPOSE_DIM, &km);
+                        let kl = g.masked_mse(pred, yt, ym);
+                        let kv = g.tape.value(g.store.flat(), kl)[0];
+                        if !kv.is_finite() {
+                            return Err(ModelError::NonFinite {
+                                what: "keypose",
+                                value: kv,
+                            });
+                        }
+                        report.keypose = Some(kv);
+                        terms.push((kl, self.cfg.keypose_weight));
+                    }
+                }
                 let extra = tok.map(|tok| {
                     let per_draw: Vec<usize> = (0..nb).map(|j| j / draws).collect();
                     g.gather_rows(tok, &per_draw)

@@ -680,3 +680,108 @@ fn pixel_keypoints_learn_where_the_images_show_something() {
         "spot top-left {a}, bottom-right {b} (want ±0.8)"
     );
 }
+
+/// The keypose head adds `weight × its masked MSE` to the loss and touches nothing else: the
+/// flow of a model with the head is the flow of the same model without it (the head's
+/// parameters are registered last, so everything else starts the same), and training it
+/// brings its own loss down. Without the head no keypose term is reported.
+#[test]
+fn the_keypose_head_adds_its_weighted_loss_and_leaves_the_flow_alone() {
+    let mut plain = ModelConfig::tiny();
+    plain.keypoints = 2;
+    let mut with = plain.clone();
+    with.keypose_weight = 0.5;
+    let mut a = Vla::new(plain.clone(), 31).expect("valid");
+    let mut b = Vla::new(with.clone(), 31).expect("valid");
+    assert!(b.param_count() > a.param_count());
+    let ex: Vec<_> = (0..4).map(|i| common::example(&plain, 70 + i, 1)).collect();
+    let ra = a.loss(&ex, &StageLoss::Stage3, 3).expect("valid");
+    let rb = b.loss(&ex, &StageLoss::Stage3, 3).expect("valid");
+    assert_eq!(ra.keypose, None);
+    assert_eq!(ra.flow, rb.flow);
+    let k = rb.keypose.expect("the head's term");
+    assert!(k > 0.0);
+    assert!(
+        (rb.total - (rb.flow.expect("flow") + 0.5 * k)).abs() < 1e-5,
+        "{rb:?}"
+    );
+    // Examples without a label count nothing: no term.
+    let unlabelled: Vec<_> = ex
+        .iter()
+        .cloned()
+        .map(|mut e| {
+            e.keypose.clear();
+            e.keypose_mask.clear();
+            e
+        })
+        .collect();
+    assert_eq!(
+        b.loss(&unlabelled, &StageLoss::Stage3, 3)
+            .expect("valid")
+            .keypose,
+        None
+    );
+    // A few steps of AdamW on one batch bring the keypose loss down.
+    let mut opt = AdamW::new(
+        AdamWConfig {
+            schedule: LrSchedule::constant(3e-3),
+            weight_decay: 0.0,
+            ..AdamWConfig::default()
+        },
+        b.params().decay_mask(),
+    );
+    let mut g = vec![0.0; b.param_count()];
+    for s in 0..40 {
+        b.loss_and_grad(&ex, &StageLoss::Stage3, 100 + s, &mut g)
+            .expect("valid");
+        opt.step(b.params_mut().flat_mut(), &g).expect("finite");
+    }
+    let after = b
+        .loss(&ex, &StageLoss::Stage3, 3)
+        .expect("valid")
+        .keypose
+        .expect("term");
+    assert!(after < 0.5 * k, "keypose loss {k} -> {after}");
+}
+
+#[test]
+fn keypose_configs_and_labels_are_checked() {
+    let mut cfg = ModelConfig::tiny();
+    cfg.keypose_weight = 0.5;
+    assert!(matches!(
+        Vla::new(cfg.clone(), 1),
+        Err(ModelError::InvalidConfig {
+            key: "keypose_weight",
+            ..
+        })
+    ));
+    cfg.keypoints = 2;
+    cfg.keypose_weight = f32::NAN;
+    assert!(matches!(
+        Vla::new(cfg.clone(), 1),
+        Err(ModelError::InvalidConfig {
+            key: "keypose_weight",
+            ..
+        })
+    ));
+    cfg.keypose_weight = 0.5;
+    let mut vla = Vla::new(cfg.clone(), 1).expect("valid");
+    let mut e = common::example(&cfg, 5, 0);
+    e.keypose.pop();
+    assert!(matches!(
+        vla.loss(&[e], &StageLoss::Stage3, 0),
+        Err(ModelError::BadExample {
+            field: "keypose",
+            ..
+        })
+    ));
+    let mut e = common::example(&cfg, 5, 0);
+    e.keypose_mask[0] = -1.0;
+    assert!(matches!(
+        vla.loss(&[e], &StageLoss::Stage3, 0),
+        Err(ModelError::BadExample {
+            field: "keypose_mask",
+            ..
+        })
+    ));
+}

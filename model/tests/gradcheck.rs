@@ -334,6 +334,18 @@ fn pixel_keypoints_match_finite_differences() {
     whole_model_matches_finite_differences(cfg, StageLoss::Stage3);
 }
 
+#[test]
+fn keypose_head_matches_finite_differences() {
+    let mut cfg = ModelConfig::tiny();
+    cfg.keypoints = 2;
+    cfg.keypose_weight = 0.7;
+    cfg.keypose_hidden = 8;
+    whole_model_matches_finite_differences(cfg.clone(), StageLoss::Stage3);
+    cfg.pixel_keypoints = 2;
+    cfg.pixel_keypoint_width = 4;
+    whole_model_matches_finite_differences(cfg, StageLoss::Stage2 { alpha: 0.7 });
+}
+
 fn whole_model_matches_finite_differences(cfg: ModelConfig, stage: StageLoss) {
     let mut vla = Vla::new(cfg.clone(), 11).expect("tiny is valid");
     randomise(&mut vla, 12, 0.15);

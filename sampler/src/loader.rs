@@ -54,6 +54,13 @@ pub struct Sample {
     /// Same shape as `actions`: 1 where the step lies inside the episode and the dimension is
     /// realised by the embodiment, else 0.
     pub action_mask: Vec<f32>,
+    /// The next keypose of each arm (left xyz, right xyz): where the arm's gripper command
+    /// next changes (the pose it grasps or releases at), as the offset from s_t in the camera
+    /// frame, in units of [`KEYPOSE_SCALE_M`]; the episode's last commanded pose once no change
+    /// is ahead. Empty for web samples. See [`next_keyposes`].
+    pub keypose: Vec<f32>,
+    /// Same shape as `keypose`: 1 where the arm has a gripper and a pose in this embodiment.
+    pub keypose_mask: Vec<f32>,
     /// The episode's instruction.
     pub instruction: String,
     /// The subtask text at t.
@@ -256,7 +263,10 @@ impl SampleReader {
         let raw_state = &low.state[t * VECTOR_LEN..(t + 1) * VECTOR_LEN];
         let mut state = raw_state.to_vec();
         let (mut actions, mut action_mask) = (Vec::new(), Vec::new());
+        let (mut keypose, mut keypose_mask) = (Vec::new(), Vec::new());
         if source != Source::Web {
+            (keypose, keypose_mask) =
+                next_keyposes(&low.action, frames, t, raw_state, &meta.action_mask);
             let past: Vec<&[f32]> = (1..=self.state_history)
                 .map(|j| {
                     let f = t.saturating_sub(j * self.state_stride);
@@ -306,11 +316,64 @@ impl SampleReader {
             state,
             actions,
             action_mask,
+            keypose,
+            keypose_mask,
             instruction: meta.instruction.clone(),
             subtask: low.subtask[t].clone(),
             vqa: low.vqa.iter().filter(|q| q.frame == t).cloned().collect(),
         })
     }
+}
+
+/// The unit of [`Sample::keypose`]: offsets are stored divided by this (10 cm), so that a
+/// reach across the workspace is a few units.
+pub const KEYPOSE_SCALE_M: f32 = 0.1;
+
+/// The arms whose next keypose [`next_keyposes`] labels: (xyz of the pose, gripper) indices in
+/// the unified vector, left then right.
+const KEYPOSE_ARMS: [(std::ops::Range<usize>, usize); 2] = [(0..3, 12), (6..9, 13)];
+
+/// A gripper command that moves by more than this between two ticks is a grasp or a release.
+const GRIPPER_EVENT: f32 = 0.5;
+
+/// The next keypose of each arm after frame `t` of an episode whose commanded actions are
+/// `actions` (`frames × VECTOR_LEN`): the commanded xyz at the first frame after `t` where
+/// that arm's gripper command changes by more than [`GRIPPER_EVENT`] (the pose the arm grasps
+/// or releases at), else the episode's last commanded xyz; as the offset from the raw state
+/// `raw_state` (s_t) divided by [`KEYPOSE_SCALE_M`]. Returns (`keypose`, `keypose_mask`), 6
+/// values each (left xyz, right xyz); the mask is 1 for an arm whose pose and gripper the
+/// embodiment realises (`realised`), else 0 with the offset 0.
+///
+/// This is what a scripted demonstration says about *where* the task goes next, independent
+/// of when: the label an auxiliary head learns to read from the cameras (the model's
+/// `keypose_weight`), as PerAct and C2F-ARM predict the next key pose.
+pub fn next_keyposes(
+    actions: &[f32],
+    frames: usize,
+    t: usize,
+    raw_state: &[f32],
+    realised: &[bool],
+) -> (Vec<f32>, Vec<f32>) {
+    let (mut pose, mut mask) = (vec![0.0f32; 6], vec![0.0f32; 6]);
+    let frames = frames.min(actions.len() / VECTOR_LEN);
+    if frames == 0 || raw_state.len() < VECTOR_LEN {
+        return (pose, mask);
+    }
+    let row = |f: usize| &actions[f * VECTOR_LEN..(f + 1) * VECTOR_LEN];
+    for (arm, (xyz, grip)) in KEYPOSE_ARMS.iter().enumerate() {
+        let has = |d: usize| realised.get(d).copied().unwrap_or(false);
+        if !(has(*grip) && xyz.clone().all(has)) {
+            continue;
+        }
+        let event = (t + 1..frames)
+            .find(|&f| (row(f)[*grip] - row(f - 1)[*grip]).abs() > GRIPPER_EVENT)
+            .unwrap_or(frames - 1);
+        for (j, d) in xyz.clone().enumerate() {
+            pose[arm * 3 + j] = (row(event)[d] - raw_state[d]) / KEYPOSE_SCALE_M;
+            mask[arm * 3 + j] = 1.0;
+        }
+    }
+    (pose, mask)
 }
 
 /// The background loader of one rank; see the module docs.
@@ -443,5 +506,73 @@ impl Drop for Loader {
                 let _ = h.join();
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod keypose_tests {
+    use super::*;
+
+    /// An episode of `n` frames whose right hand moves 1 cm a frame along x, closes its gripper
+    /// at frame 5 and opens it at frame 9; the left arm stays put.
+    fn episode(n: usize) -> Vec<f32> {
+        let mut a = vec![0.0f32; n * VECTOR_LEN];
+        for f in 0..n {
+            let r = &mut a[f * VECTOR_LEN..(f + 1) * VECTOR_LEN];
+            r[6] = 0.01 * f as f32;
+            r[7] = 0.2;
+            r[8] = 0.7;
+            r[12] = 1.0;
+            r[13] = if (5..9).contains(&f) { 0.0 } else { 1.0 };
+        }
+        a
+    }
+
+    fn realised() -> Vec<bool> {
+        (0..VECTOR_LEN).map(|d| d < 14).collect()
+    }
+
+    #[test]
+    fn the_keypose_is_where_the_gripper_next_changes_relative_to_the_state() {
+        let a = episode(12);
+        let mut state = vec![0.0f32; VECTOR_LEN];
+        state[6] = 0.02;
+        state[7] = 0.1;
+        state[8] = 0.7;
+        // From frame 2 the next change is the close at frame 5 (x = 5 cm).
+        let (k, m) = next_keyposes(&a, 12, 2, &state, &realised());
+        assert_eq!(m, vec![1.0; 6]);
+        let want = [(0.05 - 0.02) / KEYPOSE_SCALE_M, 0.1 / KEYPOSE_SCALE_M, 0.0];
+        for j in 0..3 {
+            assert!((k[3 + j] - want[j]).abs() < 1e-5, "right {j}: {k:?}");
+            // The left arm never changes its gripper: its keypose is its last pose, 0 − 0.
+            assert!(k[j].abs() < 1e-6, "left {j}: {k:?}");
+        }
+        // At the close itself, the next change is the release at frame 9.
+        let (k, _) = next_keyposes(&a, 12, 5, &state, &realised());
+        assert!(
+            (k[3] - (0.09 - 0.02) / KEYPOSE_SCALE_M).abs() < 1e-5,
+            "{k:?}"
+        );
+        // After the release, no change is ahead: the last commanded pose (frame 11).
+        let (k, _) = next_keyposes(&a, 12, 10, &state, &realised());
+        assert!(
+            (k[3] - (0.11 - 0.02) / KEYPOSE_SCALE_M).abs() < 1e-5,
+            "{k:?}"
+        );
+    }
+
+    #[test]
+    fn arms_without_a_realised_gripper_are_masked_and_empty_episodes_label_nothing() {
+        let a = episode(12);
+        let state = vec![0.0f32; VECTOR_LEN];
+        let mut r = realised();
+        r[12] = false;
+        let (k, m) = next_keyposes(&a, 12, 0, &state, &r);
+        assert_eq!(&m[..3], &[0.0; 3]);
+        assert_eq!(&k[..3], &[0.0; 3]);
+        assert_eq!(&m[3..], &[1.0; 3]);
+        let (k, m) = next_keyposes(&[], 0, 0, &state, &realised());
+        assert_eq!((k, m), (vec![0.0; 6], vec![0.0; 6]));
     }
 }

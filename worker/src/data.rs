@@ -506,6 +506,7 @@ pub struct DatasetExamples {
     n_cameras: usize,
     subtask_text: bool,
     state_len: usize,
+    keypose: bool,
 }
 
 impl DatasetExamples {
@@ -535,6 +536,7 @@ impl DatasetExamples {
             n_cameras: cfg.n_cameras,
             subtask_text: cfg.subtask_text,
             state_len: cfg.state_len(),
+            keypose: cfg.keypose_weight > 0.0,
         })
     }
 }
@@ -597,13 +599,20 @@ impl ExampleSource for DatasetExamples {
             state,
             actions,
         };
-        self.tokenizers
+        let mut example = self
+            .tokenizers
             .build_example(&input, &self.limits)
             .map_err(|e| {
                 bad(format!(
                     "episode {} frame {}: {e}",
                     sample.episode_id, sample.frame
                 ))
-            })
+            })?;
+        // The auxiliary keypose head's label (only a model with `keypose_weight > 0` reads it).
+        if self.keypose {
+            example.keypose = sample.keypose;
+            example.keypose_mask = sample.keypose_mask;
+        }
+        Ok(example)
     }
 }

@@ -593,6 +593,8 @@ impl ExampleSource for SyntheticExamples {
             state: state_v,
             actions,
             action_mask,
+            keypose: Vec::new(),
+            keypose_mask: Vec::new(),
         })
     }
 }

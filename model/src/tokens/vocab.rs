@@ -362,6 +362,9 @@ impl Tokenizers {
             state: input.state.to_vec(),
             actions,
             action_mask,
+            // The keypose label is the sample reader's, not the tokenizers': the caller sets it.
+            keypose: Vec::new(),
+            keypose_mask: Vec::new(),
         })
     }
 

@@ -52,6 +52,10 @@ pub fn example(cfg: &ModelConfig, seed: u64, padded_steps: usize) -> Example {
             }
         }
     }
+    // A keypose label for models with the keypose head (ignored by the others); one
+    // coordinate masked out.
+    let keypose = (0..6).map(|_| r.gen_range(-1.5..1.5)).collect();
+    let keypose_mask = vec![1.0, 1.0, 0.0, 1.0, 1.0, 1.0];
     Example {
         images,
         prefix_tokens,
@@ -61,6 +65,8 @@ pub fn example(cfg: &ModelConfig, seed: u64, padded_steps: usize) -> Example {
         state,
         actions,
         action_mask,
+        keypose,
+        keypose_mask,
     }
 }
 

@@ -1,0 +1,63 @@
+//! [`KeyposeHead`]: an auxiliary head that regresses each arm's next keypose (where the
+//! demonstration next grasps or releases, as an offset from the hand; `Example::keypose`)
+//! from the keypoint token and the state, when `ModelConfig::keypose_weight > 0`.
+//!
+//! `ŷ = W₂·GELU(W₁·kp + W_s·s + b₁) + b₂`, `kp` the keypoint token the expert's state token
+//! gets (patch and pixel keypoints summed), `s` the normalised state. Its masked MSE against
+//! the label, times the weight, is added to the flow loss. The flow teaches the keypoints
+//! *where* only through action chunks whose far end also says *when* (how many ticks until
+//! the hand stops); the keypose is the where alone, so the keypoints get a direct, dense
+//! reason to find the object the task goes to next, as PerAct and C2F-ARM predict a next key
+//! pose. It is built from the tape's matmul and GELU, so its gradient is those ops' (checked
+//! against finite differences through the whole model).
+//!
+//! It must not feed the flow: the policy acts exactly as without it, only its keypoints were
+//! trained with the extra target. Inference never runs it.
+
+use crate::batch::KEYPOSE_DIM;
+use crate::config::ModelConfig;
+use crate::layers::{Builder, Graph, Linear};
+use crate::tape::NodeId;
+
+/// The keypose head's parameters. See the module doc.
+#[derive(Debug, Clone)]
+pub struct KeyposeHead {
+    /// Keypoint token → hidden, `d_e → keypose_hidden`, with the bias b₁.
+    pub from_keypoints: Linear,
+    /// State → hidden, `state_len → keypose_hidden`.
+    pub from_state: Linear,
+    /// Hidden → the keypose, `keypose_hidden → KEYPOSE_DIM`.
+    pub out: Linear,
+}
+
+impl KeyposeHead {
+    /// Register `expert.keypose.{from_keypoints, from_state, out}`; `None` when the config's
+    /// `keypose_weight` is 0.
+    pub fn new(bld: &mut Builder<'_>, cfg: &ModelConfig) -> Option<Self> {
+        if cfg.keypose_weight <= 0.0 {
+            return None;
+        }
+        let h = cfg.keypose_hidden;
+        Some(KeyposeHead {
+            from_keypoints: Linear::new(
+                bld,
+                "expert.keypose.from_keypoints",
+                cfg.expert_d_model,
+                h,
+                true,
+            ),
+            from_state: Linear::new(bld, "expert.keypose.from_state", cfg.state_len(), h, false),
+            out: Linear::new(bld, "expert.keypose.out", h, KEYPOSE_DIM, true),
+        })
+    }
+
+    /// The predicted keyposes, `n × KEYPOSE_DIM`, from the keypoint tokens `kp` (`n × d_e`)
+    /// and the states `s` (`n × state_len`).
+    pub fn forward(&self, g: &mut Graph<'_>, kp: NodeId, s: NodeId) -> NodeId {
+        let a = self.from_keypoints.forward(g, kp);
+        let b = self.from_state.forward(g, s);
+        let h = g.add(a, b);
+        let h = g.gelu(h);
+        self.out.forward(g, h)
+    }
+}

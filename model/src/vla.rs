@@ -65,6 +65,16 @@ fn is_finite(v: &[f32]) -> bool {
     v.iter().all(|x| x.is_finite())
 }
 
+/// The scalar value of loss term `node`, refused with the term's name when not finite.
+fn term_value(g: &Graph<'_>, node: NodeId, what: &'static str) -> Result<f32, ModelError> {
+    let value = g.tape.value(g.store.flat(), node)[0];
+    if value.is_finite() {
+        Ok(value)
+    } else {
+        Err(ModelError::NonFinite { what, value })
+    }
+}
+
 impl Vla {
     /// A freshly initialised policy; the same (config, seed) give the same parameters.
     pub fn new(cfg: ModelConfig, seed: u64) -> Result<Self, ModelError> {
@@ -375,13 +385,7 @@ impl Vla {
             if report.nll_tokens > 0.0 {
                 let logits = self.backbone.logits(&mut g, out.hidden, &rows);
                 let nll = g.cross_entropy(logits, &targets, &weights);
-                let v = g.tape.value(g.store.flat(), nll)[0];
-                if !v.is_finite() {
-                    return Err(ModelError::NonFinite {
-                        what: "NLL",
-                        value: v,
-                    });
-                }
+                let v = term_value(&g, nll, "NLL")?;
                 report.nll = Some(v);
                 terms.push((nll, stage.nll_weight()));
             }
@@ -505,13 +509,7 @@ impl Vla {
                         let yt = g.input(n, KEYPOSE_DIM, &ky);
                         let ym = g.input(n, KEYPOSE_DIM, &km);
                         let kl = g.masked_mse(pred, yt, ym);
-                        let kv = g.tape.value(g.store.flat(), kl)[0];
-                        if !kv.is_finite() {
-                            return Err(ModelError::NonFinite {
-                                what: "keypose",
-                                value: kv,
-                            });
-                        }
+                        let kv = term_value(&g, kl, "keypose")?;
                         report.keypose = Some(kv);
                         terms.push((kl, self.cfg.keypose_weight));
                     }
@@ -524,13 +522,7 @@ impl Vla {
                 let t = g.input(nb * h, ACTION_DIM, &target);
                 let m = g.input(nb * h, ACTION_DIM, &mask);
                 let fl = g.masked_mse(v, t, m);
-                let fv = g.tape.value(g.store.flat(), fl)[0];
-                if !fv.is_finite() {
-                    return Err(ModelError::NonFinite {
-                        what: "flow",
-                        value: fv,
-                    });
-                }
+                let fv = term_value(&g, fl, "flow")?;
                 report.flow = Some(fv);
                 terms.push((fl, 1.0));
             }

@@ -178,7 +178,7 @@ pub enum Op {
         /// Segments (index arena, 6 entries each, see [`Segment`]).
         segs: Span,
     },
-    /// Weighted next-token cross entropy, a `1×1` scalar: Σ_r w_r·(lse(row r) − row r[t_r]) / Σ w.
+    /// Weighted next-token cross entropy, a `1×1` scalar: Σ_r w_r·(lse(row r) − row r\[t_r\]) / Σ w.
     /// Aux holds each row's log-sum-exp.
     CrossEntropy {
         /// Logits `R × V`.

@@ -479,7 +479,7 @@ const RELATIVE_FRAME_STRIDE: usize = 4;
 /// As [`compute_stats`]; with `relative_horizon = Some(H)` the statistics are those of
 /// [`NormStats::relative_actions`] chunks: on the arm-pose dimensions
 /// ([`joyra_model::normalize::RELATIVE_DIMS`]) the offsets `a_{t+k} − s_t` for `k < H` (every
-/// [`RELATIVE_FRAME_STRIDE`]th frame `t`), the other action dimensions as they are.
+/// `RELATIVE_FRAME_STRIDE`th frame `t`), the other action dimensions as they are.
 pub fn compute_stats_with(
     index: &DatasetIndex,
     relative_horizon: Option<usize>,

@@ -334,7 +334,7 @@ pub const KEYPOSE_SCALE_M: f32 = 0.1;
 const KEYPOSE_ARMS: [(std::ops::Range<usize>, usize); 2] = [(0..3, 12), (6..9, 13)];
 
 /// A gripper command that moves by more than this between two ticks is a grasp or a release.
-const GRIPPER_EVENT: f32 = 0.5;
+pub const GRIPPER_EVENT: f32 = 0.5;
 
 /// The next keypose of each arm after frame `t` of an episode whose commanded actions are
 /// `actions` (`frames × VECTOR_LEN`): the commanded xyz at the first frame after `t` where

@@ -485,18 +485,10 @@ impl Vla {
                 // The auxiliary keypose head reads the same keypoint token, once per example.
                 if let (Some(head), Some(tok)) = (self.expert.keypose.as_ref(), tok) {
                     let n = flow_ex.len();
-                    let (mut ks, mut ky, mut km) = (
-                        Vec::with_capacity(n * self.cfg.state_len()),
-                        vec![0.0f32; n * KEYPOSE_DIM],
-                        vec![0.0f32; n * KEYPOSE_DIM],
-                    );
+                    let (mut ky, mut km) =
+                        (vec![0.0f32; n * KEYPOSE_DIM], vec![0.0f32; n * KEYPOSE_DIM]);
                     for (j, &i) in flow_ex.iter().enumerate() {
                         let e = &examples[i];
-                        if self.cfg.proprioception {
-                            ks.extend_from_slice(&e.state);
-                        } else {
-                            ks.resize(ks.len() + e.state.len(), 0.0);
-                        }
                         if e.keypose.len() == KEYPOSE_DIM && e.keypose_mask.len() == KEYPOSE_DIM {
                             ky[j * KEYPOSE_DIM..(j + 1) * KEYPOSE_DIM].copy_from_slice(&e.keypose);
                             km[j * KEYPOSE_DIM..(j + 1) * KEYPOSE_DIM]
@@ -504,7 +496,9 @@ impl Vla {
                         }
                     }
                     if km.iter().any(|&m| m > 0.0) {
-                        let sn = g.input(n, self.cfg.state_len(), &ks);
+                        // Each example's state-token input: the first of its draws' copies.
+                        let first_draws: Vec<usize> = (0..n).map(|j| j * draws).collect();
+                        let sn = g.gather_rows(s, &first_draws);
                         let pred = head.forward(&mut g, tok, sn);
                         let yt = g.input(n, KEYPOSE_DIM, &ky);
                         let ym = g.input(n, KEYPOSE_DIM, &km);

@@ -57,7 +57,8 @@ pub struct Sample {
     /// The next keypose of each arm (left xyz, right xyz): where the arm's gripper command
     /// next changes (the pose it grasps or releases at), as the offset from s_t in the camera
     /// frame, in units of [`KEYPOSE_SCALE_M`]; the episode's last commanded pose once no change
-    /// is ahead. Empty for web samples. See [`next_keyposes`].
+    /// is ahead. Empty for web samples and unless asked for ([`SampleReader::with_keyposes`]).
+    /// See [`next_keyposes`].
     pub keypose: Vec<f32>,
     /// Same shape as `keypose`: 1 where the arm has a gripper and a pose in this embodiment.
     pub keypose_mask: Vec<f32>,
@@ -153,6 +154,8 @@ pub struct SampleReader {
     /// Past states as motions after `s_t` ([`SampleReader::with_state_history`]).
     state_history: usize,
     state_stride: usize,
+    /// Whether samples carry their next keyposes ([`SampleReader::with_keyposes`]).
+    keyposes: bool,
     files: HashMap<usize, EpisodeFile>,
     lowdim: HashMap<(usize, usize), Arc<LowDim>>,
 }
@@ -181,6 +184,7 @@ impl SampleReader {
             horizon,
             state_history: 0,
             state_stride: 1,
+            keyposes: false,
             files: HashMap::new(),
             lowdim: HashMap::new(),
         })
@@ -193,6 +197,13 @@ impl SampleReader {
     pub fn with_state_history(mut self, n: usize, stride: usize) -> Self {
         self.state_history = n;
         self.state_stride = stride.max(1);
+        self
+    }
+
+    /// Samples that carry each arm's next keypose ([`Sample::keypose`], [`next_keyposes`]);
+    /// off, `keypose` and `keypose_mask` stay empty and nothing is computed for them.
+    pub fn with_keyposes(mut self, on: bool) -> Self {
+        self.keyposes = on;
         self
     }
 
@@ -265,8 +276,10 @@ impl SampleReader {
         let (mut actions, mut action_mask) = (Vec::new(), Vec::new());
         let (mut keypose, mut keypose_mask) = (Vec::new(), Vec::new());
         if source != Source::Web {
-            (keypose, keypose_mask) =
-                next_keyposes(&low.action, frames, t, raw_state, &meta.action_mask);
+            if self.keyposes {
+                (keypose, keypose_mask) =
+                    next_keyposes(&low.action, frames, t, raw_state, &meta.action_mask);
+            }
             let past: Vec<&[f32]> = (1..=self.state_history)
                 .map(|j| {
                     let f = t.saturating_sub(j * self.state_stride);

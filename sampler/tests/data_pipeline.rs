@@ -534,3 +534,48 @@ fn state_history_appends_the_motions_since_earlier_frames() {
     };
     assert_ne!(at(10, &mut with), at(0, &mut with));
 }
+
+#[test]
+fn keyposes_come_only_when_asked_for_and_are_the_episodes_own() {
+    use joyra_sampler::loader::{next_keyposes, SampleReader};
+    use joyra_sampler::mixture::SampleRef;
+    let dir = tempfile::tempdir().expect("tempdir");
+    write_dataset(dir.path());
+    let idx = Arc::new(DatasetIndex::build(dir.path(), false).expect("index"));
+    let stats = Arc::new(compute_stats_per_step(&idx, 8).expect("stats"));
+    let sampler = sampler_for(&idx, 2);
+    let real = sampler
+        .sources()
+        .iter()
+        .position(|s| s.name == "real")
+        .expect("real source") as u16;
+    let mut plain = SampleReader::new(idx.clone(), stats.clone(), &sampler, 4).expect("reader");
+    let mut with = SampleReader::new(idx.clone(), stats.clone(), &sampler, 4)
+        .expect("reader")
+        .with_keyposes(true);
+    let raw = common::episode("real-1", Source::Real, Embodiment::G1Gripper, 15, 2, 4, 4);
+    let actions: Vec<f32> = raw.frames.iter().flat_map(|f| f.action.clone()).collect();
+    let n = raw.frames.len();
+    for t in [0usize, 3, 14] {
+        let r = SampleRef {
+            source: real,
+            index: t as u64,
+            epoch: 0,
+        };
+        let (a, b) = (
+            plain.read(0, r).expect("plain"),
+            with.read(0, r).expect("with"),
+        );
+        assert!(a.keypose.is_empty() && a.keypose_mask.is_empty());
+        let want = next_keyposes(
+            &actions,
+            n,
+            t,
+            &raw.frames[t].state,
+            &Embodiment::G1Gripper.mask(),
+        );
+        assert_eq!((b.keypose, b.keypose_mask), want, "frame {t}");
+        assert_eq!(want.1, vec![1.0; 6], "both G1 arms are labelled");
+        assert_eq!(b.actions, a.actions, "the chunk is unchanged");
+    }
+}

@@ -506,7 +506,6 @@ pub struct DatasetExamples {
     n_cameras: usize,
     subtask_text: bool,
     state_len: usize,
-    keypose: bool,
 }
 
 impl DatasetExamples {
@@ -523,7 +522,9 @@ impl DatasetExamples {
             sampler,
             cfg.horizon,
         )?
-        .with_state_history(cfg.state_history, cfg.state_history_stride);
+        .with_state_history(cfg.state_history, cfg.state_history_stride)
+        // The auxiliary keypose head's label, only for a model that has the head.
+        .with_keyposes(cfg.keypose_weight > 0.0);
         Ok(DatasetExamples {
             reader: Mutex::new(reader),
             tokenizers: prepared.tokenizers.clone(),
@@ -536,7 +537,6 @@ impl DatasetExamples {
             n_cameras: cfg.n_cameras,
             subtask_text: cfg.subtask_text,
             state_len: cfg.state_len(),
-            keypose: cfg.keypose_weight > 0.0,
         })
     }
 }
@@ -608,11 +608,9 @@ impl ExampleSource for DatasetExamples {
                     sample.episode_id, sample.frame
                 ))
             })?;
-        // The auxiliary keypose head's label (only a model with `keypose_weight > 0` reads it).
-        if self.keypose {
-            example.keypose = sample.keypose;
-            example.keypose_mask = sample.keypose_mask;
-        }
+        // The auxiliary keypose head's label (empty unless the reader was asked for it).
+        example.keypose = sample.keypose;
+        example.keypose_mask = sample.keypose_mask;
         Ok(example)
     }
 }

@@ -11,11 +11,16 @@
 //! `[--every 8] [--rows 8] [--episodes 3] [--noise-scale 1] [--trace]`; `--trace` prints every
 //! window's right-hand motion (xyz, cm), the expert's against the policy's; `--blind` shows
 //! the policy mid-grey images (a policy that ignores its cameras scores the same).
+//! A policy trained with the keypose head (`ModelConfig::keypose_weight`) also gets its head's
+//! error against the demonstration's next keypose (`sampler::loader::next_keyposes`), RMS per
+//! coordinate in cm, at each episode's first frame (where only the cameras can tell where the
+//! object is) and over every compared frame.
 
 use joyra_checkpoint::signing::load_verifying_key;
 use joyra_deploy::runtime::policy::{Policy, PolicyObservation};
 use joyra_model::action_space::ACTION_DIM;
 use joyra_model::tokens::ImageInput;
+use joyra_sampler::loader::{next_keyposes, KEYPOSE_SCALE_M};
 use joyra_sampler::mcap_io::EpisodeFile;
 use std::path::PathBuf;
 
@@ -64,6 +69,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     // Per window: the policy's displacement of the right hand over the compared steps over
     // the expert's (1: as far; < 1: a chunk that moves too little).
     let mut reach: Vec<f32> = Vec::new();
+    // The keypose head's squared errors (cm²) per labelled coordinate, per arm (left,
+    // right): at first frames, and at every compared frame.
+    let (mut kp_first, mut kp_all) = ([Vec::new(), Vec::new()], [Vec::new(), Vec::new()]);
     for ep in file.read_all()?.into_iter().take(episodes) {
         let (mut xyz, mut grip) = (Vec::new(), Vec::new());
         // Every frame's state, for a policy that sees past states (`history`).
@@ -103,6 +111,29 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 instruction: &ep.meta.instruction,
             };
             let out = policy.act(&obs, ep.meta.embodiment, t as u64)?;
+            if let Some(pred) = out.keypose {
+                let actions: Vec<f32> = ep.frames.iter().flat_map(|f| f.action.clone()).collect();
+                let (label, mask) = next_keyposes(
+                    &actions,
+                    ep.frames.len(),
+                    t,
+                    &frame.state,
+                    &ep.meta.action_mask,
+                );
+                for arm in 0..2 {
+                    for j in 0..3 {
+                        if mask[3 * arm + j] > 0.0 {
+                            let at = [0, 6][arm] + j;
+                            let want = frame.state[at] + KEYPOSE_SCALE_M * label[3 * arm + j];
+                            let e2 = (100.0 * (pred[arm][j] - want)).powi(2);
+                            kp_all[arm].push(e2);
+                            if t == 0 {
+                                kp_first[arm].push(e2);
+                            }
+                        }
+                    }
+                }
+            }
             // How far the chunk's last compared action moves the hand from the frame's state,
             // against how far the recorded one does (windows where the expert moves ≥ 2 cm).
             let last = rows.min(out.actions.len()).saturating_sub(1);
@@ -170,6 +201,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "right xyz error cm median by chunk step: {}",
         steps.join(" | ")
     );
+    if kp_all.iter().any(|v| !v.is_empty()) {
+        let rms = |v: &[f32]| (v.iter().sum::<f32>() / v.len().max(1) as f32).sqrt();
+        for (arm, name) in ["left", "right"].iter().enumerate() {
+            println!(
+                "keypose head, {name} arm, RMS per coordinate, cm: first frames {:.2} (n {}) | every compared frame {:.2} (n {})",
+                rms(&kp_first[arm]),
+                kp_first[arm].len(),
+                rms(&kp_all[arm]),
+                kp_all[arm].len()
+            );
+        }
+    }
     let n = reach.len();
     println!(
         "right hand displacement by step {}, policy / expert (windows moving >= 2 cm, n {n}): median {:.2} p10 {:.2} p90 {:.2}",

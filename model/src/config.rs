@@ -140,6 +140,12 @@ pub struct ModelConfig {
     /// Hidden width of the keypose head. Absent in older configs: 64.
     #[serde(default = "sixty_four")]
     pub keypose_hidden: usize,
+    /// What the keypose head reads (`KeyposeSource`): the keypoint token (the default, and
+    /// what older configs mean) or the expert's own output at its state token, which has
+    /// attended to the instruction and the cameras, so the target trains the pathway the flow
+    /// uses and the head knows which task's object to look for.
+    #[serde(default)]
+    pub keypose_source: KeyposeSource,
     /// Actions of each chunk a deployed policy executes before it plans again (LeRobot's
     /// `n_action_steps`): what `joyra eval` and `joyra robot` use when not told otherwise.
     /// Training ignores it, so it can be set on a trained checkpoint at export
@@ -160,6 +166,17 @@ fn four() -> usize {
 
 fn sixteen() -> usize {
     16
+}
+
+/// Where the auxiliary keypose head (`crate::keypose`) reads its features from.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum KeyposeSource {
+    /// The keypoint token the expert's state token gets (patch and pixel keypoints summed).
+    #[default]
+    Keypoints,
+    /// The expert's last block's output at the state token (one row per flow draw).
+    Expert,
 }
 
 fn sixty_four() -> usize {
@@ -225,6 +242,7 @@ impl ModelConfig {
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
+            keypose_source: KeyposeSource::Keypoints,
             n_action_steps: None,
             inference_noise_scale: None,
         }
@@ -268,6 +286,7 @@ impl ModelConfig {
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
+            keypose_source: KeyposeSource::Keypoints,
             n_action_steps: None,
             inference_noise_scale: None,
         }
@@ -311,6 +330,7 @@ impl ModelConfig {
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
+            keypose_source: KeyposeSource::Keypoints,
             n_action_steps: None,
             inference_noise_scale: None,
         }
@@ -411,10 +431,15 @@ impl ModelConfig {
                 format!("{} must be finite and >= 0", self.keypose_weight),
             );
         }
-        if self.keypose_weight > 0.0 && self.keypoints == 0 && self.pixel_keypoints == 0 {
+        if self.keypose_weight > 0.0
+            && self.keypose_source == KeyposeSource::Keypoints
+            && self.keypoints == 0
+            && self.pixel_keypoints == 0
+        {
             return bad(
                 "keypose_weight",
-                "the keypose head reads the keypoint token: set keypoints or pixel_keypoints"
+                "the keypose head reads the keypoint token: set keypoints or pixel_keypoints, \
+                 or keypose_source = \"expert\""
                     .into(),
             );
         }

@@ -195,6 +195,24 @@ impl Expert {
         noisy: NodeId,
         tau: &[f32],
     ) -> NodeId {
+        self.forward_with_state(g, ze, rows, state, extra, noisy, tau)
+            .0
+    }
+
+    /// [`Expert::forward_projected`], also returning the last block's output at each
+    /// example's state token (`B × d_e`): what the keypose head reads when
+    /// `ModelConfig::keypose_source` is `expert`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_with_state(
+        &self,
+        g: &mut Graph<'_>,
+        ze: NodeId,
+        rows: &[ExpertRows],
+        state: NodeId,
+        extra: Option<NodeId>,
+        noisy: NodeId,
+        tau: &[f32],
+    ) -> (NodeId, NodeId) {
         let b = rows.len();
         let h = self.horizon;
         let f = self.n_future;
@@ -253,6 +271,8 @@ impl Expert {
         let act_rows: Vec<usize> = (0..b).flat_map(|e| (e * l + 1 + f)..(e + 1) * l).collect();
         let out = g.gather_rows(hcur, &act_rows);
         let out = self.final_norm.forward(g, out);
-        self.head.forward(g, out)
+        let state_rows: Vec<usize> = (0..b).map(|e| e * l).collect();
+        let state_out = g.gather_rows(hcur, &state_rows);
+        (self.head.forward(g, out), state_out)
     }
 }

@@ -11,19 +11,27 @@
 //! pose. It is built from the tape's matmul and GELU, so its gradient is those ops' (checked
 //! against finite differences through the whole model).
 //!
-//! It must not feed the flow: the policy acts exactly as without it, only its keypoints were
-//! trained with the extra target. Inference never runs it.
+//! With `ModelConfig::keypose_source = expert` the head reads, in place of the keypoint token,
+//! the expert's last block's output at the state token, once per flow draw: a row that has
+//! attended to the instruction and every camera patch. The keypoint token does not know the
+//! task, so a head on it cannot tell which object to look for (recipe 13 measured it no better
+//! than one fit on the state alone without the task); the expert's row does, and the target
+//! then trains the very attention the flow acts through.
+//!
+//! It must not feed the flow: the policy acts exactly as without it, only its keypoints (or
+//! the expert) were trained with the extra target. Inference never runs it.
 
 use crate::batch::KEYPOSE_DIM;
-use crate::config::ModelConfig;
+use crate::config::{KeyposeSource, ModelConfig};
 use crate::layers::{Builder, Graph, Linear};
 use crate::tape::NodeId;
 
 /// The keypose head's parameters. See the module doc.
 #[derive(Debug, Clone)]
 pub struct KeyposeHead {
-    /// Keypoint token → hidden, `d_e → keypose_hidden`, with the bias b₁.
-    pub from_keypoints: Linear,
+    /// The features it reads (the keypoint token, or the expert's state row) → hidden,
+    /// `d_e → keypose_hidden`, with the bias b₁.
+    pub from_features: Linear,
     /// State → hidden, `state_len → keypose_hidden`.
     pub from_state: Linear,
     /// Hidden → the keypose, `keypose_hidden → KEYPOSE_DIM`.
@@ -31,30 +39,28 @@ pub struct KeyposeHead {
 }
 
 impl KeyposeHead {
-    /// Register `expert.keypose.{from_keypoints, from_state, out}`; `None` when the config's
-    /// `keypose_weight` is 0.
+    /// Register `expert.keypose.{from_keypoints | from_expert, from_state, out}` (the first
+    /// named after `keypose_source`); `None` when the config's `keypose_weight` is 0.
     pub fn new(bld: &mut Builder<'_>, cfg: &ModelConfig) -> Option<Self> {
         if cfg.keypose_weight <= 0.0 {
             return None;
         }
         let h = cfg.keypose_hidden;
+        let features = match cfg.keypose_source {
+            KeyposeSource::Keypoints => "expert.keypose.from_keypoints",
+            KeyposeSource::Expert => "expert.keypose.from_expert",
+        };
         Some(KeyposeHead {
-            from_keypoints: Linear::new(
-                bld,
-                "expert.keypose.from_keypoints",
-                cfg.expert_d_model,
-                h,
-                true,
-            ),
+            from_features: Linear::new(bld, features, cfg.expert_d_model, h, true),
             from_state: Linear::new(bld, "expert.keypose.from_state", cfg.state_len(), h, false),
             out: Linear::new(bld, "expert.keypose.out", h, KEYPOSE_DIM, true),
         })
     }
 
-    /// The predicted keyposes, `n × KEYPOSE_DIM`, from the keypoint tokens `kp` (`n × d_e`)
-    /// and the states `s` (`n × state_len`).
-    pub fn forward(&self, g: &mut Graph<'_>, kp: NodeId, s: NodeId) -> NodeId {
-        let a = self.from_keypoints.forward(g, kp);
+    /// The predicted keyposes, `n × KEYPOSE_DIM`, from the features `x` (`n × d_e`: keypoint
+    /// tokens or the expert's state rows) and the states `s` (`n × state_len`).
+    pub fn forward(&self, g: &mut Graph<'_>, x: NodeId, s: NodeId) -> NodeId {
+        let a = self.from_features.forward(g, x);
         let b = self.from_state.forward(g, s);
         let h = g.add(a, b);
         let h = g.gelu(h);

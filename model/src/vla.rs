@@ -21,7 +21,7 @@ use crate::action_space::ACTION_DIM;
 use crate::backbone::{patchify, Backbone, BackboneInput, KvCache, SeqLayout};
 use crate::backend::{Backend, CpuBackend, View, ViewMut};
 use crate::batch::{Example, KEYPOSE_DIM};
-use crate::config::ModelConfig;
+use crate::config::{KeyposeSource, ModelConfig};
 use crate::error::ModelError;
 use crate::expert::{Expert, ExpertRows};
 use crate::flow;
@@ -40,6 +40,12 @@ pub struct Inference {
     pub subtask_tokens: Vec<u32>,
     /// The action chunk, `horizon × ACTION_DIM`, row-major, normalised units.
     pub actions: Vec<f32>,
+    /// What the keypose head (`ModelConfig::keypose_weight`) reads from this observation:
+    /// each arm's next keypose (left xyz, right xyz) as the offset from the state in units
+    /// of 10 cm, as `Example::keypose`. Read at the flow's last step (for a head on the
+    /// expert's state row, on the chunk as it is then); `None` for a model without the head.
+    /// A diagnostic: the actions never depend on it.
+    pub keypose: Option<Vec<f32>>,
 }
 
 /// The policy. See the module doc.
@@ -482,8 +488,9 @@ impl Vla {
                     (Some(a), Some(b)) => Some(g.add(a, b)),
                     (a, b) => a.or(b),
                 };
-                // The auxiliary keypose head reads the same keypoint token, once per example.
-                if let (Some(head), Some(tok)) = (self.expert.keypose.as_ref(), tok) {
+                // The auxiliary keypose head's labels, one row per example (zeros and a zero
+                // mask where an example has none); `None` when no example is labelled.
+                let labels = self.expert.keypose.as_ref().and_then(|_| {
                     let n = flow_ex.len();
                     let (mut ky, mut km) =
                         (vec![0.0f32; n * KEYPOSE_DIM], vec![0.0f32; n * KEYPOSE_DIM]);
@@ -495,24 +502,55 @@ impl Vla {
                                 .copy_from_slice(&e.keypose_mask);
                         }
                     }
-                    if km.iter().any(|&m| m > 0.0) {
-                        // Each example's state-token input: the first of its draws' copies.
-                        let first_draws: Vec<usize> = (0..n).map(|j| j * draws).collect();
-                        let sn = g.gather_rows(s, &first_draws);
-                        let pred = head.forward(&mut g, tok, sn);
-                        let yt = g.input(n, KEYPOSE_DIM, &ky);
-                        let ym = g.input(n, KEYPOSE_DIM, &km);
-                        let kl = g.masked_mse(pred, yt, ym);
-                        let kv = term_value(&g, kl, "keypose")?;
-                        report.keypose = Some(kv);
-                        terms.push((kl, self.cfg.keypose_weight));
-                    }
+                    km.iter().any(|&m| m > 0.0).then_some((ky, km))
+                });
+                // On the keypoint token: once per example, its first draw's state.
+                if let (Some(head), Some(tok), Some((ky, km)), KeyposeSource::Keypoints) = (
+                    self.expert.keypose.as_ref(),
+                    tok,
+                    labels.as_ref(),
+                    self.cfg.keypose_source,
+                ) {
+                    let n = flow_ex.len();
+                    let first_draws: Vec<usize> = (0..n).map(|j| j * draws).collect();
+                    let sn = g.gather_rows(s, &first_draws);
+                    let pred = head.forward(&mut g, tok, sn);
+                    let yt = g.input(n, KEYPOSE_DIM, ky);
+                    let ym = g.input(n, KEYPOSE_DIM, km);
+                    let kl = g.masked_mse(pred, yt, ym);
+                    report.keypose = Some(term_value(&g, kl, "keypose")?);
+                    terms.push((kl, self.cfg.keypose_weight));
                 }
                 let extra = tok.map(|tok| {
                     let per_draw: Vec<usize> = (0..nb).map(|j| j / draws).collect();
                     g.gather_rows(tok, &per_draw)
                 });
-                let v = self.expert.forward(&mut g, z, &erows, s, extra, x, &taus);
+                let ze = self.expert.project_context(&mut g, z);
+                let (v, state_out) = self
+                    .expert
+                    .forward_with_state(&mut g, ze, &erows, s, extra, x, &taus);
+                // On the expert's state row: every draw, each with its example's label.
+                if let (Some(head), Some((ky, km)), KeyposeSource::Expert) = (
+                    self.expert.keypose.as_ref(),
+                    labels.as_ref(),
+                    self.cfg.keypose_source,
+                ) {
+                    let per_draw: Vec<usize> = (0..nb).map(|j| j / draws).collect();
+                    let (mut yd, mut md) = (
+                        Vec::with_capacity(nb * KEYPOSE_DIM),
+                        Vec::with_capacity(nb * KEYPOSE_DIM),
+                    );
+                    for &j in &per_draw {
+                        yd.extend_from_slice(&ky[j * KEYPOSE_DIM..(j + 1) * KEYPOSE_DIM]);
+                        md.extend_from_slice(&km[j * KEYPOSE_DIM..(j + 1) * KEYPOSE_DIM]);
+                    }
+                    let pred = head.forward(&mut g, state_out, s);
+                    let yt = g.input(nb, KEYPOSE_DIM, &yd);
+                    let ym = g.input(nb, KEYPOSE_DIM, &md);
+                    let kl = g.masked_mse(pred, yt, ym);
+                    report.keypose = Some(term_value(&g, kl, "keypose")?);
+                    terms.push((kl, self.cfg.keypose_weight));
+                }
                 let t = g.input(nb * h, ACTION_DIM, &target);
                 let m = g.input(nb * h, ACTION_DIM, &mask);
                 let fl = g.masked_mse(v, t, m);
@@ -718,6 +756,7 @@ impl Vla {
         };
         let dtau = 1.0 / steps as f32;
         let mut v = vec![0.0; chunk];
+        let mut keypose = None;
         // The context's projection does not depend on τ: once per chunk.
         let de = self.cfg.expert_d_model;
         self.tape.reset();
@@ -767,7 +806,7 @@ impl Vla {
             let s = g.input(1, self.cfg.state_len(), expert_state);
             let x = g.input(self.cfg.horizon, ACTION_DIM, &a);
             let extra = kp_host.as_ref().map(|t| g.input(1, de, t));
-            let vn = self.expert.forward_projected(
+            let (vn, state_out) = self.expert.forward_with_state(
                 &mut g,
                 zn,
                 &[ExpertRows {
@@ -780,6 +819,19 @@ impl Vla {
                 &[tau],
             );
             v.copy_from_slice(g.tape.value(g.store.flat(), vn));
+            // The keypose head's reading, once, at the last step.
+            if k + 1 == steps {
+                if let Some(head) = self.expert.keypose.as_ref() {
+                    let features = match self.cfg.keypose_source {
+                        KeyposeSource::Expert => Some(state_out),
+                        KeyposeSource::Keypoints => extra,
+                    };
+                    if let Some(f) = features {
+                        let y = head.forward(&mut g, f, s);
+                        keypose = Some(g.tape.value(g.store.flat(), y).to_vec());
+                    }
+                }
+            }
             if let Some(m) = &mask {
                 // Masked elements follow the path of data 0 exactly: v = ω there.
                 for ((vi, &mi), &w) in v.iter_mut().zip(m.iter()).zip(&noise0) {
@@ -811,6 +863,7 @@ impl Vla {
         Ok(Inference {
             subtask_tokens: generated,
             actions: a,
+            keypose,
         })
     }
 

@@ -4,7 +4,7 @@
 mod common;
 
 use joyra_model::action_space::{Embodiment, ACTION_DIM};
-use joyra_model::config::ModelConfig;
+use joyra_model::config::{KeyposeSource, ModelConfig};
 use joyra_model::error::ModelError;
 use joyra_model::loss::StageLoss;
 use joyra_model::optim::{AdamW, AdamWConfig, LrSchedule};
@@ -689,8 +689,46 @@ fn pixel_keypoints_learn_where_the_images_show_something() {
 fn the_keypose_head_adds_its_weighted_loss_and_leaves_the_flow_alone() {
     let mut plain = ModelConfig::tiny();
     plain.keypoints = 2;
+    the_keypose_head_leaves_the_flow_alone(plain.clone(), KeyposeSource::Keypoints);
+    // On the expert's state row, with two draws per example and no keypoints at all.
+    plain.keypoints = 0;
+    plain.flow_samples = 2;
+    the_keypose_head_leaves_the_flow_alone(plain, KeyposeSource::Expert);
+}
+
+#[test]
+fn inference_reads_the_keypose_head_without_changing_the_actions() {
+    for (source, keypoints) in [(KeyposeSource::Keypoints, 2), (KeyposeSource::Expert, 0)] {
+        let mut plain = ModelConfig::tiny();
+        plain.keypoints = keypoints;
+        let mut with = plain.clone();
+        with.keypose_weight = 0.5;
+        with.keypose_source = source;
+        let mut a = Vla::new(plain.clone(), 41).expect("valid");
+        let mut b = Vla::new(with, 41).expect("valid");
+        let e = common::example(&plain, 9, 1);
+        let ia = a.infer(&e, 6, common::EOS, 3).expect("valid");
+        let ib = b.infer(&e, 6, common::EOS, 3).expect("valid");
+        assert_eq!(ia.keypose, None, "{source:?}");
+        assert_eq!(
+            ia.actions, ib.actions,
+            "{source:?}: the head changed the actions"
+        );
+        let k = ib.keypose.expect("the head's reading");
+        assert_eq!(k.len(), 6);
+        assert!(k.iter().all(|x| x.is_finite()), "{k:?}");
+        // The reading is the observation's: another state moves it.
+        let mut moved = e.clone();
+        moved.state.iter_mut().for_each(|x| *x += 0.5);
+        let km = b.infer(&moved, 6, common::EOS, 3).expect("valid").keypose;
+        assert_ne!(km.as_deref(), Some(k.as_slice()), "{source:?}");
+    }
+}
+
+fn the_keypose_head_leaves_the_flow_alone(plain: ModelConfig, source: KeyposeSource) {
     let mut with = plain.clone();
     with.keypose_weight = 0.5;
+    with.keypose_source = source;
     let mut a = Vla::new(plain.clone(), 31).expect("valid");
     let mut b = Vla::new(with.clone(), 31).expect("valid");
     assert!(b.param_count() > a.param_count());
@@ -741,7 +779,7 @@ fn the_keypose_head_adds_its_weighted_loss_and_leaves_the_flow_alone() {
         .expect("valid")
         .keypose
         .expect("term");
-    assert!(after < 0.5 * k, "keypose loss {k} -> {after}");
+    assert!(after < 0.5 * k, "{source:?}: keypose loss {k} -> {after}");
 }
 
 #[test]
@@ -755,6 +793,10 @@ fn keypose_configs_and_labels_are_checked() {
             ..
         })
     ));
+    // On the expert's state row it needs no keypoints.
+    let mut on_expert = cfg.clone();
+    on_expert.keypose_source = KeyposeSource::Expert;
+    assert!(Vla::new(on_expert, 1).is_ok());
     cfg.keypoints = 2;
     cfg.keypose_weight = f32::NAN;
     assert!(matches!(

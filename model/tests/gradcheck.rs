@@ -11,7 +11,7 @@
 
 mod common;
 
-use joyra_model::config::ModelConfig;
+use joyra_model::config::{KeyposeSource, ModelConfig};
 use joyra_model::loss::StageLoss;
 use joyra_model::params::{Init, ParamStore};
 use joyra_model::tape::{NodeId, Segment, Tape};
@@ -343,6 +343,19 @@ fn keypose_head_matches_finite_differences() {
     whole_model_matches_finite_differences(cfg.clone(), StageLoss::Stage3);
     cfg.pixel_keypoints = 2;
     cfg.pixel_keypoint_width = 4;
+    whole_model_matches_finite_differences(cfg, StageLoss::Stage2 { alpha: 0.7 });
+}
+
+#[test]
+fn keypose_head_on_the_expert_matches_finite_differences() {
+    // No keypoints at all: the head reads the expert's state row, every flow draw.
+    let mut cfg = ModelConfig::tiny();
+    cfg.keypose_weight = 0.7;
+    cfg.keypose_hidden = 8;
+    cfg.keypose_source = KeyposeSource::Expert;
+    cfg.flow_samples = 2;
+    whole_model_matches_finite_differences(cfg.clone(), StageLoss::Stage3);
+    cfg.keypoints = 2;
     whole_model_matches_finite_differences(cfg, StageLoss::Stage2 { alpha: 0.7 });
 }
 

@@ -18,6 +18,7 @@ use joyra_model::config::ModelConfig;
 use joyra_model::normalize::{NormStats, Quantity};
 use joyra_model::tokens::{ExampleInput, ExampleLimits, ImageInput, Tokenizers};
 use joyra_model::vla::Vla;
+use joyra_sampler::loader::KEYPOSE_SCALE_M;
 use serde::{Deserialize, Serialize};
 
 /// Errors of loading or running a policy; each names what and where.
@@ -153,6 +154,10 @@ pub struct PolicyOutput {
     pub subtask: String,
     /// The action chunk, `horizon` unified actions in physical units (unrealised dims 0).
     pub actions: Vec<[f32; ACTION_DIM]>,
+    /// Where the policy's keypose head says each arm grasps or releases next (left, right;
+    /// xyz in metres, the unified vector's frame), for a policy trained with the head; a
+    /// diagnostic (`Inference::keypose`), the actions do not depend on it.
+    pub keypose: Option<[[f32; 3]; 2]>,
 }
 
 /// A loaded, verified policy.
@@ -385,7 +390,18 @@ impl Policy {
                 a
             })
             .collect();
-        Ok(PolicyOutput { subtask, actions })
+        // The head's offsets (units of KEYPOSE_SCALE_M) from each arm's hand.
+        let keypose = inf.keypose.as_deref().and_then(|k| {
+            let arm = |i: usize, at: usize| -> [f32; 3] {
+                std::array::from_fn(|j| obs.state[at + j] + KEYPOSE_SCALE_M * k[3 * i + j])
+            };
+            (k.len() == 6).then(|| [arm(0, 0), arm(1, 6)])
+        });
+        Ok(PolicyOutput {
+            subtask,
+            actions,
+            keypose,
+        })
     }
 }
 

@@ -1082,6 +1082,8 @@ weights = { sim = 0.5, real = 0.5 }
             "recipe/small_3_keypose_800.toml",
             "recipe/small_3_keypose_expert_800.toml",
             "recipe/small_3_keypose_expert_w2_800.toml",
+            "recipe/small_3_keypose_blind_800.toml",
+            "recipe/small_3_keypose_blind_pixels_800.toml",
         ] {
             let j = Job::load(&dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert!(!j.stages.is_empty(), "{name}");

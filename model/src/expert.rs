@@ -163,47 +163,14 @@ impl Expert {
         self.z_proj.forward(g, z)
     }
 
-    /// The velocity `v = f_θ(z, a^τ, τ)` for B examples: `z` is `Nz × d_model` (context rows of
-    /// all examples), `state` `B × cfg.state_len()`, `noisy` `(B·H) × 32`, `tau` one per
-    /// example, `extra` (`B × d_e`, the keypoint token) added to the state token. Returns the
-    /// velocity node, `(B·H) × 32`, rows in (example, step) order.
+    /// The velocity `v = f_θ(z, a^τ, τ)` for B examples: `ze` is `Nz × d_e`, the context rows
+    /// of all examples through [`Expert::project_context`], `state` `B × cfg.state_len()`,
+    /// `noisy` `(B·H) × 32`, `tau` one per example, `extra` (`B × d_e`, the keypoint token)
+    /// added to the state token. Returns the velocity node, `(B·H) × 32`, rows in (example,
+    /// step) order, and the last block's output at each example's state token (`B × d_e`):
+    /// what the keypose head reads when `ModelConfig::keypose_source` is `expert`.
     #[allow(clippy::too_many_arguments)]
     pub fn forward(
-        &self,
-        g: &mut Graph<'_>,
-        z: NodeId,
-        rows: &[ExpertRows],
-        state: NodeId,
-        extra: Option<NodeId>,
-        noisy: NodeId,
-        tau: &[f32],
-    ) -> NodeId {
-        let ze = self.project_context(g, z);
-        self.forward_projected(g, ze, rows, state, extra, noisy, tau)
-    }
-
-    /// [`Expert::forward`] on a context already through [`Expert::project_context`]
-    /// (`Nz × d_e`).
-    #[allow(clippy::too_many_arguments)]
-    pub fn forward_projected(
-        &self,
-        g: &mut Graph<'_>,
-        ze: NodeId,
-        rows: &[ExpertRows],
-        state: NodeId,
-        extra: Option<NodeId>,
-        noisy: NodeId,
-        tau: &[f32],
-    ) -> NodeId {
-        self.forward_with_state(g, ze, rows, state, extra, noisy, tau)
-            .0
-    }
-
-    /// [`Expert::forward_projected`], also returning the last block's output at each
-    /// example's state token (`B × d_e`): what the keypose head reads when
-    /// `ModelConfig::keypose_source` is `expert`.
-    #[allow(clippy::too_many_arguments)]
-    pub fn forward_with_state(
         &self,
         g: &mut Graph<'_>,
         ze: NodeId,

@@ -526,9 +526,7 @@ impl Vla {
                     g.gather_rows(tok, &per_draw)
                 });
                 let ze = self.expert.project_context(&mut g, z);
-                let (v, state_out) = self
-                    .expert
-                    .forward_with_state(&mut g, ze, &erows, s, extra, x, &taus);
+                let (v, state_out) = self.expert.forward(&mut g, ze, &erows, s, extra, x, &taus);
                 // On the expert's state row: every draw, each with its example's label.
                 if let (Some(head), Some((ky, km)), KeyposeSource::Expert) = (
                     self.expert.keypose.as_ref(),
@@ -806,7 +804,7 @@ impl Vla {
             let s = g.input(1, self.cfg.state_len(), expert_state);
             let x = g.input(self.cfg.horizon, ACTION_DIM, &a);
             let extra = kp_host.as_ref().map(|t| g.input(1, de, t));
-            let (vn, state_out) = self.expert.forward_with_state(
+            let (vn, state_out) = self.expert.forward(
                 &mut g,
                 zn,
                 &[ExpertRows {

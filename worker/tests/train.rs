@@ -398,12 +398,14 @@ fn a_stop_flag_cancels_an_overlapped_step_waiting_for_a_silent_peer() {
     let setup = Duration::from_secs(30);
     // Rank 1 joins the group and then never takes part.
     let (release_tx, release_rx) = mpsc::channel::<()>();
+    let (joined_tx, joined_rx) = mpsc::channel::<()>();
     let g1 = group.clone();
     let silent = std::thread::Builder::new()
         .name("silent-rank-1".into())
         .spawn(move || {
             let link = IceLink::connect(&g1, 1, 2, n, setup).expect("rank 1 connects");
             let _coll = RecursiveHalving::new(link, 1, 2).expect("pow2");
+            let _ = joined_tx.send(());
             let _ = release_rx.recv_timeout(Duration::from_secs(120));
         })
         .expect("spawn rank 1");
@@ -412,6 +414,12 @@ fn a_stop_flag_cancels_an_overlapped_step_waiting_for_a_silent_peer() {
         Ok(Box::new(RecursiveHalving::new(link, 0, 2)?) as Box<dyn Collective>)
     })
     .expect("rank 0 connects");
+    // Both ranks have met before the step starts: otherwise a step cancelled while rank 0 is
+    // still in the rendezvous drops rank 0 before a loaded machine's rank 1 has seen it, and
+    // rank 1's connect times out (what the wait below is about is the all-reduce, not that).
+    joined_rx
+        .recv_timeout(Duration::from_secs(60))
+        .expect("rank 1 joined the group");
     let stop = Arc::new(AtomicBool::new(false));
     let examples = SyntheticExamples { cfg };
     let mut step = OverlapStep::new(n, 4096);

@@ -10,8 +10,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use joyra_wire::{
-    CheckpointPlan, LossKind, LrSchedule, MixtureEntry, ModelPlan, SourcePlan, StagePlan,
-    ZenohSettings,
+    CheckpointPlan, EarlyFrames, LossKind, LrSchedule, MixtureEntry, ModelPlan, SourcePlan,
+    StagePlan, ZenohSettings,
 };
 use serde::{Deserialize, Serialize};
 
@@ -162,6 +162,11 @@ pub struct StageSpec {
     /// α, the weight of the NLL term in stage 2's α·NLL + flow matching.
     #[serde(default = "default_alpha")]
     pub alpha: f64,
+    /// Oversample each episode's first ticks: `{ ticks = 8, fraction = 0.5 }` reads half the
+    /// samples at one of their episode's first 8 frames (`joyra_wire::EarlyFrames`). Default:
+    /// none, every frame as likely as any other.
+    #[serde(default)]
+    pub early_frames: Option<EarlyFrames>,
 }
 
 fn default_micro_batches() -> u32 {
@@ -609,6 +614,17 @@ impl Job {
                     format!("{} must be in [0, 1)", s.ema_decay),
                 ));
             }
+            if let Some(e) = &s.early_frames {
+                if e.ticks == 0 {
+                    return Err(bad(key("early_frames.ticks"), "must be at least 1".into()));
+                }
+                if !(e.fraction.is_finite() && (0.0..=1.0).contains(&e.fraction)) {
+                    return Err(bad(
+                        key("early_frames.fraction"),
+                        format!("{} must be in [0, 1]", e.fraction),
+                    ));
+                }
+            }
             if s.mixture.weights.is_empty() {
                 return Err(bad(key("mixture.weights"), "no sources".into()));
             }
@@ -693,6 +709,7 @@ impl Job {
                 clip_grad_norm: s.clip_grad_norm,
                 ema_decay: s.ema_decay,
                 alpha: s.alpha,
+                early_frames: s.early_frames,
                 loss,
                 checkpoint: checkpoint.clone(),
             });
@@ -927,6 +944,48 @@ weights = { sim = 0.5, real = 0.5 }
     }
 
     #[test]
+    fn early_frames_are_planned_and_checked() {
+        assert_eq!(job(GOOD).expect("valid").stages[0].early_frames, None);
+        let on = GOOD.replacen(
+            "steps = 10\n",
+            "steps = 10\nearly_frames = { ticks = 8, fraction = 0.5 }\n",
+            1,
+        );
+        let e = job(&on).expect("valid").stages[0].early_frames;
+        assert_eq!(
+            e,
+            Some(EarlyFrames {
+                ticks: 8,
+                fraction: 0.5
+            })
+        );
+        for (v, k, why) in [
+            ("ticks = 0, fraction = 0.5", "ticks", "at least 1"),
+            ("ticks = 8, fraction = 1.5", "fraction", "[0, 1]"),
+            ("ticks = 8, fraction = nan", "fraction", "[0, 1]"),
+        ] {
+            let bad = GOOD.replacen(
+                "steps = 10\n",
+                &format!("steps = 10\nearly_frames = {{ {v} }}\n"),
+                1,
+            );
+            match job(&bad) {
+                Err(SpecError::Invalid { key, message, .. }) => {
+                    assert_eq!(key, format!("stages[0].early_frames.{k}"));
+                    assert!(message.contains(why), "{message}");
+                }
+                other => panic!("early_frames {v}: wrong result {other:?}"),
+            }
+        }
+        let misspelt = GOOD.replacen(
+            "steps = 10\n",
+            "steps = 10\nearly_frames = { tick = 8, fraction = 0.5 }\n",
+            1,
+        );
+        assert!(matches!(job(&misspelt), Err(SpecError::Parse { .. })));
+    }
+
+    #[test]
     fn unknown_source_in_mixture_is_refused() {
         let bad = GOOD.replace("weights = { sim = 1.0 }", "weights = { simm = 1.0 }");
         match job(&bad) {
@@ -1082,6 +1141,9 @@ weights = { sim = 0.5, real = 0.5 }
             "recipe/small_3_keypose_800.toml",
             "recipe/small_3_keypose_expert_800.toml",
             "recipe/small_3_keypose_expert_w2_800.toml",
+            "recipe/small_3_early_800.toml",
+            "recipe/small_3_early_only_800.toml",
+            "recipe/small_3_early_then_800.toml",
             "recipe/small_3_keypose_blind_800.toml",
             "recipe/small_3_keypose_blind_pixels_800.toml",
         ] {

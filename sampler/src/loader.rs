@@ -156,6 +156,9 @@ pub struct SampleReader {
     state_stride: usize,
     /// Whether samples carry their next keyposes ([`SampleReader::with_keyposes`]).
     keyposes: bool,
+    /// `(ticks, fraction)`: oversampling of episodes' first ticks
+    /// ([`SampleReader::with_early_frames`]).
+    early: Option<(usize, f64)>,
     files: HashMap<usize, EpisodeFile>,
     lowdim: HashMap<(usize, usize), Arc<LowDim>>,
 }
@@ -185,6 +188,7 @@ impl SampleReader {
             state_history: 0,
             state_stride: 1,
             keyposes: false,
+            early: None,
             files: HashMap::new(),
             lowdim: HashMap::new(),
         })
@@ -204,6 +208,16 @@ impl SampleReader {
     /// off, `keypose` and `keypose_mask` stay empty and nothing is computed for them.
     pub fn with_keyposes(mut self, on: bool) -> Self {
         self.keyposes = on;
+        self
+    }
+
+    /// Oversample the first `ticks` frames of every episode: the sample indices whose seeded
+    /// hash falls below `fraction` (a fixed set, the same in every epoch and at every world
+    /// size) are read at frame `t mod ticks` of their episode in place of their own frame `t`,
+    /// so about `fraction` of the batch comes from the window ([`early_frame`]). `ticks` 0 or
+    /// `fraction` 0 turns it off.
+    pub fn with_early_frames(mut self, ticks: usize, fraction: f64) -> Self {
+        self.early = (ticks > 0 && fraction > 0.0).then_some((ticks, fraction));
         self
     }
 
@@ -258,7 +272,10 @@ impl SampleReader {
             }
         };
         let frames = low.subtask.len();
-        let t = loc.frame;
+        let t = match self.early {
+            Some((ticks, fraction)) => early_frame(r, loc.frame, ticks, fraction),
+            None => loc.frame,
+        };
         if t >= frames {
             return Err(read(McapIoError::NotFound {
                 path: file.path().to_path_buf(),
@@ -348,6 +365,22 @@ const KEYPOSE_ARMS: [(std::ops::Range<usize>, usize); 2] = [(0..3, 12), (6..9, 1
 
 /// A gripper command that moves by more than this between two ticks is a grasp or a release.
 pub const GRIPPER_EVENT: f32 = 0.5;
+
+/// The frame sample `r` (at frame `t` of its episode) is read at under
+/// [`SampleReader::with_early_frames`]: `t mod ticks` when the seeded hash of `(source, index)`
+/// falls below `fraction`, else `t`. A pure function of the reference, so the batch stays a
+/// function of (seed, stage, step) and the choice does not depend on the world size.
+pub fn early_frame(r: SampleRef, t: usize, ticks: usize, fraction: f64) -> usize {
+    const SALT: u64 = 0x6561_726c_795f_6672; // "early_fr"
+    let h = crate::mixture::mix64(r.index ^ SALT ^ (u64::from(r.source) << 56));
+    // The top 53 bits as a uniform number in [0, 1).
+    let u = (h >> 11) as f64 / (1u64 << 53) as f64;
+    if ticks > 0 && u < fraction {
+        t % ticks
+    } else {
+        t
+    }
+}
 
 /// The next keypose of each arm after frame `t` of an episode whose commanded actions are
 /// `actions` (`frames × VECTOR_LEN`): the commanded xyz at the first frame after `t` where
@@ -519,6 +552,52 @@ impl Drop for Loader {
                 let _ = h.join();
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod early_frame_tests {
+    use super::*;
+
+    fn r(source: u16, index: u64) -> SampleRef {
+        SampleRef {
+            source,
+            index,
+            epoch: 0,
+        }
+    }
+
+    #[test]
+    fn the_chosen_share_of_samples_moves_into_the_window_and_the_rest_stay() {
+        let n = 20_000u64;
+        let mut moved = 0;
+        for i in 0..n {
+            let t = (i % 200) as usize;
+            let e = early_frame(r(0, i), t, 8, 0.3);
+            if e != t {
+                assert_eq!(e, t % 8, "sample {i}");
+                moved += 1;
+            }
+            // A pure function of the reference: the same answer every time.
+            assert_eq!(e, early_frame(r(0, i), t, 8, 0.3));
+        }
+        // Frames already inside the window (t < 8) do not change when chosen: 8 of 200.
+        let chosen = moved as f64 / (n as f64 * 192.0 / 200.0);
+        assert!((chosen - 0.3).abs() < 0.02, "chosen share {chosen}");
+        // Off, all and none.
+        for i in 0..1000 {
+            assert_eq!(early_frame(r(1, i), 150, 8, 0.0), 150);
+            assert_eq!(early_frame(r(1, i), 150, 8, 1.0), 150 % 8);
+            assert_eq!(early_frame(r(1, i), 150, 0, 1.0), 150);
+        }
+        // Another source chooses other indices.
+        let differ = (0..1000)
+            .filter(|&i| {
+                (early_frame(r(0, i), 100, 8, 0.5) == 100)
+                    != (early_frame(r(1, i), 100, 8, 0.5) == 100)
+            })
+            .count();
+        assert!(differ > 300, "{differ} of 1000 differ between sources");
     }
 }
 

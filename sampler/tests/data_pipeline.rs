@@ -579,3 +579,58 @@ fn keyposes_come_only_when_asked_for_and_are_the_episodes_own() {
         assert_eq!(b.actions, a.actions, "the chunk is unchanged");
     }
 }
+
+#[test]
+fn early_frames_read_the_episodes_first_ticks_whole() {
+    use joyra_sampler::loader::{early_frame, SampleReader};
+    use joyra_sampler::mixture::SampleRef;
+    let dir = tempfile::tempdir().expect("tempdir");
+    write_dataset(dir.path());
+    let idx = Arc::new(DatasetIndex::build(dir.path(), false).expect("index"));
+    let stats = Arc::new(compute_stats_per_step(&idx, 8).expect("stats"));
+    let sampler = sampler_for(&idx, 2);
+    let real = sampler
+        .sources()
+        .iter()
+        .position(|s| s.name == "real")
+        .expect("real source") as u16;
+    let mut plain = SampleReader::new(idx.clone(), stats.clone(), &sampler, 4).expect("reader");
+    let mut early = SampleReader::new(idx.clone(), stats.clone(), &sampler, 4)
+        .expect("reader")
+        .with_early_frames(4, 0.5);
+    // The first episode of the real source has 15 frames: sample t is its frame t.
+    let (mut moved, mut kept) = (0, 0);
+    for t in 0..15u64 {
+        let r = SampleRef {
+            source: real,
+            index: t,
+            epoch: 0,
+        };
+        let e = early.read(0, r).expect("early");
+        let want = early_frame(r, t as usize, 4, 0.5);
+        assert_eq!(e.frame, want, "sample {t}");
+        // A moved sample is its episode's frame `want` entire: images, state, chunk.
+        let same = plain
+            .read(
+                0,
+                SampleRef {
+                    index: want as u64,
+                    ..r
+                },
+            )
+            .expect("plain");
+        assert_eq!(e.frame, same.frame);
+        assert_eq!(e.state, same.state, "sample {t}");
+        assert_eq!(e.actions, same.actions, "sample {t}");
+        assert_eq!(e.images.len(), same.images.len());
+        for (a, b) in e.images.iter().zip(&same.images) {
+            assert_eq!(a.rgb, b.rgb, "sample {t}");
+        }
+        if want != t as usize {
+            moved += 1;
+        } else {
+            kept += 1;
+        }
+    }
+    assert!(moved > 0 && kept > 4, "moved {moved}, kept {kept}");
+}

@@ -544,10 +544,28 @@ pub struct StagePlan {
     pub ema_decay: f64,
     /// The weight α of the NLL term in stage 2 (ignored by other losses).
     pub alpha: f64,
+    /// Oversampling of each episode's first ticks (none: every frame as often as any other).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub early_frames: Option<EarlyFrames>,
     /// The loss.
     pub loss: LossKind,
     /// Checkpoint cadence and retention.
     pub checkpoint: CheckpointPlan,
+}
+
+/// A stage's oversampling of the first ticks of every episode: a fixed, seeded `fraction` of
+/// the sample indices are read at frame `t mod ticks` in place of their own frame `t`
+/// (`joyra_sampler::loader::SampleReader::with_early_frames`). At an episode's first ticks the
+/// hand has not moved yet, so only the cameras say where the task's object is: these are the
+/// frames that teach a policy to look, and uniform sampling gives them about `ticks / frames`
+/// of the batch (a twentieth for 10 of ~200 ticks).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EarlyFrames {
+    /// The window: frames `0..ticks` of each episode (≥ 1).
+    pub ticks: u32,
+    /// The share of samples moved into the window, in [0, 1].
+    pub fraction: f64,
 }
 
 /// One member of a group, in rank order.

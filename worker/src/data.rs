@@ -489,10 +489,12 @@ pub fn prepare_with(
 }
 
 /// What one stage asks of its examples.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StageNeeds {
     /// FAST action tokens in the targets (stage 1).
     pub fast_targets: bool,
+    /// The stage's oversampling of episodes' first ticks (`StagePlan::early_frames`).
+    pub early_frames: Option<joyra_wire::EarlyFrames>,
 }
 
 /// The real [`ExampleSource`]: reads a sample's frame (images, normalised state and action
@@ -525,6 +527,10 @@ impl DatasetExamples {
         .with_state_history(cfg.state_history, cfg.state_history_stride)
         // The auxiliary keypose head's label, only for a model that has the head.
         .with_keyposes(cfg.keypose_weight > 0.0);
+        let reader = match needs.early_frames {
+            Some(e) => reader.with_early_frames(e.ticks as usize, e.fraction),
+            None => reader,
+        };
         Ok(DatasetExamples {
             reader: Mutex::new(reader),
             tokenizers: prepared.tokenizers.clone(),

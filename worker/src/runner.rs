@@ -504,6 +504,7 @@ impl StageRunner for ModelRunner {
             &cfg,
             StageNeeds {
                 fast_targets: matches!(loss, StageLoss::Stage1),
+                early_frames: plan.early_frames,
             },
         )
         .map_err(fatal)?;

@@ -101,6 +101,7 @@ fn plan(stage: u8, steps: u64, every: u64, ckpt: &Path) -> StagePlan {
         clip_grad_norm: 1.0,
         ema_decay: 0.0,
         alpha: 0.5,
+        early_frames: None,
         loss,
         checkpoint: CheckpointPlan {
             dir: ckpt.to_path_buf(),

@@ -1144,6 +1144,7 @@ weights = { sim = 0.5, real = 0.5 }
             "recipe/small_3_early_800.toml",
             "recipe/small_3_early_only_800.toml",
             "recipe/small_3_early_then_800.toml",
+            "recipe/small_3_early_pixels_800.toml",
             "recipe/small_3_keypose_blind_800.toml",
             "recipe/small_3_keypose_blind_pixels_800.toml",
         ] {

@@ -1145,6 +1145,7 @@ weights = { sim = 0.5, real = 0.5 }
             "recipe/small_3_early_only_800.toml",
             "recipe/small_3_early_then_800.toml",
             "recipe/small_3_early_pixels_800.toml",
+            "recipe/small_3_early_linear_800.toml",
             "recipe/small_3_keypose_blind_800.toml",
             "recipe/small_3_keypose_blind_pixels_800.toml",
         ] {

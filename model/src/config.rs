@@ -127,6 +127,13 @@ pub struct ModelConfig {
     /// Feature width of the pixel keypoints' convolution. Absent in older configs: 16.
     #[serde(default = "sixteen")]
     pub pixel_keypoint_width: usize,
+    /// Features of a linear read-out of each camera's raw pixels, also added to the expert's
+    /// state token (0: none; `crate::pixel_linear`): at a first frame a ridge regression on
+    /// the raw pixels locates the next grasp five to eighty times better than the task's
+    /// average scene, where the learned read-outs above do not beat the average. Absent in
+    /// older configs: 0.
+    #[serde(default)]
+    pub pixel_linear: usize,
     /// Weight of the auxiliary keypose loss (0: no head). A small MLP reads the keypoint token
     /// and the state and regresses each arm's next keypose (`Example::keypose`: where the
     /// demonstration next grasps or releases, as an offset from the hand), and its masked MSE
@@ -239,6 +246,7 @@ impl ModelConfig {
             proprioception: true,
             keypoints: 0,
             pixel_keypoints: 0,
+            pixel_linear: 0,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -283,6 +291,7 @@ impl ModelConfig {
             proprioception: true,
             keypoints: 0,
             pixel_keypoints: 0,
+            pixel_linear: 0,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -327,6 +336,7 @@ impl ModelConfig {
             proprioception: true,
             keypoints: 0,
             pixel_keypoints: 0,
+            pixel_linear: 0,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -435,11 +445,12 @@ impl ModelConfig {
             && self.keypose_source == KeyposeSource::Keypoints
             && self.keypoints == 0
             && self.pixel_keypoints == 0
+            && self.pixel_linear == 0
         {
             return bad(
                 "keypose_weight",
-                "the keypose head reads the keypoint token: set keypoints or pixel_keypoints, \
-                 or keypose_source = \"expert\""
+                "the keypose head reads the keypoint token: set keypoints, pixel_keypoints or \
+                 pixel_linear, or keypose_source = \"expert\""
                     .into(),
             );
         }

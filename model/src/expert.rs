@@ -17,6 +17,7 @@ use crate::keypose::KeyposeHead;
 use crate::layers::{Builder, Graph, Linear, PerceiverBlock, PerceiverRows, RmsNorm};
 use crate::params::{Init, ParamId};
 use crate::pixel_keypoints::PixelKeypoints;
+use crate::pixel_linear::PixelLinear;
 use crate::tape::NodeId;
 
 /// The expert's parameters. See the module doc.
@@ -50,6 +51,9 @@ pub struct Expert {
     pub keypoints: Option<SpatialKeypoints>,
     /// The pixel-resolution keypoints added to the state token (`ModelConfig::pixel_keypoints`).
     pub pixel_keypoints: Option<PixelKeypoints>,
+    /// The linear read-out of the raw pixels added to the state token
+    /// (`ModelConfig::pixel_linear`).
+    pub pixel_linear: Option<PixelLinear>,
     /// The auxiliary keypose head (`ModelConfig::keypose_weight`); training only.
     pub keypose: Option<KeyposeHead>,
     /// Expert width.
@@ -135,6 +139,8 @@ impl Expert {
         let pixel_keypoints = PixelKeypoints::new(bld, cfg);
         // … and the keypose head after those.
         let keypose = KeyposeHead::new(bld, cfg);
+        // … and the linear pixel read-out last of all.
+        let pixel_linear = PixelLinear::new(bld, cfg);
         Expert {
             state_enc,
             act_in,
@@ -150,6 +156,7 @@ impl Expert {
             head,
             keypoints,
             pixel_keypoints,
+            pixel_linear,
             keypose,
             d,
             time_dim: cfg.time_embed_dim,

@@ -50,6 +50,7 @@ pub mod normalize;
 pub mod optim;
 pub mod params;
 pub mod pixel_keypoints;
+pub mod pixel_linear;
 pub mod tape;
 pub mod tokens;
 pub mod vla;

@@ -484,10 +484,14 @@ impl Vla {
                         .collect();
                     pk.forward(&mut g, &images)
                 });
-                let tok = match (patch_tok, pixel_tok) {
-                    (Some(a), Some(b)) => Some(g.add(a, b)),
-                    (a, b) => a.or(b),
-                };
+                let linear_tok = self.expert.pixel_linear.as_ref().map(|pl| {
+                    let images: Vec<&[Vec<f32>]> = flow_ex
+                        .iter()
+                        .map(|&i| examples[i].images.as_slice())
+                        .collect();
+                    pl.forward(&mut g, &images)
+                });
+                let tok = sum_tokens(&mut g, [patch_tok, pixel_tok, linear_tok]);
                 // The auxiliary keypose head's labels, one row per example (zeros and a zero
                 // mask where an example has none); `None` when no example is labelled.
                 let labels = self.expert.keypose.as_ref().and_then(|_| {
@@ -769,7 +773,9 @@ impl Vla {
         };
         // The keypoint token (τ-independent too), from the image rows at the start of z.
         // The pixel keypoints' token is added to it (both are summed in training too).
-        let readouts = self.expert.keypoints.is_some() || self.expert.pixel_keypoints.is_some();
+        let readouts = self.expert.keypoints.is_some()
+            || self.expert.pixel_keypoints.is_some()
+            || self.expert.pixel_linear.is_some();
         let kp_host = if !readouts {
             None
         } else {
@@ -787,10 +793,12 @@ impl Vla {
                 .pixel_keypoints
                 .as_ref()
                 .map(|pk| pk.forward(&mut g, &[example.images.as_slice()]));
-            let tok = match (patch_tok, pixel_tok) {
-                (Some(a), Some(b)) => Some(g.add(a, b)),
-                (a, b) => a.or(b),
-            };
+            let linear_tok = self
+                .expert
+                .pixel_linear
+                .as_ref()
+                .map(|pl| pl.forward(&mut g, &[example.images.as_slice()]));
+            let tok = sum_tokens(&mut g, [patch_tok, pixel_tok, linear_tok]);
             tok.map(|t| g.tape.value(g.store.flat(), t).to_vec())
         };
         for k in 0..steps {
@@ -879,4 +887,10 @@ impl Vla {
         let out = self.backbone.forward(&mut g, &self.input, patch_dim);
         Ok(self.tape.value(self.store.flat(), out.hidden).to_vec())
     }
+}
+
+/// The sum of the read-out tokens a config has (patch keypoints, pixel keypoints, the linear
+/// pixel read-out), in that order; `None` when it has none.
+fn sum_tokens(g: &mut Graph<'_>, toks: [Option<NodeId>; 3]) -> Option<NodeId> {
+    toks.into_iter().flatten().reduce(|a, b| g.add(a, b))
 }

@@ -681,6 +681,20 @@ fn pixel_keypoints_learn_where_the_images_show_something() {
     );
 }
 
+/// With the linear read-out of the raw pixels alone (`ModelConfig::pixel_linear`, no
+/// keypoints) the same bright patch at grid cell (0, 0) and at (1, 1) is told apart: the model
+/// without a read-out is not (the ignored test above), so this passes only through it.
+#[test]
+fn the_linear_pixel_readout_learns_where_the_images_show_something() {
+    let mut cfg = ModelConfig::tiny();
+    cfg.pixel_linear = 4;
+    let (a, b) = fit_where(&cfg, 400);
+    assert!(
+        a > 0.4 && b < -0.4,
+        "spot top-left {a}, bottom-right {b} (want ±0.8)"
+    );
+}
+
 /// The keypose head adds `weight × its masked MSE` to the loss and touches nothing else: the
 /// flow of a model with the head is the flow of the same model without it (the head's
 /// parameters are registered last, so everything else starts the same), and training it

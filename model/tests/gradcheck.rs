@@ -334,6 +334,22 @@ fn pixel_keypoints_match_finite_differences() {
     whole_model_matches_finite_differences(cfg, StageLoss::Stage3);
 }
 
+/// The linear read-out of the raw pixels (`ModelConfig::pixel_linear`) against central
+/// differences through the whole tiny model: alone, then beside both keypoint read-outs (the
+/// three tokens are summed) with the keypose head reading their sum.
+#[test]
+fn pixel_linear_matches_finite_differences() {
+    let mut cfg = ModelConfig::tiny();
+    cfg.pixel_linear = 4;
+    whole_model_matches_finite_differences(cfg.clone(), StageLoss::Stage3);
+    cfg.keypoints = 2;
+    cfg.pixel_keypoints = 2;
+    cfg.pixel_keypoint_width = 4;
+    cfg.keypose_weight = 0.7;
+    cfg.keypose_hidden = 8;
+    whole_model_matches_finite_differences(cfg, StageLoss::Stage2 { alpha: 0.7 });
+}
+
 #[test]
 fn keypose_head_matches_finite_differences() {
     let mut cfg = ModelConfig::tiny();

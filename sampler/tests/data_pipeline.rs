@@ -535,10 +535,15 @@ fn state_history_appends_the_motions_since_earlier_frames() {
     assert_ne!(at(10, &mut with), at(0, &mut with));
 }
 
-#[test]
-fn keyposes_come_only_when_asked_for_and_are_the_episodes_own() {
-    use joyra_sampler::loader::{next_keyposes, SampleReader};
-    use joyra_sampler::mixture::SampleRef;
+/// The test data set in a temporary directory (kept alive by the first value), its index,
+/// per-step statistics, a sampler over it and the sampler's index of the `real` source.
+fn real_fixture() -> (
+    tempfile::TempDir,
+    Arc<DatasetIndex>,
+    Arc<joyra_model::normalize::NormStats>,
+    MixtureSampler,
+    u16,
+) {
     let dir = tempfile::tempdir().expect("tempdir");
     write_dataset(dir.path());
     let idx = Arc::new(DatasetIndex::build(dir.path(), false).expect("index"));
@@ -549,6 +554,14 @@ fn keyposes_come_only_when_asked_for_and_are_the_episodes_own() {
         .iter()
         .position(|s| s.name == "real")
         .expect("real source") as u16;
+    (dir, idx, stats, sampler, real)
+}
+
+#[test]
+fn keyposes_come_only_when_asked_for_and_are_the_episodes_own() {
+    use joyra_sampler::loader::{next_keyposes, SampleReader};
+    use joyra_sampler::mixture::SampleRef;
+    let (_dir, idx, stats, sampler, real) = real_fixture();
     let mut plain = SampleReader::new(idx.clone(), stats.clone(), &sampler, 4).expect("reader");
     let mut with = SampleReader::new(idx.clone(), stats.clone(), &sampler, 4)
         .expect("reader")
@@ -584,16 +597,7 @@ fn keyposes_come_only_when_asked_for_and_are_the_episodes_own() {
 fn early_frames_read_the_episodes_first_ticks_whole() {
     use joyra_sampler::loader::{early_frame, SampleReader};
     use joyra_sampler::mixture::SampleRef;
-    let dir = tempfile::tempdir().expect("tempdir");
-    write_dataset(dir.path());
-    let idx = Arc::new(DatasetIndex::build(dir.path(), false).expect("index"));
-    let stats = Arc::new(compute_stats_per_step(&idx, 8).expect("stats"));
-    let sampler = sampler_for(&idx, 2);
-    let real = sampler
-        .sources()
-        .iter()
-        .position(|s| s.name == "real")
-        .expect("real source") as u16;
+    let (_dir, idx, stats, sampler, real) = real_fixture();
     let mut plain = SampleReader::new(idx.clone(), stats.clone(), &sampler, 4).expect("reader");
     let mut early = SampleReader::new(idx.clone(), stats.clone(), &sampler, 4)
         .expect("reader")

@@ -477,20 +477,21 @@ impl Vla {
                         flow_ex.iter().map(|&i| self.input.layout[i].off).collect();
                     kp.forward(&mut g, out.hidden, &image_rows)
                 });
-                let pixel_tok = self.expert.pixel_keypoints.as_ref().map(|pk| {
-                    let images: Vec<&[Vec<f32>]> = flow_ex
-                        .iter()
-                        .map(|&i| examples[i].images.as_slice())
-                        .collect();
-                    pk.forward(&mut g, &images)
-                });
-                let linear_tok = self.expert.pixel_linear.as_ref().map(|pl| {
-                    let images: Vec<&[Vec<f32>]> = flow_ex
-                        .iter()
-                        .map(|&i| examples[i].images.as_slice())
-                        .collect();
-                    pl.forward(&mut g, &images)
-                });
+                // The flow examples' camera images, for the read-outs that see the pixels.
+                let images: Vec<&[Vec<f32>]> = flow_ex
+                    .iter()
+                    .map(|&i| examples[i].images.as_slice())
+                    .collect();
+                let pixel_tok = self
+                    .expert
+                    .pixel_keypoints
+                    .as_ref()
+                    .map(|pk| pk.forward(&mut g, &images));
+                let linear_tok = self
+                    .expert
+                    .pixel_linear
+                    .as_ref()
+                    .map(|pl| pl.forward(&mut g, &images));
                 let tok = sum_tokens(&mut g, [patch_tok, pixel_tok, linear_tok]);
                 // The auxiliary keypose head's labels, one row per example (zeros and a zero
                 // mask where an example has none); `None` when no example is labelled.

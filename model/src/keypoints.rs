@@ -44,7 +44,7 @@ impl SpatialKeypoints {
             return None;
         }
         let key = Linear::new(bld, "expert.keypoints.key", cfg.d_model, 2 * k, false);
-        let proj = camera_projections(bld, "expert.keypoints", cfg, k);
+        let proj = camera_projections(bld, "expert.keypoints", cfg, 2 * k);
         let grid = cfg.image_size / cfg.patch_size.max(1);
         Some(SpatialKeypoints {
             key,
@@ -87,20 +87,21 @@ impl SpatialKeypoints {
     }
 }
 
-/// Per camera, the map of its `2k` keypoint coordinates to the expert width:
-/// `{prefix}.proj.{c}` (shared by the patch and the pixel keypoints).
+/// Per camera, the map of its `width` read-out values (a keypoint read-out's `2k`
+/// coordinates) to the expert width: `{prefix}.proj.{c}` (shared by the patch and pixel
+/// keypoints and the linear pixel read-out).
 pub(crate) fn camera_projections(
     bld: &mut Builder<'_>,
     prefix: &str,
     cfg: &ModelConfig,
-    k: usize,
+    width: usize,
 ) -> Vec<Linear> {
     (0..cfg.n_cameras)
         .map(|c| {
             Linear::new(
                 bld,
                 &format!("{prefix}.proj.{c}"),
-                2 * k,
+                width,
                 cfg.expert_d_model,
                 true,
             )

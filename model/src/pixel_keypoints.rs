@@ -97,7 +97,7 @@ impl PixelKeypoints {
                 )
             })
             .collect();
-        let proj = camera_projections(bld, "expert.pixel_keypoints", cfg, k);
+        let proj = camera_projections(bld, "expert.pixel_keypoints", cfg, 2 * k);
         Some(PixelKeypoints {
             fc1,
             fc2,

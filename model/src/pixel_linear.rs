@@ -21,6 +21,7 @@
 //! It must not see the backbone or the text, and must not know about the flow or the loss.
 
 use crate::config::ModelConfig;
+use crate::keypoints::camera_projections;
 use crate::layers::{Builder, Graph, Linear};
 use crate::params::Init;
 use crate::tape::NodeId;
@@ -58,17 +59,7 @@ impl PixelLinear {
                 )
             })
             .collect();
-        let proj = (0..cfg.n_cameras)
-            .map(|c| {
-                Linear::new(
-                    bld,
-                    &format!("expert.pixel_linear.proj.{c}"),
-                    width,
-                    cfg.expert_d_model,
-                    true,
-                )
-            })
-            .collect();
+        let proj = camera_projections(bld, "expert.pixel_linear", cfg, width);
         Some(PixelLinear {
             map,
             proj,

@@ -735,6 +735,9 @@ impl Service {
                 self.reform(&ev.job, &format!("worker {} stopped unasked", ev.worker))?;
             }
             EventKind::Log { text } => {
+                // A worker logs as it works through a long phase that is not a step (the fit
+                // of a fixed read-out): a sign of life, as a step is.
+                live.last_progress = Instant::now();
                 self.journal
                     .log(&ev.job, &format!("[{} rank {}] {text}", ev.worker, ev.rank))?;
             }

@@ -134,6 +134,16 @@ pub struct ModelConfig {
     /// older configs: 0.
     #[serde(default)]
     pub pixel_linear: usize,
+    /// Frames of the first stage's data that a ridge regression from the raw pixels to the
+    /// next keypose is fitted on, in closed form, before the first step; its prediction, held
+    /// fixed, is added to the expert's state token through a trained projection (0: none;
+    /// `crate::pixel_ridge`). Absent in older configs: 0.
+    #[serde(default)]
+    pub pixel_ridge: usize,
+    /// Groups of frames, by what the cameras show, that the fitted pixel read-out fits one
+    /// ridge each for (k-means on the pixels; `crate::pixel_ridge`). Absent in older configs: 1.
+    #[serde(default = "one")]
+    pub pixel_ridge_clusters: usize,
     /// Weight of the auxiliary keypose loss (0: no head). A small MLP reads the keypoint token
     /// and the state and regresses each arm's next keypose (`Example::keypose`: where the
     /// demonstration next grasps or releases, as an offset from the hand), and its masked MSE
@@ -247,6 +257,8 @@ impl ModelConfig {
             keypoints: 0,
             pixel_keypoints: 0,
             pixel_linear: 0,
+            pixel_ridge: 0,
+            pixel_ridge_clusters: 1,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -292,6 +304,8 @@ impl ModelConfig {
             keypoints: 0,
             pixel_keypoints: 0,
             pixel_linear: 0,
+            pixel_ridge: 0,
+            pixel_ridge_clusters: 1,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -337,6 +351,8 @@ impl ModelConfig {
             keypoints: 0,
             pixel_keypoints: 0,
             pixel_linear: 0,
+            pixel_ridge: 0,
+            pixel_ridge_clusters: 1,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -446,12 +462,29 @@ impl ModelConfig {
             && self.keypoints == 0
             && self.pixel_keypoints == 0
             && self.pixel_linear == 0
+            && self.pixel_ridge == 0
         {
             return bad(
                 "keypose_weight",
-                "the keypose head reads the keypoint token: set keypoints, pixel_keypoints or \
-                 pixel_linear, or keypose_source = \"expert\""
+                "the keypose head reads the keypoint token: set keypoints, pixel_keypoints, \
+                 pixel_linear or pixel_ridge, or keypose_source = \"expert\""
                     .into(),
+            );
+        }
+        if self.pixel_ridge_clusters == 0 {
+            return bad("pixel_ridge_clusters", "must be at least 1".into());
+        }
+        if self.pixel_ridge > 0
+            && self.pixel_ridge < crate::pixel_ridge::MIN_FIT_FRAMES * self.pixel_ridge_clusters
+        {
+            return bad(
+                "pixel_ridge",
+                format!(
+                    "{} frames for {} clusters: each cluster's ridge needs at least {}",
+                    self.pixel_ridge,
+                    self.pixel_ridge_clusters,
+                    crate::pixel_ridge::MIN_FIT_FRAMES
+                ),
             );
         }
         if self.n_action_steps == Some(0) {

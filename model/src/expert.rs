@@ -18,6 +18,7 @@ use crate::layers::{Builder, Graph, Linear, PerceiverBlock, PerceiverRows, RmsNo
 use crate::params::{Init, ParamId};
 use crate::pixel_keypoints::PixelKeypoints;
 use crate::pixel_linear::PixelLinear;
+use crate::pixel_ridge::PixelRidge;
 use crate::tape::NodeId;
 
 /// The expert's parameters. See the module doc.
@@ -54,6 +55,9 @@ pub struct Expert {
     /// The linear read-out of the raw pixels added to the state token
     /// (`ModelConfig::pixel_linear`).
     pub pixel_linear: Option<PixelLinear>,
+    /// The read-out fitted by least squares before training, held fixed
+    /// (`ModelConfig::pixel_ridge`).
+    pub pixel_ridge: Option<PixelRidge>,
     /// The auxiliary keypose head (`ModelConfig::keypose_weight`); training only.
     pub keypose: Option<KeyposeHead>,
     /// Expert width.
@@ -141,6 +145,8 @@ impl Expert {
         let keypose = KeyposeHead::new(bld, cfg);
         // … and the linear pixel read-out last of all.
         let pixel_linear = PixelLinear::new(bld, cfg);
+        // … and the fitted pixel read-out after it.
+        let pixel_ridge = PixelRidge::new(bld, cfg);
         Expert {
             state_enc,
             act_in,
@@ -157,6 +163,7 @@ impl Expert {
             keypoints,
             pixel_keypoints,
             pixel_linear,
+            pixel_ridge,
             keypose,
             d,
             time_dim: cfg.time_embed_dim,

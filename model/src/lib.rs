@@ -51,6 +51,7 @@ pub mod optim;
 pub mod params;
 pub mod pixel_keypoints;
 pub mod pixel_linear;
+pub mod pixel_ridge;
 pub mod tape;
 pub mod tokens;
 pub mod vla;

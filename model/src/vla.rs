@@ -126,6 +126,46 @@ impl Vla {
         &self.store
     }
 
+    /// Whether the config has a fixed pixel read-out (`ModelConfig::pixel_ridge`) that is not
+    /// fitted yet: a fresh model's; a loaded checkpoint carries its fit.
+    pub fn needs_pixel_ridge_fit(&self) -> bool {
+        self.expert
+            .pixel_ridge
+            .as_ref()
+            .is_some_and(|r| !r.is_fitted(&self.store))
+    }
+
+    /// Fit the fixed pixel read-out on `frames` and write it into the parameters
+    /// (`crate::pixel_ridge::fit`, `progress` hearing a line per phase); `Ok(None)` for a
+    /// config without one.
+    pub fn fit_pixel_ridge(
+        &mut self,
+        frames: &[&Example],
+        progress: &mut dyn FnMut(String),
+    ) -> Result<Option<crate::pixel_ridge::RidgeFit>, ModelError> {
+        let Some(ridge) = self.expert.pixel_ridge.clone() else {
+            return Ok(None);
+        };
+        let fitted = crate::pixel_ridge::fit(
+            frames,
+            self.cfg.n_cameras,
+            self.cfg.image_size,
+            self.cfg.pixel_ridge_clusters,
+            progress,
+        )?;
+        ridge.load(&mut self.store, &fitted)?;
+        Ok(Some(fitted))
+    }
+
+    /// The fixed pixel read-out's prediction for `example` (its next keypose, the units of
+    /// `Example::keypose`); `None` for a config without one.
+    pub fn pixel_ridge_prediction(&self, example: &Example) -> Option<Vec<f32>> {
+        self.expert
+            .pixel_ridge
+            .as_ref()
+            .map(|r| r.predict(&self.store, &[example.images.as_slice()]))
+    }
+
     /// The parameters, mutable (optimiser, checkpoint loading).
     pub fn params_mut(&mut self) -> &mut ParamStore {
         &mut self.store
@@ -492,7 +532,12 @@ impl Vla {
                     .pixel_linear
                     .as_ref()
                     .map(|pl| pl.forward(&mut g, &images));
-                let tok = sum_tokens(&mut g, [patch_tok, pixel_tok, linear_tok]);
+                let ridge_tok = self
+                    .expert
+                    .pixel_ridge
+                    .as_ref()
+                    .map(|pr| pr.forward(&mut g, &images));
+                let tok = sum_tokens(&mut g, [patch_tok, pixel_tok, linear_tok, ridge_tok]);
                 // The auxiliary keypose head's labels, one row per example (zeros and a zero
                 // mask where an example has none); `None` when no example is labelled.
                 let labels = self.expert.keypose.as_ref().and_then(|_| {
@@ -776,7 +821,8 @@ impl Vla {
         // The pixel keypoints' token is added to it (both are summed in training too).
         let readouts = self.expert.keypoints.is_some()
             || self.expert.pixel_keypoints.is_some()
-            || self.expert.pixel_linear.is_some();
+            || self.expert.pixel_linear.is_some()
+            || self.expert.pixel_ridge.is_some();
         let kp_host = if !readouts {
             None
         } else {
@@ -799,7 +845,12 @@ impl Vla {
                 .pixel_linear
                 .as_ref()
                 .map(|pl| pl.forward(&mut g, &[example.images.as_slice()]));
-            let tok = sum_tokens(&mut g, [patch_tok, pixel_tok, linear_tok]);
+            let ridge_tok = self
+                .expert
+                .pixel_ridge
+                .as_ref()
+                .map(|pr| pr.forward(&mut g, &[example.images.as_slice()]));
+            let tok = sum_tokens(&mut g, [patch_tok, pixel_tok, linear_tok, ridge_tok]);
             tok.map(|t| g.tape.value(g.store.flat(), t).to_vec())
         };
         for k in 0..steps {
@@ -891,7 +942,7 @@ impl Vla {
 }
 
 /// The sum of the read-out tokens a config has (patch keypoints, pixel keypoints, the linear
-/// pixel read-out), in that order; `None` when it has none.
-fn sum_tokens(g: &mut Graph<'_>, toks: [Option<NodeId>; 3]) -> Option<NodeId> {
+/// pixel read-out, the fitted one), in that order; `None` when it has none.
+fn sum_tokens(g: &mut Graph<'_>, toks: [Option<NodeId>; 4]) -> Option<NodeId> {
     toks.into_iter().flatten().reduce(|a, b| g.add(a, b))
 }

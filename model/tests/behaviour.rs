@@ -4,11 +4,14 @@
 mod common;
 
 use joyra_model::action_space::{Embodiment, ACTION_DIM};
+use joyra_model::batch::Example;
 use joyra_model::config::{KeyposeSource, ModelConfig};
 use joyra_model::error::ModelError;
 use joyra_model::loss::StageLoss;
 use joyra_model::optim::{AdamW, AdamWConfig, LrSchedule};
 use joyra_model::vla::Vla;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
 fn tiny() -> (ModelConfig, Vla) {
     let cfg = ModelConfig::tiny();
@@ -840,4 +843,183 @@ fn keypose_configs_and_labels_are_checked() {
             ..
         })
     ));
+}
+
+/// Frames whose cameras show a scene driven by two latent numbers (each pixel a fixed random
+/// mix of them, plus a little noise) and whose keypose label is a fixed linear function of the
+/// same two numbers: what a linear read-out of the pixels can recover exactly.
+fn latent_scene_frames(cfg: &ModelConfig, n: usize, seed: u64) -> Vec<Example> {
+    let mut r = ChaCha8Rng::seed_from_u64(7);
+    let per = 3 * cfg.image_size * cfg.image_size;
+    let patterns: Vec<Vec<f32>> = (0..2 * cfg.n_cameras)
+        .map(|_| (0..per).map(|_| r.gen_range(-0.4..0.4)).collect())
+        .collect();
+    let mix = [
+        [0.8f32, -0.3],
+        [0.2, 0.9],
+        [-0.5, 0.4],
+        [0.1, 0.1],
+        [1.0, 0.0],
+        [0.0, -1.0],
+    ];
+    let mut r = ChaCha8Rng::seed_from_u64(seed);
+    (0..n)
+        .map(|i| {
+            let z: [f32; 2] = [r.gen_range(-1.0..1.0), r.gen_range(-1.0..1.0)];
+            let mut e = common::example(cfg, seed * 1000 + i as u64, 0);
+            for (c, im) in e.images.iter_mut().enumerate() {
+                for (k, px) in im.iter_mut().enumerate() {
+                    *px = z[0] * patterns[2 * c][k]
+                        + z[1] * patterns[2 * c + 1][k]
+                        + r.gen_range(-0.01..0.01);
+                }
+            }
+            e.keypose = mix.iter().map(|m| m[0] * z[0] + m[1] * z[1]).collect();
+            e.keypose_mask = vec![1.0; 6];
+            e
+        })
+        .collect()
+}
+
+/// The fixed pixel read-out (`ModelConfig::pixel_ridge`): fitted in closed form on frames
+/// whose label is linear in the pixels, it predicts frames it has not seen (far better than
+/// their mean), the model then carries the fit (`needs_pixel_ridge_fit` turns false), and
+/// AdamW steps with weight decay on leave the fit bit for bit where it was while the rest of
+/// the model trains.
+#[test]
+fn the_pixel_ridge_is_fitted_once_and_training_leaves_it_alone() {
+    let mut cfg = ModelConfig::tiny();
+    cfg.pixel_ridge = 120;
+    let mut vla = Vla::new(cfg.clone(), 5).expect("valid");
+    assert!(vla.needs_pixel_ridge_fit());
+    let frames = latent_scene_frames(&cfg, 120, 1);
+    let refs: Vec<&Example> = frames.iter().collect();
+    let fit = vla
+        .fit_pixel_ridge(&refs, &mut |_| {})
+        .expect("a fit")
+        .expect("the config has the read-out");
+    assert!(!vla.needs_pixel_ridge_fit());
+    assert_eq!(fit.frames, 120);
+    assert!(
+        fit.val_rms < 0.1 * fit.blind_rms,
+        "validation RMS {} vs the mean label's {}",
+        fit.val_rms,
+        fit.blind_rms
+    );
+    // Unseen frames.
+    let (mut err, mut spread) = (0.0f32, 0.0f32);
+    for e in latent_scene_frames(&cfg, 20, 2) {
+        let p = vla.pixel_ridge_prediction(&e).expect("the read-out");
+        for (a, b) in p.iter().zip(&e.keypose) {
+            err += (a - b).powi(2);
+            spread += b.powi(2);
+        }
+    }
+    assert!(
+        err < 0.01 * spread,
+        "held-out error {err} vs label power {spread}"
+    );
+    // Training moves the model, not the fit.
+    let fixed = |v: &Vla| {
+        let w = v
+            .params()
+            .get_named("expert.pixel_ridge.w")
+            .expect("w")
+            .to_vec();
+        let b = v
+            .params()
+            .get_named("expert.pixel_ridge.b")
+            .expect("b")
+            .to_vec();
+        (w, b)
+    };
+    let before = fixed(&vla);
+    let proj_before = vla
+        .params()
+        .get_named("expert.pixel_ridge.proj.w")
+        .expect("proj")
+        .to_vec();
+    let opt_cfg = AdamWConfig {
+        schedule: LrSchedule {
+            peak_lr: 1e-3,
+            min_lr: 1e-4,
+            warmup_steps: 0,
+            total_steps: 3,
+        },
+        weight_decay: 0.1,
+        ..AdamWConfig::default()
+    };
+    let mut opt = AdamW::new(opt_cfg, vla.params().decay_mask());
+    let mut g = vec![0.0; vla.param_count()];
+    for s in 0..3 {
+        vla.loss_and_grad(&frames[..4], &StageLoss::Stage3, s, &mut g)
+            .expect("valid");
+        opt.step(vla.params_mut().flat_mut(), &g).expect("layout");
+    }
+    assert_eq!(fixed(&vla), before, "training moved the fitted map");
+    assert_ne!(
+        vla.params()
+            .get_named("expert.pixel_ridge.proj.w")
+            .expect("proj"),
+        proj_before.as_slice(),
+        "the projection of the prediction did not train"
+    );
+}
+
+/// With clusters (`ModelConfig::pixel_ridge_clusters`), frames of two different-looking
+/// scenes whose labels follow opposite maps of the same latents (what one linear map cannot
+/// fit) are grouped apart, one ridge each, and read back by the nearest centre: held-out
+/// frames of both scenes are predicted, where the single pooled map is far off.
+#[test]
+fn the_clustered_pixel_ridge_reads_each_scene_with_its_own_map() {
+    let mut cfg = ModelConfig::tiny();
+    cfg.pixel_ridge = 240;
+    let scene = |flip: bool, n: usize, seed: u64| {
+        let mut frames = latent_scene_frames(&cfg, n, seed);
+        for e in &mut frames {
+            // The second scene: a bright backdrop (far from the first in pixel space) and the
+            // opposite label map.
+            if flip {
+                e.images.iter_mut().flatten().for_each(|v| *v += 0.5);
+                e.keypose.iter_mut().for_each(|v| *v = -*v);
+            }
+        }
+        frames
+    };
+    let mut train = scene(false, 120, 1);
+    train.extend(scene(true, 120, 3));
+    let refs: Vec<&Example> = train.iter().collect();
+    let held_out: Vec<Example> = scene(false, 10, 5)
+        .into_iter()
+        .chain(scene(true, 10, 6))
+        .collect();
+    let error = |cfg: &ModelConfig| {
+        let mut vla = Vla::new(cfg.clone(), 5).expect("valid");
+        let fit = vla
+            .fit_pixel_ridge(&refs, &mut |_| {})
+            .expect("fit")
+            .expect("read-out");
+        let (mut err, mut power) = (0.0f32, 0.0f32);
+        for e in &held_out {
+            let p = vla.pixel_ridge_prediction(e).expect("read-out");
+            for (a, b) in p.iter().zip(&e.keypose) {
+                err += (a - b).powi(2);
+                power += b.powi(2);
+            }
+        }
+        (err / power, fit)
+    };
+    let (pooled, _) = error(&cfg);
+    cfg.pixel_ridge_clusters = 2;
+    let (clustered, fit) = error(&cfg);
+    assert_eq!(
+        fit.cluster_sizes,
+        vec![120, 120],
+        "the scenes were grouped apart"
+    );
+    assert!(clustered < 0.02, "clustered relative error {clustered}");
+    assert!(
+        pooled > 10.0 * clustered,
+        "pooled {pooled} vs clustered {clustered}"
+    );
 }

@@ -350,6 +350,25 @@ fn pixel_linear_matches_finite_differences() {
     whole_model_matches_finite_differences(cfg, StageLoss::Stage2 { alpha: 0.7 });
 }
 
+/// The fitted pixel read-out (`ModelConfig::pixel_ridge`): its projection against central
+/// differences through the whole tiny model, alone and beside the keypoint read-outs with the
+/// keypose head reading their sum. Its fitted map `W`, `b` is a constant of the model (fitted
+/// once by least squares, never trained): the loss moves with it, but its gradient must be
+/// exactly zero, so that AdamW leaves it where the fit put it.
+#[test]
+fn pixel_ridge_matches_finite_differences_and_holds_its_fit_constant() {
+    let mut cfg = ModelConfig::tiny();
+    cfg.pixel_ridge = 16;
+    let fixed = ["expert.pixel_ridge.w", "expert.pixel_ridge.b"];
+    check_whole_model(cfg.clone(), StageLoss::Stage3, &fixed);
+    cfg.keypoints = 2;
+    cfg.pixel_keypoints = 2;
+    cfg.pixel_keypoint_width = 4;
+    cfg.keypose_weight = 0.7;
+    cfg.keypose_hidden = 8;
+    check_whole_model(cfg, StageLoss::Stage2 { alpha: 0.7 }, &fixed);
+}
+
 #[test]
 fn keypose_head_matches_finite_differences() {
     let mut cfg = ModelConfig::tiny();
@@ -376,6 +395,13 @@ fn keypose_head_on_the_expert_matches_finite_differences() {
 }
 
 fn whole_model_matches_finite_differences(cfg: ModelConfig, stage: StageLoss) {
+    check_whole_model(cfg, stage, &[]);
+}
+
+/// Every parameter view's gradient against central differences, except the views named in
+/// `constants`: those must get a gradient of exactly zero, and must move the loss (else
+/// "constant" would be untested).
+fn check_whole_model(cfg: ModelConfig, stage: StageLoss, constants: &[&str]) {
     let mut vla = Vla::new(cfg.clone(), 11).expect("tiny is valid");
     randomise(&mut vla, 12, 0.15);
     let ex = common::batch(&cfg, 100, 3);
@@ -391,7 +417,25 @@ fn whole_model_matches_finite_differences(cfg: ModelConfig, stage: StageLoss) {
     }
     let eps = 3e-3f32;
     let mut checked_nonzero = 0;
+    let mut constants_moved = 0;
     for (name, i) in coords {
+        if constants.contains(&name.as_str()) {
+            let id = vla.params().id(&name).expect("a registered view");
+            let range = vla.params().view(id).range();
+            assert!(
+                grads[range].iter().all(|&g| g == 0.0),
+                "{name} is a constant of the model, yet it has a non-zero gradient"
+            );
+            let x = vla.params().flat()[i];
+            vla.params_mut().flat_mut()[i] = x + 0.5;
+            let lp = vla.loss(&ex, &stage, 5).expect("valid").total;
+            vla.params_mut().flat_mut()[i] = x;
+            let l0 = vla.loss(&ex, &stage, 5).expect("valid").total;
+            if lp != l0 {
+                constants_moved += 1;
+            }
+            continue;
+        }
         let x = vla.params().flat()[i];
         vla.params_mut().flat_mut()[i] = x + eps;
         let lp = vla.loss(&ex, &stage, 5).expect("valid").total as f64;
@@ -411,5 +455,10 @@ fn whole_model_matches_finite_differences(cfg: ModelConfig, stage: StageLoss) {
     assert!(
         checked_nonzero > 50,
         "only {checked_nonzero} sampled gradients were non-zero"
+    );
+    assert!(
+        constants.is_empty() || constants_moved > 0,
+        "none of the constants {constants:?} moved the loss: the check would pass for a map \
+         the model never reads"
     );
 }

@@ -361,7 +361,7 @@ pub const KEYPOSE_SCALE_M: f32 = 0.1;
 
 /// The arms whose next keypose [`next_keyposes`] labels: (xyz of the pose, gripper) indices in
 /// the unified vector, left then right.
-const KEYPOSE_ARMS: [(std::ops::Range<usize>, usize); 2] = [(0..3, 12), (6..9, 13)];
+pub const KEYPOSE_ARMS: [(std::ops::Range<usize>, usize); 2] = [(0..3, 12), (6..9, 13)];
 
 /// A gripper command that moves by more than this between two ticks is a grasp or a release.
 pub const GRIPPER_EVENT: f32 = 0.5;

@@ -525,8 +525,9 @@ impl DatasetExamples {
             cfg.horizon,
         )?
         .with_state_history(cfg.state_history, cfg.state_history_stride)
-        // The auxiliary keypose head's label, only for a model that has the head.
-        .with_keyposes(cfg.keypose_weight > 0.0);
+        // The next-keypose label, only for a model that has the auxiliary head or the fitted
+        // pixel read-out (`ModelConfig::pixel_ridge`, fitted on it).
+        .with_keyposes(cfg.keypose_weight > 0.0 || cfg.pixel_ridge > 0);
         let reader = match needs.early_frames {
             Some(e) => reader.with_early_frames(e.ticks as usize, e.fraction),
             None => reader,

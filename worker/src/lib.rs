@@ -22,6 +22,7 @@ pub mod cli;
 pub mod collective;
 pub mod data;
 pub mod peer;
+pub mod pixel_ridge;
 pub mod rank;
 pub mod runner;
 pub mod train;

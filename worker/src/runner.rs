@@ -551,6 +551,28 @@ impl StageRunner for ModelRunner {
                 tracing::info!(id, "starting from the previous stage's weights");
             }
         }
+        // A fixed pixel read-out is fitted once, before the first step of the first stage
+        // that has it (later stages and resumed ones load it with the weights).
+        let mut progress = |text: String| {
+            tracing::info!("{text}");
+            report(EventKind::Log { text });
+        };
+        if let Some(fit) =
+            crate::pixel_ridge::fit_if_needed(&mut vla, &sampler, &examples, &mut progress)
+                .map_err(train_err)?
+        {
+            if let Some(e) = ema.as_mut() {
+                *e = Ema::new(e.decay(), vla.params().flat()).map_err(fatal)?;
+            }
+            tracing::info!(
+                frames = fit.frames,
+                clusters = ?fit.cluster_sizes,
+                lambdas = ?fit.lambdas,
+                val_rms_cm = fit.val_rms * 10.0,
+                blind_rms_cm = fit.blind_rms * 10.0,
+                "fitted the pixel ridge read-out"
+            );
+        }
         report(EventKind::Started {
             stage: plan.stage,
             start_step,

@@ -800,6 +800,57 @@ fn a_fine_tuned_job_starts_from_the_checkpoints_weights_statistics_and_tokenizer
 /// `[model] overrides` may name every config field, the optional inference settings
 /// (`n_action_steps`, `inference_noise_scale`, absent from a config's JSON while unset) too;
 /// an unknown name is refused.
+/// The fixed pixel read-out (`ModelConfig::pixel_ridge`) is fitted before the first stage's
+/// first step, on that stage's own frames, and only then: the checkpoint carries a non-zero
+/// fit, the next stage starts from it and ends with the same bits (neither refitted nor
+/// trained), and a second run of the first stage fits the same bits (a function of the data).
+#[test]
+fn the_pixel_ridge_is_fitted_once_before_the_first_stage_and_carried_after() {
+    let t = tempfile::tempdir().expect("temp dir");
+    let ridge = |ckpt: &Path| -> Vec<(String, Vec<u32>)> {
+        params(ckpt)
+            .into_iter()
+            .filter(|(n, _)| n == "expert.pixel_ridge.w" || n == "expert.pixel_ridge.b")
+            .collect()
+    };
+    let with_ridge = |stage: u8, ckpt: &Path| {
+        // 5 steps of 8: the fit reads all 40 frames (the web's have no label).
+        let mut p = plan(stage, 5, 0, ckpt);
+        p.model
+            .overrides
+            .insert("pixel_ridge".into(), serde_json::json!(40));
+        p
+    };
+    let o = order(
+        with_ridge(2, &t.path().join("ckpt")),
+        &t.path().join("run"),
+        None,
+    );
+    let s2 = run(&o, None).0.expect("stage 2 runs");
+    let fit = ridge(&s2);
+    assert_eq!(fit.len(), 2, "the checkpoint holds the read-out");
+    assert!(
+        fit.iter()
+            .any(|(_, bits)| bits.iter().any(|&b| f32::from_bits(b) != 0.0)),
+        "the read-out was fitted"
+    );
+    let again = order(
+        with_ridge(2, &t.path().join("ckpt-2")),
+        &t.path().join("run-2"),
+        None,
+    );
+    let s2b = run(&again, None).0.expect("stage 2 again");
+    assert_eq!(ridge(&s2b), fit, "the same data fit the same bits");
+    let o = order(
+        with_ridge(3, &t.path().join("ckpt")),
+        &t.path().join("run"),
+        Some(s2.clone()),
+    );
+    let s3 = run(&o, None).0.expect("stage 3 runs");
+    assert_ne!(params(&s3), params(&s2), "stage 3 trained");
+    assert_eq!(ridge(&s3), fit, "stage 3 kept the fit");
+}
+
 #[test]
 fn overrides_reach_the_optional_inference_fields_and_refuse_unknown_ones() {
     use joyra_worker::runner::model_config;

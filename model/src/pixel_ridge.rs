@@ -1,0 +1,518 @@
+//! [`PixelRidge`]: a read-out of the next keypose from the raw pixels that is *fitted*, in
+//! closed form, before training, and then held fixed; its prediction is an input of the
+//! action expert (`ModelConfig::pixel_ridge`, the number of training frames it is fitted on).
+//!
+//! Why: a ridge regression from every raw pixel of the cameras to the next keypose (the
+//! label of the keypose head, `Example::keypose`) places the next grasp within about a
+//! centimetre on held-out Easy scenes, at the first frame and at frames anywhere in the
+//! episode (`sampler/examples/first_frame_ridge.rs`, recipes 15 and 16 in `docs/recipe.md`),
+//! while SGD on the same linear map (`crate::pixel_linear`) takes a thousand steps to beat the
+//! task's average scene. Least squares has no saddle to cross and no step size: solve it once.
+//!
+//! The map is `ŷ = b + x·W`, `x` the example's cameras' values as the example holds them
+//! (camera-major, each `3 · side²` CHW, in [−1, 1]; a missing camera is zeros), `ŷ` the six
+//! keypose values (left xyz, right xyz offsets from the hand, units of 10 cm). `W` and `b`
+//! are parameters (`expert.pixel_ridge.w`, `.b`, not decayed), so a checkpoint and an
+//! exported policy carry them, but they never enter the tape: their gradient is zero, and
+//! AdamW leaves a parameter with a zero gradient and no decay exactly where it is. The
+//! prediction enters the tape as an input, through a trained `6 → d_e` projection
+//! (`expert.pixel_ridge.proj`) added to the expert's state token beside the other read-outs.
+//!
+//! **Clusters** (`ModelConfig::pixel_ridge_clusters = K`, 1 by default): pooled over the six
+//! tasks one linear map must serve six different scenes, and leaves about 2.7 cm where a map
+//! per task leaves about 1.2 (recipe 16). The read-out is told no task, so with `K > 1` the
+//! fit first groups the frames by what the cameras show: k-means on the raw pixels (seeded by
+//! farthest-point traversal from the first frame, a fixed number of Lloyd iterations, all
+//! deterministic), then one ridge per group. A frame is read by the map of its nearest
+//! centre (`expert.pixel_ridge.centroids`, `[K, p]`). A group with fewer than
+//! [`MIN_FIT_FRAMES`] frames takes the pooled fit.
+//!
+//! [`fit`] solves each ridge in its dual form (an `n × n` Gram matrix over the `n` fitting
+//! frames in place of a `p × p` one over the ~37,000 pixels; faer's matmul and Cholesky, in
+//! f64, sequential, so the same frames give the same bits everywhere), with λ chosen on every
+//! eighth frame from a fixed grid and the fit then redone on all of them.
+//!
+//! It must not read data sets itself (the worker hands it the frames) and must not know
+//! about the flow or the loss.
+
+use crate::batch::{Example, KEYPOSE_DIM};
+use crate::config::ModelConfig;
+use crate::error::ModelError;
+use crate::layers::{Builder, Graph, Linear};
+use crate::params::{Init, ParamId, ParamStore};
+use crate::tape::NodeId;
+use faer::linalg::matmul::matmul;
+use faer::linalg::solvers::Solve;
+use faer::{Accum, Mat, Par, Side};
+
+/// The λ grid, relative to the Gram matrix's mean diagonal (so one grid serves any scale).
+pub const LAMBDA_GRID: [f64; 9] = [1e-4, 1e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0, 10.0];
+
+/// Fewest frames one ridge takes: every eighth is held out to choose λ.
+pub const MIN_FIT_FRAMES: usize = 16;
+
+/// Lloyd iterations of the clustering.
+pub const KMEANS_ITERATIONS: usize = 12;
+
+/// The fitted read-out's parameters. See the module doc.
+#[derive(Debug, Clone)]
+pub struct PixelRidge {
+    /// `[K · p, KEYPOSE_DIM]`, `p = n_cameras · 3 · side²`: cluster `k`'s map is rows
+    /// `k·p .. (k+1)·p`.
+    pub w: ParamId,
+    /// `[K · KEYPOSE_DIM]`.
+    pub b: ParamId,
+    /// `[K, p]`, only with `K > 1`.
+    pub centroids: Option<ParamId>,
+    /// The prediction → the expert width (trained).
+    pub proj: Linear,
+    /// Cameras.
+    pub n_cameras: usize,
+    /// Side of a camera image, pixels.
+    pub side: usize,
+    /// Clusters `K`.
+    pub clusters: usize,
+}
+
+/// What a fit found: the parameters' values and, for the log, how well they do.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RidgeFit {
+    /// `[K · p, KEYPOSE_DIM]`, row-major.
+    pub w: Vec<f32>,
+    /// `[K · KEYPOSE_DIM]`.
+    pub b: Vec<f32>,
+    /// `[K, p]`, empty for `K = 1`.
+    pub centroids: Vec<f32>,
+    /// Frames fitted on.
+    pub frames: usize,
+    /// Frames per cluster.
+    pub cluster_sizes: Vec<usize>,
+    /// The λ chosen per cluster (relative to the mean diagonal of its Gram matrix).
+    pub lambdas: Vec<f64>,
+    /// RMS per coordinate on the held-out eighths, in the label's units (10 cm), with each
+    /// cluster's λ fitted on its other seven eighths.
+    pub val_rms: f64,
+    /// The same for each cluster's mean label (the blind baseline).
+    pub blind_rms: f64,
+}
+
+impl PixelRidge {
+    /// Register `expert.pixel_ridge.*`; `None` when the config asks for none.
+    pub fn new(bld: &mut Builder<'_>, cfg: &ModelConfig) -> Option<Self> {
+        if cfg.pixel_ridge == 0 {
+            return None;
+        }
+        let k = cfg.pixel_ridge_clusters.max(1);
+        let p = cfg.n_cameras * 3 * cfg.image_size * cfg.image_size;
+        let w = bld.reg(
+            "expert.pixel_ridge.w",
+            &[k * p, KEYPOSE_DIM],
+            Init::Zeros,
+            false,
+        );
+        let b = bld.reg(
+            "expert.pixel_ridge.b",
+            &[k * KEYPOSE_DIM],
+            Init::Zeros,
+            false,
+        );
+        let proj = Linear::new(
+            bld,
+            "expert.pixel_ridge.proj",
+            KEYPOSE_DIM,
+            cfg.expert_d_model,
+            true,
+        );
+        // Registered after the projection, so that a config with one cluster keeps the
+        // layout it had before clusters existed.
+        let centroids =
+            (k > 1).then(|| bld.reg("expert.pixel_ridge.centroids", &[k, p], Init::Zeros, false));
+        Some(PixelRidge {
+            w,
+            b,
+            centroids,
+            proj,
+            n_cameras: cfg.n_cameras,
+            side: cfg.image_size,
+            clusters: k,
+        })
+    }
+
+    /// Values per example: `n_cameras · 3 · side²`.
+    pub fn inputs(&self) -> usize {
+        self.n_cameras * 3 * self.side * self.side
+    }
+
+    /// Whether the read-out has been fitted (a fresh one is all zeros).
+    pub fn is_fitted(&self, store: &ParamStore) -> bool {
+        store.get(self.w).iter().any(|&v| v != 0.0) || store.get(self.b).iter().any(|&v| v != 0.0)
+    }
+
+    /// The prediction of each example, `n × KEYPOSE_DIM` row-major, outside the tape.
+    pub fn predict(&self, store: &ParamStore, images: &[&[Vec<f32>]]) -> Vec<f32> {
+        let (w, b) = (store.get(self.w), store.get(self.b));
+        let centroids = self.centroids.map(|c| store.get(c));
+        let p = self.inputs();
+        let mut out = Vec::with_capacity(images.len() * KEYPOSE_DIM);
+        let mut x = vec![0.0f32; p];
+        for ims in images {
+            flatten(ims, self.n_cameras, self.side, &mut x);
+            let k = centroids.map_or(0, |c| nearest(&x, c, self.clusters));
+            let wk = &w[k * p * KEYPOSE_DIM..(k + 1) * p * KEYPOSE_DIM];
+            let mut y = [0.0f64; KEYPOSE_DIM];
+            for (i, &xi) in x.iter().enumerate() {
+                let row = &wk[i * KEYPOSE_DIM..(i + 1) * KEYPOSE_DIM];
+                for (acc, &wij) in y.iter_mut().zip(row) {
+                    *acc += f64::from(xi) * f64::from(wij);
+                }
+            }
+            let bk = &b[k * KEYPOSE_DIM..(k + 1) * KEYPOSE_DIM];
+            out.extend(y.iter().zip(bk).map(|(&v, &bj)| (v + f64::from(bj)) as f32));
+        }
+        out
+    }
+
+    /// The token of each example, `n × d_e`: the fixed prediction, projected.
+    pub fn forward(&self, g: &mut Graph<'_>, images: &[&[Vec<f32>]]) -> NodeId {
+        let pred = self.predict(g.store, images);
+        let x = g.input(images.len(), KEYPOSE_DIM, &pred);
+        self.proj.forward(g, x)
+    }
+
+    /// Write a fit into the store.
+    pub fn load(&self, store: &mut ParamStore, fit: &RidgeFit) -> Result<(), ModelError> {
+        let name = |store: &ParamStore, id: ParamId| store.view(id).name.clone();
+        let (wn, bn) = (name(store, self.w), name(store, self.b));
+        store.load_named(&wn, &fit.w)?;
+        store.load_named(&bn, &fit.b)?;
+        if let Some(c) = self.centroids {
+            let cn = name(store, c);
+            store.load_named(&cn, &fit.centroids)?;
+        }
+        Ok(())
+    }
+}
+
+/// An example's cameras, camera-major, into `x` (`n_cameras · 3 · side²`; a missing or
+/// misshapen camera is zeros).
+fn flatten(ims: &[Vec<f32>], n_cameras: usize, side: usize, x: &mut [f32]) {
+    let per = 3 * side * side;
+    for c in 0..n_cameras {
+        let dst = &mut x[c * per..(c + 1) * per];
+        match ims.get(c).filter(|im| im.len() == per) {
+            Some(im) => dst.copy_from_slice(im),
+            None => dst.iter_mut().for_each(|v| *v = 0.0),
+        }
+    }
+}
+
+fn sq_dist(a: &[f32], b: &[f32]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(&x, &y)| {
+            let d = f64::from(x) - f64::from(y);
+            d * d
+        })
+        .sum()
+}
+
+/// The centre nearest `x` (the first of equals).
+fn nearest(x: &[f32], centroids: &[f32], k: usize) -> usize {
+    let p = x.len();
+    (0..k)
+        .map(|j| (j, sq_dist(x, &centroids[j * p..(j + 1) * p])))
+        .fold(
+            (0, f64::INFINITY),
+            |best, (j, d)| if d < best.1 { (j, d) } else { best },
+        )
+        .0
+}
+
+/// k-means on the rows of `x` (`n × p`): centres seeded by farthest-point traversal from row
+/// 0, then [`KMEANS_ITERATIONS`] Lloyd steps (an emptied cluster keeps its centre).
+fn kmeans(x: &[f32], n: usize, p: usize, k: usize) -> Vec<f32> {
+    let row = |i: usize| &x[i * p..(i + 1) * p];
+    let mut centroids: Vec<f32> = row(0).to_vec();
+    let mut closest: Vec<f64> = (0..n).map(|i| sq_dist(row(i), row(0))).collect();
+    for _ in 1..k {
+        let far = (0..n).fold(0, |b, i| if closest[i] > closest[b] { i } else { b });
+        let c = row(far).to_vec();
+        for (i, d) in closest.iter_mut().enumerate() {
+            *d = d.min(sq_dist(row(i), &c));
+        }
+        centroids.extend(c);
+    }
+    for _ in 0..KMEANS_ITERATIONS {
+        let mut sums = vec![0.0f64; k * p];
+        let mut counts = vec![0usize; k];
+        for i in 0..n {
+            let j = nearest(row(i), &centroids, k);
+            counts[j] += 1;
+            for (s, &v) in sums[j * p..(j + 1) * p].iter_mut().zip(row(i)) {
+                *s += f64::from(v);
+            }
+        }
+        for j in 0..k {
+            if counts[j] > 0 {
+                for (c, s) in centroids[j * p..(j + 1) * p]
+                    .iter_mut()
+                    .zip(&sums[j * p..(j + 1) * p])
+                {
+                    *c = (*s / counts[j] as f64) as f32;
+                }
+            }
+        }
+    }
+    centroids
+}
+
+/// One ridge's result: its primal map, intercept, λ, and held-out sums of squares.
+struct OneFit {
+    w: Vec<f32>,
+    b: Vec<f32>,
+    lambda: f64,
+    /// Σ of squared held-out errors (ridge, mean label) and their count.
+    val_sq: f64,
+    blind_sq: f64,
+    val_count: usize,
+}
+
+/// Fit the read-out on `frames` with `clusters` groups (those without a keypose label, e.g.
+/// web VQA, are skipped; an arm the embodiment lacks has a label of zeros there, which the
+/// fit then predicts). `progress` hears a line after each phase (the clustering, each
+/// cluster's ridge), so that a caller can show it is alive. See the module doc. Errors name
+/// the frame that does not fit and say when too few are labelled.
+pub fn fit(
+    frames: &[&Example],
+    n_cameras: usize,
+    side: usize,
+    clusters: usize,
+    progress: &mut dyn FnMut(String),
+) -> Result<RidgeFit, ModelError> {
+    let per = 3 * side * side;
+    let p = n_cameras * per;
+    let k = clusters.max(1);
+    let labelled: Vec<&Example> = frames
+        .iter()
+        .copied()
+        .filter(|e| e.keypose.len() == KEYPOSE_DIM)
+        .collect();
+    let n = labelled.len();
+    if n < MIN_FIT_FRAMES.max(k) {
+        return Err(ModelError::BadHyperparameter {
+            name: "pixel_ridge",
+            reason: format!(
+                "{n} of {} frames have a keypose label; the fit needs at least {}",
+                frames.len(),
+                MIN_FIT_FRAMES.max(k)
+            ),
+        });
+    }
+    for (r, e) in labelled.iter().enumerate() {
+        if let Some((c, im)) = e
+            .images
+            .iter()
+            .take(n_cameras)
+            .enumerate()
+            .find(|(_, im)| im.len() != per)
+        {
+            return Err(ModelError::BadExample {
+                index: r,
+                field: "images",
+                reason: format!("camera {c} has {} values, expected {per}", im.len()),
+            });
+        }
+    }
+    let mut x = vec![0.0f32; n * p];
+    for (r, e) in labelled.iter().enumerate() {
+        flatten(&e.images, n_cameras, side, &mut x[r * p..(r + 1) * p]);
+    }
+    let (centroids, assign) = if k > 1 {
+        let c = kmeans(&x, n, p, k);
+        let assign: Vec<usize> = (0..n)
+            .map(|i| nearest(&x[i * p..(i + 1) * p], &c, k))
+            .collect();
+        (c, assign)
+    } else {
+        (Vec::new(), vec![0; n])
+    };
+    let cluster_sizes: Vec<usize> = (0..k)
+        .map(|j| assign.iter().filter(|&&a| a == j).count())
+        .collect();
+    if k > 1 {
+        progress(format!(
+            "pixel ridge: {n} frames in {k} clusters of {cluster_sizes:?}"
+        ));
+    }
+    let rows_of = |j: usize| -> Vec<usize> { (0..n).filter(|&i| assign[i] == j).collect() };
+    let mut pooled: Option<OneFit> = None;
+    let (mut w, mut b, mut lambdas) = (
+        Vec::with_capacity(k * p * KEYPOSE_DIM),
+        Vec::new(),
+        Vec::new(),
+    );
+    let (mut val_sq, mut blind_sq, mut val_count) = (0.0, 0.0, 0);
+    for j in 0..k {
+        let rows = rows_of(j);
+        let one = if rows.len() >= MIN_FIT_FRAMES {
+            let f = fit_one(&x, p, &rows, &labelled)?;
+            val_sq += f.val_sq;
+            blind_sq += f.blind_sq;
+            val_count += f.val_count;
+            f
+        } else {
+            // Too few frames for a ridge of its own: the pooled fit (its frames are scored
+            // there, inside the pooled fit's own held-out eighth).
+            if pooled.is_none() {
+                pooled = Some(fit_one(&x, p, &(0..n).collect::<Vec<_>>(), &labelled)?);
+            }
+            let f = pooled.as_ref().expect("just fitted");
+            OneFit {
+                w: f.w.clone(),
+                b: f.b.clone(),
+                lambda: f.lambda,
+                val_sq: 0.0,
+                blind_sq: 0.0,
+                val_count: 0,
+            }
+        };
+        progress(format!(
+            "pixel ridge: cluster {} of {k} ({} frames) fitted, λ {}",
+            j + 1,
+            rows.len(),
+            one.lambda
+        ));
+        w.extend(one.w);
+        b.extend(one.b);
+        lambdas.push(one.lambda);
+    }
+    let rms = |sq: f64| {
+        if val_count == 0 {
+            f64::NAN
+        } else {
+            (sq / val_count as f64).sqrt()
+        }
+    };
+    Ok(RidgeFit {
+        w,
+        b,
+        centroids,
+        frames: n,
+        cluster_sizes,
+        lambdas,
+        val_rms: rms(val_sq),
+        blind_rms: rms(blind_sq),
+    })
+}
+
+/// The dual ridge on `rows` of `x` (`· × p`, f32) against the frames' labels: λ chosen on
+/// every eighth row, then refitted on all of them.
+fn fit_one(x: &[f32], p: usize, rows: &[usize], frames: &[&Example]) -> Result<OneFit, ModelError> {
+    let n = rows.len();
+    let xrow = |r: usize| &x[rows[r] * p..(rows[r] + 1) * p];
+    let x_mean: Vec<f64> = {
+        let mut m = vec![0.0f64; p];
+        for r in 0..n {
+            for (a, &v) in m.iter_mut().zip(xrow(r)) {
+                *a += f64::from(v);
+            }
+        }
+        m.iter_mut().for_each(|a| *a /= n as f64);
+        m
+    };
+    let xc = Mat::<f64>::from_fn(n, p, |r, j| f64::from(xrow(r)[j]) - x_mean[j]);
+    let label = |r: usize, j: usize| f64::from(frames[rows[r]].keypose[j]);
+    let y_mean: Vec<f64> = (0..KEYPOSE_DIM)
+        .map(|j| (0..n).map(|r| label(r, j)).sum::<f64>() / n as f64)
+        .collect();
+    let y = Mat::<f64>::from_fn(n, KEYPOSE_DIM, |r, j| label(r, j) - y_mean[j]);
+    let mut gram = Mat::<f64>::zeros(n, n);
+    matmul(
+        gram.as_mut(),
+        Accum::Replace,
+        xc.as_ref(),
+        xc.transpose(),
+        1.0,
+        Par::Seq,
+    );
+    let scale = (0..n).map(|i| gram[(i, i)]).sum::<f64>() / n as f64;
+    // λ: fitted on seven eighths (the Gram matrix's blocks), scored on the eighth left out.
+    let held = |i: usize| i % 8 == 7;
+    let train: Vec<usize> = (0..n).filter(|&i| !held(i)).collect();
+    let val: Vec<usize> = (0..n).filter(|&i| held(i)).collect();
+    let sub =
+        |a: &[usize], b: &[usize]| Mat::<f64>::from_fn(a.len(), b.len(), |i, j| gram[(a[i], b[j])]);
+    let g_tt = sub(&train, &train);
+    let g_vt = sub(&val, &train);
+    // The training rows' mean differs from the full mean by a constant: re-centre them.
+    let yt_mean: Vec<f64> = (0..KEYPOSE_DIM)
+        .map(|j| train.iter().map(|&i| y[(i, j)]).sum::<f64>() / train.len() as f64)
+        .collect();
+    let y_tc = Mat::<f64>::from_fn(train.len(), KEYPOSE_DIM, |i, j| {
+        y[(train[i], j)] - yt_mean[j]
+    });
+    let sq_of = |pred: &dyn Fn(usize, usize) -> f64| {
+        let mut s = 0.0;
+        for (i, &r) in val.iter().enumerate() {
+            for j in 0..KEYPOSE_DIM {
+                s += (pred(i, j) - y[(r, j)]).powi(2);
+            }
+        }
+        s
+    };
+    let blind_sq = sq_of(&|_, j| yt_mean[j]);
+    let mut best: Option<(f64, f64)> = None;
+    for lambda in LAMBDA_GRID {
+        let Some(alpha) = solve(&g_tt, lambda * scale, &y_tc) else {
+            continue;
+        };
+        let pred = &g_vt * &alpha;
+        let sq = sq_of(&|i, j| pred[(i, j)] + yt_mean[j]);
+        if best.is_none_or(|(b, _)| sq < b) {
+            best = Some((sq, lambda));
+        }
+    }
+    let (val_sq, lambda) = best.ok_or_else(|| ModelError::BadHyperparameter {
+        name: "pixel_ridge",
+        reason: "the Gram matrix + λI is not positive definite for any λ of the grid".into(),
+    })?;
+    let alpha = solve(&gram, lambda * scale, &y).ok_or_else(|| ModelError::BadHyperparameter {
+        name: "pixel_ridge",
+        reason: format!("the Gram matrix + λI is not positive definite (λ {lambda})"),
+    })?;
+    // Primal weights W = Xcᵀ α (p × 6); b = ȳ − x̄·W.
+    let mut w = Mat::<f64>::zeros(p, KEYPOSE_DIM);
+    matmul(
+        w.as_mut(),
+        Accum::Replace,
+        xc.transpose(),
+        alpha.as_ref(),
+        1.0,
+        Par::Seq,
+    );
+    let b: Vec<f32> = (0..KEYPOSE_DIM)
+        .map(|j| (y_mean[j] - (0..p).map(|i| x_mean[i] * w[(i, j)]).sum::<f64>()) as f32)
+        .collect();
+    let w: Vec<f32> = (0..p)
+        .flat_map(|i| (0..KEYPOSE_DIM).map(move |j| (i, j)))
+        .map(|(i, j)| w[(i, j)] as f32)
+        .collect();
+    Ok(OneFit {
+        w,
+        b,
+        lambda,
+        val_sq,
+        blind_sq,
+        val_count: val.len() * KEYPOSE_DIM,
+    })
+}
+
+/// `(G + λI)⁻¹ Y` by Cholesky; `None` when not positive definite.
+fn solve(g: &Mat<f64>, lambda: f64, y: &Mat<f64>) -> Option<Mat<f64>> {
+    let mut k = g.clone();
+    for i in 0..k.nrows() {
+        k[(i, i)] += lambda;
+    }
+    let llt = k.llt(Side::Lower).ok()?;
+    Some(llt.solve(y))
+}

@@ -1146,6 +1146,9 @@ weights = { sim = 0.5, real = 0.5 }
             "recipe/small_3_early_then_800.toml",
             "recipe/small_3_early_pixels_800.toml",
             "recipe/small_3_early_linear_800.toml",
+            "recipe/small_3_ridge_800.toml",
+            "recipe/small_3_ridge_12k_800.toml",
+            "recipe/small_3_ridge_task_800.toml",
             "recipe/small_3_keypose_blind_800.toml",
             "recipe/small_3_keypose_blind_pixels_800.toml",
         ] {

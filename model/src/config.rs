@@ -144,6 +144,11 @@ pub struct ModelConfig {
     /// ridge each for (k-means on the pixels; `crate::pixel_ridge`). Absent in older configs: 1.
     #[serde(default = "one")]
     pub pixel_ridge_clusters: usize,
+    /// How the fitted pixel read-out groups frames: by k-means on the pixels, or by the task
+    /// each frame shows (then a linear router picks the task from the pixels at run time;
+    /// `crate::pixel_ridge`). Absent in older configs: pixels.
+    #[serde(default)]
+    pub pixel_ridge_route: RidgeRoute,
     /// Weight of the auxiliary keypose loss (0: no head). A small MLP reads the keypoint token
     /// and the state and regresses each arm's next keypose (`Example::keypose`: where the
     /// demonstration next grasps or releases, as an offset from the hand), and its masked MSE
@@ -183,6 +188,18 @@ fn four() -> usize {
 
 fn sixteen() -> usize {
     16
+}
+
+/// How the fitted pixel read-out (`ModelConfig::pixel_ridge`) groups its frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RidgeRoute {
+    /// k-means on the raw pixels; a frame is read by its nearest centre's ridge.
+    #[default]
+    Pixels,
+    /// The task of each frame (told at fit time); a linear router on the pixels picks it
+    /// at run time.
+    Task,
 }
 
 /// Where the auxiliary keypose head (`crate::keypose`) reads its features from.
@@ -259,6 +276,7 @@ impl ModelConfig {
             pixel_linear: 0,
             pixel_ridge: 0,
             pixel_ridge_clusters: 1,
+            pixel_ridge_route: RidgeRoute::Pixels,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -306,6 +324,7 @@ impl ModelConfig {
             pixel_linear: 0,
             pixel_ridge: 0,
             pixel_ridge_clusters: 1,
+            pixel_ridge_route: RidgeRoute::Pixels,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -353,6 +372,7 @@ impl ModelConfig {
             pixel_linear: 0,
             pixel_ridge: 0,
             pixel_ridge_clusters: 1,
+            pixel_ridge_route: RidgeRoute::Pixels,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,

@@ -27,6 +27,14 @@
 //! centre (`expert.pixel_ridge.centroids`, `[K, p]`). A group with fewer than
 //! [`MIN_FIT_FRAMES`] frames takes the pooled fit.
 //!
+//! **Routing by task** (`ModelConfig::pixel_ridge_route = "task"`): k-means on the raw
+//! pixels groups frames by where the arm is more than by which task they show (recipe 16:
+//! clusters of 6,149 / 543 / 2,505 / 241 / 832 / 1,730 frames for six tasks of 2,000). With
+//! `"task"`, the fit is told each frame's task (the worker reads it from the data set's
+//! index), fits one ridge per task, and fits a linear *router* that picks the task from the
+//! pixels (a ridge to the task's one-hot code, `expert.pixel_ridge.router.*`, `[p, K]` and
+//! `[K]`; its arg-max). At run time the policy is still told nothing but the observation.
+//!
 //! [`fit`] solves each ridge in its dual form (an `n × n` Gram matrix over the `n` fitting
 //! frames in place of a `p × p` one over the ~37,000 pixels; faer's matmul and Cholesky, in
 //! f64, sequential, so the same frames give the same bits everywhere), with λ chosen on every
@@ -36,7 +44,7 @@
 //! about the flow or the loss.
 
 use crate::batch::{Example, KEYPOSE_DIM};
-use crate::config::ModelConfig;
+use crate::config::{ModelConfig, RidgeRoute};
 use crate::error::ModelError;
 use crate::layers::{Builder, Graph, Linear};
 use crate::params::{Init, ParamId, ParamStore};
@@ -51,6 +59,9 @@ pub const LAMBDA_GRID: [f64; 9] = [1e-4, 1e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0, 1
 /// Fewest frames one ridge takes: every eighth is held out to choose λ.
 pub const MIN_FIT_FRAMES: usize = 16;
 
+/// Rows of the Gram matrix computed between two progress lines.
+pub const GRAM_BLOCK: usize = 1000;
+
 /// Lloyd iterations of the clustering.
 pub const KMEANS_ITERATIONS: usize = 12;
 
@@ -62,8 +73,10 @@ pub struct PixelRidge {
     pub w: ParamId,
     /// `[K · KEYPOSE_DIM]`.
     pub b: ParamId,
-    /// `[K, p]`, only with `K > 1`.
+    /// `[K, p]`, only with `K > 1` routed by the pixels.
     pub centroids: Option<ParamId>,
+    /// `[p, K]` and `[K]`, only with `K > 1` routed by task.
+    pub router: Option<(ParamId, ParamId)>,
     /// The prediction → the expert width (trained).
     pub proj: Linear,
     /// Cameras.
@@ -81,8 +94,12 @@ pub struct RidgeFit {
     pub w: Vec<f32>,
     /// `[K · KEYPOSE_DIM]`.
     pub b: Vec<f32>,
-    /// `[K, p]`, empty for `K = 1`.
+    /// `[K, p]`, empty for `K = 1` and for routing by task.
     pub centroids: Vec<f32>,
+    /// `[p, K]` then `[K]`, only for routing by task with `K > 1`.
+    pub router: Option<(Vec<f32>, Vec<f32>)>,
+    /// The router's share of right picks on its held-out eighth (routing by task).
+    pub route_accuracy: Option<f64>,
     /// Frames fitted on.
     pub frames: usize,
     /// Frames per cluster.
@@ -125,12 +142,20 @@ impl PixelRidge {
         );
         // Registered after the projection, so that a config with one cluster keeps the
         // layout it had before clusters existed.
-        let centroids =
-            (k > 1).then(|| bld.reg("expert.pixel_ridge.centroids", &[k, p], Init::Zeros, false));
+        let by_task = cfg.pixel_ridge_route == RidgeRoute::Task;
+        let centroids = (k > 1 && !by_task)
+            .then(|| bld.reg("expert.pixel_ridge.centroids", &[k, p], Init::Zeros, false));
+        let router = (k > 1 && by_task).then(|| {
+            (
+                bld.reg("expert.pixel_ridge.router.w", &[p, k], Init::Zeros, false),
+                bld.reg("expert.pixel_ridge.router.b", &[k], Init::Zeros, false),
+            )
+        });
         Some(PixelRidge {
             w,
             b,
             centroids,
+            router,
             proj,
             n_cameras: cfg.n_cameras,
             side: cfg.image_size,
@@ -152,12 +177,17 @@ impl PixelRidge {
     pub fn predict(&self, store: &ParamStore, images: &[&[Vec<f32>]]) -> Vec<f32> {
         let (w, b) = (store.get(self.w), store.get(self.b));
         let centroids = self.centroids.map(|c| store.get(c));
+        let router = self.router.map(|(w, b)| (store.get(w), store.get(b)));
         let p = self.inputs();
         let mut out = Vec::with_capacity(images.len() * KEYPOSE_DIM);
         let mut x = vec![0.0f32; p];
         for ims in images {
             flatten(ims, self.n_cameras, self.side, &mut x);
-            let k = centroids.map_or(0, |c| nearest(&x, c, self.clusters));
+            let k = match (router, centroids) {
+                (Some((rw, rb)), _) => route(&x, rw, rb, self.clusters),
+                (None, Some(c)) => nearest(&x, c, self.clusters),
+                (None, None) => 0,
+            };
             let wk = &w[k * p * KEYPOSE_DIM..(k + 1) * p * KEYPOSE_DIM];
             let mut y = [0.0f64; KEYPOSE_DIM];
             for (i, &xi) in x.iter().enumerate() {
@@ -188,6 +218,11 @@ impl PixelRidge {
         if let Some(c) = self.centroids {
             let cn = name(store, c);
             store.load_named(&cn, &fit.centroids)?;
+        }
+        if let (Some((rw, rb)), Some((w, b))) = (self.router, &fit.router) {
+            let (rwn, rbn) = (name(store, rw), name(store, rb));
+            store.load_named(&rwn, w)?;
+            store.load_named(&rbn, b)?;
         }
         Ok(())
     }
@@ -228,6 +263,21 @@ fn nearest(x: &[f32], centroids: &[f32], k: usize) -> usize {
         .0
 }
 
+/// The router's pick for `x`: the arg-max of `x·W + b` (`W` `[p, k]`; the first of equals).
+fn route(x: &[f32], w: &[f32], b: &[f32], k: usize) -> usize {
+    let mut score: Vec<f64> = b.iter().map(|&v| f64::from(v)).collect();
+    for (i, &xi) in x.iter().enumerate() {
+        for (s, &wij) in score.iter_mut().zip(&w[i * k..(i + 1) * k]) {
+            *s += f64::from(xi) * f64::from(wij);
+        }
+    }
+    argmax(&score)
+}
+
+fn argmax(v: &[f64]) -> usize {
+    (0..v.len()).fold(0, |b, i| if v[i] > v[b] { i } else { b })
+}
+
 /// k-means on the rows of `x` (`n × p`): centres seeded by farthest-point traversal from row
 /// 0, then [`KMEANS_ITERATIONS`] Lloyd steps (an emptied cluster keeps its centre).
 fn kmeans(x: &[f32], n: usize, p: usize, k: usize) -> Vec<f32> {
@@ -266,7 +316,7 @@ fn kmeans(x: &[f32], n: usize, p: usize, k: usize) -> Vec<f32> {
     centroids
 }
 
-/// One ridge's result: its primal map, intercept, λ, and held-out sums of squares.
+/// One ridge's result: its primal map, intercept, λ, and how it does on its held-out eighth.
 struct OneFit {
     w: Vec<f32>,
     b: Vec<f32>,
@@ -275,15 +325,21 @@ struct OneFit {
     val_sq: f64,
     blind_sq: f64,
     val_count: usize,
+    /// The held-out rows (indices into the fit's frames) and the chosen λ's predictions
+    /// there, `dim` per row, fitted on the other seven eighths.
+    val_rows: Vec<usize>,
+    val_pred: Vec<f64>,
 }
 
-/// Fit the read-out on `frames` with `clusters` groups (those without a keypose label, e.g.
-/// web VQA, are skipped; an arm the embodiment lacks has a label of zeros there, which the
-/// fit then predicts). `progress` hears a line after each phase (the clustering, each
-/// cluster's ridge), so that a caller can show it is alive. See the module doc. Errors name
-/// the frame that does not fit and say when too few are labelled.
+/// Fit the read-out on `frames` (those without a keypose label, e.g. web VQA, are skipped;
+/// an arm the embodiment lacks has a label of zeros there, which the fit then predicts).
+/// With `tasks` (each frame's task as a small index, for `RidgeRoute::Task`) there is one
+/// ridge per task and a router; without, `clusters` groups by k-means (1: one pooled ridge).
+/// `progress` hears a line after each phase, so that a caller can show it is alive. See the
+/// module doc. Errors name the frame that does not fit and say when too few are labelled.
 pub fn fit(
     frames: &[&Example],
+    tasks: Option<&[usize]>,
     n_cameras: usize,
     side: usize,
     clusters: usize,
@@ -292,11 +348,28 @@ pub fn fit(
     let per = 3 * side * side;
     let p = n_cameras * per;
     let k = clusters.max(1);
-    let labelled: Vec<&Example> = frames
-        .iter()
-        .copied()
-        .filter(|e| e.keypose.len() == KEYPOSE_DIM)
+    if let Some(t) = tasks {
+        if t.len() != frames.len() {
+            return Err(ModelError::BadHyperparameter {
+                name: "pixel_ridge_route",
+                reason: format!("{} tasks for {} frames", t.len(), frames.len()),
+            });
+        }
+        if let Some(&bad) = t.iter().find(|&&g| g >= k) {
+            return Err(ModelError::BadHyperparameter {
+                name: "pixel_ridge_clusters",
+                reason: format!(
+                    "the fit's frames show task #{bad} (at least {} tasks); routing by task \
+                     needs a cluster per task",
+                    bad + 1
+                ),
+            });
+        }
+    }
+    let keep: Vec<usize> = (0..frames.len())
+        .filter(|&i| frames[i].keypose.len() == KEYPOSE_DIM)
         .collect();
+    let labelled: Vec<&Example> = keep.iter().map(|&i| frames[i]).collect();
     let n = labelled.len();
     if n < MIN_FIT_FRAMES.max(k) {
         return Err(ModelError::BadHyperparameter {
@@ -327,21 +400,54 @@ pub fn fit(
     for (r, e) in labelled.iter().enumerate() {
         flatten(&e.images, n_cameras, side, &mut x[r * p..(r + 1) * p]);
     }
-    let (centroids, assign) = if k > 1 {
-        let c = kmeans(&x, n, p, k);
-        let assign: Vec<usize> = (0..n)
-            .map(|i| nearest(&x[i * p..(i + 1) * p], &c, k))
-            .collect();
-        (c, assign)
-    } else {
-        (Vec::new(), vec![0; n])
+    let keypose = |r: usize, j: usize| f64::from(labelled[r].keypose[j]);
+    let (centroids, assign, router, route_accuracy) = match tasks {
+        Some(t) => {
+            let assign: Vec<usize> = keep.iter().map(|&i| t[i]).collect();
+            if k > 1 {
+                // The router: a ridge from the pixels to the task's one-hot code.
+                let onehot = |r: usize, j: usize| if assign[r] == j { 1.0 } else { 0.0 };
+                let f = fit_one(
+                    &x,
+                    p,
+                    &(0..n).collect::<Vec<_>>(),
+                    k,
+                    &onehot,
+                    "router",
+                    progress,
+                )?;
+                let right = f
+                    .val_rows
+                    .iter()
+                    .enumerate()
+                    .filter(|(i, &r)| argmax(&f.val_pred[i * k..(i + 1) * k]) == assign[r])
+                    .count();
+                let acc = right as f64 / f.val_rows.len().max(1) as f64;
+                progress(format!(
+                    "pixel ridge: router over {k} tasks fitted, λ {}, {:.1} % right on its held-out eighth",
+                    f.lambda,
+                    100.0 * acc
+                ));
+                (Vec::new(), assign, Some((f.w, f.b)), Some(acc))
+            } else {
+                (Vec::new(), assign, None, None)
+            }
+        }
+        None if k > 1 => {
+            let c = kmeans(&x, n, p, k);
+            let assign: Vec<usize> = (0..n)
+                .map(|i| nearest(&x[i * p..(i + 1) * p], &c, k))
+                .collect();
+            (c, assign, None, None)
+        }
+        None => (Vec::new(), vec![0; n], None, None),
     };
     let cluster_sizes: Vec<usize> = (0..k)
         .map(|j| assign.iter().filter(|&&a| a == j).count())
         .collect();
     if k > 1 {
         progress(format!(
-            "pixel ridge: {n} frames in {k} clusters of {cluster_sizes:?}"
+            "pixel ridge: {n} frames in {k} groups of {cluster_sizes:?}"
         ));
     }
     let rows_of = |j: usize| -> Vec<usize> { (0..n).filter(|&i| assign[i] == j).collect() };
@@ -355,7 +461,15 @@ pub fn fit(
     for j in 0..k {
         let rows = rows_of(j);
         let one = if rows.len() >= MIN_FIT_FRAMES {
-            let f = fit_one(&x, p, &rows, &labelled)?;
+            let f = fit_one(
+                &x,
+                p,
+                &rows,
+                KEYPOSE_DIM,
+                &keypose,
+                &format!("group {}", j + 1),
+                progress,
+            )?;
             val_sq += f.val_sq;
             blind_sq += f.blind_sq;
             val_count += f.val_count;
@@ -364,7 +478,15 @@ pub fn fit(
             // Too few frames for a ridge of its own: the pooled fit (its frames are scored
             // there, inside the pooled fit's own held-out eighth).
             if pooled.is_none() {
-                pooled = Some(fit_one(&x, p, &(0..n).collect::<Vec<_>>(), &labelled)?);
+                pooled = Some(fit_one(
+                    &x,
+                    p,
+                    &(0..n).collect::<Vec<_>>(),
+                    KEYPOSE_DIM,
+                    &keypose,
+                    "pooled",
+                    progress,
+                )?);
             }
             let f = pooled.as_ref().expect("just fitted");
             OneFit {
@@ -374,10 +496,12 @@ pub fn fit(
                 val_sq: 0.0,
                 blind_sq: 0.0,
                 val_count: 0,
+                val_rows: Vec::new(),
+                val_pred: Vec::new(),
             }
         };
         progress(format!(
-            "pixel ridge: cluster {} of {k} ({} frames) fitted, λ {}",
+            "pixel ridge: group {} of {k} ({} frames) fitted, λ {}",
             j + 1,
             rows.len(),
             one.lambda
@@ -397,6 +521,8 @@ pub fn fit(
         w,
         b,
         centroids,
+        router,
+        route_accuracy,
         frames: n,
         cluster_sizes,
         lambdas,
@@ -405,9 +531,18 @@ pub fn fit(
     })
 }
 
-/// The dual ridge on `rows` of `x` (`· × p`, f32) against the frames' labels: λ chosen on
-/// every eighth row, then refitted on all of them.
-fn fit_one(x: &[f32], p: usize, rows: &[usize], frames: &[&Example]) -> Result<OneFit, ModelError> {
+/// The dual ridge on `rows` of `x` (`· × p`, f32) against `label(row, j)` (`dim` columns,
+/// `row` an index into `x`'s rows): λ chosen on every eighth of `rows`, then refitted on all
+/// of them.
+fn fit_one(
+    x: &[f32],
+    p: usize,
+    rows: &[usize],
+    dim: usize,
+    label: &dyn Fn(usize, usize) -> f64,
+    what: &str,
+    progress: &mut dyn FnMut(String),
+) -> Result<OneFit, ModelError> {
     let n = rows.len();
     let xrow = |r: usize| &x[rows[r] * p..(rows[r] + 1) * p];
     let x_mean: Vec<f64> = {
@@ -421,20 +556,31 @@ fn fit_one(x: &[f32], p: usize, rows: &[usize], frames: &[&Example]) -> Result<O
         m
     };
     let xc = Mat::<f64>::from_fn(n, p, |r, j| f64::from(xrow(r)[j]) - x_mean[j]);
-    let label = |r: usize, j: usize| f64::from(frames[rows[r]].keypose[j]);
-    let y_mean: Vec<f64> = (0..KEYPOSE_DIM)
-        .map(|j| (0..n).map(|r| label(r, j)).sum::<f64>() / n as f64)
+    let y_mean: Vec<f64> = (0..dim)
+        .map(|j| (0..n).map(|r| label(rows[r], j)).sum::<f64>() / n as f64)
         .collect();
-    let y = Mat::<f64>::from_fn(n, KEYPOSE_DIM, |r, j| label(r, j) - y_mean[j]);
+    let y = Mat::<f64>::from_fn(n, dim, |r, j| label(rows[r], j) - y_mean[j]);
+    // The Gram matrix in blocks of rows, a progress line after each: on 12,000 frames it
+    // takes minutes, and the coordinator takes a silent worker for a stuck one.
     let mut gram = Mat::<f64>::zeros(n, n);
-    matmul(
-        gram.as_mut(),
-        Accum::Replace,
-        xc.as_ref(),
-        xc.transpose(),
-        1.0,
-        Par::Seq,
-    );
+    let blocks = n.div_ceil(GRAM_BLOCK);
+    for (i, at) in (0..n).step_by(GRAM_BLOCK).enumerate() {
+        let len = GRAM_BLOCK.min(n - at);
+        matmul(
+            gram.as_mut().subrows_mut(at, len),
+            Accum::Replace,
+            xc.as_ref().subrows(at, len),
+            xc.transpose(),
+            1.0,
+            Par::Seq,
+        );
+        if blocks > 1 {
+            progress(format!(
+                "pixel ridge: {what}: Gram rows block {} of {blocks}",
+                i + 1
+            ));
+        }
+    }
     let scale = (0..n).map(|i| gram[(i, i)]).sum::<f64>() / n as f64;
     // λ: fitted on seven eighths (the Gram matrix's blocks), scored on the eighth left out.
     let held = |i: usize| i % 8 == 7;
@@ -445,34 +591,41 @@ fn fit_one(x: &[f32], p: usize, rows: &[usize], frames: &[&Example]) -> Result<O
     let g_tt = sub(&train, &train);
     let g_vt = sub(&val, &train);
     // The training rows' mean differs from the full mean by a constant: re-centre them.
-    let yt_mean: Vec<f64> = (0..KEYPOSE_DIM)
+    let yt_mean: Vec<f64> = (0..dim)
         .map(|j| train.iter().map(|&i| y[(i, j)]).sum::<f64>() / train.len() as f64)
         .collect();
-    let y_tc = Mat::<f64>::from_fn(train.len(), KEYPOSE_DIM, |i, j| {
-        y[(train[i], j)] - yt_mean[j]
-    });
+    let y_tc = Mat::<f64>::from_fn(train.len(), dim, |i, j| y[(train[i], j)] - yt_mean[j]);
     let sq_of = |pred: &dyn Fn(usize, usize) -> f64| {
         let mut s = 0.0;
         for (i, &r) in val.iter().enumerate() {
-            for j in 0..KEYPOSE_DIM {
+            for j in 0..dim {
                 s += (pred(i, j) - y[(r, j)]).powi(2);
             }
         }
         s
     };
     let blind_sq = sq_of(&|_, j| yt_mean[j]);
-    let mut best: Option<(f64, f64)> = None;
+    let mut best: Option<(f64, f64, Vec<f64>)> = None;
     for lambda in LAMBDA_GRID {
         let Some(alpha) = solve(&g_tt, lambda * scale, &y_tc) else {
             continue;
         };
+        if n > GRAM_BLOCK {
+            progress(format!("pixel ridge: {what}: λ {lambda} scored"));
+        }
         let pred = &g_vt * &alpha;
         let sq = sq_of(&|i, j| pred[(i, j)] + yt_mean[j]);
-        if best.is_none_or(|(b, _)| sq < b) {
-            best = Some((sq, lambda));
+        if best.as_ref().is_none_or(|(b, _, _)| sq < *b) {
+            // Back in the label's units (the full mean added back).
+            let kept = (0..val.len())
+                .flat_map(|i| (0..dim).map(move |j| (i, j)))
+                .map(|(i, j)| pred[(i, j)] + yt_mean[j] + y_mean[j])
+                .collect();
+            best = Some((sq, lambda, kept));
         }
     }
-    let (val_sq, lambda) = best.ok_or_else(|| ModelError::BadHyperparameter {
+    progress(format!("pixel ridge: {what}: λ chosen"));
+    let (val_sq, lambda, val_pred) = best.ok_or_else(|| ModelError::BadHyperparameter {
         name: "pixel_ridge",
         reason: "the Gram matrix + λI is not positive definite for any λ of the grid".into(),
     })?;
@@ -480,8 +633,8 @@ fn fit_one(x: &[f32], p: usize, rows: &[usize], frames: &[&Example]) -> Result<O
         name: "pixel_ridge",
         reason: format!("the Gram matrix + λI is not positive definite (λ {lambda})"),
     })?;
-    // Primal weights W = Xcᵀ α (p × 6); b = ȳ − x̄·W.
-    let mut w = Mat::<f64>::zeros(p, KEYPOSE_DIM);
+    // Primal weights W = Xcᵀ α (p × dim); b = ȳ − x̄·W.
+    let mut w = Mat::<f64>::zeros(p, dim);
     matmul(
         w.as_mut(),
         Accum::Replace,
@@ -490,11 +643,11 @@ fn fit_one(x: &[f32], p: usize, rows: &[usize], frames: &[&Example]) -> Result<O
         1.0,
         Par::Seq,
     );
-    let b: Vec<f32> = (0..KEYPOSE_DIM)
+    let b: Vec<f32> = (0..dim)
         .map(|j| (y_mean[j] - (0..p).map(|i| x_mean[i] * w[(i, j)]).sum::<f64>()) as f32)
         .collect();
     let w: Vec<f32> = (0..p)
-        .flat_map(|i| (0..KEYPOSE_DIM).map(move |j| (i, j)))
+        .flat_map(|i| (0..dim).map(move |j| (i, j)))
         .map(|(i, j)| w[(i, j)] as f32)
         .collect();
     Ok(OneFit {
@@ -503,7 +656,9 @@ fn fit_one(x: &[f32], p: usize, rows: &[usize], frames: &[&Example]) -> Result<O
         lambda,
         val_sq,
         blind_sq,
-        val_count: val.len() * KEYPOSE_DIM,
+        val_count: val.len() * dim,
+        val_rows: val.iter().map(|&i| rows[i]).collect(),
+        val_pred,
     })
 }
 

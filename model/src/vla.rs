@@ -136,11 +136,12 @@ impl Vla {
     }
 
     /// Fit the fixed pixel read-out on `frames` and write it into the parameters
-    /// (`crate::pixel_ridge::fit`, `progress` hearing a line per phase); `Ok(None)` for a
-    /// config without one.
+    /// (`crate::pixel_ridge::fit`: `tasks`, each frame's task index, for routing by task;
+    /// `progress` hearing a line per phase); `Ok(None)` for a config without one.
     pub fn fit_pixel_ridge(
         &mut self,
         frames: &[&Example],
+        tasks: Option<&[usize]>,
         progress: &mut dyn FnMut(String),
     ) -> Result<Option<crate::pixel_ridge::RidgeFit>, ModelError> {
         let Some(ridge) = self.expert.pixel_ridge.clone() else {
@@ -148,6 +149,7 @@ impl Vla {
         };
         let fitted = crate::pixel_ridge::fit(
             frames,
+            tasks,
             self.cfg.n_cameras,
             self.cfg.image_size,
             self.cfg.pixel_ridge_clusters,

@@ -5,7 +5,7 @@ mod common;
 
 use joyra_model::action_space::{Embodiment, ACTION_DIM};
 use joyra_model::batch::Example;
-use joyra_model::config::{KeyposeSource, ModelConfig};
+use joyra_model::config::{KeyposeSource, ModelConfig, RidgeRoute};
 use joyra_model::error::ModelError;
 use joyra_model::loss::StageLoss;
 use joyra_model::optim::{AdamW, AdamWConfig, LrSchedule};
@@ -895,7 +895,7 @@ fn the_pixel_ridge_is_fitted_once_and_training_leaves_it_alone() {
     let frames = latent_scene_frames(&cfg, 120, 1);
     let refs: Vec<&Example> = frames.iter().collect();
     let fit = vla
-        .fit_pixel_ridge(&refs, &mut |_| {})
+        .fit_pixel_ridge(&refs, None, &mut |_| {})
         .expect("a fit")
         .expect("the config has the read-out");
     assert!(!vla.needs_pixel_ridge_fit());
@@ -966,52 +966,61 @@ fn the_pixel_ridge_is_fitted_once_and_training_leaves_it_alone() {
     );
 }
 
-/// With clusters (`ModelConfig::pixel_ridge_clusters`), frames of two different-looking
-/// scenes whose labels follow opposite maps of the same latents (what one linear map cannot
-/// fit) are grouped apart, one ridge each, and read back by the nearest centre: held-out
-/// frames of both scenes are predicted, where the single pooled map is far off.
-#[test]
-fn the_clustered_pixel_ridge_reads_each_scene_with_its_own_map() {
-    let mut cfg = ModelConfig::tiny();
-    cfg.pixel_ridge = 240;
-    let scene = |flip: bool, n: usize, seed: u64| {
-        let mut frames = latent_scene_frames(&cfg, n, seed);
-        for e in &mut frames {
-            // The second scene: a bright backdrop (far from the first in pixel space) and the
-            // opposite label map.
-            if flip {
+/// Frames of two different-looking scenes whose labels follow opposite maps of the same
+/// latents (what one linear map cannot fit): the second has a bright backdrop and the
+/// negated label.
+fn two_scene_frames(cfg: &ModelConfig, n: usize, seed: u64) -> Vec<Example> {
+    let mut frames = latent_scene_frames(cfg, n, seed);
+    frames.extend(
+        latent_scene_frames(cfg, n, seed + 1)
+            .into_iter()
+            .map(|mut e| {
                 e.images.iter_mut().flatten().for_each(|v| *v += 0.5);
                 e.keypose.iter_mut().for_each(|v| *v = -*v);
-            }
-        }
-        frames
-    };
-    let mut train = scene(false, 120, 1);
-    train.extend(scene(true, 120, 3));
+                e
+            }),
+    );
+    frames
+}
+
+/// Relative squared error of a fitted read-out on `held_out`, and the fit.
+fn ridge_error(
+    cfg: &ModelConfig,
+    train: &[Example],
+    tasks: Option<&[usize]>,
+    held_out: &[Example],
+) -> (f32, joyra_model::pixel_ridge::RidgeFit) {
     let refs: Vec<&Example> = train.iter().collect();
-    let held_out: Vec<Example> = scene(false, 10, 5)
-        .into_iter()
-        .chain(scene(true, 10, 6))
-        .collect();
-    let error = |cfg: &ModelConfig| {
-        let mut vla = Vla::new(cfg.clone(), 5).expect("valid");
-        let fit = vla
-            .fit_pixel_ridge(&refs, &mut |_| {})
-            .expect("fit")
-            .expect("read-out");
-        let (mut err, mut power) = (0.0f32, 0.0f32);
-        for e in &held_out {
-            let p = vla.pixel_ridge_prediction(e).expect("read-out");
-            for (a, b) in p.iter().zip(&e.keypose) {
-                err += (a - b).powi(2);
-                power += b.powi(2);
-            }
+    let mut vla = Vla::new(cfg.clone(), 5).expect("valid");
+    let fit = vla
+        .fit_pixel_ridge(&refs, tasks, &mut |_| {})
+        .expect("fit")
+        .expect("read-out");
+    let (mut err, mut power) = (0.0f32, 0.0f32);
+    for e in held_out {
+        let p = vla.pixel_ridge_prediction(e).expect("read-out");
+        for (a, b) in p.iter().zip(&e.keypose) {
+            err += (a - b).powi(2);
+            power += b.powi(2);
         }
-        (err / power, fit)
-    };
-    let (pooled, _) = error(&cfg);
+    }
+    (err / power, fit)
+}
+
+/// With clusters (`ModelConfig::pixel_ridge_clusters`) two scenes that one linear map cannot
+/// serve are grouped apart by k-means, one ridge each, and read back by the nearest centre;
+/// routed by task (`pixel_ridge_route = "task"`, the fit told each frame's scene), one ridge
+/// per task and a router that finds the task from the pixels do the same. Held-out frames of
+/// both scenes are predicted either way, where the single pooled map is far off.
+#[test]
+fn the_grouped_pixel_ridge_reads_each_scene_with_its_own_map() {
+    let mut cfg = ModelConfig::tiny();
+    cfg.pixel_ridge = 240;
+    let train = two_scene_frames(&cfg, 120, 1);
+    let held_out = two_scene_frames(&cfg, 10, 5);
+    let (pooled, _) = ridge_error(&cfg, &train, None, &held_out);
     cfg.pixel_ridge_clusters = 2;
-    let (clustered, fit) = error(&cfg);
+    let (clustered, fit) = ridge_error(&cfg, &train, None, &held_out);
     assert_eq!(
         fit.cluster_sizes,
         vec![120, 120],
@@ -1022,4 +1031,18 @@ fn the_clustered_pixel_ridge_reads_each_scene_with_its_own_map() {
         pooled > 10.0 * clustered,
         "pooled {pooled} vs clustered {clustered}"
     );
+    cfg.pixel_ridge_route = RidgeRoute::Task;
+    let tasks: Vec<usize> = (0..240).map(|i| i / 120).collect();
+    let (routed, fit) = ridge_error(&cfg, &train, Some(&tasks), &held_out);
+    assert_eq!(fit.route_accuracy, Some(1.0), "the router finds the scene");
+    assert!(fit.centroids.is_empty() && fit.router.is_some());
+    assert!(routed < 0.02, "routed relative error {routed}");
+    // More tasks than groups is refused, naming the setting.
+    let three: Vec<usize> = (0..240).map(|i| i % 3).collect();
+    let refs: Vec<&Example> = train.iter().collect();
+    let mut vla = Vla::new(cfg.clone(), 5).expect("valid");
+    match vla.fit_pixel_ridge(&refs, Some(&three), &mut |_| {}) {
+        Err(ModelError::BadHyperparameter { name, .. }) => assert_eq!(name, "pixel_ridge_clusters"),
+        other => panic!("three tasks in two groups: {other:?}"),
+    }
 }

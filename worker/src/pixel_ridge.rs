@@ -11,9 +11,11 @@
 
 use crate::rank::ExampleSource;
 use crate::train::TrainError;
+use joyra_model::config::RidgeRoute;
 use joyra_model::pixel_ridge::RidgeFit;
 use joyra_model::vla::Vla;
-use joyra_sampler::MixtureSampler;
+use joyra_sampler::episode::Source;
+use joyra_sampler::{DatasetIndex, MixtureSampler, SampleRef};
 
 /// Fit and load the read-out when the model has one that is not yet fitted; `Ok(None)` when
 /// there is nothing to do. `progress` hears a line per phase (the caller logs it to the
@@ -21,6 +23,7 @@ use joyra_sampler::MixtureSampler;
 pub fn fit_if_needed(
     vla: &mut Vla,
     sampler: &MixtureSampler,
+    index: &DatasetIndex,
     examples: &dyn ExampleSource,
     progress: &mut dyn FnMut(String),
 ) -> Result<Option<RidgeFit>, TrainError> {
@@ -34,6 +37,8 @@ pub fn fit_if_needed(
         .pixel_ridge
         .min(stage.steps as usize * stage.batch_size);
     let mut frames = Vec::with_capacity(want);
+    let by_task = vla.config().pixel_ridge_route == RidgeRoute::Task;
+    let mut task_names = Vec::new();
     let bar = indicatif::ProgressBar::new(want as u64).with_message("pixel ridge: frames");
     for step in 0..stage.steps {
         if frames.len() == want {
@@ -44,6 +49,9 @@ pub fn fit_if_needed(
                 break;
             }
             frames.push(examples.example(&s)?);
+            if by_task {
+                task_names.push(task_of(sampler, index, &s)?);
+            }
             bar.inc(1);
             if frames.len() % 2000 == 0 {
                 progress(format!(
@@ -55,5 +63,40 @@ pub fn fit_if_needed(
     }
     bar.finish_and_clear();
     let refs: Vec<_> = frames.iter().collect();
-    Ok(vla.fit_pixel_ridge(&refs, progress)?)
+    // Tasks as indices, in the order of their sorted names (the same at every rank).
+    let tasks = by_task.then(|| {
+        let mut names: Vec<&String> = task_names.iter().collect();
+        names.sort();
+        names.dedup();
+        progress(format!("pixel ridge: routing by task over {names:?}"));
+        task_names
+            .iter()
+            .map(|t| names.binary_search(&t).unwrap_or(0))
+            .collect::<Vec<usize>>()
+    });
+    Ok(vla.fit_pixel_ridge(&refs, tasks.as_deref(), progress)?)
+}
+
+/// The task of the episode a sample comes from, from the data set's index.
+fn task_of(
+    sampler: &MixtureSampler,
+    index: &DatasetIndex,
+    s: &SampleRef,
+) -> Result<String, TrainError> {
+    let bad = |what: String| TrainError::Example { sample: *s, what };
+    let name = &sampler
+        .sources()
+        .get(s.source as usize)
+        .ok_or_else(|| bad(format!("no source #{}", s.source)))?
+        .name;
+    let source = Source::from_name(name).ok_or_else(|| bad(format!("unknown source {name:?}")))?;
+    let loc = index
+        .locate(source, s.index)
+        .map_err(|e| bad(e.to_string()))?;
+    index
+        .files
+        .get(loc.file)
+        .and_then(|f| f.episodes.get(loc.episode))
+        .map(|e| e.task.clone())
+        .ok_or_else(|| bad(format!("{name} sample {} is not in the index", s.index)))
 }

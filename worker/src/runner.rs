@@ -557,9 +557,14 @@ impl StageRunner for ModelRunner {
             tracing::info!("{text}");
             report(EventKind::Log { text });
         };
-        if let Some(fit) =
-            crate::pixel_ridge::fit_if_needed(&mut vla, &sampler, &examples, &mut progress)
-                .map_err(train_err)?
+        if let Some(fit) = crate::pixel_ridge::fit_if_needed(
+            &mut vla,
+            &sampler,
+            &prepared.index,
+            &examples,
+            &mut progress,
+        )
+        .map_err(train_err)?
         {
             if let Some(e) = ema.as_mut() {
                 *e = Ema::new(e.decay(), vla.params().flat()).map_err(fatal)?;
@@ -568,6 +573,7 @@ impl StageRunner for ModelRunner {
                 frames = fit.frames,
                 clusters = ?fit.cluster_sizes,
                 lambdas = ?fit.lambdas,
+                route_accuracy = ?fit.route_accuracy,
                 val_rms_cm = fit.val_rms * 10.0,
                 blind_rms_cm = fit.blind_rms * 10.0,
                 "fitted the pixel ridge read-out"

@@ -1,8 +1,10 @@
 //! The fit of the model's fixed pixel read-out (`ModelConfig::pixel_ridge`,
-//! `joyra_model::pixel_ridge`) before a stage's first step: the frames are the stage's own
-//! first batches, in order (steps 0, 1, … of its sampler at world size 1), so every rank of
-//! every world size fits on the same frames and gets the same bits; the fit is the model
-//! crate's. Each rank fits for itself rather than receive the weights from rank 0: the fit is
+//! `joyra_model::pixel_ridge`) before a stage's first step: the frames are the first batches,
+//! in order (steps 0, 1, … at world size 1), of the stage's mixture on a stream of its own
+//! (`runner::pixel_ridge_sampler`: another seed, so not the frames the stage trains on, and
+//! the expert learns from the read-out's out-of-sample answers, as it gets them at run time),
+//! so every rank of every world size fits on the same frames and gets the same bits; the fit
+//! is the model crate's. Each rank fits for itself rather than receive the weights from rank 0: the fit is
 //! a function of the data alone, and this way no rank waits on another before its first step.
 //!
 //! It must not train: the read-out's weights are written once, and only into a model that

@@ -168,6 +168,28 @@ pub fn stage_sampler(plan: &StagePlan, prepared: &Prepared) -> Result<MixtureSam
     .map_err(fatal)
 }
 
+/// The sampler the fixed pixel read-out (`ModelConfig::pixel_ridge`) is fitted from: the
+/// stage's mixture on its own seeded stream, so that the frames it is fitted on are (all but
+/// by chance) not the frames the stage trains on. Fitted on the training stream's first
+/// frames (recipe 16's r18-a and r18-c), the expert trained for the first N/batch steps on
+/// the read-out's in-sample answers, which are far better than any it gives elsewhere: the
+/// keypose head's error rose from 1.0 to 1.7 cm the step the fit's frames ran out.
+pub fn pixel_ridge_sampler(
+    plan: &StagePlan,
+    prepared: &Prepared,
+) -> Result<MixtureSampler, RunError> {
+    let stage = stage_sampler(plan, prepared)?;
+    MixtureSampler::new(
+        mix64(plan.seed ^ (u64::from(plan.stage) << 56) ^ PIXEL_RIDGE_STREAM),
+        prepared.sources.clone(),
+        vec![stage.stage(0).map_err(fatal)?.clone()],
+    )
+    .map_err(fatal)
+}
+
+/// Mixed into the seed of [`pixel_ridge_sampler`]'s stream.
+const PIXEL_RIDGE_STREAM: u64 = 0x7069_7865_6c5f_7269; // "pixel_ri"
+
 /// The AdamW settings of a plan.
 pub fn adamw_config(plan: &StagePlan) -> AdamWConfig {
     AdamWConfig {
@@ -559,7 +581,7 @@ impl StageRunner for ModelRunner {
         };
         if let Some(fit) = crate::pixel_ridge::fit_if_needed(
             &mut vla,
-            &sampler,
+            &pixel_ridge_sampler(plan, &prepared)?,
             &prepared.index,
             &examples,
             &mut progress,

@@ -29,7 +29,8 @@
 //!
 //! **Routing by task** (`ModelConfig::pixel_ridge_route = "task"`): k-means on the raw
 //! pixels groups frames by where the arm is more than by which task they show (recipe 16:
-//! clusters of 6,149 / 543 / 2,505 / 241 / 832 / 1,730 frames for six tasks of 2,000). With
+//! clusters of 6,149 / 543 / 2,505 / 241 / 832 / 1,730 of 12,000 frames, where the six tasks
+//! hold 3,288 / 1,623 / 3,284 / 903 / 694 / 2,208). With
 //! `"task"`, the fit is told each frame's task (the worker reads it from the data set's
 //! index), fits one ridge per task, and fits a linear *router* that picks the task from the
 //! pixels (a ridge to the task's one-hot code, `expert.pixel_ridge.router.*`, `[p, K]` and
@@ -39,6 +40,11 @@
 //! frames in place of a `p × p` one over the ~37,000 pixels; faer's matmul and Cholesky, in
 //! f64, sequential, so the same frames give the same bits everywhere), with λ chosen on every
 //! eighth frame from a fixed grid and the fit then redone on all of them.
+//!
+//! Fit it on frames the expert does not train on (the worker draws them from a stream of
+//! their own): with more inputs than frames, a ridge is nearly exact on the frames it was
+//! fitted on, and an expert trained on those answers learns to trust it more than it will
+//! deserve anywhere else (recipe 16).
 //!
 //! It must not read data sets itself (the worker hands it the frames) and must not know
 //! about the flow or the loss.

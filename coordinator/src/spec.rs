@@ -1150,6 +1150,9 @@ weights = { sim = 0.5, real = 0.5 }
             "recipe/small_3_ridge_12k_800.toml",
             "recipe/small_3_ridge_task_800.toml",
             "recipe/small_3_ridge_task_disjoint_800.toml",
+            "recipe/small_3_keyframes_800.toml",
+            "recipe/small_3_keyframes_label_b_800.toml",
+            "recipe/small_3_keyframes_label_c_800.toml",
             "recipe/small_3_keypose_blind_800.toml",
             "recipe/small_3_keypose_blind_pixels_800.toml",
         ] {

@@ -109,6 +109,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 state: &state,
                 history: &states[..t],
                 instruction: &ep.meta.instruction,
+                first_images: None,
+                gripper_toggles: [0, 0],
+                oracle_keypose: None,
             };
             let out = policy.act(&obs, ep.meta.embodiment, t as u64)?;
             if let Some(pred) = out.keypose {

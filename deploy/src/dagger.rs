@@ -224,6 +224,8 @@ fn collect_one(
         record: false,
         ensemble: opts.ensemble,
         noise_scale: Some(settings.1),
+        oracle: None,
+        give_oracle: false,
     };
     let mut snapshots: Vec<Env> = Vec::new();
     let mut snap = |e: &Env| {

@@ -331,3 +331,95 @@ fn evaluation_runs_a_policy_at_its_own_inference_settings_unless_told_otherwise(
         "the settings changed nothing: no check"
     );
 }
+
+#[test]
+fn the_keypose_oracle_measures_without_changing_the_policy_and_replaces_the_readout_when_used() {
+    use joyra_deploy::runtime::keypose_oracle::OracleMode;
+    use joyra_deploy::runtime::plain_tokenizers;
+    use joyra_deploy::runtime::policy::{export_vla, ActionSpaceSpec, ExportParts};
+    use joyra_model::normalize::{EmbodimentStats, NormStats};
+    let f = fixture();
+    // A tiny policy with a pixel read-out that was never fitted: it predicts 0 everywhere, so
+    // its error against the oracle is the oracle's own label, a reach of some 20 cm.
+    let mut cfg = joyra_model::config::ModelConfig::tiny();
+    let tokenizers = plain_tokenizers(cfg.horizon).expect("tokenizers");
+    cfg = cfg.with_vocab_size(tokenizers.vocab_size());
+    cfg.pixel_ridge = 16;
+    cfg.inference_noise_scale = Some(0.0);
+    let mut vla = joyra_model::vla::Vla::new(cfg, 9).expect("vla");
+    // A fresh model's zero-initialised output layers make its chunk ignore every input:
+    // move all weights but the read-out's map off their initial values.
+    let moved: Vec<(String, Vec<f32>)> = vla
+        .params()
+        .iter()
+        .filter(|(n, _, _)| !n.starts_with("expert.pixel_ridge.w") && !n.ends_with("ridge.b"))
+        .map(|(n, _, d)| {
+            let v = d
+                .iter()
+                .enumerate()
+                .map(|(i, x)| x + 0.05 * (i as f32 * 0.37 + n.len() as f32).sin())
+                .collect();
+            (n.to_string(), v)
+        })
+        .collect();
+    for (n, v) in &moved {
+        vla.params_mut().load_named(n, v).expect("load");
+    }
+    let mut norm = NormStats::new();
+    norm.insert(Embodiment::G1Gripper, EmbodimentStats::default());
+    let p = f.root.join("policy-ridge");
+    export_vla(
+        &p,
+        &vla,
+        &ExportParts {
+            norm: &norm,
+            tokenizers: &tokenizers,
+            action_space: &ActionSpaceSpec::unified(&[Embodiment::G1Gripper]),
+            source_checkpoint: "test",
+            source_manifest_sha256: &"0".repeat(64),
+        },
+        &f.sk,
+    )
+    .expect("export");
+    let mut o = opts(5, 1, None);
+    o.tasks = vec![Task::Mouse];
+    let (off, _) = eval::evaluate(&p, &f.key, &o).expect("off");
+    o.keypose_oracle = OracleMode::Measure;
+    let (measured, _) = eval::evaluate(&p, &f.key, &o).expect("measure");
+    assert_eq!(measured.keypose_oracle.as_deref(), Some("measure"));
+    for (a, b) in off.tasks[0].trials.iter().zip(&measured.tasks[0].trials) {
+        assert_eq!(a.readout_error_cm, None);
+        let e = b.readout_error_cm.expect("measured");
+        assert!(
+            (2.0..30.0).contains(&e),
+            "the unfitted read-out's error {e} cm"
+        );
+        let mut b = b.clone();
+        b.readout_error_cm = None;
+        assert_eq!(*a, b, "measuring changed the rollout");
+    }
+    let table = report::markdown_table(&measured);
+    assert!(table.contains("keypose oracle"), "{table}");
+    o.keypose_oracle = OracleMode::Use;
+    let (used, _) = eval::evaluate(&p, &f.key, &o).expect("use");
+    // The error is still measured along the rollout; the states it is measured at moved.
+    let readout = |r: &eval::EvalResults| -> Vec<Option<f64>> {
+        r.tasks[0]
+            .trials
+            .iter()
+            .map(|t| t.readout_error_cm)
+            .collect()
+    };
+    assert!(readout(&used).iter().all(Option::is_some));
+    assert_ne!(
+        readout(&used),
+        readout(&measured),
+        "the oracle's label reached nothing"
+    );
+    assert!(report::markdown_table(&used).contains("not the policy's score"));
+    // A policy with no read-out has nothing for the oracle to replace: refused, by name.
+    let plain = f.root.join("policy-plain");
+    initial_policy(&plain, "tiny", 7, &[Embodiment::G1Gripper], &f.sk).expect("export");
+    let err = eval::evaluate(&plain, &f.key, &o).expect_err("no read-out");
+    assert!(err.to_string().contains("pixel_ridge"), "{err}");
+}

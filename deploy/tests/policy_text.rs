@@ -26,6 +26,16 @@ fn export(dir: &std::path::Path, subtask_text: bool, relative: bool) -> Policy {
 }
 
 fn export_with(dir: &std::path::Path, base: ModelConfig, norm: &NormStats) -> Policy {
+    export_edited(dir, base, norm, |_| {})
+}
+
+/// [`export_with`], `edit` changing the model's weights before the export.
+fn export_edited(
+    dir: &std::path::Path,
+    base: ModelConfig,
+    norm: &NormStats,
+    edit: impl FnOnce(&mut Vla),
+) -> Policy {
     let keys = generate_keypair(&dir.join("keys")).expect("keys");
     let sk = load_signing_key(&keys.secret_path).expect("secret key");
     let vk = load_verifying_key(&keys.public_path).expect("public key");
@@ -43,6 +53,7 @@ fn export_with(dir: &std::path::Path, base: ModelConfig, norm: &NormStats) -> Po
             *v += ((x >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.2;
         }
     }
+    edit(&mut vla);
     let out = dir.join("policy");
     export_vla(
         &out,
@@ -82,6 +93,9 @@ fn a_policy_without_subtask_text_sees_bos_sep_and_decodes_nothing() {
         state: &state,
         history: &[],
         instruction: "hang the headphones",
+        first_images: None,
+        gripper_toggles: [0, 0],
+        oracle_keypose: None,
     };
     for (subtask_text, relative) in [(false, false), (true, false), (false, true)] {
         let dir = tempfile::tempdir().expect("tempdir");
@@ -153,6 +167,9 @@ fn a_policy_with_state_history_sees_the_motion_since_earlier_ticks() {
             state: &state,
             history,
             instruction: "pick up the mouse",
+            first_images: None,
+            gripper_toggles: [0, 0],
+            oracle_keypose: None,
         };
         p.example(&o, G1).expect("example").state
     };
@@ -199,9 +216,81 @@ fn a_policy_with_state_history_sees_the_motion_since_earlier_ticks() {
             state: &state,
             history,
             instruction: "pick up the mouse",
+            first_images: None,
+            gripper_toggles: [0, 0],
+            oracle_keypose: None,
         };
         p.act(&o, G1, 5).expect("act").actions
     };
     let (a, b) = (act(&[], &mut p), act(&moving, &mut p));
     assert_ne!(a, b, "a moving hand plans another chunk");
+}
+
+/// A policy with a keyframes' read-out hands the expert the keyframe of each arm's phase, as
+/// the offset from where the arm is now: the read-out (here a constant: its map is zero, its
+/// bias the keyframes) of the first frame, plus the way the arm has come since.
+#[test]
+fn the_keyframes_give_each_arm_the_pose_of_its_phase_from_where_it_is() {
+    use joyra_model::batch::{KEYFRAMES, KEYFRAME_DIM};
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let mut base = ModelConfig::tiny();
+    base.pixel_ridge = 16;
+    base.keyframe_ridge = 16;
+    // Keyframe k of arm a, axis j (units of 10 cm from the first state): a + k/10 + j/100.
+    let kf: Vec<f32> = (0..KEYFRAME_DIM)
+        .map(|i| {
+            let (a, k, j) = (i / (3 * KEYFRAMES), (i / 3) % KEYFRAMES, i % 3);
+            a as f32 + k as f32 / 10.0 + j as f32 / 100.0
+        })
+        .collect();
+    let mut norm = NormStats::new();
+    norm.insert(G1, EmbodimentStats::default());
+    let mut policy = export_edited(tmp.path(), base, &norm, |vla| {
+        vla.params_mut()
+            .load_named("expert.keyframe_ridge.b", &kf)
+            .expect("bias");
+    });
+    let rgb = vec![90u8; 16 * 16 * 3];
+    let images = two_cameras(&rgb);
+    let first = [0.0f32; ACTION_DIM];
+    let mut state = first;
+    state[6] = 0.05; // the right hand has moved 5 cm along x since the first frame
+    let history = [first];
+    let obs = |toggles: [usize; 2], first_images: Option<&[ImageInput<'_>]>| {
+        let o = PolicyObservation {
+            images: &images,
+            state: &state,
+            history: &history,
+            instruction: "pick up the mouse",
+            first_images,
+            gripper_toggles: toggles,
+            oracle_keypose: None,
+        };
+        policy.keyframe_keypose(&o, G1).expect("keyframes")
+    };
+    let k = obs([0, 2], Some(&images)).expect("a keyframe");
+    let want = [0.0, 0.01, 0.02, 1.2 - 0.5, 1.21, 1.22];
+    for (got, want) in k.iter().zip(want) {
+        assert!((got - want).abs() < 1e-5, "{k:?}");
+    }
+    // Past the slots: the last one.
+    let k = obs([40, 0], Some(&images)).expect("a keyframe");
+    assert!(
+        (k[0] - 1.1).abs() < 1e-5 && (k[3] - (1.0 - 0.5)).abs() < 1e-5,
+        "{k:?}"
+    );
+    assert_eq!(obs([0, 0], None), None, "no first frame: nothing");
+    // And it is what the policy reports as its own next keypose.
+    let o = PolicyObservation {
+        images: &images,
+        state: &state,
+        history: &history,
+        instruction: "pick up the mouse",
+        first_images: Some(&images),
+        gripper_toggles: [0, 2],
+        oracle_keypose: None,
+    };
+    let out = policy.act(&o, G1, 1).expect("act");
+    let readout = out.readout.expect("a read-out");
+    assert!((readout[3] - 0.7).abs() < 1e-5, "{readout:?}");
 }

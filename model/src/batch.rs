@@ -33,7 +33,22 @@ pub struct Example {
     pub keypose: Vec<f32>,
     /// Same shape as `keypose`: 1.0 where the arm has a labelled keypose.
     pub keypose_mask: Vec<f32>,
+    /// The episode's keyframes seen from this frame (`KEYFRAME_DIM` values: each arm's
+    /// grasp and release poses in order, offsets from the state in units of 10 cm; the
+    /// sampler's `episode_keyframes`): the label of the keyframes' read-out
+    /// (`ModelConfig::keyframe_ridge`), fitted on first frames; empty when the example has none.
+    pub keyframes: Vec<f32>,
 }
 
 /// Values of [`Example::keypose`]: xyz of the left and the right arm.
 pub const KEYPOSE_DIM: usize = 6;
+
+/// The unit of `Example::keypose` and `Example::keyframes`, metres (the sampler's
+/// `KEYPOSE_SCALE_M`).
+pub const KEYPOSE_UNIT_M: f32 = 0.1;
+
+/// Keyframe slots per arm of [`Example::keyframes`] (the sampler's `KEYFRAMES`).
+pub const KEYFRAMES: usize = 12;
+
+/// Values of [`Example::keyframes`]: `2 arms × KEYFRAMES × xyz`, layout `[arm][k][xyz]`.
+pub const KEYFRAME_DIM: usize = 2 * KEYFRAMES * 3;

@@ -149,6 +149,27 @@ pub struct ModelConfig {
     /// `crate::pixel_ridge`). Absent in older configs: pixels.
     #[serde(default)]
     pub pixel_ridge_route: RidgeRoute,
+    /// Episodes whose first frames a second fitted read-out is fitted on, before the first
+    /// step, grouped as the pixel read-out is: from the first frame's pixels to every pose
+    /// each arm will grasp or release at (`Example::keyframes`; `crate::pixel_ridge::Target`).
+    /// In an Easy scene nothing moves until a hand takes it, so the first frame, where the
+    /// arm is at rest as in every demonstration, says where the whole task goes; at run time
+    /// the policy reads it once per episode and hands the expert the keyframe of each arm's
+    /// phase (its gripper toggles so far) in place of the pixel read-out's next keypose,
+    /// which drifts once the policy's arm is where no demonstration's was (recipe 17).
+    /// Needs `pixel_ridge` (its projection carries the keypose to the expert). Absent in
+    /// older configs: 0.
+    #[serde(default)]
+    pub keyframe_ridge: usize,
+    /// What the expert is given through the pixel read-out's projection in training: `None`,
+    /// the read-out's own prediction (recipe 16); `Some(σ)`, the example's next-keypose label
+    /// plus Gaussian noise of σ metres per coordinate (seeded per example, as the flow's
+    /// noise), which is what the keyframes' read-out gives it at run time, off by its error
+    /// (recipe 17: about half a centimetre on held-out first frames) and not by the pixel
+    /// read-out's drift. Inference is unchanged. Needs `pixel_ridge`. Absent in older
+    /// configs: none.
+    #[serde(default)]
+    pub ridge_input_label_noise_m: Option<f32>,
     /// Weight of the auxiliary keypose loss (0: no head). A small MLP reads the keypoint token
     /// and the state and regresses each arm's next keypose (`Example::keypose`: where the
     /// demonstration next grasps or releases, as an offset from the hand), and its masked MSE
@@ -277,6 +298,8 @@ impl ModelConfig {
             pixel_ridge: 0,
             pixel_ridge_clusters: 1,
             pixel_ridge_route: RidgeRoute::Pixels,
+            keyframe_ridge: 0,
+            ridge_input_label_noise_m: None,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -325,6 +348,8 @@ impl ModelConfig {
             pixel_ridge: 0,
             pixel_ridge_clusters: 1,
             pixel_ridge_route: RidgeRoute::Pixels,
+            keyframe_ridge: 0,
+            ridge_input_label_noise_m: None,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -373,6 +398,8 @@ impl ModelConfig {
             pixel_ridge: 0,
             pixel_ridge_clusters: 1,
             pixel_ridge_route: RidgeRoute::Pixels,
+            keyframe_ridge: 0,
+            ridge_input_label_noise_m: None,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -502,6 +529,35 @@ impl ModelConfig {
                 format!(
                     "{} frames for {} clusters: each cluster's ridge needs at least {}",
                     self.pixel_ridge,
+                    self.pixel_ridge_clusters,
+                    crate::pixel_ridge::MIN_FIT_FRAMES
+                ),
+            );
+        }
+        if let Some(sigma) = self.ridge_input_label_noise_m {
+            if self.pixel_ridge == 0 || !(sigma.is_finite() && sigma >= 0.0) {
+                return bad(
+                    "ridge_input_label_noise_m",
+                    format!(
+                        "{sigma}: must be a finite number ≥ 0 (metres), on a model with pixel_ridge"
+                    ),
+                );
+            }
+        }
+        if self.keyframe_ridge > 0 && self.pixel_ridge == 0 {
+            return bad(
+                "keyframe_ridge",
+                "needs pixel_ridge: the keyframes reach the expert through its projection".into(),
+            );
+        }
+        if self.keyframe_ridge > 0
+            && self.keyframe_ridge < crate::pixel_ridge::MIN_FIT_FRAMES * self.pixel_ridge_clusters
+        {
+            return bad(
+                "keyframe_ridge",
+                format!(
+                    "{} episodes for {} clusters: each cluster's ridge needs at least {}",
+                    self.keyframe_ridge,
                     self.pixel_ridge_clusters,
                     crate::pixel_ridge::MIN_FIT_FRAMES
                 ),

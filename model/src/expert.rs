@@ -58,6 +58,10 @@ pub struct Expert {
     /// The read-out fitted by least squares before training, held fixed
     /// (`ModelConfig::pixel_ridge`).
     pub pixel_ridge: Option<PixelRidge>,
+    /// The fitted read-out of the episode's keyframes from its first frame
+    /// (`ModelConfig::keyframe_ridge`); inference never runs it (`deploy`'s policy does, once
+    /// per episode, through `Vla::keyframe_prediction`).
+    pub keyframe_ridge: Option<PixelRidge>,
     /// The auxiliary keypose head (`ModelConfig::keypose_weight`); training only.
     pub keypose: Option<KeyposeHead>,
     /// Expert width.
@@ -147,6 +151,8 @@ impl Expert {
         let pixel_linear = PixelLinear::new(bld, cfg);
         // … and the fitted pixel read-out after it.
         let pixel_ridge = PixelRidge::new(bld, cfg);
+        // … and the keyframes' read-out after that.
+        let keyframe_ridge = PixelRidge::keyframes(bld, cfg);
         Expert {
             state_enc,
             act_in,
@@ -164,6 +170,7 @@ impl Expert {
             pixel_keypoints,
             pixel_linear,
             pixel_ridge,
+            keyframe_ridge,
             keypose,
             d,
             time_dim: cfg.time_embed_dim,

@@ -49,7 +49,7 @@
 //! It must not read data sets itself (the worker hands it the frames) and must not know
 //! about the flow or the loss.
 
-use crate::batch::{Example, KEYPOSE_DIM};
+use crate::batch::{Example, KEYFRAME_DIM, KEYPOSE_DIM};
 use crate::config::{ModelConfig, RidgeRoute};
 use crate::error::ModelError;
 use crate::layers::{Builder, Graph, Linear};
@@ -71,20 +71,60 @@ pub const GRAM_BLOCK: usize = 1000;
 /// Lloyd iterations of the clustering.
 pub const KMEANS_ITERATIONS: usize = 12;
 
+/// What a fitted read-out predicts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Target {
+    /// The next keypose, `Example::keypose` ([`KEYPOSE_DIM`] values), at any frame
+    /// (`ModelConfig::pixel_ridge`).
+    NextKeypose,
+    /// The episode's keyframes, `Example::keyframes` ([`KEYFRAME_DIM`] values), from its first
+    /// frame (`ModelConfig::keyframe_ridge`).
+    Keyframes,
+}
+
+impl Target {
+    /// Values per prediction.
+    pub fn dim(self) -> usize {
+        match self {
+            Target::NextKeypose => KEYPOSE_DIM,
+            Target::Keyframes => KEYFRAME_DIM,
+        }
+    }
+
+    /// The example's label for it (empty when it has none).
+    pub fn label(self, e: &Example) -> &[f32] {
+        match self {
+            Target::NextKeypose => &e.keypose,
+            Target::Keyframes => &e.keyframes,
+        }
+    }
+
+    fn prefix(self) -> &'static str {
+        match self {
+            Target::NextKeypose => "expert.pixel_ridge",
+            Target::Keyframes => "expert.keyframe_ridge",
+        }
+    }
+}
+
 /// The fitted read-out's parameters. See the module doc.
 #[derive(Debug, Clone)]
 pub struct PixelRidge {
-    /// `[K · p, KEYPOSE_DIM]`, `p = n_cameras · 3 · side²`: cluster `k`'s map is rows
+    /// What it predicts (`dim = target.dim()` values).
+    pub target: Target,
+    /// `[K · p, dim]`, `p = n_cameras · 3 · side²`: cluster `k`'s map is rows
     /// `k·p .. (k+1)·p`.
     pub w: ParamId,
-    /// `[K · KEYPOSE_DIM]`.
+    /// `[K · dim]`.
     pub b: ParamId,
     /// `[K, p]`, only with `K > 1` routed by the pixels.
     pub centroids: Option<ParamId>,
     /// `[p, K]` and `[K]`, only with `K > 1` routed by task.
     pub router: Option<(ParamId, ParamId)>,
-    /// The prediction → the expert width (trained).
-    pub proj: Linear,
+    /// The prediction → the expert width (trained); only the next keypose's read-out has one
+    /// (the keyframes' prediction reaches the expert through it, `deploy`'s policy turning
+    /// the keyframe of each arm's phase into a next keypose).
+    pub proj: Option<Linear>,
     /// Cameras.
     pub n_cameras: usize,
     /// Side of a camera image, pixels.
@@ -122,42 +162,43 @@ pub struct RidgeFit {
 impl PixelRidge {
     /// Register `expert.pixel_ridge.*`; `None` when the config asks for none.
     pub fn new(bld: &mut Builder<'_>, cfg: &ModelConfig) -> Option<Self> {
-        if cfg.pixel_ridge == 0 {
+        Self::register(bld, cfg, Target::NextKeypose)
+    }
+
+    /// Register `expert.keyframe_ridge.*` (`ModelConfig::keyframe_ridge`, grouped as the
+    /// pixel read-out is); `None` when the config asks for none.
+    pub fn keyframes(bld: &mut Builder<'_>, cfg: &ModelConfig) -> Option<Self> {
+        Self::register(bld, cfg, Target::Keyframes)
+    }
+
+    fn register(bld: &mut Builder<'_>, cfg: &ModelConfig, target: Target) -> Option<Self> {
+        let wanted = match target {
+            Target::NextKeypose => cfg.pixel_ridge,
+            Target::Keyframes => cfg.keyframe_ridge,
+        };
+        if wanted == 0 {
             return None;
         }
+        let (dim, pre) = (target.dim(), target.prefix());
         let k = cfg.pixel_ridge_clusters.max(1);
         let p = cfg.n_cameras * 3 * cfg.image_size * cfg.image_size;
-        let w = bld.reg(
-            "expert.pixel_ridge.w",
-            &[k * p, KEYPOSE_DIM],
-            Init::Zeros,
-            false,
-        );
-        let b = bld.reg(
-            "expert.pixel_ridge.b",
-            &[k * KEYPOSE_DIM],
-            Init::Zeros,
-            false,
-        );
-        let proj = Linear::new(
-            bld,
-            "expert.pixel_ridge.proj",
-            KEYPOSE_DIM,
-            cfg.expert_d_model,
-            true,
-        );
+        let w = bld.reg(&format!("{pre}.w"), &[k * p, dim], Init::Zeros, false);
+        let b = bld.reg(&format!("{pre}.b"), &[k * dim], Init::Zeros, false);
+        let proj = (target == Target::NextKeypose)
+            .then(|| Linear::new(bld, &format!("{pre}.proj"), dim, cfg.expert_d_model, true));
         // Registered after the projection, so that a config with one cluster keeps the
         // layout it had before clusters existed.
         let by_task = cfg.pixel_ridge_route == RidgeRoute::Task;
         let centroids = (k > 1 && !by_task)
-            .then(|| bld.reg("expert.pixel_ridge.centroids", &[k, p], Init::Zeros, false));
+            .then(|| bld.reg(&format!("{pre}.centroids"), &[k, p], Init::Zeros, false));
         let router = (k > 1 && by_task).then(|| {
             (
-                bld.reg("expert.pixel_ridge.router.w", &[p, k], Init::Zeros, false),
-                bld.reg("expert.pixel_ridge.router.b", &[k], Init::Zeros, false),
+                bld.reg(&format!("{pre}.router.w"), &[p, k], Init::Zeros, false),
+                bld.reg(&format!("{pre}.router.b"), &[k], Init::Zeros, false),
             )
         });
         Some(PixelRidge {
+            target,
             w,
             b,
             centroids,
@@ -179,13 +220,14 @@ impl PixelRidge {
         store.get(self.w).iter().any(|&v| v != 0.0) || store.get(self.b).iter().any(|&v| v != 0.0)
     }
 
-    /// The prediction of each example, `n × KEYPOSE_DIM` row-major, outside the tape.
+    /// The prediction of each example, `n × dim` row-major, outside the tape.
     pub fn predict(&self, store: &ParamStore, images: &[&[Vec<f32>]]) -> Vec<f32> {
+        let dim = self.target.dim();
         let (w, b) = (store.get(self.w), store.get(self.b));
         let centroids = self.centroids.map(|c| store.get(c));
         let router = self.router.map(|(w, b)| (store.get(w), store.get(b)));
         let p = self.inputs();
-        let mut out = Vec::with_capacity(images.len() * KEYPOSE_DIM);
+        let mut out = Vec::with_capacity(images.len() * dim);
         let mut x = vec![0.0f32; p];
         for ims in images {
             flatten(ims, self.n_cameras, self.side, &mut x);
@@ -194,25 +236,35 @@ impl PixelRidge {
                 (None, Some(c)) => nearest(&x, c, self.clusters),
                 (None, None) => 0,
             };
-            let wk = &w[k * p * KEYPOSE_DIM..(k + 1) * p * KEYPOSE_DIM];
-            let mut y = [0.0f64; KEYPOSE_DIM];
+            let wk = &w[k * p * dim..(k + 1) * p * dim];
+            let mut y = vec![0.0f64; dim];
             for (i, &xi) in x.iter().enumerate() {
-                let row = &wk[i * KEYPOSE_DIM..(i + 1) * KEYPOSE_DIM];
+                let row = &wk[i * dim..(i + 1) * dim];
                 for (acc, &wij) in y.iter_mut().zip(row) {
                     *acc += f64::from(xi) * f64::from(wij);
                 }
             }
-            let bk = &b[k * KEYPOSE_DIM..(k + 1) * KEYPOSE_DIM];
+            let bk = &b[k * dim..(k + 1) * dim];
             out.extend(y.iter().zip(bk).map(|(&v, &bj)| (v + f64::from(bj)) as f32));
         }
         out
     }
 
-    /// The token of each example, `n × d_e`: the fixed prediction, projected.
-    pub fn forward(&self, g: &mut Graph<'_>, images: &[&[Vec<f32>]]) -> NodeId {
+    /// The token of each example, `n × d_e`: the fixed prediction, projected (`None` for a
+    /// read-out without a projection, the keyframes').
+    pub fn forward(&self, g: &mut Graph<'_>, images: &[&[Vec<f32>]]) -> Option<NodeId> {
         let pred = self.predict(g.store, images);
-        let x = g.input(images.len(), KEYPOSE_DIM, &pred);
-        self.proj.forward(g, x)
+        self.project(g, &pred)
+    }
+
+    /// The token of given next keyposes (`n × KEYPOSE_DIM`, row-major): what
+    /// [`Self::forward`] does after the fitted map. Inference uses it to hand the expert a
+    /// next keypose from elsewhere in place of the map's (the keyframes' read-out, or the
+    /// keypose oracle: `Vla::infer`).
+    pub fn project(&self, g: &mut Graph<'_>, pred: &[f32]) -> Option<NodeId> {
+        let proj = self.proj.as_ref()?;
+        let x = g.input(pred.len() / KEYPOSE_DIM, KEYPOSE_DIM, pred);
+        Some(proj.forward(g, x))
     }
 
     /// Write a fit into the store.
@@ -345,6 +397,7 @@ struct OneFit {
 /// module doc. Errors name the frame that does not fit and say when too few are labelled.
 pub fn fit(
     frames: &[&Example],
+    target: Target,
     tasks: Option<&[usize]>,
     n_cameras: usize,
     side: usize,
@@ -372,8 +425,9 @@ pub fn fit(
             });
         }
     }
+    let dim = target.dim();
     let keep: Vec<usize> = (0..frames.len())
-        .filter(|&i| frames[i].keypose.len() == KEYPOSE_DIM)
+        .filter(|&i| target.label(frames[i]).len() == dim)
         .collect();
     let labelled: Vec<&Example> = keep.iter().map(|&i| frames[i]).collect();
     let n = labelled.len();
@@ -406,7 +460,7 @@ pub fn fit(
     for (r, e) in labelled.iter().enumerate() {
         flatten(&e.images, n_cameras, side, &mut x[r * p..(r + 1) * p]);
     }
-    let keypose = |r: usize, j: usize| f64::from(labelled[r].keypose[j]);
+    let keypose = |r: usize, j: usize| f64::from(target.label(labelled[r])[j]);
     let (centroids, assign, router, route_accuracy) = match tasks {
         Some(t) => {
             let assign: Vec<usize> = keep.iter().map(|&i| t[i]).collect();
@@ -458,11 +512,7 @@ pub fn fit(
     }
     let rows_of = |j: usize| -> Vec<usize> { (0..n).filter(|&i| assign[i] == j).collect() };
     let mut pooled: Option<OneFit> = None;
-    let (mut w, mut b, mut lambdas) = (
-        Vec::with_capacity(k * p * KEYPOSE_DIM),
-        Vec::new(),
-        Vec::new(),
-    );
+    let (mut w, mut b, mut lambdas) = (Vec::with_capacity(k * p * dim), Vec::new(), Vec::new());
     let (mut val_sq, mut blind_sq, mut val_count) = (0.0, 0.0, 0);
     for j in 0..k {
         let rows = rows_of(j);
@@ -471,7 +521,7 @@ pub fn fit(
                 &x,
                 p,
                 &rows,
-                KEYPOSE_DIM,
+                dim,
                 &keypose,
                 &format!("group {}", j + 1),
                 progress,
@@ -488,7 +538,7 @@ pub fn fit(
                     &x,
                     p,
                     &(0..n).collect::<Vec<_>>(),
-                    KEYPOSE_DIM,
+                    dim,
                     &keypose,
                     "pooled",
                     progress,

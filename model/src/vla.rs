@@ -33,6 +33,9 @@ use crate::tape::{NodeId, Tape};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+/// Mixed into the flow's noise seed for the label noise of `ModelConfig::ridge_input_label_noise_m`.
+const LABEL_NOISE_SALT: u64 = 0x6b65_7970_6f73_655f; // "keypose_"
+
 /// What [`Vla::infer`] returns.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Inference {
@@ -46,6 +49,10 @@ pub struct Inference {
     /// expert's state row, on the chunk as it is then); `None` for a model without the head.
     /// A diagnostic: the actions never depend on it.
     pub keypose: Option<Vec<f32>>,
+    /// What the fitted pixel read-out (`ModelConfig::pixel_ridge`) predicts for this
+    /// observation, in the same units as `keypose`, whether or not the expert was given it
+    /// (see [`Vla::infer`] on the keypose oracle); `None` for a model without the read-out.
+    pub readout: Option<Vec<f32>>,
 }
 
 /// The policy. See the module doc.
@@ -149,6 +156,7 @@ impl Vla {
         };
         let fitted = crate::pixel_ridge::fit(
             frames,
+            crate::pixel_ridge::Target::NextKeypose,
             tasks,
             self.cfg.n_cameras,
             self.cfg.image_size,
@@ -157,6 +165,51 @@ impl Vla {
         )?;
         ridge.load(&mut self.store, &fitted)?;
         Ok(Some(fitted))
+    }
+
+    /// Whether the config has a keyframes' read-out (`ModelConfig::keyframe_ridge`) not yet
+    /// fitted.
+    pub fn needs_keyframe_fit(&self) -> bool {
+        self.expert
+            .keyframe_ridge
+            .as_ref()
+            .is_some_and(|r| !r.is_fitted(&self.store))
+    }
+
+    /// Fit the keyframes' read-out on `frames` (episodes' first frames carrying
+    /// `Example::keyframes`; `tasks` as for [`Vla::fit_pixel_ridge`]) and write it into the
+    /// parameters; `Ok(None)` for a config without one.
+    pub fn fit_keyframe_ridge(
+        &mut self,
+        frames: &[&Example],
+        tasks: Option<&[usize]>,
+        progress: &mut dyn FnMut(String),
+    ) -> Result<Option<crate::pixel_ridge::RidgeFit>, ModelError> {
+        let Some(ridge) = self.expert.keyframe_ridge.clone() else {
+            return Ok(None);
+        };
+        let fitted = crate::pixel_ridge::fit(
+            frames,
+            crate::pixel_ridge::Target::Keyframes,
+            tasks,
+            self.cfg.n_cameras,
+            self.cfg.image_size,
+            self.cfg.pixel_ridge_clusters,
+            progress,
+        )?;
+        ridge.load(&mut self.store, &fitted)?;
+        Ok(Some(fitted))
+    }
+
+    /// The keyframes' read-out of an episode's first frame (`images`, one per camera, as
+    /// `Example::images`): `KEYFRAME_DIM` values, each arm's grasp and release poses in
+    /// order as offsets from the first frame's state (units of 10 cm, layout `[arm][k][xyz]`);
+    /// `None` for a config without one.
+    pub fn keyframe_prediction(&self, images: &[Vec<f32>]) -> Option<Vec<f32>> {
+        self.expert
+            .keyframe_ridge
+            .as_ref()
+            .map(|r| r.predict(&self.store, &[images]))
     }
 
     /// The fixed pixel read-out's prediction for `example` (its next keypose, the units of
@@ -534,11 +587,25 @@ impl Vla {
                     .pixel_linear
                     .as_ref()
                     .map(|pl| pl.forward(&mut g, &images));
-                let ridge_tok = self
-                    .expert
-                    .pixel_ridge
-                    .as_ref()
-                    .map(|pr| pr.forward(&mut g, &images));
+                let ridge_tok = self.expert.pixel_ridge.as_ref().and_then(|pr| {
+                    match self.cfg.ridge_input_label_noise_m {
+                        None => pr.forward(&mut g, &images),
+                        // The label, off by seeded noise: what the keyframes give at run time.
+                        Some(sigma) => {
+                            let sd = sigma / crate::batch::KEYPOSE_UNIT_M;
+                            let mut given = Vec::with_capacity(flow_ex.len() * KEYPOSE_DIM);
+                            for &i in &flow_ex {
+                                let e = &examples[i];
+                                let mut rng = flow::example_rng(noise_seed ^ LABEL_NOISE_SALT, i);
+                                for j in 0..KEYPOSE_DIM {
+                                    let l = e.keypose.get(j).copied().unwrap_or(0.0);
+                                    given.push(l + sd * crate::params::standard_normal(&mut rng));
+                                }
+                            }
+                            pr.project(&mut g, &given)
+                        }
+                    }
+                });
                 let tok = sum_tokens(&mut g, [patch_tok, pixel_tok, linear_tok, ridge_tok]);
                 // The auxiliary keypose head's labels, one row per example (zeros and a zero
                 // mask where an example has none); `None` when no example is labelled.
@@ -728,6 +795,12 @@ impl Vla {
     /// steps from noise (seeded by `noise_seed`) at τ = 0 to τ = 1; the prefix is computed once.
     /// When `example.action_mask` holds a full chunk (the embodiment's dimensions), masked
     /// elements follow the path of data 0, as in training, and come back as exactly 0.
+    ///
+    /// The keypose oracle, a diagnostic: an example that carries a keypose
+    /// (`Example::keypose`, `KEYPOSE_DIM` values, which inference examples otherwise never
+    /// do) gives it to the pixel read-out's projection in place of the fitted map's
+    /// prediction, so an evaluation can ask what the policy does when told exactly where the
+    /// task goes next (`deploy`'s `--keypose-oracle use`). Without the read-out it is ignored.
     pub fn infer(
         &mut self,
         example: &Example,
@@ -825,6 +898,12 @@ impl Vla {
             || self.expert.pixel_keypoints.is_some()
             || self.expert.pixel_linear.is_some()
             || self.expert.pixel_ridge.is_some();
+        // The fitted read-out's own prediction, reported whether or not the oracle replaces it.
+        let readout = self
+            .expert
+            .pixel_ridge
+            .as_ref()
+            .map(|pr| pr.predict(&self.store, &[example.images.as_slice()]));
         let kp_host = if !readouts {
             None
         } else {
@@ -847,11 +926,14 @@ impl Vla {
                 .pixel_linear
                 .as_ref()
                 .map(|pl| pl.forward(&mut g, &[example.images.as_slice()]));
-            let ridge_tok = self
-                .expert
-                .pixel_ridge
-                .as_ref()
-                .map(|pr| pr.forward(&mut g, &[example.images.as_slice()]));
+            let ridge_tok = self.expert.pixel_ridge.as_ref().and_then(|pr| {
+                let pred = readout.as_deref().unwrap_or_default();
+                if example.keypose.len() == KEYPOSE_DIM {
+                    pr.project(&mut g, &example.keypose)
+                } else {
+                    pr.project(&mut g, pred)
+                }
+            });
             let tok = sum_tokens(&mut g, [patch_tok, pixel_tok, linear_tok, ridge_tok]);
             tok.map(|t| g.tape.value(g.store.flat(), t).to_vec())
         };
@@ -924,6 +1006,7 @@ impl Vla {
             subtask_tokens: generated,
             actions: a,
             keypose,
+            readout,
         })
     }
 

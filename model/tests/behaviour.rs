@@ -1046,3 +1046,63 @@ fn the_grouped_pixel_ridge_reads_each_scene_with_its_own_map() {
         other => panic!("three tasks in two groups: {other:?}"),
     }
 }
+
+/// The keyframes' read-out (`ModelConfig::keyframe_ridge`): a second fitted map, from the same
+/// pixels to `KEYFRAME_DIM` values, fitted from `Example::keyframes` alone (the next-keypose
+/// read-out keeps its own fit), recovers unseen frames, and is refused without the pixel
+/// read-out whose projection carries its answer to the expert.
+#[test]
+fn the_keyframe_ridge_reads_every_keyframe_from_the_first_frame() {
+    use joyra_model::batch::KEYFRAME_DIM;
+    let mut cfg = ModelConfig::tiny();
+    cfg.pixel_ridge = 120;
+    cfg.keyframe_ridge = 120;
+    let mut vla = Vla::new(cfg.clone(), 5).expect("valid");
+    assert!(vla.needs_keyframe_fit() && vla.needs_pixel_ridge_fit());
+    // Keyframes linear in the scene's two latents, read back from its keypose label.
+    let with_keyframes = |frames: Vec<Example>| -> Vec<Example> {
+        frames
+            .into_iter()
+            .map(|mut e| {
+                let (a, b) = (e.keypose[0], e.keypose[1]);
+                e.keyframes = (0..KEYFRAME_DIM)
+                    .map(|i| (i as f32 * 0.1).sin() * a + (i as f32 * 0.07).cos() * b)
+                    .collect();
+                e
+            })
+            .collect()
+    };
+    let frames = with_keyframes(latent_scene_frames(&cfg, 120, 1));
+    let refs: Vec<&Example> = frames.iter().collect();
+    let fit = vla
+        .fit_keyframe_ridge(&refs, None, &mut |_| {})
+        .expect("a fit")
+        .expect("the config has the read-out");
+    assert!(!vla.needs_keyframe_fit());
+    assert!(vla.needs_pixel_ridge_fit(), "the keyframes' fit is its own");
+    assert!(fit.val_rms < 0.1 * fit.blind_rms, "{fit:?}");
+    let (mut err, mut spread) = (0.0f32, 0.0f32);
+    for e in with_keyframes(latent_scene_frames(&cfg, 20, 2)) {
+        let p = vla.keyframe_prediction(&e.images).expect("the read-out");
+        assert_eq!(p.len(), KEYFRAME_DIM);
+        for (a, b) in p.iter().zip(&e.keyframes) {
+            err += (a - b).powi(2);
+            spread += b.powi(2);
+        }
+    }
+    assert!(
+        err < 0.01 * spread,
+        "held-out error {err} vs label power {spread}"
+    );
+    // Frames without keyframes are not a fit.
+    let plain = latent_scene_frames(&cfg, 40, 3);
+    let refs: Vec<&Example> = plain.iter().collect();
+    assert!(Vla::new(cfg.clone(), 5)
+        .expect("valid")
+        .fit_keyframe_ridge(&refs, None, &mut |_| {})
+        .is_err());
+    let mut bad = ModelConfig::tiny();
+    bad.keyframe_ridge = 120;
+    let err = Vla::new(bad, 5).expect_err("no pixel read-out");
+    assert!(err.to_string().contains("keyframe_ridge"), "{err}");
+}

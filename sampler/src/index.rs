@@ -355,6 +355,14 @@ impl DatasetIndex {
         self.len() == 0
     }
 
+    /// The sample index of every episode's first frame in `source`, in index order.
+    pub fn episode_starts(&self, source: Source) -> Vec<u64> {
+        self.tables
+            .get(&source)
+            .map(|t| t.runs.iter().map(|r| r.0).collect())
+            .unwrap_or_default()
+    }
+
     /// Where the `index`-th sample of `source` lives.
     pub fn locate(&self, source: Source, index: u64) -> Result<SampleLoc, IndexError> {
         let len = self.source_len(source);

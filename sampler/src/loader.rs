@@ -62,6 +62,12 @@ pub struct Sample {
     pub keypose: Vec<f32>,
     /// Same shape as `keypose`: 1 where the arm has a gripper and a pose in this embodiment.
     pub keypose_mask: Vec<f32>,
+    /// The episode's keyframes seen from frame t ([`episode_keyframes`]: every pose each arm
+    /// grasps or releases at, in order, as offsets from s_t); empty for web samples and unless
+    /// asked for ([`SampleReader::with_keyframes`]).
+    pub keyframes: Vec<f32>,
+    /// Same shape as `keyframes`.
+    pub keyframes_mask: Vec<f32>,
     /// The episode's instruction.
     pub instruction: String,
     /// The subtask text at t.
@@ -156,6 +162,8 @@ pub struct SampleReader {
     state_stride: usize,
     /// Whether samples carry their next keyposes ([`SampleReader::with_keyposes`]).
     keyposes: bool,
+    /// Whether samples carry their episode's keyframes ([`SampleReader::with_keyframes`]).
+    keyframes: bool,
     /// `(ticks, fraction)`: oversampling of episodes' first ticks
     /// ([`SampleReader::with_early_frames`]).
     early: Option<(usize, f64)>,
@@ -188,6 +196,7 @@ impl SampleReader {
             state_history: 0,
             state_stride: 1,
             keyposes: false,
+            keyframes: false,
             early: None,
             files: HashMap::new(),
             lowdim: HashMap::new(),
@@ -208,6 +217,13 @@ impl SampleReader {
     /// off, `keypose` and `keypose_mask` stay empty and nothing is computed for them.
     pub fn with_keyposes(mut self, on: bool) -> Self {
         self.keyposes = on;
+        self
+    }
+
+    /// Samples that carry their episode's keyframes ([`Sample::keyframes`],
+    /// [`episode_keyframes`]); off, both fields stay empty.
+    pub fn with_keyframes(mut self, on: bool) -> Self {
+        self.keyframes = on;
         self
     }
 
@@ -292,10 +308,16 @@ impl SampleReader {
         let mut state = raw_state.to_vec();
         let (mut actions, mut action_mask) = (Vec::new(), Vec::new());
         let (mut keypose, mut keypose_mask) = (Vec::new(), Vec::new());
+        let (mut keyframes, mut keyframes_mask) = (Vec::new(), Vec::new());
         if source != Source::Web {
             if self.keyposes {
                 (keypose, keypose_mask) =
                     next_keyposes(&low.action, frames, t, raw_state, &meta.action_mask);
+            }
+            if self.keyframes {
+                let first = &low.state[..VECTOR_LEN];
+                (keyframes, keyframes_mask) =
+                    episode_keyframes(&low.action, frames, first, raw_state, &meta.action_mask);
             }
             let past: Vec<&[f32]> = (1..=self.state_history)
                 .map(|j| {
@@ -348,6 +370,8 @@ impl SampleReader {
             action_mask,
             keypose,
             keypose_mask,
+            keyframes,
+            keyframes_mask,
             instruction: meta.instruction.clone(),
             subtask: low.subtask[t].clone(),
             vqa: low.vqa.iter().filter(|q| q.frame == t).cloned().collect(),
@@ -417,6 +441,75 @@ pub fn next_keyposes(
         for (j, d) in xyz.clone().enumerate() {
             pose[arm * 3 + j] = (row(event)[d] - raw_state[d]) / KEYPOSE_SCALE_M;
             mask[arm * 3 + j] = 1.0;
+        }
+    }
+    (pose, mask)
+}
+
+/// Keyframe slots per arm in [`episode_keyframes`]: more than any task's grasps and releases
+/// by one arm (Croissant Toasting's right arm has the most, 10).
+pub const KEYFRAMES: usize = 12;
+
+/// Values of [`episode_keyframes`]: `2 arms × KEYFRAMES × xyz`.
+pub const KEYFRAME_DIM: usize = 2 * KEYFRAMES * 3;
+
+/// A gripper opening below this is closed (the sim's `GRIPPER_CLOSED_BELOW`); a keyframe is
+/// where an arm's commanded opening crosses it.
+pub const KEYFRAME_CLOSED_BELOW: f32 = 0.5;
+
+/// Each toggle of one gripper along `commands` (its commanded openings, tick by tick),
+/// starting from the opening `start`: the ticks where the command crosses
+/// [`KEYFRAME_CLOSED_BELOW`], in order.
+pub fn gripper_toggles(commands: impl IntoIterator<Item = f32>, start: f32) -> Vec<usize> {
+    let mut closed = start < KEYFRAME_CLOSED_BELOW;
+    let mut out = Vec::new();
+    for (t, c) in commands.into_iter().enumerate() {
+        if (c < KEYFRAME_CLOSED_BELOW) != closed {
+            closed = !closed;
+            out.push(t);
+        }
+    }
+    out
+}
+
+/// An episode's keyframes seen from `raw_state`: for each arm (left, right) and slot
+/// `k < KEYFRAMES`, the commanded xyz at the arm's `k`-th gripper toggle
+/// ([`gripper_toggles`] from the episode's first state `first_state`), or the episode's last
+/// commanded xyz for `k` past its toggles; as offsets from `raw_state` in units of
+/// [`KEYPOSE_SCALE_M`]. Layout `[arm][k][xyz]`, [`KEYFRAME_DIM`] values, and a mask of the
+/// same shape (1 for an arm whose pose and gripper the embodiment realises, as in
+/// [`next_keyposes`]).
+///
+/// In an Easy scene nothing moves until a hand takes it, so the whole sequence is a function
+/// of what the first frame shows: the label of a read-out fitted on first frames
+/// (`ModelConfig::keyframe_ridge`). Slot `k` of an arm is [`next_keyposes`]'s label at every
+/// frame after the arm's `k`-th toggle and up to its `k + 1`-th.
+pub fn episode_keyframes(
+    actions: &[f32],
+    frames: usize,
+    first_state: &[f32],
+    raw_state: &[f32],
+    realised: &[bool],
+) -> (Vec<f32>, Vec<f32>) {
+    let (mut pose, mut mask) = (vec![0.0f32; KEYFRAME_DIM], vec![0.0f32; KEYFRAME_DIM]);
+    let frames = frames.min(actions.len() / VECTOR_LEN);
+    if frames == 0 || raw_state.len() < VECTOR_LEN || first_state.len() < VECTOR_LEN {
+        return (pose, mask);
+    }
+    let row = |f: usize| &actions[f * VECTOR_LEN..(f + 1) * VECTOR_LEN];
+    for (arm, (xyz, grip)) in KEYPOSE_ARMS.iter().enumerate() {
+        let has = |d: usize| realised.get(d).copied().unwrap_or(false);
+        if !(has(*grip) && xyz.clone().all(has)) {
+            continue;
+        }
+        let toggles = gripper_toggles((0..frames).map(|f| row(f)[*grip]), first_state[*grip]);
+        for k in 0..KEYFRAMES {
+            let f = toggles.get(k).copied().unwrap_or(frames - 1);
+            for (j, d) in xyz.clone().enumerate() {
+                let i = (arm * KEYFRAMES + k) * 3 + j;
+                pose[i] = (row(f)[d] - raw_state[d]) / KEYPOSE_SCALE_M;
+                mask[i] = 1.0;
+            }
         }
     }
     (pose, mask)
@@ -666,5 +759,55 @@ mod keypose_tests {
         assert_eq!(&m[3..], &[1.0; 3]);
         let (k, m) = next_keyposes(&[], 0, 0, &state, &realised());
         assert_eq!((k, m), (vec![0.0; 6], vec![0.0; 6]));
+    }
+
+    #[test]
+    fn the_keyframes_are_every_toggle_then_the_last_pose_and_each_is_a_next_keypose() {
+        let a = episode(12);
+        let first = &a[..VECTOR_LEN];
+        assert_eq!(
+            gripper_toggles((0..12).map(|f| a[f * VECTOR_LEN + 13]), 1.0),
+            [5, 9]
+        );
+        assert_eq!(gripper_toggles([0.2, 0.3, 0.9], 0.1), [2], "from closed");
+        let mut state = vec![0.0f32; VECTOR_LEN];
+        state[6] = 0.02;
+        let (k, m) = episode_keyframes(&a, 12, first, &state, &realised());
+        assert_eq!((k.len(), m), (KEYFRAME_DIM, vec![1.0; KEYFRAME_DIM]));
+        let right_x = |slot: usize| k[(KEYFRAMES + slot) * 3];
+        assert!(
+            (right_x(0) - 0.3).abs() < 1e-5,
+            "the close at x = 5 cm: {}",
+            right_x(0)
+        );
+        assert!(
+            (right_x(1) - 0.7).abs() < 1e-5,
+            "the release at 9 cm: {}",
+            right_x(1)
+        );
+        for slot in 2..KEYFRAMES {
+            assert!(
+                (right_x(slot) - 0.9).abs() < 1e-5,
+                "then the last pose, 11 cm"
+            );
+        }
+        // Slot k is the next keypose at every frame between toggles k − 1 and k.
+        for t in [0usize, 3, 5, 7, 10] {
+            let row = &a[t * VECTOR_LEN..(t + 1) * VECTOR_LEN];
+            let (next, _) = next_keyposes(&a, 12, t, row, &realised());
+            let (kf, _) = episode_keyframes(&a, 12, first, row, &realised());
+            let slot = [5usize, 9].iter().filter(|&&g| g <= t).count();
+            for j in 0..3 {
+                let (from_kf, want) = (kf[(KEYFRAMES + slot) * 3 + j], next[3 + j]);
+                assert!(
+                    (from_kf - want).abs() < 1e-5,
+                    "t {t} slot {slot} {j}: {from_kf} vs {want}"
+                );
+            }
+        }
+        let mut r = realised();
+        r[13] = false;
+        let (_, m) = episode_keyframes(&a, 12, first, &state, &r);
+        assert!(m[KEYFRAMES * 3..].iter().all(|&v| v == 0.0) && m[0] == 1.0);
     }
 }

@@ -527,7 +527,9 @@ impl DatasetExamples {
         .with_state_history(cfg.state_history, cfg.state_history_stride)
         // The next-keypose label, only for a model that has the auxiliary head or the fitted
         // pixel read-out (`ModelConfig::pixel_ridge`, fitted on it).
-        .with_keyposes(cfg.keypose_weight > 0.0 || cfg.pixel_ridge > 0);
+        .with_keyposes(cfg.keypose_weight > 0.0 || cfg.pixel_ridge > 0)
+        // The keyframes, only for a model with their read-out (fitted on first frames).
+        .with_keyframes(cfg.keyframe_ridge > 0);
         let reader = match needs.early_frames {
             Some(e) => reader.with_early_frames(e.ticks as usize, e.fraction),
             None => reader,
@@ -618,6 +620,7 @@ impl ExampleSource for DatasetExamples {
         // The auxiliary keypose head's label (empty unless the reader was asked for it).
         example.keypose = sample.keypose;
         example.keypose_mask = sample.keypose_mask;
+        example.keyframes = sample.keyframes;
         Ok(example)
     }
 }

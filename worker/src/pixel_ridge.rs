@@ -65,21 +65,79 @@ pub fn fit_if_needed(
     }
     bar.finish_and_clear();
     let refs: Vec<_> = frames.iter().collect();
-    // Tasks as indices, in the order of their sorted names (the same at every rank).
-    let tasks = by_task.then(|| {
-        let mut names: Vec<&String> = task_names.iter().collect();
-        names.sort();
-        names.dedup();
-        progress(format!("pixel ridge: routing by task over {names:?}"));
-        task_names
-            .iter()
-            .map(|t| names.binary_search(&t).unwrap_or(0))
-            .collect::<Vec<usize>>()
-    });
+    let tasks = by_task.then(|| task_indices(&task_names, progress));
     Ok(vla.fit_pixel_ridge(&refs, tasks.as_deref(), progress)?)
 }
 
 /// The task of the episode a sample comes from, from the data set's index.
+/// Fit and load the keyframes' read-out (`ModelConfig::keyframe_ridge`) when the model has one
+/// that is not yet fitted: on the first frames of `keyframe_ridge` episodes spread evenly over
+/// the stage's sources with actions (every source but web, in the sampler's order), each
+/// carrying its episode's keyframes; `Ok(None)` when there is nothing to do. The episodes are
+/// a function of the data set alone, so every rank fits the same bits.
+pub fn fit_keyframes_if_needed(
+    vla: &mut Vla,
+    sampler: &MixtureSampler,
+    index: &DatasetIndex,
+    examples: &dyn ExampleSource,
+    progress: &mut dyn FnMut(String),
+) -> Result<Option<RidgeFit>, TrainError> {
+    if !vla.needs_keyframe_fit() {
+        return Ok(None);
+    }
+    let mut starts = Vec::new();
+    for (i, spec) in sampler.sources().iter().enumerate() {
+        match Source::from_name(&spec.name) {
+            Some(Source::Web) | None => {}
+            Some(source) => {
+                starts.extend(index.episode_starts(source).into_iter().map(|s| SampleRef {
+                    source: i as u16,
+                    index: s,
+                    epoch: 0,
+                }))
+            }
+        }
+    }
+    let want = vla.config().keyframe_ridge.min(starts.len());
+    // Evenly spread: episode ⌊j · len / want⌋ for j < want.
+    let chosen: Vec<SampleRef> = (0..want)
+        .map(|j| starts[j * starts.len() / want.max(1)])
+        .collect();
+    let by_task = vla.config().pixel_ridge_route == RidgeRoute::Task;
+    let bar = indicatif::ProgressBar::new(want as u64).with_message("keyframes: first frames");
+    let mut frames = Vec::with_capacity(want);
+    let mut task_names = Vec::new();
+    for s in &chosen {
+        frames.push(examples.example(s)?);
+        if by_task {
+            task_names.push(task_of(sampler, index, s)?);
+        }
+        bar.inc(1);
+        if frames.len() % 1000 == 0 {
+            progress(format!(
+                "keyframes: read {} of {want} first frames",
+                frames.len()
+            ));
+        }
+    }
+    bar.finish_and_clear();
+    let refs: Vec<_> = frames.iter().collect();
+    let tasks = by_task.then(|| task_indices(&task_names, progress));
+    Ok(vla.fit_keyframe_ridge(&refs, tasks.as_deref(), progress)?)
+}
+
+/// Tasks as indices, in the order of their sorted names (the same at every rank).
+fn task_indices(task_names: &[String], progress: &mut dyn FnMut(String)) -> Vec<usize> {
+    let mut names: Vec<&String> = task_names.iter().collect();
+    names.sort();
+    names.dedup();
+    progress(format!("pixel ridge: routing by task over {names:?}"));
+    task_names
+        .iter()
+        .map(|t| names.binary_search(&t).unwrap_or(0))
+        .collect()
+}
+
 fn task_of(
     sampler: &MixtureSampler,
     index: &DatasetIndex,
@@ -102,3 +160,6 @@ fn task_of(
         .map(|e| e.task.clone())
         .ok_or_else(|| bad(format!("{name} sample {} is not in the index", s.index)))
 }
+
+// The sampler labels what the model's keyframes' read-out predicts: one layout in both.
+const _: () = assert!(joyra_sampler::loader::KEYFRAME_DIM == joyra_model::batch::KEYFRAME_DIM);

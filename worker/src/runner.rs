@@ -259,24 +259,52 @@ fn init_checkpoint(dir: &Path) -> Result<Init, RunError> {
 
 /// Loads the initial checkpoint's weights into `vla`: its moving average where it has one
 /// (what its policy export carries), else its raw weights. Every parameter must be there
-/// with its shape.
+/// with its shape, but for a keyframes' read-out (`ModelConfig::keyframe_ridge`) that the
+/// checkpoint's model did not have: registered last, it is left unfitted, and the worker
+/// fits it before the first step (so a trained policy can gain one without retraining).
 fn load_init(init: &Init, vla: &mut Vla) -> Result<(), RunError> {
     let what = |e: String| fatal(format!("model.init_from {}: {e}", init.dir.display()));
-    let names: Vec<String> = vla.params().iter().map(|(n, _, _)| n.to_string()).collect();
-    for name in names {
-        let t = init
-            .loaded
-            .model()
-            .get(&name)
-            .map_err(|e| what(e.to_string()))?;
-        vla.params_mut()
-            .load_named(&name, t.data)
-            .map_err(|e| what(e.to_string()))?;
+    let params: Vec<(String, usize)> = vla
+        .params()
+        .iter()
+        .map(|(n, _, d)| (n.to_string(), d.len()))
+        .collect();
+    // Where the parameters the checkpoint lacks begin in the flat layout, if any.
+    let (mut offset, mut missing_from) = (0usize, None);
+    for (name, len) in &params {
+        match init.loaded.model().get(name) {
+            Ok(t) => {
+                if missing_from.is_some() {
+                    return Err(what(format!(
+                        "{name} follows a parameter the checkpoint lacks; only a keyframes' \
+                         read-out, registered last, may be missing"
+                    )));
+                }
+                vla.params_mut()
+                    .load_named(name, t.data)
+                    .map_err(|e| what(e.to_string()))?;
+            }
+            Err(_) if name.starts_with("expert.keyframe_ridge.") => {
+                missing_from.get_or_insert(offset);
+            }
+            Err(e) => return Err(what(e.to_string())),
+        }
+        offset += len;
     }
     if let Ok(t) = init.loaded.optim().get(joyra_checkpoint::EMA_TENSOR) {
-        vla.params_mut()
-            .load_flat(t.data)
-            .map_err(|e| what(format!("EMA weights: {e}")))?;
+        let flat = vla.params_mut().flat_mut();
+        match missing_from {
+            Some(n) if t.data.len() == n => flat[..n].copy_from_slice(t.data),
+            _ if t.data.len() == flat.len() => flat.copy_from_slice(t.data),
+            _ => {
+                return Err(what(format!(
+                    "EMA weights: {} values for a model of {} ({} without a keyframes' read-out)",
+                    t.data.len(),
+                    flat.len(),
+                    missing_from.unwrap_or(flat.len())
+                )))
+            }
+        }
     }
     Ok(())
 }
@@ -599,6 +627,29 @@ impl StageRunner for ModelRunner {
                 val_rms_cm = fit.val_rms * 10.0,
                 blind_rms_cm = fit.blind_rms * 10.0,
                 "fitted the pixel ridge read-out"
+            );
+        }
+        // … and the keyframes' read-out, on episodes' first frames.
+        if let Some(fit) = crate::pixel_ridge::fit_keyframes_if_needed(
+            &mut vla,
+            &pixel_ridge_sampler(plan, &prepared)?,
+            &prepared.index,
+            &examples,
+            &mut progress,
+        )
+        .map_err(train_err)?
+        {
+            if let Some(e) = ema.as_mut() {
+                *e = Ema::new(e.decay(), vla.params().flat()).map_err(fatal)?;
+            }
+            tracing::info!(
+                episodes = fit.frames,
+                clusters = ?fit.cluster_sizes,
+                lambdas = ?fit.lambdas,
+                route_accuracy = ?fit.route_accuracy,
+                val_rms_cm = fit.val_rms * 10.0,
+                blind_rms_cm = fit.blind_rms * 10.0,
+                "fitted the keyframes' read-out"
             );
         }
         report(EventKind::Started {

@@ -595,6 +595,7 @@ impl ExampleSource for SyntheticExamples {
             action_mask,
             keypose: Vec::new(),
             keypose_mask: Vec::new(),
+            keyframes: Vec::new(),
         })
     }
 }

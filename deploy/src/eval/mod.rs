@@ -12,12 +12,13 @@ pub mod report;
 use std::path::{Path, PathBuf};
 
 use ed25519_dalek::VerifyingKey;
-use joyra_model::action_space::Embodiment;
+use joyra_model::action_space::{Embodiment, ACTION_DIM};
 use joyra_sampler::episode::{Episode, EpisodeMeta, Source};
 use serde::{Deserialize, Serialize};
 
 use crate::datagen::common::camera_info;
 use crate::runtime::control::{mix_seed, run_episode, ControlError, ControlOptions, PolicySlot};
+use crate::runtime::keypose_oracle::{KeyposeOracle, OracleMode};
 use crate::runtime::policy::{Policy, PolicyError};
 use crate::sim::embodiment::{MAX_IMAGE_SIZE, MIN_IMAGE_SIZE};
 use crate::sim::env::{Env, EnvConfig};
@@ -105,6 +106,11 @@ pub struct EvalOptions {
     pub noise_scale: Option<f32>,
     /// Temporal ensembling's `m` ([`ControlOptions::ensemble`]); `None`: the newest chunk only.
     pub ensemble: Option<f64>,
+    /// The keypose oracle ([`crate::runtime::keypose_oracle`]): off; `Measure`, the pixel
+    /// read-out's error along every rollout against the label the demonstration of the same
+    /// scene gives at the policy's states; `Use`, the expert is given that label in place of
+    /// the read-out's (a diagnostic: what a perfect read-out would give the closed loop).
+    pub keypose_oracle: OracleMode,
     /// Worker threads (each loads its own copy of the policy); results do not depend on it.
     pub jobs: usize,
     /// Where to write the MCAP recordings (one file per task), if anywhere.
@@ -128,6 +134,7 @@ impl EvalOptions {
             replan_every: None,
             noise_scale: None,
             ensemble: None,
+            keypose_oracle: OracleMode::Off,
             jobs: 1,
             record_dir: None,
             progress: false,
@@ -167,6 +174,10 @@ pub struct TrialResult {
     /// 3): whether the policy closes where its hand is. Reports written before it existed: none.
     #[serde(default)]
     pub first_close_grasp_cm: Option<f64>,
+    /// The pixel read-out's error against the keypose oracle over the trial's re-plans (RMS
+    /// per coordinate, cm), when the evaluation ran the oracle and the policy has a read-out.
+    #[serde(default)]
+    pub readout_error_cm: Option<f64>,
 }
 
 /// One task's results.
@@ -213,6 +224,10 @@ pub struct EvalResults {
     /// Temporal ensembling's `m`, if on (reports written before it existed: off).
     #[serde(default)]
     pub ensemble: Option<f64>,
+    /// The keypose oracle's mode (`measure` or `use`), when it ran; reports written before it
+    /// existed: none.
+    #[serde(default)]
+    pub keypose_oracle: Option<String>,
     /// Per task.
     pub tasks: Vec<TaskResult>,
     /// Mean of the per-task success rates.
@@ -333,6 +348,10 @@ fn run_trial(
         source: Box::new(source),
     };
     let mut env = Env::new(cfg.clone()).map_err(|e| trial_err(ControlError::Sim(e)))?;
+    let oracle = match opts.keypose_oracle {
+        OracleMode::Off => None,
+        OracleMode::Measure | OracleMode::Use => Some(scene_oracle(job, opts, &env)?),
+    };
     let copts = ControlOptions {
         replan_every: settings.replan_every,
         max_ticks: opts.max_ticks,
@@ -340,6 +359,8 @@ fn run_trial(
         record: opts.record_dir.is_some(),
         ensemble: opts.ensemble,
         noise_scale: Some(settings.noise_scale),
+        oracle,
+        give_oracle: opts.keypose_oracle == OracleMode::Use,
     };
     let out = run_episode(&mut env, slot, &copts, renderer, &mut |_| {}).map_err(trial_err)?;
     let episode = opts.record_dir.as_ref().map(|_| {
@@ -385,10 +406,36 @@ fn run_trial(
             grasps: out.grasps,
             first_close_tick: out.first_close.map(|(t, _)| t),
             first_close_grasp_cm: out.first_close.and_then(|(_, d)| d).map(|m| m * 100.0),
+            readout_error_cm: out.readout_error.and_then(|e| e.rms_cm()),
         },
         latencies: out.latencies_us,
         episode,
     })
+}
+
+/// The keypose oracle of a trial's scene: the scripted expert's demonstration of the same
+/// seed (Easy scenes hold still until a hand moves them, so its poses are the scene's).
+fn scene_oracle(job: &Job, opts: &EvalOptions, env: &Env) -> Result<KeyposeOracle, EvalError> {
+    let expert_opts = ExpertOptions {
+        record_scenes: false,
+        ..ExpertOptions::default()
+    };
+    let config = EnvConfig::new(job.task, opts.setting, job.seed, opts.embodiment);
+    let demo = expert::rollout(&config, &expert_opts).map_err(|source| EvalError::Expert {
+        task: job.task.name(),
+        seed: job.seed,
+        source: Box::new(source),
+    })?;
+    let actions: Vec<[f32; ACTION_DIM]> = demo.frames.iter().map(|f| f.action).collect();
+    KeyposeOracle::from_demonstration(&actions, &opts.embodiment.mask(), &env.state()).ok_or_else(
+        || {
+            EvalError::Options(format!(
+                "task {} seed {}: the expert's demonstration is empty, no keypose oracle",
+                job.task.name(),
+                job.seed
+            ))
+        },
+    )
 }
 
 fn percentile(sorted: &[u64], q: f64) -> u64 {
@@ -420,6 +467,13 @@ pub fn evaluate(
     // setting it here refuses a bad one before any trial.
     first.set_noise_scale(settings.noise_scale)?;
     first.check_fits(opts.embodiment)?;
+    if opts.keypose_oracle == OracleMode::Use && first.config().pixel_ridge == 0 {
+        return Err(EvalError::Options(
+            "--keypose-oracle use: the policy has no pixel read-out (`pixel_ridge`) for the \
+             oracle to replace"
+                .into(),
+        ));
+    }
     let digest = first.digest().to_string();
     let source = first.source_checkpoint().to_string();
     // Seeds the expert solves, per task (deterministic, sequential).
@@ -523,6 +577,8 @@ pub fn evaluate(
         replan_every: settings.replan_every,
         noise_scale: settings.noise_scale,
         ensemble: opts.ensemble,
+        keypose_oracle: (opts.keypose_oracle != OracleMode::Off)
+            .then(|| opts.keypose_oracle.name().to_string()),
         average_success: tasks.iter().map(|t| t.success_rate).sum::<f64>() / nt,
         average_score: tasks.iter().map(|t| t.mean_score).sum::<f64>() / nt,
         tasks,

@@ -64,6 +64,19 @@ pub fn markdown_table(r: &EvalResults) -> String {
             .unwrap_or_default(),
         r.noise_scale
     );
+    match r.keypose_oracle.as_deref() {
+        Some("use") => s.push_str(
+            "**A diagnostic, not the policy's score: the keypose oracle replaced the pixel \
+             read-out's prediction** (the expert was told where the demonstration of each scene \
+             grasps or releases next).\n\n",
+        ),
+        Some(_) => s.push_str(
+            "The policy's own next keypose (its keyframes' read-out where it has one, else its \
+             pixel read-out) was measured against the keypose oracle; the policy ran as without \
+             it.\n\n",
+        ),
+        None => {}
+    }
     s.push_str("| Metric |");
     for t in &r.tasks {
         s.push_str(&format!(" {} |", display_name(&t.task)));
@@ -94,6 +107,14 @@ pub fn markdown_table(r: &EvalResults) -> String {
     median_row(&mut s, r, "… at the first close (cm, median)", |x| {
         x.first_close_grasp_cm
     });
+    if r.keypose_oracle.is_some() {
+        median_row(
+            &mut s,
+            r,
+            "Own next keypose vs the keypose oracle (cm, RMS per trial, median)",
+            |x| x.readout_error_cm,
+        );
+    }
     s.push_str("| Trials with a grasp (%) |");
     let mut rates = Vec::new();
     for t in &r.tasks {

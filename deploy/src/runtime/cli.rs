@@ -12,6 +12,7 @@ use joyra_model::action_space::Embodiment;
 
 use crate::eval::{self, report, EvalOptions, EvalResults};
 use crate::promote::{self, Gate};
+use crate::runtime::keypose_oracle::OracleMode;
 use crate::runtime::robot::{self, PromotionNotice, RobotOptions};
 use crate::sim::tasks::{Setting, Task};
 
@@ -114,6 +115,12 @@ pub struct EvalArgs {
     /// Skip the MCAP recordings.
     #[arg(long)]
     pub no_record: bool,
+    /// The keypose oracle, a diagnostic: `measure` reports the pixel read-out's error against
+    /// the label the demonstration of each scene gives at the policy's own states; `use`
+    /// also gives the expert that label in place of the read-out's (what a perfect read-out
+    /// would give the closed loop; the table says it is not the policy's score).
+    #[arg(long, default_value = "off", value_name = "off|measure|use")]
+    pub keypose_oracle: String,
 }
 
 /// How a policy runs: the flags `joyra eval` and `joyra robot` (and through eval, `joyra
@@ -176,6 +183,11 @@ impl EvalArgs {
         o.replan_every = self.inference.replan_every;
         o.noise_scale = self.inference.noise_scale;
         o.ensemble = self.inference.ensemble;
+        o.keypose_oracle =
+            OracleMode::parse(&self.keypose_oracle).map_err(|why| CliError::Arg {
+                arg: "--keypose-oracle",
+                why,
+            })?;
         o.jobs = self.jobs;
         o.record_dir = (!self.no_record).then(|| self.out.join("rollouts"));
         o.progress = true;

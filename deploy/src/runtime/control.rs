@@ -15,6 +15,7 @@ use joyra_model::action_space::ACTION_DIM;
 use joyra_model::tokens::ImageInput;
 use joyra_sampler::episode::{Frame, Image};
 
+use super::keypose_oracle::{GripperPhase, KeyposeOracle, ReadoutError};
 use super::policy::{Policy, PolicyError, PolicyObservation};
 use crate::sim::env::{Env, SimError};
 use crate::sim::render::Renderer;
@@ -185,6 +186,12 @@ pub struct ControlOptions {
     /// promoted policy runs as the one it replaced did, and as evaluation ran it. `None`:
     /// each policy's own setting.
     pub noise_scale: Option<f32>,
+    /// The keypose oracle of this episode's scene ([`super::keypose_oracle`]; evaluation's
+    /// diagnostic, never the robot's): the outcome then reports the pixel read-out's error
+    /// against it along the rollout ([`EpisodeOutcome::readout_error`]).
+    pub oracle: Option<KeyposeOracle>,
+    /// Also hand the oracle's label to the policy in place of its read-out's prediction.
+    pub give_oracle: bool,
 }
 
 impl Default for ControlOptions {
@@ -196,6 +203,8 @@ impl Default for ControlOptions {
             record: false,
             ensemble: None,
             noise_scale: None,
+            oracle: None,
+            give_oracle: false,
         }
     }
 }
@@ -243,6 +252,9 @@ pub struct EpisodeOutcome {
     /// policy that closes on the demonstrations' schedule rather than where its hand is shows
     /// here as a close far from any site.
     pub first_close: Option<(u64, Option<f64>)>,
+    /// The pixel read-out's error against the keypose oracle over the episode's re-plans, when
+    /// the options carry an oracle and the policy has a read-out.
+    pub readout_error: Option<ReadoutError>,
 }
 
 /// Whether `m` is a usable temporal-ensembling weight ([`ControlOptions::ensemble`]).
@@ -416,6 +428,11 @@ pub fn run_episode_observed(
         }
     };
     let mut first_close = FirstClose::new(env);
+    let mut readout_error: Option<ReadoutError> = None;
+    // Each arm's gripper toggles so far (the policy's phase of the task), and the images of
+    // the first frame this loop planned from (a keyframes' read-out reads them).
+    let mut phase = GripperPhase::new(&env.state());
+    let mut first_rgb: Option<Vec<Vec<u8>>> = None;
     while env.tick() < max_ticks {
         near(env);
         before_tick(env);
@@ -448,11 +465,29 @@ pub fn run_episode_observed(
                     rgb: b,
                 })
                 .collect();
+            let first = first_rgb.get_or_insert_with(|| rgb.clone());
+            let first_images: Vec<ImageInput> = obs
+                .cameras
+                .iter()
+                .zip(first.iter())
+                .map(|(c, b)| ImageInput {
+                    width: c.width,
+                    height: c.height,
+                    rgb: b,
+                })
+                .collect();
+            let label = opts
+                .oracle
+                .as_ref()
+                .map(|o| (o.label(&obs.state, &phase), o.mask()));
             let pobs = PolicyObservation {
                 images: &images,
                 state: &obs.state,
                 history: &history,
                 instruction: &obs.instruction,
+                first_images: Some(&first_images),
+                gripper_toggles: phase.toggles,
+                oracle_keypose: label.filter(|_| opts.give_oracle).map(|(l, _)| l),
             };
             let out = lock(&policy)
                 .act(&pobs, embodiment, mix_seed(opts.noise_seed, replans))
@@ -461,6 +496,11 @@ pub fn run_episode_observed(
                     digest: digest.clone(),
                     source,
                 })?;
+            if let (Some((l, m)), Some(pred)) = (&label, &out.readout) {
+                readout_error
+                    .get_or_insert_with(Default::default)
+                    .add(pred, l, m);
+            }
             if out.actions.is_empty() {
                 return Err(ControlError::Policy {
                     tick,
@@ -492,6 +532,7 @@ pub fn run_episode_observed(
         executed += 1;
         history.push(obs.state);
         first_close.observe(env, tick, &action);
+        phase.observe(&action);
         let result = env.step(&action)?;
         let latency_us = t0.elapsed().as_micros() as u64;
         latencies.push(latency_us);
@@ -530,6 +571,7 @@ pub fn run_episode_observed(
         start_grasp_site_m: start,
         grasps: env.world.grasps(),
         first_close: first_close.first,
+        readout_error,
         success: env.success(),
         score: env.rubric_score(),
         rubric: env.rubric(),

@@ -10,11 +10,14 @@
 //! - [`policy::Policy::load`]`(dir, &key)` verifies and loads a policy export;
 //!   [`policy::Policy::act`] maps an observation to a denormalised chunk.
 //! - [`control::PolicySlot`] holds the active policy; [`control::run_episode`] is the loop.
+//! - [`keypose_oracle::KeyposeOracle`]: the training label at the policy's own states, for
+//!   evaluation's diagnostics only.
 //! - [`initial_policy`] writes a signed export of a freshly initialised model (tests, and the
 //!   quickstart's baseline).
 
 pub mod cli;
 pub mod control;
+pub mod keypose_oracle;
 pub mod policy;
 pub mod robot;
 

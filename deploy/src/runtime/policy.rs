@@ -14,11 +14,12 @@ use joyra_checkpoint::policy::{load_policy, PolicyInputs};
 use joyra_checkpoint::{export_policy, TensorRef};
 use joyra_model::action_space::{Embodiment, ACTION_DIM};
 use joyra_model::batch::Example;
+use joyra_model::batch::KEYFRAMES;
 use joyra_model::config::ModelConfig;
 use joyra_model::normalize::{NormStats, Quantity};
-use joyra_model::tokens::{ExampleInput, ExampleLimits, ImageInput, Tokenizers};
+use joyra_model::tokens::{resize_to_chw, ExampleInput, ExampleLimits, ImageInput, Tokenizers};
 use joyra_model::vla::Vla;
-use joyra_sampler::loader::KEYPOSE_SCALE_M;
+use joyra_sampler::loader::{KEYPOSE_ARMS, KEYPOSE_SCALE_M};
 use serde::{Deserialize, Serialize};
 
 /// Errors of loading or running a policy; each names what and where.
@@ -145,6 +146,17 @@ pub struct PolicyObservation<'a> {
     pub history: &'a [[f32; ACTION_DIM]],
     /// The task's instruction.
     pub instruction: &'a str,
+    /// The images of the episode's first frame (one per camera), for a policy with a
+    /// keyframes' read-out (`ModelConfig::keyframe_ridge`); `None` where the caller has none
+    /// (the policy then falls back to its pixel read-out).
+    pub first_images: Option<&'a [ImageInput<'a>]>,
+    /// Each arm's gripper toggles so far this episode, left and right
+    /// ([`super::keypose_oracle::GripperPhase`]): the keyframe each arm heads for next.
+    pub gripper_toggles: [usize; 2],
+    /// The keypose oracle's label ([`super::keypose_oracle`], evaluation's diagnostic only):
+    /// given, a policy with a pixel read-out hands it to its expert in place of its own
+    /// next keypose. `None` everywhere else.
+    pub oracle_keypose: Option<[f32; 6]>,
 }
 
 /// What the policy answers.
@@ -158,6 +170,12 @@ pub struct PolicyOutput {
     /// xyz in metres, the unified vector's frame), for a policy trained with the head; a
     /// diagnostic (`Inference::keypose`), the actions do not depend on it.
     pub keypose: Option<[[f32; 3]; 2]>,
+    /// The next keypose the policy's own read-outs give (each arm's, as the offset from its
+    /// state, units of 10 cm, left xyz then right): the keyframes' read-out's for the arm's
+    /// phase where the policy has one and the first frame was given
+    /// ([`Policy::keyframe_keypose`]), else the pixel read-out's (`Inference::readout`);
+    /// reported whether or not the oracle replaced it; a diagnostic.
+    pub readout: Option<Vec<f32>>,
 }
 
 /// A loaded, verified policy.
@@ -363,7 +381,14 @@ impl Policy {
         embodiment: Embodiment,
         noise_seed: u64,
     ) -> Result<PolicyOutput, PolicyError> {
-        let ex = self.example(obs, embodiment)?;
+        let mut ex = self.example(obs, embodiment)?;
+        // The expert's next keypose: the oracle's (a diagnostic), else the keyframes'
+        // read-out's for each arm's phase; else the model reads its pixel read-out itself.
+        let keyframes = self.keyframe_keypose(obs, embodiment)?;
+        if let Some(k) = obs.oracle_keypose.map(|k| k.to_vec()).or(keyframes.clone()) {
+            ex.keypose_mask = vec![1.0; k.len()];
+            ex.keypose = k;
+        }
         let cfg = self.vla.config();
         let budget = if cfg.subtask_text {
             cfg.max_target_tokens.saturating_sub(1)
@@ -401,7 +426,55 @@ impl Policy {
             subtask,
             actions,
             keypose,
+            readout: keyframes.or(inf.readout),
         })
+    }
+
+    /// The next keypose of each arm from the keyframes' read-out (`Vla::keyframe_prediction`
+    /// of the episode's first frame: every pose each arm grasps or releases at, as offsets
+    /// from the first state): the keyframe of the arm's phase (`obs.gripper_toggles`; the
+    /// last slot once past them), as the offset from the current state in units of 10 cm;
+    /// 0 for an arm the embodiment does not realise. `None` for a policy without the read-out
+    /// or an observation without the first frame.
+    pub fn keyframe_keypose(
+        &self,
+        obs: &PolicyObservation<'_>,
+        embodiment: Embodiment,
+    ) -> Result<Option<Vec<f32>>, PolicyError> {
+        let cfg = self.vla.config();
+        let Some(first) = obs.first_images.filter(|_| cfg.keyframe_ridge > 0) else {
+            return Ok(None);
+        };
+        if first.len() < cfg.n_cameras {
+            return Err(PolicyError::Observation(format!(
+                "{} first-frame images, the policy needs {}",
+                first.len(),
+                cfg.n_cameras
+            )));
+        }
+        let images = first[..cfg.n_cameras]
+            .iter()
+            .enumerate()
+            .map(|(i, im)| resize_to_chw(i, im, cfg.image_size))
+            .collect::<Result<Vec<_>, _>>()?;
+        let Some(kf) = self.vla.keyframe_prediction(&images) else {
+            return Ok(None);
+        };
+        // The episode's first state: the oldest of the history, else this one.
+        let s0 = obs.history.first().unwrap_or(obs.state);
+        let realised = embodiment.mask();
+        let mut out = vec![0.0f32; KEYPOSE_ARMS.len() * 3];
+        for (arm, (xyz, grip)) in KEYPOSE_ARMS.iter().enumerate() {
+            if !(realised[*grip] && xyz.clone().all(|d| realised[d])) {
+                continue;
+            }
+            let k = obs.gripper_toggles[arm].min(KEYFRAMES - 1);
+            for (j, d) in xyz.clone().enumerate() {
+                let from_first = kf[(arm * KEYFRAMES + k) * 3 + j];
+                out[arm * 3 + j] = from_first + (s0[d] - obs.state[d]) / KEYPOSE_SCALE_M;
+            }
+        }
+        Ok(Some(out))
     }
 }
 

@@ -19,7 +19,7 @@ pub mod vocab;
 pub use fast::{FastConfig, FastTokenizer};
 pub use location::LocationTokenizer;
 pub use text::TextTokenizer;
-pub use vocab::{ExampleInput, ExampleLimits, ImageInput, Tokenizers};
+pub use vocab::{resize_to_chw, ExampleInput, ExampleLimits, ImageInput, Tokenizers};
 
 use std::path::PathBuf;
 

@@ -365,6 +365,7 @@ impl Tokenizers {
             // The keypose label is the sample reader's, not the tokenizers': the caller sets it.
             keypose: Vec::new(),
             keypose_mask: Vec::new(),
+            keyframes: Vec::new(),
         })
     }
 
@@ -401,8 +402,13 @@ impl Tokenizers {
 }
 
 /// Resize an RGB8 image bilinearly (pixel-centre aligned) to `size × size` and lay it out as
-/// CHW f32 in [−1, 1].
-fn resize_to_chw(index: usize, im: &ImageInput<'_>, size: usize) -> Result<Vec<f32>, TokenError> {
+/// CHW f32 in [−1, 1], as [`Tokenizers::build_example`] does for `Example::images` (`index`
+/// names the camera in an error).
+pub fn resize_to_chw(
+    index: usize,
+    im: &ImageInput<'_>,
+    size: usize,
+) -> Result<Vec<f32>, TokenError> {
     let (w, h) = (im.width as usize, im.height as usize);
     let expected = w * h * 3;
     if w == 0 || h == 0 || im.rgb.len() != expected {

@@ -67,6 +67,7 @@ pub fn example(cfg: &ModelConfig, seed: u64, padded_steps: usize) -> Example {
         action_mask,
         keypose,
         keypose_mask,
+        keyframes: Vec::new(),
     }
 }
 

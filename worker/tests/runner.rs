@@ -873,3 +873,77 @@ fn overrides_reach_the_optional_inference_fields_and_refuse_unknown_ones() {
         other => panic!("wrong result {other:?}"),
     }
 }
+
+/// A trained checkpoint gains a keyframes' read-out (`keyframe_ridge`) without retraining: a
+/// job that starts from it (`init_from`) with the read-out in its config loads every other
+/// weight as it was, fits the read-out on its data's first frames before the first step,
+/// and at learning rate 0 ends with the checkpoint's weights and the fit beside them.
+#[test]
+fn a_checkpoint_without_a_keyframes_readout_gains_one_when_fine_tuned() {
+    let t = tempfile::tempdir().expect("temp dir");
+    let with = |p: &mut StagePlan, keyframes: Option<usize>| {
+        p.model
+            .overrides
+            .insert("pixel_ridge".into(), serde_json::json!(32));
+        if let Some(k) = keyframes {
+            p.model
+                .overrides
+                .insert("keyframe_ridge".into(), serde_json::json!(k));
+        }
+    };
+    let mut base = plan(3, 4, 4, &t.path().join("ckpt-base"));
+    with(&mut base, None);
+    let a = run(&order(base, &t.path().join("run-base"), None), None)
+        .0
+        .expect("base run");
+    let before = params(&a);
+    assert!(before
+        .iter()
+        .all(|(n, _)| !n.starts_with("expert.keyframe_ridge")));
+    // Sixteen episodes, so sixteen first frames to fit on.
+    let sim16 = t.path().join("sim16");
+    let mut o = GenerateOptions::new(Source::Sim, sim16.clone());
+    o.seed = 5;
+    o.wrist_cameras = true;
+    o.tasks = vec!["mouse".into()];
+    o.episodes = 16;
+    o.settings = vec![Setting::Easy];
+    o.image_size = 16;
+    o.progress = false;
+    generate(&o).expect("generate data");
+    let mut tuned = plan(3, 1, 1, &t.path().join("ckpt-tuned"));
+    // A job's first stage is the one that starts from `init_from`.
+    tuned.stage = 1;
+    tuned.sources = vec![SourcePlan {
+        name: "sim".into(),
+        dir: sim16,
+        stats: true,
+    }];
+    tuned.mixture = vec![MixtureEntry {
+        source: "sim".into(),
+        weight: 1.0,
+        schedule: Vec::new(),
+    }];
+    tuned.lr = LrSchedule {
+        peak: 0.0,
+        warmup_steps: 0,
+        floor: 0.0,
+    };
+    tuned.weight_decay = 0.0;
+    tuned.model.init_from = Some(a.clone());
+    with(&mut tuned, Some(16));
+    let b = run(&order(tuned, &t.path().join("run-tuned"), None), None)
+        .0
+        .expect("fine-tuned run with the new read-out");
+    let after = params(&b);
+    let (fit, kept): (Vec<_>, Vec<_>) = after
+        .into_iter()
+        .partition(|(n, _)| n.starts_with("expert.keyframe_ridge"));
+    assert_eq!(kept, before, "every other weight is the checkpoint's");
+    assert!(
+        fit.iter()
+            .any(|(_, bits)| bits.iter().any(|&b| f32::from_bits(b) != 0.0)),
+        "the keyframes' read-out was fitted: {:?}",
+        fit.iter().map(|(n, _)| n).collect::<Vec<_>>()
+    );
+}

@@ -280,32 +280,16 @@ fn a_job_can_end_with_automatic_evaluation_and_promotion() {
 /// name wins.
 #[test]
 fn evaluation_runs_a_policy_at_its_own_inference_settings_unless_told_otherwise() {
-    use joyra_deploy::runtime::plain_tokenizers;
-    use joyra_deploy::runtime::policy::{export_vla, ActionSpaceSpec, ExportParts};
-    use joyra_model::normalize::{EmbodimentStats, NormStats};
     let f = fixture();
-    let mut cfg = joyra_model::config::ModelConfig::tiny();
-    let tokenizers = plain_tokenizers(cfg.horizon).expect("tokenizers");
-    cfg = cfg.with_vocab_size(tokenizers.vocab_size());
-    cfg.n_action_steps = Some(2);
-    cfg.inference_noise_scale = Some(0.0);
-    let vla = joyra_model::vla::Vla::new(cfg, 5).expect("vla");
-    let mut norm = NormStats::new();
-    norm.insert(Embodiment::G1Gripper, EmbodimentStats::default());
-    let p = f.root.join("policy-own-settings");
-    export_vla(
-        &p,
-        &vla,
-        &ExportParts {
-            norm: &norm,
-            tokenizers: &tokenizers,
-            action_space: &ActionSpaceSpec::unified(&[Embodiment::G1Gripper]),
-            source_checkpoint: "test",
-            source_manifest_sha256: &"0".repeat(64),
+    let p = export_tiny(
+        &f,
+        "policy-own-settings",
+        |cfg| {
+            cfg.n_action_steps = Some(2);
+            cfg.inference_noise_scale = Some(0.0);
         },
-        &f.sk,
-    )
-    .expect("export");
+        |_| {},
+    );
     let mut o = opts(3, 1, None);
     o.tasks = vec![Task::Mouse];
     let (own, _) = eval::evaluate(&p, &f.key, &o).expect("the policy's settings");
@@ -335,52 +319,39 @@ fn evaluation_runs_a_policy_at_its_own_inference_settings_unless_told_otherwise(
 #[test]
 fn the_keypose_oracle_measures_without_changing_the_policy_and_replaces_the_readout_when_used() {
     use joyra_deploy::runtime::keypose_oracle::OracleMode;
-    use joyra_deploy::runtime::plain_tokenizers;
-    use joyra_deploy::runtime::policy::{export_vla, ActionSpaceSpec, ExportParts};
-    use joyra_model::normalize::{EmbodimentStats, NormStats};
     let f = fixture();
     // A tiny policy with a pixel read-out that was never fitted: it predicts 0 everywhere, so
-    // its error against the oracle is the oracle's own label, a reach of some 20 cm.
-    let mut cfg = joyra_model::config::ModelConfig::tiny();
-    let tokenizers = plain_tokenizers(cfg.horizon).expect("tokenizers");
-    cfg = cfg.with_vocab_size(tokenizers.vocab_size());
-    cfg.pixel_ridge = 16;
-    cfg.inference_noise_scale = Some(0.0);
-    let mut vla = joyra_model::vla::Vla::new(cfg, 9).expect("vla");
-    // A fresh model's zero-initialised output layers make its chunk ignore every input:
-    // move all weights but the read-out's map off their initial values.
-    let moved: Vec<(String, Vec<f32>)> = vla
-        .params()
-        .iter()
-        .filter(|(n, _, _)| !n.starts_with("expert.pixel_ridge.w") && !n.ends_with("ridge.b"))
-        .map(|(n, _, d)| {
-            let v = d
-                .iter()
-                .enumerate()
-                .map(|(i, x)| x + 0.05 * (i as f32 * 0.37 + n.len() as f32).sin())
-                .collect();
-            (n.to_string(), v)
-        })
-        .collect();
-    for (n, v) in &moved {
-        vla.params_mut().load_named(n, v).expect("load");
-    }
-    let mut norm = NormStats::new();
-    norm.insert(Embodiment::G1Gripper, EmbodimentStats::default());
-    let p = f.root.join("policy-ridge");
-    export_vla(
-        &p,
-        &vla,
-        &ExportParts {
-            norm: &norm,
-            tokenizers: &tokenizers,
-            action_space: &ActionSpaceSpec::unified(&[Embodiment::G1Gripper]),
-            source_checkpoint: "test",
-            source_manifest_sha256: &"0".repeat(64),
+    // its error against the oracle is the oracle's own label, a reach of some 20 cm. A fresh
+    // model's zero-initialised output layers make its chunk ignore every input: all weights
+    // but the read-out's map move off their initial values.
+    let p = export_tiny(
+        &f,
+        "policy-ridge",
+        |cfg| {
+            cfg.pixel_ridge = 16;
+            cfg.inference_noise_scale = Some(0.0);
         },
-        &f.sk,
-    )
-    .expect("export");
+        |vla| {
+            let moved: Vec<(String, Vec<f32>)> = vla
+                .params()
+                .iter()
+                .filter(|(n, _, _)| {
+                    !n.starts_with("expert.pixel_ridge.w") && !n.ends_with("ridge.b")
+                })
+                .map(|(n, _, d)| {
+                    let v = d
+                        .iter()
+                        .enumerate()
+                        .map(|(i, x)| x + 0.05 * (i as f32 * 0.37 + n.len() as f32).sin())
+                        .collect();
+                    (n.to_string(), v)
+                })
+                .collect();
+            for (n, v) in &moved {
+                vla.params_mut().load_named(n, v).expect("load");
+            }
+        },
+    );
     let mut o = opts(5, 1, None);
     o.tasks = vec![Task::Mouse];
     let (off, _) = eval::evaluate(&p, &f.key, &o).expect("off");
@@ -422,4 +393,40 @@ fn the_keypose_oracle_measures_without_changing_the_policy_and_replaces_the_read
     initial_policy(&plain, "tiny", 7, &[Embodiment::G1Gripper], &f.sk).expect("export");
     let err = eval::evaluate(&plain, &f.key, &o).expect_err("no read-out");
     assert!(err.to_string().contains("pixel_ridge"), "{err}");
+}
+
+/// Exports a tiny policy with `edit` applied to its config and then to its weights, at
+/// `f.root/name`, signed with the fixture's key.
+fn export_tiny(
+    f: &Fixture,
+    name: &str,
+    config: impl FnOnce(&mut joyra_model::config::ModelConfig),
+    weights: impl FnOnce(&mut joyra_model::vla::Vla),
+) -> PathBuf {
+    use joyra_deploy::runtime::plain_tokenizers;
+    use joyra_deploy::runtime::policy::{export_vla, ActionSpaceSpec, ExportParts};
+    use joyra_model::normalize::{EmbodimentStats, NormStats};
+    let mut cfg = joyra_model::config::ModelConfig::tiny();
+    let tokenizers = plain_tokenizers(cfg.horizon).expect("tokenizers");
+    cfg = cfg.with_vocab_size(tokenizers.vocab_size());
+    config(&mut cfg);
+    let mut vla = joyra_model::vla::Vla::new(cfg, 5).expect("vla");
+    weights(&mut vla);
+    let mut norm = NormStats::new();
+    norm.insert(Embodiment::G1Gripper, EmbodimentStats::default());
+    let p = f.root.join(name);
+    export_vla(
+        &p,
+        &vla,
+        &ExportParts {
+            norm: &norm,
+            tokenizers: &tokenizers,
+            action_space: &ActionSpaceSpec::unified(&[Embodiment::G1Gripper]),
+            source_checkpoint: "test",
+            source_manifest_sha256: &"0".repeat(64),
+        },
+        &f.sk,
+    )
+    .expect("export");
+    p
 }

@@ -151,12 +151,24 @@ impl Vla {
         tasks: Option<&[usize]>,
         progress: &mut dyn FnMut(String),
     ) -> Result<Option<crate::pixel_ridge::RidgeFit>, ModelError> {
-        let Some(ridge) = self.expert.pixel_ridge.clone() else {
+        let ridge = self.expert.pixel_ridge.clone();
+        self.fit_ridge(ridge, frames, tasks, progress)
+    }
+
+    /// Fit `ridge` (one of the expert's fitted read-outs, for its target) and load the fit.
+    fn fit_ridge(
+        &mut self,
+        ridge: Option<crate::pixel_ridge::PixelRidge>,
+        frames: &[&Example],
+        tasks: Option<&[usize]>,
+        progress: &mut dyn FnMut(String),
+    ) -> Result<Option<crate::pixel_ridge::RidgeFit>, ModelError> {
+        let Some(ridge) = ridge else {
             return Ok(None);
         };
         let fitted = crate::pixel_ridge::fit(
             frames,
-            crate::pixel_ridge::Target::NextKeypose,
+            ridge.target,
             tasks,
             self.cfg.n_cameras,
             self.cfg.image_size,
@@ -185,20 +197,8 @@ impl Vla {
         tasks: Option<&[usize]>,
         progress: &mut dyn FnMut(String),
     ) -> Result<Option<crate::pixel_ridge::RidgeFit>, ModelError> {
-        let Some(ridge) = self.expert.keyframe_ridge.clone() else {
-            return Ok(None);
-        };
-        let fitted = crate::pixel_ridge::fit(
-            frames,
-            crate::pixel_ridge::Target::Keyframes,
-            tasks,
-            self.cfg.n_cameras,
-            self.cfg.image_size,
-            self.cfg.pixel_ridge_clusters,
-            progress,
-        )?;
-        ridge.load(&mut self.store, &fitted)?;
-        Ok(Some(fitted))
+        let ridge = self.expert.keyframe_ridge.clone();
+        self.fit_ridge(ridge, frames, tasks, progress)
     }
 
     /// The keyframes' read-out of an episode's first frame (`images`, one per camera, as

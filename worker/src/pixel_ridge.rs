@@ -19,6 +19,16 @@ use joyra_model::vla::Vla;
 use joyra_sampler::episode::Source;
 use joyra_sampler::{DatasetIndex, MixtureSampler, SampleRef};
 
+/// The shape of [`fit_if_needed`] and [`fit_keyframes_if_needed`], which the runner calls in
+/// turn.
+pub type FitFn = fn(
+    &mut Vla,
+    &MixtureSampler,
+    &DatasetIndex,
+    &dyn ExampleSource,
+    &mut dyn FnMut(String),
+) -> Result<Option<RidgeFit>, TrainError>;
+
 /// Fit and load the read-out when the model has one that is not yet fitted; `Ok(None)` when
 /// there is nothing to do. `progress` hears a line per phase (the caller logs it to the
 /// coordinator, which takes it as a sign of life: the fit of 12,000 frames takes minutes).

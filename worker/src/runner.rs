@@ -607,50 +607,41 @@ impl StageRunner for ModelRunner {
             tracing::info!("{text}");
             report(EventKind::Log { text });
         };
-        if let Some(fit) = crate::pixel_ridge::fit_if_needed(
-            &mut vla,
-            &pixel_ridge_sampler(plan, &prepared)?,
-            &prepared.index,
-            &examples,
-            &mut progress,
-        )
-        .map_err(train_err)?
-        {
-            if let Some(e) = ema.as_mut() {
-                *e = Ema::new(e.decay(), vla.params().flat()).map_err(fatal)?;
+        // … and the keyframes' read-out after it, on episodes' first frames.
+        let ridge_sampler = pixel_ridge_sampler(plan, &prepared)?;
+        let fits = [
+            (
+                crate::pixel_ridge::fit_if_needed as crate::pixel_ridge::FitFn,
+                "fitted the pixel ridge read-out",
+            ),
+            (
+                crate::pixel_ridge::fit_keyframes_if_needed,
+                "fitted the keyframes' read-out",
+            ),
+        ];
+        for (fit_if_needed, what) in fits {
+            let fit = fit_if_needed(
+                &mut vla,
+                &ridge_sampler,
+                &prepared.index,
+                &examples,
+                &mut progress,
+            )
+            .map_err(train_err)?;
+            if let Some(fit) = fit {
+                if let Some(e) = ema.as_mut() {
+                    *e = Ema::new(e.decay(), vla.params().flat()).map_err(fatal)?;
+                }
+                tracing::info!(
+                    frames = fit.frames,
+                    clusters = ?fit.cluster_sizes,
+                    lambdas = ?fit.lambdas,
+                    route_accuracy = ?fit.route_accuracy,
+                    val_rms_cm = fit.val_rms * 10.0,
+                    blind_rms_cm = fit.blind_rms * 10.0,
+                    "{what}"
+                );
             }
-            tracing::info!(
-                frames = fit.frames,
-                clusters = ?fit.cluster_sizes,
-                lambdas = ?fit.lambdas,
-                route_accuracy = ?fit.route_accuracy,
-                val_rms_cm = fit.val_rms * 10.0,
-                blind_rms_cm = fit.blind_rms * 10.0,
-                "fitted the pixel ridge read-out"
-            );
-        }
-        // … and the keyframes' read-out, on episodes' first frames.
-        if let Some(fit) = crate::pixel_ridge::fit_keyframes_if_needed(
-            &mut vla,
-            &pixel_ridge_sampler(plan, &prepared)?,
-            &prepared.index,
-            &examples,
-            &mut progress,
-        )
-        .map_err(train_err)?
-        {
-            if let Some(e) = ema.as_mut() {
-                *e = Ema::new(e.decay(), vla.params().flat()).map_err(fatal)?;
-            }
-            tracing::info!(
-                episodes = fit.frames,
-                clusters = ?fit.cluster_sizes,
-                lambdas = ?fit.lambdas,
-                route_accuracy = ?fit.route_accuracy,
-                val_rms_cm = fit.val_rms * 10.0,
-                blind_rms_cm = fit.blind_rms * 10.0,
-                "fitted the keyframes' read-out"
-            );
         }
         report(EventKind::Started {
             stage: plan.stage,

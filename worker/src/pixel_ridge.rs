@@ -13,6 +13,7 @@
 
 use crate::rank::ExampleSource;
 use crate::train::TrainError;
+use joyra_model::batch::Example;
 use joyra_model::config::RidgeRoute;
 use joyra_model::pixel_ridge::RidgeFit;
 use joyra_model::vla::Vla;
@@ -48,34 +49,19 @@ pub fn fit_if_needed(
         .config()
         .pixel_ridge
         .min(stage.steps as usize * stage.batch_size);
-    let mut frames = Vec::with_capacity(want);
-    let by_task = vla.config().pixel_ridge_route == RidgeRoute::Task;
-    let mut task_names = Vec::new();
-    let bar = indicatif::ProgressBar::new(want as u64).with_message("pixel ridge: frames");
+    let mut chosen = Vec::with_capacity(want);
     for step in 0..stage.steps {
-        if frames.len() == want {
+        if chosen.len() == want {
             break;
         }
-        for s in sampler.rank_slice(0, step, 0, 1)? {
-            if frames.len() == want {
-                break;
-            }
-            frames.push(examples.example(&s)?);
-            if by_task {
-                task_names.push(task_of(sampler, index, &s)?);
-            }
-            bar.inc(1);
-            if frames.len() % 2000 == 0 {
-                progress(format!(
-                    "pixel ridge: read {} of {want} frames",
-                    frames.len()
-                ));
-            }
-        }
+        let slice = sampler.rank_slice(0, step, 0, 1)?;
+        chosen.extend(slice.into_iter().take(want - chosen.len()));
     }
-    bar.finish_and_clear();
+    let by_task = vla.config().pixel_ridge_route == RidgeRoute::Task;
+    let (frames, tasks) = read_frames(
+        &chosen, "frames", by_task, sampler, index, examples, progress,
+    )?;
     let refs: Vec<_> = frames.iter().collect();
-    let tasks = by_task.then(|| task_indices(&task_names, progress));
     Ok(vla.fit_pixel_ridge(&refs, tasks.as_deref(), progress)?)
 }
 
@@ -114,10 +100,35 @@ pub fn fit_keyframes_if_needed(
         .map(|j| starts[j * starts.len() / want.max(1)])
         .collect();
     let by_task = vla.config().pixel_ridge_route == RidgeRoute::Task;
-    let bar = indicatif::ProgressBar::new(want as u64).with_message("keyframes: first frames");
+    let (frames, tasks) = read_frames(
+        &chosen,
+        "first frames",
+        by_task,
+        sampler,
+        index,
+        examples,
+        progress,
+    )?;
+    let refs: Vec<_> = frames.iter().collect();
+    Ok(vla.fit_keyframe_ridge(&refs, tasks.as_deref(), progress)?)
+}
+
+/// The examples of `chosen`, in order, with a progress bar and a log line every 1,000, and,
+/// routing by task, each one's task as an index ([`task_indices`]).
+fn read_frames(
+    chosen: &[SampleRef],
+    what: &str,
+    by_task: bool,
+    sampler: &MixtureSampler,
+    index: &DatasetIndex,
+    examples: &dyn ExampleSource,
+    progress: &mut dyn FnMut(String),
+) -> Result<(Vec<Example>, Option<Vec<usize>>), TrainError> {
+    let want = chosen.len();
+    let bar = indicatif::ProgressBar::new(want as u64).with_message(format!("pixel ridge: {what}"));
     let mut frames = Vec::with_capacity(want);
     let mut task_names = Vec::new();
-    for s in &chosen {
+    for s in chosen {
         frames.push(examples.example(s)?);
         if by_task {
             task_names.push(task_of(sampler, index, s)?);
@@ -125,15 +136,14 @@ pub fn fit_keyframes_if_needed(
         bar.inc(1);
         if frames.len() % 1000 == 0 {
             progress(format!(
-                "keyframes: read {} of {want} first frames",
+                "pixel ridge: read {} of {want} {what}",
                 frames.len()
             ));
         }
     }
     bar.finish_and_clear();
-    let refs: Vec<_> = frames.iter().collect();
     let tasks = by_task.then(|| task_indices(&task_names, progress));
-    Ok(vla.fit_keyframe_ridge(&refs, tasks.as_deref(), progress)?)
+    Ok((frames, tasks))
 }
 
 /// Tasks as indices, in the order of their sorted names (the same at every rank).

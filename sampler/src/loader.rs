@@ -387,6 +387,14 @@ pub const KEYPOSE_SCALE_M: f32 = 0.1;
 /// the unified vector, left then right.
 pub const KEYPOSE_ARMS: [(std::ops::Range<usize>, usize); 2] = [(0..3, 12), (6..9, 13)];
 
+/// Whether an embodiment realising `realised` (per unified dimension) has arm `arm`'s pose and
+/// gripper ([`KEYPOSE_ARMS`]): the arms the keypose labels, the keyframes and the oracle cover.
+pub fn arm_realised(realised: &[bool], arm: usize) -> bool {
+    let (xyz, grip) = &KEYPOSE_ARMS[arm];
+    let has = |d: usize| realised.get(d).copied().unwrap_or(false);
+    has(*grip) && xyz.clone().all(has)
+}
+
 /// A gripper command that moves by more than this between two ticks is a grasp or a release.
 pub const GRIPPER_EVENT: f32 = 0.5;
 
@@ -431,8 +439,7 @@ pub fn next_keyposes(
     }
     let row = |f: usize| &actions[f * VECTOR_LEN..(f + 1) * VECTOR_LEN];
     for (arm, (xyz, grip)) in KEYPOSE_ARMS.iter().enumerate() {
-        let has = |d: usize| realised.get(d).copied().unwrap_or(false);
-        if !(has(*grip) && xyz.clone().all(has)) {
+        if !arm_realised(realised, arm) {
             continue;
         }
         let event = (t + 1..frames)
@@ -498,8 +505,7 @@ pub fn episode_keyframes(
     }
     let row = |f: usize| &actions[f * VECTOR_LEN..(f + 1) * VECTOR_LEN];
     for (arm, (xyz, grip)) in KEYPOSE_ARMS.iter().enumerate() {
-        let has = |d: usize| realised.get(d).copied().unwrap_or(false);
-        if !(has(*grip) && xyz.clone().all(has)) {
+        if !arm_realised(realised, arm) {
             continue;
         }
         let toggles = gripper_toggles((0..frames).map(|f| row(f)[*grip]), first_state[*grip]);

@@ -22,7 +22,7 @@
 
 use joyra_model::action_space::ACTION_DIM;
 use joyra_sampler::loader::{
-    gripper_toggles, KEYFRAME_CLOSED_BELOW, KEYPOSE_ARMS, KEYPOSE_SCALE_M,
+    arm_realised, gripper_toggles, KEYFRAME_CLOSED_BELOW, KEYPOSE_ARMS, KEYPOSE_SCALE_M,
 };
 
 /// Values of the oracle's answer: xyz of the left arm, then of the right, as the label.
@@ -124,7 +124,7 @@ impl KeyposeOracle {
         let last_action = actions.last()?;
         let mut arms: [Option<ArmPoses>; 2] = [None, None];
         for (arm, (xyz, grip)) in KEYPOSE_ARMS.iter().enumerate() {
-            if !(realised[*grip] && xyz.clone().all(|d| realised[d])) {
+            if !arm_realised(&realised[..], arm) {
                 continue;
             }
             let pose =

@@ -19,7 +19,7 @@ use joyra_model::config::ModelConfig;
 use joyra_model::normalize::{NormStats, Quantity};
 use joyra_model::tokens::{resize_to_chw, ExampleInput, ExampleLimits, ImageInput, Tokenizers};
 use joyra_model::vla::Vla;
-use joyra_sampler::loader::{KEYPOSE_ARMS, KEYPOSE_SCALE_M};
+use joyra_sampler::loader::{arm_realised, KEYPOSE_ARMS, KEYPOSE_SCALE_M};
 use serde::{Deserialize, Serialize};
 
 /// Errors of loading or running a policy; each names what and where.
@@ -464,8 +464,8 @@ impl Policy {
         let s0 = obs.history.first().unwrap_or(obs.state);
         let realised = embodiment.mask();
         let mut out = vec![0.0f32; KEYPOSE_ARMS.len() * 3];
-        for (arm, (xyz, grip)) in KEYPOSE_ARMS.iter().enumerate() {
-            if !(realised[*grip] && xyz.clone().all(|d| realised[d])) {
+        for (arm, (xyz, _)) in KEYPOSE_ARMS.iter().enumerate() {
+            if !arm_realised(&realised[..], arm) {
                 continue;
             }
             let k = obs.gripper_toggles[arm].min(KEYFRAMES - 1);

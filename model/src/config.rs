@@ -170,6 +170,14 @@ pub struct ModelConfig {
     /// configs: none.
     #[serde(default)]
     pub ridge_input_label_noise_m: Option<f32>,
+    /// The keypose prior's speed, metres per tick (`crate::action_prior`): the flow models the
+    /// action chunk less a straight glide of each hand toward the next keypose the expert is
+    /// given (the label in training, the keyframes' or pixel read-out's at run time), so near
+    /// a grasp the expert's target is a residual near zero instead of an offset it must copy
+    /// from its input (recipe 18). Needs `pixel_ridge` (the keypose at run time). Absent in
+    /// older configs: no prior.
+    #[serde(default)]
+    pub keypose_prior_m_per_step: Option<f32>,
     /// Weight of the auxiliary keypose loss (0: no head). A small MLP reads the keypoint token
     /// and the state and regresses each arm's next keypose (`Example::keypose`: where the
     /// demonstration next grasps or releases, as an offset from the hand), and its masked MSE
@@ -300,6 +308,7 @@ impl ModelConfig {
             pixel_ridge_route: RidgeRoute::Pixels,
             keyframe_ridge: 0,
             ridge_input_label_noise_m: None,
+            keypose_prior_m_per_step: None,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -350,6 +359,7 @@ impl ModelConfig {
             pixel_ridge_route: RidgeRoute::Pixels,
             keyframe_ridge: 0,
             ridge_input_label_noise_m: None,
+            keypose_prior_m_per_step: None,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -400,6 +410,7 @@ impl ModelConfig {
             pixel_ridge_route: RidgeRoute::Pixels,
             keyframe_ridge: 0,
             ridge_input_label_noise_m: None,
+            keypose_prior_m_per_step: None,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -540,6 +551,16 @@ impl ModelConfig {
                     "ridge_input_label_noise_m",
                     format!(
                         "{sigma}: must be a finite number ≥ 0 (metres), on a model with pixel_ridge"
+                    ),
+                );
+            }
+        }
+        if let Some(step) = self.keypose_prior_m_per_step {
+            if self.pixel_ridge == 0 || !(step.is_finite() && step > 0.0) {
+                return bad(
+                    "keypose_prior_m_per_step",
+                    format!(
+                        "{step}: must be a finite number > 0 (metres per tick), on a model with pixel_ridge"
                     ),
                 );
             }

@@ -32,6 +32,7 @@
 //!
 //! The input type is [`batch::Example`]; the tokenizers ([`tokens`]) build it.
 
+pub mod action_prior;
 pub mod action_space;
 pub mod backbone;
 pub mod backend;

@@ -196,6 +196,10 @@ pub enum NormError {
         /// Steps with statistics.
         steps: usize,
     },
+    /// The keypose prior was asked of a keypose or a step it cannot use
+    /// (`crate::action_prior::keypose_prior`).
+    #[error("keypose prior: {0}")]
+    Prior(String),
     /// The values are not a whole number of [`ACTION_DIM`]-vectors.
     #[error("{quantity} values have length {got}, not a multiple of {ACTION_DIM}")]
     ValuesLength {

@@ -387,6 +387,29 @@ impl Vla {
                 ),
             );
         }
+        if !e.action_prior.is_empty()
+            && (e.action_prior.len() != c.chunk_len() || !is_finite(&e.action_prior))
+        {
+            return bad(
+                "action_prior",
+                format!(
+                    "{} values, expected {} (horizon × {ACTION_DIM}), all finite",
+                    e.action_prior.len(),
+                    c.chunk_len()
+                ),
+            );
+        }
+        if c.keypose_prior_m_per_step.is_some()
+            && e.action_prior.is_empty()
+            && !e.actions.is_empty()
+        {
+            return bad(
+                "action_prior",
+                "the config has a keypose prior (keypose_prior_m_per_step) but the example \
+                 carries none"
+                    .into(),
+            );
+        }
         if e.keypose_mask.len() != e.keypose.len()
             || !is_finite(&e.keypose_mask)
             || e.keypose_mask.iter().any(|&m| m < 0.0)
@@ -523,13 +546,17 @@ impl Vla {
                     // Masked elements (unrealised dimensions, padded steps) carry no data: their
                     // action is taken as 0, so whatever the example holds there changes nothing.
                     masked_actions.clear();
-                    masked_actions.extend(e.actions.iter().zip(&e.action_mask).map(|(&a, &m)| {
-                        if m > 0.0 {
-                            a
-                        } else {
-                            0.0
-                        }
-                    }));
+                    // With the keypose prior (`crate::action_prior`) the flow's data is the
+                    // chunk less the prior.
+                    masked_actions.extend(e.actions.iter().zip(&e.action_mask).enumerate().map(
+                        |(j, (&a, &m))| {
+                            if m > 0.0 {
+                                a - e.action_prior.get(j).copied().unwrap_or(0.0)
+                            } else {
+                                0.0
+                            }
+                        },
+                    ));
                     // Every draw of one example comes from its own stream, in order, so one
                     // draw gives exactly the single-draw loss.
                     let mut rng = flow::example_rng(noise_seed, i);
@@ -985,6 +1012,12 @@ impl Vla {
             flow::euler_step(&mut a, &v, dtau);
         }
         self.host = z;
+        // The keypose prior back on (training took it off the flow's data).
+        if example.action_prior.len() == chunk {
+            a.iter_mut()
+                .zip(&example.action_prior)
+                .for_each(|(x, &p)| *x += p);
+        }
         if let Some(m) = &mask {
             for (x, &mi) in a.iter_mut().zip(m.iter()) {
                 if mi <= 0.0 {

@@ -508,6 +508,9 @@ pub struct DatasetExamples {
     n_cameras: usize,
     subtask_text: bool,
     state_len: usize,
+    /// The statistics and the step of the keypose prior (`ModelConfig::keypose_prior_m_per_step`),
+    /// and the chunk's horizon; `None` without it.
+    prior: Option<(Arc<NormStats>, f32, usize)>,
 }
 
 impl DatasetExamples {
@@ -546,6 +549,9 @@ impl DatasetExamples {
             n_cameras: cfg.n_cameras,
             subtask_text: cfg.subtask_text,
             state_len: cfg.state_len(),
+            prior: cfg
+                .keypose_prior_m_per_step
+                .map(|step| (prepared.stats.clone(), step, cfg.horizon)),
         })
     }
 }
@@ -621,6 +627,23 @@ impl ExampleSource for DatasetExamples {
         example.keypose = sample.keypose;
         example.keypose_mask = sample.keypose_mask;
         example.keyframes = sample.keyframes;
+        // The keypose prior from the label, for a sample with actions to learn.
+        if let (Some((stats, step, horizon)), false) = (&self.prior, example.actions.is_empty()) {
+            example.action_prior = joyra_model::action_prior::keypose_prior(
+                stats,
+                sample.embodiment,
+                &example.keypose,
+                &example.keypose_mask,
+                *horizon,
+                *step,
+            )
+            .map_err(|e| {
+                bad(format!(
+                    "episode {} frame {}: {e}",
+                    sample.episode_id, sample.frame
+                ))
+            })?;
+        }
         Ok(example)
     }
 }

@@ -596,6 +596,7 @@ impl ExampleSource for SyntheticExamples {
             keypose: Vec::new(),
             keypose_mask: Vec::new(),
             keyframes: Vec::new(),
+            action_prior: Vec::new(),
         })
     }
 }

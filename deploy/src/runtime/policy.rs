@@ -389,6 +389,21 @@ impl Policy {
             ex.keypose_mask = vec![1.0; k.len()];
             ex.keypose = k;
         }
+        // The keypose prior (`joyra_model::action_prior`) from the keypose the expert is
+        // given: the one above, else the pixel read-out's own.
+        if let Some(step) = self.vla.config().keypose_prior_m_per_step {
+            let (k, m) = if ex.keypose.is_empty() {
+                let k = self.vla.pixel_ridge_prediction(&ex).unwrap_or_default();
+                let m = vec![1.0; k.len()];
+                (k, m)
+            } else {
+                (ex.keypose.clone(), ex.keypose_mask.clone())
+            };
+            let horizon = self.vla.config().horizon;
+            ex.action_prior = joyra_model::action_prior::keypose_prior(
+                &self.norm, embodiment, &k, &m, horizon, step,
+            )?;
+        }
         let cfg = self.vla.config();
         let budget = if cfg.subtask_text {
             cfg.max_target_tokens.saturating_sub(1)

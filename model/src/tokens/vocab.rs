@@ -366,6 +366,7 @@ impl Tokenizers {
             keypose: Vec::new(),
             keypose_mask: Vec::new(),
             keyframes: Vec::new(),
+            action_prior: Vec::new(),
         })
     }
 

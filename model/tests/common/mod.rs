@@ -68,6 +68,7 @@ pub fn example(cfg: &ModelConfig, seed: u64, padded_steps: usize) -> Example {
         keypose,
         keypose_mask,
         keyframes: Vec::new(),
+        action_prior: Vec::new(),
     }
 }
 

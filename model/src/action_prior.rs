@@ -1,0 +1,192 @@
+//! The keypose prior (`ModelConfig::keypose_prior_m_per_step`): the action chunk a straight
+//! glide of each hand toward its next keypose would be, at a fixed speed, in the expert's own
+//! normalised units. With it the flow models the chunk *less* this prior (training subtracts
+//! it from the target, `Vla::infer` adds it back), so what the expert has to get right near a
+//! grasp is a residual close to zero, not an offset it must copy from its keypose input to
+//! the millimetre (recipe 18: with the keypose oracle the hand still stopped 1–3 cm off the
+//! cup's handle, outside the 3 cm capture radius).
+//!
+//! Only the arms' xyz carry a prior; rotations, grippers and hands are 0. The prior is a
+//! fixed function of the keypose and the statistics, no parameters, so it has no backward.
+//! It must not read anything a policy does not have at run time: the keypose it is given is
+//! the label in training and the read-out's (or the oracle's) at inference.
+
+use crate::action_space::{Embodiment, ACTION_DIM};
+use crate::batch::{KEYPOSE_DIM, KEYPOSE_UNIT_M};
+use crate::normalize::{DimStats, NormError, NormStats};
+
+/// Where each arm's xyz sits in the unified action vector (left, right), in the order of
+/// `Example::keypose`.
+const ARM_XYZ: [usize; 2] = [0, 6];
+
+/// The prior chunk, `horizon × ACTION_DIM` normalised values: row `k` moves each arm whose
+/// keypose is labelled (`keypose_mask` > 0, and the embodiment realises the dimension) from
+/// the hand toward its keypose (`keypose`, `Example::keypose` units: offsets of 10 cm) by
+/// `step_m · (k + 1)` metres, stopping there, scaled as row `k` of a chunk is (the per-step
+/// statistics where there are some, else the pooled action ones; a degenerate dimension
+/// gets 0). An empty keypose gives all zeros.
+///
+/// Errors: the embodiment has no statistics or its tables are the wrong length; a keypose
+/// that is neither empty nor [`KEYPOSE_DIM`] values with a mask of the same length; a step
+/// that is not finite and positive.
+pub fn keypose_prior(
+    stats: &NormStats,
+    embodiment: Embodiment,
+    keypose: &[f32],
+    keypose_mask: &[f32],
+    horizon: usize,
+    step_m: f32,
+) -> Result<Vec<f32>, NormError> {
+    let mut out = vec![0.0f32; horizon * ACTION_DIM];
+    if !(step_m.is_finite() && step_m > 0.0) {
+        return Err(NormError::Prior(format!(
+            "step {step_m} m: must be finite and > 0"
+        )));
+    }
+    if keypose.is_empty() {
+        return Ok(out);
+    }
+    if keypose.len() != KEYPOSE_DIM || keypose_mask.len() != KEYPOSE_DIM {
+        return Err(NormError::Prior(format!(
+            "a keypose of {} values with a mask of {}, expected {KEYPOSE_DIM} each",
+            keypose.len(),
+            keypose_mask.len()
+        )));
+    }
+    if let Some(i) = keypose.iter().position(|v| !v.is_finite()) {
+        return Err(NormError::Prior(format!(
+            "keypose value {i} is {}",
+            keypose[i]
+        )));
+    }
+    let es = stats
+        .embodiments
+        .get(&embodiment)
+        .ok_or(NormError::MissingEmbodiment(embodiment))?;
+    if es.action.len() != ACTION_DIM || es.action_steps.iter().any(|s| s.len() != ACTION_DIM) {
+        return Err(NormError::StatsLength {
+            embodiment,
+            quantity: "action",
+            got: es.action.len(),
+        });
+    }
+    let realised = embodiment.mask();
+    for (arm, &at) in ARM_XYZ.iter().enumerate() {
+        let labelled = (0..3).all(|j| keypose_mask[3 * arm + j] > 0.0 && realised[at + j]);
+        if !labelled {
+            continue;
+        }
+        let p: [f32; 3] = std::array::from_fn(|j| KEYPOSE_UNIT_M * keypose[3 * arm + j]);
+        let dist = p.iter().map(|v| v * v).sum::<f32>().sqrt();
+        if dist == 0.0 {
+            continue;
+        }
+        for k in 0..horizon {
+            let frac = (step_m * (k + 1) as f32 / dist).min(1.0);
+            // Row k's statistics: per step where the table has them (a longer chunk keeps
+            // the last), else pooled.
+            let table: &[DimStats] = es
+                .action_steps
+                .get(k)
+                .or(es.action_steps.last())
+                .map(|s| s.as_slice())
+                .unwrap_or(&es.action);
+            for (j, pj) in p.iter().enumerate() {
+                let d = at + j;
+                out[k * ACTION_DIM + d] = scale(&table[d]) * pj * frac;
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// What [`DimStats::normalize`] multiplies a difference by (0 for a degenerate dimension).
+fn scale(s: &DimStats) -> f32 {
+    if s.is_degenerate() {
+        0.0
+    } else {
+        2.0 / (s.q99 - s.q01)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::normalize::EmbodimentStats;
+
+    fn stats(range: f32) -> NormStats {
+        let d = DimStats {
+            q01: -range / 2.0,
+            q99: range / 2.0,
+            mean: 0.0,
+            std: range / 4.0,
+        };
+        // Step k's range grows with k, as a relative chunk's does.
+        let action_steps = (0..4)
+            .map(|k| {
+                let r = range * (k + 1) as f32;
+                vec![
+                    DimStats {
+                        q01: -r / 2.0,
+                        q99: r / 2.0,
+                        mean: 0.0,
+                        std: r / 4.0
+                    };
+                    ACTION_DIM
+                ]
+            })
+            .collect();
+        let es = EmbodimentStats {
+            action: vec![d; ACTION_DIM],
+            action_steps,
+            ..EmbodimentStats::default()
+        };
+        let mut s = NormStats::default();
+        s.embodiments.insert(Embodiment::G1Gripper, es);
+        s.relative_actions = true;
+        s
+    }
+
+    #[test]
+    fn the_prior_glides_to_the_keypose_and_stops_there_in_each_steps_units() {
+        let st = stats(0.1);
+        // Right arm 3 cm along x (0.3 units of 10 cm); left arm unlabelled.
+        let kp = [0.5, 0.5, 0.5, 0.3, 0.0, 0.0];
+        let mask = [0.0, 0.0, 0.0, 1.0, 1.0, 1.0];
+        let p = keypose_prior(&st, Embodiment::G1Gripper, &kp, &mask, 6, 0.0125).unwrap();
+        assert_eq!(p.len(), 6 * ACTION_DIM);
+        let metres: Vec<f32> = (0..6)
+            .map(|k| {
+                // Undo step k's scale (steps past the table keep the last one's).
+                let r = 0.1 * (k.min(3) + 1) as f32;
+                p[k * ACTION_DIM + 6] * r / 2.0
+            })
+            .collect();
+        let want = [0.0125, 0.025, 0.03, 0.03, 0.03, 0.03];
+        for (k, (&got, &w)) in metres.iter().zip(&want).enumerate() {
+            assert!((got - w).abs() < 1e-6, "row {k}: {got} m, want {w}");
+        }
+        // Only the right arm's x moves: the left arm is unlabelled, y and z are 0 here.
+        for (i, &v) in p.iter().enumerate() {
+            if i % ACTION_DIM != 6 {
+                assert_eq!(v, 0.0, "element {i}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_prior_refuses_a_bad_keypose_and_is_zero_without_one() {
+        let st = stats(0.1);
+        let p = keypose_prior(&st, Embodiment::G1Gripper, &[], &[], 3, 0.01).unwrap();
+        assert!(p.iter().all(|&v| v == 0.0) && p.len() == 3 * ACTION_DIM);
+        let e =
+            keypose_prior(&st, Embodiment::G1Gripper, &[0.0; 5], &[1.0; 5], 3, 0.01).unwrap_err();
+        assert!(e.to_string().contains("5 values"), "{e}");
+        let e =
+            keypose_prior(&st, Embodiment::G1Gripper, &[0.0; 6], &[1.0; 6], 3, 0.0).unwrap_err();
+        assert!(e.to_string().contains("step 0"), "{e}");
+        let e =
+            keypose_prior(&st, Embodiment::HumanHand, &[0.0; 6], &[1.0; 6], 3, 0.01).unwrap_err();
+        assert!(e.to_string().contains("human_hand"), "{e}");
+    }
+}

@@ -1153,6 +1153,8 @@ weights = { sim = 0.5, real = 0.5 }
             "recipe/small_3_keyframes_800.toml",
             "recipe/small_3_keyframes_label_b_800.toml",
             "recipe/small_3_keyframes_label_c_800.toml",
+            "recipe/small_3_keyframes_label_d_800.toml",
+            "recipe/small_3_keypose_prior_800.toml",
             "recipe/small_3_keypose_blind_800.toml",
             "recipe/small_3_keypose_blind_pixels_800.toml",
         ] {

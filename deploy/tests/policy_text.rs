@@ -294,3 +294,56 @@ fn the_keyframes_give_each_arm_the_pose_of_its_phase_from_where_it_is() {
     let readout = out.readout.expect("a read-out");
     assert!((readout[3] - 0.7).abs() < 1e-5, "{readout:?}");
 }
+
+/// A policy with the keypose prior (`keypose_prior_m_per_step`) adds to its chunk a glide of
+/// each hand toward the keypose it is given, stopping there: with the keypose's projection
+/// zeroed (the expert itself deaf to it), the oracle's keypose 3 cm along x moves the right
+/// hand's actions by 1.25, 2.5, then 3 cm and no further, and nothing else.
+#[test]
+fn the_keypose_prior_glides_the_chunk_toward_the_keypose_it_is_given() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let mut base = ModelConfig::tiny();
+    base.pixel_ridge = 16;
+    base.keypose_prior_m_per_step = Some(0.0125);
+    let mut norm = NormStats::new();
+    norm.insert(G1, EmbodimentStats::default());
+    let mut policy = export_edited(tmp.path(), base.clone(), &norm, |vla| {
+        let n = vla
+            .params_mut()
+            .get_named("expert.pixel_ridge.proj.w")
+            .expect("projection")
+            .len();
+        vla.params_mut()
+            .load_named("expert.pixel_ridge.proj.w", &vec![0.0; n])
+            .expect("zero projection");
+    });
+    let rgb = vec![90u8; 16 * 16 * 3];
+    let images = two_cameras(&rgb);
+    let state = [0.0f32; ACTION_DIM];
+    let mut act = |keypose: [f32; 6]| {
+        let o = PolicyObservation {
+            images: &images,
+            state: &state,
+            history: &[],
+            instruction: "pick up the mouse",
+            first_images: None,
+            gripper_toggles: [0, 0],
+            oracle_keypose: Some(keypose),
+        };
+        policy.act(&o, G1, 1).expect("act").actions
+    };
+    let still = act([0.0; 6]);
+    let moved = act([0.0, 0.0, 0.0, 0.3, 0.0, 0.0]);
+    assert_eq!(still.len(), base.horizon);
+    for (k, (a, b)) in still.iter().zip(&moved).enumerate() {
+        let want = (0.0125 * (k + 1) as f32).min(0.03);
+        for d in 0..ACTION_DIM {
+            let delta = b[d] - a[d];
+            let w = if d == 6 { want } else { 0.0 };
+            assert!(
+                (delta - w).abs() < 1e-5,
+                "row {k} dim {d}: {delta}, want {w}"
+            );
+        }
+    }
+}

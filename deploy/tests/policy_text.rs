@@ -347,3 +347,63 @@ fn the_keypose_prior_glides_the_chunk_toward_the_keypose_it_is_given() {
         }
     }
 }
+
+/// With the prior's rotations (`keypose_prior_rad_per_step`) the keyframes' read-out also
+/// reads each keyframe's rotation, and the chunk turns toward the one of the arm's phase at
+/// the prior's rate: here keyframe 0 of the right arm is 0.3 rad about z from the first state,
+/// so its actions turn 0.075, 0.15, 0.225, then 0.3 rad more than without the first frame.
+#[test]
+fn the_keypose_prior_turns_the_chunk_toward_the_keyframes_rotation() {
+    use joyra_model::batch::{KEYFRAMES, KEYFRAME_DIM};
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let mut base = ModelConfig::tiny();
+    base.pixel_ridge = 16;
+    base.keyframe_ridge = 16;
+    base.keypose_prior_m_per_step = Some(0.0125);
+    base.keypose_prior_rad_per_step = Some(0.075);
+    let mut norm = NormStats::new();
+    norm.insert(G1, EmbodimentStats::default());
+    let mut kf = vec![0.0f32; 2 * KEYFRAME_DIM];
+    kf[KEYFRAME_DIM + KEYFRAMES * 3 + 2] = 0.3; // rotations, right arm, slot 0, z
+    let mut policy = export_edited(tmp.path(), base.clone(), &norm, |vla| {
+        let n = vla
+            .params_mut()
+            .get_named("expert.pixel_ridge.proj.w")
+            .expect("projection")
+            .len();
+        vla.params_mut()
+            .load_named("expert.pixel_ridge.proj.w", &vec![0.0; n])
+            .expect("zero projection");
+        vla.params_mut()
+            .load_named("expert.keyframe_ridge.b", &kf)
+            .expect("keyframes with rotations");
+    });
+    let rgb = vec![90u8; 16 * 16 * 3];
+    let images = two_cameras(&rgb);
+    let state = [0.0f32; ACTION_DIM];
+    let mut act = |first: Option<&[ImageInput<'_>]>| {
+        let o = PolicyObservation {
+            images: &images,
+            state: &state,
+            history: &[],
+            instruction: "pick up the mouse",
+            first_images: first,
+            gripper_toggles: [0, 0],
+            oracle_keypose: None,
+        };
+        policy.act(&o, G1, 1).expect("act").actions
+    };
+    let without = act(None);
+    let with = act(Some(&images));
+    for (k, (a, b)) in without.iter().zip(&with).enumerate() {
+        let want = (0.075 * (k + 1) as f32).min(0.3);
+        for d in 0..ACTION_DIM {
+            let delta = b[d] - a[d];
+            let w = if d == 11 { want } else { 0.0 };
+            assert!(
+                (delta - w).abs() < 1e-5,
+                "row {k} dim {d}: {delta}, want {w}"
+            );
+        }
+    }
+}

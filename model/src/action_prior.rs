@@ -6,14 +6,36 @@
 //! the millimetre (recipe 18: with the keypose oracle the hand still stopped 1–3 cm off the
 //! cup's handle, outside the 3 cm capture radius).
 //!
-//! Only the arms' xyz carry a prior; rotations, grippers and hands are 0. The prior is a
+//! The arms' xyz carry a prior, and with `ModelConfig::keypose_prior_rad_per_step` their
+//! rotations too (a turn toward the keypose's axis-angle at a fixed rate, component-wise as
+//! the relative actions are); grippers and hands are 0. The prior is a
 //! fixed function of the keypose and the statistics, no parameters, so it has no backward.
 //! It must not read anything a policy does not have at run time: the keypose it is given is
 //! the label in training and the read-out's (or the oracle's) at inference.
 
 use crate::action_space::{Embodiment, ACTION_DIM};
 use crate::batch::{KEYPOSE_DIM, KEYPOSE_UNIT_M};
+use crate::config::ModelConfig;
 use crate::normalize::{DimStats, NormError, NormStats};
+
+/// How fast the prior's glide goes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PriorSpeed {
+    /// Metres per tick (`ModelConfig::keypose_prior_m_per_step`).
+    pub m_per_step: f32,
+    /// Radians per tick (`ModelConfig::keypose_prior_rad_per_step`); `None`: no rotations.
+    pub rad_per_step: Option<f32>,
+}
+
+impl PriorSpeed {
+    /// The config's prior; `None` without one.
+    pub fn of(cfg: &ModelConfig) -> Option<PriorSpeed> {
+        cfg.keypose_prior_m_per_step.map(|m| PriorSpeed {
+            m_per_step: m,
+            rad_per_step: cfg.keypose_prior_rad_per_step,
+        })
+    }
+}
 
 /// Where each arm's xyz sits in the unified action vector (left, right), in the order of
 /// `Example::keypose`.
@@ -24,7 +46,10 @@ const ARM_XYZ: [usize; 2] = [0, 6];
 /// the hand toward its keypose (`keypose`, `Example::keypose` units: offsets of 10 cm) by
 /// `step_m · (k + 1)` metres, stopping there, scaled as row `k` of a chunk is (the per-step
 /// statistics where there are some, else the pooled action ones; a degenerate dimension
-/// gets 0). An empty keypose gives all zeros.
+/// gets 0). An empty keypose gives all zeros. With `speed.rad_per_step`, a labelled arm's
+/// rotation turns the same way toward `key_rotation` (6 values, each arm's axis-angle offset in
+/// radians, `Example::keypose_rotation`) by `rad_per_step · (k + 1)`; an empty
+/// `key_rotation` leaves the rotations at 0.
 ///
 /// Errors: the embodiment has no statistics or its tables are the wrong length; a keypose
 /// that is neither empty nor [`KEYPOSE_DIM`] values with a mask of the same length; a step
@@ -34,15 +59,34 @@ pub fn keypose_prior(
     embodiment: Embodiment,
     keypose: &[f32],
     keypose_mask: &[f32],
+    key_rotation: &[f32],
     horizon: usize,
-    step_m: f32,
+    speed: PriorSpeed,
 ) -> Result<Vec<f32>, NormError> {
     let mut out = vec![0.0f32; horizon * ACTION_DIM];
+    let step_m = speed.m_per_step;
     if !(step_m.is_finite() && step_m > 0.0) {
         return Err(NormError::Prior(format!(
             "step {step_m} m: must be finite and > 0"
         )));
     }
+    let rotations = match speed.rad_per_step {
+        Some(rate) if !(rate.is_finite() && rate > 0.0) => {
+            return Err(NormError::Prior(format!(
+                "rate {rate} rad: must be finite and > 0"
+            )))
+        }
+        Some(rate) if !key_rotation.is_empty() => {
+            if key_rotation.len() != KEYPOSE_DIM || key_rotation.iter().any(|v| !v.is_finite()) {
+                return Err(NormError::Prior(format!(
+                    "a keypose rotation of {} values, expected {KEYPOSE_DIM}, all finite",
+                    key_rotation.len()
+                )));
+            }
+            Some(rate)
+        }
+        _ => None,
+    };
     if keypose.is_empty() {
         return Ok(out);
     }
@@ -77,27 +121,45 @@ pub fn keypose_prior(
             continue;
         }
         let p: [f32; 3] = std::array::from_fn(|j| KEYPOSE_UNIT_M * keypose[3 * arm + j]);
-        let dist = p.iter().map(|v| v * v).sum::<f32>().sqrt();
-        if dist == 0.0 {
-            continue;
-        }
-        for k in 0..horizon {
-            let frac = (step_m * (k + 1) as f32 / dist).min(1.0);
-            // Row k's statistics: per step where the table has them (a longer chunk keeps
-            // the last), else pooled.
-            let table: &[DimStats] = es
-                .action_steps
-                .get(k)
-                .or(es.action_steps.last())
-                .map(|s| s.as_slice())
-                .unwrap_or(&es.action);
-            for (j, pj) in p.iter().enumerate() {
-                let d = at + j;
-                out[k * ACTION_DIM + d] = scale(&table[d]) * pj * frac;
+        glide(es, &mut out, horizon, at, p, step_m);
+        if let Some(rate) = rotations {
+            if (0..3).all(|j| realised[at + 3 + j]) {
+                let r: [f32; 3] = std::array::from_fn(|j| key_rotation[3 * arm + j]);
+                glide(es, &mut out, horizon, at + 3, r, rate);
             }
         }
     }
     Ok(out)
+}
+
+/// Rows `0..horizon` of dimensions `at..at + 3`: `offset` reached at `step` per row, then
+/// held, each row scaled by its statistics (per step where the table has them, a longer
+/// chunk keeping the last; else pooled).
+fn glide(
+    es: &crate::normalize::EmbodimentStats,
+    out: &mut [f32],
+    horizon: usize,
+    at: usize,
+    offset: [f32; 3],
+    step: f32,
+) {
+    let dist = offset.iter().map(|v| v * v).sum::<f32>().sqrt();
+    if dist == 0.0 {
+        return;
+    }
+    for k in 0..horizon {
+        let frac = (step * (k + 1) as f32 / dist).min(1.0);
+        let table: &[DimStats] = es
+            .action_steps
+            .get(k)
+            .or(es.action_steps.last())
+            .map(|s| s.as_slice())
+            .unwrap_or(&es.action);
+        for (j, oj) in offset.iter().enumerate() {
+            let d = at + j;
+            out[k * ACTION_DIM + d] = scale(&table[d]) * oj * frac;
+        }
+    }
 }
 
 /// What [`DimStats::normalize`] multiplies a difference by (0 for a degenerate dimension).
@@ -147,13 +209,64 @@ mod tests {
         s
     }
 
+    fn speed(m: f32) -> PriorSpeed {
+        PriorSpeed {
+            m_per_step: m,
+            rad_per_step: None,
+        }
+    }
+
+    #[test]
+    fn the_prior_turns_toward_the_keyposes_rotation_at_its_rate() {
+        let st = stats(0.1);
+        let kp = [0.0, 0.0, 0.0, 0.0, 0.0, 0.2];
+        let mask = [0.0, 0.0, 0.0, 1.0, 1.0, 1.0];
+        // The right hand turns 0.3 rad about z (and the left, unlabelled, would turn too).
+        let rot = [0.5, 0.0, 0.0, 0.0, 0.0, 0.3];
+        let sp = PriorSpeed {
+            m_per_step: 0.01,
+            rad_per_step: Some(0.1),
+        };
+        let p = keypose_prior(&st, Embodiment::G1Gripper, &kp, &mask, &rot, 5, sp).unwrap();
+        for k in 0..5 {
+            let r = 0.1 * (k.min(3) + 1) as f32 / 2.0;
+            let turned = p[k * ACTION_DIM + 11] * r;
+            let want = (0.1 * (k + 1) as f32).min(0.3);
+            assert!(
+                (turned - want).abs() < 1e-6,
+                "row {k}: {turned}, want {want}"
+            );
+            let moved = p[k * ACTION_DIM + 8] * r;
+            assert!((moved - (0.01 * (k + 1) as f32).min(0.02)).abs() < 1e-6);
+            for d in [0, 1, 2, 3, 4, 5, 9, 10] {
+                assert_eq!(p[k * ACTION_DIM + d], 0.0, "row {k} dim {d}");
+            }
+        }
+        // Without a rate the rotation is ignored; a rotation of the wrong length is refused.
+        let q =
+            keypose_prior(&st, Embodiment::G1Gripper, &kp, &mask, &rot, 5, speed(0.01)).unwrap();
+        assert!((0..5).all(|k| q[k * ACTION_DIM + 11] == 0.0));
+        let e =
+            keypose_prior(&st, Embodiment::G1Gripper, &kp, &mask, &rot[..4], 5, sp).unwrap_err();
+        assert!(e.to_string().contains("4 values"), "{e}");
+    }
+
     #[test]
     fn the_prior_glides_to_the_keypose_and_stops_there_in_each_steps_units() {
         let st = stats(0.1);
         // Right arm 3 cm along x (0.3 units of 10 cm); left arm unlabelled.
         let kp = [0.5, 0.5, 0.5, 0.3, 0.0, 0.0];
         let mask = [0.0, 0.0, 0.0, 1.0, 1.0, 1.0];
-        let p = keypose_prior(&st, Embodiment::G1Gripper, &kp, &mask, 6, 0.0125).unwrap();
+        let p = keypose_prior(
+            &st,
+            Embodiment::G1Gripper,
+            &kp,
+            &mask,
+            &[],
+            6,
+            speed(0.0125),
+        )
+        .unwrap();
         assert_eq!(p.len(), 6 * ACTION_DIM);
         let metres: Vec<f32> = (0..6)
             .map(|k| {
@@ -177,16 +290,40 @@ mod tests {
     #[test]
     fn the_prior_refuses_a_bad_keypose_and_is_zero_without_one() {
         let st = stats(0.1);
-        let p = keypose_prior(&st, Embodiment::G1Gripper, &[], &[], 3, 0.01).unwrap();
+        let p = keypose_prior(&st, Embodiment::G1Gripper, &[], &[], &[], 3, speed(0.01)).unwrap();
         assert!(p.iter().all(|&v| v == 0.0) && p.len() == 3 * ACTION_DIM);
-        let e =
-            keypose_prior(&st, Embodiment::G1Gripper, &[0.0; 5], &[1.0; 5], 3, 0.01).unwrap_err();
+        let e = keypose_prior(
+            &st,
+            Embodiment::G1Gripper,
+            &[0.0; 5],
+            &[1.0; 5],
+            &[],
+            3,
+            speed(0.01),
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("5 values"), "{e}");
-        let e =
-            keypose_prior(&st, Embodiment::G1Gripper, &[0.0; 6], &[1.0; 6], 3, 0.0).unwrap_err();
+        let e = keypose_prior(
+            &st,
+            Embodiment::G1Gripper,
+            &[0.0; 6],
+            &[1.0; 6],
+            &[],
+            3,
+            speed(0.0),
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("step 0"), "{e}");
-        let e =
-            keypose_prior(&st, Embodiment::HumanHand, &[0.0; 6], &[1.0; 6], 3, 0.01).unwrap_err();
+        let e = keypose_prior(
+            &st,
+            Embodiment::HumanHand,
+            &[0.0; 6],
+            &[1.0; 6],
+            &[],
+            3,
+            speed(0.01),
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("human_hand"), "{e}");
     }
 }

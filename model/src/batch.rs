@@ -42,6 +42,10 @@ pub struct Example {
     /// the chunk a glide toward the next keypose would be, normalised as `actions`; the flow
     /// models `actions` less it, and inference adds it back. Empty without the prior.
     pub action_prior: Vec<f32>,
+    /// The rotation of each arm's next keypose (left, right axis-angle, radians, offsets from
+    /// the state's; the sampler's `next_key_rotations`), for the keypose prior's rotations
+    /// (`ModelConfig::keypose_prior_rad_per_step`); empty without.
+    pub keypose_rotation: Vec<f32>,
 }
 
 /// Values of [`Example::keypose`]: xyz of the left and the right arm.

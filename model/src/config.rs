@@ -178,6 +178,13 @@ pub struct ModelConfig {
     /// older configs: no prior.
     #[serde(default)]
     pub keypose_prior_m_per_step: Option<f32>,
+    /// The keypose prior's rotation rate, radians per tick: the prior also turns each hand
+    /// toward the rotation of its next keypose (the label's in training, the keyframes' at run
+    /// time, which then read each keyframe's rotation too: `crate::pixel_ridge::Target::KeyframePoses`).
+    /// Needs `keypose_prior_m_per_step` and `keyframe_ridge`. Absent in older configs: the
+    /// prior has no rotations.
+    #[serde(default)]
+    pub keypose_prior_rad_per_step: Option<f32>,
     /// Weight of the auxiliary keypose loss (0: no head). A small MLP reads the keypoint token
     /// and the state and regresses each arm's next keypose (`Example::keypose`: where the
     /// demonstration next grasps or releases, as an offset from the hand), and its masked MSE
@@ -309,6 +316,7 @@ impl ModelConfig {
             keyframe_ridge: 0,
             ridge_input_label_noise_m: None,
             keypose_prior_m_per_step: None,
+            keypose_prior_rad_per_step: None,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -360,6 +368,7 @@ impl ModelConfig {
             keyframe_ridge: 0,
             ridge_input_label_noise_m: None,
             keypose_prior_m_per_step: None,
+            keypose_prior_rad_per_step: None,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -411,6 +420,7 @@ impl ModelConfig {
             keyframe_ridge: 0,
             ridge_input_label_noise_m: None,
             keypose_prior_m_per_step: None,
+            keypose_prior_rad_per_step: None,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -561,6 +571,20 @@ impl ModelConfig {
                     "keypose_prior_m_per_step",
                     format!(
                         "{step}: must be a finite number > 0 (metres per tick), on a model with pixel_ridge"
+                    ),
+                );
+            }
+        }
+        if let Some(rate) = self.keypose_prior_rad_per_step {
+            if self.keypose_prior_m_per_step.is_none()
+                || self.keyframe_ridge == 0
+                || !(rate.is_finite() && rate > 0.0)
+            {
+                return bad(
+                    "keypose_prior_rad_per_step",
+                    format!(
+                        "{rate}: must be a finite number > 0 (radians per tick), on a model with \
+                         keypose_prior_m_per_step and keyframe_ridge"
                     ),
                 );
             }

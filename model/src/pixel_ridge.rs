@@ -80,6 +80,11 @@ pub enum Target {
     /// The episode's keyframes, `Example::keyframes` ([`KEYFRAME_DIM`] values), from its first
     /// frame (`ModelConfig::keyframe_ridge`).
     Keyframes,
+    /// The keyframes and then each one's rotation (`2 · KEYFRAME_DIM` values: the positions as
+    /// `Keyframes`, then `[arm][k][axis-angle]` offsets in radians, the sampler's
+    /// `episode_key_rotations`), when the keypose prior turns the hands too
+    /// (`ModelConfig::keypose_prior_rad_per_step`).
+    KeyframePoses,
 }
 
 impl Target {
@@ -88,6 +93,7 @@ impl Target {
         match self {
             Target::NextKeypose => KEYPOSE_DIM,
             Target::Keyframes => KEYFRAME_DIM,
+            Target::KeyframePoses => 2 * KEYFRAME_DIM,
         }
     }
 
@@ -95,14 +101,14 @@ impl Target {
     pub fn label(self, e: &Example) -> &[f32] {
         match self {
             Target::NextKeypose => &e.keypose,
-            Target::Keyframes => &e.keyframes,
+            Target::Keyframes | Target::KeyframePoses => &e.keyframes,
         }
     }
 
     fn prefix(self) -> &'static str {
         match self {
             Target::NextKeypose => "expert.pixel_ridge",
-            Target::Keyframes => "expert.keyframe_ridge",
+            Target::Keyframes | Target::KeyframePoses => "expert.keyframe_ridge",
         }
     }
 }
@@ -152,7 +158,8 @@ pub struct RidgeFit {
     pub cluster_sizes: Vec<usize>,
     /// The λ chosen per cluster (relative to the mean diagonal of its Gram matrix).
     pub lambdas: Vec<f64>,
-    /// RMS per coordinate on the held-out eighths, in the label's units (10 cm), with each
+    /// RMS per coordinate on the held-out eighths, in the label's units (10 cm; for
+    /// [`Target::KeyframePoses`] the rotations' radians count among them), with each
     /// cluster's λ fitted on its other seven eighths.
     pub val_rms: f64,
     /// The same for each cluster's mean label (the blind baseline).
@@ -167,14 +174,21 @@ impl PixelRidge {
 
     /// Register `expert.keyframe_ridge.*` (`ModelConfig::keyframe_ridge`, grouped as the
     /// pixel read-out is); `None` when the config asks for none.
+    /// With the keypose prior's rotations the keyframes carry their rotations too
+    /// ([`Target::KeyframePoses`]).
     pub fn keyframes(bld: &mut Builder<'_>, cfg: &ModelConfig) -> Option<Self> {
-        Self::register(bld, cfg, Target::Keyframes)
+        let target = if cfg.keypose_prior_rad_per_step.is_some() {
+            Target::KeyframePoses
+        } else {
+            Target::Keyframes
+        };
+        Self::register(bld, cfg, target)
     }
 
     fn register(bld: &mut Builder<'_>, cfg: &ModelConfig, target: Target) -> Option<Self> {
         let wanted = match target {
             Target::NextKeypose => cfg.pixel_ridge,
-            Target::Keyframes => cfg.keyframe_ridge,
+            Target::Keyframes | Target::KeyframePoses => cfg.keyframe_ridge,
         };
         if wanted == 0 {
             return None;

@@ -68,6 +68,11 @@ pub struct Sample {
     pub keyframes: Vec<f32>,
     /// Same shape as `keyframes`.
     pub keyframes_mask: Vec<f32>,
+    /// The rotation of each arm's next keypose (left, right axis-angle, radians, as the offset
+    /// from s_t's: [`next_key_rotations`]); empty unless asked for
+    /// ([`SampleReader::with_key_rotations`]), which also appends the keyframes' rotations to
+    /// `keyframes` ([`episode_key_rotations`]).
+    pub key_rotation: Vec<f32>,
     /// The episode's instruction.
     pub instruction: String,
     /// The subtask text at t.
@@ -164,6 +169,8 @@ pub struct SampleReader {
     keyposes: bool,
     /// Whether samples carry their episode's keyframes ([`SampleReader::with_keyframes`]).
     keyframes: bool,
+    /// Whether samples carry the keyposes' rotations ([`SampleReader::with_key_rotations`]).
+    key_rotations: bool,
     /// `(ticks, fraction)`: oversampling of episodes' first ticks
     /// ([`SampleReader::with_early_frames`]).
     early: Option<(usize, f64)>,
@@ -197,6 +204,7 @@ impl SampleReader {
             state_stride: 1,
             keyposes: false,
             keyframes: false,
+            key_rotations: false,
             early: None,
             files: HashMap::new(),
             lowdim: HashMap::new(),
@@ -224,6 +232,14 @@ impl SampleReader {
     /// [`episode_keyframes`]); off, both fields stay empty.
     pub fn with_keyframes(mut self, on: bool) -> Self {
         self.keyframes = on;
+        self
+    }
+
+    /// Samples that also carry the rotations: each arm's next keypose's
+    /// ([`Sample::key_rotation`], [`next_key_rotations`]) and, after the keyframes' positions,
+    /// theirs ([`episode_key_rotations`]; with [`SampleReader::with_keyframes`]).
+    pub fn with_key_rotations(mut self, on: bool) -> Self {
+        self.key_rotations = on;
         self
     }
 
@@ -309,15 +325,31 @@ impl SampleReader {
         let (mut actions, mut action_mask) = (Vec::new(), Vec::new());
         let (mut keypose, mut keypose_mask) = (Vec::new(), Vec::new());
         let (mut keyframes, mut keyframes_mask) = (Vec::new(), Vec::new());
+        let mut key_rotation = Vec::new();
         if source != Source::Web {
             if self.keyposes {
                 (keypose, keypose_mask) =
                     next_keyposes(&low.action, frames, t, raw_state, &meta.action_mask);
             }
+            if self.key_rotations {
+                key_rotation =
+                    next_key_rotations(&low.action, frames, t, raw_state, &meta.action_mask).0;
+            }
             if self.keyframes {
                 let first = &low.state[..VECTOR_LEN];
                 (keyframes, keyframes_mask) =
                     episode_keyframes(&low.action, frames, first, raw_state, &meta.action_mask);
+                if self.key_rotations {
+                    let (r, m) = episode_key_rotations(
+                        &low.action,
+                        frames,
+                        first,
+                        raw_state,
+                        &meta.action_mask,
+                    );
+                    keyframes.extend(r);
+                    keyframes_mask.extend(m);
+                }
             }
             let past: Vec<&[f32]> = (1..=self.state_history)
                 .map(|j| {
@@ -372,6 +404,7 @@ impl SampleReader {
             keypose_mask,
             keyframes,
             keyframes_mask,
+            key_rotation,
             instruction: meta.instruction.clone(),
             subtask: low.subtask[t].clone(),
             vqa: low.vqa.iter().filter(|q| q.frame == t).cloned().collect(),
@@ -437,20 +470,59 @@ pub fn next_keyposes(
     if frames == 0 || raw_state.len() < VECTOR_LEN {
         return (pose, mask);
     }
-    let row = |f: usize| &actions[f * VECTOR_LEN..(f + 1) * VECTOR_LEN];
     for (arm, (xyz, grip)) in KEYPOSE_ARMS.iter().enumerate() {
         if !arm_realised(realised, arm) {
             continue;
         }
-        let event = (t + 1..frames)
-            .find(|&f| (row(f)[*grip] - row(f - 1)[*grip]).abs() > GRIPPER_EVENT)
-            .unwrap_or(frames - 1);
+        let event = next_event(actions, frames, t, *grip);
+        let row = &actions[event * VECTOR_LEN..(event + 1) * VECTOR_LEN];
         for (j, d) in xyz.clone().enumerate() {
-            pose[arm * 3 + j] = (row(event)[d] - raw_state[d]) / KEYPOSE_SCALE_M;
+            pose[arm * 3 + j] = (row[d] - raw_state[d]) / KEYPOSE_SCALE_M;
             mask[arm * 3 + j] = 1.0;
         }
     }
     (pose, mask)
+}
+
+/// The first frame after `t` (of `frames`, `frames ≥ 1`) where gripper command `grip`
+/// changes by more than [`GRIPPER_EVENT`], else the last frame.
+fn next_event(actions: &[f32], frames: usize, t: usize, grip: usize) -> usize {
+    let at = |f: usize| actions[f * VECTOR_LEN + grip];
+    (t + 1..frames)
+        .find(|&f| (at(f) - at(f - 1)).abs() > GRIPPER_EVENT)
+        .unwrap_or(frames - 1)
+}
+
+/// Where each arm's rotation sits in the unified vector (axis-angle), left then right, in
+/// the order of [`KEYPOSE_ARMS`].
+pub const KEY_ROTATION_DIMS: [std::ops::Range<usize>; 2] = [3..6, 9..12];
+
+/// [`next_keyposes`]'s rotations: the commanded axis-angle of each arm at the same frame, as
+/// the offset from `raw_state`'s, in radians (the relative actions' own form, `a − s` per
+/// component). 6 values (left, right) and the same mask.
+pub fn next_key_rotations(
+    actions: &[f32],
+    frames: usize,
+    t: usize,
+    raw_state: &[f32],
+    realised: &[bool],
+) -> (Vec<f32>, Vec<f32>) {
+    let (mut rot, mut mask) = (vec![0.0f32; 6], vec![0.0f32; 6]);
+    let frames = frames.min(actions.len() / VECTOR_LEN);
+    if frames == 0 || raw_state.len() < VECTOR_LEN {
+        return (rot, mask);
+    }
+    for (arm, (_, grip)) in KEYPOSE_ARMS.iter().enumerate() {
+        if !arm_realised(realised, arm) || !KEY_ROTATION_DIMS[arm].clone().all(|d| realised[d]) {
+            continue;
+        }
+        let event = next_event(actions, frames, t, *grip);
+        for (j, d) in KEY_ROTATION_DIMS[arm].clone().enumerate() {
+            rot[arm * 3 + j] = actions[event * VECTOR_LEN + d] - raw_state[d];
+            mask[arm * 3 + j] = 1.0;
+        }
+    }
+    (rot, mask)
 }
 
 /// Keyframe slots per arm in [`episode_keyframes`]: more than any task's grasps and releases
@@ -519,6 +591,39 @@ pub fn episode_keyframes(
         }
     }
     (pose, mask)
+}
+
+/// [`episode_keyframes`]'s rotations: each arm's commanded axis-angle at the same frames, as
+/// offsets from `raw_state`'s in radians, in the same layout (`[arm][k][axis]`,
+/// [`KEYFRAME_DIM`] values) and with the same mask rule ([`next_key_rotations`]'s).
+pub fn episode_key_rotations(
+    actions: &[f32],
+    frames: usize,
+    first_state: &[f32],
+    raw_state: &[f32],
+    realised: &[bool],
+) -> (Vec<f32>, Vec<f32>) {
+    let (mut rot, mut mask) = (vec![0.0f32; KEYFRAME_DIM], vec![0.0f32; KEYFRAME_DIM]);
+    let frames = frames.min(actions.len() / VECTOR_LEN);
+    if frames == 0 || raw_state.len() < VECTOR_LEN || first_state.len() < VECTOR_LEN {
+        return (rot, mask);
+    }
+    let row = |f: usize| &actions[f * VECTOR_LEN..(f + 1) * VECTOR_LEN];
+    for (arm, (_, grip)) in KEYPOSE_ARMS.iter().enumerate() {
+        if !arm_realised(realised, arm) || !KEY_ROTATION_DIMS[arm].clone().all(|d| realised[d]) {
+            continue;
+        }
+        let toggles = gripper_toggles((0..frames).map(|f| row(f)[*grip]), first_state[*grip]);
+        for k in 0..KEYFRAMES {
+            let f = toggles.get(k).copied().unwrap_or(frames - 1);
+            for (j, d) in KEY_ROTATION_DIMS[arm].clone().enumerate() {
+                let i = (arm * KEYFRAMES + k) * 3 + j;
+                rot[i] = row(f)[d] - raw_state[d];
+                mask[i] = 1.0;
+            }
+        }
+    }
+    (rot, mask)
 }
 
 /// The background loader of one rank; see the module docs.
@@ -815,5 +920,51 @@ mod keypose_tests {
         r[13] = false;
         let (_, m) = episode_keyframes(&a, 12, first, &state, &r);
         assert!(m[KEYFRAMES * 3..].iter().all(|&v| v == 0.0) && m[0] == 1.0);
+    }
+
+    #[test]
+    fn the_key_rotations_are_the_commanded_rotations_at_the_same_frames() {
+        // The right hand turns 0.1 rad a frame about z.
+        let mut a = episode(12);
+        for f in 0..12 {
+            a[f * VECTOR_LEN + 11] = 0.1 * f as f32;
+        }
+        let first = a[..VECTOR_LEN].to_vec();
+        let mut state = vec![0.0f32; VECTOR_LEN];
+        state[11] = 0.2;
+        // From frame 2 the next change is the close at frame 5: 0.5 − 0.2 rad, in radians.
+        let (r, m) = next_key_rotations(&a, 12, 2, &state, &realised());
+        assert_eq!(m, vec![1.0; 6]);
+        assert!(
+            (r[5] - 0.3).abs() < 1e-6 && r[..5].iter().all(|v| v.abs() < 1e-6),
+            "{r:?}"
+        );
+        // The keyframes' rotations: the close (0.5), the release (0.9), then the last (1.1).
+        let (k, km) = episode_key_rotations(&a, 12, &first, &state, &realised());
+        assert_eq!((k.len(), km.len()), (KEYFRAME_DIM, KEYFRAME_DIM));
+        let right_z = |slot: usize| k[(KEYFRAMES + slot) * 3 + 2];
+        for (slot, want) in [(0, 0.5), (1, 0.9), (2, 1.1), (KEYFRAMES - 1, 1.1)] {
+            assert!(
+                (right_z(slot) - (want - 0.2)).abs() < 1e-5,
+                "slot {slot}: {}",
+                right_z(slot)
+            );
+        }
+        // Slot k's rotation is the next keypose's rotation between toggles, as for the xyz.
+        for t in [0usize, 6, 10] {
+            let row = &a[t * VECTOR_LEN..(t + 1) * VECTOR_LEN];
+            let (next, _) = next_key_rotations(&a, 12, t, row, &realised());
+            let (kf, _) = episode_key_rotations(&a, 12, &first, row, &realised());
+            let slot = [5usize, 9].iter().filter(|&&g| g <= t).count();
+            assert!(
+                (kf[(KEYFRAMES + slot) * 3 + 2] - next[5]).abs() < 1e-5,
+                "t {t}"
+            );
+        }
+        // An arm without its rotation realised has none.
+        let mut no_rot = realised();
+        no_rot[11] = false;
+        let (_, m) = next_key_rotations(&a, 12, 2, &state, &no_rot);
+        assert_eq!(&m[3..], &[0.0; 3]);
     }
 }

@@ -17,6 +17,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
+use joyra_model::action_prior::{keypose_prior, PriorSpeed};
 use joyra_model::action_space::ACTION_DIM;
 use joyra_model::batch::Example;
 use joyra_model::config::ModelConfig;
@@ -510,7 +511,7 @@ pub struct DatasetExamples {
     state_len: usize,
     /// The statistics and the step of the keypose prior (`ModelConfig::keypose_prior_m_per_step`),
     /// and the chunk's horizon; `None` without it.
-    prior: Option<(Arc<NormStats>, f32, usize)>,
+    prior: Option<(Arc<NormStats>, PriorSpeed, usize)>,
 }
 
 impl DatasetExamples {
@@ -532,7 +533,9 @@ impl DatasetExamples {
         // pixel read-out (`ModelConfig::pixel_ridge`, fitted on it).
         .with_keyposes(cfg.keypose_weight > 0.0 || cfg.pixel_ridge > 0)
         // The keyframes, only for a model with their read-out (fitted on first frames).
-        .with_keyframes(cfg.keyframe_ridge > 0);
+        .with_keyframes(cfg.keyframe_ridge > 0)
+        // The rotations, only for a keypose prior that turns the hands too.
+        .with_key_rotations(cfg.keypose_prior_rad_per_step.is_some());
         let reader = match needs.early_frames {
             Some(e) => reader.with_early_frames(e.ticks as usize, e.fraction),
             None => reader,
@@ -549,9 +552,7 @@ impl DatasetExamples {
             n_cameras: cfg.n_cameras,
             subtask_text: cfg.subtask_text,
             state_len: cfg.state_len(),
-            prior: cfg
-                .keypose_prior_m_per_step
-                .map(|step| (prepared.stats.clone(), step, cfg.horizon)),
+            prior: PriorSpeed::of(cfg).map(|speed| (prepared.stats.clone(), speed, cfg.horizon)),
         })
     }
 }
@@ -627,15 +628,17 @@ impl ExampleSource for DatasetExamples {
         example.keypose = sample.keypose;
         example.keypose_mask = sample.keypose_mask;
         example.keyframes = sample.keyframes;
+        example.keypose_rotation = sample.key_rotation;
         // The keypose prior from the label, for a sample with actions to learn.
-        if let (Some((stats, step, horizon)), false) = (&self.prior, example.actions.is_empty()) {
-            example.action_prior = joyra_model::action_prior::keypose_prior(
+        if let (Some((stats, speed, horizon)), false) = (&self.prior, example.actions.is_empty()) {
+            example.action_prior = keypose_prior(
                 stats,
                 sample.embodiment,
                 &example.keypose,
                 &example.keypose_mask,
+                &example.keypose_rotation,
                 *horizon,
-                *step,
+                *speed,
             )
             .map_err(|e| {
                 bad(format!(

@@ -597,6 +597,7 @@ impl ExampleSource for SyntheticExamples {
             keypose_mask: Vec::new(),
             keyframes: Vec::new(),
             action_prior: Vec::new(),
+            keypose_rotation: Vec::new(),
         })
     }
 }

@@ -12,14 +12,15 @@ use std::path::Path;
 use ed25519_dalek::{SigningKey, VerifyingKey};
 use joyra_checkpoint::policy::{load_policy, PolicyInputs};
 use joyra_checkpoint::{export_policy, TensorRef};
+use joyra_model::action_prior::{keypose_prior, PriorSpeed};
 use joyra_model::action_space::{Embodiment, ACTION_DIM};
 use joyra_model::batch::Example;
-use joyra_model::batch::KEYFRAMES;
+use joyra_model::batch::{KEYFRAMES, KEYFRAME_DIM};
 use joyra_model::config::ModelConfig;
 use joyra_model::normalize::{NormStats, Quantity};
 use joyra_model::tokens::{resize_to_chw, ExampleInput, ExampleLimits, ImageInput, Tokenizers};
 use joyra_model::vla::Vla;
-use joyra_sampler::loader::{arm_realised, KEYPOSE_ARMS, KEYPOSE_SCALE_M};
+use joyra_sampler::loader::{arm_realised, KEYPOSE_ARMS, KEYPOSE_SCALE_M, KEY_ROTATION_DIMS};
 use serde::{Deserialize, Serialize};
 
 /// Errors of loading or running a policy; each names what and where.
@@ -384,14 +385,19 @@ impl Policy {
         let mut ex = self.example(obs, embodiment)?;
         // The expert's next keypose: the oracle's (a diagnostic), else the keyframes'
         // read-out's for each arm's phase; else the model reads its pixel read-out itself.
-        let keyframes = self.keyframe_keypose(obs, embodiment)?;
+        let targets = self.keyframe_targets(obs, embodiment)?;
+        let (keyframes, rotation) = match targets {
+            Some((k, r)) => (Some(k), r),
+            None => (None, Vec::new()),
+        };
         if let Some(k) = obs.oracle_keypose.map(|k| k.to_vec()).or(keyframes.clone()) {
             ex.keypose_mask = vec![1.0; k.len()];
             ex.keypose = k;
         }
+        ex.keypose_rotation = rotation;
         // The keypose prior (`joyra_model::action_prior`) from the keypose the expert is
         // given: the one above, else the pixel read-out's own.
-        if let Some(step) = self.vla.config().keypose_prior_m_per_step {
+        if let Some(speed) = PriorSpeed::of(self.vla.config()) {
             let (k, m) = if ex.keypose.is_empty() {
                 let k = self.vla.pixel_ridge_prediction(&ex).unwrap_or_default();
                 let m = vec![1.0; k.len()];
@@ -400,8 +406,14 @@ impl Policy {
                 (ex.keypose.clone(), ex.keypose_mask.clone())
             };
             let horizon = self.vla.config().horizon;
-            ex.action_prior = joyra_model::action_prior::keypose_prior(
-                &self.norm, embodiment, &k, &m, horizon, step,
+            ex.action_prior = keypose_prior(
+                &self.norm,
+                embodiment,
+                &k,
+                &m,
+                &ex.keypose_rotation,
+                horizon,
+                speed,
             )?;
         }
         let cfg = self.vla.config();
@@ -456,6 +468,17 @@ impl Policy {
         obs: &PolicyObservation<'_>,
         embodiment: Embodiment,
     ) -> Result<Option<Vec<f32>>, PolicyError> {
+        Ok(self.keyframe_targets(obs, embodiment)?.map(|(xyz, _)| xyz))
+    }
+
+    /// [`Policy::keyframe_keypose`] and, where the read-out has them
+    /// (`joyra_model::pixel_ridge::Target::KeyframePoses`), the same keyframe's rotation as
+    /// each arm's axis-angle offset from the current state in radians (else empty).
+    fn keyframe_targets(
+        &self,
+        obs: &PolicyObservation<'_>,
+        embodiment: Embodiment,
+    ) -> Result<Option<KeyframeTargets>, PolicyError> {
         let cfg = self.vla.config();
         let Some(first) = obs.first_images.filter(|_| cfg.keyframe_ridge > 0) else {
             return Ok(None);
@@ -479,6 +502,8 @@ impl Policy {
         let s0 = obs.history.first().unwrap_or(obs.state);
         let realised = embodiment.mask();
         let mut out = vec![0.0f32; KEYPOSE_ARMS.len() * 3];
+        let with_rotations = kf.len() == 2 * KEYFRAME_DIM;
+        let mut rot = vec![0.0f32; if with_rotations { out.len() } else { 0 }];
         for (arm, (xyz, _)) in KEYPOSE_ARMS.iter().enumerate() {
             if !arm_realised(&realised[..], arm) {
                 continue;
@@ -488,10 +513,20 @@ impl Policy {
                 let from_first = kf[(arm * KEYFRAMES + k) * 3 + j];
                 out[arm * 3 + j] = from_first + (s0[d] - obs.state[d]) / KEYPOSE_SCALE_M;
             }
+            if with_rotations {
+                for (j, d) in KEY_ROTATION_DIMS[arm].clone().enumerate() {
+                    let from_first = kf[KEYFRAME_DIM + (arm * KEYFRAMES + k) * 3 + j];
+                    rot[arm * 3 + j] = from_first + s0[d] - obs.state[d];
+                }
+            }
         }
-        Ok(Some(out))
+        Ok(Some((out, rot)))
     }
 }
+
+/// The next keypose (xyz offsets, units of 10 cm) and its rotation (axis-angle offsets,
+/// radians; empty when the read-out has none) of each arm, from the keyframes' read-out.
+type KeyframeTargets = (Vec<f32>, Vec<f32>);
 
 /// Everything [`export_vla`] writes besides the weights.
 #[derive(Debug, Clone, Copy)]

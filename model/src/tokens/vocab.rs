@@ -367,6 +367,7 @@ impl Tokenizers {
             keypose_mask: Vec::new(),
             keyframes: Vec::new(),
             action_prior: Vec::new(),
+            keypose_rotation: Vec::new(),
         })
     }
 

@@ -69,6 +69,7 @@ pub fn example(cfg: &ModelConfig, seed: u64, padded_steps: usize) -> Example {
         keypose_mask,
         keyframes: Vec::new(),
         action_prior: Vec::new(),
+        keypose_rotation: Vec::new(),
     }
 }
 

@@ -1156,6 +1156,7 @@ weights = { sim = 0.5, real = 0.5 }
             "recipe/small_3_keyframes_label_d_800.toml",
             "recipe/small_3_keypose_prior_800.toml",
             "recipe/small_3_keypose_prior_rot_800.toml",
+            "recipe/small_3_keypose_prior_c_800.toml",
             "recipe/small_3_keypose_blind_800.toml",
             "recipe/small_3_keypose_blind_pixels_800.toml",
         ] {

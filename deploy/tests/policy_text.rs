@@ -295,6 +295,38 @@ fn the_keyframes_give_each_arm_the_pose_of_its_phase_from_where_it_is() {
     assert!((readout[3] - 0.7).abs() < 1e-5, "{readout:?}");
 }
 
+/// Zero the keypose's projection onto the expert: the network itself no longer hears the
+/// keypose, so whatever it changes in the chunk is the prior's.
+fn deaf_to_the_keypose(vla: &mut Vla) {
+    let n = vla
+        .params_mut()
+        .get_named("expert.pixel_ridge.proj.w")
+        .expect("projection")
+        .len();
+    vla.params_mut()
+        .load_named("expert.pixel_ridge.proj.w", &vec![0.0; n])
+        .expect("zero projection");
+}
+
+/// Row `k` of `after` differs from `before` by `want(k)` in dimension `dim` and nowhere else.
+fn moved_only(
+    before: &[[f32; ACTION_DIM]],
+    after: &[[f32; ACTION_DIM]],
+    dim: usize,
+    want: impl Fn(usize) -> f32,
+) {
+    assert_eq!(before.len(), after.len());
+    for (k, (a, b)) in before.iter().zip(after).enumerate() {
+        for d in 0..ACTION_DIM {
+            let (delta, w) = (b[d] - a[d], if d == dim { want(k) } else { 0.0 });
+            assert!(
+                (delta - w).abs() < 1e-5,
+                "row {k} dim {d}: {delta}, want {w}"
+            );
+        }
+    }
+}
+
 /// A policy with the keypose prior (`keypose_prior_m_per_step`) adds to its chunk a glide of
 /// each hand toward the keypose it is given, stopping there: with the keypose's projection
 /// zeroed (the expert itself deaf to it), the oracle's keypose 3 cm along x moves the right
@@ -308,14 +340,7 @@ fn the_keypose_prior_glides_the_chunk_toward_the_keypose_it_is_given() {
     let mut norm = NormStats::new();
     norm.insert(G1, EmbodimentStats::default());
     let mut policy = export_edited(tmp.path(), base.clone(), &norm, |vla| {
-        let n = vla
-            .params_mut()
-            .get_named("expert.pixel_ridge.proj.w")
-            .expect("projection")
-            .len();
-        vla.params_mut()
-            .load_named("expert.pixel_ridge.proj.w", &vec![0.0; n])
-            .expect("zero projection");
+        deaf_to_the_keypose(vla);
     });
     let rgb = vec![90u8; 16 * 16 * 3];
     let images = two_cameras(&rgb);
@@ -335,17 +360,7 @@ fn the_keypose_prior_glides_the_chunk_toward_the_keypose_it_is_given() {
     let still = act([0.0; 6]);
     let moved = act([0.0, 0.0, 0.0, 0.3, 0.0, 0.0]);
     assert_eq!(still.len(), base.horizon);
-    for (k, (a, b)) in still.iter().zip(&moved).enumerate() {
-        let want = (0.0125 * (k + 1) as f32).min(0.03);
-        for d in 0..ACTION_DIM {
-            let delta = b[d] - a[d];
-            let w = if d == 6 { want } else { 0.0 };
-            assert!(
-                (delta - w).abs() < 1e-5,
-                "row {k} dim {d}: {delta}, want {w}"
-            );
-        }
-    }
+    moved_only(&still, &moved, 6, |k| (0.0125 * (k + 1) as f32).min(0.03));
 }
 
 /// With the prior's rotations (`keypose_prior_rad_per_step`) the keyframes' read-out also
@@ -366,14 +381,7 @@ fn the_keypose_prior_turns_the_chunk_toward_the_keyframes_rotation() {
     let mut kf = vec![0.0f32; 2 * KEYFRAME_DIM];
     kf[KEYFRAME_DIM + KEYFRAMES * 3 + 2] = 0.3; // rotations, right arm, slot 0, z
     let mut policy = export_edited(tmp.path(), base.clone(), &norm, |vla| {
-        let n = vla
-            .params_mut()
-            .get_named("expert.pixel_ridge.proj.w")
-            .expect("projection")
-            .len();
-        vla.params_mut()
-            .load_named("expert.pixel_ridge.proj.w", &vec![0.0; n])
-            .expect("zero projection");
+        deaf_to_the_keypose(vla);
         vla.params_mut()
             .load_named("expert.keyframe_ridge.b", &kf)
             .expect("keyframes with rotations");
@@ -395,15 +403,5 @@ fn the_keypose_prior_turns_the_chunk_toward_the_keyframes_rotation() {
     };
     let without = act(None);
     let with = act(Some(&images));
-    for (k, (a, b)) in without.iter().zip(&with).enumerate() {
-        let want = (0.075 * (k + 1) as f32).min(0.3);
-        for d in 0..ACTION_DIM {
-            let delta = b[d] - a[d];
-            let w = if d == 11 { want } else { 0.0 };
-            assert!(
-                (delta - w).abs() < 1e-5,
-                "row {k} dim {d}: {delta}, want {w}"
-            );
-        }
-    }
+    moved_only(&without, &with, 11, |k| (0.075 * (k + 1) as f32).min(0.3));
 }

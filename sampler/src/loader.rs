@@ -465,23 +465,9 @@ pub fn next_keyposes(
     raw_state: &[f32],
     realised: &[bool],
 ) -> (Vec<f32>, Vec<f32>) {
-    let (mut pose, mut mask) = (vec![0.0f32; 6], vec![0.0f32; 6]);
-    let frames = frames.min(actions.len() / VECTOR_LEN);
-    if frames == 0 || raw_state.len() < VECTOR_LEN {
-        return (pose, mask);
-    }
-    for (arm, (xyz, grip)) in KEYPOSE_ARMS.iter().enumerate() {
-        if !arm_realised(realised, arm) {
-            continue;
-        }
-        let event = next_event(actions, frames, t, *grip);
-        let row = &actions[event * VECTOR_LEN..(event + 1) * VECTOR_LEN];
-        for (j, d) in xyz.clone().enumerate() {
-            pose[arm * 3 + j] = (row[d] - raw_state[d]) / KEYPOSE_SCALE_M;
-            mask[arm * 3 + j] = 1.0;
-        }
-    }
-    (pose, mask)
+    let arms =
+        std::array::from_fn(|arm| arm_realised(realised, arm).then(|| KEYPOSE_ARMS[arm].0.clone()));
+    at_next_event(actions, frames, t, raw_state, arms, KEYPOSE_SCALE_M)
 }
 
 /// The first frame after `t` (of `frames`, `frames ≥ 1`) where gripper command `grip`
@@ -491,6 +477,45 @@ fn next_event(actions: &[f32], frames: usize, t: usize, grip: usize) -> usize {
     (t + 1..frames)
         .find(|&f| (at(f) - at(f - 1)).abs() > GRIPPER_EVENT)
         .unwrap_or(frames - 1)
+}
+
+/// Each arm's `dims` (`None`: an arm the labels leave out, offset 0 and mask 0) at its next
+/// gripper event after `t` ([`next_event`]), as offsets from `raw_state` divided by `unit`:
+/// 6 values (left, right) and their mask.
+fn at_next_event(
+    actions: &[f32],
+    frames: usize,
+    t: usize,
+    raw_state: &[f32],
+    dims: [Option<std::ops::Range<usize>>; 2],
+    unit: f32,
+) -> (Vec<f32>, Vec<f32>) {
+    let (mut out, mut mask) = (vec![0.0f32; 6], vec![0.0f32; 6]);
+    let frames = frames.min(actions.len() / VECTOR_LEN);
+    if frames == 0 || raw_state.len() < VECTOR_LEN {
+        return (out, mask);
+    }
+    for (arm, range) in dims.iter().enumerate() {
+        let Some(range) = range else { continue };
+        let event = next_event(actions, frames, t, KEYPOSE_ARMS[arm].1);
+        for (j, d) in range.clone().enumerate() {
+            out[arm * 3 + j] = (actions[event * VECTOR_LEN + d] - raw_state[d]) / unit;
+            mask[arm * 3 + j] = 1.0;
+        }
+    }
+    (out, mask)
+}
+
+/// Each arm's rotation dimensions where the embodiment realises its pose, gripper and
+/// rotation ([`arm_realised`] and [`KEY_ROTATION_DIMS`]), else `None`.
+fn rotation_dims(realised: &[bool]) -> [Option<std::ops::Range<usize>>; 2] {
+    std::array::from_fn(|arm| {
+        let rot = KEY_ROTATION_DIMS[arm].clone();
+        let has = rot
+            .clone()
+            .all(|d| realised.get(d).copied().unwrap_or(false));
+        (arm_realised(realised, arm) && has).then_some(rot)
+    })
 }
 
 /// Where each arm's rotation sits in the unified vector (axis-angle), left then right, in
@@ -507,22 +532,7 @@ pub fn next_key_rotations(
     raw_state: &[f32],
     realised: &[bool],
 ) -> (Vec<f32>, Vec<f32>) {
-    let (mut rot, mut mask) = (vec![0.0f32; 6], vec![0.0f32; 6]);
-    let frames = frames.min(actions.len() / VECTOR_LEN);
-    if frames == 0 || raw_state.len() < VECTOR_LEN {
-        return (rot, mask);
-    }
-    for (arm, (_, grip)) in KEYPOSE_ARMS.iter().enumerate() {
-        if !arm_realised(realised, arm) || !KEY_ROTATION_DIMS[arm].clone().all(|d| realised[d]) {
-            continue;
-        }
-        let event = next_event(actions, frames, t, *grip);
-        for (j, d) in KEY_ROTATION_DIMS[arm].clone().enumerate() {
-            rot[arm * 3 + j] = actions[event * VECTOR_LEN + d] - raw_state[d];
-            mask[arm * 3 + j] = 1.0;
-        }
-    }
-    (rot, mask)
+    at_next_event(actions, frames, t, raw_state, rotation_dims(realised), 1.0)
 }
 
 /// Keyframe slots per arm in [`episode_keyframes`]: more than any task's grasps and releases
@@ -570,27 +580,49 @@ pub fn episode_keyframes(
     raw_state: &[f32],
     realised: &[bool],
 ) -> (Vec<f32>, Vec<f32>) {
-    let (mut pose, mut mask) = (vec![0.0f32; KEYFRAME_DIM], vec![0.0f32; KEYFRAME_DIM]);
+    let arms =
+        std::array::from_fn(|arm| arm_realised(realised, arm).then(|| KEYPOSE_ARMS[arm].0.clone()));
+    at_toggles(
+        actions,
+        frames,
+        first_state,
+        raw_state,
+        arms,
+        KEYPOSE_SCALE_M,
+    )
+}
+
+/// Each arm's `dims` (`None`: left out, offsets and mask 0) at each of its gripper toggles
+/// ([`gripper_toggles`] from `first_state`), the last frame past them, as offsets from
+/// `raw_state` divided by `unit`: layout `[arm][k][3]`, [`KEYFRAME_DIM`] values, and the mask.
+fn at_toggles(
+    actions: &[f32],
+    frames: usize,
+    first_state: &[f32],
+    raw_state: &[f32],
+    dims: [Option<std::ops::Range<usize>>; 2],
+    unit: f32,
+) -> (Vec<f32>, Vec<f32>) {
+    let (mut out, mut mask) = (vec![0.0f32; KEYFRAME_DIM], vec![0.0f32; KEYFRAME_DIM]);
     let frames = frames.min(actions.len() / VECTOR_LEN);
     if frames == 0 || raw_state.len() < VECTOR_LEN || first_state.len() < VECTOR_LEN {
-        return (pose, mask);
+        return (out, mask);
     }
     let row = |f: usize| &actions[f * VECTOR_LEN..(f + 1) * VECTOR_LEN];
-    for (arm, (xyz, grip)) in KEYPOSE_ARMS.iter().enumerate() {
-        if !arm_realised(realised, arm) {
-            continue;
-        }
-        let toggles = gripper_toggles((0..frames).map(|f| row(f)[*grip]), first_state[*grip]);
+    for (arm, range) in dims.iter().enumerate() {
+        let Some(range) = range else { continue };
+        let grip = KEYPOSE_ARMS[arm].1;
+        let toggles = gripper_toggles((0..frames).map(|f| row(f)[grip]), first_state[grip]);
         for k in 0..KEYFRAMES {
             let f = toggles.get(k).copied().unwrap_or(frames - 1);
-            for (j, d) in xyz.clone().enumerate() {
+            for (j, d) in range.clone().enumerate() {
                 let i = (arm * KEYFRAMES + k) * 3 + j;
-                pose[i] = (row(f)[d] - raw_state[d]) / KEYPOSE_SCALE_M;
+                out[i] = (row(f)[d] - raw_state[d]) / unit;
                 mask[i] = 1.0;
             }
         }
     }
-    (pose, mask)
+    (out, mask)
 }
 
 /// [`episode_keyframes`]'s rotations: each arm's commanded axis-angle at the same frames, as
@@ -603,27 +635,14 @@ pub fn episode_key_rotations(
     raw_state: &[f32],
     realised: &[bool],
 ) -> (Vec<f32>, Vec<f32>) {
-    let (mut rot, mut mask) = (vec![0.0f32; KEYFRAME_DIM], vec![0.0f32; KEYFRAME_DIM]);
-    let frames = frames.min(actions.len() / VECTOR_LEN);
-    if frames == 0 || raw_state.len() < VECTOR_LEN || first_state.len() < VECTOR_LEN {
-        return (rot, mask);
-    }
-    let row = |f: usize| &actions[f * VECTOR_LEN..(f + 1) * VECTOR_LEN];
-    for (arm, (_, grip)) in KEYPOSE_ARMS.iter().enumerate() {
-        if !arm_realised(realised, arm) || !KEY_ROTATION_DIMS[arm].clone().all(|d| realised[d]) {
-            continue;
-        }
-        let toggles = gripper_toggles((0..frames).map(|f| row(f)[*grip]), first_state[*grip]);
-        for k in 0..KEYFRAMES {
-            let f = toggles.get(k).copied().unwrap_or(frames - 1);
-            for (j, d) in KEY_ROTATION_DIMS[arm].clone().enumerate() {
-                let i = (arm * KEYFRAMES + k) * 3 + j;
-                rot[i] = row(f)[d] - raw_state[d];
-                mask[i] = 1.0;
-            }
-        }
-    }
-    (rot, mask)
+    at_toggles(
+        actions,
+        frames,
+        first_state,
+        raw_state,
+        rotation_dims(realised),
+        1.0,
+    )
 }
 
 /// The background loader of one rank; see the module docs.

@@ -111,6 +111,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 instruction: &ep.meta.instruction,
                 first_images: None,
                 gripper_toggles: [0, 0],
+                gripper_closed: [false, false],
+                waypoint_phase: Default::default(),
                 oracle_keypose: None,
             };
             let out = policy.act(&obs, ep.meta.embodiment, t as u64)?;

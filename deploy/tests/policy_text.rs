@@ -95,6 +95,8 @@ fn a_policy_without_subtask_text_sees_bos_sep_and_decodes_nothing() {
         instruction: "hang the headphones",
         first_images: None,
         gripper_toggles: [0, 0],
+        gripper_closed: [false, false],
+        waypoint_phase: Default::default(),
         oracle_keypose: None,
     };
     for (subtask_text, relative) in [(false, false), (true, false), (false, true)] {
@@ -169,6 +171,8 @@ fn a_policy_with_state_history_sees_the_motion_since_earlier_ticks() {
             instruction: "pick up the mouse",
             first_images: None,
             gripper_toggles: [0, 0],
+            gripper_closed: [false, false],
+            waypoint_phase: Default::default(),
             oracle_keypose: None,
         };
         p.example(&o, G1).expect("example").state
@@ -218,6 +222,8 @@ fn a_policy_with_state_history_sees_the_motion_since_earlier_ticks() {
             instruction: "pick up the mouse",
             first_images: None,
             gripper_toggles: [0, 0],
+            gripper_closed: [false, false],
+            waypoint_phase: Default::default(),
             oracle_keypose: None,
         };
         p.act(&o, G1, 5).expect("act").actions
@@ -264,6 +270,8 @@ fn the_keyframes_give_each_arm_the_pose_of_its_phase_from_where_it_is() {
             instruction: "pick up the mouse",
             first_images,
             gripper_toggles: toggles,
+            gripper_closed: [false, false],
+            waypoint_phase: Default::default(),
             oracle_keypose: None,
         };
         policy.keyframe_keypose(&o, G1).expect("keyframes")
@@ -288,6 +296,8 @@ fn the_keyframes_give_each_arm_the_pose_of_its_phase_from_where_it_is() {
         instruction: "pick up the mouse",
         first_images: Some(&images),
         gripper_toggles: [0, 2],
+        gripper_closed: [false, false],
+        waypoint_phase: Default::default(),
         oracle_keypose: None,
     };
     let out = policy.act(&o, G1, 1).expect("act");
@@ -353,6 +363,8 @@ fn the_keypose_prior_glides_the_chunk_toward_the_keypose_it_is_given() {
             instruction: "pick up the mouse",
             first_images: None,
             gripper_toggles: [0, 0],
+            gripper_closed: [false, false],
+            waypoint_phase: Default::default(),
             oracle_keypose: Some(keypose),
         };
         policy.act(&o, G1, 1).expect("act").actions
@@ -397,6 +409,8 @@ fn the_keypose_prior_turns_the_chunk_toward_the_keyframes_rotation() {
             instruction: "pick up the mouse",
             first_images: first,
             gripper_toggles: [0, 0],
+            gripper_closed: [false, false],
+            waypoint_phase: Default::default(),
             oracle_keypose: None,
         };
         policy.act(&o, G1, 1).expect("act").actions
@@ -404,4 +418,86 @@ fn the_keypose_prior_turns_the_chunk_toward_the_keyframes_rotation() {
     let without = act(None);
     let with = act(Some(&images));
     moved_only(&without, &with, 11, |k| (0.075 * (k + 1) as f32).min(0.3));
+}
+
+/// With keyposes at waypoints (`keyframe_waypoints`) the keyframes' read-out reads every corner
+/// of the commanded pose with its rotation and closedness, and the policy hands its prior the
+/// waypoint of each arm's phase, advancing it as the hand arrives: here the right hand is
+/// already at waypoint 0, so the phase moves to waypoint 1, a 0.3 rad turn about z, and the
+/// chunk turns toward it; handed back with the hand turned, the phase moves on to waypoint 2,
+/// which is closed, and waits there for the gripper.
+#[test]
+fn a_waypoint_policy_heads_for_the_waypoint_of_its_phase_and_advances_on_arrival() {
+    use joyra_model::batch::{WAYPOINTS, WAYPOINT_DIM};
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let mut base = ModelConfig::tiny();
+    base.pixel_ridge = 16;
+    base.keyframe_ridge = 16;
+    base.keypose_prior_m_per_step = Some(0.0125);
+    base.keypose_prior_rad_per_step = Some(0.075);
+    base.keyframe_waypoints = true;
+    let mut norm = NormStats::new();
+    norm.insert(G1, EmbodimentStats::default());
+    let mut w = vec![0.0f32; WAYPOINT_DIM];
+    let (rot, grip) = (2 * WAYPOINTS * 3, 2 * WAYPOINTS * 6);
+    for k in 1..WAYPOINTS {
+        w[rot + (WAYPOINTS + k) * 3 + 2] = 0.3; // right arm, rotation z
+    }
+    for k in 2..WAYPOINTS {
+        w[(WAYPOINTS + k) * 3] = 0.2; // right arm, 2 cm along x
+        w[grip + WAYPOINTS + k] = 1.0; // closed
+    }
+    let mut policy = export_edited(tmp.path(), base.clone(), &norm, |vla| {
+        deaf_to_the_keypose(vla);
+        vla.params_mut()
+            .load_named("expert.keyframe_ridge.b", &w)
+            .expect("waypoints");
+    });
+    let rgb = vec![90u8; 16 * 16 * 3];
+    let images = two_cameras(&rgb);
+    let mut act = |first: Option<&[ImageInput<'_>]>,
+                   state: &[f32; ACTION_DIM],
+                   phase: joyra_deploy::runtime::waypoint_phase::WaypointPhase| {
+        let o = PolicyObservation {
+            images: &images,
+            state,
+            history: &[],
+            instruction: "pick up the mouse",
+            first_images: first,
+            gripper_toggles: [0, 0],
+            gripper_closed: [false, false],
+            waypoint_phase: phase,
+            oracle_keypose: None,
+        };
+        policy.act(&o, G1, 1).expect("act")
+    };
+    let rest = [0.0f32; ACTION_DIM];
+    let without = act(None, &rest, Default::default());
+    let with = act(Some(&images), &rest, Default::default());
+    assert_eq!(with.waypoint_phase.next[1], 1, "arrived at waypoint 0");
+    moved_only(&without.actions, &with.actions, 11, |k| {
+        (0.075 * (k + 1) as f32).min(0.3)
+    });
+    // The read-out's waypoints are offsets from the first state: the history's oldest.
+    let mut turned = rest;
+    turned[11] = 0.3;
+    let o = PolicyObservation {
+        images: &images,
+        state: &turned,
+        history: &[rest],
+        instruction: "pick up the mouse",
+        first_images: Some(&images),
+        gripper_toggles: [0, 0],
+        gripper_closed: [false, false],
+        waypoint_phase: with.waypoint_phase,
+        oracle_keypose: None,
+    };
+    let next = policy.act(&o, G1, 1).expect("act");
+    assert_eq!(
+        next.waypoint_phase.next[1], 2,
+        "arrived at waypoint 1; 2 waits for a close"
+    );
+    // The read-out now says waypoint 2: 2 cm along x from here (0.2 units of 10 cm).
+    let readout = next.readout.expect("a read-out");
+    assert!((readout[3] - 0.2).abs() < 1e-5, "{readout:?}");
 }

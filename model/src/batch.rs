@@ -60,3 +60,13 @@ pub const KEYFRAMES: usize = 12;
 
 /// Values of [`Example::keyframes`]: `2 arms × KEYFRAMES × xyz`, layout `[arm][k][xyz]`.
 pub const KEYFRAME_DIM: usize = 2 * KEYFRAMES * 3;
+
+/// Waypoint slots per arm of [`Example::keyframes`] with `ModelConfig::keyframe_waypoints` (the
+/// sampler's `waypoints`: every corner of the commanded pose and every gripper toggle; Croissant
+/// Toasting's right arm has the most, 30).
+pub const WAYPOINTS: usize = 32;
+
+/// Values of [`Example::keyframes`] with `ModelConfig::keyframe_waypoints`: `2 arms × WAYPOINTS`
+/// × (xyz, axis-angle, closedness), laid out as the positions `[arm][k][xyz]`, the rotations
+/// `[arm][k][axis]`, then the closedness `[arm][k]`.
+pub const WAYPOINT_DIM: usize = 2 * WAYPOINTS * 7;

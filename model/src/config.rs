@@ -185,6 +185,15 @@ pub struct ModelConfig {
     /// prior has no rotations.
     #[serde(default)]
     pub keypose_prior_rad_per_step: Option<f32>,
+    /// Keyposes at waypoints (`joyra_sampler::waypoints`): the next keypose the expert is
+    /// given, the prior glides to and the keyframes' read-out reads is the next corner of the
+    /// demonstration's commanded pose or gripper toggle, not only the next toggle, so the prior
+    /// follows the pour, the tilt, the hover (recipe 19); the read-out also reads each
+    /// waypoint's rotation and closedness, and the policy advances each arm's phase when its hand
+    /// arrives at the waypoint with the gripper as it is there (`deploy`'s `WaypointPhase`).
+    /// Needs `keypose_prior_rad_per_step`. Absent in older configs: false.
+    #[serde(default)]
+    pub keyframe_waypoints: bool,
     /// Weight of the auxiliary keypose loss (0: no head). A small MLP reads the keypoint token
     /// and the state and regresses each arm's next keypose (`Example::keypose`: where the
     /// demonstration next grasps or releases, as an offset from the hand), and its masked MSE
@@ -317,6 +326,7 @@ impl ModelConfig {
             ridge_input_label_noise_m: None,
             keypose_prior_m_per_step: None,
             keypose_prior_rad_per_step: None,
+            keyframe_waypoints: false,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -369,6 +379,7 @@ impl ModelConfig {
             ridge_input_label_noise_m: None,
             keypose_prior_m_per_step: None,
             keypose_prior_rad_per_step: None,
+            keyframe_waypoints: false,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -421,6 +432,7 @@ impl ModelConfig {
             ridge_input_label_noise_m: None,
             keypose_prior_m_per_step: None,
             keypose_prior_rad_per_step: None,
+            keyframe_waypoints: false,
             pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
@@ -588,6 +600,12 @@ impl ModelConfig {
                     ),
                 );
             }
+        }
+        if self.keyframe_waypoints && self.keypose_prior_rad_per_step.is_none() {
+            return bad(
+                "keyframe_waypoints",
+                "needs keypose_prior_rad_per_step: a waypoint may change only the rotation".into(),
+            );
         }
         if self.keyframe_ridge > 0 && self.pixel_ridge == 0 {
             return bad(

@@ -49,7 +49,7 @@
 //! It must not read data sets itself (the worker hands it the frames) and must not know
 //! about the flow or the loss.
 
-use crate::batch::{Example, KEYFRAME_DIM, KEYPOSE_DIM};
+use crate::batch::{Example, KEYFRAME_DIM, KEYPOSE_DIM, WAYPOINT_DIM};
 use crate::config::{ModelConfig, RidgeRoute};
 use crate::error::ModelError;
 use crate::layers::{Builder, Graph, Linear};
@@ -85,6 +85,10 @@ pub enum Target {
     /// `episode_key_rotations`), when the keypose prior turns the hands too
     /// (`ModelConfig::keypose_prior_rad_per_step`).
     KeyframePoses,
+    /// The episode's waypoints (`ModelConfig::keyframe_waypoints`; [`WAYPOINT_DIM`] values:
+    /// every corner of the commanded pose and every gripper toggle, each with its rotation and
+    /// closedness, the sampler's `episode_waypoints`), from its first frame.
+    Waypoints,
 }
 
 impl Target {
@@ -94,6 +98,7 @@ impl Target {
             Target::NextKeypose => KEYPOSE_DIM,
             Target::Keyframes => KEYFRAME_DIM,
             Target::KeyframePoses => 2 * KEYFRAME_DIM,
+            Target::Waypoints => WAYPOINT_DIM,
         }
     }
 
@@ -101,14 +106,16 @@ impl Target {
     pub fn label(self, e: &Example) -> &[f32] {
         match self {
             Target::NextKeypose => &e.keypose,
-            Target::Keyframes | Target::KeyframePoses => &e.keyframes,
+            Target::Keyframes | Target::KeyframePoses | Target::Waypoints => &e.keyframes,
         }
     }
 
     fn prefix(self) -> &'static str {
         match self {
             Target::NextKeypose => "expert.pixel_ridge",
-            Target::Keyframes | Target::KeyframePoses => "expert.keyframe_ridge",
+            Target::Keyframes | Target::KeyframePoses | Target::Waypoints => {
+                "expert.keyframe_ridge"
+            }
         }
     }
 }
@@ -175,9 +182,12 @@ impl PixelRidge {
     /// Register `expert.keyframe_ridge.*` (`ModelConfig::keyframe_ridge`, grouped as the
     /// pixel read-out is); `None` when the config asks for none.
     /// With the keypose prior's rotations the keyframes carry their rotations too
-    /// ([`Target::KeyframePoses`]).
+    /// ([`Target::KeyframePoses`]); with `keyframe_waypoints` they are the waypoints
+    /// ([`Target::Waypoints`]).
     pub fn keyframes(bld: &mut Builder<'_>, cfg: &ModelConfig) -> Option<Self> {
-        let target = if cfg.keypose_prior_rad_per_step.is_some() {
+        let target = if cfg.keyframe_waypoints {
+            Target::Waypoints
+        } else if cfg.keypose_prior_rad_per_step.is_some() {
             Target::KeyframePoses
         } else {
             Target::Keyframes
@@ -188,7 +198,7 @@ impl PixelRidge {
     fn register(bld: &mut Builder<'_>, cfg: &ModelConfig, target: Target) -> Option<Self> {
         let wanted = match target {
             Target::NextKeypose => cfg.pixel_ridge,
-            Target::Keyframes | Target::KeyframePoses => cfg.keyframe_ridge,
+            Target::Keyframes | Target::KeyframePoses | Target::Waypoints => cfg.keyframe_ridge,
         };
         if wanted == 0 {
             return None;

@@ -9,6 +9,7 @@
 //! - [`mixture`]: [`MixtureSampler`], (seed, stage, step) → global batch of [`SampleRef`]s and
 //!   per-rank slices.
 //! - [`loader`]: [`Loader`], background threads turning a rank's slices into [`Sample`]s.
+//! - [`waypoints`]: the keyposes at every corner of the commanded pose, not only the grasps.
 //! - [`cli`]: `joyra data index|stats`.
 //!
 //! It must not know about the model's internals, transports or checkpoints: it turns files into
@@ -20,6 +21,7 @@ pub mod index;
 pub mod loader;
 pub mod mcap_io;
 pub mod mixture;
+pub mod waypoints;
 
 pub use index::{DatasetIndex, IndexError};
 pub use loader::{Batch, Loader, LoaderConfig, LoaderError, Sample};

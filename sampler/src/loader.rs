@@ -171,6 +171,8 @@ pub struct SampleReader {
     keyframes: bool,
     /// Whether samples carry the keyposes' rotations ([`SampleReader::with_key_rotations`]).
     key_rotations: bool,
+    /// Whether the keyposes and keyframes are waypoints ([`SampleReader::with_waypoints`]).
+    waypoints: bool,
     /// `(ticks, fraction)`: oversampling of episodes' first ticks
     /// ([`SampleReader::with_early_frames`]).
     early: Option<(usize, f64)>,
@@ -205,6 +207,7 @@ impl SampleReader {
             keyposes: false,
             keyframes: false,
             key_rotations: false,
+            waypoints: false,
             early: None,
             files: HashMap::new(),
             lowdim: HashMap::new(),
@@ -240,6 +243,16 @@ impl SampleReader {
     /// theirs ([`episode_key_rotations`]; with [`SampleReader::with_keyframes`]).
     pub fn with_key_rotations(mut self, on: bool) -> Self {
         self.key_rotations = on;
+        self
+    }
+
+    /// Samples whose keyposes, rotations and keyframes are waypoints
+    /// ([`crate::waypoints`]: every corner of the commanded pose and every toggle, not only
+    /// the toggles): `keypose` and `key_rotation` from [`crate::waypoints::next_waypoints`],
+    /// `keyframes` from [`crate::waypoints::episode_waypoints`] (its own layout, rotations and
+    /// closedness included, whether or not [`SampleReader::with_key_rotations`] is on).
+    pub fn with_waypoints(mut self, on: bool) -> Self {
+        self.waypoints = on;
         self
     }
 
@@ -326,16 +339,42 @@ impl SampleReader {
         let (mut keypose, mut keypose_mask) = (Vec::new(), Vec::new());
         let (mut keyframes, mut keyframes_mask) = (Vec::new(), Vec::new());
         let mut key_rotation = Vec::new();
-        if source != Source::Web {
+        if source != Source::Web && self.waypoints {
+            let first = &low.state[..VECTOR_LEN];
+            let (k, m, rot) = crate::waypoints::next_waypoints(
+                &low.action,
+                frames,
+                t,
+                first,
+                raw_state,
+                &meta.action_mask,
+            );
             if self.keyposes {
+                (keypose, keypose_mask) = (k, m);
+            }
+            if self.key_rotations {
+                key_rotation = rot;
+            }
+            if self.keyframes {
+                (keyframes, keyframes_mask) = crate::waypoints::episode_waypoints(
+                    &low.action,
+                    frames,
+                    first,
+                    raw_state,
+                    &meta.action_mask,
+                );
+            }
+        }
+        if source != Source::Web {
+            if self.keyposes && !self.waypoints {
                 (keypose, keypose_mask) =
                     next_keyposes(&low.action, frames, t, raw_state, &meta.action_mask);
             }
-            if self.key_rotations {
+            if self.key_rotations && !self.waypoints {
                 key_rotation =
                     next_key_rotations(&low.action, frames, t, raw_state, &meta.action_mask).0;
             }
-            if self.keyframes {
+            if self.keyframes && !self.waypoints {
                 let first = &low.state[..VECTOR_LEN];
                 (keyframes, keyframes_mask) =
                     episode_keyframes(&low.action, frames, first, raw_state, &meta.action_mask);

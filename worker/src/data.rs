@@ -535,7 +535,9 @@ impl DatasetExamples {
         // The keyframes, only for a model with their read-out (fitted on first frames).
         .with_keyframes(cfg.keyframe_ridge > 0)
         // The rotations, only for a keypose prior that turns the hands too.
-        .with_key_rotations(cfg.keypose_prior_rad_per_step.is_some());
+        .with_key_rotations(cfg.keypose_prior_rad_per_step.is_some())
+        // All of them at the demonstration's waypoints, not only its toggles.
+        .with_waypoints(cfg.keyframe_waypoints);
         let reader = match needs.early_frames {
             Some(e) => reader.with_early_frames(e.ticks as usize, e.fraction),
             None => reader,

@@ -260,7 +260,7 @@ fn init_checkpoint(dir: &Path) -> Result<Init, RunError> {
 /// Loads the initial checkpoint's weights into `vla`: its moving average where it has one
 /// (what its policy export carries), else its raw weights. Every parameter must be there
 /// with its shape, but for a keyframes' read-out (`ModelConfig::keyframe_ridge`) that the
-/// checkpoint's model did not have: registered last, it is left unfitted, and the worker
+/// checkpoint's model did not have, or had of another shape: registered last, it is left unfitted, and the worker
 /// fits it before the first step (so a trained policy can gain one without retraining).
 fn load_init(init: &Init, vla: &mut Vla) -> Result<(), RunError> {
     let what = |e: String| fatal(format!("model.init_from {}: {e}", init.dir.display()));
@@ -269,10 +269,19 @@ fn load_init(init: &Init, vla: &mut Vla) -> Result<(), RunError> {
         .iter()
         .map(|(n, _, d)| (n.to_string(), d.len()))
         .collect();
-    // Where the parameters the checkpoint lacks begin in the flat layout, if any.
-    let (mut offset, mut missing_from) = (0usize, None);
+    // Where the parameters the checkpoint lacks begin in the flat layout, if any, and how
+    // many values the checkpoint's own keyframes' read-out has there (one of another target,
+    // e.g. toggles where this model reads waypoints, is refitted as a missing one is).
+    let (mut offset, mut missing_from, mut replaced) = (0usize, None, 0usize);
     for (name, len) in &params {
         match init.loaded.model().get(name) {
+            Ok(t)
+                if name.starts_with("expert.keyframe_ridge.")
+                    && (t.data.len() != *len || missing_from.is_some()) =>
+            {
+                missing_from.get_or_insert(offset);
+                replaced += t.data.len();
+            }
             Ok(t) => {
                 if missing_from.is_some() {
                     return Err(what(format!(
@@ -294,7 +303,7 @@ fn load_init(init: &Init, vla: &mut Vla) -> Result<(), RunError> {
     if let Ok(t) = init.loaded.optim().get(joyra_checkpoint::EMA_TENSOR) {
         let flat = vla.params_mut().flat_mut();
         match missing_from {
-            Some(n) if t.data.len() == n => flat[..n].copy_from_slice(t.data),
+            Some(n) if t.data.len() == n + replaced => flat[..n].copy_from_slice(&t.data[..n]),
             _ if t.data.len() == flat.len() => flat.copy_from_slice(t.data),
             _ => {
                 return Err(what(format!(

@@ -946,4 +946,57 @@ fn a_checkpoint_without_a_keyframes_readout_gains_one_when_fine_tuned() {
         "the keyframes' read-out was fitted: {:?}",
         fit.iter().map(|(n, _)| n).collect::<Vec<_>>()
     );
+    // … and one whose read-out has another target (waypoints, `keyframe_waypoints`, where
+    // the checkpoint's reads toggles) refits it, its shapes the new target's, the rest kept.
+    let mut again = plan(3, 1, 1, &t.path().join("ckpt-waypoints"));
+    again.stage = 1;
+    again.sources = tuned_sources(&t.path().join("sim16"));
+    again.mixture = vec![MixtureEntry {
+        source: "sim".into(),
+        weight: 1.0,
+        schedule: Vec::new(),
+    }];
+    again.lr = LrSchedule {
+        peak: 0.0,
+        warmup_steps: 0,
+        floor: 0.0,
+    };
+    again.weight_decay = 0.0;
+    again.model.init_from = Some(b.clone());
+    with(&mut again, Some(16));
+    for (k, v) in [
+        ("keypose_prior_m_per_step", serde_json::json!(0.0125)),
+        ("keypose_prior_rad_per_step", serde_json::json!(0.075)),
+        ("keyframe_waypoints", serde_json::json!(true)),
+    ] {
+        again.model.overrides.insert(k.into(), v);
+    }
+    let c = run(&order(again, &t.path().join("run-waypoints"), None), None)
+        .0
+        .expect("fine-tuned run with a read-out of waypoints");
+    let (refit, kept_again): (Vec<_>, Vec<_>) = params(&c)
+        .into_iter()
+        .partition(|(n, _)| n.starts_with("expert.keyframe_ridge"));
+    assert_eq!(kept_again, before, "every other weight is the checkpoint's");
+    let bias = |v: &[(String, Vec<u32>)]| {
+        v.iter()
+            .find(|(n, _)| n == "expert.keyframe_ridge.b")
+            .map(|(_, b)| b.len())
+    };
+    assert_eq!(
+        bias(&refit),
+        Some(joyra_model::batch::WAYPOINT_DIM),
+        "one cluster's bias per waypoint value"
+    );
+    assert!(refit
+        .iter()
+        .any(|(_, bits)| bits.iter().any(|&b| f32::from_bits(b) != 0.0)));
+}
+
+fn tuned_sources(dir: &std::path::Path) -> Vec<SourcePlan> {
+    vec![SourcePlan {
+        name: "sim".into(),
+        dir: dir.to_path_buf(),
+        stats: true,
+    }]
 }

@@ -17,6 +17,7 @@ use joyra_sampler::episode::{Frame, Image};
 
 use super::keypose_oracle::{GripperPhase, KeyposeOracle, ReadoutError};
 use super::policy::{Policy, PolicyError, PolicyObservation};
+use super::waypoint_phase::WaypointPhase;
 use crate::sim::env::{Env, SimError};
 use crate::sim::render::Renderer;
 use crate::sim::robot::{ArmSide, Effector, GRIPPER_CLOSED_BELOW};
@@ -432,6 +433,7 @@ pub fn run_episode_observed(
     // Each arm's gripper toggles so far (the policy's phase of the task), and the images of
     // the first frame this loop planned from (a keyframes' read-out reads them).
     let mut phase = GripperPhase::new(&env.state());
+    let mut waypoint_phase = WaypointPhase::default();
     let mut first_rgb: Option<Vec<Vec<u8>>> = None;
     while env.tick() < max_ticks {
         near(env);
@@ -487,6 +489,8 @@ pub fn run_episode_observed(
                 instruction: &obs.instruction,
                 first_images: Some(&first_images),
                 gripper_toggles: phase.toggles,
+                gripper_closed: phase.closed(),
+                waypoint_phase,
                 oracle_keypose: label.filter(|_| opts.give_oracle).map(|(l, _)| l),
             };
             let out = lock(&policy)
@@ -523,6 +527,7 @@ pub fn run_episode_observed(
                 }
             };
             subtask = out.subtask;
+            waypoint_phase = out.waypoint_phase;
             next = 0;
             executed = 0;
             replans += 1;

@@ -81,6 +81,11 @@ impl GripperPhase {
         }
     }
 
+    /// Whether each gripper (left, right) is commanded closed now.
+    pub fn closed(&self) -> [bool; 2] {
+        self.closed
+    }
+
     /// `action` is about to be executed.
     pub fn observe(&mut self, action: &[f32; ACTION_DIM]) {
         for (arm, (_, g)) in KEYPOSE_ARMS.iter().enumerate() {

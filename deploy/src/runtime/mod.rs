@@ -12,6 +12,8 @@
 //! - [`control::PolicySlot`] holds the active policy; [`control::run_episode`] is the loop.
 //! - [`keypose_oracle::KeyposeOracle`]: the training label at the policy's own states, for
 //!   evaluation's diagnostics only.
+//! - [`waypoint_phase::WaypointPhase`]: which waypoint each arm heads for next, for a policy
+//!   that reads an episode's waypoints (`ModelConfig::keyframe_waypoints`).
 //! - [`initial_policy`] writes a signed export of a freshly initialised model (tests, and the
 //!   quickstart's baseline).
 
@@ -20,6 +22,7 @@ pub mod control;
 pub mod keypose_oracle;
 pub mod policy;
 pub mod robot;
+pub mod waypoint_phase;
 
 use std::path::Path;
 

@@ -15,13 +15,15 @@ use joyra_checkpoint::{export_policy, TensorRef};
 use joyra_model::action_prior::{keypose_prior, PriorSpeed};
 use joyra_model::action_space::{Embodiment, ACTION_DIM};
 use joyra_model::batch::Example;
-use joyra_model::batch::{KEYFRAMES, KEYFRAME_DIM};
+use joyra_model::batch::{KEYFRAMES, KEYFRAME_DIM, WAYPOINTS, WAYPOINT_DIM};
 use joyra_model::config::ModelConfig;
 use joyra_model::normalize::{NormStats, Quantity};
 use joyra_model::tokens::{resize_to_chw, ExampleInput, ExampleLimits, ImageInput, Tokenizers};
 use joyra_model::vla::Vla;
 use joyra_sampler::loader::{arm_realised, KEYPOSE_ARMS, KEYPOSE_SCALE_M, KEY_ROTATION_DIMS};
 use serde::{Deserialize, Serialize};
+
+use super::waypoint_phase::WaypointPhase;
 
 /// Errors of loading or running a policy; each names what and where.
 #[derive(Debug, thiserror::Error)]
@@ -154,6 +156,12 @@ pub struct PolicyObservation<'a> {
     /// Each arm's gripper toggles so far this episode, left and right
     /// ([`super::keypose_oracle::GripperPhase`]): the keyframe each arm heads for next.
     pub gripper_toggles: [usize; 2],
+    /// Whether each gripper (left, right) is commanded closed now (the same count's state).
+    pub gripper_closed: [bool; 2],
+    /// Each arm's waypoint phase as the last call left it ([`PolicyOutput::waypoint_phase`];
+    /// the default at an episode's start), for a policy that reads waypoints
+    /// (`ModelConfig::keyframe_waypoints`); others ignore it.
+    pub waypoint_phase: WaypointPhase,
     /// The keypose oracle's label ([`super::keypose_oracle`], evaluation's diagnostic only):
     /// given, a policy with a pixel read-out hands it to its expert in place of its own
     /// next keypose. `None` everywhere else.
@@ -177,6 +185,9 @@ pub struct PolicyOutput {
     /// ([`Policy::keyframe_keypose`]), else the pixel read-out's (`Inference::readout`);
     /// reported whether or not the oracle replaced it; a diagnostic.
     pub readout: Option<Vec<f32>>,
+    /// The waypoint phase after this call ([`WaypointPhase::advance`] from the observation's),
+    /// to hand back with the next observation; the observation's own for other policies.
+    pub waypoint_phase: WaypointPhase,
 }
 
 /// A loaded, verified policy.
@@ -386,9 +397,9 @@ impl Policy {
         // The expert's next keypose: the oracle's (a diagnostic), else the keyframes'
         // read-out's for each arm's phase; else the model reads its pixel read-out itself.
         let targets = self.keyframe_targets(obs, embodiment)?;
-        let (keyframes, rotation) = match targets {
-            Some((k, r)) => (Some(k), r),
-            None => (None, Vec::new()),
+        let (keyframes, rotation, waypoint_phase) = match targets {
+            Some((k, r, p)) => (Some(k), r, p),
+            None => (None, Vec::new(), obs.waypoint_phase),
         };
         if let Some(k) = obs.oracle_keypose.map(|k| k.to_vec()).or(keyframes.clone()) {
             ex.keypose_mask = vec![1.0; k.len()];
@@ -454,6 +465,7 @@ impl Policy {
             actions,
             keypose,
             readout: keyframes.or(inf.readout),
+            waypoint_phase,
         })
     }
 
@@ -468,12 +480,17 @@ impl Policy {
         obs: &PolicyObservation<'_>,
         embodiment: Embodiment,
     ) -> Result<Option<Vec<f32>>, PolicyError> {
-        Ok(self.keyframe_targets(obs, embodiment)?.map(|(xyz, _)| xyz))
+        Ok(self
+            .keyframe_targets(obs, embodiment)?
+            .map(|(xyz, _, _)| xyz))
     }
 
     /// [`Policy::keyframe_keypose`] and, where the read-out has them
     /// (`joyra_model::pixel_ridge::Target::KeyframePoses`), the same keyframe's rotation as
-    /// each arm's axis-angle offset from the current state in radians (else empty).
+    /// each arm's axis-angle offset from the current state in radians (else empty), and the
+    /// waypoint phase: for a read-out of waypoints (`ModelConfig::keyframe_waypoints`) the
+    /// observation's advanced by [`WaypointPhase::advance`], whose slots it reads in place of
+    /// the toggles'; else the observation's.
     fn keyframe_targets(
         &self,
         obs: &PolicyObservation<'_>,
@@ -502,6 +519,34 @@ impl Policy {
         let s0 = obs.history.first().unwrap_or(obs.state);
         let realised = embodiment.mask();
         let mut out = vec![0.0f32; KEYPOSE_ARMS.len() * 3];
+        if kf.len() == WAYPOINT_DIM {
+            let mut phase = obs.waypoint_phase;
+            phase.advance(
+                &kf,
+                s0,
+                obs.state,
+                obs.gripper_closed,
+                obs.gripper_toggles,
+                &realised[..],
+            );
+            let mut rot = vec![0.0f32; out.len()];
+            for (arm, (xyz, _)) in KEYPOSE_ARMS.iter().enumerate() {
+                if !arm_realised(&realised[..], arm) {
+                    continue;
+                }
+                let slot = arm * WAYPOINTS + phase.next[arm];
+                for (j, d) in xyz.clone().enumerate() {
+                    out[arm * 3 + j] = kf[slot * 3 + j] + (s0[d] - obs.state[d]) / KEYPOSE_SCALE_M;
+                }
+                for (j, d) in KEY_ROTATION_DIMS[arm].clone().enumerate() {
+                    if realised[d] {
+                        rot[arm * 3 + j] =
+                            kf[2 * WAYPOINTS * 3 + slot * 3 + j] + s0[d] - obs.state[d];
+                    }
+                }
+            }
+            return Ok(Some((out, rot, phase)));
+        }
         let with_rotations = kf.len() == 2 * KEYFRAME_DIM;
         let mut rot = vec![0.0f32; if with_rotations { out.len() } else { 0 }];
         for (arm, (xyz, _)) in KEYPOSE_ARMS.iter().enumerate() {
@@ -520,13 +565,14 @@ impl Policy {
                 }
             }
         }
-        Ok(Some((out, rot)))
+        Ok(Some((out, rot, obs.waypoint_phase)))
     }
 }
 
 /// The next keypose (xyz offsets, units of 10 cm) and its rotation (axis-angle offsets,
-/// radians; empty when the read-out has none) of each arm, from the keyframes' read-out.
-type KeyframeTargets = (Vec<f32>, Vec<f32>);
+/// radians; empty when the read-out has none) of each arm, from the keyframes' read-out, and
+/// the waypoint phase they were read at.
+type KeyframeTargets = (Vec<f32>, Vec<f32>, WaypointPhase);
 
 /// Everything [`export_vla`] writes besides the weights.
 #[derive(Debug, Clone, Copy)]

@@ -1,0 +1,228 @@
+//! The waypoint phase: which waypoint each arm heads for next along a policy's own rollout.
+//!
+//! A policy with `ModelConfig::keyframe_waypoints` reads an episode's waypoints from its first
+//! frame (`joyra_sampler::waypoints`: every corner of the demonstration's commanded pose and
+//! every gripper toggle, each with its rotation and whether the gripper is closed there) and
+//! hands its expert and its keypose prior the waypoint of each arm's phase. Training's phase of
+//! a frame is the number of waypoints at or before it, a count of the demonstration's clock;
+//! the policy's must follow the policy's own hand, so it advances when
+//! - the hand *arrives*: within [`ARRIVE_M`] and [`ARRIVE_RAD`] of the waypoint, with the
+//!   gripper as it is there (a grasp's waypoint before the close is open, the close's own is
+//!   closed: arriving at the grasp pose moves the phase to the close, which waits for the
+//!   policy's gripper);
+//! - or it has *passed* the waypoint on the way to the next one: within [`PASS_M`] of it and
+//!   nearer the next than the waypoint itself is (the expert chains glides without stopping,
+//!   and so does the policy that learned from it);
+//! - or the gripper toggles: the phase jumps past the first waypoint at or after it where the
+//!   gripper is as it now is, so a policy that closes early, late or beside the waypoint still
+//!   finds its place in the sequence (as `keypose_oracle::GripperPhase` counts toggles).
+//!
+//! It must not change the world nor any action: it only says which waypoint is next.
+
+use joyra_model::action_space::ACTION_DIM;
+use joyra_model::batch::WAYPOINTS;
+use joyra_sampler::loader::{arm_realised, KEYPOSE_ARMS, KEYPOSE_SCALE_M, KEY_ROTATION_DIMS};
+
+/// A hand this close to its waypoint (metres) has arrived …
+pub const ARRIVE_M: f32 = 0.02;
+/// … when its rotation is also this close (radians, the norm of the axis-angle offset).
+pub const ARRIVE_RAD: f32 = 0.2;
+/// A hand this close to its waypoint (metres) and nearer the next one than the waypoint is has
+/// passed it.
+pub const PASS_M: f32 = 0.04;
+
+/// Each arm's next waypoint (left, right) and the gripper toggles already accounted for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct WaypointPhase {
+    /// The slot (`< WAYPOINTS`) each arm heads for.
+    pub next: [usize; 2],
+    /// Each arm's toggles the phase has seen.
+    toggles_seen: [usize; 2],
+}
+
+/// One waypoint of one arm seen from the current state: position offset (metres), rotation
+/// offset (radians), whether the gripper is closed there.
+struct Seen {
+    xyz: [f32; 3],
+    rot: [f32; 3],
+    closed: bool,
+}
+
+fn norm(v: &[f32; 3]) -> f32 {
+    v.iter().map(|x| x * x).sum::<f32>().sqrt()
+}
+
+impl WaypointPhase {
+    /// Advance each arm's phase (see the module doc) given the read-out's `waypoints` (the
+    /// layout of `joyra_sampler::waypoints::episode_waypoints`, as offsets from the episode's
+    /// first state `first`), the current `state`, each gripper's commanded closedness `closed`
+    /// and its toggles so far `toggles`, for an embodiment realising `realised`. Arms the
+    /// embodiment lacks stay at 0; a `waypoints` of another length leaves the phase as it is.
+    pub fn advance(
+        &mut self,
+        waypoints: &[f32],
+        first: &[f32; ACTION_DIM],
+        state: &[f32; ACTION_DIM],
+        closed: [bool; 2],
+        toggles: [usize; 2],
+        realised: &[bool],
+    ) {
+        if waypoints.len() != 2 * WAYPOINTS * 7 {
+            return;
+        }
+        let (rot_at, grip_at) = (2 * WAYPOINTS * 3, 2 * WAYPOINTS * 6);
+        for arm in 0..KEYPOSE_ARMS.len() {
+            if !arm_realised(realised, arm) {
+                continue;
+            }
+            let xyz = KEYPOSE_ARMS[arm].0.clone();
+            let rot = KEY_ROTATION_DIMS[arm].clone();
+            let with_rot = rot
+                .clone()
+                .all(|d| realised.get(d).copied().unwrap_or(false));
+            let seen = |k: usize| {
+                let slot = arm * WAYPOINTS + k;
+                Seen {
+                    xyz: std::array::from_fn(|j| {
+                        let d = xyz.start + j;
+                        KEYPOSE_SCALE_M * waypoints[slot * 3 + j] + first[d] - state[d]
+                    }),
+                    rot: std::array::from_fn(|j| {
+                        let d = rot.start + j;
+                        if with_rot {
+                            waypoints[rot_at + slot * 3 + j] + first[d] - state[d]
+                        } else {
+                            0.0
+                        }
+                    }),
+                    closed: waypoints[grip_at + slot] > 0.5,
+                }
+            };
+            let last = WAYPOINTS - 1;
+            // Toggles first: each one moves the phase past the first waypoint at or after it
+            // whose gripper is as it was left by that toggle.
+            while self.toggles_seen[arm] < toggles[arm] {
+                self.toggles_seen[arm] += 1;
+                let after = toggles[arm] - self.toggles_seen[arm];
+                let now = closed[arm] ^ (after % 2 == 1);
+                if let Some(k) = (self.next[arm]..=last).find(|&k| seen(k).closed == now) {
+                    self.next[arm] = (k + 1).min(last);
+                }
+            }
+            // Then arrivals and passings, as many as the hand has made.
+            while self.next[arm] < last {
+                let k = self.next[arm];
+                let (here, next) = (seen(k), seen(k + 1));
+                if here.closed != closed[arm] {
+                    break;
+                }
+                let d = norm(&here.xyz);
+                let arrived = d < ARRIVE_M && norm(&here.rot) < ARRIVE_RAD;
+                let gap: [f32; 3] = std::array::from_fn(|j| next.xyz[j] - here.xyz[j]);
+                let passed = d < PASS_M && norm(&next.xyz) < norm(&gap);
+                if arrived || passed {
+                    self.next[arm] = k + 1;
+                } else {
+                    break;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Right-arm waypoints (metres from the first state; closedness): above the grasp, the
+    /// grasp (open), the close (closed, same pose), the lift, the release (open), then the last
+    /// command repeated.
+    fn waypoints() -> Vec<f32> {
+        let poses: [([f32; 3], bool); 5] = [
+            ([0.1, 0.0, 0.1], false),
+            ([0.1, 0.0, 0.0], false),
+            ([0.1, 0.0, 0.0], true),
+            ([0.1, 0.0, 0.2], true),
+            ([0.3, 0.0, 0.2], false),
+        ];
+        let mut w = vec![0.0f32; 2 * WAYPOINTS * 7];
+        for k in 0..WAYPOINTS {
+            let (p, c) = poses[k.min(poses.len() - 1)];
+            let slot = WAYPOINTS + k;
+            for j in 0..3 {
+                w[slot * 3 + j] = p[j] / KEYPOSE_SCALE_M;
+            }
+            w[2 * WAYPOINTS * 6 + slot] = if c { 1.0 } else { 0.0 };
+        }
+        w
+    }
+
+    fn at(x: f32, z: f32) -> [f32; ACTION_DIM] {
+        let mut s = [0.0f32; ACTION_DIM];
+        s[6] = x;
+        s[8] = z;
+        s
+    }
+
+    #[test]
+    fn the_phase_follows_the_hand_and_waits_for_the_gripper() {
+        let (w, first, realised) = (waypoints(), at(0.0, 0.0), [true; ACTION_DIM]);
+        let mut p = WaypointPhase::default();
+        // Far from everything: still heading above the grasp.
+        p.advance(&w, &first, &at(0.0, 0.0), [false; 2], [0, 0], &realised);
+        assert_eq!(p.next[1], 0);
+        // The left arm's waypoints are all where its hand is: it runs through them to the last.
+        assert_eq!(p.next[0], WAYPOINTS - 1);
+        // 3 cm from above the grasp, on the way down to it: passed.
+        p.advance(&w, &first, &at(0.1, 0.07), [false; 2], [0, 0], &realised);
+        assert_eq!(p.next[1], 1);
+        // At the grasp pose, open: arrives, and the close's waypoint waits for the gripper.
+        p.advance(&w, &first, &at(0.1, 0.005), [false; 2], [0, 0], &realised);
+        assert_eq!(p.next[1], 2);
+        p.advance(&w, &first, &at(0.1, 0.005), [false; 2], [0, 0], &realised);
+        assert_eq!(p.next[1], 2, "no close yet");
+        // The policy closes: past the close, heading for the lift.
+        p.advance(
+            &w,
+            &first,
+            &at(0.1, 0.005),
+            [false, true],
+            [0, 1],
+            &realised,
+        );
+        assert_eq!(p.next[1], 3);
+        // At the lift, closed: heads for the release.
+        p.advance(&w, &first, &at(0.1, 0.19), [false, true], [0, 1], &realised);
+        assert_eq!(p.next[1], 4);
+    }
+
+    #[test]
+    fn a_toggle_away_from_the_waypoints_finds_its_place_in_the_sequence() {
+        let (w, first, realised) = (waypoints(), at(0.0, 0.0), [true; ACTION_DIM]);
+        let mut p = WaypointPhase::default();
+        // Closed far from the grasp, while heading above it: past the close.
+        p.advance(&w, &first, &at(0.0, 0.0), [false, true], [0, 1], &realised);
+        assert_eq!(p.next[1], 3);
+        // Closes and opens again between two calls: past the close (slot 2), then past the
+        // first open waypoint after it (the release, 4), heading for the last command.
+        let mut q = WaypointPhase::default();
+        q.advance(&w, &first, &at(0.0, 0.0), [false, false], [0, 2], &realised);
+        assert_eq!(q.next[1], 5);
+        // An arm the embodiment lacks stays at 0; a read-out of another length changes nothing.
+        let mut right_only = realised;
+        right_only[12] = false;
+        let mut o = WaypointPhase::default();
+        o.advance(&w, &first, &at(0.0, 0.0), [false; 2], [0, 0], &right_only);
+        assert_eq!(o.next[0], 0);
+        let mut r = WaypointPhase::default();
+        r.advance(
+            &w[..10],
+            &first,
+            &at(0.1, 0.0),
+            [false; 2],
+            [0, 0],
+            &realised,
+        );
+        assert_eq!(r, WaypointPhase::default());
+    }
+}

@@ -1,0 +1,266 @@
+//! Waypoints: the keyposes of a demonstration that are not only its grasps and releases.
+//!
+//! The scripted expert moves from waypoint to waypoint, each a straight glide of the commanded
+//! pose at a constant rate (`deploy`'s `sim::expert`), so its commanded pose, tick by tick, is a
+//! polyline: a waypoint is a *corner* of it, a tick where the command's per-tick step changes
+//! (it turns, or comes to rest), and every gripper toggle is one too. The toggles alone
+//! ([`crate::loader::episode_keyframes`]) skip what happens between a grasp and a release: the
+//! cup's pour over the container, the plate's tilt over the bin, the hover above the hook,
+//! the oven door's arc. The keypose prior glided straight past them (recipe 18); a waypoint
+//! label names each one, position, rotation and whether the gripper is closed there.
+//!
+//! Layout of [`episode_waypoints`] ([`WAYPOINT_DIM`] values): positions `[arm][k][xyz]` (units
+//! of [`KEYPOSE_SCALE_M`], offsets from the state the sample is seen from), then rotations
+//! `[arm][k][axis]` (axis-angle offsets, radians), then `[arm][k]` the gripper's commanded
+//! closedness at the waypoint (1 closed, 0 open; not an offset). Slot `k` past an arm's
+//! waypoints holds the episode's last command. [`next_waypoints`] is slot `k` of the frame's
+//! own phase (the waypoints at or before it), as [`crate::loader::next_keyposes`] is of the
+//! toggles.
+//!
+//! It must not read files or choose samples: it labels one episode's commanded actions.
+
+use crate::episode::VECTOR_LEN;
+use crate::loader::{
+    arm_realised, gripper_toggles, KEYFRAME_CLOSED_BELOW, KEYPOSE_ARMS, KEYPOSE_SCALE_M,
+    KEY_ROTATION_DIMS,
+};
+pub use joyra_model::batch::{WAYPOINTS, WAYPOINT_DIM};
+
+/// A corner needs the command's step to change by at least this (the unified vector's units:
+/// metres and radians per tick; the expert's full speed is 0.0125 m and 0.075 rad a tick) …
+pub const CORNER_MIN_CHANGE: f32 = 2e-3;
+/// … and by at least this fraction of the larger of the two steps, so the slow curvature of a
+/// slerp's axis-angle does not count.
+pub const CORNER_MIN_FRACTION: f32 = 0.3;
+
+/// The pose dimensions of arm `arm` (xyz then axis-angle) in the unified vector.
+fn pose_dims(arm: usize) -> std::ops::Range<usize> {
+    let xyz = &KEYPOSE_ARMS[arm].0;
+    xyz.start..KEY_ROTATION_DIMS[arm].end
+}
+
+/// The waypoint frames of arm `arm` in an episode of `frames` commanded actions (`actions`,
+/// `frames × VECTOR_LEN`) whose first state is `first_state`: each gripper toggle
+/// ([`gripper_toggles`]) and each corner of the commanded pose — a frame `f` whose step in
+/// (`a_f − a_{f−1}`) is not zero and differs from its step out (`a_{f+1} − a_f`) by
+/// [`CORNER_MIN_CHANGE`] and [`CORNER_MIN_FRACTION`] — in order, each frame once.
+pub fn arm_waypoints(
+    actions: &[f32],
+    frames: usize,
+    arm: usize,
+    first_state: &[f32],
+) -> Vec<usize> {
+    let frames = frames.min(actions.len() / VECTOR_LEN);
+    if frames == 0 || first_state.len() < VECTOR_LEN {
+        return Vec::new();
+    }
+    let dims = pose_dims(arm);
+    let grip = KEYPOSE_ARMS[arm].1;
+    let at = |f: usize, d: usize| actions[f * VECTOR_LEN + d];
+    let mut out = gripper_toggles((0..frames).map(|f| at(f, grip)), first_state[grip]);
+    for f in 1..frames.saturating_sub(1) {
+        let (mut inn, mut out_sq, mut diff) = (0.0f32, 0.0f32, 0.0f32);
+        for d in dims.clone() {
+            let a = at(f, d) - at(f - 1, d);
+            let b = at(f + 1, d) - at(f, d);
+            inn += a * a;
+            out_sq += b * b;
+            diff += (a - b) * (a - b);
+        }
+        let (inn, out_n, diff) = (inn.sqrt(), out_sq.sqrt(), diff.sqrt());
+        if inn > 1e-5 && diff > CORNER_MIN_CHANGE && diff > CORNER_MIN_FRACTION * inn.max(out_n) {
+            out.push(f);
+        }
+    }
+    out.sort_unstable();
+    out.dedup();
+    out
+}
+
+/// An episode's waypoints seen from `raw_state` (see the module doc for the layout), and the
+/// mask: 1 for an arm whose pose and gripper the embodiment realises (`realised`; its rotation
+/// block also needs the rotation realised), else 0 with the value 0.
+pub fn episode_waypoints(
+    actions: &[f32],
+    frames: usize,
+    first_state: &[f32],
+    raw_state: &[f32],
+    realised: &[bool],
+) -> (Vec<f32>, Vec<f32>) {
+    let (mut out, mut mask) = (vec![0.0f32; WAYPOINT_DIM], vec![0.0f32; WAYPOINT_DIM]);
+    let frames = frames.min(actions.len() / VECTOR_LEN);
+    if frames == 0 || raw_state.len() < VECTOR_LEN || first_state.len() < VECTOR_LEN {
+        return (out, mask);
+    }
+    let row = |f: usize| &actions[f * VECTOR_LEN..(f + 1) * VECTOR_LEN];
+    let (rot_at, grip_at) = (2 * WAYPOINTS * 3, 2 * WAYPOINTS * 6);
+    for arm in 0..KEYPOSE_ARMS.len() {
+        if !arm_realised(realised, arm) {
+            continue;
+        }
+        let rot = KEY_ROTATION_DIMS[arm].clone();
+        let has_rot = rot
+            .clone()
+            .all(|d| realised.get(d).copied().unwrap_or(false));
+        let (xyz, grip) = &KEYPOSE_ARMS[arm];
+        let events = arm_waypoints(actions, frames, arm, first_state);
+        for k in 0..WAYPOINTS {
+            let a = row(events.get(k).copied().unwrap_or(frames - 1));
+            let slot = arm * WAYPOINTS + k;
+            for (j, d) in xyz.clone().enumerate() {
+                out[slot * 3 + j] = (a[d] - raw_state[d]) / KEYPOSE_SCALE_M;
+                mask[slot * 3 + j] = 1.0;
+            }
+            if has_rot {
+                for (j, d) in rot.clone().enumerate() {
+                    out[rot_at + slot * 3 + j] = a[d] - raw_state[d];
+                    mask[rot_at + slot * 3 + j] = 1.0;
+                }
+            }
+            out[grip_at + slot] = if a[*grip] < KEYFRAME_CLOSED_BELOW {
+                1.0
+            } else {
+                0.0
+            };
+            mask[grip_at + slot] = 1.0;
+        }
+    }
+    (out, mask)
+}
+
+/// Each arm's next waypoint after frame `t` (the first of [`arm_waypoints`] later than `t`,
+/// else the last command): `(keypose, keypose_mask, rotation)`, the position as
+/// [`crate::loader::next_keyposes`]'s label (6 values, offsets from `raw_state` in units of
+/// [`KEYPOSE_SCALE_M`]) and its rotation as [`crate::loader::next_key_rotations`]'s (6
+/// values, radians).
+pub fn next_waypoints(
+    actions: &[f32],
+    frames: usize,
+    t: usize,
+    first_state: &[f32],
+    raw_state: &[f32],
+    realised: &[bool],
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let (mut xyz_out, mut mask, mut rot_out) = (vec![0.0f32; 6], vec![0.0f32; 6], vec![0.0; 6]);
+    let frames = frames.min(actions.len() / VECTOR_LEN);
+    if frames == 0 || raw_state.len() < VECTOR_LEN || first_state.len() < VECTOR_LEN {
+        return (xyz_out, mask, rot_out);
+    }
+    for arm in 0..KEYPOSE_ARMS.len() {
+        if !arm_realised(realised, arm) {
+            continue;
+        }
+        let events = arm_waypoints(actions, frames, arm, first_state);
+        let f = events
+            .iter()
+            .copied()
+            .find(|&e| e > t)
+            .unwrap_or(frames - 1);
+        let a = &actions[f * VECTOR_LEN..(f + 1) * VECTOR_LEN];
+        for (j, d) in KEYPOSE_ARMS[arm].0.clone().enumerate() {
+            xyz_out[arm * 3 + j] = (a[d] - raw_state[d]) / KEYPOSE_SCALE_M;
+            mask[arm * 3 + j] = 1.0;
+        }
+        let rot = KEY_ROTATION_DIMS[arm].clone();
+        if rot
+            .clone()
+            .all(|d| realised.get(d).copied().unwrap_or(false))
+        {
+            for (j, d) in rot.enumerate() {
+                rot_out[arm * 3 + j] = a[d] - raw_state[d];
+            }
+        }
+    }
+    (xyz_out, mask, rot_out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One right arm (dims 6..12, gripper 13) gliding from x = 0 to 0.05 in 5 ticks, resting 3,
+    /// closing, turning its rotation z by 0.3 in 4 ticks, gliding y to 0.04 in 4, opening.
+    fn episode() -> (Vec<f32>, usize) {
+        let mut rows: Vec<[f32; VECTOR_LEN]> = Vec::new();
+        let mut a = [0.0f32; VECTOR_LEN];
+        a[12] = 1.0;
+        a[13] = 1.0;
+        rows.push(a);
+        for _ in 0..5 {
+            a[6] += 0.01;
+            rows.push(a);
+        }
+        for _ in 0..3 {
+            rows.push(a);
+        }
+        a[13] = 0.0;
+        for _ in 0..3 {
+            rows.push(a);
+        }
+        for _ in 0..4 {
+            a[11] += 0.075;
+            rows.push(a);
+        }
+        for _ in 0..4 {
+            a[7] += 0.01;
+            rows.push(a);
+        }
+        a[13] = 1.0;
+        for _ in 0..2 {
+            rows.push(a);
+        }
+        let n = rows.len();
+        (rows.concat(), n)
+    }
+
+    #[test]
+    fn the_waypoints_are_the_corners_of_the_commanded_pose_and_the_toggles() {
+        let (actions, frames) = episode();
+        let first = &actions[..VECTOR_LEN];
+        // Arrives at x = 0.05 at frame 5; closes at 9; the turn ends at 15 (its next step is
+        // the y glide's, as large but in another direction: a corner); the glide ends at 19,
+        // where the gripper opens at 20.
+        assert_eq!(
+            arm_waypoints(&actions, frames, 1, first),
+            vec![5, 9, 15, 19, 20]
+        );
+        // The left arm never moves nor toggles: no waypoints.
+        assert!(arm_waypoints(&actions, frames, 0, first).is_empty());
+    }
+
+    #[test]
+    fn the_next_waypoint_is_the_slot_of_the_frames_phase_with_rotation_and_grip() {
+        let (actions, frames) = episode();
+        let first = &actions[..VECTOR_LEN];
+        let realised = vec![true; VECTOR_LEN];
+        let t = 10; // after the close at 9: next is the turn's end at 15
+        let s = &actions[t * VECTOR_LEN..(t + 1) * VECTOR_LEN];
+        let (xyz, mask, rot) = next_waypoints(&actions, frames, t, first, s, &realised);
+        assert_eq!(mask, vec![1.0; 6]);
+        assert!(xyz.iter().all(|v| v.abs() < 1e-6), "{xyz:?}");
+        assert!((rot[5] - 0.3).abs() < 1e-5, "{rot:?}");
+        let (all, m) = episode_waypoints(&actions, frames, first, s, &realised);
+        assert_eq!(all.len(), WAYPOINT_DIM);
+        assert!(m.iter().all(|&v| v == 1.0));
+        let slot = |k: usize| WAYPOINTS + k; // the right arm
+                                             // Slot 2 (the third waypoint, the turn's end) is the next waypoint at t = 10.
+        for j in 0..3 {
+            assert_eq!(all[slot(2) * 3 + j], xyz[3 + j]);
+            assert_eq!(all[2 * WAYPOINTS * 3 + slot(2) * 3 + j], rot[3 + j]);
+        }
+        // Closedness: open at the arrival (slot 0), closed from the close (1) to the glide's
+        // end (3), open at the release (4) and past it.
+        let grip = |k: usize| all[2 * WAYPOINTS * 6 + slot(k)];
+        assert_eq!(
+            (0..6).map(grip).collect::<Vec<_>>(),
+            vec![0.0, 1.0, 1.0, 1.0, 0.0, 0.0]
+        );
+        // Slot 3 is 4 cm along y from the state at t = 10: 0.4 units of 10 cm.
+        assert!((all[slot(3) * 3 + 1] - 0.4).abs() < 1e-5);
+        // An arm the embodiment lacks is masked out.
+        let mut left_only = vec![true; VECTOR_LEN];
+        left_only[13] = false;
+        let (_, m) = episode_waypoints(&actions, frames, first, s, &left_only);
+        assert!(m[slot(0) * 3..slot(0) * 3 + 3].iter().all(|&v| v == 0.0));
+    }
+}

@@ -1157,6 +1157,8 @@ weights = { sim = 0.5, real = 0.5 }
             "recipe/small_3_keypose_prior_800.toml",
             "recipe/small_3_keypose_prior_rot_800.toml",
             "recipe/small_3_keypose_prior_c_800.toml",
+            "recipe/small_3_waypoints_800.toml",
+            "recipe/small_3_waypoints_control_800.toml",
             "recipe/small_3_keypose_blind_800.toml",
             "recipe/small_3_keypose_blind_pixels_800.toml",
         ] {

@@ -1159,6 +1159,7 @@ weights = { sim = 0.5, real = 0.5 }
             "recipe/small_3_keypose_prior_c_800.toml",
             "recipe/small_3_waypoints_800.toml",
             "recipe/small_3_waypoints_control_800.toml",
+            "recipe/small_3_waypoints_c_800.toml",
             "recipe/small_3_keypose_blind_800.toml",
             "recipe/small_3_keypose_blind_pixels_800.toml",
         ] {

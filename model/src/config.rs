@@ -191,7 +191,9 @@ pub struct ModelConfig {
     /// follows the pour, the tilt, the hover (recipe 19); the read-out also reads each
     /// waypoint's rotation and closedness, and the policy advances each arm's phase when its hand
     /// arrives at the waypoint with the gripper as it is there (`deploy`'s `WaypointPhase`).
-    /// Needs `keypose_prior_rad_per_step`. Absent in older configs: false.
+    /// With `keypose_prior_rad_per_step` the prior turns the hands toward each waypoint's
+    /// rotation too. Needs `keyframe_ridge` and `keypose_prior_m_per_step`. Absent in older
+    /// configs: false.
     #[serde(default)]
     pub keyframe_waypoints: bool,
     /// Weight of the auxiliary keypose loss (0: no head). A small MLP reads the keypoint token
@@ -601,10 +603,14 @@ impl ModelConfig {
                 );
             }
         }
-        if self.keyframe_waypoints && self.keypose_prior_rad_per_step.is_none() {
+        if self.keyframe_waypoints
+            && (self.keyframe_ridge == 0 || self.keypose_prior_m_per_step.is_none())
+        {
             return bad(
                 "keyframe_waypoints",
-                "needs keypose_prior_rad_per_step: a waypoint may change only the rotation".into(),
+                "needs keyframe_ridge and keypose_prior_m_per_step: the waypoints are read by the \
+                 keyframes' read-out and followed by the prior"
+                    .into(),
             );
         }
         if self.keyframe_ridge > 0 && self.pixel_ridge == 0 {

@@ -485,21 +485,19 @@ impl Policy {
             .map(|(xyz, _, _)| xyz))
     }
 
-    /// [`Policy::keyframe_keypose`] and, where the read-out has them
-    /// (`joyra_model::pixel_ridge::Target::KeyframePoses`), the same keyframe's rotation as
-    /// each arm's axis-angle offset from the current state in radians (else empty), and the
-    /// waypoint phase: for a read-out of waypoints (`ModelConfig::keyframe_waypoints`) the
-    /// observation's advanced by [`WaypointPhase::advance`], whose slots it reads in place of
-    /// the toggles'; else the observation's.
-    fn keyframe_targets(
+    /// The keyframes' read-out of an episode's first frame (`first`, one image per camera,
+    /// head first) as it comes out: the layout of `joyra_sampler::loader::episode_keyframes`
+    /// (with the rotations after, `episode_key_rotations`) or of
+    /// `joyra_sampler::waypoints::episode_waypoints`, offsets from the first state; `None` for
+    /// a policy without the read-out. A diagnostic (`deploy/examples/waypoint_readout.rs`).
+    pub fn keyframe_readout(
         &self,
-        obs: &PolicyObservation<'_>,
-        embodiment: Embodiment,
-    ) -> Result<Option<KeyframeTargets>, PolicyError> {
+        first: &[ImageInput<'_>],
+    ) -> Result<Option<Vec<f32>>, PolicyError> {
         let cfg = self.vla.config();
-        let Some(first) = obs.first_images.filter(|_| cfg.keyframe_ridge > 0) else {
+        if cfg.keyframe_ridge == 0 {
             return Ok(None);
-        };
+        }
         if first.len() < cfg.n_cameras {
             return Err(PolicyError::Observation(format!(
                 "{} first-frame images, the policy needs {}",
@@ -512,7 +510,24 @@ impl Policy {
             .enumerate()
             .map(|(i, im)| resize_to_chw(i, im, cfg.image_size))
             .collect::<Result<Vec<_>, _>>()?;
-        let Some(kf) = self.vla.keyframe_prediction(&images) else {
+        Ok(self.vla.keyframe_prediction(&images))
+    }
+
+    /// [`Policy::keyframe_keypose`] and, where the read-out has them
+    /// (`joyra_model::pixel_ridge::Target::KeyframePoses`), the same keyframe's rotation as
+    /// each arm's axis-angle offset from the current state in radians (else empty), and the
+    /// waypoint phase: for a read-out of waypoints (`ModelConfig::keyframe_waypoints`) the
+    /// observation's advanced by [`WaypointPhase::advance`], whose slots it reads in place of
+    /// the toggles'; else the observation's.
+    fn keyframe_targets(
+        &self,
+        obs: &PolicyObservation<'_>,
+        embodiment: Embodiment,
+    ) -> Result<Option<KeyframeTargets>, PolicyError> {
+        let Some(first) = obs.first_images else {
+            return Ok(None);
+        };
+        let Some(kf) = self.keyframe_readout(first)? else {
             return Ok(None);
         };
         // The episode's first state: the oldest of the history, else this one.

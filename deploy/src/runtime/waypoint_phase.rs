@@ -6,10 +6,14 @@
 //! hands its expert and its keypose prior the waypoint of each arm's phase. Training's phase of
 //! a frame is the number of waypoints at or before it, a count of the demonstration's clock;
 //! the policy's must follow the policy's own hand, so it advances when
-//! - the hand *arrives*: within [`ARRIVE_M`] and [`ARRIVE_RAD`] of the waypoint, with the
-//!   gripper as it is there (a grasp's waypoint before the close is open, the close's own is
-//!   closed: arriving at the grasp pose moves the phase to the close, which waits for the
-//!   policy's gripper);
+//! - the hand *arrives*: within [`ARRIVE_M`] of the waypoint, with the gripper as it is there
+//!   (a grasp's waypoint before the close is open, the close's own is closed: arriving at the
+//!   grasp pose moves the phase to the close, which waits for the policy's gripper), and, for
+//!   a waypoint that only turns the hand (within [`TURN_ONLY_M`] of the one before: the cup's
+//!   tilt and its return), within [`ARRIVE_RAD`] of its rotation too. Other waypoints' rotations
+//!   do not gate the phase: where an object's yaw sets them, a linear read-out of the pixels
+//!   reads them poorly (recipe 19), and a phase waiting for a rotation the hand never takes
+//!   would hold the hand there;
 //! - or it has *passed* the waypoint on the way to the next one: within [`PASS_M`] of it and
 //!   nearer the next than the waypoint itself is (the expert chains glides without stopping,
 //!   and so does the policy that learned from it);
@@ -25,8 +29,11 @@ use joyra_sampler::loader::{arm_realised, KEYPOSE_ARMS, KEYPOSE_SCALE_M, KEY_ROT
 
 /// A hand this close to its waypoint (metres) has arrived …
 pub const ARRIVE_M: f32 = 0.02;
-/// … when its rotation is also this close (radians, the norm of the axis-angle offset).
+/// … and, at a waypoint that only turns the hand, when its rotation is also this close
+/// (radians, the norm of the axis-angle offset).
 pub const ARRIVE_RAD: f32 = 0.2;
+/// A waypoint this close to the one before (metres) only turns the hand.
+pub const TURN_ONLY_M: f32 = 0.01;
 /// A hand this close to its waypoint (metres) and nearer the next one than the waypoint is has
 /// passed it.
 pub const PASS_M: f32 = 0.04;
@@ -117,7 +124,15 @@ impl WaypointPhase {
                     break;
                 }
                 let d = norm(&here.xyz);
-                let arrived = d < ARRIVE_M && norm(&here.rot) < ARRIVE_RAD;
+                // Where the waypoint before was: the first state for the first one.
+                let before = if k == 0 {
+                    std::array::from_fn(|j| first[xyz.start + j] - state[xyz.start + j])
+                } else {
+                    seen(k - 1).xyz
+                };
+                let step: [f32; 3] = std::array::from_fn(|j| here.xyz[j] - before[j]);
+                let turn_only = norm(&step) < TURN_ONLY_M;
+                let arrived = d < ARRIVE_M && (!turn_only || norm(&here.rot) < ARRIVE_RAD);
                 let gap: [f32; 3] = std::array::from_fn(|j| next.xyz[j] - here.xyz[j]);
                 let passed = d < PASS_M && norm(&next.xyz) < norm(&gap);
                 if arrived || passed {
@@ -194,6 +209,46 @@ mod tests {
         // At the lift, closed: heads for the release.
         p.advance(&w, &first, &at(0.1, 0.19), [false, true], [0, 1], &realised);
         assert_eq!(p.next[1], 4);
+    }
+
+    #[test]
+    fn a_waypoint_that_only_turns_the_hand_waits_for_the_turn_and_others_do_not() {
+        let (mut w, first, realised) = (waypoints(), at(0.0, 0.0), [true; ACTION_DIM]);
+        // The lift's waypoint (3) also turns the hand 1 rad about z; a fourth, turn-only
+        // waypoint is inserted after it by making the release (4) the lift's position, turned
+        // back.
+        let rot = 2 * WAYPOINTS * 3;
+        w[rot + (WAYPOINTS + 3) * 3 + 2] = 1.0;
+        for k in 4..WAYPOINTS {
+            w[(WAYPOINTS + k) * 3] = 0.1 / KEYPOSE_SCALE_M;
+            w[(WAYPOINTS + k) * 3 + 2] = 0.2 / KEYPOSE_SCALE_M;
+            w[2 * WAYPOINTS * 6 + WAYPOINTS + k] = 1.0;
+        }
+        let mut p = WaypointPhase {
+            next: [0, 3],
+            toggles_seen: [0, 1],
+        };
+        // At the lift's position, not turned: the lift moves the hand, so its rotation does
+        // not hold the phase; the next only turns it back, and the hand is turned as it is
+        // there (0 rad): arrived too.
+        p.advance(&w, &first, &at(0.1, 0.2), [false, true], [0, 1], &realised);
+        assert_eq!(p.next[1], WAYPOINTS - 1);
+        // Turn-only waypoint 4 now turns the hand by 1 rad from the lift's 0: the hand at the
+        // lift, turned 0, has not arrived at 4.
+        for k in 4..WAYPOINTS {
+            w[rot + (WAYPOINTS + k) * 3 + 2] = 1.0;
+        }
+        w[rot + (WAYPOINTS + 3) * 3 + 2] = 0.0;
+        let mut q = WaypointPhase {
+            next: [0, 3],
+            toggles_seen: [0, 1],
+        };
+        q.advance(&w, &first, &at(0.1, 0.2), [false, true], [0, 1], &realised);
+        assert_eq!(q.next[1], 4);
+        let mut turned = at(0.1, 0.2);
+        turned[11] = 0.95;
+        q.advance(&w, &first, &turned, [false, true], [0, 1], &realised);
+        assert_eq!(q.next[1], WAYPOINTS - 1);
     }
 
     #[test]

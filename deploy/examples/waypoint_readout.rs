@@ -25,7 +25,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     let key = load_verifying_key(&PathBuf::from(&args[1]))?;
     let policy = Policy::load(&PathBuf::from(&args[0]), &key)?;
-    let file = EpisodeFile::open(&PathBuf::from(&args[2]))?;
+    let file = EpisodeFile::open(PathBuf::from(&args[2]))?;
     let episodes = args
         .iter()
         .position(|a| a == "--episodes")

@@ -33,6 +33,13 @@ pub const CORNER_MIN_CHANGE: f32 = 2e-3;
 /// slerp's axis-angle does not count.
 pub const CORNER_MIN_FRACTION: f32 = 0.3;
 
+/// A waypoint this close (metres) to the one before it (the first state's hand before the
+/// first) only turns the hand: the cup's tilt over the container and its return. Only such a
+/// waypoint's rotation is the prior's to follow ([`next_waypoints`]): the others' are set by an
+/// object's yaw, which a linear read-out of the pixels reads poorly (recipe 19: 0.94 rad RMS on
+/// the headphones), and the flow turns the hand there as it learned to without them.
+pub const TURN_ONLY_M: f32 = 0.01;
+
 /// The pose dimensions of arm `arm` (xyz then axis-angle) in the unified vector.
 fn pose_dims(arm: usize) -> std::ops::Range<usize> {
     let xyz = &KEYPOSE_ARMS[arm].0;
@@ -43,7 +50,11 @@ fn pose_dims(arm: usize) -> std::ops::Range<usize> {
 /// `frames × VECTOR_LEN`) whose first state is `first_state`: each gripper toggle
 /// ([`gripper_toggles`]) and each corner of the commanded pose — a frame `f` whose step in
 /// (`a_f − a_{f−1}`) is not zero and differs from its step out (`a_{f+1} − a_f`) by
-/// [`CORNER_MIN_CHANGE`] and [`CORNER_MIN_FRACTION`] — in order, each frame once.
+/// [`CORNER_MIN_CHANGE`] and [`CORNER_MIN_FRACTION`] — in order, each frame once. A corner
+/// where the hand comes to rest for the toggle that follows (the commanded pose the same up to
+/// it: the grasp's approach ends, then the gripper closes) is left out: the toggle is the
+/// waypoint there, so the frames before it head for the pose where the gripper changes, as
+/// they do for the toggles' own label.
 pub fn arm_waypoints(
     actions: &[f32],
     frames: usize,
@@ -74,7 +85,32 @@ pub fn arm_waypoints(
     }
     out.sort_unstable();
     out.dedup();
-    out
+    let toggles = gripper_toggles((0..frames).map(|f| at(f, grip)), first_state[grip]);
+    let same_pose = |a: usize, b: usize| dims.clone().all(|d| (at(a, d) - at(b, d)).abs() < 1e-6);
+    let before_toggle = |i: usize, f: usize| {
+        out.get(i + 1)
+            .is_some_and(|&g| toggles.contains(&g) && !toggles.contains(&f) && same_pose(f, g))
+    };
+    out.iter()
+        .enumerate()
+        .filter(|&(i, &f)| !before_toggle(i, f))
+        .map(|(_, &f)| f)
+        .collect()
+}
+
+/// Whether waypoint `k` of `positions` (each waypoint's xyz, any common origin) only turns the
+/// hand: within [`TURN_ONLY_M`] (in the positions' unit, `unit` metres) of waypoint `k − 1`,
+/// or of `start` for `k = 0`.
+pub fn turn_only(positions: &[[f32; 3]], k: usize, start: [f32; 3], unit: f32) -> bool {
+    let Some(here) = positions.get(k) else {
+        return false;
+    };
+    let before = if k == 0 { start } else { positions[k - 1] };
+    let d: f32 = (0..3)
+        .map(|j| (here[j] - before[j]).powi(2))
+        .sum::<f32>()
+        .sqrt();
+    d * unit < TURN_ONLY_M
 }
 
 /// An episode's waypoints seen from `raw_state` (see the module doc for the layout), and the
@@ -132,7 +168,8 @@ pub fn episode_waypoints(
 /// else the last command): `(keypose, keypose_mask, rotation)`, the position as
 /// [`crate::loader::next_keyposes`]'s label (6 values, offsets from `raw_state` in units of
 /// [`KEYPOSE_SCALE_M`]) and its rotation as [`crate::loader::next_key_rotations`]'s (6
-/// values, radians).
+/// values, radians) where the waypoint only turns the hand ([`turn_only`]), else 0 (the
+/// prior holds the hand's rotation and the flow turns it).
 pub fn next_waypoints(
     actions: &[f32],
     frames: usize,
@@ -151,20 +188,26 @@ pub fn next_waypoints(
             continue;
         }
         let events = arm_waypoints(actions, frames, arm, first_state);
-        let f = events
-            .iter()
-            .copied()
-            .find(|&e| e > t)
-            .unwrap_or(frames - 1);
+        let k = events.iter().position(|&e| e > t).unwrap_or(events.len());
+        let f = events.get(k).copied().unwrap_or(frames - 1);
         let a = &actions[f * VECTOR_LEN..(f + 1) * VECTOR_LEN];
+        let xyz = KEYPOSE_ARMS[arm].0.clone();
+        let pos = |f: usize| -> [f32; 3] {
+            std::array::from_fn(|j| actions[f * VECTOR_LEN + xyz.start + j])
+        };
+        let mut positions: Vec<[f32; 3]> = events.iter().map(|&e| pos(e)).collect();
+        positions.push(pos(frames - 1));
+        let start = std::array::from_fn(|j| first_state[xyz.start + j]);
+        let turns = turn_only(&positions, k, start, 1.0);
         for (j, d) in KEYPOSE_ARMS[arm].0.clone().enumerate() {
             xyz_out[arm * 3 + j] = (a[d] - raw_state[d]) / KEYPOSE_SCALE_M;
             mask[arm * 3 + j] = 1.0;
         }
         let rot = KEY_ROTATION_DIMS[arm].clone();
-        if rot
-            .clone()
-            .all(|d| realised.get(d).copied().unwrap_or(false))
+        if turns
+            && rot
+                .clone()
+                .all(|d| realised.get(d).copied().unwrap_or(false))
         {
             for (j, d) in rot.enumerate() {
                 rot_out[arm * 3 + j] = a[d] - raw_state[d];
@@ -217,13 +260,11 @@ mod tests {
     fn the_waypoints_are_the_corners_of_the_commanded_pose_and_the_toggles() {
         let (actions, frames) = episode();
         let first = &actions[..VECTOR_LEN];
-        // Arrives at x = 0.05 at frame 5; closes at 9; the turn ends at 15 (its next step is
-        // the y glide's, as large but in another direction: a corner); the glide ends at 19,
-        // where the gripper opens at 20.
-        assert_eq!(
-            arm_waypoints(&actions, frames, 1, first),
-            vec![5, 9, 15, 19, 20]
-        );
+        // Arrives at x = 0.05 at frame 5 and rests there until the close at 9 (the close is
+        // the waypoint, not the arrival); the turn ends at 15 (its next step is the y glide's,
+        // as large but in another direction: a corner); the glide ends at 19, where the
+        // gripper opens at 20 (again the toggle, not the arrival).
+        assert_eq!(arm_waypoints(&actions, frames, 1, first), vec![9, 15, 20]);
         // The left arm never moves nor toggles: no waypoints.
         assert!(arm_waypoints(&actions, frames, 0, first).is_empty());
     }
@@ -233,7 +274,7 @@ mod tests {
         let (actions, frames) = episode();
         let first = &actions[..VECTOR_LEN];
         let realised = vec![true; VECTOR_LEN];
-        let t = 10; // after the close at 9: next is the turn's end at 15
+        let t = 10; // after the close at 9: next is the turn's end at 15, which only turns
         let s = &actions[t * VECTOR_LEN..(t + 1) * VECTOR_LEN];
         let (xyz, mask, rot) = next_waypoints(&actions, frames, t, first, s, &realised);
         assert_eq!(mask, vec![1.0; 6]);
@@ -243,20 +284,30 @@ mod tests {
         assert_eq!(all.len(), WAYPOINT_DIM);
         assert!(m.iter().all(|&v| v == 1.0));
         let slot = |k: usize| WAYPOINTS + k; // the right arm
-                                             // Slot 2 (the third waypoint, the turn's end) is the next waypoint at t = 10.
+                                             // Slot 1 (the second waypoint, the turn's end) is the next waypoint at t = 10.
         for j in 0..3 {
-            assert_eq!(all[slot(2) * 3 + j], xyz[3 + j]);
-            assert_eq!(all[2 * WAYPOINTS * 3 + slot(2) * 3 + j], rot[3 + j]);
+            assert_eq!(all[slot(1) * 3 + j], xyz[3 + j]);
+            assert_eq!(all[2 * WAYPOINTS * 3 + slot(1) * 3 + j], rot[3 + j]);
         }
-        // Closedness: open at the arrival (slot 0), closed from the close (1) to the glide's
-        // end (3), open at the release (4) and past it.
+        // Closedness: closed from the close (slot 0) to the turn's end (1), open at the
+        // release (2) and past it.
         let grip = |k: usize| all[2 * WAYPOINTS * 6 + slot(k)];
         assert_eq!(
-            (0..6).map(grip).collect::<Vec<_>>(),
-            vec![0.0, 1.0, 1.0, 1.0, 0.0, 0.0]
+            (0..4).map(grip).collect::<Vec<_>>(),
+            vec![1.0, 1.0, 0.0, 0.0]
         );
-        // Slot 3 is 4 cm along y from the state at t = 10: 0.4 units of 10 cm.
-        assert!((all[slot(3) * 3 + 1] - 0.4).abs() < 1e-5);
+        // Slot 2 is 4 cm along y from the state at t = 10 (0.4 units of 10 cm); it moves the
+        // hand, so its rotation is not the prior's: seen from t = 0 the label's rotation is 0
+        // where the read-out's label keeps it (0.3 rad).
+        assert!((all[slot(2) * 3 + 1] - 0.4).abs() < 1e-5);
+        let s12 = &actions[12 * VECTOR_LEN..13 * VECTOR_LEN];
+        let (_, _, rot12) = next_waypoints(&actions, frames, 15, first, s12, &realised);
+        assert_eq!(rot12[5], 0.0, "{rot12:?}");
+        let (from_12, _) = episode_waypoints(&actions, frames, first, s12, &realised);
+        assert!(from_12[2 * WAYPOINTS * 3 + slot(2) * 3 + 2] > 0.1);
+        assert!(turn_only(&[[0.0; 3], [0.0, 0.0, 0.005]], 1, [1.0; 3], 1.0));
+        assert!(!turn_only(&[[0.0; 3], [0.0, 0.0, 0.02]], 1, [1.0; 3], 1.0));
+        assert!(!turn_only(&[[0.0; 3]], 0, [1.0; 3], 1.0));
         // An arm the embodiment lacks is masked out.
         let mut left_only = vec![true; VECTOR_LEN];
         left_only[13] = false;

@@ -21,6 +21,7 @@ use joyra_model::normalize::{NormStats, Quantity};
 use joyra_model::tokens::{resize_to_chw, ExampleInput, ExampleLimits, ImageInput, Tokenizers};
 use joyra_model::vla::Vla;
 use joyra_sampler::loader::{arm_realised, KEYPOSE_ARMS, KEYPOSE_SCALE_M, KEY_ROTATION_DIMS};
+use joyra_sampler::waypoints::turn_only;
 use serde::{Deserialize, Serialize};
 
 use super::waypoint_phase::WaypointPhase;
@@ -552,6 +553,12 @@ impl Policy {
                 let slot = arm * WAYPOINTS + phase.next[arm];
                 for (j, d) in xyz.clone().enumerate() {
                     out[arm * 3 + j] = kf[slot * 3 + j] + (s0[d] - obs.state[d]) / KEYPOSE_SCALE_M;
+                }
+                // Only a waypoint that only turns the hand hands the prior its rotation, as
+                // in training (`joyra_sampler::waypoints::next_waypoints`).
+                let positions = super::waypoint_phase::arm_positions(&kf, arm);
+                if !turn_only(&positions, phase.next[arm], [0.0; 3], KEYPOSE_SCALE_M) {
+                    continue;
                 }
                 for (j, d) in KEY_ROTATION_DIMS[arm].clone().enumerate() {
                     if realised[d] {

@@ -9,8 +9,8 @@
 //! - the hand *arrives*: within [`ARRIVE_M`] of the waypoint, with the gripper as it is there
 //!   (a grasp's waypoint before the close is open, the close's own is closed: arriving at the
 //!   grasp pose moves the phase to the close, which waits for the policy's gripper), and, for
-//!   a waypoint that only turns the hand (within [`TURN_ONLY_M`] of the one before: the cup's
-//!   tilt and its return), within [`ARRIVE_RAD`] of its rotation too. Other waypoints' rotations
+//!   a waypoint that only turns the hand (within [`joyra_sampler::waypoints::TURN_ONLY_M`] of
+//!   the one before: the cup's tilt and its return), within [`ARRIVE_RAD`] of its rotation too. Other waypoints' rotations
 //!   do not gate the phase: where an object's yaw sets them, a linear read-out of the pixels
 //!   reads them poorly (recipe 19), and a phase waiting for a rotation the hand never takes
 //!   would hold the hand there;
@@ -26,14 +26,14 @@
 use joyra_model::action_space::ACTION_DIM;
 use joyra_model::batch::WAYPOINTS;
 use joyra_sampler::loader::{arm_realised, KEYPOSE_ARMS, KEYPOSE_SCALE_M, KEY_ROTATION_DIMS};
+use joyra_sampler::waypoints::turn_only;
 
 /// A hand this close to its waypoint (metres) has arrived …
 pub const ARRIVE_M: f32 = 0.02;
 /// … and, at a waypoint that only turns the hand, when its rotation is also this close
 /// (radians, the norm of the axis-angle offset).
 pub const ARRIVE_RAD: f32 = 0.2;
-/// A waypoint this close to the one before (metres) only turns the hand.
-pub const TURN_ONLY_M: f32 = 0.01;
+
 /// A hand this close to its waypoint (metres) and nearer the next one than the waypoint is has
 /// passed it.
 pub const PASS_M: f32 = 0.04;
@@ -53,6 +53,14 @@ struct Seen {
     xyz: [f32; 3],
     rot: [f32; 3],
     closed: bool,
+}
+
+/// Arm `arm`'s waypoint positions in `waypoints` (offsets from the first state, units of
+/// [`KEYPOSE_SCALE_M`]), slot by slot.
+pub fn arm_positions(waypoints: &[f32], arm: usize) -> Vec<[f32; 3]> {
+    (0..WAYPOINTS)
+        .map(|k| std::array::from_fn(|j| waypoints[(arm * WAYPOINTS + k) * 3 + j]))
+        .collect()
 }
 
 fn norm(v: &[f32; 3]) -> f32 {
@@ -106,6 +114,7 @@ impl WaypointPhase {
                 }
             };
             let last = WAYPOINTS - 1;
+            let positions = arm_positions(waypoints, arm);
             // Toggles first: each one moves the phase past the first waypoint at or after it
             // whose gripper is as it was left by that toggle.
             while self.toggles_seen[arm] < toggles[arm] {
@@ -124,15 +133,8 @@ impl WaypointPhase {
                     break;
                 }
                 let d = norm(&here.xyz);
-                // Where the waypoint before was: the first state for the first one.
-                let before = if k == 0 {
-                    std::array::from_fn(|j| first[xyz.start + j] - state[xyz.start + j])
-                } else {
-                    seen(k - 1).xyz
-                };
-                let step: [f32; 3] = std::array::from_fn(|j| here.xyz[j] - before[j]);
-                let turn_only = norm(&step) < TURN_ONLY_M;
-                let arrived = d < ARRIVE_M && (!turn_only || norm(&here.rot) < ARRIVE_RAD);
+                let turns = turn_only(&positions, k, [0.0; 3], KEYPOSE_SCALE_M);
+                let arrived = d < ARRIVE_M && (!turns || norm(&here.rot) < ARRIVE_RAD);
                 let gap: [f32; 3] = std::array::from_fn(|j| next.xyz[j] - here.xyz[j]);
                 let passed = d < PASS_M && norm(&next.xyz) < norm(&gap);
                 if arrived || passed {

@@ -7,13 +7,13 @@
 //! a frame is the number of waypoints at or before it, a count of the demonstration's clock;
 //! the policy's must follow the policy's own hand, so it advances when
 //! - the hand *arrives*: within [`ARRIVE_M`] of the waypoint, with the gripper as it is there
-//!   (a grasp's waypoint before the close is open, the close's own is closed: arriving at the
-//!   grasp pose moves the phase to the close, which waits for the policy's gripper), and, for
-//!   a waypoint that only turns the hand (within [`joyra_sampler::waypoints::TURN_ONLY_M`] of
-//!   the one before: the cup's tilt and its return), within [`ARRIVE_RAD`] of its rotation too. Other waypoints' rotations
-//!   do not gate the phase: where an object's yaw sets them, a linear read-out of the pixels
-//!   reads them poorly (recipe 19), and a phase waiting for a rotation the hand never takes
-//!   would hold the hand there;
+//!   (a close's waypoint is closed: the hand at the grasp pose with the gripper open waits
+//!   there for the policy's close), and, for a waypoint that only turns the hand (within
+//!   [`joyra_sampler::waypoints::TURN_ONLY_M`] of the one before: the cup's tilt and its
+//!   return), within [`ARRIVE_RAD`] of its rotation too. Other waypoints' rotations do not gate
+//!   the phase: where an object's yaw sets them, a linear read-out of the pixels reads them
+//!   poorly (recipe 19), and a phase waiting for a rotation the hand never takes would hold
+//!   the hand there;
 //! - or it has *passed* the waypoint on the way to the next one: within [`PASS_M`] of it and
 //!   nearer the next than the waypoint itself is (the expert chains glides without stopping,
 //!   and so does the policy that learned from it);

@@ -15,8 +15,9 @@
 //!   poorly (recipe 19), and a phase waiting for a rotation the hand never takes would hold
 //!   the hand there;
 //! - or it has *passed* the waypoint on the way to the next one: within [`PASS_M`] of it and
-//!   nearer the next than the waypoint itself is (the expert chains glides without stopping,
-//!   and so does the policy that learned from it);
+//!   nearer the next than the waypoint itself is, by [`PASS_MARGIN_M`] (the expert chains
+//!   glides without stopping, and so does the policy that learned from it); never a waypoint
+//!   that only turns the hand;
 //! - or the gripper toggles: the phase jumps past the first waypoint at or after it where the
 //!   gripper is as it now is, so a policy that closes early, late or beside the waypoint still
 //!   finds its place in the sequence (as `keypose_oracle::GripperPhase` counts toggles).
@@ -34,9 +35,12 @@ pub const ARRIVE_M: f32 = 0.02;
 /// (radians, the norm of the axis-angle offset).
 pub const ARRIVE_RAD: f32 = 0.2;
 
-/// A hand this close to its waypoint (metres) and nearer the next one than the waypoint is has
-/// passed it.
+/// A hand this close to its waypoint (metres) and nearer the next one than the waypoint is, by
+/// [`PASS_MARGIN_M`], has passed it.
 pub const PASS_M: f32 = 0.04;
+/// How much nearer the next waypoint the hand must be than the waypoint is (metres), so that a
+/// hand resting at the waypoint, read-out errors and all, does not pass it.
+pub const PASS_MARGIN_M: f32 = 0.01;
 
 /// Each arm's next waypoint (left, right) and the gripper toggles already accounted for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -136,7 +140,11 @@ impl WaypointPhase {
                 let turns = turn_only(&positions, k, [0.0; 3], KEYPOSE_SCALE_M);
                 let arrived = d < ARRIVE_M && (!turns || norm(&here.rot) < ARRIVE_RAD);
                 let gap: [f32; 3] = std::array::from_fn(|j| next.xyz[j] - here.xyz[j]);
-                let passed = d < PASS_M && norm(&next.xyz) < norm(&gap);
+                // A waypoint that only turns the hand is never passed by position: the hand is
+                // there before the turn as after it (the cup's tilt, then its return, then the
+                // glide to the trash can, which the hand over the container is as near as the
+                // return is).
+                let passed = !turns && d < PASS_M && norm(&next.xyz) + PASS_MARGIN_M < norm(&gap);
                 if arrived || passed {
                     self.next[arm] = k + 1;
                 } else {
@@ -247,10 +255,24 @@ mod tests {
         };
         q.advance(&w, &first, &at(0.1, 0.2), [false, true], [0, 1], &realised);
         assert_eq!(q.next[1], 4);
+        // With waypoint 5 20 cm along x, a hand 3 cm toward it is nearer it than waypoint 4
+        // is, by more than the margin: a waypoint that moves the hand would be passed, but
+        // waypoint 4 only turns it, and holds the phase until the turn.
+        for k in 5..WAYPOINTS {
+            w[(WAYPOINTS + k) * 3] = 0.3 / KEYPOSE_SCALE_M;
+        }
+        let mut toward = at(0.1, 0.2);
+        toward[6] += 0.03;
+        q.advance(&w, &first, &toward, [false, true], [0, 1], &realised);
+        assert_eq!(
+            q.next[1], 4,
+            "a turn-only waypoint is not passed by position"
+        );
         let mut turned = at(0.1, 0.2);
         turned[11] = 0.95;
+        // Turned: arrived at 4, heading for 5.
         q.advance(&w, &first, &turned, [false, true], [0, 1], &realised);
-        assert_eq!(q.next[1], WAYPOINTS - 1);
+        assert_eq!(q.next[1], 5);
     }
 
     #[test]

@@ -911,26 +911,7 @@ fn a_checkpoint_without_a_keyframes_readout_gains_one_when_fine_tuned() {
     o.image_size = 16;
     o.progress = false;
     generate(&o).expect("generate data");
-    let mut tuned = plan(3, 1, 1, &t.path().join("ckpt-tuned"));
-    // A job's first stage is the one that starts from `init_from`.
-    tuned.stage = 1;
-    tuned.sources = vec![SourcePlan {
-        name: "sim".into(),
-        dir: sim16,
-        stats: true,
-    }];
-    tuned.mixture = vec![MixtureEntry {
-        source: "sim".into(),
-        weight: 1.0,
-        schedule: Vec::new(),
-    }];
-    tuned.lr = LrSchedule {
-        peak: 0.0,
-        warmup_steps: 0,
-        floor: 0.0,
-    };
-    tuned.weight_decay = 0.0;
-    tuned.model.init_from = Some(a.clone());
+    let mut tuned = fine_tuned(&t.path().join("ckpt-tuned"), &sim16, &a);
     with(&mut tuned, Some(16));
     let b = run(&order(tuned, &t.path().join("run-tuned"), None), None)
         .0
@@ -948,21 +929,7 @@ fn a_checkpoint_without_a_keyframes_readout_gains_one_when_fine_tuned() {
     );
     // … and one whose read-out has another target (waypoints, `keyframe_waypoints`, where
     // the checkpoint's reads toggles) refits it, its shapes the new target's, the rest kept.
-    let mut again = plan(3, 1, 1, &t.path().join("ckpt-waypoints"));
-    again.stage = 1;
-    again.sources = tuned_sources(&t.path().join("sim16"));
-    again.mixture = vec![MixtureEntry {
-        source: "sim".into(),
-        weight: 1.0,
-        schedule: Vec::new(),
-    }];
-    again.lr = LrSchedule {
-        peak: 0.0,
-        warmup_steps: 0,
-        floor: 0.0,
-    };
-    again.weight_decay = 0.0;
-    again.model.init_from = Some(b.clone());
+    let mut again = fine_tuned(&t.path().join("ckpt-waypoints"), &sim16, &b);
     with(&mut again, Some(16));
     for (k, v) in [
         ("keypose_prior_m_per_step", serde_json::json!(0.0125)),
@@ -993,10 +960,28 @@ fn a_checkpoint_without_a_keyframes_readout_gains_one_when_fine_tuned() {
         .any(|(_, bits)| bits.iter().any(|&b| f32::from_bits(b) != 0.0)));
 }
 
-fn tuned_sources(dir: &std::path::Path) -> Vec<SourcePlan> {
-    vec![SourcePlan {
+/// A one-step stage 1 (a job's first stage is the one that starts from `init_from`) on `sim`
+/// alone, from checkpoint `init`, at learning rate 0 and no weight decay: its weights end as they
+/// began, so what it changes is what loading and fitting did.
+fn fine_tuned(ckpt: &Path, sim: &Path, init: &Path) -> StagePlan {
+    let mut p = plan(3, 1, 1, ckpt);
+    p.stage = 1;
+    p.sources = vec![SourcePlan {
         name: "sim".into(),
-        dir: dir.to_path_buf(),
+        dir: sim.to_path_buf(),
         stats: true,
-    }]
+    }];
+    p.mixture = vec![MixtureEntry {
+        source: "sim".into(),
+        weight: 1.0,
+        schedule: Vec::new(),
+    }];
+    p.lr = LrSchedule {
+        peak: 0.0,
+        warmup_steps: 0,
+        floor: 0.0,
+    };
+    p.weight_decay = 0.0;
+    p.model.init_from = Some(init.to_path_buf());
+    p
 }

@@ -68,7 +68,8 @@ pub fn arm_waypoints(
     let dims = pose_dims(arm);
     let grip = KEYPOSE_ARMS[arm].1;
     let at = |f: usize, d: usize| actions[f * VECTOR_LEN + d];
-    let mut out = gripper_toggles((0..frames).map(|f| at(f, grip)), first_state[grip]);
+    let toggles = gripper_toggles((0..frames).map(|f| at(f, grip)), first_state[grip]);
+    let mut out = toggles.clone();
     for f in 1..frames.saturating_sub(1) {
         let (mut inn, mut out_sq, mut diff) = (0.0f32, 0.0f32, 0.0f32);
         for d in dims.clone() {
@@ -85,7 +86,6 @@ pub fn arm_waypoints(
     }
     out.sort_unstable();
     out.dedup();
-    let toggles = gripper_toggles((0..frames).map(|f| at(f, grip)), first_state[grip]);
     let same_pose = |a: usize, b: usize| dims.clone().all(|d| (at(a, d) - at(b, d)).abs() < 1e-6);
     let before_toggle = |i: usize, f: usize| {
         out.get(i + 1)

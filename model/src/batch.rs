@@ -67,6 +67,8 @@ pub const KEYFRAME_DIM: usize = 2 * KEYFRAMES * 3;
 pub const WAYPOINTS: usize = 32;
 
 /// Values of [`Example::keyframes`] with `ModelConfig::keyframe_waypoints`: `2 arms × WAYPOINTS`
-/// × (xyz, axis-angle, closedness), laid out as the positions `[arm][k][xyz]`, the rotations
-/// `[arm][k][axis]`, then the closedness `[arm][k]`.
-pub const WAYPOINT_DIM: usize = 2 * WAYPOINTS * 7;
+/// × (xyz, axis-angle, closedness, hold ticks, hold sync), laid out as the positions
+/// `[arm][k][xyz]`, the rotations `[arm][k][axis]`, the closedness `[arm][k]`, then the holds'
+/// two values `[arm][k]` each (the sampler's `waypoints`: how long the hand rests at the
+/// waypoint, or which waypoint of the other arm it waits for).
+pub const WAYPOINT_DIM: usize = 2 * WAYPOINTS * 9;

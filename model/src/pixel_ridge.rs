@@ -39,7 +39,10 @@
 //! [`fit`] solves each ridge in its dual form (an `n × n` Gram matrix over the `n` fitting
 //! frames in place of a `p × p` one over the ~37,000 pixels; faer's matmul and Cholesky, in
 //! f64, sequential, so the same frames give the same bits everywhere), with λ chosen on every
-//! eighth frame from a fixed grid and the fit then redone on all of them.
+//! eighth frame from a fixed grid and the fit then redone on all of them. λ is chosen for each
+//! output on its own: one λ for all of them let the many outputs in one unit outvote the few
+//! in another (recipe 20: the waypoints' positions chose λ 0.3 for the headphones, where the
+//! toggles' read-out, with fewer positions, had 0.03, and the grasp's rotation read worse).
 //!
 //! Fit it on frames the expert does not train on (the worker draws them from a stream of
 //! their own): with more inputs than frames, a ridge is nearly exact on the frames it was
@@ -402,7 +405,10 @@ fn kmeans(x: &[f32], n: usize, p: usize, k: usize) -> Vec<f32> {
 struct OneFit {
     w: Vec<f32>,
     b: Vec<f32>,
+    /// The λ most outputs chose (the first of equals) …
     lambda: f64,
+    /// … and each output's own.
+    output_lambdas: Vec<f64>,
     /// Σ of squared held-out errors (ridge, mean label) and their count.
     val_sq: f64,
     blind_sq: f64,
@@ -573,6 +579,7 @@ pub fn fit(
                 w: f.w.clone(),
                 b: f.b.clone(),
                 lambda: f.lambda,
+                output_lambdas: f.output_lambdas.clone(),
                 val_sq: 0.0,
                 blind_sq: 0.0,
                 val_count: 0,
@@ -580,11 +587,15 @@ pub fn fit(
                 val_pred: Vec::new(),
             }
         };
+        let mut distinct = one.output_lambdas.clone();
+        distinct.sort_by(f64::total_cmp);
+        distinct.dedup();
         progress(format!(
-            "pixel ridge: group {} of {k} ({} frames) fitted, λ {}",
+            "pixel ridge: group {} of {k} ({} frames) fitted, λ {} (most outputs; {} λs in all)",
             j + 1,
             rows.len(),
-            one.lambda
+            one.lambda,
+            distinct.len()
         ));
         w.extend(one.w);
         b.extend(one.b);
@@ -685,8 +696,11 @@ fn fit_one(
         s
     };
     let blind_sq = sq_of(&|_, j| yt_mean[j]);
-    let mut best: Option<(f64, f64, Vec<f64>)> = None;
-    for lambda in LAMBDA_GRID {
+    // Each output's best λ of the grid: its own held-out squared error, and its predictions
+    // there back in the label's units (the full mean added back).
+    let mut best: Vec<Option<(f64, usize)>> = vec![None; dim];
+    let mut val_pred = vec![0.0f64; val.len() * dim];
+    for (g, lambda) in LAMBDA_GRID.iter().enumerate() {
         let Some(alpha) = solve(&g_tt, lambda * scale, &y_tc) else {
             continue;
         };
@@ -694,25 +708,53 @@ fn fit_one(
             progress(format!("pixel ridge: {what}: λ {lambda} scored"));
         }
         let pred = &g_vt * &alpha;
-        let sq = sq_of(&|i, j| pred[(i, j)] + yt_mean[j]);
-        if best.as_ref().is_none_or(|(b, _, _)| sq < *b) {
-            // Back in the label's units (the full mean added back).
-            let kept = (0..val.len())
-                .flat_map(|i| (0..dim).map(move |j| (i, j)))
-                .map(|(i, j)| pred[(i, j)] + yt_mean[j] + y_mean[j])
-                .collect();
-            best = Some((sq, lambda, kept));
+        for (j, b) in best.iter_mut().enumerate() {
+            let sq: f64 = val
+                .iter()
+                .enumerate()
+                .map(|(i, &r)| (pred[(i, j)] + yt_mean[j] - y[(r, j)]).powi(2))
+                .sum();
+            if b.is_none_or(|(bs, _)| sq < bs) {
+                *b = Some((sq, g));
+                for i in 0..val.len() {
+                    val_pred[i * dim + j] = pred[(i, j)] + yt_mean[j] + y_mean[j];
+                }
+            }
         }
     }
     progress(format!("pixel ridge: {what}: λ chosen"));
-    let (val_sq, lambda, val_pred) = best.ok_or_else(|| ModelError::BadHyperparameter {
-        name: "pixel_ridge",
-        reason: "the Gram matrix + λI is not positive definite for any λ of the grid".into(),
-    })?;
-    let alpha = solve(&gram, lambda * scale, &y).ok_or_else(|| ModelError::BadHyperparameter {
-        name: "pixel_ridge",
-        reason: format!("the Gram matrix + λI is not positive definite (λ {lambda})"),
-    })?;
+    let chosen: Vec<(f64, usize)> =
+        best.into_iter()
+            .collect::<Option<_>>()
+            .ok_or_else(|| ModelError::BadHyperparameter {
+                name: "pixel_ridge",
+                reason: "the Gram matrix + λI is not positive definite for any λ of the grid"
+                    .into(),
+            })?;
+    let val_sq: f64 = chosen.iter().map(|(sq, _)| sq).sum();
+    let mut votes = [0usize; LAMBDA_GRID.len()];
+    chosen.iter().for_each(|&(_, g)| votes[g] += 1);
+    let lambda = LAMBDA_GRID[(0..votes.len())
+        .max_by_key(|&g| (votes[g], std::cmp::Reverse(g)))
+        .unwrap_or(0)];
+    // The fit on all the frames, one solve per λ some output chose.
+    let mut alpha = Mat::<f64>::zeros(n, dim);
+    for (g, &l) in LAMBDA_GRID.iter().enumerate() {
+        let cols: Vec<usize> = (0..dim).filter(|&j| chosen[j].1 == g).collect();
+        if cols.is_empty() {
+            continue;
+        }
+        let y_g = Mat::<f64>::from_fn(n, cols.len(), |r, c| y[(r, cols[c])]);
+        let a = solve(&gram, l * scale, &y_g).ok_or_else(|| ModelError::BadHyperparameter {
+            name: "pixel_ridge",
+            reason: format!("the Gram matrix + λI is not positive definite (λ {l})"),
+        })?;
+        for (c, &j) in cols.iter().enumerate() {
+            for r in 0..n {
+                alpha[(r, j)] = a[(r, c)];
+            }
+        }
+    }
     // Primal weights W = Xcᵀ α (p × dim); b = ȳ − x̄·W.
     let mut w = Mat::<f64>::zeros(p, dim);
     matmul(
@@ -734,6 +776,7 @@ fn fit_one(
         w,
         b,
         lambda,
+        output_lambdas: chosen.iter().map(|&(_, g)| LAMBDA_GRID[g]).collect(),
         val_sq,
         blind_sq,
         val_count: val.len() * dim,
@@ -750,4 +793,47 @@ fn solve(g: &Mat<f64>, lambda: f64, y: &Mat<f64>) -> Option<Mat<f64>> {
     }
     let llt = k.llt(Side::Lower).ok()?;
     Some(llt.solve(y))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Each output chooses its own λ: one an exact linear function of the inputs takes a small
+    /// one, one of pure noise the largest (the mean is its best guess), and a fit with both
+    /// predicts the first as well as a fit with it alone.
+    #[test]
+    fn each_output_chooses_its_own_lambda() {
+        let (n, p) = (96, 40);
+        // A fixed pseudo-random stream (splitmix64), so the test is the same everywhere.
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
+            let mut z = state;
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let x: Vec<f32> = (0..n * p).map(|_| next() as f32).collect();
+        let noise: Vec<f64> = (0..n).map(|_| next()).collect();
+        let exact = |r: usize| {
+            (0..p)
+                .map(|j| f64::from(x[r * p + j]) * (j as f64 - 20.0) / 20.0)
+                .sum::<f64>()
+        };
+        let both = |r: usize, j: usize| if j == 0 { exact(r) } else { noise[r] };
+        let rows: Vec<usize> = (0..n).collect();
+        let f = fit_one(&x, p, &rows, 2, &both, "test", &mut |_| {}).expect("fits");
+        assert!(
+            f.output_lambdas[0] < f.output_lambdas[1],
+            "{:?}",
+            f.output_lambdas
+        );
+        assert_eq!(f.output_lambdas[1], LAMBDA_GRID[LAMBDA_GRID.len() - 1]);
+        let alone = fit_one(&x, p, &rows, 1, &|r, _| exact(r), "test", &mut |_| {}).expect("fits");
+        assert_eq!(alone.output_lambdas[0], f.output_lambdas[0]);
+        for i in 0..p {
+            assert_eq!(f.w[i * 2], alone.w[i], "the exact output's weight {i}");
+        }
+    }
 }

@@ -9,13 +9,27 @@
 //! the oven door's arc. The keypose prior glided straight past them (recipe 18); a waypoint
 //! label names each one, position, rotation and whether the gripper is closed there.
 //!
+//! A waypoint where the hand then *rests* ([`HOLD_MIN_TICKS`] or more with the command
+//! unchanged: the pour's wait over the bin, an arm waiting for the other's hand-over, the
+//! left arm idle until the right is done) has a *hold*: the frames of the rest head for the
+//! waypoint itself, not the next one, so the keypose prior holds the hand there as the
+//! demonstration does (recipe 19's prior pulled on toward the next waypoint through every rest,
+//! and the flow learned to cancel it; the plate then stayed tilted over the bin for ever, and
+//! the left hand drifted to the hand-over before the plate was there). A hold ends after its
+//! ticks, or, where the other arm reached waypoints during it, when the other arm has
+//! completed as many as it had when the rest ended in the demonstration ([`hold_values`]). The
+//! episode's start is every arm's first waypoint (slot 0), so an arm that waits before it
+//! first moves holds there.
+//!
 //! Layout of [`episode_waypoints`] ([`WAYPOINT_DIM`] values): positions `[arm][k][xyz]` (units
 //! of [`KEYPOSE_SCALE_M`], offsets from the state the sample is seen from), then rotations
 //! `[arm][k][axis]` (axis-angle offsets, radians), then `[arm][k]` the gripper's commanded
-//! closedness at the waypoint (1 closed, 0 open; not an offset). Slot `k` past an arm's
-//! waypoints holds the episode's last command. [`next_waypoints`] is slot `k` of the frame's
-//! own phase (the waypoints at or before it), as [`crate::loader::next_keyposes`] is of the
-//! toggles.
+//! closedness at the waypoint (1 closed, 0 open; not an offset), then `[arm][k]` the hold's
+//! ticks (units of [`HOLD_TICKS_UNIT`]; 0 for none or a hold that waits for the other arm),
+//! then `[arm][k]` the other arm's waypoints it waits for (a count; 0 for none). Slot `k` past
+//! an arm's waypoints holds the episode's last command. [`next_waypoints`] is slot `k` of the
+//! frame's own phase (the waypoints completed by it, a hold's at its end), as
+//! [`crate::loader::next_keyposes`] is of the toggles.
 //!
 //! It must not read files or choose samples: it labels one episode's commanded actions.
 
@@ -39,6 +53,32 @@ pub const CORNER_MIN_FRACTION: f32 = 0.3;
 /// object's yaw, which a linear read-out of the pixels reads poorly (recipe 19: 0.94 rad RMS on
 /// the headphones), and the flow turns the hand there as it learned to without them.
 pub const TURN_ONLY_M: f32 = 0.01;
+
+/// A rest of the commanded pose and gripper after a waypoint this many ticks or longer is a
+/// hold (see the module doc); shorter ones (a grip's 6 ticks, a glide's settling) are not.
+pub const HOLD_MIN_TICKS: usize = 10;
+
+/// Ticks per unit of a hold's ticks in [`episode_waypoints`] (a read-out's value near 1).
+pub const HOLD_TICKS_UNIT: f32 = 100.0;
+
+/// Offsets in [`episode_waypoints`]'s layout: rotations, closedness, hold ticks, hold sync.
+pub const ROTATIONS_AT: usize = 2 * WAYPOINTS * 3;
+/// See [`ROTATIONS_AT`].
+pub const CLOSED_AT: usize = 2 * WAYPOINTS * 6;
+/// See [`ROTATIONS_AT`].
+pub const HOLD_TICKS_AT: usize = 2 * WAYPOINTS * 7;
+/// See [`ROTATIONS_AT`].
+pub const HOLD_SYNC_AT: usize = 2 * WAYPOINTS * 8;
+
+/// One waypoint of one arm: its frame and the last frame of the hold after it (its own frame
+/// where it has none).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Waypoint {
+    /// The waypoint's frame.
+    pub frame: usize,
+    /// The last frame of its hold; `frame` without one.
+    pub end: usize,
+}
 
 /// The pose dimensions of arm `arm` (xyz then axis-angle) in the unified vector.
 fn pose_dims(arm: usize) -> std::ops::Range<usize> {
@@ -98,6 +138,61 @@ pub fn arm_waypoints(
         .collect()
 }
 
+/// Arm `arm`'s waypoints with their holds: the episode's start (frame 0), then
+/// [`arm_waypoints`]; each one's hold is the rest of the commanded pose and gripper after it,
+/// where that lasts [`HOLD_MIN_TICKS`] or more.
+pub fn arm_holds(actions: &[f32], frames: usize, arm: usize, first_state: &[f32]) -> Vec<Waypoint> {
+    let frames = frames.min(actions.len() / VECTOR_LEN);
+    if frames == 0 || first_state.len() < VECTOR_LEN {
+        return Vec::new();
+    }
+    let grip = KEYPOSE_ARMS[arm].1;
+    let dims: Vec<usize> = pose_dims(arm).chain(std::iter::once(grip)).collect();
+    let at = |f: usize, d: usize| actions[f * VECTOR_LEN + d];
+    let same = |a: usize, b: usize| dims.iter().all(|&d| (at(a, d) - at(b, d)).abs() < 1e-6);
+    let mut starts = vec![0];
+    starts.extend(
+        arm_waypoints(actions, frames, arm, first_state)
+            .into_iter()
+            .filter(|&f| f > 0),
+    );
+    starts
+        .into_iter()
+        .map(|frame| {
+            let mut end = frame;
+            while end + 1 < frames && same(frame, end + 1) {
+                end += 1;
+            }
+            let end = if end - frame >= HOLD_MIN_TICKS {
+                end
+            } else {
+                frame
+            };
+            Waypoint { frame, end }
+        })
+        .collect()
+}
+
+/// Waypoint `k`'s hold in `mine` as [`episode_waypoints`] writes it, `(ticks, sync)`: none
+/// `(0, 0)`; where the other arm (`other`, its [`arm_holds`]) completed waypoints during the
+/// rest, the count it had completed when the rest ended, `(0, count)`; else the rest's length
+/// in units of [`HOLD_TICKS_UNIT`], `(ticks, 0)`.
+pub fn hold_values(mine: &[Waypoint], other: &[Waypoint], k: usize) -> (f32, f32) {
+    let Some(w) = mine.get(k) else {
+        return (0.0, 0.0);
+    };
+    if w.end == w.frame {
+        return (0.0, 0.0);
+    }
+    let done = |t: usize| other.iter().filter(|o| o.end <= t).count();
+    let (before, after) = (done(w.frame), done(w.end));
+    if after > before {
+        (0.0, after as f32)
+    } else {
+        ((w.end - w.frame) as f32 / HOLD_TICKS_UNIT, 0.0)
+    }
+}
+
 /// Whether waypoint `k` of `positions` (each waypoint's xyz, any common origin) only turns the
 /// hand: within [`TURN_ONLY_M`] (in the positions' unit, `unit` metres) of waypoint `k − 1`,
 /// or of `start` for `k = 0`.
@@ -129,7 +224,16 @@ pub fn episode_waypoints(
         return (out, mask);
     }
     let row = |f: usize| &actions[f * VECTOR_LEN..(f + 1) * VECTOR_LEN];
-    let (rot_at, grip_at) = (2 * WAYPOINTS * 3, 2 * WAYPOINTS * 6);
+    let (rot_at, grip_at) = (ROTATIONS_AT, CLOSED_AT);
+    let holds: Vec<Vec<Waypoint>> = (0..KEYPOSE_ARMS.len())
+        .map(|arm| {
+            if arm_realised(realised, arm) {
+                arm_holds(actions, frames, arm, first_state)
+            } else {
+                Vec::new()
+            }
+        })
+        .collect();
     for arm in 0..KEYPOSE_ARMS.len() {
         if !arm_realised(realised, arm) {
             continue;
@@ -139,10 +243,15 @@ pub fn episode_waypoints(
             .clone()
             .all(|d| realised.get(d).copied().unwrap_or(false));
         let (xyz, grip) = &KEYPOSE_ARMS[arm];
-        let events = arm_waypoints(actions, frames, arm, first_state);
+        let events = &holds[arm];
         for k in 0..WAYPOINTS {
-            let a = row(events.get(k).copied().unwrap_or(frames - 1));
+            let a = row(events.get(k).map_or(frames - 1, |w| w.frame));
             let slot = arm * WAYPOINTS + k;
+            let (ticks, sync) = hold_values(events, &holds[1 - arm], k);
+            out[HOLD_TICKS_AT + slot] = ticks;
+            out[HOLD_SYNC_AT + slot] = sync;
+            mask[HOLD_TICKS_AT + slot] = 1.0;
+            mask[HOLD_SYNC_AT + slot] = 1.0;
             for (j, d) in xyz.clone().enumerate() {
                 out[slot * 3 + j] = (a[d] - raw_state[d]) / KEYPOSE_SCALE_M;
                 mask[slot * 3 + j] = 1.0;
@@ -164,8 +273,8 @@ pub fn episode_waypoints(
     (out, mask)
 }
 
-/// Each arm's next waypoint after frame `t` (the first of [`arm_waypoints`] later than `t`,
-/// else the last command): `(keypose, keypose_mask, rotation)`, the position as
+/// Each arm's next waypoint after frame `t` (the first of [`arm_holds`] whose hold ends later
+/// than `t`, else the last command): `(keypose, keypose_mask, rotation)`, the position as
 /// [`crate::loader::next_keyposes`]'s label (6 values, offsets from `raw_state` in units of
 /// [`KEYPOSE_SCALE_M`]) and its rotation as [`crate::loader::next_key_rotations`]'s (6
 /// values, radians) where the waypoint only turns the hand ([`turn_only`]), else 0 (the
@@ -187,8 +296,9 @@ pub fn next_waypoints(
         if !arm_realised(realised, arm) {
             continue;
         }
-        let events = arm_waypoints(actions, frames, arm, first_state);
-        let k = events.iter().position(|&e| e > t).unwrap_or(events.len());
+        let holds = arm_holds(actions, frames, arm, first_state);
+        let events: Vec<usize> = holds.iter().map(|w| w.frame).collect();
+        let k = holds.iter().position(|w| w.end > t).unwrap_or(events.len());
         let f = events.get(k).copied().unwrap_or(frames - 1);
         let a = &actions[f * VECTOR_LEN..(f + 1) * VECTOR_LEN];
         let xyz = KEYPOSE_ARMS[arm].0.clone();
@@ -270,6 +380,64 @@ mod tests {
     }
 
     #[test]
+    fn a_rest_after_a_waypoint_is_a_hold_whose_frames_head_for_the_waypoint_itself() {
+        // The right arm glides x to 0.03 in 3 ticks, rests 15, glides z to 0.03 in 3, rests 2.
+        let mut rows: Vec<[f32; VECTOR_LEN]> = Vec::new();
+        let mut a = [0.0f32; VECTOR_LEN];
+        a[12] = 1.0;
+        a[13] = 1.0;
+        rows.push(a);
+        for _ in 0..3 {
+            a[6] += 0.01;
+            rows.push(a);
+        }
+        for _ in 0..15 {
+            rows.push(a);
+        }
+        for _ in 0..3 {
+            a[8] += 0.01;
+            rows.push(a);
+        }
+        for _ in 0..2 {
+            rows.push(a);
+        }
+        let (frames, actions) = (rows.len(), rows.concat());
+        let first = &actions[..VECTOR_LEN];
+        let holds = arm_holds(&actions, frames, 1, first);
+        assert_eq!(
+            holds,
+            vec![
+                Waypoint { frame: 0, end: 0 },
+                Waypoint { frame: 3, end: 18 },
+                Waypoint { frame: 21, end: 21 },
+            ]
+        );
+        // The left arm never moves: its start holds to the end, and the right arm's three
+        // waypoints come during it; the right's rest sees the left complete none: it is timed.
+        let left = arm_holds(&actions, frames, 0, first);
+        assert_eq!(
+            left,
+            vec![Waypoint {
+                frame: 0,
+                end: frames - 1
+            }]
+        );
+        assert_eq!(hold_values(&left, &holds, 0), (0.0, 3.0));
+        assert_eq!(hold_values(&holds, &left, 1), (15.0 / HOLD_TICKS_UNIT, 0.0));
+        assert_eq!(hold_values(&holds, &left, 2), (0.0, 0.0));
+        // Through the rest (frames 3..=17) the next waypoint is the rest's own pose; from its
+        // last frame on, the z glide's end.
+        let realised = vec![true; VECTOR_LEN];
+        let row = |t: usize| &actions[t * VECTOR_LEN..(t + 1) * VECTOR_LEN];
+        for t in [3, 10, 17] {
+            let (xyz, _, _) = next_waypoints(&actions, frames, t, first, row(t), &realised);
+            assert!(xyz[3..].iter().all(|v| v.abs() < 1e-6), "t {t}: {xyz:?}");
+        }
+        let (xyz, _, _) = next_waypoints(&actions, frames, 18, first, row(18), &realised);
+        assert!((xyz[5] - 0.3).abs() < 1e-5, "{xyz:?}");
+    }
+
+    #[test]
     fn the_next_waypoint_is_the_slot_of_the_frames_phase_with_rotation_and_grip() {
         let (actions, frames) = episode();
         let first = &actions[..VECTOR_LEN];
@@ -284,27 +452,34 @@ mod tests {
         assert_eq!(all.len(), WAYPOINT_DIM);
         assert!(m.iter().all(|&v| v == 1.0));
         let slot = |k: usize| WAYPOINTS + k; // the right arm
-                                             // Slot 1 (the second waypoint, the turn's end) is the next waypoint at t = 10.
+                                             // Slot 2 (the start, the close, then the turn's end) is the next waypoint at t = 10.
         for j in 0..3 {
-            assert_eq!(all[slot(1) * 3 + j], xyz[3 + j]);
-            assert_eq!(all[2 * WAYPOINTS * 3 + slot(1) * 3 + j], rot[3 + j]);
+            assert_eq!(all[slot(2) * 3 + j], xyz[3 + j]);
+            assert_eq!(all[ROTATIONS_AT + slot(2) * 3 + j], rot[3 + j]);
         }
-        // Closedness: closed from the close (slot 0) to the turn's end (1), open at the
-        // release (2) and past it.
-        let grip = |k: usize| all[2 * WAYPOINTS * 6 + slot(k)];
+        // Closedness: open at the start (slot 0), closed from the close (1) to the turn's end
+        // (2), open at the release (3) and past it.
+        let grip = |k: usize| all[CLOSED_AT + slot(k)];
         assert_eq!(
-            (0..4).map(grip).collect::<Vec<_>>(),
-            vec![1.0, 1.0, 0.0, 0.0]
+            (0..5).map(grip).collect::<Vec<_>>(),
+            vec![0.0, 1.0, 1.0, 0.0, 0.0]
         );
-        // Slot 2 is 4 cm along y from the state at t = 10 (0.4 units of 10 cm); it moves the
+        // Slot 3 is 4 cm along y from the state at t = 10 (0.4 units of 10 cm); it moves the
         // hand, so its rotation is not the prior's: seen from t = 0 the label's rotation is 0
         // where the read-out's label keeps it (0.3 rad).
-        assert!((all[slot(2) * 3 + 1] - 0.4).abs() < 1e-5);
+        assert!((all[slot(3) * 3 + 1] - 0.4).abs() < 1e-5);
         let s12 = &actions[12 * VECTOR_LEN..13 * VECTOR_LEN];
         let (_, _, rot12) = next_waypoints(&actions, frames, 15, first, s12, &realised);
         assert_eq!(rot12[5], 0.0, "{rot12:?}");
         let (from_12, _) = episode_waypoints(&actions, frames, first, s12, &realised);
-        assert!(from_12[2 * WAYPOINTS * 3 + slot(2) * 3 + 2] > 0.1);
+        assert!(from_12[ROTATIONS_AT + slot(3) * 3 + 2] > 0.1);
+        // The right arm's rests are short (3 ticks before the close and after it): no holds.
+        assert!((0..WAYPOINTS).all(|k| all[HOLD_TICKS_AT + slot(k)] == 0.0));
+        assert!((0..WAYPOINTS).all(|k| all[HOLD_SYNC_AT + slot(k)] == 0.0));
+        // The left arm rests at its start through the episode while the right arm completes
+        // its four waypoints (the start, the close, the turn, the release): it waits for them.
+        assert_eq!(all[HOLD_SYNC_AT], 4.0);
+        assert_eq!(all[HOLD_TICKS_AT], 0.0);
         assert!(turn_only(&[[0.0; 3], [0.0, 0.0, 0.005]], 1, [1.0; 3], 1.0));
         assert!(!turn_only(&[[0.0; 3], [0.0, 0.0, 0.02]], 1, [1.0; 3], 1.0));
         assert!(!turn_only(&[[0.0; 3]], 0, [1.0; 3], 1.0));

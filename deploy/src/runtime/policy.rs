@@ -21,7 +21,7 @@ use joyra_model::normalize::{NormStats, Quantity};
 use joyra_model::tokens::{resize_to_chw, ExampleInput, ExampleLimits, ImageInput, Tokenizers};
 use joyra_model::vla::Vla;
 use joyra_sampler::loader::{arm_realised, KEYPOSE_ARMS, KEYPOSE_SCALE_M, KEY_ROTATION_DIMS};
-use joyra_sampler::waypoints::turn_only;
+use joyra_sampler::waypoints::{turn_only, ROTATIONS_AT};
 use serde::{Deserialize, Serialize};
 
 use super::waypoint_phase::WaypointPhase;
@@ -161,7 +161,8 @@ pub struct PolicyObservation<'a> {
     pub gripper_closed: [bool; 2],
     /// Each arm's waypoint phase as the last call left it ([`PolicyOutput::waypoint_phase`];
     /// the default at an episode's start), for a policy that reads waypoints
-    /// (`ModelConfig::keyframe_waypoints`); others ignore it.
+    /// (`ModelConfig::keyframe_waypoints`); others ignore it. Its holds count ticks as the
+    /// length of `history`.
     pub waypoint_phase: WaypointPhase,
     /// The keypose oracle's label ([`super::keypose_oracle`], evaluation's diagnostic only):
     /// given, a policy with a pixel read-out hands it to its expert in place of its own
@@ -538,6 +539,7 @@ impl Policy {
         if kf.len() == WAYPOINT_DIM {
             let mut phase = obs.waypoint_phase;
             phase.advance(
+                obs.history.len(),
                 &kf,
                 s0,
                 obs.state,
@@ -562,8 +564,7 @@ impl Policy {
                 }
                 for (j, d) in KEY_ROTATION_DIMS[arm].clone().enumerate() {
                     if realised[d] {
-                        rot[arm * 3 + j] =
-                            kf[2 * WAYPOINTS * 3 + slot * 3 + j] + s0[d] - obs.state[d];
+                        rot[arm * 3 + j] = kf[ROTATIONS_AT + slot * 3 + j] + s0[d] - obs.state[d];
                     }
                 }
             }

@@ -22,12 +22,20 @@
 //!   gripper is as it now is, so a policy that closes early, late or beside the waypoint still
 //!   finds its place in the sequence (as `keypose_oracle::GripperPhase` counts toggles).
 //!
+//! A waypoint with a *hold* (`joyra_sampler::waypoints`: the demonstration rested there) is not
+//! left on arrival (nor passed): the arm holds there, the prior keeping the hand still, until
+//! the hold's ticks have gone by or, for a hold that waits for the other arm, until the other
+//! arm's phase has completed the read-out's count of waypoints.
+//!
 //! It must not change the world nor any action: it only says which waypoint is next.
 
 use joyra_model::action_space::ACTION_DIM;
-use joyra_model::batch::WAYPOINTS;
+use joyra_model::batch::{WAYPOINTS, WAYPOINT_DIM};
 use joyra_sampler::loader::{arm_realised, KEYPOSE_ARMS, KEYPOSE_SCALE_M, KEY_ROTATION_DIMS};
-use joyra_sampler::waypoints::turn_only;
+use joyra_sampler::waypoints::{
+    turn_only, CLOSED_AT, HOLD_MIN_TICKS, HOLD_SYNC_AT, HOLD_TICKS_AT, HOLD_TICKS_UNIT,
+    ROTATIONS_AT,
+};
 
 /// A hand this close to its waypoint (metres) has arrived …
 pub const ARRIVE_M: f32 = 0.02;
@@ -49,6 +57,35 @@ pub struct WaypointPhase {
     pub next: [usize; 2],
     /// Each arm's toggles the phase has seen.
     toggles_seen: [usize; 2],
+    /// The tick each arm began holding at its waypoint `next` (a waypoint with a hold), if it
+    /// is holding.
+    held_since: [Option<usize>; 2],
+}
+
+/// A waypoint's hold as the read-out gives it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Hold {
+    /// Rest this many ticks.
+    Ticks(usize),
+    /// Rest until the other arm has completed this many waypoints.
+    Other(usize),
+}
+
+/// Waypoint slot `slot`'s hold in `waypoints`: a wait for the other arm where the read-out's
+/// count is 0.5 or more (rounded), else a rest of its ticks where they are half of
+/// `HOLD_MIN_TICKS` or more; else none.
+fn hold(waypoints: &[f32], slot: usize) -> Option<Hold> {
+    let (ticks, other) = (
+        waypoints[HOLD_TICKS_AT + slot] * HOLD_TICKS_UNIT,
+        waypoints[HOLD_SYNC_AT + slot],
+    );
+    if other >= 0.5 {
+        Some(Hold::Other(other.round() as usize))
+    } else if ticks >= HOLD_MIN_TICKS as f32 / 2.0 {
+        Some(Hold::Ticks(ticks.round() as usize))
+    } else {
+        None
+    }
 }
 
 /// One waypoint of one arm seen from the current state: position offset (metres), rotation
@@ -72,13 +109,16 @@ fn norm(v: &[f32; 3]) -> f32 {
 }
 
 impl WaypointPhase {
-    /// Advance each arm's phase (see the module doc) given the read-out's `waypoints` (the
-    /// layout of `joyra_sampler::waypoints::episode_waypoints`, as offsets from the episode's
-    /// first state `first`), the current `state`, each gripper's commanded closedness `closed`
-    /// and its toggles so far `toggles`, for an embodiment realising `realised`. Arms the
-    /// embodiment lacks stay at 0; a `waypoints` of another length leaves the phase as it is.
+    /// Advance each arm's phase (see the module doc) at tick `tick` of the episode given the
+    /// read-out's `waypoints` (the layout of `joyra_sampler::waypoints::episode_waypoints`, as
+    /// offsets from the episode's first state `first`), the current `state`, each gripper's
+    /// commanded closedness `closed` and its toggles so far `toggles`, for an embodiment
+    /// realising `realised`. Arms the embodiment lacks stay at 0; a `waypoints` of another
+    /// length leaves the phase as it is.
+    #[allow(clippy::too_many_arguments)]
     pub fn advance(
         &mut self,
+        tick: usize,
         waypoints: &[f32],
         first: &[f32; ACTION_DIM],
         state: &[f32; ACTION_DIM],
@@ -86,10 +126,10 @@ impl WaypointPhase {
         toggles: [usize; 2],
         realised: &[bool],
     ) {
-        if waypoints.len() != 2 * WAYPOINTS * 7 {
+        if waypoints.len() != WAYPOINT_DIM {
             return;
         }
-        let (rot_at, grip_at) = (2 * WAYPOINTS * 3, 2 * WAYPOINTS * 6);
+        let (rot_at, grip_at) = (ROTATIONS_AT, CLOSED_AT);
         for arm in 0..KEYPOSE_ARMS.len() {
             if !arm_realised(realised, arm) {
                 continue;
@@ -126,12 +166,32 @@ impl WaypointPhase {
                 let after = toggles[arm] - self.toggles_seen[arm];
                 let now = closed[arm] ^ (after % 2 == 1);
                 if let Some(k) = (self.next[arm]..=last).find(|&k| seen(k).closed == now) {
-                    self.next[arm] = (k + 1).min(last);
+                    // A toggle's waypoint with a hold: the hand rests there, from now.
+                    let held = hold(waypoints, arm * WAYPOINTS + k).is_some() && k < last;
+                    self.next[arm] = if held { k } else { (k + 1).min(last) };
+                    self.held_since[arm] = held.then_some(tick);
                 }
             }
-            // Then arrivals and passings, as many as the hand has made.
+            // Then arrivals and passings, as many as the hand has made, and holds' ends.
             while self.next[arm] < last {
                 let k = self.next[arm];
+                let held = hold(waypoints, arm * WAYPOINTS + k);
+                if let Some(since) = self.held_since[arm] {
+                    let over = match held {
+                        Some(Hold::Ticks(n)) => tick >= since + n,
+                        // An arm the embodiment lacks completes nothing: no wait for it.
+                        Some(Hold::Other(n)) => {
+                            !arm_realised(realised, 1 - arm) || self.next[1 - arm] >= n
+                        }
+                        None => true,
+                    };
+                    if !over {
+                        break;
+                    }
+                    self.held_since[arm] = None;
+                    self.next[arm] = k + 1;
+                    continue;
+                }
                 let (here, next) = (seen(k), seen(k + 1));
                 if here.closed != closed[arm] {
                     break;
@@ -144,8 +204,13 @@ impl WaypointPhase {
                 // there before the turn as after it (the cup's tilt, then its return, then the
                 // glide to the trash can, which the hand over the container is as near as the
                 // return is).
-                let passed = !turns && d < PASS_M && norm(&next.xyz) + PASS_MARGIN_M < norm(&gap);
-                if arrived || passed {
+                let passed = !turns
+                    && held.is_none()
+                    && d < PASS_M
+                    && norm(&next.xyz) + PASS_MARGIN_M < norm(&gap);
+                if held.is_some() && arrived {
+                    self.held_since[arm] = Some(tick);
+                } else if arrived || passed {
                     self.next[arm] = k + 1;
                 } else {
                     break;
@@ -170,7 +235,7 @@ mod tests {
             ([0.1, 0.0, 0.2], true),
             ([0.3, 0.0, 0.2], false),
         ];
-        let mut w = vec![0.0f32; 2 * WAYPOINTS * 7];
+        let mut w = vec![0.0f32; WAYPOINT_DIM];
         for k in 0..WAYPOINTS {
             let (p, c) = poses[k.min(poses.len() - 1)];
             let slot = WAYPOINTS + k;
@@ -194,20 +259,37 @@ mod tests {
         let (w, first, realised) = (waypoints(), at(0.0, 0.0), [true; ACTION_DIM]);
         let mut p = WaypointPhase::default();
         // Far from everything: still heading above the grasp.
-        p.advance(&w, &first, &at(0.0, 0.0), [false; 2], [0, 0], &realised);
+        p.advance(0, &w, &first, &at(0.0, 0.0), [false; 2], [0, 0], &realised);
         assert_eq!(p.next[1], 0);
         // The left arm's waypoints are all where its hand is: it runs through them to the last.
         assert_eq!(p.next[0], WAYPOINTS - 1);
         // 3 cm from above the grasp, on the way down to it: passed.
-        p.advance(&w, &first, &at(0.1, 0.07), [false; 2], [0, 0], &realised);
+        p.advance(0, &w, &first, &at(0.1, 0.07), [false; 2], [0, 0], &realised);
         assert_eq!(p.next[1], 1);
         // At the grasp pose, open: arrives, and the close's waypoint waits for the gripper.
-        p.advance(&w, &first, &at(0.1, 0.005), [false; 2], [0, 0], &realised);
+        p.advance(
+            0,
+            &w,
+            &first,
+            &at(0.1, 0.005),
+            [false; 2],
+            [0, 0],
+            &realised,
+        );
         assert_eq!(p.next[1], 2);
-        p.advance(&w, &first, &at(0.1, 0.005), [false; 2], [0, 0], &realised);
+        p.advance(
+            0,
+            &w,
+            &first,
+            &at(0.1, 0.005),
+            [false; 2],
+            [0, 0],
+            &realised,
+        );
         assert_eq!(p.next[1], 2, "no close yet");
         // The policy closes: past the close, heading for the lift.
         p.advance(
+            0,
             &w,
             &first,
             &at(0.1, 0.005),
@@ -217,7 +299,15 @@ mod tests {
         );
         assert_eq!(p.next[1], 3);
         // At the lift, closed: heads for the release.
-        p.advance(&w, &first, &at(0.1, 0.19), [false, true], [0, 1], &realised);
+        p.advance(
+            0,
+            &w,
+            &first,
+            &at(0.1, 0.19),
+            [false, true],
+            [0, 1],
+            &realised,
+        );
         assert_eq!(p.next[1], 4);
     }
 
@@ -237,11 +327,20 @@ mod tests {
         let mut p = WaypointPhase {
             next: [0, 3],
             toggles_seen: [0, 1],
+            held_since: [None; 2],
         };
         // At the lift's position, not turned: the lift moves the hand, so its rotation does
         // not hold the phase; the next only turns it back, and the hand is turned as it is
         // there (0 rad): arrived too.
-        p.advance(&w, &first, &at(0.1, 0.2), [false, true], [0, 1], &realised);
+        p.advance(
+            0,
+            &w,
+            &first,
+            &at(0.1, 0.2),
+            [false, true],
+            [0, 1],
+            &realised,
+        );
         assert_eq!(p.next[1], WAYPOINTS - 1);
         // Turn-only waypoint 4 now turns the hand by 1 rad from the lift's 0: the hand at the
         // lift, turned 0, has not arrived at 4.
@@ -252,8 +351,17 @@ mod tests {
         let mut q = WaypointPhase {
             next: [0, 3],
             toggles_seen: [0, 1],
+            held_since: [None; 2],
         };
-        q.advance(&w, &first, &at(0.1, 0.2), [false, true], [0, 1], &realised);
+        q.advance(
+            0,
+            &w,
+            &first,
+            &at(0.1, 0.2),
+            [false, true],
+            [0, 1],
+            &realised,
+        );
         assert_eq!(q.next[1], 4);
         // With waypoint 5 20 cm along x, a hand 3 cm toward it is nearer it than waypoint 4
         // is, by more than the margin: a waypoint that moves the hand would be passed, but
@@ -263,7 +371,7 @@ mod tests {
         }
         let mut toward = at(0.1, 0.2);
         toward[6] += 0.03;
-        q.advance(&w, &first, &toward, [false, true], [0, 1], &realised);
+        q.advance(0, &w, &first, &toward, [false, true], [0, 1], &realised);
         assert_eq!(
             q.next[1], 4,
             "a turn-only waypoint is not passed by position"
@@ -271,8 +379,82 @@ mod tests {
         let mut turned = at(0.1, 0.2);
         turned[11] = 0.95;
         // Turned: arrived at 4, heading for 5.
-        q.advance(&w, &first, &turned, [false, true], [0, 1], &realised);
+        q.advance(0, &w, &first, &turned, [false, true], [0, 1], &realised);
         assert_eq!(q.next[1], 5);
+    }
+
+    #[test]
+    fn a_hold_keeps_the_arm_at_its_waypoint_for_its_ticks_or_until_the_other_arm_is_there() {
+        let (mut w, first, realised) = (waypoints(), at(0.0, 0.0), [true; ACTION_DIM]);
+        // The grasp (right slot 1) holds 20 ticks; the left arm's start (slot 0, where its
+        // hand is) waits for the right arm to complete 3 waypoints.
+        w[HOLD_TICKS_AT + WAYPOINTS + 1] = 20.0 / HOLD_TICKS_UNIT;
+        w[HOLD_SYNC_AT] = 3.0;
+        let mut p = WaypointPhase {
+            next: [0, 1],
+            toggles_seen: [0, 0],
+            held_since: [None; 2],
+        };
+        // At the grasp pose at tick 8: arrived, holding; 3 cm on toward the next waypoint (the
+        // close's, same pose) changes nothing: a hold is not passed.
+        p.advance(
+            8,
+            &w,
+            &first,
+            &at(0.1, 0.005),
+            [false; 2],
+            [0, 0],
+            &realised,
+        );
+        assert_eq!(p.next, [0, 1]);
+        p.advance(
+            24,
+            &w,
+            &first,
+            &at(0.1, 0.005),
+            [false; 2],
+            [0, 0],
+            &realised,
+        );
+        assert_eq!(p.next, [0, 1], "16 of 20 ticks");
+        p.advance(
+            28,
+            &w,
+            &first,
+            &at(0.1, 0.005),
+            [false; 2],
+            [0, 0],
+            &realised,
+        );
+        assert_eq!(p.next, [0, 2], "the hold's 20 ticks are over");
+        // The close: the right arm has completed 3 waypoints; the left's wait ends at its next
+        // call, and it runs on through its waypoints (all where its hand is).
+        p.advance(
+            32,
+            &w,
+            &first,
+            &at(0.1, 0.005),
+            [false, true],
+            [0, 1],
+            &realised,
+        );
+        assert_eq!(p.next[1], 3);
+        p.advance(
+            40,
+            &w,
+            &first,
+            &at(0.1, 0.005),
+            [false, true],
+            [0, 1],
+            &realised,
+        );
+        assert_eq!(p.next[0], WAYPOINTS - 1);
+        // Without the right arm in the embodiment, the left does not wait for it.
+        let mut left_only = realised;
+        left_only[13] = false;
+        let mut q = WaypointPhase::default();
+        q.advance(0, &w, &first, &at(0.0, 0.0), [false; 2], [0, 0], &left_only);
+        assert_eq!(q.next[0], WAYPOINTS - 1);
     }
 
     #[test]
@@ -280,21 +462,46 @@ mod tests {
         let (w, first, realised) = (waypoints(), at(0.0, 0.0), [true; ACTION_DIM]);
         let mut p = WaypointPhase::default();
         // Closed far from the grasp, while heading above it: past the close.
-        p.advance(&w, &first, &at(0.0, 0.0), [false, true], [0, 1], &realised);
+        p.advance(
+            0,
+            &w,
+            &first,
+            &at(0.0, 0.0),
+            [false, true],
+            [0, 1],
+            &realised,
+        );
         assert_eq!(p.next[1], 3);
         // Closes and opens again between two calls: past the close (slot 2), then past the
         // first open waypoint after it (the release, 4), heading for the last command.
         let mut q = WaypointPhase::default();
-        q.advance(&w, &first, &at(0.0, 0.0), [false, false], [0, 2], &realised);
+        q.advance(
+            0,
+            &w,
+            &first,
+            &at(0.0, 0.0),
+            [false, false],
+            [0, 2],
+            &realised,
+        );
         assert_eq!(q.next[1], 5);
         // An arm the embodiment lacks stays at 0; a read-out of another length changes nothing.
         let mut right_only = realised;
         right_only[12] = false;
         let mut o = WaypointPhase::default();
-        o.advance(&w, &first, &at(0.0, 0.0), [false; 2], [0, 0], &right_only);
+        o.advance(
+            0,
+            &w,
+            &first,
+            &at(0.0, 0.0),
+            [false; 2],
+            [0, 0],
+            &right_only,
+        );
         assert_eq!(o.next[0], 0);
         let mut r = WaypointPhase::default();
         r.advance(
+            0,
             &w[..10],
             &first,
             &at(0.1, 0.0),

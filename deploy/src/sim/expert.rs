@@ -283,13 +283,23 @@ fn down(yaw: f64) -> UnitQuaternion<f64> {
 /// Of `yaw` and `yaw + π` (the same grasp for symmetric fingers), the one nearest −π/2 (the
 /// arms' rest).
 fn near_rest(yaw: f64) -> f64 {
+    nearest_yaw(yaw, -std::f64::consts::FRAC_PI_2)
+}
+
+/// Of `yaw` and `yaw + π`, the one nearest `around`. The choice flips where `yaw` is a quarter
+/// turn from `around`, and nearly the same scene then gets two grasps half a turn apart: a
+/// task passes an `around` a quarter turn from every yaw its objects take. The headphones and
+/// the medicine boxes lie within half a radian of yaw 0, a quarter turn from the arms' rest,
+/// so [`near_rest`] flipped in the middle of their range, and the grasp's rotation was one of
+/// two values ±1.4 rad apart by the sign of a small yaw (recipe 20): no read-out of the pixels
+/// reads that, and a flow with its noise at 0 averages the two.
+fn nearest_yaw(yaw: f64, around: f64) -> f64 {
     let wrap = |a: f64| {
         (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
     };
     let a = wrap(yaw);
     let b = wrap(yaw + std::f64::consts::PI);
-    let rest = -std::f64::consts::FRAC_PI_2;
-    if (wrap(a - rest)).abs() <= (wrap(b - rest)).abs() {
+    if (wrap(a - around)).abs() <= (wrap(b - around)).abs() {
         a
     } else {
         b
@@ -633,7 +643,7 @@ fn headphones(d: &mut Driver) -> Step {
     let id = d.world_id("headphones");
     let bracket = d.world_id("bracket");
     let site = d.site(id, 0);
-    let yaw = near_rest(yaw_of(&d.obj_pose(id)));
+    let yaw = nearest_yaw(yaw_of(&d.obj_pose(id)), 0.0);
     d.pick(
         side,
         "the headphones",
@@ -946,7 +956,7 @@ fn remedy(d: &mut Driver) -> Step {
         .map(|o| o.label.clone())
         .unwrap_or_default();
     let site = d.site(drug, 0);
-    let yaw = near_rest(yaw_of(&d.obj_pose(drug)));
+    let yaw = nearest_yaw(yaw_of(&d.obj_pose(drug)), 0.0);
     d.pick(
         right,
         &label,

@@ -1,6 +1,6 @@
 //! The waypoints' read-out of a policy with `keyframe_waypoints` against the demonstrations'
 //! labels: for each episode of an MCAP file, the policy reads the first frame and each right-arm
-//! waypoint it predicts (position, rotation, closedness) is printed beside the label
+//! waypoint it predicts (position, rotation, closedness, hold) is printed beside the label
 //! (`joyra_sampler::waypoints::episode_waypoints` of the recorded commands), with the errors'
 //! RMS per slot over the episodes at the end: position in cm, rotation in rad.
 //!
@@ -13,7 +13,9 @@ use joyra_model::batch::{WAYPOINTS, WAYPOINT_DIM};
 use joyra_model::tokens::ImageInput;
 use joyra_sampler::loader::KEYPOSE_SCALE_M;
 use joyra_sampler::mcap_io::EpisodeFile;
-use joyra_sampler::waypoints::{arm_waypoints, episode_waypoints};
+use joyra_sampler::waypoints::{
+    arm_holds, episode_waypoints, HOLD_SYNC_AT, HOLD_TICKS_AT, HOLD_TICKS_UNIT,
+};
 use std::path::PathBuf;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -68,11 +70,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             &first.state,
             &ep.meta.action_mask,
         );
-        let events = arm_waypoints(&actions, n, 1, &first.state).len();
+        let events = arm_holds(&actions, n, 1, &first.state).len();
         if !quiet {
             println!("{} ({events} right-arm waypoints)", ep.meta.episode_id);
         }
-        for (k, e) in sq.iter_mut().enumerate().take((events + 1).min(WAYPOINTS)) {
+        for (k, e) in sq.iter_mut().enumerate().take(events.min(WAYPOINTS)) {
             let slot = WAYPOINTS + k;
             let p = |v: &[f32], j: usize| 100.0 * KEYPOSE_SCALE_M * v[slot * 3 + j];
             let r = |v: &[f32], j: usize| v[rot_at + slot * 3 + j];
@@ -88,10 +90,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             *e = (e.0 + dp, e.1 + dr, e.2 + 1, e.3 + usize::from(wrong));
             if !quiet {
                 println!(
-                    "  {k:2}: xyz cm pred ({:6.1} {:6.1} {:6.1}) label ({:6.1} {:6.1} {:6.1}) | rot pred ({:5.2} {:5.2} {:5.2}) label ({:5.2} {:5.2} {:5.2}) | closed {:.2}/{}",
+                    "  {k:2}: xyz cm pred ({:6.1} {:6.1} {:6.1}) label ({:6.1} {:6.1} {:6.1}) | rot pred ({:5.2} {:5.2} {:5.2}) label ({:5.2} {:5.2} {:5.2}) | closed {:.2}/{} | hold ticks {:.0}/{:.0} waits {:.1}/{:.0}",
                     p(&pred, 0), p(&pred, 1), p(&pred, 2), p(&label, 0), p(&label, 1), p(&label, 2),
                     r(&pred, 0), r(&pred, 1), r(&pred, 2), r(&label, 0), r(&label, 1), r(&label, 2),
-                    pred[grip_at + slot], label[grip_at + slot]
+                    pred[grip_at + slot], label[grip_at + slot],
+                    pred[HOLD_TICKS_AT + slot] * HOLD_TICKS_UNIT, label[HOLD_TICKS_AT + slot] * HOLD_TICKS_UNIT,
+                    pred[HOLD_SYNC_AT + slot], label[HOLD_SYNC_AT + slot]
                 );
             }
         }

@@ -254,66 +254,57 @@ mod tests {
         s
     }
 
+    /// `phase.advance` at `tick` from the first state `at(0, 0)`, every dimension realised,
+    /// the left gripper open and untoggled, the right one `closed` after `toggles` toggles.
+    fn right(
+        phase: &mut WaypointPhase,
+        tick: usize,
+        w: &[f32],
+        state: [f32; ACTION_DIM],
+        closed: bool,
+        toggles: usize,
+    ) {
+        let first = at(0.0, 0.0);
+        let realised = [true; ACTION_DIM];
+        phase.advance(
+            tick,
+            w,
+            &first,
+            &state,
+            [false, closed],
+            [0, toggles],
+            &realised,
+        );
+    }
+
     #[test]
     fn the_phase_follows_the_hand_and_waits_for_the_gripper() {
-        let (w, first, realised) = (waypoints(), at(0.0, 0.0), [true; ACTION_DIM]);
+        let w = waypoints();
         let mut p = WaypointPhase::default();
         // Far from everything: still heading above the grasp.
-        p.advance(0, &w, &first, &at(0.0, 0.0), [false; 2], [0, 0], &realised);
+        right(&mut p, 0, &w, at(0.0, 0.0), false, 0);
         assert_eq!(p.next[1], 0);
         // The left arm's waypoints are all where its hand is: it runs through them to the last.
         assert_eq!(p.next[0], WAYPOINTS - 1);
         // 3 cm from above the grasp, on the way down to it: passed.
-        p.advance(0, &w, &first, &at(0.1, 0.07), [false; 2], [0, 0], &realised);
+        right(&mut p, 0, &w, at(0.1, 0.07), false, 0);
         assert_eq!(p.next[1], 1);
         // At the grasp pose, open: arrives, and the close's waypoint waits for the gripper.
-        p.advance(
-            0,
-            &w,
-            &first,
-            &at(0.1, 0.005),
-            [false; 2],
-            [0, 0],
-            &realised,
-        );
+        right(&mut p, 0, &w, at(0.1, 0.005), false, 0);
         assert_eq!(p.next[1], 2);
-        p.advance(
-            0,
-            &w,
-            &first,
-            &at(0.1, 0.005),
-            [false; 2],
-            [0, 0],
-            &realised,
-        );
+        right(&mut p, 0, &w, at(0.1, 0.005), false, 0);
         assert_eq!(p.next[1], 2, "no close yet");
         // The policy closes: past the close, heading for the lift.
-        p.advance(
-            0,
-            &w,
-            &first,
-            &at(0.1, 0.005),
-            [false, true],
-            [0, 1],
-            &realised,
-        );
+        right(&mut p, 0, &w, at(0.1, 0.005), true, 1);
         assert_eq!(p.next[1], 3);
         // At the lift, closed: heads for the release.
-        p.advance(
-            0,
-            &w,
-            &first,
-            &at(0.1, 0.19),
-            [false, true],
-            [0, 1],
-            &realised,
-        );
+        right(&mut p, 0, &w, at(0.1, 0.19), true, 1);
         assert_eq!(p.next[1], 4);
     }
 
     #[test]
     fn a_waypoint_that_only_turns_the_hand_waits_for_the_turn_and_others_do_not() {
-        let (mut w, first, realised) = (waypoints(), at(0.0, 0.0), [true; ACTION_DIM]);
+        let mut w = waypoints();
         // The lift's waypoint (3) also turns the hand 1 rad about z; a fourth, turn-only
         // waypoint is inserted after it by making the release (4) the lift's position, turned
         // back.
@@ -332,15 +323,7 @@ mod tests {
         // At the lift's position, not turned: the lift moves the hand, so its rotation does
         // not hold the phase; the next only turns it back, and the hand is turned as it is
         // there (0 rad): arrived too.
-        p.advance(
-            0,
-            &w,
-            &first,
-            &at(0.1, 0.2),
-            [false, true],
-            [0, 1],
-            &realised,
-        );
+        right(&mut p, 0, &w, at(0.1, 0.2), true, 1);
         assert_eq!(p.next[1], WAYPOINTS - 1);
         // Turn-only waypoint 4 now turns the hand by 1 rad from the lift's 0: the hand at the
         // lift, turned 0, has not arrived at 4.
@@ -353,15 +336,7 @@ mod tests {
             toggles_seen: [0, 1],
             held_since: [None; 2],
         };
-        q.advance(
-            0,
-            &w,
-            &first,
-            &at(0.1, 0.2),
-            [false, true],
-            [0, 1],
-            &realised,
-        );
+        right(&mut q, 0, &w, at(0.1, 0.2), true, 1);
         assert_eq!(q.next[1], 4);
         // With waypoint 5 20 cm along x, a hand 3 cm toward it is nearer it than waypoint 4
         // is, by more than the margin: a waypoint that moves the hand would be passed, but
@@ -371,7 +346,7 @@ mod tests {
         }
         let mut toward = at(0.1, 0.2);
         toward[6] += 0.03;
-        q.advance(0, &w, &first, &toward, [false, true], [0, 1], &realised);
+        right(&mut q, 0, &w, toward, true, 1);
         assert_eq!(
             q.next[1], 4,
             "a turn-only waypoint is not passed by position"
@@ -379,7 +354,7 @@ mod tests {
         let mut turned = at(0.1, 0.2);
         turned[11] = 0.95;
         // Turned: arrived at 4, heading for 5.
-        q.advance(0, &w, &first, &turned, [false, true], [0, 1], &realised);
+        right(&mut q, 0, &w, turned, true, 1);
         assert_eq!(q.next[1], 5);
     }
 
@@ -397,57 +372,17 @@ mod tests {
         };
         // At the grasp pose at tick 8: arrived, holding; 3 cm on toward the next waypoint (the
         // close's, same pose) changes nothing: a hold is not passed.
-        p.advance(
-            8,
-            &w,
-            &first,
-            &at(0.1, 0.005),
-            [false; 2],
-            [0, 0],
-            &realised,
-        );
+        right(&mut p, 8, &w, at(0.1, 0.005), false, 0);
         assert_eq!(p.next, [0, 1]);
-        p.advance(
-            24,
-            &w,
-            &first,
-            &at(0.1, 0.005),
-            [false; 2],
-            [0, 0],
-            &realised,
-        );
+        right(&mut p, 24, &w, at(0.1, 0.005), false, 0);
         assert_eq!(p.next, [0, 1], "16 of 20 ticks");
-        p.advance(
-            28,
-            &w,
-            &first,
-            &at(0.1, 0.005),
-            [false; 2],
-            [0, 0],
-            &realised,
-        );
+        right(&mut p, 28, &w, at(0.1, 0.005), false, 0);
         assert_eq!(p.next, [0, 2], "the hold's 20 ticks are over");
         // The close: the right arm has completed 3 waypoints; the left's wait ends at its next
         // call, and it runs on through its waypoints (all where its hand is).
-        p.advance(
-            32,
-            &w,
-            &first,
-            &at(0.1, 0.005),
-            [false, true],
-            [0, 1],
-            &realised,
-        );
+        right(&mut p, 32, &w, at(0.1, 0.005), true, 1);
         assert_eq!(p.next[1], 3);
-        p.advance(
-            40,
-            &w,
-            &first,
-            &at(0.1, 0.005),
-            [false, true],
-            [0, 1],
-            &realised,
-        );
+        right(&mut p, 40, &w, at(0.1, 0.005), true, 1);
         assert_eq!(p.next[0], WAYPOINTS - 1);
         // Without the right arm in the embodiment, the left does not wait for it.
         let mut left_only = realised;
@@ -462,28 +397,12 @@ mod tests {
         let (w, first, realised) = (waypoints(), at(0.0, 0.0), [true; ACTION_DIM]);
         let mut p = WaypointPhase::default();
         // Closed far from the grasp, while heading above it: past the close.
-        p.advance(
-            0,
-            &w,
-            &first,
-            &at(0.0, 0.0),
-            [false, true],
-            [0, 1],
-            &realised,
-        );
+        right(&mut p, 0, &w, at(0.0, 0.0), true, 1);
         assert_eq!(p.next[1], 3);
         // Closes and opens again between two calls: past the close (slot 2), then past the
         // first open waypoint after it (the release, 4), heading for the last command.
         let mut q = WaypointPhase::default();
-        q.advance(
-            0,
-            &w,
-            &first,
-            &at(0.0, 0.0),
-            [false, false],
-            [0, 2],
-            &realised,
-        );
+        right(&mut q, 0, &w, at(0.0, 0.0), false, 2);
         assert_eq!(q.next[1], 5);
         // An arm the embodiment lacks stays at 0; a read-out of another length changes nothing.
         let mut right_only = realised;

@@ -14,7 +14,8 @@ use joyra_model::tokens::ImageInput;
 use joyra_sampler::loader::KEYPOSE_SCALE_M;
 use joyra_sampler::mcap_io::EpisodeFile;
 use joyra_sampler::waypoints::{
-    arm_holds, episode_waypoints, HOLD_SYNC_AT, HOLD_TICKS_AT, HOLD_TICKS_UNIT,
+    arm_holds, episode_waypoints, CLOSED_AT, HOLD_SYNC_AT, HOLD_TICKS_AT, HOLD_TICKS_UNIT,
+    ROTATIONS_AT,
 };
 use std::path::PathBuf;
 
@@ -35,7 +36,6 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .and_then(|v| v.parse().ok())
         .unwrap_or(3usize);
     let quiet = args.iter().any(|a| a == "--quiet");
-    let (rot_at, grip_at) = (2 * WAYPOINTS * 3, 2 * WAYPOINTS * 6);
     // Squared errors per slot: position (cm²), rotation (rad²); closedness wrong counts.
     let mut sq = vec![(0.0f64, 0.0f64, 0usize, 0usize); WAYPOINTS];
     for ep in file.read_all()?.into_iter().take(episodes) {
@@ -77,7 +77,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         for (k, e) in sq.iter_mut().enumerate().take(events.min(WAYPOINTS)) {
             let slot = WAYPOINTS + k;
             let p = |v: &[f32], j: usize| 100.0 * KEYPOSE_SCALE_M * v[slot * 3 + j];
-            let r = |v: &[f32], j: usize| v[rot_at + slot * 3 + j];
+            let r = |v: &[f32], j: usize| v[ROTATIONS_AT + slot * 3 + j];
             let (dp, dr): (f64, f64) = (0..3)
                 .map(|j| {
                     (
@@ -86,14 +86,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     )
                 })
                 .fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
-            let wrong = (pred[grip_at + slot] > 0.5) != (label[grip_at + slot] > 0.5);
+            let wrong = (pred[CLOSED_AT + slot] > 0.5) != (label[CLOSED_AT + slot] > 0.5);
             *e = (e.0 + dp, e.1 + dr, e.2 + 1, e.3 + usize::from(wrong));
             if !quiet {
                 println!(
                     "  {k:2}: xyz cm pred ({:6.1} {:6.1} {:6.1}) label ({:6.1} {:6.1} {:6.1}) | rot pred ({:5.2} {:5.2} {:5.2}) label ({:5.2} {:5.2} {:5.2}) | closed {:.2}/{} | hold ticks {:.0}/{:.0} waits {:.1}/{:.0}",
                     p(&pred, 0), p(&pred, 1), p(&pred, 2), p(&label, 0), p(&label, 1), p(&label, 2),
                     r(&pred, 0), r(&pred, 1), r(&pred, 2), r(&label, 0), r(&label, 1), r(&label, 2),
-                    pred[grip_at + slot], label[grip_at + slot],
+                    pred[CLOSED_AT + slot], label[CLOSED_AT + slot],
                     pred[HOLD_TICKS_AT + slot] * HOLD_TICKS_UNIT, label[HOLD_TICKS_AT + slot] * HOLD_TICKS_UNIT,
                     pred[HOLD_SYNC_AT + slot], label[HOLD_SYNC_AT + slot]
                 );

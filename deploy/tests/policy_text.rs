@@ -429,6 +429,7 @@ fn the_keypose_prior_turns_the_chunk_toward_the_keyframes_rotation() {
 #[test]
 fn a_waypoint_policy_heads_for_the_waypoint_of_its_phase_and_advances_on_arrival() {
     use joyra_model::batch::{WAYPOINTS, WAYPOINT_DIM};
+    use joyra_sampler::waypoints::{CLOSED_AT, ROTATIONS_AT};
     let tmp = tempfile::tempdir().expect("tempdir");
     let mut base = ModelConfig::tiny();
     base.pixel_ridge = 16;
@@ -439,7 +440,7 @@ fn a_waypoint_policy_heads_for_the_waypoint_of_its_phase_and_advances_on_arrival
     let mut norm = NormStats::new();
     norm.insert(G1, EmbodimentStats::default());
     let mut w = vec![0.0f32; WAYPOINT_DIM];
-    let (rot, grip) = (2 * WAYPOINTS * 3, 2 * WAYPOINTS * 6);
+    let (rot, grip) = (ROTATIONS_AT, CLOSED_AT);
     for k in 1..WAYPOINTS {
         w[rot + (WAYPOINTS + k) * 3 + 2] = 0.3; // right arm, rotation z
     }

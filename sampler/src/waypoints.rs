@@ -224,7 +224,6 @@ pub fn episode_waypoints(
         return (out, mask);
     }
     let row = |f: usize| &actions[f * VECTOR_LEN..(f + 1) * VECTOR_LEN];
-    let (rot_at, grip_at) = (ROTATIONS_AT, CLOSED_AT);
     let holds: Vec<Vec<Waypoint>> = (0..KEYPOSE_ARMS.len())
         .map(|arm| {
             if arm_realised(realised, arm) {
@@ -258,16 +257,16 @@ pub fn episode_waypoints(
             }
             if has_rot {
                 for (j, d) in rot.clone().enumerate() {
-                    out[rot_at + slot * 3 + j] = a[d] - raw_state[d];
-                    mask[rot_at + slot * 3 + j] = 1.0;
+                    out[ROTATIONS_AT + slot * 3 + j] = a[d] - raw_state[d];
+                    mask[ROTATIONS_AT + slot * 3 + j] = 1.0;
                 }
             }
-            out[grip_at + slot] = if a[*grip] < KEYFRAME_CLOSED_BELOW {
+            out[CLOSED_AT + slot] = if a[*grip] < KEYFRAME_CLOSED_BELOW {
                 1.0
             } else {
                 0.0
             };
-            mask[grip_at + slot] = 1.0;
+            mask[CLOSED_AT + slot] = 1.0;
         }
     }
     (out, mask)

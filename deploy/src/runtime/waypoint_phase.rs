@@ -129,7 +129,6 @@ impl WaypointPhase {
         if waypoints.len() != WAYPOINT_DIM {
             return;
         }
-        let (rot_at, grip_at) = (ROTATIONS_AT, CLOSED_AT);
         for arm in 0..KEYPOSE_ARMS.len() {
             if !arm_realised(realised, arm) {
                 continue;
@@ -149,12 +148,12 @@ impl WaypointPhase {
                     rot: std::array::from_fn(|j| {
                         let d = rot.start + j;
                         if with_rot {
-                            waypoints[rot_at + slot * 3 + j] + first[d] - state[d]
+                            waypoints[ROTATIONS_AT + slot * 3 + j] + first[d] - state[d]
                         } else {
                             0.0
                         }
                     }),
-                    closed: waypoints[grip_at + slot] > 0.5,
+                    closed: waypoints[CLOSED_AT + slot] > 0.5,
                 }
             };
             let last = WAYPOINTS - 1;
@@ -242,7 +241,7 @@ mod tests {
             for j in 0..3 {
                 w[slot * 3 + j] = p[j] / KEYPOSE_SCALE_M;
             }
-            w[2 * WAYPOINTS * 6 + slot] = if c { 1.0 } else { 0.0 };
+            w[CLOSED_AT + slot] = if c { 1.0 } else { 0.0 };
         }
         w
     }
@@ -308,12 +307,12 @@ mod tests {
         // The lift's waypoint (3) also turns the hand 1 rad about z; a fourth, turn-only
         // waypoint is inserted after it by making the release (4) the lift's position, turned
         // back.
-        let rot = 2 * WAYPOINTS * 3;
+        let rot = ROTATIONS_AT;
         w[rot + (WAYPOINTS + 3) * 3 + 2] = 1.0;
         for k in 4..WAYPOINTS {
             w[(WAYPOINTS + k) * 3] = 0.1 / KEYPOSE_SCALE_M;
             w[(WAYPOINTS + k) * 3 + 2] = 0.2 / KEYPOSE_SCALE_M;
-            w[2 * WAYPOINTS * 6 + WAYPOINTS + k] = 1.0;
+            w[CLOSED_AT + WAYPOINTS + k] = 1.0;
         }
         let mut p = WaypointPhase {
             next: [0, 3],

@@ -227,6 +227,13 @@ pub struct ModelConfig {
     /// `n_action_steps`. Absent: 1.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub inference_noise_scale: Option<f32>,
+    /// A deployed policy with a waypoints' read-out (`keyframe_waypoints`) gates its chunk's
+    /// gripper commands by its waypoints (`joyra_deploy::runtime::waypoint_phase`: a toggle
+    /// only toward the next waypoint's state and only at it; the toggle made for the flow where
+    /// the hand stops there without one). Training ignores it, like `n_action_steps`
+    /// (`joyra policy-export --gripper-gate`). Absent: off.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub waypoint_gripper_gate: bool,
 }
 
 fn four() -> usize {
@@ -335,6 +342,7 @@ impl ModelConfig {
             keypose_source: KeyposeSource::Keypoints,
             n_action_steps: None,
             inference_noise_scale: None,
+            waypoint_gripper_gate: false,
         }
     }
 
@@ -388,6 +396,7 @@ impl ModelConfig {
             keypose_source: KeyposeSource::Keypoints,
             n_action_steps: None,
             inference_noise_scale: None,
+            waypoint_gripper_gate: false,
         }
     }
 
@@ -441,6 +450,7 @@ impl ModelConfig {
             keypose_source: KeyposeSource::Keypoints,
             n_action_steps: None,
             inference_noise_scale: None,
+            waypoint_gripper_gate: false,
         }
     }
 

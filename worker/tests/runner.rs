@@ -654,6 +654,7 @@ fn the_weight_average_is_checkpointed_resumed_and_exported() {
     let opts = ExportOptions {
         n_action_steps: Some(8),
         noise_scale: Some(0.0),
+        gripper_gate: Some(true),
         ..ExportOptions::default()
     };
     export_checkpoint_with(&a, &out, &emb, &sk, &opts).expect("export with settings");
@@ -661,8 +662,12 @@ fn the_weight_average_is_checkpointed_resumed_and_exported() {
     let cfg: joyra_model::config::ModelConfig =
         serde_json::from_value(p.model_config.clone()).expect("cfg");
     assert_eq!(
-        (cfg.n_action_steps, cfg.inference_noise_scale),
-        (Some(8), Some(0.0))
+        (
+            cfg.n_action_steps,
+            cfg.inference_noise_scale,
+            cfg.waypoint_gripper_gate
+        ),
+        (Some(8), Some(0.0), true)
     );
     let vla = joyra_model::vla::Vla::new(cfg, 0).expect("vla");
     let mut got = Vec::new();

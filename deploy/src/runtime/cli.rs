@@ -531,6 +531,11 @@ pub struct PolicyExportArgs {
     /// default: the checkpoint's, else 1.
     #[arg(long, value_name = "S")]
     pub noise_scale: Option<f32>,
+    /// Gate the chunk's gripper commands by the waypoints' read-out (`on`) or not (`off`),
+    /// for a policy that reads waypoints (`deploy/src/runtime/waypoint_phase.rs`); default:
+    /// the checkpoint's, else off.
+    #[arg(long, value_name = "on|off")]
+    pub gripper_gate: Option<String>,
 }
 
 /// Runs `joyra policy-export`; returns the policy's digest.
@@ -561,6 +566,17 @@ pub fn run_policy_export(args: &PolicyExportArgs) -> Result<String, CliError> {
         },
         n_action_steps: args.n_action_steps,
         noise_scale: args.noise_scale,
+        gripper_gate: match args.gripper_gate.as_deref() {
+            None => None,
+            Some("on") => Some(true),
+            Some("off") => Some(false),
+            Some(other) => {
+                return Err(CliError::Arg {
+                    arg: "--gripper-gate",
+                    why: format!("`{other}`: expected on or off"),
+                })
+            }
+        },
     };
     let (digest, own) =
         export_checkpoint_with(&args.checkpoint, &args.out, &embodiments, &key, &opts)?;

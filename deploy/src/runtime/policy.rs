@@ -399,9 +399,9 @@ impl Policy {
         // The expert's next keypose: the oracle's (a diagnostic), else the keyframes'
         // read-out's for each arm's phase; else the model reads its pixel read-out itself.
         let targets = self.keyframe_targets(obs, embodiment)?;
-        let (keyframes, rotation, waypoint_phase) = match targets {
-            Some((k, r, p)) => (Some(k), r, p),
-            None => (None, Vec::new(), obs.waypoint_phase),
+        let (keyframes, rotation, waypoint_phase, waypoints) = match targets {
+            Some(t) => (Some(t.xyz), t.rotation, t.phase, t.waypoints),
+            None => (None, Vec::new(), obs.waypoint_phase, None),
         };
         if let Some(k) = obs.oracle_keypose.map(|k| k.to_vec()).or(keyframes.clone()) {
             ex.keypose_mask = vec![1.0; k.len()];
@@ -447,7 +447,7 @@ impl Policy {
         let mut chunk = inf.actions;
         self.norm
             .decode_actions(embodiment, obs.state, &mut chunk)?;
-        let actions = chunk
+        let mut actions: Vec<[f32; ACTION_DIM]> = chunk
             .chunks_exact(ACTION_DIM)
             .map(|row| {
                 let mut a = [0.0f32; ACTION_DIM];
@@ -455,6 +455,16 @@ impl Policy {
                 a
             })
             .collect();
+        if let (true, Some(w)) = (self.vla.config().waypoint_gripper_gate, &waypoints) {
+            let first = obs.history.first().unwrap_or(obs.state);
+            waypoint_phase.gate_grippers(
+                w,
+                first,
+                obs.gripper_closed,
+                &mut actions,
+                &embodiment.mask()[..],
+            );
+        }
         // The head's offsets (units of KEYPOSE_SCALE_M) from each arm's hand.
         let keypose = inf.keypose.as_deref().and_then(|k| {
             let arm = |i: usize, at: usize| -> [f32; 3] {
@@ -482,9 +492,7 @@ impl Policy {
         obs: &PolicyObservation<'_>,
         embodiment: Embodiment,
     ) -> Result<Option<Vec<f32>>, PolicyError> {
-        Ok(self
-            .keyframe_targets(obs, embodiment)?
-            .map(|(xyz, _, _)| xyz))
+        Ok(self.keyframe_targets(obs, embodiment)?.map(|t| t.xyz))
     }
 
     /// The keyframes' read-out of an episode's first frame (`first`, one image per camera,
@@ -568,7 +576,12 @@ impl Policy {
                     }
                 }
             }
-            return Ok(Some((out, rot, phase)));
+            return Ok(Some(KeyframeTargets {
+                xyz: out,
+                rotation: rot,
+                phase,
+                waypoints: Some(kf),
+            }));
         }
         let with_rotations = kf.len() == 2 * KEYFRAME_DIM;
         let mut rot = vec![0.0f32; if with_rotations { out.len() } else { 0 }];
@@ -588,14 +601,26 @@ impl Policy {
                 }
             }
         }
-        Ok(Some((out, rot, obs.waypoint_phase)))
+        Ok(Some(KeyframeTargets {
+            xyz: out,
+            rotation: rot,
+            phase: obs.waypoint_phase,
+            waypoints: None,
+        }))
     }
 }
 
-/// The next keypose (xyz offsets, units of 10 cm) and its rotation (axis-angle offsets,
-/// radians; empty when the read-out has none) of each arm, from the keyframes' read-out, and
-/// the waypoint phase they were read at.
-type KeyframeTargets = (Vec<f32>, Vec<f32>, WaypointPhase);
+/// What the keyframes' read-out gives the expert and the runtime at one call.
+struct KeyframeTargets {
+    /// Each arm's next keypose (xyz offsets from the state, units of 10 cm).
+    xyz: Vec<f32>,
+    /// Its rotation (axis-angle offsets, radians; empty when the read-out has none).
+    rotation: Vec<f32>,
+    /// The waypoint phase they were read at.
+    phase: WaypointPhase,
+    /// The read-out's waypoints (offsets from the first state) where it reads waypoints.
+    waypoints: Option<Vec<f32>>,
+}
 
 /// Everything [`export_vla`] writes besides the weights.
 #[derive(Debug, Clone, Copy)]
@@ -689,6 +714,8 @@ pub struct ExportOptions {
     pub n_action_steps: Option<usize>,
     /// [`ModelConfig::inference_noise_scale`] of the export.
     pub noise_scale: Option<f32>,
+    /// [`ModelConfig::waypoint_gripper_gate`] of the export.
+    pub gripper_gate: Option<bool>,
 }
 
 impl Default for ExportOptions {
@@ -697,6 +724,7 @@ impl Default for ExportOptions {
             weights: ExportWeights::PreferEma,
             n_action_steps: None,
             noise_scale: None,
+            gripper_gate: None,
         }
     }
 }
@@ -761,6 +789,9 @@ pub fn export_checkpoint_with(
     }
     if let Some(s) = opts.noise_scale {
         cfg.inference_noise_scale = Some(s);
+    }
+    if let Some(g) = opts.gripper_gate {
+        cfg.waypoint_gripper_gate = g;
     }
     let mut vla = Vla::new(cfg.clone(), 0)?;
     let names: Vec<String> = vla.params().iter().map(|(n, _, _)| n.to_string()).collect();

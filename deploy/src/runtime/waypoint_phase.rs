@@ -25,13 +25,27 @@
 //! A waypoint with a *hold* (`joyra_sampler::waypoints`: the demonstration rested there) is not
 //! left on arrival (nor passed): the arm holds there, the prior keeping the hand still, until
 //! the hold's ticks have gone by or, for a hold that waits for the other arm, until the other
-//! arm's phase has completed the read-out's count of waypoints.
+//! arm's phase has completed the read-out's count of waypoints, and [`HOLD_SETTLE_TICKS`]
+//! more (the other hand's grip closing: the demonstration's right hand lets the plate go only
+//! once the left has closed on it).
 //!
-//! It must not change the world nor any action: it only says which waypoint is next.
+//! The *gripper gate* ([`WaypointPhase::gate_grippers`], for a policy exported with
+//! `ModelConfig::waypoint_gripper_gate`) makes the chunk's gripper commands agree with the
+//! waypoints, as a keyframe policy's gripper state comes with its keyframe (PerAct,
+//! C2F-ARM): a toggle the flow commands is let through only toward the state of the arm's
+//! next waypoint and only where the commanded hand is within [`GRIP_GATE_M`] of it (the
+//! mouse's closes at 4–5 cm from it stop), and where the flow does not toggle, the gate
+//! toggles once the commanded hand has stopped within [`ARRIVE_M`] of it (a hand at the
+//! plate's rim that never closed now does). Holding arms keep their grippers.
+//!
+//! [`WaypointPhase::advance`] must not change the world nor any action: it only says which
+//! waypoint is next; the gate changes only the chunk's gripper commands.
 
 use joyra_model::action_space::ACTION_DIM;
 use joyra_model::batch::{WAYPOINTS, WAYPOINT_DIM};
-use joyra_sampler::loader::{arm_realised, KEYPOSE_ARMS, KEYPOSE_SCALE_M, KEY_ROTATION_DIMS};
+use joyra_sampler::loader::{
+    arm_realised, KEYFRAME_CLOSED_BELOW, KEYPOSE_ARMS, KEYPOSE_SCALE_M, KEY_ROTATION_DIMS,
+};
 use joyra_sampler::waypoints::{
     turn_only, CLOSED_AT, HOLD_MIN_TICKS, HOLD_SYNC_AT, HOLD_TICKS_AT, HOLD_TICKS_UNIT,
     ROTATIONS_AT,
@@ -50,6 +64,19 @@ pub const PASS_M: f32 = 0.04;
 /// hand resting at the waypoint, read-out errors and all, does not pass it.
 pub const PASS_MARGIN_M: f32 = 0.01;
 
+/// A hold that waits for the other arm ends this many ticks after the other arm's phase
+/// completed the count: the other's gripper command reaches the phase at a re-plan, up to a
+/// chunk after it toggled, and the grip then takes the expert's 6 ticks to close.
+pub const HOLD_SETTLE_TICKS: usize = 12;
+
+/// The gripper gate lets a toggle the flow commands through only where the commanded hand is
+/// this close to the waypoint whose state it toggles to (metres).
+pub const GRIP_GATE_M: f32 = 0.03;
+/// The gate toggles for the flow where the commanded hand is within [`ARRIVE_M`] of the
+/// waypoint and moves less than this from the chunk's row before (metres): the prior's glide
+/// has stopped there.
+pub const GRIP_STOPPED_M: f32 = 0.002;
+
 /// Each arm's next waypoint (left, right) and the gripper toggles already accounted for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct WaypointPhase {
@@ -60,6 +87,8 @@ pub struct WaypointPhase {
     /// The tick each arm began holding at its waypoint `next` (a waypoint with a hold), if it
     /// is holding.
     held_since: [Option<usize>; 2],
+    /// The tick each arm's wait for the other arm was first met (the settle's start).
+    synced_since: [Option<usize>; 2],
 }
 
 /// A waypoint's hold as the read-out gives it.
@@ -179,15 +208,19 @@ impl WaypointPhase {
                     let over = match held {
                         Some(Hold::Ticks(n)) => tick >= since + n,
                         // An arm the embodiment lacks completes nothing: no wait for it.
-                        Some(Hold::Other(n)) => {
-                            !arm_realised(realised, 1 - arm) || self.next[1 - arm] >= n
+                        Some(Hold::Other(_)) if !arm_realised(realised, 1 - arm) => true,
+                        Some(Hold::Other(n)) if self.next[1 - arm] >= n => {
+                            let met = *self.synced_since[arm].get_or_insert(tick);
+                            tick >= met + HOLD_SETTLE_TICKS
                         }
+                        Some(Hold::Other(_)) => false,
                         None => true,
                     };
                     if !over {
                         break;
                     }
                     self.held_since[arm] = None;
+                    self.synced_since[arm] = None;
                     self.next[arm] = k + 1;
                     continue;
                 }
@@ -213,6 +246,55 @@ impl WaypointPhase {
                     self.next[arm] = k + 1;
                 } else {
                     break;
+                }
+            }
+        }
+    }
+
+    /// The gripper gate (module doc): rewrites the gripper commands of `actions` (a chunk in
+    /// physical units, absolute poses, the first row executed next) so that each arm toggles
+    /// only toward the state of its phase's waypoint in `waypoints` (offsets from the episode's
+    /// first state `first`), at it; `closed` is each gripper's commanded state before the
+    /// chunk. A toggled gripper is commanded fully closed (0) or open (1). Arms the embodiment
+    /// (`realised`) lacks, and a `waypoints` of another length, are left as they are.
+    pub fn gate_grippers(
+        &self,
+        waypoints: &[f32],
+        first: &[f32; ACTION_DIM],
+        closed: [bool; 2],
+        actions: &mut [[f32; ACTION_DIM]],
+        realised: &[bool],
+    ) {
+        if waypoints.len() != WAYPOINT_DIM {
+            return;
+        }
+        for (arm, (xyz, grip)) in KEYPOSE_ARMS.iter().enumerate() {
+            if !arm_realised(realised, arm) {
+                continue;
+            }
+            let slot = arm * WAYPOINTS + self.next[arm];
+            let target: [f32; 3] = std::array::from_fn(|j| {
+                first[xyz.start + j] + KEYPOSE_SCALE_M * waypoints[slot * 3 + j]
+            });
+            let want = waypoints[CLOSED_AT + slot] > 0.5;
+            let holding = self.held_since[arm].is_some();
+            let mut now = closed[arm];
+            let mut before: Option<[f32; 3]> = None;
+            for row in actions.iter_mut() {
+                let hand: [f32; 3] = std::array::from_fn(|j| row[xyz.start + j]);
+                let to = |p: &[f32; 3]| norm(&std::array::from_fn(|j| hand[j] - p[j]));
+                let d = to(&target);
+                let stopped = before.is_some_and(|b| to(&b) < GRIP_STOPPED_M);
+                before = Some(hand);
+                let flow = row[*grip] < KEYFRAME_CLOSED_BELOW;
+                if now != want
+                    && !holding
+                    && ((flow == want && d < GRIP_GATE_M) || (d < ARRIVE_M && stopped))
+                {
+                    now = want;
+                }
+                if flow != now {
+                    row[*grip] = if now { 0.0 } else { 1.0 };
                 }
             }
         }
@@ -317,7 +399,7 @@ mod tests {
         let mut p = WaypointPhase {
             next: [0, 3],
             toggles_seen: [0, 1],
-            held_since: [None; 2],
+            ..WaypointPhase::default()
         };
         // At the lift's position, not turned: the lift moves the hand, so its rotation does
         // not hold the phase; the next only turns it back, and the hand is turned as it is
@@ -333,7 +415,7 @@ mod tests {
         let mut q = WaypointPhase {
             next: [0, 3],
             toggles_seen: [0, 1],
-            held_since: [None; 2],
+            ..WaypointPhase::default()
         };
         right(&mut q, 0, &w, at(0.1, 0.2), true, 1);
         assert_eq!(q.next[1], 4);
@@ -367,7 +449,7 @@ mod tests {
         let mut p = WaypointPhase {
             next: [0, 1],
             toggles_seen: [0, 0],
-            held_since: [None; 2],
+            ..WaypointPhase::default()
         };
         // At the grasp pose at tick 8: arrived, holding; 3 cm on toward the next waypoint (the
         // close's, same pose) changes nothing: a hold is not passed.
@@ -377,11 +459,16 @@ mod tests {
         assert_eq!(p.next, [0, 1], "16 of 20 ticks");
         right(&mut p, 28, &w, at(0.1, 0.005), false, 0);
         assert_eq!(p.next, [0, 2], "the hold's 20 ticks are over");
-        // The close: the right arm has completed 3 waypoints; the left's wait ends at its next
-        // call, and it runs on through its waypoints (all where its hand is).
+        // The close: the right arm has completed 3 waypoints; the left's wait is met at its
+        // next call and ends HOLD_SETTLE_TICKS later (the right's grip closing); then it runs
+        // on through its waypoints (all where its hand is).
         right(&mut p, 32, &w, at(0.1, 0.005), true, 1);
         assert_eq!(p.next[1], 3);
         right(&mut p, 40, &w, at(0.1, 0.005), true, 1);
+        assert_eq!(p.next[0], 0, "met at tick 40, settling");
+        right(&mut p, 40 + HOLD_SETTLE_TICKS - 1, &w, at(0.1, 0.005), true, 1);
+        assert_eq!(p.next[0], 0, "one tick short of the settle");
+        right(&mut p, 40 + HOLD_SETTLE_TICKS, &w, at(0.1, 0.005), true, 1);
         assert_eq!(p.next[0], WAYPOINTS - 1);
         // Without the right arm in the embodiment, the left does not wait for it.
         let mut left_only = realised;
@@ -428,5 +515,57 @@ mod tests {
             &realised,
         );
         assert_eq!(r, WaypointPhase::default());
+    }
+
+    /// A chunk for the right arm: the hand at `x` (metres) in every row, at height 0, the
+    /// right gripper commanded `grips[i]` (0 closed, 1 open) in row `i`.
+    fn chunk(xs: &[f32], grips: &[f32]) -> Vec<[f32; ACTION_DIM]> {
+        xs.iter()
+            .zip(grips)
+            .map(|(&x, &g)| {
+                let mut a = at(x, 0.0);
+                a[13] = g;
+                a
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_gripper_gate_toggles_only_at_the_waypoint_and_toward_its_state() {
+        let (w, first, realised) = (waypoints(), at(0.0, 0.0), [true; ACTION_DIM]);
+        // Heading for the close (slot 2, closed, at x 0.1, z 0).
+        let p = WaypointPhase {
+            next: [WAYPOINTS - 1, 2],
+            ..WaypointPhase::default()
+        };
+        let right_grips = |c: &[[f32; ACTION_DIM]]| c.iter().map(|a| a[13]).collect::<Vec<_>>();
+        // The flow closes 5 cm short of it: held open until the hand is within 3 cm.
+        let mut c = chunk(&[0.05, 0.06, 0.075, 0.08], &[0.0; 4]);
+        p.gate_grippers(&w, &first, [false; 2], &mut c, &realised);
+        assert_eq!(right_grips(&c), [1.0, 1.0, 0.0, 0.0]);
+        // The flow never closes; the hand stops at the waypoint: the gate closes there, from
+        // the first row that has stopped, and keeps it closed.
+        let mut c = chunk(&[0.07, 0.09, 0.1, 0.1, 0.1], &[1.0; 5]);
+        p.gate_grippers(&w, &first, [false; 2], &mut c, &realised);
+        assert_eq!(right_grips(&c), [1.0, 1.0, 1.0, 0.0, 0.0]);
+        // Already closed (the close's state): the flow's open is not let through.
+        let mut c = chunk(&[0.1, 0.1], &[1.0, 1.0]);
+        p.gate_grippers(&w, &first, [false, true], &mut c, &realised);
+        assert_eq!(right_grips(&c), [0.0, 0.0]);
+        // Holding: no toggle at all, the flow's nor the gate's.
+        let held = WaypointPhase {
+            held_since: [None, Some(0)],
+            ..p
+        };
+        let mut c = chunk(&[0.1, 0.1, 0.1], &[0.0, 0.0, 1.0]);
+        held.gate_grippers(&w, &first, [false; 2], &mut c, &realised);
+        assert_eq!(right_grips(&c), [1.0, 1.0, 1.0]);
+        // An embodiment without the right gripper, or a read-out of another length: untouched.
+        let mut no_right = realised;
+        no_right[13] = false;
+        let mut c = chunk(&[0.05], &[0.0]);
+        p.gate_grippers(&w, &first, [false; 2], &mut c, &no_right);
+        p.gate_grippers(&w[..10], &first, [false; 2], &mut c, &realised);
+        assert_eq!(right_grips(&c), [0.0]);
     }
 }

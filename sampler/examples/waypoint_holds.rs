@@ -30,10 +30,22 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let line: Vec<String> = (0..holds[arm].len())
                 .map(|k| {
                     let w = holds[arm][k];
-                    match hold_values(&holds[arm], &holds[1 - arm], k) {
-                        (_, s) if s > 0.0 => format!("{}-{}(waits {s})", w.frame, w.end),
+                    // A hold before the waypoint's toggle is negative, and runs since..frame.
+                    let (t, s) = hold_values(&holds[arm], &holds[1 - arm], k);
+                    let (from, to) = if t < 0.0 || s < 0.0 {
+                        (w.since, w.frame)
+                    } else {
+                        (w.frame, w.end)
+                    };
+                    let when = if from < w.frame {
+                        " before the toggle"
+                    } else {
+                        ""
+                    };
+                    match (t.abs(), s.abs()) {
+                        (_, s) if s > 0.0 => format!("{from}-{to}(waits {s}{when})"),
                         (t, _) if t > 0.0 => {
-                            format!("{}-{}({:.0} ticks)", w.frame, w.end, t * HOLD_TICKS_UNIT)
+                            format!("{from}-{to}({:.0} ticks{when})", t * HOLD_TICKS_UNIT)
                         }
                         _ => format!("{}", w.frame),
                     }

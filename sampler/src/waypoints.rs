@@ -19,14 +19,18 @@
 //! ticks, or, where the other arm reached waypoints during it, when the other arm has
 //! completed as many as it had when the rest ended in the demonstration ([`hold_values`]). The
 //! episode's start is every arm's first waypoint (slot 0), so an arm that waits before it
-//! first moves holds there.
+//! first moves holds there. A waypoint that toggles the gripper where the hand has rested,
+//! gripper unchanged, at its pose since arriving (the corner of the arrival is merged into the
+//! toggle: the right hand at the hand-over, closed on the plate until the left has closed on
+//! it) has that rest *before* the toggle as its hold ([`Waypoint::since`]): the toggle waits.
 //!
 //! Layout of [`episode_waypoints`] ([`WAYPOINT_DIM`] values): positions `[arm][k][xyz]` (units
 //! of [`KEYPOSE_SCALE_M`], offsets from the state the sample is seen from), then rotations
 //! `[arm][k][axis]` (axis-angle offsets, radians), then `[arm][k]` the gripper's commanded
 //! closedness at the waypoint (1 closed, 0 open; not an offset), then `[arm][k]` the hold's
 //! ticks (units of [`HOLD_TICKS_UNIT`]; 0 for none or a hold that waits for the other arm),
-//! then `[arm][k]` the other arm's waypoints it waits for (a count; 0 for none). Slot `k` past
+//! then `[arm][k]` the other arm's waypoints it waits for (a count; 0 for none); both negative
+//! for a hold before the waypoint's toggle. Slot `k` past
 //! an arm's waypoints holds the episode's last command. [`next_waypoints`] is slot `k` of the
 //! frame's own phase (the waypoints completed by it, a hold's at its end), as
 //! [`crate::loader::next_keyposes`] is of the toggles.
@@ -70,14 +74,19 @@ pub const HOLD_TICKS_AT: usize = 2 * WAYPOINTS * 7;
 /// See [`ROTATIONS_AT`].
 pub const HOLD_SYNC_AT: usize = 2 * WAYPOINTS * 8;
 
-/// One waypoint of one arm: its frame and the last frame of the hold after it (its own frame
-/// where it has none).
+/// One waypoint of one arm: its frame, the last frame of the hold after it (its own frame
+/// where it has none) and, for a toggle, the first frame of the rest before it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Waypoint {
     /// The waypoint's frame.
     pub frame: usize,
     /// The last frame of its hold; `frame` without one.
     pub end: usize,
+    /// For a waypoint that toggles the gripper, the first frame of a rest of
+    /// [`HOLD_MIN_TICKS`] or more just before it at its pose with the gripper as it was: the
+    /// hold then comes before the toggle (and none after it, `end == frame`). `frame` without
+    /// one.
+    pub since: usize,
 }
 
 /// The pose dimensions of arm `arm` (xyz then axis-angle) in the unified vector.
@@ -140,7 +149,8 @@ pub fn arm_waypoints(
 
 /// Arm `arm`'s waypoints with their holds: the episode's start (frame 0), then
 /// [`arm_waypoints`]; each one's hold is the rest of the commanded pose and gripper after it,
-/// where that lasts [`HOLD_MIN_TICKS`] or more.
+/// where that lasts [`HOLD_MIN_TICKS`] or more — for a toggle, the rest before it at its pose
+/// ([`Waypoint::since`]) where there is one.
 pub fn arm_holds(actions: &[f32], frames: usize, arm: usize, first_state: &[f32]) -> Vec<Waypoint> {
     let frames = frames.min(actions.len() / VECTOR_LEN);
     if frames == 0 || first_state.len() < VECTOR_LEN {
@@ -159,6 +169,24 @@ pub fn arm_holds(actions: &[f32], frames: usize, arm: usize, first_state: &[f32]
     starts
         .into_iter()
         .map(|frame| {
+            // A toggle: the rest before it, the pose as at the toggle and the gripper as it was.
+            let closed = |f: usize| at(f, grip) < KEYFRAME_CLOSED_BELOW;
+            let toggles = frame > 0 && closed(frame) != closed(frame - 1);
+            let mut since = frame;
+            if toggles {
+                let pose_as_here =
+                    |f: usize| pose_dims(arm).all(|d| (at(f, d) - at(frame, d)).abs() < 1e-6);
+                while since > 0 && pose_as_here(since - 1) && same(since - 1, frame - 1) {
+                    since -= 1;
+                }
+            }
+            if frame - since >= HOLD_MIN_TICKS {
+                return Waypoint {
+                    frame,
+                    end: frame,
+                    since,
+                };
+            }
             let mut end = frame;
             while end + 1 < frames && same(frame, end + 1) {
                 end += 1;
@@ -168,7 +196,11 @@ pub fn arm_holds(actions: &[f32], frames: usize, arm: usize, first_state: &[f32]
             } else {
                 frame
             };
-            Waypoint { frame, end }
+            Waypoint {
+                frame,
+                end,
+                since: frame,
+            }
         })
         .collect()
 }
@@ -176,20 +208,26 @@ pub fn arm_holds(actions: &[f32], frames: usize, arm: usize, first_state: &[f32]
 /// Waypoint `k`'s hold in `mine` as [`episode_waypoints`] writes it, `(ticks, sync)`: none
 /// `(0, 0)`; where the other arm (`other`, its [`arm_holds`]) completed waypoints during the
 /// rest, the count it had completed when the rest ended, `(0, count)`; else the rest's length
-/// in units of [`HOLD_TICKS_UNIT`], `(ticks, 0)`.
+/// in units of [`HOLD_TICKS_UNIT`], `(ticks, 0)`. A rest before the waypoint's toggle
+/// ([`Waypoint::since`]) is written negative: `(0, −count)` or `(−ticks, 0)`.
 pub fn hold_values(mine: &[Waypoint], other: &[Waypoint], k: usize) -> (f32, f32) {
     let Some(w) = mine.get(k) else {
         return (0.0, 0.0);
     };
-    if w.end == w.frame {
+    let (from, to, sign) = if w.since < w.frame {
+        (w.since, w.frame, -1.0)
+    } else {
+        (w.frame, w.end, 1.0)
+    };
+    if to == from {
         return (0.0, 0.0);
     }
     let done = |t: usize| other.iter().filter(|o| o.end <= t).count();
-    let (before, after) = (done(w.frame), done(w.end));
+    let (before, after) = (done(from), done(to));
     if after > before {
-        (0.0, after as f32)
+        (0.0, sign * after as f32)
     } else {
-        ((w.end - w.frame) as f32 / HOLD_TICKS_UNIT, 0.0)
+        (sign * (to - from) as f32 / HOLD_TICKS_UNIT, 0.0)
     }
 }
 
@@ -406,9 +444,21 @@ mod tests {
         assert_eq!(
             holds,
             vec![
-                Waypoint { frame: 0, end: 0 },
-                Waypoint { frame: 3, end: 18 },
-                Waypoint { frame: 21, end: 21 },
+                Waypoint {
+                    frame: 0,
+                    end: 0,
+                    since: 0
+                },
+                Waypoint {
+                    frame: 3,
+                    end: 18,
+                    since: 3
+                },
+                Waypoint {
+                    frame: 21,
+                    end: 21,
+                    since: 21
+                },
             ]
         );
         // The left arm never moves: its start holds to the end, and the right arm's three
@@ -418,7 +468,8 @@ mod tests {
             left,
             vec![Waypoint {
                 frame: 0,
-                end: frames - 1
+                end: frames - 1,
+                since: 0
             }]
         );
         assert_eq!(hold_values(&left, &holds, 0), (0.0, 3.0));
@@ -434,6 +485,68 @@ mod tests {
         }
         let (xyz, _, _) = next_waypoints(&actions, frames, 18, first, row(18), &realised);
         assert!((xyz[5] - 0.3).abs() < 1e-5, "{xyz:?}");
+    }
+
+    #[test]
+    fn a_rest_before_a_toggle_at_its_pose_is_the_toggles_hold() {
+        // The right arm glides x to 0.03 in 3 ticks and rests there closed for 12 ticks, while
+        // the left glides z to 0.02 in 2 ticks (its waypoint, completed during the rest); then
+        // the right opens and stays 3 ticks. The left glides z by 0.02 twice during the rest.
+        let mut rows: Vec<[f32; VECTOR_LEN]> = Vec::new();
+        let mut a = [0.0f32; VECTOR_LEN];
+        a[12] = 1.0;
+        a[13] = 0.0;
+        rows.push(a);
+        for _ in 0..3 {
+            a[6] += 0.01;
+            rows.push(a);
+        }
+        for i in 0..12 {
+            if (2..4).contains(&i) || (8..10).contains(&i) {
+                a[2] += 0.01;
+            }
+            rows.push(a);
+        }
+        a[13] = 1.0;
+        for _ in 0..3 {
+            rows.push(a);
+        }
+        let (frames, actions) = (rows.len(), rows.concat());
+        let first = &actions[..VECTOR_LEN];
+        let right = arm_holds(&actions, frames, 1, first);
+        // The arrival's corner (frame 3) is merged into the toggle (frame 16), whose hold is
+        // the rest before it, from the arrival on.
+        assert_eq!(
+            right,
+            vec![
+                Waypoint {
+                    frame: 0,
+                    end: 0,
+                    since: 0
+                },
+                Waypoint {
+                    frame: 16,
+                    end: 16,
+                    since: 3
+                },
+            ]
+        );
+        let left = arm_holds(&actions, frames, 0, first);
+        // The left completed its glides' ends during the right's rest: the toggle waits for
+        // the left's count at the toggle.
+        let done = |t: usize| left.iter().filter(|o| o.end <= t).count() as f32;
+        assert!(done(16) > done(3), "{left:?}");
+        let done = done(16);
+        assert_eq!(
+            hold_values(&right, &left, 1),
+            (0.0, -done),
+            "before the toggle: negative"
+        );
+        // A toggle straight after arriving has no such hold.
+        let short: Vec<[f32; VECTOR_LEN]> = rows[..6].iter().chain(&rows[16..]).copied().collect();
+        let (f2, a2) = (short.len(), short.concat());
+        let r2 = arm_holds(&a2, f2, 1, &a2[..VECTOR_LEN]);
+        assert!(r2.iter().all(|w| w.since == w.frame), "{r2:?}");
     }
 
     #[test]

@@ -36,7 +36,10 @@
 //! next waypoint and only where the commanded hand is within [`GRIP_GATE_M`] of it (the
 //! mouse's closes at 4–5 cm from it stop), and where the flow does not toggle, the gate
 //! toggles once the commanded hand has stopped within [`ARRIVE_M`] of it (a hand at the
-//! plate's rim that never closed now does). Holding arms keep their grippers.
+//! plate's rim that never closed now does). Holding arms keep their grippers, and so does an
+//! arm whose waypoint holds before its toggle until that hold is done: arriving there, the arm
+//! holds with the gripper as it was (the right hand keeps the plate until the left has closed
+//! on it, and [`HOLD_SETTLE_TICKS`] more), then toggles.
 //!
 //! [`WaypointPhase::advance`] must not change the world nor any action: it only says which
 //! waypoint is next; the gate changes only the chunk's gripper commands.
@@ -89,6 +92,8 @@ pub struct WaypointPhase {
     held_since: [Option<usize>; 2],
     /// The tick each arm's wait for the other arm was first met (the settle's start).
     synced_since: [Option<usize>; 2],
+    /// The slot whose hold before its toggle each arm has done (the toggle may come now).
+    held_before: [Option<usize>; 2],
 }
 
 /// A waypoint's hold as the read-out gives it.
@@ -100,18 +105,19 @@ enum Hold {
     Other(usize),
 }
 
-/// Waypoint slot `slot`'s hold in `waypoints`: a wait for the other arm where the read-out's
-/// count is 0.5 or more (rounded), else a rest of its ticks where they are half of
-/// `HOLD_MIN_TICKS` or more; else none.
-fn hold(waypoints: &[f32], slot: usize) -> Option<Hold> {
+/// Waypoint slot `slot`'s hold in `waypoints` and whether it comes before the waypoint's
+/// toggle (the read-out's values negative, `joyra_sampler::waypoints::hold_values`): a wait
+/// for the other arm where the read-out's count is 0.5 or more in size (rounded), else a rest
+/// of its ticks where they are half of `HOLD_MIN_TICKS` or more; else none.
+fn hold(waypoints: &[f32], slot: usize) -> Option<(Hold, bool)> {
     let (ticks, other) = (
         waypoints[HOLD_TICKS_AT + slot] * HOLD_TICKS_UNIT,
         waypoints[HOLD_SYNC_AT + slot],
     );
-    if other >= 0.5 {
-        Some(Hold::Other(other.round() as usize))
-    } else if ticks >= HOLD_MIN_TICKS as f32 / 2.0 {
-        Some(Hold::Ticks(ticks.round() as usize))
+    if other.abs() >= 0.5 {
+        Some((Hold::Other(other.abs().round() as usize), other < 0.0))
+    } else if ticks.abs() >= HOLD_MIN_TICKS as f32 / 2.0 {
+        Some((Hold::Ticks(ticks.abs().round() as usize), ticks < 0.0))
     } else {
         None
     }
@@ -194,8 +200,10 @@ impl WaypointPhase {
                 let after = toggles[arm] - self.toggles_seen[arm];
                 let now = closed[arm] ^ (after % 2 == 1);
                 if let Some(k) = (self.next[arm]..=last).find(|&k| seen(k).closed == now) {
-                    // A toggle's waypoint with a hold: the hand rests there, from now.
-                    let held = hold(waypoints, arm * WAYPOINTS + k).is_some() && k < last;
+                    // A toggle's waypoint with a hold after it: the hand rests there, from now
+                    // (a hold before the toggle is over once it has come).
+                    let held = matches!(hold(waypoints, arm * WAYPOINTS + k), Some((_, false)))
+                        && k < last;
                     self.next[arm] = if held { k } else { (k + 1).min(last) };
                     self.held_since[arm] = held.then_some(tick);
                 }
@@ -205,7 +213,7 @@ impl WaypointPhase {
                 let k = self.next[arm];
                 let held = hold(waypoints, arm * WAYPOINTS + k);
                 if let Some(since) = self.held_since[arm] {
-                    let over = match held {
+                    let over = match held.map(|(h, _)| h) {
                         Some(Hold::Ticks(n)) => tick >= since + n,
                         // An arm the embodiment lacks completes nothing: no wait for it.
                         Some(Hold::Other(_)) if !arm_realised(realised, 1 - arm) => true,
@@ -221,16 +229,30 @@ impl WaypointPhase {
                     }
                     self.held_since[arm] = None;
                     self.synced_since[arm] = None;
+                    if matches!(held, Some((_, true))) {
+                        // Held before the toggle: the toggle may come now, here.
+                        self.held_before[arm] = Some(k);
+                        break;
+                    }
                     self.next[arm] = k + 1;
                     continue;
                 }
                 let (here, next) = (seen(k), seen(k + 1));
-                if here.closed != closed[arm] {
-                    break;
-                }
                 let d = norm(&here.xyz);
                 let turns = turn_only(&positions, k, [0.0; 3], KEYPOSE_SCALE_M);
                 let arrived = d < ARRIVE_M && (!turns || norm(&here.rot) < ARRIVE_RAD);
+                if here.closed != closed[arm] {
+                    // A hold before this waypoint's toggle starts when the hand arrives.
+                    if matches!(held, Some((_, true)))
+                        && arrived
+                        && self.held_before[arm] != Some(k)
+                    {
+                        self.held_since[arm] = Some(tick);
+                    }
+                    break;
+                }
+                // Only a hold after the waypoint holds an arm whose gripper is as it is there.
+                let held = held.filter(|&(_, before)| !before);
                 let gap: [f32; 3] = std::array::from_fn(|j| next.xyz[j] - here.xyz[j]);
                 // A waypoint that only turns the hand is never passed by position: the hand is
                 // there before the turn as after it (the cup's tilt, then its return, then the
@@ -277,7 +299,10 @@ impl WaypointPhase {
                 first[xyz.start + j] + KEYPOSE_SCALE_M * waypoints[slot * 3 + j]
             });
             let want = waypoints[CLOSED_AT + slot] > 0.5;
-            let holding = self.held_since[arm].is_some();
+            // Holding, or yet to hold before this waypoint's toggle: no toggle.
+            let holding = self.held_since[arm].is_some()
+                || (matches!(hold(waypoints, slot), Some((_, true)))
+                    && self.held_before[arm] != Some(self.next[arm]));
             let mut now = closed[arm];
             let mut before: Option<[f32; 3]> = None;
             for row in actions.iter_mut() {
@@ -466,7 +491,14 @@ mod tests {
         assert_eq!(p.next[1], 3);
         right(&mut p, 40, &w, at(0.1, 0.005), true, 1);
         assert_eq!(p.next[0], 0, "met at tick 40, settling");
-        right(&mut p, 40 + HOLD_SETTLE_TICKS - 1, &w, at(0.1, 0.005), true, 1);
+        right(
+            &mut p,
+            40 + HOLD_SETTLE_TICKS - 1,
+            &w,
+            at(0.1, 0.005),
+            true,
+            1,
+        );
         assert_eq!(p.next[0], 0, "one tick short of the settle");
         right(&mut p, 40 + HOLD_SETTLE_TICKS, &w, at(0.1, 0.005), true, 1);
         assert_eq!(p.next[0], WAYPOINTS - 1);
@@ -567,5 +599,42 @@ mod tests {
         p.gate_grippers(&w, &first, [false; 2], &mut c, &no_right);
         p.gate_grippers(&w[..10], &first, [false; 2], &mut c, &realised);
         assert_eq!(right_grips(&c), [0.0]);
+    }
+
+    #[test]
+    fn a_hold_before_a_toggle_keeps_the_gripper_as_it_was_until_it_is_over() {
+        let (mut w, first, realised) = (waypoints(), at(0.0, 0.0), [true; ACTION_DIM]);
+        // The close (right slot 2) rests 20 ticks before it closes.
+        w[HOLD_TICKS_AT + WAYPOINTS + 2] = -20.0 / HOLD_TICKS_UNIT;
+        let mut p = WaypointPhase {
+            next: [WAYPOINTS - 1, 2],
+            ..WaypointPhase::default()
+        };
+        let grips = |c: &[[f32; ACTION_DIM]]| c.iter().map(|a| a[13]).collect::<Vec<_>>();
+        // On the way, 2.5 cm short: the flow's close is not let through (the hold comes first).
+        let mut c = chunk(&[0.075, 0.075], &[0.0, 0.0]);
+        p.gate_grippers(&w, &first, [false; 2], &mut c, &realised);
+        assert_eq!(grips(&c), [1.0, 1.0]);
+        // Arrived, open, at tick 8: holding, still heading for the close.
+        right(&mut p, 8, &w, at(0.1, 0.005), false, 0);
+        assert_eq!(p.next[1], 2);
+        let mut c = chunk(&[0.1, 0.1, 0.1], &[0.0, 0.0, 0.0]);
+        p.gate_grippers(&w, &first, [false; 2], &mut c, &realised);
+        assert_eq!(grips(&c), [1.0, 1.0, 1.0], "held open");
+        right(&mut p, 24, &w, at(0.1, 0.005), false, 0);
+        assert!(p.held_since[1].is_some(), "16 of 20 ticks");
+        // Over: the phase stays at the close, and the gate closes for the flow where it
+        // stops.
+        right(&mut p, 28, &w, at(0.1, 0.005), false, 0);
+        assert_eq!((p.next[1], p.held_since[1]), (2, None));
+        let mut c = chunk(&[0.1, 0.1, 0.1], &[1.0, 1.0, 1.0]);
+        p.gate_grippers(&w, &first, [false; 2], &mut c, &realised);
+        assert_eq!(grips(&c), [1.0, 0.0, 0.0]);
+        // It does not hold again at the same waypoint; the close moves the phase past it
+        // without a hold after it.
+        right(&mut p, 32, &w, at(0.1, 0.005), false, 0);
+        assert_eq!(p.held_since[1], None);
+        right(&mut p, 36, &w, at(0.1, 0.005), true, 1);
+        assert_eq!((p.next[1], p.held_since[1]), (3, None));
     }
 }

@@ -102,6 +102,10 @@ pub struct ModelSpec {
     /// — as openpi's weight loader and LeRobot's `--policy.path` do.
     #[serde(default)]
     pub init_from: Option<PathBuf>,
+    /// With `init_from`: fit the keyframes' read-out again before the first step instead of
+    /// taking the checkpoint's (its labels changed, the flow's did not).
+    #[serde(default)]
+    pub refit_keyframes: bool,
 }
 
 /// `[data]`: where the sources live.
@@ -455,10 +459,17 @@ impl Job {
                 "model.init_from takes the statistics of its checkpoint; stats_from would be ignored".into(),
             ));
         }
+        if spec.model.refit_keyframes && init_from.is_none() {
+            return Err(bad(
+                "model.refit_keyframes".into(),
+                "needs model.init_from: a fresh model fits its read-outs anyway".into(),
+            ));
+        }
         let model = ModelPlan {
             config: spec.model.config.clone(),
             overrides,
             init_from,
+            refit_keyframes: spec.model.refit_keyframes,
         };
         let run_dir = resolve(&base_dir, &spec.run_dir);
         let data_root = resolve(&base_dir, &spec.data.root);
@@ -1099,6 +1110,20 @@ weights = { sim = 0.5, real = 0.5 }
         let both = text.replacen("sources = [", "stats_from = [\"sim\"]\nsources = [", 1);
         match Job::from_toml(&both, Path::new("job.toml"), Path::new("/base")) {
             Err(SpecError::Invalid { key, .. }) => assert_eq!(key, "data.stats_from"),
+            other => panic!("wrong result {other:?}"),
+        }
+        // refit_keyframes goes to every stage's plan, and only with init_from.
+        let refit = text.replacen("init_from =", "refit_keyframes = true\ninit_from =", 1);
+        let j = Job::from_toml(&refit, Path::new("job.toml"), Path::new("/base")).unwrap();
+        assert!(j.stages.iter().all(|st| st.model.refit_keyframes));
+        assert!(!plain.stages[0].model.refit_keyframes);
+        let alone = GOOD.replacen(
+            "[model]\nconfig = \"tiny\"\n",
+            "[model]\nconfig = \"tiny\"\nrefit_keyframes = true\n",
+            1,
+        );
+        match Job::from_toml(&alone, Path::new("job.toml"), Path::new("/base")) {
+            Err(SpecError::Invalid { key, .. }) => assert_eq!(key, "model.refit_keyframes"),
             other => panic!("wrong result {other:?}"),
         }
     }

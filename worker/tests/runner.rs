@@ -71,6 +71,7 @@ fn plan(stage: u8, steps: u64, every: u64, ckpt: &Path) -> StagePlan {
             config: "tiny".into(),
             overrides: BTreeMap::new(),
             init_from: None,
+            refit_keyframes: false,
         },
         seed: 11,
         sources: SOURCES
@@ -963,6 +964,42 @@ fn a_checkpoint_without_a_keyframes_readout_gains_one_when_fine_tuned() {
     assert!(refit
         .iter()
         .any(|(_, bits)| bits.iter().any(|&b| f32::from_bits(b) != 0.0)));
+    // A read-out of the same shape is the checkpoint's unless the job asks to fit it again
+    // (`refit_keyframes`, for labels that changed): fitted on another 16 scenes' first frames,
+    // it differs from the loaded one, and the rest is kept either way.
+    o.out_dir = t.path().join("sim16b");
+    o.seed = 21;
+    generate(&o).expect("generate other data");
+    let same = |dir: &str, refit_keyframes: bool| {
+        let mut p = fine_tuned(&t.path().join(dir), &o.out_dir, &c);
+        with(&mut p, Some(16));
+        for (k, v) in [
+            ("keypose_prior_m_per_step", serde_json::json!(0.0125)),
+            ("keypose_prior_rad_per_step", serde_json::json!(0.075)),
+            ("keyframe_waypoints", serde_json::json!(true)),
+        ] {
+            p.model.overrides.insert(k.into(), v);
+        }
+        p.model.refit_keyframes = refit_keyframes;
+        let d = run(&order(p, &t.path().join(format!("run-{dir}")), None), None)
+            .0
+            .expect("fine-tuned run from the waypoints' checkpoint");
+        params(&d)
+            .into_iter()
+            .partition::<Vec<_>, _>(|(n, _)| n.starts_with("expert.keyframe_ridge"))
+    };
+    let (loaded, kept_loaded) = same("ckpt-loaded", false);
+    assert_eq!(
+        loaded, refit,
+        "without refit_keyframes the checkpoint's read-out is loaded"
+    );
+    assert_eq!(kept_loaded, before);
+    let (fitted_again, kept_fitted) = same("ckpt-refit", true);
+    assert_ne!(fitted_again, refit, "refit_keyframes fits it again");
+    assert_eq!(
+        kept_fitted, before,
+        "every other weight is the checkpoint's"
+    );
 }
 
 /// A one-step stage 1 (a job's first stage is the one that starts from `init_from`) on `sim`

@@ -68,9 +68,12 @@ pub const PASS_M: f32 = 0.04;
 pub const PASS_MARGIN_M: f32 = 0.01;
 
 /// A hold that waits for the other arm ends this many ticks after the other arm's phase
-/// completed the count: the other's gripper command reaches the phase at a re-plan, up to a
-/// chunk after it toggled, and the grip then takes the expert's 6 ticks to close.
-pub const HOLD_SETTLE_TICKS: usize = 12;
+/// completed the count. The count is of waypoints *completed*, holds included, so the other
+/// arm may still have a glide, a close and the grip's 6 ticks to go: in Food Scraps the left
+/// hand completes its waypoint beside the far rim 7 ticks before it closes there and 14 before
+/// the demonstration's right hand lets go (and the phase sees it at a re-plan, up to a chunk
+/// late). 12 ticks let the plate fall in some trials; 24 leave the left's grip time to close.
+pub const HOLD_SETTLE_TICKS: usize = 24;
 
 /// The gripper gate lets a toggle the flow commands through only where the commanded hand is
 /// this close to the waypoint whose state it toggles to (metres).

@@ -14,7 +14,7 @@
 //!
 //! With it the evaluation can (a) measure the policy's own next keypose (its keyframes' or its
 //! pixel read-out's, `PolicyOutput::readout`) along its own rollouts, which the
-//! demonstrations' held-out frames cannot show (the drift of docs/recipe.md §0c), and (b) hand
+//! demonstrations' held-out frames cannot show (the drift of docs/recipe.md §0d), and (b) hand
 //! the expert the exact label in place of its own, which bounds what any read-out of the next
 //! keypose can give the closed loop.
 //!

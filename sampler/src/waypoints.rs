@@ -368,6 +368,11 @@ pub fn next_waypoints(
 mod tests {
     use super::*;
 
+    /// A waypoint at `frame` whose hold after it ends at `end`, before it starts at `since`.
+    fn wp(frame: usize, end: usize, since: usize) -> Waypoint {
+        Waypoint { frame, end, since }
+    }
+
     /// One right arm (dims 6..12, gripper 13) gliding from x = 0 to 0.05 in 5 ticks, resting 3,
     /// closing, turning its rotation z by 0.3 in 4 ticks, gliding y to 0.04 in 4, opening.
     fn episode() -> (Vec<f32>, usize) {
@@ -441,37 +446,11 @@ mod tests {
         let (frames, actions) = (rows.len(), rows.concat());
         let first = &actions[..VECTOR_LEN];
         let holds = arm_holds(&actions, frames, 1, first);
-        assert_eq!(
-            holds,
-            vec![
-                Waypoint {
-                    frame: 0,
-                    end: 0,
-                    since: 0
-                },
-                Waypoint {
-                    frame: 3,
-                    end: 18,
-                    since: 3
-                },
-                Waypoint {
-                    frame: 21,
-                    end: 21,
-                    since: 21
-                },
-            ]
-        );
+        assert_eq!(holds, vec![wp(0, 0, 0), wp(3, 18, 3), wp(21, 21, 21),]);
         // The left arm never moves: its start holds to the end, and the right arm's three
         // waypoints come during it; the right's rest sees the left complete none: it is timed.
         let left = arm_holds(&actions, frames, 0, first);
-        assert_eq!(
-            left,
-            vec![Waypoint {
-                frame: 0,
-                end: frames - 1,
-                since: 0
-            }]
-        );
+        assert_eq!(left, vec![wp(0, frames - 1, 0)]);
         assert_eq!(hold_values(&left, &holds, 0), (0.0, 3.0));
         assert_eq!(hold_values(&holds, &left, 1), (15.0 / HOLD_TICKS_UNIT, 0.0));
         assert_eq!(hold_values(&holds, &left, 2), (0.0, 0.0));
@@ -516,21 +495,7 @@ mod tests {
         let right = arm_holds(&actions, frames, 1, first);
         // The arrival's corner (frame 3) is merged into the toggle (frame 16), whose hold is
         // the rest before it, from the arrival on.
-        assert_eq!(
-            right,
-            vec![
-                Waypoint {
-                    frame: 0,
-                    end: 0,
-                    since: 0
-                },
-                Waypoint {
-                    frame: 16,
-                    end: 16,
-                    since: 3
-                },
-            ]
-        );
+        assert_eq!(right, vec![wp(0, 0, 0), wp(16, 16, 3),]);
         let left = arm_holds(&actions, frames, 0, first);
         // The left completed its glides' ends during the right's rest: the toggle waits for
         // the left's count at the toggle.

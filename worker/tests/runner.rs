@@ -937,13 +937,16 @@ fn a_checkpoint_without_a_keyframes_readout_gains_one_when_fine_tuned() {
     // the checkpoint's reads toggles) refits it, its shapes the new target's, the rest kept.
     let mut again = fine_tuned(&t.path().join("ckpt-waypoints"), &sim16, &b);
     with(&mut again, Some(16));
-    for (k, v) in [
-        ("keypose_prior_m_per_step", serde_json::json!(0.0125)),
-        ("keypose_prior_rad_per_step", serde_json::json!(0.075)),
-        ("keyframe_waypoints", serde_json::json!(true)),
-    ] {
-        again.model.overrides.insert(k.into(), v);
-    }
+    let waypoints = |p: &mut StagePlan| {
+        for (k, v) in [
+            ("keypose_prior_m_per_step", serde_json::json!(0.0125)),
+            ("keypose_prior_rad_per_step", serde_json::json!(0.075)),
+            ("keyframe_waypoints", serde_json::json!(true)),
+        ] {
+            p.model.overrides.insert(k.into(), v);
+        }
+    };
+    waypoints(&mut again);
     let c = run(&order(again, &t.path().join("run-waypoints"), None), None)
         .0
         .expect("fine-tuned run with a read-out of waypoints");
@@ -973,13 +976,7 @@ fn a_checkpoint_without_a_keyframes_readout_gains_one_when_fine_tuned() {
     let same = |dir: &str, refit_keyframes: bool| {
         let mut p = fine_tuned(&t.path().join(dir), &o.out_dir, &c);
         with(&mut p, Some(16));
-        for (k, v) in [
-            ("keypose_prior_m_per_step", serde_json::json!(0.0125)),
-            ("keypose_prior_rad_per_step", serde_json::json!(0.075)),
-            ("keyframe_waypoints", serde_json::json!(true)),
-        ] {
-            p.model.overrides.insert(k.into(), v);
-        }
+        waypoints(&mut p);
         p.model.refit_keyframes = refit_keyframes;
         let d = run(&order(p, &t.path().join(format!("run-{dir}")), None), None)
             .0

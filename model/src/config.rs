@@ -287,6 +287,7 @@ impl ModelConfig {
         // Each optional field set, so that it appears in the JSON.
         c.n_action_steps = Some(1);
         c.inference_noise_scale = Some(1.0);
+        c.waypoint_gripper_gate = true;
         match serde_json::to_value(&c) {
             Ok(serde_json::Value::Object(m)) => m.keys().cloned().collect(),
             _ => Vec::new(),

@@ -1128,68 +1128,22 @@ weights = { sim = 0.5, real = 0.5 }
         }
     }
 
+    /// Every job file under `examples/` (and `examples/recipe/`) is a valid spec.
     #[test]
     fn examples_are_valid() {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples");
-        for name in [
-            "tiny_local.toml",
-            "small_local.toml",
-            "cluster.toml",
-            "recipe/small_123.toml",
-            "recipe/small_3.toml",
-            "recipe/small_123_ps.toml",
-            "recipe/small_3_ps.toml",
-            "recipe/small_3_sim_stats.toml",
-            "recipe/small_3_history.toml",
-            "recipe/small_3_sincos.toml",
-            "recipe/small_3_sincos_clean.toml",
-            "recipe/small_3_clean.toml",
-            "recipe/small_3_vision.toml",
-            "recipe/small_3_keypoints.toml",
-            "recipe/small_3_keypoints_long.toml",
-            "recipe/small_3_keypoints_nohist.toml",
-            "recipe/small_3_keypoints_4k.toml",
-            "recipe/small_3_keypoints_seed7.toml",
-            "recipe/small_3_keypoints_ema.toml",
-            "recipe/small_3_keypoints_ema_seed7.toml",
-            "recipe/small_3_keypoints_ema_mix.toml",
-            "recipe/small_3_keypoints_ema_5k.toml",
-            "recipe/small_3_keypoints_ema_5k_seed7.toml",
-            "recipe/small_123_keypoints_text.toml",
-            "recipe/small_3_keypoints_dart.toml",
-            "recipe/small_123_keypoints.toml",
-            "recipe/small_3_dagger.toml",
-            "recipe/small_3_dagger_2.toml",
-            "recipe/small_3_pixel_keypoints.toml",
-            "recipe/small_3_pixel_keypoints_seed7.toml",
-            "recipe/small_3_keypoints_ema_800.toml",
-            "recipe/small_3_keypose_800.toml",
-            "recipe/small_3_keypose_expert_800.toml",
-            "recipe/small_3_keypose_expert_w2_800.toml",
-            "recipe/small_3_early_800.toml",
-            "recipe/small_3_early_only_800.toml",
-            "recipe/small_3_early_then_800.toml",
-            "recipe/small_3_early_pixels_800.toml",
-            "recipe/small_3_early_linear_800.toml",
-            "recipe/small_3_ridge_800.toml",
-            "recipe/small_3_ridge_12k_800.toml",
-            "recipe/small_3_ridge_task_800.toml",
-            "recipe/small_3_ridge_task_disjoint_800.toml",
-            "recipe/small_3_keyframes_800.toml",
-            "recipe/small_3_keyframes_label_b_800.toml",
-            "recipe/small_3_keyframes_label_c_800.toml",
-            "recipe/small_3_keyframes_label_d_800.toml",
-            "recipe/small_3_keypose_prior_800.toml",
-            "recipe/small_3_keypose_prior_rot_800.toml",
-            "recipe/small_3_keypose_prior_c_800.toml",
-            "recipe/small_3_waypoints_800.toml",
-            "recipe/small_3_waypoints_control_800.toml",
-            "recipe/small_3_waypoints_c_800.toml",
-            "recipe/small_3_keypose_blind_800.toml",
-            "recipe/small_3_keypose_blind_pixels_800.toml",
-        ] {
-            let j = Job::load(&dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
-            assert!(!j.stages.is_empty(), "{name}");
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples");
+        let mut seen = 0;
+        for dir in [root.clone(), root.join("recipe")] {
+            for entry in std::fs::read_dir(&dir).expect("examples dir") {
+                let path = entry.expect("dir entry").path();
+                if path.extension().and_then(|e| e.to_str()) != Some("toml") {
+                    continue;
+                }
+                let j = Job::load(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                assert!(!j.stages.is_empty(), "{}", path.display());
+                seen += 1;
+            }
         }
+        assert!(seen >= 12, "only {seen} job files found");
     }
 }

@@ -12,7 +12,7 @@
 //! window's right-hand motion (xyz, cm), the expert's against the policy's; `--blind` shows
 //! the policy mid-grey images (a policy that ignores its cameras scores the same).
 //! A policy trained with the keypose head (`ModelConfig::keypose_weight`) also gets its head's
-//! error against the demonstration's next keypose (`sampler::loader::next_keyposes`), RMS per
+//! error against the demonstration's next keypose (`sampler::keyposes::next_keyposes`), RMS per
 //! coordinate in cm, at each episode's first frame (where only the cameras can tell where the
 //! object is) and over every compared frame.
 
@@ -20,7 +20,7 @@ use joyra_checkpoint::signing::load_verifying_key;
 use joyra_deploy::runtime::policy::{Policy, PolicyObservation};
 use joyra_model::action_space::ACTION_DIM;
 use joyra_model::tokens::ImageInput;
-use joyra_sampler::loader::{next_keyposes, KEYPOSE_SCALE_M};
+use joyra_sampler::keyposes::{next_keyposes, KEYPOSE_SCALE_M};
 use joyra_sampler::mcap_io::EpisodeFile;
 use std::path::PathBuf;
 

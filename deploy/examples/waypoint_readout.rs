@@ -11,7 +11,7 @@ use joyra_checkpoint::signing::load_verifying_key;
 use joyra_deploy::runtime::policy::Policy;
 use joyra_model::batch::{WAYPOINTS, WAYPOINT_DIM};
 use joyra_model::tokens::ImageInput;
-use joyra_sampler::loader::KEYPOSE_SCALE_M;
+use joyra_sampler::keyposes::KEYPOSE_SCALE_M;
 use joyra_sampler::mcap_io::EpisodeFile;
 use joyra_sampler::waypoints::{
     arm_holds, episode_waypoints, CLOSED_AT, HOLD_SYNC_AT, HOLD_TICKS_AT, HOLD_TICKS_UNIT,

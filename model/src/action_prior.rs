@@ -3,7 +3,7 @@
 //! normalised units. With it the flow models the chunk *less* this prior (training subtracts
 //! it from the target, `Vla::infer` adds it back), so what the expert has to get right near a
 //! grasp is a residual close to zero, not an offset it must copy from its keypose input to
-//! the millimetre (recipe 18: with the keypose oracle the hand still stopped 1–3 cm off the
+//! the millimetre (with the keypose oracle the hand still stopped 1–3 cm off the
 //! cup's handle, outside the 3 cm capture radius).
 //!
 //! The arms' xyz carry a prior, and with `ModelConfig::keypose_prior_rad_per_step` their

@@ -8,6 +8,9 @@
 use crate::action_space::ACTION_DIM;
 use crate::error::ModelError;
 
+/// Fewest frames one ridge of the fitted pixel read-out takes: every eighth is held out to choose λ.
+pub const MIN_FIT_FRAMES: usize = 16;
+
 /// The model's sizes. See the module doc; every field is documented with its role.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -116,71 +119,53 @@ pub struct ModelConfig {
     /// here the gradient of `w_k` is first-order from step 0. Absent in older configs: 0.
     #[serde(default)]
     pub keypoints: usize,
-    /// Pixel-resolution spatial-softmax keypoints per camera, also added to the expert's state
-    /// token (0: none): a two-layer convolution over each pixel's 5 × 5 neighbourhood, then
-    /// the softmax over every pixel of the image rather than over the backbone's patches
-    /// (`crate::pixel_keypoints`). The patch keypoints above can place a keypoint only as
-    /// finely as the 8-pixel patches' contents tell; these see the pixels. Absent in older
-    /// configs: 0.
-    #[serde(default)]
-    pub pixel_keypoints: usize,
-    /// Feature width of the pixel keypoints' convolution. Absent in older configs: 16.
-    #[serde(default = "sixteen")]
-    pub pixel_keypoint_width: usize,
-    /// Features of a linear read-out of each camera's raw pixels, also added to the expert's
-    /// state token (0: none; `crate::pixel_linear`): at a first frame a ridge regression on
-    /// the raw pixels locates the next grasp five to eighty times better than the task's
-    /// average scene, where the learned read-outs above do not beat the average. Absent in
-    /// older configs: 0.
-    #[serde(default)]
-    pub pixel_linear: usize,
     /// Frames of the first stage's data that a ridge regression from the raw pixels to the
     /// next keypose is fitted on, in closed form, before the first step; its prediction, held
     /// fixed, is added to the expert's state token through a trained projection (0: none;
-    /// `crate::pixel_ridge`). Absent in older configs: 0.
+    /// `pixel_ridge`). Absent in older configs: 0.
     #[serde(default)]
     pub pixel_ridge: usize,
     /// Groups of frames, by what the cameras show, that the fitted pixel read-out fits one
-    /// ridge each for (k-means on the pixels; `crate::pixel_ridge`). Absent in older configs: 1.
+    /// ridge each for (k-means on the pixels; `pixel_ridge`). Absent in older configs: 1.
     #[serde(default = "one")]
     pub pixel_ridge_clusters: usize,
     /// How the fitted pixel read-out groups frames: by k-means on the pixels, or by the task
     /// each frame shows (then a linear router picks the task from the pixels at run time;
-    /// `crate::pixel_ridge`). Absent in older configs: pixels.
+    /// `pixel_ridge`). Absent in older configs: pixels.
     #[serde(default)]
     pub pixel_ridge_route: RidgeRoute,
     /// Episodes whose first frames a second fitted read-out is fitted on, before the first
     /// step, grouped as the pixel read-out is: from the first frame's pixels to every pose
-    /// each arm will grasp or release at (`Example::keyframes`; `crate::pixel_ridge::Target`).
+    /// each arm will grasp or release at (`Example::keyframes`; `pixel_ridge::Target`).
     /// In an Easy scene nothing moves until a hand takes it, so the first frame, where the
     /// arm is at rest as in every demonstration, says where the whole task goes; at run time
     /// the policy reads it once per episode and hands the expert the keyframe of each arm's
     /// phase (its gripper toggles so far) in place of the pixel read-out's next keypose,
-    /// which drifts once the policy's arm is where no demonstration's was (recipe 17).
+    /// which drifts once the policy's arm is where no demonstration's was.
     /// Needs `pixel_ridge` (its projection carries the keypose to the expert). Absent in
     /// older configs: 0.
     #[serde(default)]
     pub keyframe_ridge: usize,
     /// What the expert is given through the pixel read-out's projection in training: `None`,
-    /// the read-out's own prediction (recipe 16); `Some(σ)`, the example's next-keypose label
+    /// the read-out's own prediction; `Some(σ)`, the example's next-keypose label
     /// plus Gaussian noise of σ metres per coordinate (seeded per example, as the flow's
     /// noise), which is what the keyframes' read-out gives it at run time, off by its error
-    /// (recipe 17: about half a centimetre on held-out first frames) and not by the pixel
+    /// (about half a centimetre on held-out first frames) and not by the pixel
     /// read-out's drift. Inference is unchanged. Needs `pixel_ridge`. Absent in older
     /// configs: none.
     #[serde(default)]
     pub ridge_input_label_noise_m: Option<f32>,
-    /// The keypose prior's speed, metres per tick (`crate::action_prior`): the flow models the
+    /// The keypose prior's speed, metres per tick (`action_prior`): the flow models the
     /// action chunk less a straight glide of each hand toward the next keypose the expert is
     /// given (the label in training, the keyframes' or pixel read-out's at run time), so near
     /// a grasp the expert's target is a residual near zero instead of an offset it must copy
-    /// from its input (recipe 18). Needs `pixel_ridge` (the keypose at run time). Absent in
+    /// from its input. Needs `pixel_ridge` (the keypose at run time). Absent in
     /// older configs: no prior.
     #[serde(default)]
     pub keypose_prior_m_per_step: Option<f32>,
     /// The keypose prior's rotation rate, radians per tick: the prior also turns each hand
     /// toward the rotation of its next keypose (the label's in training, the keyframes' at run
-    /// time, which then read each keyframe's rotation too: `crate::pixel_ridge::Target::KeyframePoses`).
+    /// time, which then read each keyframe's rotation too: `pixel_ridge::Target::KeyframePoses`).
     /// Needs `keypose_prior_m_per_step` and `keyframe_ridge`. Absent in older configs: the
     /// prior has no rotations.
     #[serde(default)]
@@ -188,7 +173,7 @@ pub struct ModelConfig {
     /// Keyposes at waypoints (`joyra_sampler::waypoints`): the next keypose the expert is
     /// given, the prior glides to and the keyframes' read-out reads is the next corner of the
     /// demonstration's commanded pose or gripper toggle, not only the next toggle, so the prior
-    /// follows the pour, the tilt, the hover (recipe 19); the read-out also reads each
+    /// follows the pour, the tilt, the hover; the read-out also reads each
     /// waypoint's rotation and closedness, and the policy advances each arm's phase when its hand
     /// arrives at the waypoint with the gripper as it is there (`deploy`'s `WaypointPhase`).
     /// With `keypose_prior_rad_per_step` the prior turns the hands toward each waypoint's
@@ -201,8 +186,8 @@ pub struct ModelConfig {
     /// demonstration next grasps or releases, as an offset from the hand), and its masked MSE
     /// is added to the flow loss times this weight. The flow learns *where* only through
     /// chunks whose far end is also *when*; the keypose is where alone, one dense target per
-    /// frame, which gives the keypoints a direct reason to find the object. Needs `keypoints`
-    /// or `pixel_keypoints`; training only (inference never runs the head). Absent in older
+    /// frame, which gives the keypoints a direct reason to find the object. Needs `keypoints`,
+    /// `pixel_ridge` or `keypose_source = "expert"`; training only (inference never runs the head). Absent in older
     /// configs: 0.
     #[serde(default)]
     pub keypose_weight: f32,
@@ -240,10 +225,6 @@ fn four() -> usize {
     4
 }
 
-fn sixteen() -> usize {
-    16
-}
-
 /// How the fitted pixel read-out (`ModelConfig::pixel_ridge`) groups its frames.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -256,7 +237,7 @@ pub enum RidgeRoute {
     Task,
 }
 
-/// Where the auxiliary keypose head (`crate::keypose`) reads its features from.
+/// Where the auxiliary keypose head (`keypose`) reads its features from.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum KeyposeSource {
@@ -327,8 +308,6 @@ impl ModelConfig {
             sincos_positions: false,
             proprioception: true,
             keypoints: 0,
-            pixel_keypoints: 0,
-            pixel_linear: 0,
             pixel_ridge: 0,
             pixel_ridge_clusters: 1,
             pixel_ridge_route: RidgeRoute::Pixels,
@@ -337,7 +316,6 @@ impl ModelConfig {
             keypose_prior_m_per_step: None,
             keypose_prior_rad_per_step: None,
             keyframe_waypoints: false,
-            pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
             keypose_source: KeyposeSource::Keypoints,
@@ -381,8 +359,6 @@ impl ModelConfig {
             sincos_positions: false,
             proprioception: true,
             keypoints: 0,
-            pixel_keypoints: 0,
-            pixel_linear: 0,
             pixel_ridge: 0,
             pixel_ridge_clusters: 1,
             pixel_ridge_route: RidgeRoute::Pixels,
@@ -391,7 +367,6 @@ impl ModelConfig {
             keypose_prior_m_per_step: None,
             keypose_prior_rad_per_step: None,
             keyframe_waypoints: false,
-            pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
             keypose_source: KeyposeSource::Keypoints,
@@ -435,8 +410,6 @@ impl ModelConfig {
             sincos_positions: false,
             proprioception: true,
             keypoints: 0,
-            pixel_keypoints: 0,
-            pixel_linear: 0,
             pixel_ridge: 0,
             pixel_ridge_clusters: 1,
             pixel_ridge_route: RidgeRoute::Pixels,
@@ -445,7 +418,6 @@ impl ModelConfig {
             keypose_prior_m_per_step: None,
             keypose_prior_rad_per_step: None,
             keyframe_waypoints: false,
-            pixel_keypoint_width: 16,
             keypose_weight: 0.0,
             keypose_hidden: 64,
             keypose_source: KeyposeSource::Keypoints,
@@ -536,7 +508,6 @@ impl ModelConfig {
             ("flow_steps", self.flow_steps),
             ("flow_samples", self.flow_samples),
             ("state_history_stride", self.state_history_stride),
-            ("pixel_keypoint_width", self.pixel_keypoint_width),
             ("keypose_hidden", self.keypose_hidden),
         ];
         for (k, v) in positive {
@@ -553,14 +524,12 @@ impl ModelConfig {
         if self.keypose_weight > 0.0
             && self.keypose_source == KeyposeSource::Keypoints
             && self.keypoints == 0
-            && self.pixel_keypoints == 0
-            && self.pixel_linear == 0
             && self.pixel_ridge == 0
         {
             return bad(
                 "keypose_weight",
-                "the keypose head reads the keypoint token: set keypoints, pixel_keypoints, \
-                 pixel_linear or pixel_ridge, or keypose_source = \"expert\""
+                "the keypose head reads the keypoint token: set keypoints or pixel_ridge, \
+                 or keypose_source = \"expert\""
                     .into(),
             );
         }
@@ -568,7 +537,7 @@ impl ModelConfig {
             return bad("pixel_ridge_clusters", "must be at least 1".into());
         }
         if self.pixel_ridge > 0
-            && self.pixel_ridge < crate::pixel_ridge::MIN_FIT_FRAMES * self.pixel_ridge_clusters
+            && self.pixel_ridge < MIN_FIT_FRAMES * self.pixel_ridge_clusters
         {
             return bad(
                 "pixel_ridge",
@@ -576,7 +545,7 @@ impl ModelConfig {
                     "{} frames for {} clusters: each cluster's ridge needs at least {}",
                     self.pixel_ridge,
                     self.pixel_ridge_clusters,
-                    crate::pixel_ridge::MIN_FIT_FRAMES
+                    MIN_FIT_FRAMES
                 ),
             );
         }
@@ -631,7 +600,7 @@ impl ModelConfig {
             );
         }
         if self.keyframe_ridge > 0
-            && self.keyframe_ridge < crate::pixel_ridge::MIN_FIT_FRAMES * self.pixel_ridge_clusters
+            && self.keyframe_ridge < MIN_FIT_FRAMES * self.pixel_ridge_clusters
         {
             return bad(
                 "keyframe_ridge",
@@ -639,7 +608,7 @@ impl ModelConfig {
                     "{} episodes for {} clusters: each cluster's ridge needs at least {}",
                     self.keyframe_ridge,
                     self.pixel_ridge_clusters,
-                    crate::pixel_ridge::MIN_FIT_FRAMES
+                    MIN_FIT_FRAMES
                 ),
             );
         }

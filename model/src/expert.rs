@@ -16,8 +16,6 @@ use crate::keypoints::SpatialKeypoints;
 use crate::keypose::KeyposeHead;
 use crate::layers::{Builder, Graph, Linear, PerceiverBlock, PerceiverRows, RmsNorm};
 use crate::params::{Init, ParamId};
-use crate::pixel_keypoints::PixelKeypoints;
-use crate::pixel_linear::PixelLinear;
 use crate::pixel_ridge::PixelRidge;
 use crate::tape::NodeId;
 
@@ -50,11 +48,6 @@ pub struct Expert {
     pub head: Linear,
     /// The spatial-softmax keypoints added to the state token (`ModelConfig::keypoints`).
     pub keypoints: Option<SpatialKeypoints>,
-    /// The pixel-resolution keypoints added to the state token (`ModelConfig::pixel_keypoints`).
-    pub pixel_keypoints: Option<PixelKeypoints>,
-    /// The linear read-out of the raw pixels added to the state token
-    /// (`ModelConfig::pixel_linear`).
-    pub pixel_linear: Option<PixelLinear>,
     /// The read-out fitted by least squares before training, held fixed
     /// (`ModelConfig::pixel_ridge`).
     pub pixel_ridge: Option<PixelRidge>,
@@ -143,12 +136,8 @@ impl Expert {
         );
         // Registered last, so that a config without keypoints keeps the older layout.
         let keypoints = SpatialKeypoints::new(bld, cfg);
-        // … and the pixel keypoints after them, for the same reason.
-        let pixel_keypoints = PixelKeypoints::new(bld, cfg);
-        // … and the keypose head after those.
+        // … and the keypose head after them.
         let keypose = KeyposeHead::new(bld, cfg);
-        // … and the linear pixel read-out last of all.
-        let pixel_linear = PixelLinear::new(bld, cfg);
         // … and the fitted pixel read-out after it.
         let pixel_ridge = PixelRidge::new(bld, cfg);
         // … and the keyframes' read-out after that.
@@ -167,8 +156,6 @@ impl Expert {
             final_norm,
             head,
             keypoints,
-            pixel_keypoints,
-            pixel_linear,
             pixel_ridge,
             keyframe_ridge,
             keypose,

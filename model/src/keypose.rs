@@ -14,7 +14,7 @@
 //! With `ModelConfig::keypose_source = expert` the head reads, in place of the keypoint token,
 //! the expert's last block's output at the state token, once per flow draw: a row that has
 //! attended to the instruction and every camera patch. The keypoint token does not know the
-//! task, so a head on it cannot tell which object to look for (recipe 13 measured it no better
+//! task, so a head on it cannot tell which object to look for (it measured no better
 //! than one fit on the state alone without the task); the expert's row does, and the target
 //! then trains the very attention the flow acts through.
 //!

@@ -50,8 +50,6 @@ pub mod loss;
 pub mod normalize;
 pub mod optim;
 pub mod params;
-pub mod pixel_keypoints;
-pub mod pixel_linear;
 pub mod pixel_ridge;
 pub mod tape;
 pub mod tokens;

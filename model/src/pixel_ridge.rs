@@ -5,8 +5,8 @@
 //! Why: a ridge regression from every raw pixel of the cameras to the next keypose (the
 //! label of the keypose head, `Example::keypose`) places the next grasp within about a
 //! centimetre on held-out Easy scenes, at the first frame and at frames anywhere in the
-//! episode (`sampler/examples/first_frame_ridge.rs`, recipes 15 and 16 in `docs/recipe.md`),
-//! while SGD on the same linear map (`crate::pixel_linear`) takes a thousand steps to beat the
+//! episode (`sampler/examples/first_frame_ridge.rs`, `docs/research/lessons.md`),
+//! while SGD on a linear map of the same pixels, trained with the policy, took a thousand steps to beat the
 //! task's average scene. Least squares has no saddle to cross and no step size: solve it once.
 //!
 //! The map is `ŷ = b + x·W`, `x` the example's cameras' values as the example holds them
@@ -20,7 +20,7 @@
 //!
 //! **Clusters** (`ModelConfig::pixel_ridge_clusters = K`, 1 by default): pooled over the six
 //! tasks one linear map must serve six different scenes, and leaves about 2.7 cm where a map
-//! per task leaves about 1.2 (recipe 16). The read-out is told no task, so with `K > 1` the
+//! per task leaves about 1.2. The read-out is told no task, so with `K > 1` the
 //! fit first groups the frames by what the cameras show: k-means on the raw pixels (seeded by
 //! farthest-point traversal from the first frame, a fixed number of Lloyd iterations, all
 //! deterministic), then one ridge per group. A frame is read by the map of its nearest
@@ -28,7 +28,7 @@
 //! [`MIN_FIT_FRAMES`] frames takes the pooled fit.
 //!
 //! **Routing by task** (`ModelConfig::pixel_ridge_route = "task"`): k-means on the raw
-//! pixels groups frames by where the arm is more than by which task they show (recipe 16:
+//! pixels groups frames by where the arm is more than by which task they show (measured:
 //! clusters of 6,149 / 543 / 2,505 / 241 / 832 / 1,730 of 12,000 frames, where the six tasks
 //! hold 3,288 / 1,623 / 3,284 / 903 / 694 / 2,208). With
 //! `"task"`, the fit is told each frame's task (the worker reads it from the data set's
@@ -41,13 +41,13 @@
 //! f64, sequential, so the same frames give the same bits everywhere), with λ chosen on every
 //! eighth frame from a fixed grid and the fit then redone on all of them. λ is chosen for each
 //! output on its own: one λ for all of them let the many outputs in one unit outvote the few
-//! in another (recipe 20: the waypoints' positions chose λ 0.3 for the headphones, where the
+//! in another (the waypoints' positions chose λ 0.3 for the headphones, where the
 //! toggles' read-out, with fewer positions, had 0.03, and the grasp's rotation read worse).
 //!
 //! Fit it on frames the expert does not train on (the worker draws them from a stream of
 //! their own): with more inputs than frames, a ridge is nearly exact on the frames it was
 //! fitted on, and an expert trained on those answers learns to trust it more than it will
-//! deserve anywhere else (recipe 16).
+//! deserve anywhere else.
 //!
 //! It must not read data sets itself (the worker hands it the frames) and must not know
 //! about the flow or the loss.
@@ -65,8 +65,7 @@ use faer::{Accum, Mat, Par, Side};
 /// The λ grid, relative to the Gram matrix's mean diagonal (so one grid serves any scale).
 pub const LAMBDA_GRID: [f64; 9] = [1e-4, 1e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0, 10.0];
 
-/// Fewest frames one ridge takes: every eighth is held out to choose λ.
-pub const MIN_FIT_FRAMES: usize = 16;
+pub use crate::config::MIN_FIT_FRAMES;
 
 /// Rows of the Gram matrix computed between two progress lines.
 pub const GRAM_BLOCK: usize = 1000;

@@ -641,7 +641,7 @@ fn the_chunk_can_be_learned_from_what_the_images_show() {
 /// the same bright patch at grid cell (0, 0) in one example and (1, 1) in the other (the same
 /// content, only *where* differs) is not told apart even after 2,500 steps, with learned or
 /// sin-cos positions and with a 7× larger init; both examples get the same chunk to 1e-4. A
-/// grasp needs exactly this (where the object is), and the `small` policies of recipes 3–5
+/// grasp needs exactly this (where the object is), and the early `small` policies
 /// score the same with their cameras replaced by grey (`openloop --blind`). Run it with
 /// `cargo test --release -p joyra-model --test behaviour -- --ignored where_the_images`.
 #[test]
@@ -663,35 +663,6 @@ fn keypoints_learn_where_the_images_show_something() {
     let mut cfg = ModelConfig::tiny();
     cfg.keypoints = 4;
     let (a, b) = fit_where(&cfg, 600);
-    assert!(
-        a > 0.4 && b < -0.4,
-        "spot top-left {a}, bottom-right {b} (want ±0.8)"
-    );
-}
-
-/// With pixel keypoints alone (`ModelConfig::pixel_keypoints`, no patch keypoints) the same
-/// bright patch at grid cell (0, 0) and at (1, 1) is told apart: the model without either
-/// readout is not (the ignored test above), so this passes only through the pixel readout.
-/// (Its pixel precision is the unit tests' in `model/src/pixel_keypoints.rs`.)
-#[test]
-fn pixel_keypoints_learn_where_the_images_show_something() {
-    let mut cfg = ModelConfig::tiny();
-    cfg.pixel_keypoints = 2;
-    let (a, b) = fit_where(&cfg, 400);
-    assert!(
-        a > 0.4 && b < -0.4,
-        "spot top-left {a}, bottom-right {b} (want ±0.8)"
-    );
-}
-
-/// With the linear read-out of the raw pixels alone (`ModelConfig::pixel_linear`, no
-/// keypoints) the same bright patch at grid cell (0, 0) and at (1, 1) is told apart: the model
-/// without a read-out is not (the ignored test above), so this passes only through it.
-#[test]
-fn the_linear_pixel_readout_learns_where_the_images_show_something() {
-    let mut cfg = ModelConfig::tiny();
-    cfg.pixel_linear = 4;
-    let (a, b) = fit_where(&cfg, 400);
     assert!(
         a > 0.4 && b < -0.4,
         "spot top-left {a}, bottom-right {b} (want ±0.8)"

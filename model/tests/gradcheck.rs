@@ -321,35 +321,6 @@ fn spatial_keypoints_match_finite_differences() {
     whole_model_matches_finite_differences(cfg, StageLoss::Stage2 { alpha: 0.7 });
 }
 
-/// The pixel-resolution keypoints (`ModelConfig::pixel_keypoints`: a convolution over each
-/// pixel's neighbourhood, then the softmax over every pixel) against central differences,
-/// through the whole tiny model, beside the patch keypoints (their tokens are summed).
-#[test]
-fn pixel_keypoints_match_finite_differences() {
-    let mut cfg = ModelConfig::tiny();
-    cfg.pixel_keypoints = 2;
-    cfg.pixel_keypoint_width = 4;
-    whole_model_matches_finite_differences(cfg.clone(), StageLoss::Stage2 { alpha: 0.7 });
-    cfg.keypoints = 2;
-    whole_model_matches_finite_differences(cfg, StageLoss::Stage3);
-}
-
-/// The linear read-out of the raw pixels (`ModelConfig::pixel_linear`) against central
-/// differences through the whole tiny model: alone, then beside both keypoint read-outs (the
-/// three tokens are summed) with the keypose head reading their sum.
-#[test]
-fn pixel_linear_matches_finite_differences() {
-    let mut cfg = ModelConfig::tiny();
-    cfg.pixel_linear = 4;
-    whole_model_matches_finite_differences(cfg.clone(), StageLoss::Stage3);
-    cfg.keypoints = 2;
-    cfg.pixel_keypoints = 2;
-    cfg.pixel_keypoint_width = 4;
-    cfg.keypose_weight = 0.7;
-    cfg.keypose_hidden = 8;
-    whole_model_matches_finite_differences(cfg, StageLoss::Stage2 { alpha: 0.7 });
-}
-
 /// The fitted pixel read-out (`ModelConfig::pixel_ridge`): its projection against central
 /// differences through the whole tiny model, alone and beside the keypoint read-outs with the
 /// keypose head reading their sum. Its fitted map `W`, `b` is a constant of the model (fitted
@@ -362,8 +333,6 @@ fn pixel_ridge_matches_finite_differences_and_holds_its_fit_constant() {
     let fixed = ["expert.pixel_ridge.w", "expert.pixel_ridge.b"];
     check_whole_model(cfg.clone(), StageLoss::Stage3, &fixed);
     cfg.keypoints = 2;
-    cfg.pixel_keypoints = 2;
-    cfg.pixel_keypoint_width = 4;
     cfg.keypose_weight = 0.7;
     cfg.keypose_hidden = 8;
     check_whole_model(cfg, StageLoss::Stage2 { alpha: 0.7 }, &fixed);
@@ -376,8 +345,6 @@ fn keypose_head_matches_finite_differences() {
     cfg.keypose_weight = 0.7;
     cfg.keypose_hidden = 8;
     whole_model_matches_finite_differences(cfg.clone(), StageLoss::Stage3);
-    cfg.pixel_keypoints = 2;
-    cfg.pixel_keypoint_width = 4;
     whole_model_matches_finite_differences(cfg, StageLoss::Stage2 { alpha: 0.7 });
 }
 

@@ -1,6 +1,6 @@
 //! How much of the object's place the raw pixels of an episode's first frame give away: a
 //! ridge regression from the first frame's cameras (every pixel of every view, nothing
-//! learned) to the frame's next keypose (`loader::next_keyposes` at t = 0, the label the
+//! learned) to the frame's next keypose (`keyposes::next_keyposes` at t = 0, the label the
 //! keypose head trains on), fitted per task on the training scenes and scored on held-out
 //! ones, beside the blind baseline (the task's mean label). At the first frame every scene of
 //! a task starts from the same state, so whatever beats the blind mean here comes from the
@@ -17,7 +17,7 @@
 //! chosen on the last eighth of the training scenes, then the fit is redone on all of them.
 
 use joyra_sampler::episode::VECTOR_LEN;
-use joyra_sampler::loader::{next_keyposes, KEYPOSE_ARMS, KEYPOSE_SCALE_M};
+use joyra_sampler::keyposes::{next_keyposes, KEYPOSE_ARMS, KEYPOSE_SCALE_M};
 use joyra_sampler::mcap_io::EpisodeFile;
 use nalgebra::DMatrix;
 use std::path::Path;

@@ -18,6 +18,7 @@
 pub mod cli;
 pub mod episode;
 pub mod index;
+pub mod keyposes;
 pub mod loader;
 pub mod mcap_io;
 pub mod mixture;

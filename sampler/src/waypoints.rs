@@ -4,16 +4,16 @@
 //! pose at a constant rate (`deploy`'s `sim::expert`), so its commanded pose, tick by tick, is a
 //! polyline: a waypoint is a *corner* of it, a tick where the command's per-tick step changes
 //! (it turns, or comes to rest), and every gripper toggle is one too. The toggles alone
-//! ([`crate::loader::episode_keyframes`]) skip what happens between a grasp and a release: the
+//! ([`crate::keyposes::episode_keyframes`]) skip what happens between a grasp and a release: the
 //! cup's pour over the container, the plate's tilt over the bin, the hover above the hook,
-//! the oven door's arc. The keypose prior glided straight past them (recipe 18); a waypoint
+//! the oven door's arc. The keypose prior glided straight past them; a waypoint
 //! label names each one, position, rotation and whether the gripper is closed there.
 //!
 //! A waypoint where the hand then *rests* ([`HOLD_MIN_TICKS`] or more with the command
 //! unchanged: the pour's wait over the bin, an arm waiting for the other's hand-over, the
 //! left arm idle until the right is done) has a *hold*: the frames of the rest head for the
 //! waypoint itself, not the next one, so the keypose prior holds the hand there as the
-//! demonstration does (recipe 19's prior pulled on toward the next waypoint through every rest,
+//! demonstration does (the glide's prior pulled on toward the next waypoint through every rest,
 //! and the flow learned to cancel it; the plate then stayed tilted over the bin for ever, and
 //! the left hand drifted to the hand-over before the plate was there). A hold ends after its
 //! ticks, or, where the other arm reached waypoints during it, when the other arm has
@@ -33,12 +33,12 @@
 //! for a hold before the waypoint's toggle. Slot `k` past
 //! an arm's waypoints holds the episode's last command. [`next_waypoints`] is slot `k` of the
 //! frame's own phase (the waypoints completed by it, a hold's at its end), as
-//! [`crate::loader::next_keyposes`] is of the toggles.
+//! [`crate::keyposes::next_keyposes`] is of the toggles.
 //!
 //! It must not read files or choose samples: it labels one episode's commanded actions.
 
 use crate::episode::VECTOR_LEN;
-use crate::loader::{
+use crate::keyposes::{
     arm_realised, gripper_toggles, KEYFRAME_CLOSED_BELOW, KEYPOSE_ARMS, KEYPOSE_SCALE_M,
     KEY_ROTATION_DIMS,
 };
@@ -54,7 +54,7 @@ pub const CORNER_MIN_FRACTION: f32 = 0.3;
 /// A waypoint this close (metres) to the one before it (the first state's hand before the
 /// first) only turns the hand: the cup's tilt over the container and its return. Only such a
 /// waypoint's rotation is the prior's to follow ([`next_waypoints`]): the others' are set by an
-/// object's yaw, which a linear read-out of the pixels reads poorly (recipe 19: 0.94 rad RMS on
+/// object's yaw, which a linear read-out of the pixels reads poorly (0.94 rad RMS on
 /// the headphones), and the flow turns the hand there as it learned to without them.
 pub const TURN_ONLY_M: f32 = 0.01;
 
@@ -312,8 +312,8 @@ pub fn episode_waypoints(
 
 /// Each arm's next waypoint after frame `t` (the first of [`arm_holds`] whose hold ends later
 /// than `t`, else the last command): `(keypose, keypose_mask, rotation)`, the position as
-/// [`crate::loader::next_keyposes`]'s label (6 values, offsets from `raw_state` in units of
-/// [`KEYPOSE_SCALE_M`]) and its rotation as [`crate::loader::next_key_rotations`]'s (6
+/// [`crate::keyposes::next_keyposes`]'s label (6 values, offsets from `raw_state` in units of
+/// [`KEYPOSE_SCALE_M`]) and its rotation as [`crate::keyposes::next_key_rotations`]'s (6
 /// values, radians) where the waypoint only turns the hand ([`turn_only`]), else 0 (the
 /// prior holds the hand's rotation and the flow turns it).
 pub fn next_waypoints(

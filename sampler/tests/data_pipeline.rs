@@ -559,7 +559,8 @@ fn real_fixture() -> (
 
 #[test]
 fn keyposes_come_only_when_asked_for_and_are_the_episodes_own() {
-    use joyra_sampler::loader::{next_keyposes, SampleReader};
+    use joyra_sampler::keyposes::next_keyposes;
+    use joyra_sampler::loader::SampleReader;
     use joyra_sampler::mixture::SampleRef;
     let (_dir, idx, stats, sampler, real) = real_fixture();
     let mut plain = SampleReader::new(idx.clone(), stats.clone(), &sampler, 4).expect("reader");

@@ -182,4 +182,4 @@ fn task_of(
 }
 
 // The sampler labels what the model's keyframes' read-out predicts: one layout in both.
-const _: () = assert!(joyra_sampler::loader::KEYFRAME_DIM == joyra_model::batch::KEYFRAME_DIM);
+const _: () = assert!(joyra_sampler::keyposes::KEYFRAME_DIM == joyra_model::batch::KEYFRAME_DIM);

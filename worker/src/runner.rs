@@ -171,7 +171,7 @@ pub fn stage_sampler(plan: &StagePlan, prepared: &Prepared) -> Result<MixtureSam
 /// The sampler the fixed pixel read-out (`ModelConfig::pixel_ridge`) is fitted from: the
 /// stage's mixture on its own seeded stream, so that the frames it is fitted on are (all but
 /// by chance) not the frames the stage trains on. Fitted on the training stream's first
-/// frames (recipe 16's r18-a and r18-c), the expert trained for the first N/batch steps on
+/// frames (as measured), the expert trained for the first N/batch steps on
 /// the read-out's in-sample answers, which are far better than any it gives elsewhere: the
 /// keypose head's error rose from 1.0 to 1.7 cm the step the fit's frames ran out.
 pub fn pixel_ridge_sampler(

@@ -98,7 +98,7 @@ pub struct EvalOptions {
     pub max_ticks: Option<u64>,
     /// Actions executed per chunk before re-planning; `None`: the policy's own
     /// (`ModelConfig::n_action_steps`, else
-    /// [`crate::runtime::control::DEFAULT_REPLAN_EVERY`]).
+    /// [`crate::runtime::policy::DEFAULT_REPLAN_EVERY`]).
     pub replan_every: Option<usize>,
     /// The scale of the flow's starting noise ([`Policy::set_noise_scale`]; 1 samples the
     /// learned distribution of chunks, 0 takes its centre); `None`: the policy's own

@@ -16,7 +16,7 @@ use joyra_model::tokens::ImageInput;
 use joyra_sampler::episode::{Frame, Image};
 
 use super::keypose_oracle::{GripperPhase, KeyposeOracle, ReadoutError};
-use super::policy::{Policy, PolicyError, PolicyObservation};
+use super::policy::{Policy, PolicyError, PolicyObservation, DEFAULT_REPLAN_EVERY};
 use super::waypoint_phase::WaypointPhase;
 use crate::sim::env::{Env, SimError};
 use crate::sim::render::Renderer;
@@ -160,9 +160,6 @@ impl PolicySlot {
     }
 }
 
-/// Actions executed per chunk before re-planning when neither the caller nor the policy
-/// (`ModelConfig::n_action_steps`) says.
-pub const DEFAULT_REPLAN_EVERY: usize = 4;
 
 /// How the loop runs.
 #[derive(Debug, Clone, PartialEq)]

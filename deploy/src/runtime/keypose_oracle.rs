@@ -2,10 +2,10 @@
 //! *policy* reached. A diagnostic of evaluation, never of the robot.
 //!
 //! The label of a demonstration frame is, per arm, where that arm's gripper next closes or
-//! opens (`joyra_sampler::loader::next_keyposes`). In an Easy scene nothing moves until a hand
+//! opens (`joyra_sampler::keyposes::next_keyposes`). In an Easy scene nothing moves until a hand
 //! takes it, so the scripted expert's demonstration of the same seed holds every such pose of
 //! the scene: its k-th gripper toggle per arm, then its last commanded pose
-//! (`joyra_sampler::loader::episode_keyframes`, the label of the keyframes' read-out). Along a
+//! (`joyra_sampler::keyposes::episode_keyframes`, the label of the keyframes' read-out). Along a
 //! policy's rollout the control loop counts how many times the policy has toggled each
 //! gripper ([`GripperPhase`]: its commanded opening crossing [`KEYFRAME_CLOSED_BELOW`]) and
 //! the oracle answers the demonstration's next pose for that count, as the offset from the
@@ -14,14 +14,14 @@
 //!
 //! With it the evaluation can (a) measure the policy's own next keypose (its keyframes' or its
 //! pixel read-out's, `PolicyOutput::readout`) along its own rollouts, which the
-//! demonstrations' held-out frames cannot show (the drift of docs/recipe.md §0d), and (b) hand
+//! demonstrations' held-out frames cannot show (docs/research/lessons.md: the read-out's drift), and (b) hand
 //! the expert the exact label in place of its own, which bounds what any read-out of the next
 //! keypose can give the closed loop.
 //!
 //! It must not change the world, and in `measure` mode must not change a single action.
 
 use joyra_model::action_space::ACTION_DIM;
-use joyra_sampler::loader::{
+use joyra_sampler::keyposes::{
     arm_realised, gripper_toggles, KEYFRAME_CLOSED_BELOW, KEYPOSE_ARMS, KEYPOSE_SCALE_M,
 };
 
@@ -64,7 +64,7 @@ impl OracleMode {
 /// Each arm's gripper toggles so far in an episode (left, right): its commanded opening
 /// crossing [`KEYFRAME_CLOSED_BELOW`], counted from the opening at the episode's start. The
 /// phase of the task the policy is in, by its own commands: the keyframe it heads for next is
-/// the one of that index (`joyra_sampler::loader::episode_keyframes`).
+/// the one of that index (`joyra_sampler::keyposes::episode_keyframes`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct GripperPhase {
     closed: [bool; 2],

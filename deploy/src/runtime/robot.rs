@@ -497,7 +497,7 @@ pub struct RobotOptions {
     /// Easy or hard scenes.
     pub setting: Setting,
     /// Re-plan interval; `None`: each episode takes the policy active at its start's
-    /// `n_action_steps`, else [`super::control::DEFAULT_REPLAN_EVERY`].
+    /// `n_action_steps`, else [`super::policy::DEFAULT_REPLAN_EVERY`].
     pub replan_every: Option<usize>,
     /// The flow's starting-noise scale every policy runs at, the first and each promoted one
     /// ([`ControlOptions::noise_scale`]); `None`: each policy's own. Evaluate with the same

@@ -12,7 +12,7 @@
 //!   [`joyra_sampler::waypoints::TURN_ONLY_M`] of the one before: the cup's tilt and its
 //!   return), within [`ARRIVE_RAD`] of its rotation too. Other waypoints' rotations do not gate
 //!   the phase: where an object's yaw sets them, a linear read-out of the pixels reads them
-//!   poorly (recipe 19), and a phase waiting for a rotation the hand never takes would hold
+//!   poorly, and a phase waiting for a rotation the hand never takes would hold
 //!   the hand there;
 //! - or it has *passed* the waypoint on the way to the next one: within [`PASS_M`] of it and
 //!   nearer the next than the waypoint itself is, by [`PASS_MARGIN_M`] (the expert chains
@@ -46,7 +46,7 @@
 
 use joyra_model::action_space::ACTION_DIM;
 use joyra_model::batch::{WAYPOINTS, WAYPOINT_DIM};
-use joyra_sampler::loader::{
+use joyra_sampler::keyposes::{
     arm_realised, KEYFRAME_CLOSED_BELOW, KEYPOSE_ARMS, KEYPOSE_SCALE_M, KEY_ROTATION_DIMS,
 };
 use joyra_sampler::waypoints::{

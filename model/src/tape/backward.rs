@@ -1,0 +1,401 @@
+//! The reverse pass of the [`Tape`]: [`Tape::backward`] walks the nodes in reverse and its
+//! body is one `match` over [`Op`] with no wildcard arm, so a new op must state its gradient.
+
+use super::*;
+
+impl Tape {
+    /// Reverse pass from the scalar `loss`: OVERWRITES `grads` (the flat gradient buffer, same
+    /// layout as `store`) with d loss / d params. `on_ready(range)` is called once per parameter
+    /// view as soon as its gradient range is final (unused parameters first, then in the order
+    /// backward finishes them), so a caller can start reducing buckets early.
+    pub fn backward(
+        &mut self,
+        store: &ParamStore,
+        loss: NodeId,
+        grads: &mut [f32],
+        on_ready: &mut dyn FnMut(std::ops::Range<usize>),
+    ) {
+        self.backward_with_values(store, loss, grads, &mut |r, _| on_ready(r));
+    }
+
+    /// [`Tape::backward`], handing `on_ready` the final gradient values of each range too
+    /// (`&grads[range]`, while the rest of `grads` is still being written), so the caller can
+    /// copy a finished bucket out without waiting for backward to return.
+    pub fn backward_with_values(
+        &mut self,
+        store: &ParamStore,
+        loss: NodeId,
+        grads: &mut [f32],
+        on_ready: &mut dyn FnMut(std::ops::Range<usize>, &[f32]),
+    ) {
+        let params = store.flat();
+        assert_eq!(
+            grads.len(),
+            params.len(),
+            "backward: gradient buffer length (checked by the caller)"
+        );
+        assert_eq!(
+            self.shape(loss),
+            (1, 1),
+            "backward from a non-scalar (a model construction bug)"
+        );
+        grads.iter_mut().for_each(|g| *g = 0.0);
+        // The first (lowest-index) leaf of each parameter: once backward has passed it, every
+        // consumer of the parameter is done and its gradient range is final.
+        let mut first_leaf = vec![usize::MAX; store.views().len()];
+        for i in (0..self.len).rev() {
+            if let Op::Param { id, .. } = self.nodes[i].op {
+                first_leaf[id.0] = i;
+            }
+        }
+        for (vid, &f) in first_leaf.iter().enumerate() {
+            if f == usize::MAX || f > loss.0 {
+                let r = store.views()[vid].range();
+                on_ready(r.clone(), &grads[r]);
+            }
+        }
+        for i in 0..=loss.0 {
+            let n = &mut self.nodes[i];
+            if n.needs_grad && !matches!(n.op, Op::Param { .. }) {
+                reuse(&mut n.grad, n.rows * n.cols);
+            }
+        }
+        self.nodes[loss.0].grad[0] = 1.0;
+        let mut scratch = std::mem::take(&mut self.scratch);
+        for i in (0..=loss.0).rev() {
+            if !self.nodes[i].needs_grad {
+                continue;
+            }
+            let node = std::mem::take(&mut self.nodes[i]);
+            self.backward_node(&node, params, grads, &mut scratch);
+            if let Op::Param { id, .. } = node.op {
+                if first_leaf[id.0] == i {
+                    let r = store.views()[id.0].range();
+                    on_ready(r.clone(), &grads[r]);
+                }
+            }
+            self.nodes[i] = node;
+        }
+        self.scratch = scratch;
+    }
+
+    fn backward_node(
+        &mut self,
+        node: &Node,
+        params: &[f32],
+        grads: &mut [f32],
+        scratch: &mut Vec<f32>,
+    ) {
+        let g = &node.grad;
+        let nodes = &mut self.nodes[..];
+        match node.op {
+            Op::Input | Op::Param { .. } => {}
+            Op::MatMul { a, b, trans_b } => {
+                let (m, k) = (nodes[a.0].rows, nodes[a.0].cols);
+                let (br, bc) = (nodes[b.0].rows, nodes[b.0].cols);
+                let n = node.cols;
+                let mut sa = take_slot(nodes, a);
+                let mut sb = take_slot(nodes, b);
+                let gv = View::new(g, m, n);
+                if let Some(ga) = slot_mut(&mut sa, grads) {
+                    // dA = dC · Bᵀ   (B: k×n)   or   dC · B   (B stored n×k)
+                    let bv = View::new(value(nodes, params, b), br, bc);
+                    let bv = if trans_b { bv } else { bv.t() };
+                    self.backend.gemm(ViewMut::new(ga, m, k), gv, bv, 1.0, true);
+                }
+                if let Some(gb) = slot_mut(&mut sb, grads) {
+                    let av = View::new(value(nodes, params, a), m, k);
+                    if trans_b {
+                        // B stored n×k: dB = dCᵀ · A
+                        self.backend
+                            .gemm(ViewMut::new(gb, br, bc), gv.t(), av, 1.0, true);
+                    } else {
+                        // dB = Aᵀ · dC
+                        self.backend
+                            .gemm(ViewMut::new(gb, br, bc), av.t(), gv, 1.0, true);
+                    }
+                }
+                restore(nodes, sa);
+                restore(nodes, sb);
+            }
+            Op::AddBias { x, bias } => {
+                let c = node.cols;
+                let mut sx = take_slot(nodes, x);
+                if let Some(gx) = slot_mut(&mut sx, grads) {
+                    gx.iter_mut().zip(g).for_each(|(a, &b)| *a += b);
+                }
+                restore(nodes, sx);
+                let mut sb = take_slot(nodes, bias);
+                if let Some(gb) = slot_mut(&mut sb, grads) {
+                    for row in g.chunks_exact(c) {
+                        gb.iter_mut().zip(row).for_each(|(a, &b)| *a += b);
+                    }
+                }
+                restore(nodes, sb);
+            }
+            Op::Add { a, b } => {
+                for x in [a, b] {
+                    let mut s = take_slot(nodes, x);
+                    if let Some(gx) = slot_mut(&mut s, grads) {
+                        gx.iter_mut().zip(g).for_each(|(a, &b)| *a += b);
+                    }
+                    restore(nodes, s);
+                }
+            }
+            Op::Mul { a, b } => {
+                for (x, other) in [(a, b), (b, a)] {
+                    let mut s = take_slot(nodes, x);
+                    if let Some(gx) = slot_mut(&mut s, grads) {
+                        let ov = value(nodes, params, other);
+                        for ((d, &gi), &o) in gx.iter_mut().zip(g).zip(ov) {
+                            *d += gi * o;
+                        }
+                    }
+                    restore(nodes, s);
+                }
+            }
+            Op::ScaleShift { x, mul, .. } => {
+                let mut s = take_slot(nodes, x);
+                if let Some(gx) = slot_mut(&mut s, grads) {
+                    gx.iter_mut().zip(g).for_each(|(a, &b)| *a += mul * b);
+                }
+                restore(nodes, s);
+            }
+            Op::Gelu { x } | Op::Silu { x } => {
+                let gelu = matches!(node.op, Op::Gelu { .. });
+                let mut s = take_slot(nodes, x);
+                if let Some(gx) = slot_mut(&mut s, grads) {
+                    let xv = value(nodes, params, x);
+                    // Two monomorphic loops (not a fn pointer) so that each vectorises.
+                    if gelu {
+                        for ((d, &gi), &xi) in gx.iter_mut().zip(g).zip(xv) {
+                            *d += gi * kernels::gelu_grad(xi);
+                        }
+                    } else {
+                        for ((d, &gi), &xi) in gx.iter_mut().zip(g).zip(xv) {
+                            *d += gi * kernels::silu_grad(xi);
+                        }
+                    }
+                }
+                restore(nodes, s);
+            }
+            Op::RmsNorm { x, gain, .. } => {
+                let c = node.cols;
+                let mut sx = take_slot(nodes, x);
+                let mut sg = take_slot(nodes, gain);
+                let xv = value(nodes, params, x);
+                let gv = value(nodes, params, gain);
+                for (ri, (grow, xrow)) in g.chunks_exact(c).zip(xv.chunks_exact(c)).enumerate() {
+                    let r = node.aux[ri];
+                    if let Some(gg) = slot_mut(&mut sg, grads) {
+                        for ((d, &gi), &xi) in gg.iter_mut().zip(grow).zip(xrow) {
+                            *d += gi * xi * r;
+                        }
+                    }
+                    if let Some(gx) = slot_mut(&mut sx, grads) {
+                        let mut dot = 0.0f32;
+                        for ((&gi, &xi), &gn) in grow.iter().zip(xrow).zip(gv) {
+                            dot += gi * gn * xi * r;
+                        }
+                        let mean = dot / c as f32;
+                        let dxr = &mut gx[ri * c..(ri + 1) * c];
+                        for (((d, &gi), &xi), &gn) in dxr.iter_mut().zip(grow).zip(xrow).zip(gv) {
+                            *d += r * (gi * gn - xi * r * mean);
+                        }
+                    }
+                }
+                restore(nodes, sx);
+                restore(nodes, sg);
+            }
+            Op::LayerNorm { x, .. } => {
+                let c = node.cols;
+                let mut sx = take_slot(nodes, x);
+                if let Some(gx) = slot_mut(&mut sx, grads) {
+                    for (ri, (grow, yrow)) in g
+                        .chunks_exact(c)
+                        .zip(node.value.chunks_exact(c))
+                        .enumerate()
+                    {
+                        let r = node.aux[ri];
+                        let mut s1 = 0.0f32;
+                        let mut s2 = 0.0f32;
+                        for (&gi, &yi) in grow.iter().zip(yrow) {
+                            s1 += gi;
+                            s2 += gi * yi;
+                        }
+                        let (m1, m2) = (s1 / c as f32, s2 / c as f32);
+                        let dxr = &mut gx[ri * c..(ri + 1) * c];
+                        for ((d, &gi), &yi) in dxr.iter_mut().zip(grow).zip(yrow) {
+                            *d += r * (gi - m1 - yi * m2);
+                        }
+                    }
+                }
+                restore(nodes, sx);
+            }
+            Op::GatherRows { x, idx } => {
+                let c = node.cols;
+                let mut s = take_slot(nodes, x);
+                if let Some(gx) = slot_mut(&mut s, grads) {
+                    for (grow, &i) in g.chunks_exact(c).zip(&self.idx[idx.range()]) {
+                        gx[i * c..(i + 1) * c]
+                            .iter_mut()
+                            .zip(grow)
+                            .for_each(|(a, &b)| *a += b);
+                    }
+                }
+                restore(nodes, s);
+            }
+            Op::ConcatRows { parts } => {
+                let mut at = 0;
+                for pi in parts.range() {
+                    let p = NodeId(self.idx[pi]);
+                    let len = nodes[p.0].rows * nodes[p.0].cols;
+                    let mut s = take_slot(nodes, p);
+                    if let Some(gp) = slot_mut(&mut s, grads) {
+                        gp.iter_mut()
+                            .zip(&g[at..at + len])
+                            .for_each(|(a, &b)| *a += b);
+                    }
+                    restore(nodes, s);
+                    at += len;
+                }
+            }
+            Op::Attention {
+                q,
+                k,
+                v,
+                heads,
+                segs,
+            } => {
+                let d = node.cols;
+                let dh = d / heads;
+                let scale = 1.0 / (dh as f32).sqrt();
+                let mut sq = take_slot(nodes, q);
+                let mut sk = take_slot(nodes, k);
+                let mut sv = take_slot(nodes, v);
+                let (qv, kv, vv) = (
+                    value(nodes, params, q),
+                    value(nodes, params, k),
+                    value(nodes, params, v),
+                );
+                let mut at = 0;
+                for si in 0..segs.len / 6 {
+                    let b = segs.start + si * 6;
+                    let s = Segment {
+                        q_off: self.idx[b],
+                        q_len: self.idx[b + 1],
+                        k_off: self.idx[b + 2],
+                        k_len: self.idx[b + 3],
+                        prefix: self.idx[b + 4],
+                        causal_shift: self.idx[b + 5],
+                    };
+                    for h in 0..heads {
+                        let pl = s.q_len * s.k_len;
+                        let p = &node.aux[at..at + pl];
+                        at += pl;
+                        if pl == 0 {
+                            continue;
+                        }
+                        let go = View::strided(&g[s.q_off * d + h * dh..], s.q_len, dh, d);
+                        if let Some(gv_) = slot_mut(&mut sv, grads) {
+                            // dV = Pᵀ · dO
+                            let out =
+                                ViewMut::strided(&mut gv_[s.k_off * d + h * dh..], s.k_len, dh, d);
+                            self.backend.gemm(
+                                out,
+                                View::new(p, s.q_len, s.k_len).t(),
+                                go,
+                                1.0,
+                                true,
+                            );
+                        }
+                        // dP = dO · Vᵀ, then dS = P ⊙ (dP − rowsum(dP ⊙ P)).
+                        reuse(scratch, pl);
+                        let vh = View::strided(&vv[s.k_off * d + h * dh..], s.k_len, dh, d);
+                        self.backend.gemm(
+                            ViewMut::new(scratch, s.q_len, s.k_len),
+                            go,
+                            vh.t(),
+                            1.0,
+                            false,
+                        );
+                        for (ds, pr) in scratch
+                            .chunks_exact_mut(s.k_len)
+                            .zip(p.chunks_exact(s.k_len))
+                        {
+                            let mut dot = 0.0f32;
+                            for (&a, &b) in ds.iter().zip(pr) {
+                                dot += a * b;
+                            }
+                            for (a, &b) in ds.iter_mut().zip(pr) {
+                                *a = b * (*a - dot);
+                            }
+                        }
+                        let dsv = View::new(scratch, s.q_len, s.k_len);
+                        if let Some(gq) = slot_mut(&mut sq, grads) {
+                            let kh = View::strided(&kv[s.k_off * d + h * dh..], s.k_len, dh, d);
+                            let out =
+                                ViewMut::strided(&mut gq[s.q_off * d + h * dh..], s.q_len, dh, d);
+                            self.backend.gemm(out, dsv, kh, scale, true);
+                        }
+                        if let Some(gk) = slot_mut(&mut sk, grads) {
+                            let qh = View::strided(&qv[s.q_off * d + h * dh..], s.q_len, dh, d);
+                            let out =
+                                ViewMut::strided(&mut gk[s.k_off * d + h * dh..], s.k_len, dh, d);
+                            self.backend.gemm(out, dsv.t(), qh, scale, true);
+                        }
+                    }
+                }
+                restore(nodes, sq);
+                restore(nodes, sk);
+                restore(nodes, sv);
+            }
+            Op::CrossEntropy {
+                logits,
+                targets,
+                weights,
+            } => {
+                let vocab = nodes[logits.0].cols;
+                let wsum: f64 = self.fv[weights.range()].iter().map(|&w| w as f64).sum();
+                let mut s = take_slot(nodes, logits);
+                if wsum > 0.0 {
+                    if let Some(gl) = slot_mut(&mut s, grads) {
+                        let lv = value(nodes, params, logits);
+                        let coef = g[0] / wsum as f32;
+                        for (i, (grow, lrow)) in gl
+                            .chunks_exact_mut(vocab)
+                            .zip(lv.chunks_exact(vocab))
+                            .enumerate()
+                        {
+                            let w = self.fv[weights.start + i] * coef;
+                            if w == 0.0 {
+                                continue;
+                            }
+                            let lse = node.aux[i];
+                            for (d, &l) in grow.iter_mut().zip(lrow) {
+                                *d += w * (l - lse).exp();
+                            }
+                            grow[self.idx[targets.start + i]] -= w;
+                        }
+                    }
+                }
+                restore(nodes, s);
+            }
+            Op::MaskedMse { pred, target, mask } => {
+                let mut s = take_slot(nodes, pred);
+                let (t, m) = (value(nodes, params, target), value(nodes, params, mask));
+                let den: f64 = m.iter().map(|&x| x as f64).sum();
+                if den > 0.0 {
+                    let coef = 2.0 * g[0] / den as f32;
+                    let p = value(nodes, params, pred);
+                    if let Some(gp) = slot_mut(&mut s, grads) {
+                        for (((d, &pi), &ti), &mi) in gp.iter_mut().zip(p).zip(t).zip(m) {
+                            *d += coef * mi * (pi - ti);
+                        }
+                    }
+                }
+                restore(nodes, s);
+            }
+        }
+    }
+}

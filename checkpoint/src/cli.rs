@@ -1,23 +1,27 @@
-//! The registry command line: `joyra ckpt list|show|verify|diff|sign|promote|rollback|history`
+//! The registry command line: `joyra ckpt list|show|verify|diff|sign|pin|unpin|history`
 //! and `joyra keys generate`, as clap derive structs plus `run_*` functions that the `joyra`
 //! binary calls and tests drive through the library.
 //!
-//! It must not print secret key material, and the gated, evaluated `joyra promote` lives in the
-//! deploy crate (this `ckpt promote` only moves the pointer).
+//! A checkpoint can be named by its id in `--store` or by its directory's path
+//! (`runs/x/checkpoints/job-1/stage1/s1-000060`): a path names its store too. `list` of a
+//! directory whose entries are stores (a job's `stage1/`, `stage2/`, …) lists each of them.
+//!
+//! It must not print secret key material, and the gated, evaluated promotion is
+//! `joyra robot promote` in the deploy crate (`ckpt pin` only moves the pointer).
 
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use clap::{Args, Subcommand};
 
 use crate::error::{Error, Result};
 use crate::signing;
-use crate::store::{Store, Validity};
+use crate::store::{Store, Validity, MANIFEST_FILE};
 
 /// `joyra ckpt ...`: inspect and manage a checkpoint store.
 #[derive(Args, Debug, Clone)]
 pub struct CkptArgs {
-    /// The store directory.
+    /// The store directory (a checkpoint given by its path names its own).
     #[arg(long, default_value = "checkpoints")]
     pub store: PathBuf,
     /// What to do.
@@ -29,7 +33,11 @@ pub struct CkptArgs {
 #[derive(Subcommand, Debug, Clone)]
 pub enum CkptCommand {
     /// One line per checkpoint: id, stage, step, size, manifest digest, validity, metrics.
-    List,
+    List {
+        /// The store directory to list (default `--store`); a directory of stores (a job's
+        /// checkpoints) lists each of them.
+        dir: Option<PathBuf>,
+    },
     /// The manifest of one checkpoint, its validity and its tensors.
     Show {
         /// Checkpoint id.
@@ -58,8 +66,10 @@ pub enum CkptCommand {
         #[arg(long)]
         key: PathBuf,
     },
-    /// Point a robot target at a checkpoint (ungated; see `joyra promote` for the gated one).
-    Promote {
+    /// Point a robot target at a checkpoint: the ungated pointer move (`joyra robot promote`
+    /// is the gated, evaluated one).
+    #[command(alias = "promote")]
+    Pin {
         /// Robot target name.
         #[arg(long)]
         target: String,
@@ -69,8 +79,9 @@ pub enum CkptCommand {
         #[arg(long, default_value = "manual")]
         reason: String,
     },
-    /// Return a robot target to the checkpoint promoted before the current one.
-    Rollback {
+    /// Return a robot target's pointer to the checkpoint pinned before the current one.
+    #[command(alias = "rollback")]
+    Unpin {
         /// Robot target name.
         #[arg(long)]
         target: String,
@@ -115,6 +126,12 @@ pub enum CliError {
     /// Writing the output failed.
     #[error("writing output: {0}")]
     Output(#[from] std::io::Error),
+    /// The store directory does not exist.
+    #[error("{0}: no such checkpoint store (a directory of checkpoints)")]
+    NoStore(PathBuf),
+    /// A path that cannot name a checkpoint.
+    #[error("{0}: not a checkpoint directory")]
+    NotACheckpoint(PathBuf),
     /// `ckpt verify` found checkpoints that do not verify.
     #[error("{failed} of {total} checkpoints failed verification")]
     VerifyFailed {
@@ -132,11 +149,81 @@ fn metrics_text(m: &std::collections::BTreeMap<String, f64>) -> String {
         .join(" ")
 }
 
-/// Runs `joyra ckpt ...`, writing human-readable output to `out`.
-pub fn run_ckpt(args: &CkptArgs, out: &mut dyn Write) -> Result<(), CliError> {
-    let store = Store::open(&args.store)?;
-    match &args.command {
-        CkptCommand::List => {
+/// A checkpoint named by `id`: an id in `store`, or the path of a checkpoint directory
+/// (containing a separator, or an existing directory with a manifest), whose parent is its store.
+fn locate(store: &Path, id: &str) -> Result<(Store, String), CliError> {
+    let path = Path::new(id);
+    let is_path = id.contains(std::path::MAIN_SEPARATOR) || path.join(MANIFEST_FILE).is_file();
+    if !is_path {
+        return Ok((open_existing(store)?, id.to_string()));
+    }
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .ok_or_else(|| CliError::NotACheckpoint(path.to_path_buf()))?;
+    let parent = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    Ok((open_existing(&parent)?, name))
+}
+
+/// Opens a store that must already exist (a typo must not create a directory).
+fn open_existing(root: &Path) -> Result<Store, CliError> {
+    if !root.is_dir() {
+        return Err(CliError::NoStore(root.to_path_buf()));
+    }
+    Ok(Store::open(root)?)
+}
+
+/// Whether `dir` holds checkpoint stores rather than checkpoints: no entry has a manifest and
+/// some entry has entries that do.
+fn is_store_of_stores(dir: &Path) -> bool {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return false;
+    };
+    let subdirs: Vec<PathBuf> = entries
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.is_dir())
+        .collect();
+    let has_checkpoint = |d: &Path| d.join(MANIFEST_FILE).is_file();
+    !subdirs.iter().any(|d| has_checkpoint(d))
+        && subdirs.iter().any(|d| {
+            std::fs::read_dir(d)
+                .map(|es| es.flatten().any(|e| has_checkpoint(&e.path())))
+                .unwrap_or(false)
+        })
+}
+
+/// `ckpt list` of one store, or of each store under a directory of stores.
+fn list(root: &Path, out: &mut dyn Write) -> Result<(), CliError> {
+    let root = open_existing(root)?.root().to_path_buf();
+    if is_store_of_stores(&root) {
+        let mut subs: Vec<PathBuf> = std::fs::read_dir(&root)
+            .map_err(|e| {
+                CliError::Output(std::io::Error::new(
+                    e.kind(),
+                    format!("{}: {e}", root.display()),
+                ))
+            })?
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.is_dir())
+            .collect();
+        subs.sort();
+        for sub in subs {
+            writeln!(out, "{}:", sub.display())?;
+            list_one(&Store::open(&sub)?, out)?;
+        }
+        return Ok(());
+    }
+    list_one(&Store::open(&root)?, out)
+}
+
+fn list_one(store: &Store, out: &mut dyn Write) -> Result<(), CliError> {
+    {
+        {
             let latest = store.latest()?;
             writeln!(
                 out,
@@ -178,7 +265,17 @@ pub fn run_ckpt(args: &CkptArgs, out: &mut dyn Write) -> Result<(), CliError> {
                 }
             }
         }
+    }
+    Ok(())
+}
+
+/// Runs `joyra ckpt ...`, writing human-readable output to `out`.
+pub fn run_ckpt(args: &CkptArgs, out: &mut dyn Write) -> Result<(), CliError> {
+    match &args.command {
+        CkptCommand::List { dir } => list(dir.as_deref().unwrap_or(&args.store), out)?,
         CkptCommand::Show { id } => {
+            let (store, id) = locate(&args.store, id)?;
+            let id = &id;
             let loaded = store.load(id);
             match &loaded {
                 Ok(l) => {
@@ -234,17 +331,20 @@ pub fn run_ckpt(args: &CkptArgs, out: &mut dyn Write) -> Result<(), CliError> {
                 .as_deref()
                 .map(signing::load_verifying_key)
                 .transpose()?;
-            let ids: Vec<String> = if ids.is_empty() {
+            let named: Vec<(Store, String)> = if ids.is_empty() {
+                let store = open_existing(&args.store)?;
                 store
                     .list()?
                     .into_iter()
-                    .map(|e| e.id.as_str().to_string())
+                    .map(|e| (store.clone(), e.id.as_str().to_string()))
                     .collect()
             } else {
-                ids.clone()
+                ids.iter()
+                    .map(|id| locate(&args.store, id))
+                    .collect::<Result<_, _>>()?
             };
             let mut failed = 0;
-            for id in &ids {
+            for (store, id) in &named {
                 let r = match &key {
                     Some(k) => store.load_signed(id, k).map(|_| ()),
                     None => store.verify(id),
@@ -264,12 +364,18 @@ pub fn run_ckpt(args: &CkptArgs, out: &mut dyn Write) -> Result<(), CliError> {
             if failed > 0 {
                 return Err(CliError::VerifyFailed {
                     failed,
-                    total: ids.len(),
+                    total: named.len(),
                 });
             }
         }
-        CkptCommand::Diff { a, b } => diff(&store, a, b, out)?,
+        CkptCommand::Diff { a, b } => {
+            let (sa, a) = locate(&args.store, a)?;
+            let (sb, b) = locate(&args.store, b)?;
+            diff(&sa, &a, &sb, &b, out)?
+        }
         CkptCommand::Sign { id, key } => {
+            let (store, id) = locate(&args.store, id)?;
+            let id = &id;
             let key = signing::load_signing_key(key)?;
             let s = store.sign(id, &key)?;
             writeln!(
@@ -278,7 +384,9 @@ pub fn run_ckpt(args: &CkptArgs, out: &mut dyn Write) -> Result<(), CliError> {
                 s.manifest_sha256, s.key_id
             )?;
         }
-        CkptCommand::Promote { target, id, reason } => {
+        CkptCommand::Pin { target, id, reason } => {
+            let (store, id) = locate(&args.store, id)?;
+            let id = &id;
             let l = store.load(id)?;
             let r = store
                 .promotions()?
@@ -291,8 +399,10 @@ pub fn run_ckpt(args: &CkptArgs, out: &mut dyn Write) -> Result<(), CliError> {
                 r.seq
             )?;
         }
-        CkptCommand::Rollback { target, reason } => {
-            let r = store.promotions()?.rollback(target, reason)?;
+        CkptCommand::Unpin { target, reason } => {
+            let r = open_existing(&args.store)?
+                .promotions()?
+                .rollback(target, reason)?;
             writeln!(
                 out,
                 "{target}: rolled back {} -> {} (seq {})",
@@ -302,7 +412,7 @@ pub fn run_ckpt(args: &CkptArgs, out: &mut dyn Write) -> Result<(), CliError> {
             )?;
         }
         CkptCommand::History { target } => {
-            for r in store.promotions()?.history(target)? {
+            for r in open_existing(&args.store)?.promotions()?.history(target)? {
                 writeln!(
                     out,
                     "{:>4} {:<8} {:<24} from {:<24} unix {} {}",
@@ -320,9 +430,9 @@ pub fn run_ckpt(args: &CkptArgs, out: &mut dyn Write) -> Result<(), CliError> {
 }
 
 /// Writes the manifest differences and per-tensor max absolute differences of two checkpoints.
-fn diff(store: &Store, a: &str, b: &str, out: &mut dyn Write) -> Result<(), CliError> {
-    let la = store.load(a)?;
-    let lb = store.load(b)?;
+fn diff(sa: &Store, a: &str, sb: &Store, b: &str, out: &mut dyn Write) -> Result<(), CliError> {
+    let la = sa.load(a)?;
+    let lb = sb.load(b)?;
     let (ma, mb) = (la.manifest(), lb.manifest());
     writeln!(out, "diff {a} {b}")?;
     let fields: [(&str, String, String); 8] = [

@@ -25,6 +25,17 @@ pub struct TensorRef<'a> {
     pub data: &'a [f32],
 }
 
+impl<'a> TensorRef<'a> {
+    /// The tensors of a `(name, shape, data)` iterator, such as the model's
+    /// `ParamStore::iter()`, as commit input.
+    pub fn all(tensors: impl IntoIterator<Item = (&'a str, &'a [usize], &'a [f32])>) -> Vec<Self> {
+        tensors
+            .into_iter()
+            .map(|(name, shape, data)| TensorRef { name, shape, data })
+            .collect()
+    }
+}
+
 /// Chunk size for hashing and writing large buffers.
 const CHUNK: usize = 8 << 20;
 

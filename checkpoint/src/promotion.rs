@@ -1,7 +1,7 @@
 //! Promotion pointers: for each robot target, which checkpoint it runs, with an append-only
 //! JSONL history of every promote and rollback.
 //!
-//! It must not evaluate checkpoints (the deploy crate's gated `joyra promote` decides whether
+//! It must not evaluate checkpoints (the deploy crate's gated `joyra robot promote` decides whether
 //! to promote) nor touch checkpoint files.
 
 use std::collections::BTreeSet;

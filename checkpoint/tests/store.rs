@@ -479,7 +479,7 @@ fn cli_lists_shows_verifies_diffs_signs_and_promotes() {
     let store = Store::open(&root).unwrap();
     commit(&store, "s2-000001", 1, 1.0, 0.5);
     commit(&store, "s2-000002", 2, 1.5, 0.25);
-    let (r, out) = run(&root, CkptCommand::List);
+    let (r, out) = run(&root, CkptCommand::List { dir: None });
     r.unwrap();
     assert!(
         out.contains("s2-000001") && out.contains("*s2-000002") && out.contains("loss=0.250000"),
@@ -557,7 +557,7 @@ fn cli_lists_shows_verifies_diffs_signs_and_promotes() {
 
     run(
         &root,
-        CkptCommand::Promote {
+        CkptCommand::Pin {
             target: "g1".into(),
             id: "s2-000001".into(),
             reason: "r".into(),
@@ -567,7 +567,7 @@ fn cli_lists_shows_verifies_diffs_signs_and_promotes() {
     .unwrap();
     run(
         &root,
-        CkptCommand::Promote {
+        CkptCommand::Pin {
             target: "g1".into(),
             id: "s2-000002".into(),
             reason: "r".into(),
@@ -577,7 +577,7 @@ fn cli_lists_shows_verifies_diffs_signs_and_promotes() {
     .unwrap();
     let (r, out) = run(
         &root,
-        CkptCommand::Rollback {
+        CkptCommand::Unpin {
             target: "g1".into(),
             reason: "bad".into(),
         },
@@ -617,11 +617,45 @@ fn cli_lists_shows_verifies_diffs_signs_and_promotes() {
     // A corrupt checkpoint cannot be promoted.
     let (r, _) = run(
         &root,
-        CkptCommand::Promote {
+        CkptCommand::Pin {
             target: "g1".into(),
             id: "s2-000001".into(),
             reason: "r".into(),
         },
     );
     assert!(r.is_err());
+}
+
+/// A checkpoint is named by its path as well as by its id; a job's directory of stage stores
+/// lists each store; a store that does not exist is an error, not a new directory.
+#[test]
+fn cli_takes_paths_lists_stores_of_stores_and_refuses_a_missing_store() {
+    let t = tempfile::tempdir().unwrap();
+    let job = t.path().join("job-1");
+    for (stage, id) in [("stage1", "s1-000001"), ("stage2", "s2-000001")] {
+        let store = Store::open(job.join(stage)).unwrap();
+        commit(&store, id, 1, 1.0, 0.5);
+    }
+    let nowhere = t.path().join("nowhere");
+    let ckpt = job.join("stage1").join("s1-000001");
+    let (r, out) = run(
+        &nowhere,
+        CkptCommand::Verify {
+            ids: vec![ckpt.display().to_string()],
+            key: None,
+        },
+    );
+    r.unwrap();
+    assert!(out.contains("s1-000001: ok"), "{out}");
+    let (r, out) = run(&job, CkptCommand::List { dir: None });
+    r.unwrap();
+    assert!(
+        out.contains("stage1:") && out.contains("stage2:") && out.contains("s2-000001"),
+        "{out}"
+    );
+    assert!(!out.contains("CORRUPT"), "{out}");
+    let (r, _) = run(&nowhere, CkptCommand::List { dir: None });
+    let e = r.unwrap_err().to_string();
+    assert!(e.contains("no such checkpoint store"), "{e}");
+    assert!(!nowhere.exists(), "listing must not create the store");
 }

@@ -12,38 +12,94 @@ struct Cli {
     command: Command,
 }
 
+/// The commands, grouped by noun.
 #[derive(Subcommand)]
 enum Command {
     /// Print the parameter counts of the named model configs (tiny, small, base).
     Model,
-    /// Jobs: coordinator, submit, status, cancel, logs, worker, train --local, validate.
+    /// Jobs: coordinator, worker, train --local, submit, status, cancel, logs, validate.
     #[command(flatten)]
     Jobs(joyra_coordinator::cli::Command),
     /// The simulated world: `sim render`, `sim contact-sheet`.
     Sim(joyra_deploy::cli::SimArgs),
     /// Training data: `data generate`, `data index`, `data stats`.
     Data(DataArgs),
-    /// Checkpoints: `ckpt list|show|verify|diff|sign|promote|rollback|history`.
+    /// Policies: `policy init|export|eval|dagger`.
+    Policy(PolicyArgs),
+    /// The robot: `robot run|promote|rollback`.
+    Robot(RobotArgs),
+    /// Checkpoints: `ckpt list|show|verify|diff|sign|pin|unpin|history`.
     Ckpt(joyra_checkpoint::cli::CkptArgs),
     /// Signing keys: `keys generate --out DIR`.
     Keys(joyra_checkpoint::cli::KeysArgs),
+    /// Data → train stages 1–3 locally → evaluate → promote, in one command.
+    Quickstart(joyra_coordinator::quickstart::QuickstartArgs),
+}
+
+/// `joyra policy`: a signed policy's life before the robot.
+#[derive(clap::Args)]
+struct PolicyArgs {
+    #[command(subcommand)]
+    command: PolicyCommand,
+}
+
+#[derive(Subcommand)]
+enum PolicyCommand {
+    /// Write a signed export of a freshly initialised policy.
+    Init(joyra_deploy::runtime::cli::PolicyInitArgs),
+    /// Export a trained checkpoint as a signed policy (for eval, promote and the robot).
+    Export(joyra_deploy::runtime::cli::PolicyExportArgs),
     /// Evaluate a policy on the sim G1: report (JSON, table, chart) and MCAP recordings.
     Eval(joyra_deploy::runtime::cli::EvalArgs),
+    /// DAgger: a policy drives the sim G1, the scripted expert takes over; writes the
+    /// takeovers as `sim` episodes (recovery demonstrations to train on).
+    Dagger(joyra_deploy::runtime::cli::DaggerArgs),
+}
+
+/// `joyra robot`: the robot runtime and what it runs.
+#[derive(clap::Args)]
+struct RobotArgs {
+    #[command(subcommand)]
+    command: RobotCommand,
+}
+
+#[derive(Subcommand)]
+enum RobotCommand {
+    /// The robot runtime: a simulated G1 on zenoh that receives promotions.
+    Run(joyra_deploy::runtime::cli::RobotArgs),
     /// Evaluate, gate and promote a policy to a robot; notify a running robot runtime.
     Promote(joyra_deploy::runtime::cli::PromoteArgs),
     /// Undo a robot's last promotion.
     Rollback(joyra_deploy::runtime::cli::RollbackArgs),
-    /// DAgger: a policy drives the sim G1, the scripted expert takes over; writes the
-    /// takeovers as `sim` episodes (recovery demonstrations to train on).
-    Dagger(joyra_deploy::runtime::cli::DaggerArgs),
-    /// The robot runtime: a simulated G1 on zenoh that receives promotions.
-    Robot(joyra_deploy::runtime::cli::RobotArgs),
-    /// Write a signed export of a freshly initialised policy.
-    PolicyInit(joyra_deploy::runtime::cli::PolicyInitArgs),
-    /// Export a trained checkpoint as a signed policy (for eval, promote and the robot).
-    PolicyExport(joyra_deploy::runtime::cli::PolicyExportArgs),
-    /// Data → train stages 1–3 locally → evaluate → promote, in one command.
-    Quickstart(joyra_coordinator::quickstart::QuickstartArgs),
+}
+
+/// Old spellings, kept for one release: the first arguments they start with and what they
+/// now are. `joyra robot --sim …` (a flag right after `robot`) is `joyra robot run --sim …`.
+const LEGACY: [(&str, &[&str]); 6] = [
+    ("eval", &["policy", "eval"]),
+    ("dagger", &["policy", "dagger"]),
+    ("policy-init", &["policy", "init"]),
+    ("policy-export", &["policy", "export"]),
+    ("promote", &["robot", "promote"]),
+    ("rollback", &["robot", "rollback"]),
+];
+
+/// The arguments with an old spelling rewritten to its new one.
+fn modern(mut args: Vec<std::ffi::OsString>) -> Vec<std::ffi::OsString> {
+    let Some(first) = args.get(1).and_then(|a| a.to_str()).map(str::to_string) else {
+        return args;
+    };
+    if let Some((_, new)) = LEGACY.iter().find(|(old, _)| *old == first) {
+        args.splice(1..2, new.iter().map(std::ffi::OsString::from));
+    } else if first == "robot"
+        && args
+            .get(2)
+            .and_then(|a| a.to_str())
+            .is_some_and(|a| a.starts_with('-') && a != "-h" && a != "--help")
+    {
+        args.insert(2, "run".into());
+    }
+    args
 }
 
 /// `joyra data`: generation lives in the deploy crate, the index and stats in the sampler.
@@ -82,7 +138,7 @@ fn main() -> std::process::ExitCode {
         )
         .with_writer(std::io::stderr)
         .init();
-    let cli = Cli::parse();
+    let cli = Cli::parse_from(modern(std::env::args_os().collect()));
     let result: anyhow::Result<()> = match cli.command {
         Command::Model => print_model_configs(),
         Command::Jobs(cmd) => joyra_coordinator::cli::run(cmd),
@@ -104,23 +160,29 @@ fn main() -> std::process::ExitCode {
         Command::Keys(a) => {
             joyra_checkpoint::cli::run_keys(&a, &mut std::io::stdout()).map_err(Into::into)
         }
-        Command::Eval(a) => joyra_deploy::runtime::cli::run_eval(&a)
-            .map(|_| ())
-            .map_err(Into::into),
-        Command::Promote(a) => joyra_deploy::runtime::cli::run_promote(&a)
-            .map(|_| ())
-            .map_err(Into::into),
-        Command::Rollback(a) => joyra_deploy::runtime::cli::run_rollback(&a).map_err(Into::into),
-        Command::Dagger(a) => joyra_deploy::runtime::cli::run_dagger(&a)
-            .map(|_| ())
-            .map_err(Into::into),
-        Command::Robot(a) => joyra_deploy::runtime::cli::run_robot(&a).map_err(Into::into),
-        Command::PolicyInit(a) => joyra_deploy::runtime::cli::run_policy_init(&a)
-            .map(|_| ())
-            .map_err(Into::into),
-        Command::PolicyExport(a) => joyra_deploy::runtime::cli::run_policy_export(&a)
-            .map(|_| ())
-            .map_err(Into::into),
+        Command::Policy(a) => match a.command {
+            PolicyCommand::Init(a) => joyra_deploy::runtime::cli::run_policy_init(&a)
+                .map(|_| ())
+                .map_err(Into::into),
+            PolicyCommand::Export(a) => joyra_deploy::runtime::cli::run_policy_export(&a)
+                .map(|_| ())
+                .map_err(Into::into),
+            PolicyCommand::Eval(a) => joyra_deploy::runtime::cli::run_eval(&a)
+                .map(|_| ())
+                .map_err(Into::into),
+            PolicyCommand::Dagger(a) => joyra_deploy::runtime::cli::run_dagger(&a)
+                .map(|_| ())
+                .map_err(Into::into),
+        },
+        Command::Robot(a) => match a.command {
+            RobotCommand::Run(a) => joyra_deploy::runtime::cli::run_robot(&a).map_err(Into::into),
+            RobotCommand::Promote(a) => joyra_deploy::runtime::cli::run_promote(&a)
+                .map(|_| ())
+                .map_err(Into::into),
+            RobotCommand::Rollback(a) => {
+                joyra_deploy::runtime::cli::run_rollback(&a).map_err(Into::into)
+            }
+        },
         Command::Quickstart(a) => joyra_coordinator::quickstart::run(&a).map(|_| ()),
     };
     match result {
@@ -148,7 +210,40 @@ fn describe(e: &anyhow::Error) -> String {
 
 #[cfg(test)]
 mod tests {
-    use super::describe;
+    use super::{describe, modern};
+
+    fn args(a: &[&str]) -> Vec<String> {
+        let v = a.iter().map(std::ffi::OsString::from).collect();
+        modern(v)
+            .into_iter()
+            .map(|s| s.into_string().expect("utf-8"))
+            .collect()
+    }
+
+    #[test]
+    fn old_spellings_become_the_new_ones() {
+        assert_eq!(
+            args(&["joyra", "eval", "P"]),
+            ["joyra", "policy", "eval", "P"]
+        );
+        assert_eq!(
+            args(&["joyra", "policy-export", "C", "P"]),
+            ["joyra", "policy", "export", "C", "P"]
+        );
+        assert_eq!(
+            args(&["joyra", "robot", "--sim", "g1"]),
+            ["joyra", "robot", "run", "--sim", "g1"]
+        );
+        assert_eq!(
+            args(&["joyra", "robot", "promote", "P"]),
+            ["joyra", "robot", "promote", "P"]
+        );
+        assert_eq!(
+            args(&["joyra", "robot", "--help"]),
+            ["joyra", "robot", "--help"]
+        );
+        assert_eq!(args(&["joyra", "model"]), ["joyra", "model"]);
+    }
 
     #[derive(Debug, thiserror::Error)]
     enum Inner {

@@ -65,7 +65,11 @@ lease_ms = 1000
 "#;
 
 /// Tables whose keys are the user's (source names, model fields): documented by their own rows.
-const USER_KEYED: [&str; 3] = ["model.overrides", "stages.mixture.weights", "stages.mixture.schedules"];
+const USER_KEYED: [&str; 3] = [
+    "model.overrides",
+    "stages.mixture.weights",
+    "stages.mixture.schedules",
+];
 
 fn documented() -> BTreeSet<String> {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/config.md");
@@ -112,8 +116,14 @@ fn every_job_key_is_documented_and_every_documented_key_exists() {
         .collect();
     let undocumented: Vec<_> = code.difference(&docs).collect();
     let stale: Vec<_> = docs.difference(&code).collect();
-    assert!(undocumented.is_empty(), "keys missing from docs/config.md: {undocumented:?}");
-    assert!(stale.is_empty(), "docs/config.md names keys the spec does not have: {stale:?}");
+    assert!(
+        undocumented.is_empty(),
+        "keys missing from docs/config.md: {undocumented:?}"
+    );
+    assert!(
+        stale.is_empty(),
+        "docs/config.md names keys the spec does not have: {stale:?}"
+    );
 }
 
 #[test]
@@ -125,6 +135,12 @@ fn every_model_field_is_documented_and_nothing_else() {
         .collect();
     let undocumented: Vec<_> = code.difference(&docs).collect();
     let stale: Vec<_> = docs.difference(&code).collect();
-    assert!(undocumented.is_empty(), "model fields missing from docs/config.md: {undocumented:?}");
-    assert!(stale.is_empty(), "docs/config.md names model fields that do not exist: {stale:?}");
+    assert!(
+        undocumented.is_empty(),
+        "model fields missing from docs/config.md: {undocumented:?}"
+    );
+    assert!(
+        stale.is_empty(),
+        "docs/config.md names model fields that do not exist: {stale:?}"
+    );
 }

@@ -1,8 +1,8 @@
-//! The robot runtime as a real separate process (`joyra robot --sim g1`), driven over zenoh
+//! The robot runtime as a real separate process (`joyra robot run --sim g1`), driven over zenoh
 //! on loopback TCP (peer mode, explicit endpoints) by the real `joyra` binary: a gated
 //! promotion with `--notify` swaps the policy at a tick boundary, a policy signed with a
 //! foreign key and a tampered one are refused with the reason reported while the promoted
-//! policy keeps running, `joyra rollback --notify` returns to the previous policy, and no tick
+//! policy keeps running, `joyra robot rollback --notify` returns to the previous policy, and no tick
 //! is missed or repeated throughout. The robot is SIGKILLed at the end; everything it wrote
 //! lives in a temporary directory, so a rerun starts clean.
 
@@ -43,7 +43,7 @@ fn joyra(cwd: &Path, args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
-/// `joyra policy-init OUT`; returns the digest it prints.
+/// `joyra policy init OUT`; returns the digest it prints.
 fn policy_init(cwd: &Path, out: &Path, key: &Path, seed: u64) -> String {
     let s = joyra(
         cwd,

@@ -1,4 +1,4 @@
-//! Gated promotion (`joyra promote CKPT --robot NAME`): a policy's evaluation against the
+//! Gated promotion (`joyra robot promote CKPT --robot NAME`): a policy's evaluation against the
 //! job's gate (an absolute success threshold, and beating the promoted policy's average by a
 //! margin); on a pass the checkpoint crate's [`Promotions`] pointer moves and a running robot
 //! is told over zenoh. Every decision, pass or fail, is appended with its evaluation to

@@ -355,7 +355,7 @@ fn every_policy_the_loop_runs_takes_its_noise_scale_a_swapped_in_one_too() {
         p
     };
     // The loop's setting wins over the policy's: a policy left at 1 and run at 0 acts as one
-    // set to 0 by hand (as `joyra eval --noise-scale 0` loads it), and not as it would at 1.
+    // set to 0 by hand (as `joyra policy eval --noise-scale 0` loads it), and not as it would at 1.
     let at_zero = actions(&PolicySlot::new(load(&f.a, 1.0)), &opts(Some(0.0)));
     let by_hand = actions(&PolicySlot::new(load(&f.a, 0.0)), &opts(None));
     let at_one = actions(&PolicySlot::new(load(&f.a, 1.0)), &opts(None));

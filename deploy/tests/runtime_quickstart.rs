@@ -27,19 +27,7 @@ fn the_tiny_quickstart_runs_end_to_end() {
             .map_err(|e| e.to_string())?;
         let cfg = ModelConfig::tiny().with_vocab_size(tokenizers.vocab_size());
         let vla = Vla::new(cfg.clone(), 42).map_err(|e| e.to_string())?;
-        let owned: Vec<(String, Vec<usize>, &[f32])> = vla
-            .params()
-            .iter()
-            .map(|(n, s, d)| (n.to_string(), s.to_vec(), d))
-            .collect();
-        let model: Vec<TensorRef> = owned
-            .iter()
-            .map(|(n, s, d)| TensorRef {
-                name: n,
-                shape: s,
-                data: d,
-            })
-            .collect();
+        let model = TensorRef::all(vla.params().iter());
         let store = Store::open(tmp.path().join("ckpt")).map_err(|e| e.to_string())?;
         let fields = ManifestFields {
             job: "qs".into(),

@@ -201,13 +201,13 @@ pub struct ModelConfig {
     #[serde(default)]
     pub keypose_source: KeyposeSource,
     /// Actions of each chunk a deployed policy executes before it plans again (LeRobot's
-    /// `n_action_steps`): what `joyra eval` and `joyra robot` use when not told otherwise.
+    /// `n_action_steps`): what `joyra policy eval` and `joyra robot` use when not told otherwise.
     /// Training ignores it, so it can be set on a trained checkpoint at export
-    /// (`joyra policy-export --n-action-steps`). Absent: the runtime's default, 4.
+    /// (`joyra policy export --n-action-steps`). Absent: the runtime's default, 4.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub n_action_steps: Option<usize>,
     /// The flow's starting-noise scale a deployed policy runs at (`Vla::set_noise_scale`: 1
-    /// samples the learned distribution of chunks, 0 takes its centre); `joyra eval` and
+    /// samples the learned distribution of chunks, 0 takes its centre); `joyra policy eval` and
     /// `joyra robot` use it when not told otherwise. Training ignores it, like
     /// `n_action_steps`. Absent: 1.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -216,7 +216,7 @@ pub struct ModelConfig {
     /// gripper commands by its waypoints (`joyra_deploy::runtime::waypoint_phase`: a toggle
     /// only toward the next waypoint's state and only at it; the toggle made for the flow where
     /// the hand stops there without one). Training ignores it, like `n_action_steps`
-    /// (`joyra policy-export --gripper-gate`). Absent: off.
+    /// (`joyra policy export --gripper-gate`). Absent: off.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub waypoint_gripper_gate: bool,
 }
@@ -325,13 +325,12 @@ impl ModelConfig {
         }
     }
 
-    /// The laptop config: 64×64 images from 2 cameras, a few M parameters.
+    /// The laptop config: 64×64 images from 2 cameras, a few M parameters (the sizes that
+    /// differ from `tiny`; the rest, norms, flow, τ law and read-outs off, is the same).
     pub fn small() -> Self {
         ModelConfig {
             name: "small".into(),
             image_size: 64,
-            n_cameras: 2,
-            patch_size: 8,
             d_model: 256,
             n_layers: 4,
             n_heads: 4,
@@ -346,37 +345,11 @@ impl ModelConfig {
             expert_d_ff: 768,
             n_future_tokens: 8,
             time_embed_dim: 64,
-            flow_steps: 10,
-            norm_eps: 1e-5,
-            init_std: 0.02,
-            tau_beta_a: 1.5,
-            tau_max: 0.999,
-            subtask_text: true,
-            flow_samples: 1,
-            per_step_action_stats: false,
-            state_history: 0,
-            state_history_stride: 4,
-            sincos_positions: false,
-            proprioception: true,
-            keypoints: 0,
-            pixel_ridge: 0,
-            pixel_ridge_clusters: 1,
-            pixel_ridge_route: RidgeRoute::Pixels,
-            keyframe_ridge: 0,
-            ridge_input_label_noise_m: None,
-            keypose_prior_m_per_step: None,
-            keypose_prior_rad_per_step: None,
-            keyframe_waypoints: false,
-            keypose_weight: 0.0,
-            keypose_hidden: 64,
-            keypose_source: KeyposeSource::Keypoints,
-            n_action_steps: None,
-            inference_noise_scale: None,
-            waypoint_gripper_gate: false,
+            ..ModelConfig::tiny()
         }
     }
 
-    /// The benchmark/cluster config.
+    /// The benchmark/cluster config (the sizes that differ from `tiny`).
     pub fn base() -> Self {
         ModelConfig {
             name: "base".into(),
@@ -397,33 +370,7 @@ impl ModelConfig {
             expert_d_ff: 1536,
             n_future_tokens: 16,
             time_embed_dim: 128,
-            flow_steps: 10,
-            norm_eps: 1e-5,
-            init_std: 0.02,
-            tau_beta_a: 1.5,
-            tau_max: 0.999,
-            subtask_text: true,
-            flow_samples: 1,
-            per_step_action_stats: false,
-            state_history: 0,
-            state_history_stride: 4,
-            sincos_positions: false,
-            proprioception: true,
-            keypoints: 0,
-            pixel_ridge: 0,
-            pixel_ridge_clusters: 1,
-            pixel_ridge_route: RidgeRoute::Pixels,
-            keyframe_ridge: 0,
-            ridge_input_label_noise_m: None,
-            keypose_prior_m_per_step: None,
-            keypose_prior_rad_per_step: None,
-            keyframe_waypoints: false,
-            keypose_weight: 0.0,
-            keypose_hidden: 64,
-            keypose_source: KeyposeSource::Keypoints,
-            n_action_steps: None,
-            inference_noise_scale: None,
-            waypoint_gripper_gate: false,
+            ..ModelConfig::tiny()
         }
     }
 
@@ -536,16 +483,12 @@ impl ModelConfig {
         if self.pixel_ridge_clusters == 0 {
             return bad("pixel_ridge_clusters", "must be at least 1".into());
         }
-        if self.pixel_ridge > 0
-            && self.pixel_ridge < MIN_FIT_FRAMES * self.pixel_ridge_clusters
-        {
+        if self.pixel_ridge > 0 && self.pixel_ridge < MIN_FIT_FRAMES * self.pixel_ridge_clusters {
             return bad(
                 "pixel_ridge",
                 format!(
                     "{} frames for {} clusters: each cluster's ridge needs at least {}",
-                    self.pixel_ridge,
-                    self.pixel_ridge_clusters,
-                    MIN_FIT_FRAMES
+                    self.pixel_ridge, self.pixel_ridge_clusters, MIN_FIT_FRAMES
                 ),
             );
         }
@@ -606,9 +549,7 @@ impl ModelConfig {
                 "keyframe_ridge",
                 format!(
                     "{} episodes for {} clusters: each cluster's ridge needs at least {}",
-                    self.keyframe_ridge,
-                    self.pixel_ridge_clusters,
-                    MIN_FIT_FRAMES
+                    self.keyframe_ridge, self.pixel_ridge_clusters, MIN_FIT_FRAMES
                 ),
             );
         }

@@ -57,6 +57,9 @@ pub enum IndexError {
     /// Reading a file for statistics failed.
     #[error(transparent)]
     Read(#[from] McapIoError),
+    /// A directory (and its subdirectories) holds no `.mcap` file.
+    #[error("{0}: no .mcap files here or in its subdirectories (generate some with `joyra data generate --out DIR`)")]
+    NoFiles(PathBuf),
     /// There is nothing to compute statistics from.
     #[error("{0}: no robot episodes to compute statistics from")]
     NoData(PathBuf),

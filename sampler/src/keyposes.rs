@@ -25,7 +25,6 @@ pub fn arm_realised(realised: &[bool], arm: usize) -> bool {
 /// A gripper command that moves by more than this between two ticks is a grasp or a release.
 pub const GRIPPER_EVENT: f32 = 0.5;
 
-
 /// The next keypose of each arm after frame `t` of an episode whose commanded actions are
 /// `actions` (`frames × VECTOR_LEN`): the commanded xyz at the first frame after `t` where
 /// that arm's gripper command changes by more than [`GRIPPER_EVENT`] (the pose the arm grasps

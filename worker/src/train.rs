@@ -185,18 +185,7 @@ pub fn commit_state(
     extras: &[(&str, &[u8])],
 ) -> Result<(), joyra_checkpoint::Error> {
     let params = vla.params();
-    let shapes: Vec<(String, Vec<usize>, &[f32])> = params
-        .iter()
-        .map(|(n, s, d)| (n.to_string(), s.to_vec(), d))
-        .collect();
-    let model: Vec<TensorRef> = shapes
-        .iter()
-        .map(|(n, s, d)| TensorRef {
-            name: n,
-            shape: s,
-            data: d,
-        })
-        .collect();
+    let model = TensorRef::all(params.iter());
     let n = [optim.m().len()];
     let mut optim_t = vec![
         TensorRef {

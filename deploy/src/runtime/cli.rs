@@ -1,5 +1,5 @@
-//! The command lines of the robot side: `joyra eval`, `joyra promote`, `joyra rollback`,
-//! `joyra robot`, `joyra dagger` and `joyra policy init` (clap derive structs plus `run_*` functions the
+//! The command lines of the robot side: `joyra policy eval`, `joyra robot promote`, `joyra robot rollback`,
+//! `joyra robot`, `joyra policy dagger` and `joyra policy init` (clap derive structs plus `run_*` functions the
 //! `joyra` binary calls).
 //!
 //! It must not hold logic of its own beyond parsing and printing.
@@ -77,7 +77,7 @@ fn parse_embodiment(s: &str) -> Result<Embodiment, CliError> {
     })
 }
 
-/// `joyra eval POLICY_DIR --tasks all --setting easy --trials 20 --seed S`.
+/// `joyra policy eval POLICY_DIR --tasks all --setting easy --trials 20 --seed S`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct EvalArgs {
     /// The policy export directory.
@@ -123,7 +123,7 @@ pub struct EvalArgs {
     pub keypose_oracle: String,
 }
 
-/// How a policy runs: the flags `joyra eval` and `joyra robot` (and through eval, `joyra
+/// How a policy runs: the flags `joyra policy eval` and `joyra robot` (and through eval, `joyra
 /// promote`) share. Each left out takes the policy's own setting (its model config's
 /// `n_action_steps` and `inference_noise_scale`, written by `policy-export`), else the
 /// runtime's default (re-plan every 4, noise scale 1, no ensembling).
@@ -195,7 +195,7 @@ impl EvalArgs {
     }
 }
 
-/// `joyra dagger POLICY --key KEY --out DIR`: the policy drives, the scripted expert takes
+/// `joyra policy dagger POLICY --key KEY --out DIR`: the policy drives, the scripted expert takes
 /// over, and every takeover the expert finishes is written as a `sim` episode
 /// ([`crate::dagger`]).
 #[derive(Debug, Clone, clap::Args)]
@@ -263,7 +263,7 @@ impl DaggerArgs {
     }
 }
 
-/// Runs `joyra dagger` and prints what it wrote.
+/// Runs `joyra policy dagger` and prints what it wrote.
 pub fn run_dagger(args: &DaggerArgs) -> Result<crate::dagger::DaggerReport, CliError> {
     let key = joyra_checkpoint::signing::load_verifying_key(&args.key)?;
     let r = crate::dagger::collect(&args.policy, &key, &args.options()?)?;
@@ -284,7 +284,7 @@ pub fn run_dagger(args: &DaggerArgs) -> Result<crate::dagger::DaggerReport, CliE
     Ok(r)
 }
 
-/// Runs `joyra eval`; returns the results and the report paths.
+/// Runs `joyra policy eval`; returns the results and the report paths.
 pub fn run_eval(args: &EvalArgs) -> Result<(EvalResults, report::ReportPaths), CliError> {
     let key = joyra_checkpoint::signing::load_verifying_key(&args.key)?;
     let (results, timing) = eval::evaluate(&args.policy, &key, &args.options()?)?;
@@ -303,7 +303,7 @@ pub fn run_eval(args: &EvalArgs) -> Result<(EvalResults, report::ReportPaths), C
     Ok((results, paths))
 }
 
-/// `joyra promote POLICY_DIR --robot NAME`: evaluate, gate, promote, notify.
+/// `joyra robot promote POLICY_DIR --robot NAME`: evaluate, gate, promote, notify.
 #[derive(Debug, Clone, clap::Args)]
 pub struct PromoteArgs {
     /// The evaluation to run (policy, key, tasks, …).
@@ -326,7 +326,7 @@ pub struct PromoteArgs {
     pub notify: Option<String>,
 }
 
-/// Runs `joyra promote`; returns whether it passed.
+/// Runs `joyra robot promote`; returns whether it passed.
 pub fn run_promote(args: &PromoteArgs) -> Result<bool, CliError> {
     let (results, _) = run_eval(&args.eval)?;
     let gate = Gate {
@@ -369,7 +369,7 @@ pub fn notify_promote(robot: &str, endpoint: &str, dir: &std::path::Path) -> Res
     robot::send_notice(robot, endpoint, &notice).map_err(CliError::Robot)
 }
 
-/// `joyra rollback --robot NAME`.
+/// `joyra robot rollback --robot NAME`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct RollbackArgs {
     /// The robot target.
@@ -386,7 +386,7 @@ pub struct RollbackArgs {
     pub notify: Option<String>,
 }
 
-/// Runs `joyra rollback`.
+/// Runs `joyra robot rollback`.
 pub fn run_rollback(args: &RollbackArgs) -> Result<(), CliError> {
     let r = promote::rollback(&args.promotions, &args.robot, &args.reason)?;
     println!("{} now runs {} (seq {})", r.target, r.checkpoint, r.seq);
@@ -396,7 +396,7 @@ pub fn run_rollback(args: &RollbackArgs) -> Result<(), CliError> {
     Ok(())
 }
 
-/// `joyra robot --sim g1 --name NAME --policy DIR --key PUB`.
+/// `joyra robot run --sim g1 --name NAME --policy DIR --key PUB`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct RobotArgs {
     /// The simulated robot (`g1`).
@@ -473,7 +473,7 @@ pub fn run_robot(args: &RobotArgs) -> Result<(), CliError> {
     Ok(())
 }
 
-/// `joyra policy-init OUT --key-dir DIR`: a signed export of a freshly initialised policy.
+/// `joyra policy init OUT --key-dir DIR`: a signed export of a freshly initialised policy.
 #[derive(Debug, Clone, clap::Args)]
 pub struct PolicyInitArgs {
     /// Output directory (must not exist).
@@ -489,7 +489,7 @@ pub struct PolicyInitArgs {
     pub seed: u64,
 }
 
-/// Runs `joyra policy-init`.
+/// Runs `joyra policy init`.
 pub fn run_policy_init(args: &PolicyInitArgs) -> Result<String, CliError> {
     let key = joyra_checkpoint::signing::load_signing_key(&args.signing_key)?;
     let d = crate::runtime::initial_policy(
@@ -503,9 +503,9 @@ pub fn run_policy_init(args: &PolicyInitArgs) -> Result<String, CliError> {
     Ok(d)
 }
 
-/// `joyra policy-export CKPT_DIR OUT --signing-key KEY`: a trained checkpoint (a directory of
+/// `joyra policy export CKPT_DIR OUT --signing-key KEY`: a trained checkpoint (a directory of
 /// a checkpoint store, e.g. `<run_dir>/checkpoints/s3-002000`) as a signed policy export that
-/// `joyra eval`, `joyra promote` and the robot runtime load.
+/// `joyra policy eval`, `joyra robot promote` and the robot runtime load.
 #[derive(Debug, Clone, clap::Args)]
 pub struct PolicyExportArgs {
     /// The checkpoint directory.
@@ -522,7 +522,7 @@ pub struct PolicyExportArgs {
     /// the stage's `ema_decay`), which is exported by default.
     #[arg(long)]
     pub raw_weights: bool,
-    /// Actions per chunk the policy executes before re-planning when `joyra eval` and
+    /// Actions per chunk the policy executes before re-planning when `joyra policy eval` and
     /// `joyra robot` are not given `--replan-every` (LeRobot's `n_action_steps`); default:
     /// the checkpoint's, else 4.
     #[arg(long, value_name = "N")]
@@ -538,7 +538,7 @@ pub struct PolicyExportArgs {
     pub gripper_gate: Option<String>,
 }
 
-/// Runs `joyra policy-export`; returns the policy's digest.
+/// Runs `joyra policy export`; returns the policy's digest.
 pub fn run_policy_export(args: &PolicyExportArgs) -> Result<String, CliError> {
     let embodiments = args
         .embodiments

@@ -160,7 +160,6 @@ impl PolicySlot {
     }
 }
 
-
 /// How the loop runs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ControlOptions {

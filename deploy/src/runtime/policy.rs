@@ -11,7 +11,8 @@ use std::path::Path;
 
 mod export;
 pub use export::{
-    export_checkpoint, export_checkpoint_with, export_vla, ExportOptions, ExportParts, ExportWeights,
+    export_checkpoint, export_checkpoint_with, export_vla, ExportOptions, ExportParts,
+    ExportWeights,
 };
 
 use ed25519_dalek::{SigningKey, VerifyingKey};

@@ -1,4 +1,4 @@
-//! The robot process (`joyra robot --sim g1 --name NAME`): a zenoh peer (explicit endpoints,
+//! The robot process (`joyra robot run --sim g1 --name NAME`): a zenoh peer (explicit endpoints,
 //! no multicast scouting) that runs the simulated G1's control loop at the sim's control rate
 //! and listens on `joyra/robot/<name>/promote` for [`PromotionNotice`]s. A notice is checked
 //! (size and digest of `policy.json`, then the checkpoint crate's signature and per-file

@@ -34,19 +34,7 @@ pub fn export_vla(
     parts: &ExportParts<'_>,
     key: &SigningKey,
 ) -> Result<String, PolicyError> {
-    let owned: Vec<(String, Vec<usize>, &[f32])> = vla
-        .params()
-        .iter()
-        .map(|(n, s, d)| (n.to_string(), s.to_vec(), d))
-        .collect();
-    let weights: Vec<TensorRef> = owned
-        .iter()
-        .map(|(n, s, d)| TensorRef {
-            name: n,
-            shape: s,
-            data: d,
-        })
-        .collect();
+    let weights = TensorRef::all(vla.params().iter());
     let model_config = json("model_config.json", vla.config())?;
     let norm_stats = json("norm_stats.json", parts.norm)?;
     let tokenizer = json("tokenizer.json", parts.tokenizers)?;

@@ -15,9 +15,9 @@ use joyra_model::action_space::ACTION_DIM;
 use joyra_model::tokens::ImageInput;
 use joyra_sampler::episode::{Frame, Image};
 
-use super::keypose_oracle::{GripperPhase, KeyposeOracle, ReadoutError};
-use super::policy::{Policy, PolicyError, PolicyObservation, DEFAULT_REPLAN_EVERY};
-use super::waypoint_phase::WaypointPhase;
+use super::episode::{Episode, Observation};
+use super::keypose_oracle::{KeyposeOracle, ReadoutError};
+use super::policy::{Policy, PolicyError, DEFAULT_REPLAN_EVERY};
 use crate::sim::env::{Env, SimError};
 use crate::sim::render::Renderer;
 use crate::sim::robot::{ArmSide, Effector, GRIPPER_CLOSED_BELOW};
@@ -415,8 +415,6 @@ pub fn run_episode_observed(
         None => Ok(()),
     };
     at_noise_scale(&policy, &digest, env.tick())?;
-    // The episode's states so far, for a policy that sees past states as motions.
-    let mut history: Vec<[f32; ACTION_DIM]> = Vec::new();
     let start = env.nearest_grasp_site_m();
     let mut closest: Option<f64> = None;
     let mut near = |env: &Env| {
@@ -426,11 +424,8 @@ pub fn run_episode_observed(
     };
     let mut first_close = FirstClose::new(env);
     let mut readout_error: Option<ReadoutError> = None;
-    // Each arm's gripper toggles so far (the policy's phase of the task), and the images of
-    // the first frame this loop planned from (a keyframes' read-out reads them).
-    let mut phase = GripperPhase::new(&env.state());
-    let mut waypoint_phase = WaypointPhase::default();
-    let mut first_rgb: Option<Vec<Vec<u8>>> = None;
+    // What the policy remembers of this episode: first frame, states, toggles, waypoints.
+    let mut episode = Episode::new(&env.state());
     while env.tick() < max_ticks {
         near(env);
         before_tick(env);
@@ -463,34 +458,24 @@ pub fn run_episode_observed(
                     rgb: b,
                 })
                 .collect();
-            let first = first_rgb.get_or_insert_with(|| rgb.clone());
-            let first_images: Vec<ImageInput> = obs
-                .cameras
-                .iter()
-                .zip(first.iter())
-                .map(|(c, b)| ImageInput {
-                    width: c.width,
-                    height: c.height,
-                    rgb: b,
-                })
-                .collect();
             let label = opts
                 .oracle
                 .as_ref()
-                .map(|o| (o.label(&obs.state, &phase), o.mask()));
-            let pobs = PolicyObservation {
+                .map(|o| (o.label(&obs.state, episode.grippers()), o.mask()));
+            let now = Observation {
                 images: &images,
                 state: &obs.state,
-                history: &history,
                 instruction: &obs.instruction,
-                first_images: Some(&first_images),
-                gripper_toggles: phase.toggles,
-                gripper_closed: phase.closed(),
-                waypoint_phase,
-                oracle_keypose: label.filter(|_| opts.give_oracle).map(|(l, _)| l),
             };
-            let out = lock(&policy)
-                .act(&pobs, embodiment, mix_seed(opts.noise_seed, replans))
+            let oracle_keypose = label.filter(|_| opts.give_oracle).map(|(l, _)| l);
+            let out = episode
+                .act(
+                    &mut lock(&policy),
+                    &now,
+                    embodiment,
+                    mix_seed(opts.noise_seed, replans),
+                    oracle_keypose,
+                )
                 .map_err(|source| ControlError::Policy {
                     tick,
                     digest: digest.clone(),
@@ -523,7 +508,6 @@ pub fn run_episode_observed(
                 }
             };
             subtask = out.subtask;
-            waypoint_phase = out.waypoint_phase;
             next = 0;
             executed = 0;
             replans += 1;
@@ -531,9 +515,8 @@ pub fn run_episode_observed(
         let action = queue[next];
         next += 1;
         executed += 1;
-        history.push(obs.state);
+        episode.executed(&obs.state, &action);
         first_close.observe(env, tick, &action);
-        phase.observe(&action);
         let result = env.step(&action)?;
         let latency_us = t0.elapsed().as_micros() as u64;
         latencies.push(latency_us);

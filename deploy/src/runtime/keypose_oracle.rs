@@ -21,9 +21,9 @@
 //! It must not change the world, and in `measure` mode must not change a single action.
 
 use joyra_model::action_space::ACTION_DIM;
-use joyra_sampler::keyposes::{
-    arm_realised, gripper_toggles, KEYFRAME_CLOSED_BELOW, KEYPOSE_ARMS, KEYPOSE_SCALE_M,
-};
+
+pub use super::episode::GripperPhase;
+use joyra_sampler::keyposes::{arm_realised, gripper_toggles, KEYPOSE_ARMS, KEYPOSE_SCALE_M};
 
 /// Values of the oracle's answer: xyz of the left arm, then of the right, as the label.
 pub const ORACLE_DIM: usize = 6;
@@ -57,43 +57,6 @@ impl OracleMode {
             OracleMode::Off => "off",
             OracleMode::Measure => "measure",
             OracleMode::Use => "use",
-        }
-    }
-}
-
-/// Each arm's gripper toggles so far in an episode (left, right): its commanded opening
-/// crossing [`KEYFRAME_CLOSED_BELOW`], counted from the opening at the episode's start. The
-/// phase of the task the policy is in, by its own commands: the keyframe it heads for next is
-/// the one of that index (`joyra_sampler::keyposes::episode_keyframes`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct GripperPhase {
-    closed: [bool; 2],
-    /// Toggles per arm.
-    pub toggles: [usize; 2],
-}
-
-impl GripperPhase {
-    /// At an episode's start, from its state.
-    pub fn new(start: &[f32; ACTION_DIM]) -> GripperPhase {
-        GripperPhase {
-            closed: KEYPOSE_ARMS.map(|(_, g)| start[g] < KEYFRAME_CLOSED_BELOW),
-            toggles: [0, 0],
-        }
-    }
-
-    /// Whether each gripper (left, right) is commanded closed now.
-    pub fn closed(&self) -> [bool; 2] {
-        self.closed
-    }
-
-    /// `action` is about to be executed.
-    pub fn observe(&mut self, action: &[f32; ACTION_DIM]) {
-        for (arm, (_, g)) in KEYPOSE_ARMS.iter().enumerate() {
-            let c = action[*g] < KEYFRAME_CLOSED_BELOW;
-            if c != self.closed[arm] {
-                self.closed[arm] = c;
-                self.toggles[arm] += 1;
-            }
         }
     }
 }

@@ -9,6 +9,9 @@
 //! # Overview
 //! - [`policy::Policy::load`]`(dir, &key)` verifies and loads a policy export;
 //!   [`policy::Policy::act`] maps an observation to a denormalised chunk.
+//! - [`episode::Episode`] is what a policy remembers of its episode (first frame, past
+//!   states, gripper toggles, waypoint phase): `Episode::new(start)`, then `act` and
+//!   `executed` per tick; the policy itself stays stateless and swappable.
 //! - [`control::PolicySlot`] holds the active policy; [`control::run_episode`] is the loop.
 //! - [`keypose_oracle::KeyposeOracle`]: the training label at the policy's own states, for
 //!   evaluation's diagnostics only.
@@ -19,6 +22,7 @@
 
 pub mod cli;
 pub mod control;
+pub mod episode;
 pub mod keypose_oracle;
 pub mod policy;
 pub mod robot;

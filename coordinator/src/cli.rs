@@ -13,7 +13,7 @@ use joyra_wire::{
     ClientRequest, ClientResponse, JobId, JobStatus, Keys, StageRunner, ZenohMode, ZenohSettings,
 };
 
-use crate::client::{open_session, request, submit};
+use crate::client::{open_session, request_as, submit};
 use crate::local::{host_name, train_local, LocalOptions};
 use crate::service::{default_submission_key, spec_digest, Service, ServiceConfig};
 use crate::spec::Job;
@@ -40,6 +40,11 @@ pub struct ZenohArgs {
     /// Key namespace (several deployments can share one zenoh network).
     #[arg(long, default_value = "joyra")]
     pub namespace: String,
+    /// A zenoh JSON5 configuration to start from: TLS certificates and access control
+    /// (`joyra keys cluster` writes one per identity; docs/security.md). The flags above
+    /// are laid over it. Without it zenoh is plain, for a single machine only.
+    #[arg(long, value_name = "FILE")]
+    pub zenoh_config: Option<PathBuf>,
 }
 
 /// `--mode` values.
@@ -66,6 +71,7 @@ impl ZenohArgs {
             connect: self.connect.clone(),
             multicast_scouting: self.multicast_scouting,
             lease_ms: self.lease_ms,
+            config_file: self.zenoh_config.clone(),
         }
     }
 
@@ -87,6 +93,19 @@ pub struct ClientArgs {
     /// Print the raw JSON answer.
     #[arg(long)]
     pub json: bool,
+    /// The user to act as (default $JOYRA_USER, else $USER); with TLS, the name in the
+    /// client certificate.
+    #[arg(long)]
+    pub user: Option<String>,
+}
+
+impl ClientArgs {
+    /// The user the client acts as.
+    pub fn user(&self) -> String {
+        self.user
+            .clone()
+            .unwrap_or_else(crate::client::default_user)
+    }
 }
 
 /// Which training loop a worker runs.
@@ -112,6 +131,13 @@ pub enum Command {
         /// Wait this long for a replacement before re-forming with fewer workers (ms).
         #[arg(long, default_value_t = 3000)]
         replacement_grace_ms: u64,
+        /// Every path a submitted job names must resolve inside this directory; a relative
+        /// submission directory is taken inside it.
+        #[arg(long, default_value = ".")]
+        storage_root: PathBuf,
+        /// A user who may cancel and read every job (repeatable); others only their own.
+        #[arg(long = "admin", value_name = "USER")]
+        admins: Vec<String>,
     },
     /// Submit a job spec to the coordinator. Idempotent: submitting the same spec again
     /// (a retry after a timeout) answers with the job the first submit created.
@@ -253,9 +279,10 @@ fn print_status(jobs: &[JobStatus]) {
 
 fn client_call(client: &ClientArgs, req: ClientRequest) -> anyhow::Result<ClientResponse> {
     let session = open_session(&client.zenoh.settings())?;
-    let resp = request(
+    let resp = request_as(
         &session,
         &client.zenoh.keys(),
+        &client.user(),
         &req,
         Duration::from_millis(client.timeout_ms),
     )?;
@@ -275,6 +302,8 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
             mut zenoh,
             state_dir,
             replacement_grace_ms,
+            storage_root,
+            admins,
         } => {
             if zenoh.listen.is_empty() {
                 zenoh.listen.push("tcp/127.0.0.1:7447".into());
@@ -282,6 +311,11 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
             let session = open_session(&zenoh.settings())?;
             let mut cfg = ServiceConfig::new(zenoh.keys(), state_dir);
             cfg.replacement_grace = Duration::from_millis(replacement_grace_ms);
+            let root = crate::storage::StorageRoot::new(&storage_root)
+                .map_err(|e| anyhow::anyhow!("--storage-root {}: {e}", storage_root.display()))?;
+            tracing::info!(root = %root.path().display(), "storage root: job paths must stay inside it");
+            cfg.storage_root = Some(root);
+            cfg.access = crate::security::Access { admins };
             let mut service = Service::new(session, cfg)?;
             tracing::info!(listen = ?zenoh.listen, "coordinator up");
             let stop = AtomicBool::new(false);
@@ -302,6 +336,7 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
             let (resp, receipt) = submit(
                 &session,
                 &client.zenoh.keys(),
+                &client.user(),
                 text,
                 job.base_dir.clone(),
                 &key,

@@ -70,17 +70,28 @@ pub enum ClientError {
     },
 }
 
-/// Opens a zenoh session with `settings`.
+/// Opens a zenoh session with `settings` ([`crate::transport::zenoh_config`]).
 pub fn open_session(settings: &ZenohSettings) -> Result<Session, ClientError> {
-    let config = settings.to_json5();
-    let cfg = zenoh::Config::from_json5(&config).map_err(|e| ClientError::Open {
+    let config = match &settings.config_file {
+        Some(f) => format!("{} under {}", settings.to_json5(), f.display()),
+        None => settings.to_json5(),
+    };
+    let cfg = crate::transport::zenoh_config(settings).map_err(|message| ClientError::Open {
         config: config.clone(),
-        message: e.to_string(),
+        message,
     })?;
     zenoh::open(cfg).wait().map_err(|e| ClientError::Open {
         config,
         message: e.to_string(),
     })
+}
+
+/// The user a client acts as when it names none: `$JOYRA_USER`, else `$USER`, else `local`.
+pub fn default_user() -> String {
+    ["JOYRA_USER", "USER"]
+        .iter()
+        .find_map(|v| std::env::var(v).ok().filter(|u| !u.is_empty()))
+        .unwrap_or_else(|| "local".to_string())
 }
 
 /// Waits until the coordinator's liveliness token is visible (so its queryable is routed),
@@ -93,7 +104,19 @@ pub fn request(
     req: &ClientRequest,
     timeout: Duration,
 ) -> Result<ClientResponse, ClientError> {
-    request_with(session, keys, req, None, timeout).map(|(resp, _)| resp)
+    request_as(session, keys, &default_user(), req, timeout)
+}
+
+/// [`request`] as user `user` (on [`Keys::api_as`]; with TLS and access control the
+/// client's certificate must carry that name).
+pub fn request_as(
+    session: &Session,
+    keys: &Keys,
+    user: &str,
+    req: &ClientRequest,
+    timeout: Duration,
+) -> Result<ClientResponse, ClientError> {
+    request_with(session, keys, user, req, None, timeout).map(|(resp, _)| resp)
 }
 
 /// Submits a job spec under `idempotency_key` and returns the coordinator's answer and its
@@ -102,6 +125,7 @@ pub fn request(
 pub fn submit(
     session: &Session,
     keys: &Keys,
+    user: &str,
     spec_toml: String,
     base_dir: PathBuf,
     idempotency_key: &str,
@@ -119,7 +143,7 @@ pub fn submit(
         spec_toml,
         base_dir,
     };
-    let (resp, attachment) = request_with(session, keys, &req, Some(ticket), timeout)?;
+    let (resp, attachment) = request_with(session, keys, user, &req, Some(ticket), timeout)?;
     let receipt = match attachment {
         Some(bytes) => Some(
             decode::<SubmitReceipt>(&bytes)
@@ -135,11 +159,12 @@ pub fn submit(
 fn request_with(
     session: &Session,
     keys: &Keys,
+    user: &str,
     req: &ClientRequest,
     attachment: Option<Vec<u8>>,
     timeout: Duration,
 ) -> Result<(ClientResponse, Option<Vec<u8>>), ClientError> {
-    let key = keys.api();
+    let key = keys.api_as(user);
     let no_answer = || ClientError::NoAnswer {
         key: key.clone(),
         timeout_ms: timeout.as_millis() as u64,

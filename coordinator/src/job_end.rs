@@ -157,6 +157,16 @@ pub fn run(
                 .promotions_dir
                 .clone()
                 .unwrap_or_else(|| job.run_dir.join("promotions"));
+            let link =
+                opts.robot_endpoint
+                    .as_ref()
+                    .map(|ep| joyra_deploy::runtime::robot::RobotLink {
+                        namespace: joyra_deploy::runtime::robot::DEFAULT_NAMESPACE.into(),
+                        name: robot.to_string(),
+                        connect: ep.clone(),
+                        zenoh_config: None,
+                        signing_key: sk.clone(),
+                    });
             let auto = evaluate_and_promote(
                 &policy_dir,
                 &pk,
@@ -165,7 +175,7 @@ pub fn run(
                 &promotions,
                 robot,
                 &gate,
-                opts.robot_endpoint.as_deref(),
+                link.as_ref(),
             )
             .map_err(fail("promote"))?;
             (

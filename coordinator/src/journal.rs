@@ -116,6 +116,9 @@ pub struct JobRecord {
     /// and for records written before keys existed).
     #[serde(default)]
     pub submission_key: Option<String>,
+    /// The authenticated user who submitted it (none in local mode).
+    #[serde(default)]
+    pub submitter: Option<String>,
 }
 
 impl JobRecord {
@@ -136,6 +139,7 @@ impl JobRecord {
             stage_finals: Vec::new(),
             message: "waiting for workers".into(),
             submission_key: None,
+            submitter: None,
         }
     }
 
@@ -205,6 +209,7 @@ impl JobRecord {
                 .or_else(|| self.stage_finals.last().cloned()),
             run_dir: self.job.run_dir.clone(),
             message: self.message.clone(),
+            submitter: self.submitter.clone(),
         }
     }
 }

@@ -96,6 +96,7 @@ pub fn train_local(spec_path: &Path, opts: LocalOptions) -> Result<JobStatus, Lo
         connect: Vec::new(),
         multicast_scouting: false,
         lease_ms: 2000,
+        config_file: None,
     };
     let session = open_session(&settings)?;
     let keys = Keys::new(format!("joyra/local-{}", std::process::id()));

@@ -25,8 +25,8 @@ enum Command {
     Data(DataArgs),
     /// Checkpoints: `ckpt list|show|verify|diff|sign|promote|rollback|history`.
     Ckpt(joyra_checkpoint::cli::CkptArgs),
-    /// Signing keys: `keys generate --out DIR`.
-    Keys(joyra_checkpoint::cli::KeysArgs),
+    /// Keys: `keys generate --out DIR` (policy signing), `keys cluster --out DIR` (TLS).
+    Keys(KeysArgs),
     /// Evaluate a policy on the sim G1: report (JSON, table, chart) and MCAP recordings.
     Eval(joyra_deploy::runtime::cli::EvalArgs),
     /// Evaluate, gate and promote a policy to a robot; notify a running robot runtime.
@@ -44,6 +44,23 @@ enum Command {
     PolicyExport(joyra_deploy::runtime::cli::PolicyExportArgs),
     /// Data → train stages 1–3 locally → evaluate → promote, in one command.
     Quickstart(joyra_coordinator::quickstart::QuickstartArgs),
+}
+
+/// `joyra keys`: policy signing keys live in the checkpoint crate, the cluster's TLS
+/// certificates in the coordinator.
+#[derive(clap::Args)]
+struct KeysArgs {
+    #[command(subcommand)]
+    command: KeysCommand,
+}
+
+#[derive(Subcommand)]
+enum KeysCommand {
+    #[command(flatten)]
+    Signing(joyra_checkpoint::cli::KeysCommand),
+    /// A cluster CA, a certificate per identity and a zenoh config (mutual TLS, access
+    /// control) per identity, for `--zenoh-config` (docs/security.md).
+    Cluster(joyra_coordinator::keys::ClusterArgs),
 }
 
 /// `joyra data`: generation lives in the deploy crate, the index and stats in the sampler.
@@ -101,9 +118,21 @@ fn main() -> std::process::ExitCode {
         Command::Ckpt(a) => {
             joyra_checkpoint::cli::run_ckpt(&a, &mut std::io::stdout()).map_err(Into::into)
         }
-        Command::Keys(a) => {
-            joyra_checkpoint::cli::run_keys(&a, &mut std::io::stdout()).map_err(Into::into)
-        }
+        Command::Keys(a) => match a.command {
+            KeysCommand::Signing(command) => joyra_checkpoint::cli::run_keys(
+                &joyra_checkpoint::cli::KeysArgs { command },
+                &mut std::io::stdout(),
+            )
+            .map_err(Into::into),
+            KeysCommand::Cluster(args) => joyra_coordinator::keys::run(&args)
+                .map(|f| {
+                    println!("CA: {}", f.ca.display());
+                    for (name, cfg) in f.configs {
+                        println!("{name}: --zenoh-config {}", cfg.display());
+                    }
+                })
+                .map_err(anyhow::Error::msg),
+        },
         Command::Eval(a) => joyra_deploy::runtime::cli::run_eval(&a)
             .map(|_| ())
             .map_err(Into::into),

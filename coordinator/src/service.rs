@@ -65,6 +65,10 @@ pub struct ServiceConfig {
     pub replacement_grace: Duration,
     /// After a restart, how long to let membership settle before judging restored groups.
     pub settle: Duration,
+    /// Where a submitted job's paths must stay (`None`: anywhere, for local mode).
+    pub storage_root: Option<crate::storage::StorageRoot>,
+    /// Who may cancel and read which jobs.
+    pub access: crate::security::Access,
 }
 
 impl ServiceConfig {
@@ -76,6 +80,8 @@ impl ServiceConfig {
             control_timeout: Duration::from_secs(2),
             replacement_grace: Duration::from_secs(3),
             settle: Duration::from_millis(1500),
+            storage_root: None,
+            access: Default::default(),
         }
     }
 }
@@ -168,7 +174,7 @@ impl Service {
         let journal = Journal::open(&cfg.state_dir.join("journal.redb"))?;
         let keys = cfg.keys.clone();
         let members = Membership::new(&session, keys.clone())?;
-        let api_key = keys.api();
+        let api_key = keys.api_all();
         let api = session
             .declare_queryable(&api_key)
             .wait()
@@ -279,11 +285,23 @@ impl Service {
         base_dir: &Path,
         key: Option<&str>,
     ) -> (ClientResponse, Option<SubmitReceipt>) {
+        self.submit_as(spec_toml, base_dir, key, None)
+    }
+
+    /// [`Service::submit_keyed`] on behalf of `submitter`, who is recorded with the job.
+    pub fn submit_as(
+        &mut self,
+        spec_toml: &str,
+        base_dir: &Path,
+        key: Option<&str>,
+        submitter: Option<&str>,
+    ) -> (ClientResponse, Option<SubmitReceipt>) {
         let refuse = |message: String| (ClientResponse::Error { message }, None);
-        let job = match Job::from_toml(spec_toml, Path::new("<submitted>"), base_dir) {
-            Ok(job) => job,
-            Err(e) => return refuse(e.to_string()),
-        };
+        let job =
+            match crate::storage::validate(self.cfg.storage_root.as_ref(), spec_toml, base_dir) {
+                Ok(job) => job,
+                Err(e) => return refuse(e),
+            };
         let digest = spec_digest(spec_toml, base_dir);
         let key = match key {
             Some(k) => k.to_string(),
@@ -292,7 +310,7 @@ impl Service {
         if let Err(why) = check_key(&key) {
             return refuse(why);
         }
-        match self.submit_checked(job, &key, &digest) {
+        match self.submit_checked(job, &key, &digest, submitter) {
             Ok(Ok((id, existing, state))) => {
                 if existing {
                     tracing::info!(job = %id, key, "a repeated submit: answered with the existing job");
@@ -319,6 +337,7 @@ impl Service {
         job: Job,
         key: &str,
         digest: &str,
+        submitter: Option<&str>,
     ) -> Result<Result<(JobId, bool, JobState), String>, JournalError> {
         if let Some(prior) = self.journal.submission(key)? {
             if prior.spec_sha256 != digest {
@@ -389,13 +408,15 @@ impl Service {
         let id = self.journal.next_job_id(&job.name)?;
         let mut rec = JobRecord::new(id.clone(), job);
         rec.submission_key = Some(key.to_string());
+        rec.submitter = submitter.map(str::to_string);
         let submission = Submission {
             job: id.clone(),
             spec_sha256: digest.to_string(),
             unix_ms: unix_ms(),
         };
         let line = format!(
-            "submitted: {} stage(s), {} worker(s); idempotency key {key:?}",
+            "submitted by {}: {} stage(s), {} worker(s); idempotency key {key:?}",
+            submitter.unwrap_or("(local)"),
             rec.job.stages.len(),
             rec.job.workers
         );
@@ -446,12 +467,34 @@ impl Service {
         }
     }
 
+    /// Why `caller` may not `what` (cancel, logs) `job`; `None` when it may or the job is
+    /// unknown (the request then says so itself).
+    fn refusal(
+        &self,
+        what: &str,
+        job: &JobId,
+        caller: &Option<String>,
+    ) -> Result<Option<String>, ServiceError> {
+        let Some(rec) = self.journal.jobs()?.into_iter().find(|r| &r.id == job) else {
+            return Ok(None);
+        };
+        let verdict =
+            self.cfg
+                .access
+                .may_manage(what, &job.0, caller.as_deref(), rec.submitter.as_deref());
+        if let Err(why) = &verdict {
+            tracing::warn!(job = %job, why, "refused");
+        }
+        Ok(verdict.err())
+    }
+
     fn answer(&mut self, q: Query) -> Result<(), ServiceError> {
         let req = match q.payload().map(|p| p.to_bytes().into_owned()) {
             Some(b) => decode::<ClientRequest>(&b).map_err(|e| e.to_string()),
             None => Err("empty request".to_string()),
         };
         let mut attachment = None;
+        let caller = self.cfg.keys.user_from_api(q.key_expr().as_str());
         let resp = match req {
             Err(message) => ClientResponse::Error { message },
             Ok(ClientRequest::Submit {
@@ -468,7 +511,8 @@ impl Service {
                     },
                     Ok(ticket) => {
                         let key = ticket.as_ref().map(|t| t.idempotency_key.as_str());
-                        let (resp, receipt) = self.submit_keyed(&spec_toml, &base_dir, key);
+                        let (resp, receipt) =
+                            self.submit_as(&spec_toml, &base_dir, key, caller.as_deref());
                         attachment = receipt.and_then(|r| match encode(&r) {
                             Ok(b) => Some(b),
                             Err(e) => {
@@ -496,9 +540,14 @@ impl Service {
                     }
                 }
             }
-            Ok(ClientRequest::Cancel { job }) => self.cancel(&job)?,
+            Ok(ClientRequest::Cancel { job }) => match self.refusal("cancel", &job, &caller)? {
+                Some(message) => ClientResponse::Error { message },
+                None => self.cancel(&job)?,
+            },
             Ok(ClientRequest::Logs { job, since }) => {
-                if self.journal.jobs()?.iter().any(|r| r.id == job) {
+                if let Some(message) = self.refusal("logs", &job, &caller)? {
+                    ClientResponse::Error { message }
+                } else if self.journal.jobs()?.iter().any(|r| r.id == job) {
                     let (lines, next) = self.journal.logs(&job, since)?;
                     ClientResponse::Logs { lines, next }
                 } else {
@@ -1151,6 +1200,7 @@ mod tests {
             connect: Vec::new(),
             multicast_scouting: false,
             lease_ms: 2000,
+            config_file: None,
         };
         let session = crate::client::open_session(&settings).expect("a local zenoh session");
         let keys = Keys::new(format!("joyra/unit-{}-{n}", std::process::id()));

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 
 use joyra_wire::{
     CheckpointPlan, EarlyFrames, LossKind, LrSchedule, MixtureEntry, ModelPlan, SourcePlan,
-    StagePlan, ZenohSettings,
+    StagePlan,
 };
 use serde::{Deserialize, Serialize};
 
@@ -83,9 +83,10 @@ pub struct JobSpec {
     /// The workers.
     #[serde(default)]
     pub workers: WorkersSpec,
-    /// The zenoh settings local mode and the chart use.
-    #[serde(default)]
-    pub zenoh: ZenohSettings,
+    /// Refused when present: how a process reaches zenoh is its own (`--zenoh-config`, its
+    /// flags), not a job's; the field only exists to say so by name.
+    #[serde(default, skip_serializing)]
+    pub zenoh: Option<toml::Value>,
 }
 
 /// `[model]`: a named config and overrides of its fields.
@@ -407,6 +408,14 @@ impl Job {
             message,
         };
         let base_dir = absolute(base_dir);
+        if spec.zenoh.is_some() {
+            return Err(bad(
+                "zenoh".into(),
+                "a job spec no longer carries zenoh settings: each process takes its own \
+                 (--connect/--listen, --zenoh-config FILE; docs/security.md); remove the table"
+                    .into(),
+            ));
+        }
         if spec.name.is_empty()
             || !spec
                 .name

@@ -11,7 +11,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use joyra_deploy::runtime::cli::notify_promote;
-use joyra_deploy::runtime::robot::{query_status, RobotStatus};
+use joyra_deploy::runtime::robot::{query_status, RobotLink, RobotStatus, DEFAULT_NAMESPACE};
 
 const JOYRA: &str = env!("CARGO_BIN_EXE_joyra");
 const ROBOT: &str = "r1";
@@ -195,7 +195,8 @@ fn a_robot_process_swaps_refuses_and_rolls_back_over_zenoh() {
     joyra(root, &promote_args(&s(&a), &pk, &r));
     let bs = s(&b);
     let mut args = promote_args(&bs, &pk, &r);
-    args.extend(["--notify", &endpoint]);
+    let sk1s = s(&sk1);
+    args.extend(["--notify", &endpoint, "--signing-key", &sk1s]);
     let out = joyra(root, &args);
     assert!(out.contains("PROMOTED"), "{out}");
     let on_b = wait_for(&endpoint, 20, "the swap to B", &log, |st| st.digest == db);
@@ -205,8 +206,15 @@ fn a_robot_process_swaps_refuses_and_rolls_back_over_zenoh() {
     assert_contiguous(&on_b);
 
     // C (foreign key) and D (tampered): refused with the reason, B keeps running.
-    notify_promote(ROBOT, &endpoint, &c).expect("notify C");
-    notify_promote(ROBOT, &endpoint, &d).expect("notify D");
+    let link = RobotLink {
+        namespace: DEFAULT_NAMESPACE.into(),
+        name: ROBOT.into(),
+        connect: endpoint.clone(),
+        zenoh_config: None,
+        signing_key: joyra_checkpoint::signing::load_signing_key(&sk1).expect("k1"),
+    };
+    notify_promote(&link, &c).expect("notify C");
+    notify_promote(&link, &d).expect("notify D");
     let refused = wait_for(&endpoint, 20, "two refusals", &log, |st| {
         st.refusals.len() >= 2
     });
@@ -256,6 +264,8 @@ fn a_robot_process_swaps_refuses_and_rolls_back_over_zenoh() {
             "promotions",
             "--notify",
             &endpoint,
+            "--signing-key",
+            &sk1s,
         ],
     );
     assert!(out.contains(ROBOT), "{out}");

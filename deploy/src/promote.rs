@@ -226,8 +226,8 @@ pub struct AutoPromotion {
 }
 
 /// The end of a job (`[evaluation]` + `[promotion]` of its spec): evaluate the policy at
-/// `policy_dir`, run the gate, promote on a pass, and tell the robot at `notify` (a zenoh
-/// endpoint) if given. The report goes to `report_dir`.
+/// `policy_dir`, run the gate, promote on a pass, and tell the robot `notify` links to (a
+/// signed notice) if given. The report goes to `report_dir`.
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate_and_promote(
     policy_dir: &Path,
@@ -237,7 +237,7 @@ pub fn evaluate_and_promote(
     promotions_dir: &Path,
     robot: &str,
     gate: &Gate,
-    notify: Option<&str>,
+    notify: Option<&crate::runtime::robot::RobotLink>,
 ) -> Result<AutoPromotion, PromoteError> {
     let fail = |why: String| PromoteError::Log {
         path: report_dir.to_path_buf(),
@@ -249,7 +249,7 @@ pub fn evaluate_and_promote(
         .map_err(|e| fail(e.to_string()))?;
     let (decision, record) = promote(promotions_dir, robot, policy_dir, &results, gate)?;
     let mut notified = false;
-    if let (Some(_), Some(endpoint)) = (record, notify) {
+    if let (Some(_), Some(link)) = (record, notify) {
         let bytes = std::fs::read(policy_dir.join(joyra_checkpoint::policy::POLICY_MANIFEST_FILE))
             .map_err(|e| fail(e.to_string()))?;
         use sha2::Digest;
@@ -258,7 +258,7 @@ pub fn evaluate_and_promote(
             manifest_bytes: bytes.len() as u64,
             path: std::fs::canonicalize(policy_dir).unwrap_or_else(|_| policy_dir.to_path_buf()),
         };
-        crate::runtime::robot::send_notice(robot, endpoint, &notice).map_err(fail)?;
+        crate::runtime::robot::send_notice(link, &notice).map_err(fail)?;
         notified = true;
     }
     Ok(AutoPromotion { decision, notified })

@@ -285,7 +285,9 @@ pub fn run(
     tracing::info!("quickstart 5/5: promoting to the local robot runtime");
     let robot_opts = RobotOptions {
         name: "g1-local".into(),
+        namespace: robot::DEFAULT_NAMESPACE.into(),
         listen: opts.robot_endpoint.clone(),
+        zenoh_config: None,
         policy: baseline.clone(),
         key: pk,
         embodiment: Embodiment::G1Gripper,
@@ -328,8 +330,14 @@ pub fn run(
             manifest_bytes: bytes.len() as u64,
             path: policy_dir.clone(),
         };
-        robot::send_notice("g1-local", &opts.robot_endpoint, &notice)
-            .map_err(step("notify robot"))?;
+        let link = robot::RobotLink {
+            namespace: robot::DEFAULT_NAMESPACE.into(),
+            name: "g1-local".into(),
+            connect: opts.robot_endpoint.clone(),
+            zenoh_config: None,
+            signing_key: sk.clone(),
+        };
+        robot::send_notice(&link, &notice).map_err(step("notify robot"))?;
     }
     let robot_report = robot_thread
         .join()

@@ -10,6 +10,7 @@ use std::sync::Arc;
 
 use joyra_checkpoint::signing::{generate_keypair, load_signing_key, load_verifying_key};
 use joyra_deploy::runtime::control::{run_episode, ControlOptions, PolicySlot};
+use joyra_deploy::runtime::notice::{self, SignedNotice};
 use joyra_deploy::runtime::policy::Policy;
 use joyra_deploy::runtime::robot::{handle_notice, PromotionNotice, Refusal};
 use joyra_deploy::runtime::{initial_policy, robot};
@@ -208,7 +209,9 @@ fn a_promotion_over_zenoh_reaches_a_running_robot() {
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let opts = robot::RobotOptions {
         name: "g1-test".into(),
+        namespace: "joyra/rt-test".into(),
         listen: endpoint.clone(),
+        zenoh_config: None,
         policy: f.a.clone(),
         key: f.key,
         embodiment: G1,
@@ -218,7 +221,7 @@ fn a_promotion_over_zenoh_reaches_a_running_robot() {
         noise_scale: Some(1.0),
         ensemble: None,
         episodes: Some(1),
-        max_ticks: Some(120),
+        max_ticks: Some(200),
         realtime: true,
         cache_dir: f.root.join("cache"),
     };
@@ -232,23 +235,61 @@ fn a_promotion_over_zenoh_reaches_a_running_robot() {
     let unsigned = f.root.join("unsigned");
     copy_dir(&f.b, &unsigned);
     std::fs::remove_file(unsigned.join("policy.sig.json")).expect("rm sig");
-    robot::send_notice("g1-test", &endpoint, &notice(&unsigned)).expect("send unsigned");
-    robot::send_notice("g1-test", &endpoint, &notice(&f.b)).expect("send b");
-    // Then policy C streamed in chunks over a queryable (no shared path in the notice).
-    let c = f.root.join("policy-c");
-    initial_policy(&c, "tiny", 9, &[G1], &f.sk).expect("export c");
+    let ns = "joyra/rt-test";
+    let link = robot::RobotLink {
+        namespace: ns.into(),
+        name: "g1-test".into(),
+        connect: endpoint.clone(),
+        zenoh_config: None,
+        signing_key: f.sk.clone(),
+    };
+    robot::send_notice(&link, &notice(&unsigned)).expect("send unsigned");
     let session = zenoh::Wait::wait(zenoh::open(
-        robot::zenoh_config(&[], std::slice::from_ref(&endpoint)).expect("config"),
+        robot::zenoh_config(None, &[], std::slice::from_ref(&endpoint)).expect("config"),
     ))
     .expect("session");
     std::thread::sleep(std::time::Duration::from_millis(300));
+    // B, signed by hand so that its bytes can be replayed.
+    let key = robot::promote_key(ns, "g1-test");
+    let seq = notice::next_seq();
+    let b = serde_json::to_vec(&SignedNotice::sign(&f.sk, ns, "g1-test", seq, notice(&f.b)))
+        .expect("encode");
+    let put = |bytes: &[u8]| {
+        zenoh::Wait::wait(session.put(&key, bytes.to_vec())).expect("put");
+        std::thread::sleep(std::time::Duration::from_millis(300));
+    };
+    put(&b);
+    // A replayed promotion, an unsigned rollback, one for another namespace: all refused.
+    put(&b);
+    put(&serde_json::to_vec(&PromotionNotice::Rollback).expect("encode"));
+    put(&serde_json::to_vec(&SignedNotice::sign(
+        &f.sk,
+        "joyra",
+        "g1-test",
+        seq + 1,
+        PromotionNotice::Rollback,
+    ))
+    .expect("encode"));
+    let st = robot::query_status_on(&session, ns, "g1-test").expect("status");
+    let said = st.refusals.join("\n");
+    assert!(
+        said.contains("sequence number") && said.contains("a replayed or older notice"),
+        "{said}"
+    );
+    assert!(said.contains("not a signed notice"), "{said}");
+    assert!(said.contains("namespace \"joyra\""), "{said}");
+    // Then policy C streamed in chunks over a queryable (no shared path in the notice).
+    let c = f.root.join("policy-c");
+    initial_policy(&c, "tiny", 9, &[G1], &f.sk).expect("export c");
     let (_server, c_digest) = robot::PolicyServer::start(&session, &c).expect("serve c");
     let size = std::fs::metadata(c.join("policy.json"))
         .expect("meta")
         .len();
     robot::put_notice(
         &session,
+        ns,
         "g1-test",
+        &f.sk,
         &PromotionNotice::PromoteStreamed {
             digest: c_digest.clone(),
             manifest_bytes: size,
@@ -258,7 +299,8 @@ fn a_promotion_over_zenoh_reaches_a_running_robot() {
     let r = h.join().expect("join").expect("robot ran");
     assert_eq!(
         r.swaps, 2,
-        "the verified promotions swapped, the unsigned one did not"
+        "the verified promotions swapped; the unsigned policy, the replay, the unsigned \
+         rollback and the foreign notice did not"
     );
     assert_eq!(r.digest, c_digest);
     assert!(f

@@ -123,6 +123,27 @@ impl Keys {
         format!("{}/coordinator/api", self.prefix)
     }
 
+    /// Where user `user` sends its [`ClientRequest`]s (`<api>/<user>`): access control lets
+    /// a client certificate query only its own name's key, so the name is authenticated.
+    pub fn api_as(&self, user: &str) -> String {
+        format!("{}/coordinator/api/{user}", self.prefix)
+    }
+
+    /// The selector the coordinator's queryable answers: every user's key.
+    pub fn api_all(&self) -> String {
+        format!("{}/coordinator/api/*", self.prefix)
+    }
+
+    /// The user a request on `key` comes from (`None` unless it is `<api>/<user>`).
+    pub fn user_from_api(&self, key: &str) -> Option<String> {
+        let rest = key.strip_prefix(&self.api())?.strip_prefix('/')?;
+        let plain = !rest.is_empty()
+            && rest
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.' | '@'));
+        plain.then(|| rest.to_string())
+    }
+
     /// The coordinator's liveliness token (workers and clients can see it come and go).
     pub fn coordinator_liveliness(&self) -> String {
         format!("{}/live/coordinator", self.prefix)
@@ -203,6 +224,10 @@ pub struct ZenohSettings {
     /// long (zenoh's default is 10 000; joyra's 2 000).
     #[serde(default = "default_lease_ms")]
     pub lease_ms: u64,
+    /// A zenoh JSON5 configuration file the settings above are laid over (TLS
+    /// certificates, access control); `None`: plain zenoh, for a single machine.
+    #[serde(default)]
+    pub config_file: Option<PathBuf>,
 }
 
 fn default_lease_ms() -> u64 {
@@ -217,6 +242,7 @@ impl Default for ZenohSettings {
             connect: Vec::new(),
             multicast_scouting: false,
             lease_ms: default_lease_ms(),
+            config_file: None,
         }
     }
 }
@@ -371,6 +397,9 @@ pub struct JobStatus {
     pub run_dir: PathBuf,
     /// A human-readable note: why it failed, what it waits for.
     pub message: String,
+    /// The user who submitted it (none in local mode).
+    #[serde(default)]
+    pub submitter: Option<String>,
 }
 
 /// One line of a job's log.

@@ -78,6 +78,7 @@ impl World {
     pub fn coordinator(&mut self) {
         let state = self.path().join("state");
         let state = state.to_str().expect("utf-8 path").to_string();
+        let root = self.path().to_str().expect("utf-8 path").to_string();
         let (ns, ep) = (self.ns.clone(), self.endpoint.clone());
         self.spawn(
             "coordinator",
@@ -91,6 +92,8 @@ impl World {
                 &state,
                 "--replacement-grace-ms",
                 "500",
+                "--storage-root",
+                &root,
             ],
         );
     }

@@ -321,9 +321,49 @@ pub struct PromoteArgs {
     /// Margin over the promoted policy's average success, 0–1.
     #[arg(long, default_value_t = 0.0)]
     pub beat_promoted_by: f64,
+    /// How to tell a running robot runtime.
+    #[command(flatten)]
+    pub notify: NotifyArgs,
+}
+
+/// How `promote` and `rollback` tell a running robot runtime: a signed, sequenced notice.
+#[derive(Debug, Clone, clap::Args)]
+pub struct NotifyArgs {
     /// Endpoint of a running robot runtime to notify (e.g. `tcp/127.0.0.1:7447`).
     #[arg(long)]
     pub notify: Option<String>,
+    /// The secret key notices are signed with (the one that signs policies); needed with
+    /// `--notify`.
+    #[arg(long)]
+    pub signing_key: Option<PathBuf>,
+    /// The robot's key namespace.
+    #[arg(long, default_value = robot::DEFAULT_NAMESPACE)]
+    pub namespace: String,
+    /// A zenoh JSON5 file to connect with (TLS certificates; see docs/security.md).
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
+}
+
+impl NotifyArgs {
+    /// The link to robot `name`, when `--notify` is given.
+    pub fn link(&self, name: &str) -> Result<Option<robot::RobotLink>, CliError> {
+        let Some(connect) = &self.notify else {
+            return Ok(None);
+        };
+        let Some(key) = &self.signing_key else {
+            return Err(CliError::Arg {
+                arg: "--signing-key",
+                why: "--notify sends a signed notice: name the secret key to sign it with".into(),
+            });
+        };
+        Ok(Some(robot::RobotLink {
+            namespace: self.namespace.clone(),
+            name: name.to_string(),
+            connect: connect.clone(),
+            zenoh_config: self.zenoh_config.clone(),
+            signing_key: joyra_checkpoint::signing::load_signing_key(key)?,
+        }))
+    }
 }
 
 /// Runs `joyra promote`; returns whether it passed.
@@ -349,14 +389,15 @@ pub fn run_promote(args: &PromoteArgs) -> Result<bool, CliError> {
         },
         decision.reason
     );
-    if let (Some(_), Some(ep)) = (record, &args.notify) {
-        notify_promote(&args.robot, ep, &args.eval.policy)?;
+    let link = args.notify.link(&args.robot)?;
+    if let (Some(_), Some(link)) = (record, &link) {
+        notify_promote(link, &args.eval.policy)?;
     }
     Ok(decision.passed)
 }
 
-/// Tells the robot at `endpoint` to load the policy at `dir`.
-pub fn notify_promote(robot: &str, endpoint: &str, dir: &std::path::Path) -> Result<(), CliError> {
+/// Tells the robot `link` names to load the policy at `dir` (a signed notice).
+pub fn notify_promote(link: &robot::RobotLink, dir: &std::path::Path) -> Result<(), CliError> {
     let mpath = dir.join(joyra_checkpoint::policy::POLICY_MANIFEST_FILE);
     let bytes =
         std::fs::read(&mpath).map_err(|e| CliError::Robot(format!("{}: {e}", mpath.display())))?;
@@ -366,7 +407,7 @@ pub fn notify_promote(robot: &str, endpoint: &str, dir: &std::path::Path) -> Res
         manifest_bytes: bytes.len() as u64,
         path: std::fs::canonicalize(dir).unwrap_or_else(|_| dir.to_path_buf()),
     };
-    robot::send_notice(robot, endpoint, &notice).map_err(CliError::Robot)
+    robot::send_notice(link, &notice).map_err(CliError::Robot)
 }
 
 /// `joyra rollback --robot NAME`.
@@ -381,17 +422,18 @@ pub struct RollbackArgs {
     /// Why.
     #[arg(long, default_value = "operator rollback")]
     pub reason: String,
-    /// Endpoint of a running robot runtime to notify.
-    #[arg(long)]
-    pub notify: Option<String>,
+    /// How to tell a running robot runtime.
+    #[command(flatten)]
+    pub notify: NotifyArgs,
 }
 
 /// Runs `joyra rollback`.
 pub fn run_rollback(args: &RollbackArgs) -> Result<(), CliError> {
+    let link = args.notify.link(&args.robot)?;
     let r = promote::rollback(&args.promotions, &args.robot, &args.reason)?;
     println!("{} now runs {} (seq {})", r.target, r.checkpoint, r.seq);
-    if let Some(ep) = &args.notify {
-        robot::send_notice(&args.robot, ep, &PromotionNotice::Rollback).map_err(CliError::Robot)?;
+    if let Some(link) = &link {
+        robot::send_notice(link, &PromotionNotice::Rollback).map_err(CliError::Robot)?;
     }
     Ok(())
 }
@@ -408,6 +450,13 @@ pub struct RobotArgs {
     /// Endpoint to listen on.
     #[arg(long, default_value = "tcp/127.0.0.1:7447")]
     pub listen: String,
+    /// The key namespace (notices for another are refused).
+    #[arg(long, default_value = robot::DEFAULT_NAMESPACE)]
+    pub namespace: String,
+    /// A zenoh JSON5 file the session starts from: TLS certificates and access control
+    /// (`joyra keys cluster` writes one; see docs/security.md).
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
     /// The policy to start with.
     #[arg(long)]
     pub policy: PathBuf,
@@ -448,7 +497,9 @@ pub fn run_robot(args: &RobotArgs) -> Result<(), CliError> {
     args.inference.check()?;
     let opts = RobotOptions {
         name: args.name.clone(),
+        namespace: args.namespace.clone(),
         listen: args.listen.clone(),
+        zenoh_config: args.zenoh_config.clone(),
         policy: args.policy.clone(),
         key: joyra_checkpoint::signing::load_verifying_key(&args.key)?,
         embodiment: Embodiment::G1Gripper,

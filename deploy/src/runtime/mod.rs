@@ -20,6 +20,7 @@
 pub mod cli;
 pub mod control;
 pub mod keypose_oracle;
+pub mod notice;
 pub mod policy;
 pub mod robot;
 pub mod waypoint_phase;

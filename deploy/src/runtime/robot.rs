@@ -1,11 +1,12 @@
 //! The robot process (`joyra robot --sim g1 --name NAME`): a zenoh peer (explicit endpoints,
 //! no multicast scouting) that runs the simulated G1's control loop at the sim's control rate
-//! and listens on `joyra/robot/<name>/promote` for [`PromotionNotice`]s. A notice is checked
-//! (size and digest of `policy.json`, then the checkpoint crate's signature and per-file
+//! and listens on `<namespace>/robot/<name>/promote` for [`PromotionNotice`]s, each inside a
+//! [`SignedNotice`] (signed with the policies' key, sequenced: an unsigned, foreign, replayed
+//! or older notice is refused before anything else). A promotion is then checked (size and digest of `policy.json`, then the checkpoint crate's signature and per-file
 //! digests, then the action space against the robot) and loaded in a background thread; the
 //! verified policy is swapped in at a tick boundary. Anything that does not verify is refused
 //! with the reason logged and the old policy keeps running. A rollback notice returns to the
-//! previous policy. A queryable on `joyra/robot/<name>/status` answers a [`RobotStatus`]
+//! previous policy. A queryable on `<namespace>/robot/<name>/status` answers a [`RobotStatus`]
 //! (tick counter, active digest, every swap with its tick, refusal reasons) so other processes
 //! can watch it.
 //!
@@ -24,6 +25,7 @@ use sha2::Digest;
 use zenoh::Wait;
 
 use super::control::{run_episode, ControlOptions, PolicySlot};
+use super::notice::{next_seq, SeqGuard, SignedNotice};
 use super::policy::{Policy, PolicyError};
 use crate::sim::env::{Env, EnvConfig};
 use crate::sim::render::Renderer;
@@ -361,53 +363,107 @@ pub fn handle_any(
     }
 }
 
-/// Zenoh key of a robot's promotion notices.
-pub fn promote_key(name: &str) -> String {
-    format!("joyra/robot/{name}/promote")
+/// The default key namespace of robots (`--namespace`).
+pub const DEFAULT_NAMESPACE: &str = "joyra";
+
+/// Zenoh key of a robot's promotion notices, under `namespace`.
+pub fn promote_key(namespace: &str, name: &str) -> String {
+    format!("{namespace}/robot/{name}/promote")
 }
 
-/// A zenoh peer config: explicit endpoints, multicast and gossip scouting off.
-pub fn zenoh_config(listen: &[String], connect: &[String]) -> Result<zenoh::Config, String> {
-    let json = serde_json::json!({
-        "mode": "peer",
-        "listen": { "endpoints": listen },
-        "connect": { "endpoints": connect },
-        "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
-    });
-    zenoh::Config::from_json5(&json.to_string()).map_err(|e| e.to_string())
+/// A zenoh peer config: explicit endpoints, multicast and gossip scouting off, on top of
+/// the zenoh JSON5 file `base` when given (its TLS and access control, for instance).
+pub fn zenoh_config(
+    base: Option<&Path>,
+    listen: &[String],
+    connect: &[String],
+) -> Result<zenoh::Config, String> {
+    let mut cfg = match base {
+        Some(p) => zenoh::Config::from_file(p).map_err(|e| format!("{}: {e}", p.display()))?,
+        None => zenoh::Config::default(),
+    };
+    let set = |cfg: &mut zenoh::Config, key: &str, v: serde_json::Value| {
+        cfg.insert_json5(key, &v.to_string())
+            .map_err(|e| format!("zenoh config {key}: {e}"))
+    };
+    if base.is_none() {
+        set(&mut cfg, "mode", serde_json::json!("peer"))?;
+    }
+    if !listen.is_empty() || base.is_none() {
+        set(&mut cfg, "listen/endpoints", serde_json::json!(listen))?;
+    }
+    if !connect.is_empty() || base.is_none() {
+        set(&mut cfg, "connect/endpoints", serde_json::json!(connect))?;
+    }
+    set(
+        &mut cfg,
+        "scouting/multicast/enabled",
+        serde_json::json!(false),
+    )?;
+    set(
+        &mut cfg,
+        "scouting/gossip/enabled",
+        serde_json::json!(false),
+    )?;
+    Ok(cfg)
 }
 
-/// Publishes `notice` to robot `name` on an open session.
+/// Where and how to reach a robot runtime, and the key that signs what it is told.
+#[derive(Debug, Clone)]
+pub struct RobotLink {
+    /// The key namespace.
+    pub namespace: String,
+    /// The robot's name.
+    pub name: String,
+    /// The robot's zenoh endpoint (`tcp/HOST:PORT`, or `tls/HOST:PORT` with `zenoh_config`).
+    pub connect: String,
+    /// A zenoh JSON5 file (certificates) to connect with.
+    pub zenoh_config: Option<PathBuf>,
+    /// The key notices are signed with (the one that signs policies).
+    pub signing_key: ed25519_dalek::SigningKey,
+}
+
+/// Signs `notice` for `namespace/name` with the next sequence number and publishes it on an
+/// open session.
 pub fn put_notice(
     session: &zenoh::Session,
+    namespace: &str,
     name: &str,
+    key: &ed25519_dalek::SigningKey,
     notice: &PromotionNotice,
 ) -> Result<(), String> {
-    let body = serde_json::to_vec(notice).map_err(|e| e.to_string())?;
+    let signed = SignedNotice::sign(key, namespace, name, next_seq(), notice.clone());
+    let body = serde_json::to_vec(&signed).map_err(|e| e.to_string())?;
     session
-        .put(promote_key(name), body)
+        .put(promote_key(namespace, name), body)
         .wait()
         .map_err(|e| e.to_string())
 }
 
-/// Publishes `notice` to robot `name` through a peer connected to `connect`.
-pub fn send_notice(name: &str, connect: &str, notice: &PromotionNotice) -> Result<(), String> {
-    let cfg = zenoh_config(&[], &[connect.to_string()])?;
+/// Signs and publishes `notice` to the robot `link` names, through a peer connected to it.
+pub fn send_notice(link: &RobotLink, notice: &PromotionNotice) -> Result<(), String> {
+    let cfg = zenoh_config(
+        link.zenoh_config.as_deref(),
+        &[],
+        std::slice::from_ref(&link.connect),
+    )?;
     let session = zenoh::open(cfg).wait().map_err(|e| e.to_string())?;
-    // Give the TCP link a moment to come up before the put.
+    // Give the link a moment to come up before the put.
     std::thread::sleep(Duration::from_millis(300));
-    let body = serde_json::to_vec(notice).map_err(|e| e.to_string())?;
-    session
-        .put(promote_key(name), body)
-        .wait()
-        .map_err(|e| e.to_string())?;
+    put_notice(
+        &session,
+        &link.namespace,
+        &link.name,
+        &link.signing_key,
+        notice,
+    )?;
     std::thread::sleep(Duration::from_millis(200));
     session.close().wait().map_err(|e| e.to_string())
 }
 
-/// Zenoh key of a robot's status queryable.
-pub fn status_key(name: &str) -> String {
-    format!("joyra/robot/{name}/status")
+/// Zenoh key of a robot's status queryable, under `namespace`.
+pub fn status_key(namespace: &str, name: &str) -> String {
+    format!("{namespace}/robot/{name}/status")
 }
 
 /// One policy change the control loop applied, at a tick boundary.
@@ -452,21 +508,49 @@ fn lock_status(s: &std::sync::Mutex<RobotStatus>) -> std::sync::MutexGuard<'_, R
     s.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-/// Asks the robot `name` for its [`RobotStatus`] over an open session.
-pub fn query_status_on(session: &zenoh::Session, name: &str) -> Result<RobotStatus, String> {
-    let key = status_key(name);
+fn lock_guard(g: &std::sync::Mutex<SeqGuard>) -> std::sync::MutexGuard<'_, SeqGuard> {
+    // Its one critical section assigns after the file is written; a poisoned lock is usable.
+    g.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Adds a refusal reason to the status (dropping the oldest past [`STATUS_REFUSALS`]).
+fn push_refusal(status: &std::sync::Mutex<RobotStatus>, why: String) {
+    let mut st = lock_status(status);
+    if st.refusals.len() >= STATUS_REFUSALS {
+        st.refusals.remove(0);
+    }
+    st.refusals.push(why);
+}
+
+/// Asks the robot `namespace/name` for its [`RobotStatus`] over an open session.
+pub fn query_status_on(
+    session: &zenoh::Session,
+    namespace: &str,
+    name: &str,
+) -> Result<RobotStatus, String> {
+    let key = status_key(namespace, name);
     let bytes = query_bytes(session, &key)?;
     serde_json::from_slice(&bytes).map_err(|e| format!("{key}: {e}"))
 }
 
-/// Asks the robot `name` for its [`RobotStatus`] through a peer connected to `connect`
-/// (a few tries while the link comes up).
+/// Asks the robot `name` (in the default namespace) for its [`RobotStatus`] through a peer
+/// connected to `connect` (a few tries while the link comes up).
 pub fn query_status(name: &str, connect: &str) -> Result<RobotStatus, String> {
-    let cfg = zenoh_config(&[], &[connect.to_string()])?;
+    query_status_in(None, DEFAULT_NAMESPACE, name, connect)
+}
+
+/// [`query_status`] in `namespace`, connecting with the zenoh JSON5 file `base` if given.
+pub fn query_status_in(
+    base: Option<&Path>,
+    namespace: &str,
+    name: &str,
+    connect: &str,
+) -> Result<RobotStatus, String> {
+    let cfg = zenoh_config(base, &[], &[connect.to_string()])?;
     let session = zenoh::open(cfg).wait().map_err(|e| e.to_string())?;
     let mut last = String::new();
     for _ in 0..10 {
-        match query_status_on(&session, name) {
+        match query_status_on(&session, namespace, name) {
             Ok(s) => {
                 let _ = session.close().wait();
                 return Ok(s);
@@ -484,8 +568,12 @@ pub fn query_status(name: &str, connect: &str) -> Result<RobotStatus, String> {
 pub struct RobotOptions {
     /// The robot's name (zenoh keys, promotion target).
     pub name: String,
+    /// The key namespace its keys live under ([`DEFAULT_NAMESPACE`] by default).
+    pub namespace: String,
     /// Endpoint to listen on, e.g. `tcp/127.0.0.1:7447`.
     pub listen: String,
+    /// A zenoh JSON5 file (TLS certificates, access control) the session starts from.
+    pub zenoh_config: Option<PathBuf>,
     /// The policy to start with.
     pub policy: PathBuf,
     /// The public key promotions must be signed with.
@@ -545,9 +633,21 @@ pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotRepo
         .map_err(|e| e.to_string())?;
     let cfg0 = (first.config().image_size, first.config().n_cameras);
     let slot = Arc::new(PolicySlot::new(first));
-    let session = zenoh::open(zenoh_config(std::slice::from_ref(&opts.listen), &[])?)
-        .wait()
-        .map_err(|e| e.to_string())?;
+    let session = zenoh::open(zenoh_config(
+        opts.zenoh_config.as_deref(),
+        std::slice::from_ref(&opts.listen),
+        &[],
+    )?)
+    .wait()
+    .map_err(|e| e.to_string())?;
+    if opts.zenoh_config.is_none() {
+        tracing::warn!(listen = %opts.listen, "plain zenoh without a --zenoh-config: no TLS, no access control (a single machine only); notices are still checked for signature and sequence");
+    }
+    std::fs::create_dir_all(&opts.cache_dir)
+        .map_err(|e| format!("{}: {e}", opts.cache_dir.display()))?;
+    let guard = Arc::new(std::sync::Mutex::new(SeqGuard::new(Some(
+        &opts.cache_dir.join(format!("{}.notice-seq", opts.name)),
+    ))?));
     let status = Arc::new(std::sync::Mutex::new(RobotStatus {
         name: opts.name.clone(),
         digest: slot.active_digest(),
@@ -555,7 +655,7 @@ pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotRepo
     }));
     let status_q = status.clone();
     let _status_queryable = session
-        .declare_queryable(status_key(&opts.name))
+        .declare_queryable(status_key(&opts.namespace, &opts.name))
         .callback(move |query| {
             let body = serde_json::to_vec(&*lock_status(&status_q));
             let sent = match body {
@@ -571,14 +671,20 @@ pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotRepo
     let (s2, key, emb) = (slot.clone(), opts.key, opts.embodiment);
     let (sess2, cache) = (session.clone(), opts.cache_dir.clone());
     let status_l = status.clone();
+    let (ns, name) = (opts.namespace.clone(), opts.name.clone());
     let _sub = session
-        .declare_subscriber(promote_key(&opts.name))
+        .declare_subscriber(promote_key(&opts.namespace, &opts.name))
         .callback(move |sample| {
             let bytes = sample.payload().to_bytes();
-            let notice: PromotionNotice = match serde_json::from_slice(&bytes) {
-                Ok(n) => n,
+            let opened = SignedNotice::open(&bytes, &key, &ns, &name).and_then(|n| {
+                lock_guard(&guard).accept(n.seq)?;
+                Ok(n)
+            });
+            let notice = match opened {
+                Ok(n) => n.notice,
                 Err(e) => {
-                    tracing::warn!(reason = %e, "unreadable promotion notice refused");
+                    tracing::warn!(reason = %e, "notice refused; nothing changes");
+                    push_refusal(&status_l, e.to_string());
                     return;
                 }
             };
@@ -589,11 +695,7 @@ pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotRepo
                 .name("policy-loader".into())
                 .spawn(move || {
                     if let Err(e) = handle_any(&s3, &notice, &key, emb, &sess3, &cache3) {
-                        let mut st = lock_status(&status3);
-                        if st.refusals.len() >= STATUS_REFUSALS {
-                            st.refusals.remove(0);
-                        }
-                        st.refusals.push(e.to_string());
+                        push_refusal(&status3, e.to_string());
                     }
                 });
             if let Err(e) = spawned {
@@ -604,6 +706,7 @@ pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotRepo
         .map_err(|e| e.to_string())?;
     tracing::info!(
         name = %opts.name,
+        namespace = %opts.namespace,
         listen = %opts.listen,
         replan_every = ?opts.replan_every,
         noise_scale = ?opts.noise_scale,

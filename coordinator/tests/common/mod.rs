@@ -33,6 +33,11 @@ pub struct World {
     pub ns: String,
     /// The coordinator's endpoint (`tcp/127.0.0.1:<free port>`).
     pub endpoint: String,
+    /// With TLS: the `joyra keys cluster` directory; each process runs with
+    /// `--zenoh-config <dir>/<identity>.json5`.
+    pub tls: Option<PathBuf>,
+    /// The user clients act as (`--user`; with TLS, the certificate they use).
+    pub user: String,
     dir: tempfile::TempDir,
     children: Vec<(String, Child)>,
     /// Every label ever started (their logs are dumped on failure, killed ones too).
@@ -45,9 +50,64 @@ impl World {
         World {
             ns: format!("joyra/test-{name}-{}", std::process::id()),
             endpoint: format!("tcp/127.0.0.1:{}", free_port()),
+            tls: None,
+            user: "tester".into(),
             dir: tempfile::tempdir().expect("tempdir"),
             children: Vec::new(),
             labels: Vec::new(),
+        }
+    }
+
+    /// A world on mutual TLS with access control: `joyra keys cluster` makes identities
+    /// `coordinator`, the `workers`, the `clients`, the `admins` and the `robots` (clients
+    /// act as the first client).
+    pub fn secure(
+        name: &str,
+        workers: &[&str],
+        clients: &[&str],
+        admins: &[&str],
+        robots: &[&str],
+    ) -> World {
+        let mut w = World::new(name);
+        let dir = w.path().join("keys");
+        let mut args = vec!["keys", "cluster", "--out", dir.to_str().expect("utf-8")];
+        args.extend(["--namespace", &w.ns]);
+        for (flag, names) in [
+            ("--worker", workers),
+            ("--client", clients),
+            ("--admin", admins),
+            ("--robot", robots),
+        ] {
+            for n in names {
+                args.extend([flag, n]);
+            }
+        }
+        let out = Command::new(JOYRA)
+            .args(&args)
+            .output()
+            .expect("keys cluster");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        w.endpoint = w.endpoint.replace("tcp/", "tls/");
+        w.tls = Some(dir);
+        w.user = clients[0].to_string();
+        w
+    }
+
+    /// `--zenoh-config FILE` for identity `name` in a TLS world (nothing otherwise).
+    pub fn zenoh_args(&self, name: &str) -> Vec<String> {
+        match &self.tls {
+            Some(d) => vec![
+                "--zenoh-config".into(),
+                d.join(format!("{name}.json5"))
+                    .to_str()
+                    .expect("utf-8")
+                    .into(),
+            ],
+            None => Vec::new(),
         }
     }
 
@@ -76,32 +136,41 @@ impl World {
     /// Starts `joyra coordinator` listening on the endpoint, its journal under `state/`, a
     /// 500 ms replacement grace.
     pub fn coordinator(&mut self) {
+        self.coordinator_with(&[]);
+    }
+
+    /// [`World::coordinator`] with `extra` arguments.
+    pub fn coordinator_with(&mut self, extra: &[&str]) {
         let state = self.path().join("state");
         let state = state.to_str().expect("utf-8 path").to_string();
         let root = self.path().to_str().expect("utf-8 path").to_string();
         let (ns, ep) = (self.ns.clone(), self.endpoint.clone());
-        self.spawn(
+        let tls = self.zenoh_args("coordinator");
+        let mut args: Vec<&str> = Vec::new();
+        args.extend_from_slice(&[
             "coordinator",
-            &[
-                "coordinator",
-                "--namespace",
-                &ns,
-                "--listen",
-                &ep,
-                "--state-dir",
-                &state,
-                "--replacement-grace-ms",
-                "500",
-                "--storage-root",
-                &root,
-            ],
-        );
+            "--namespace",
+            &ns,
+            "--listen",
+            &ep,
+            "--state-dir",
+            &state,
+            "--replacement-grace-ms",
+            "500",
+            "--storage-root",
+            &root,
+        ]);
+        args.extend(tls.iter().map(String::as_str));
+        args.extend_from_slice(extra);
+        self.spawn("coordinator", &args);
     }
 
     /// Starts `joyra worker --id ID` on host `testhost` with `runner_args` (its training loop).
     pub fn worker_with(&mut self, id: &str, runner_args: &[&str]) {
         let (ns, ep) = (self.ns.clone(), self.endpoint.clone());
-        let mut args = vec![
+        let tls = self.zenoh_args(id);
+        let mut args: Vec<&str> = Vec::new();
+        args.extend_from_slice(&[
             "worker",
             "--namespace",
             &ns,
@@ -111,8 +180,9 @@ impl World {
             id,
             "--host",
             "testhost",
-        ];
+        ]);
         args.extend_from_slice(runner_args);
+        args.extend(tls.iter().map(String::as_str));
         self.spawn(id, &args);
     }
 
@@ -156,8 +226,22 @@ impl World {
 
     /// Runs the client `joyra ARGS --namespace … --connect …` to its end.
     pub fn client(&self, args: &[&str]) -> Output {
+        self.client_as(&self.user, args)
+    }
+
+    /// [`World::client`] as `user` (with TLS, with that user's certificate).
+    pub fn client_as(&self, user: &str, args: &[&str]) -> Output {
         let mut all: Vec<&str> = args.to_vec();
-        all.extend(["--namespace", &self.ns, "--connect", &self.endpoint]);
+        all.extend([
+            "--namespace",
+            &self.ns,
+            "--connect",
+            &self.endpoint,
+            "--user",
+            user,
+        ]);
+        let tls = self.zenoh_args(user);
+        all.extend(tls.iter().map(String::as_str));
         Command::new(JOYRA)
             .args(&all)
             .env("RUST_LOG", "warn")

@@ -173,6 +173,10 @@ pub enum Command {
     Logs {
         /// The job.
         job: String,
+        /// Keep printing lines as they come (workers' own tagged by worker and rank) until
+        /// the job ends.
+        #[arg(long)]
+        follow: bool,
         /// Client settings.
         #[command(flatten)]
         client: ClientArgs,
@@ -376,7 +380,28 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
                 println!("{job} {}", format!("{state:?}").to_lowercase());
             }
         }
-        Command::Logs { job, client } => {
+        Command::Logs {
+            job,
+            follow: true,
+            client,
+        } => {
+            let session = open_session(&client.zenoh.settings())?;
+            let state = crate::client::follow_logs(
+                &session,
+                &client.zenoh.keys(),
+                &client.user(),
+                &JobId(job.clone()),
+                Duration::from_millis(500),
+                Duration::from_millis(client.timeout_ms),
+                &mut |l| println!("{} {}", l.unix_ms, l.text),
+            )?;
+            eprintln!("{job} {}", format!("{state:?}").to_lowercase());
+        }
+        Command::Logs {
+            job,
+            follow: false,
+            client,
+        } => {
             let resp = client_call(
                 &client,
                 ClientRequest::Logs {

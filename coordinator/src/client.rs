@@ -60,6 +60,12 @@ pub enum ClientError {
         /// The wait.
         timeout_ms: u64,
     },
+    /// The coordinator refused the request; `message` says why.
+    #[error("{message}")]
+    Refused {
+        /// The coordinator's reason.
+        message: String,
+    },
     /// The answer did not decode.
     #[error("the coordinator's answer on {key} does not decode: {message}")]
     Garbage {
@@ -152,6 +158,51 @@ pub fn submit(
         None => None,
     };
     Ok((resp, receipt))
+}
+
+/// Prints `job`'s log lines as they come (the journal, with each worker's own lines tagged
+/// `[worker rank N]`), asking every `poll`, until the job has ended and every line is out;
+/// returns its final state. One request may wait up to `timeout`.
+pub fn follow_logs(
+    session: &Session,
+    keys: &Keys,
+    user: &str,
+    job: &joyra_wire::JobId,
+    poll: Duration,
+    timeout: Duration,
+    print: &mut dyn FnMut(&joyra_wire::LogLine),
+) -> Result<JobState, ClientError> {
+    let mut since = 0;
+    let unexpected = |what: &str, r: ClientResponse| match r {
+        ClientResponse::Error { message } => ClientError::Refused { message },
+        other => ClientError::Garbage {
+            key: keys.api_as(user),
+            message: format!("{what}: unexpected answer {other:?}"),
+        },
+    };
+    loop {
+        let req = ClientRequest::Logs {
+            job: job.clone(),
+            since,
+        };
+        let (lines, next) = match request_as(session, keys, user, &req, timeout)? {
+            ClientResponse::Logs { lines, next } => (lines, next),
+            other => return Err(unexpected("logs", other)),
+        };
+        lines.iter().for_each(&mut *print);
+        since = next;
+        let req = ClientRequest::Status {
+            job: Some(job.clone()),
+        };
+        let state = match request_as(session, keys, user, &req, timeout)? {
+            ClientResponse::Status { jobs } if jobs.len() == 1 => jobs[0].state,
+            other => return Err(unexpected("status", other)),
+        };
+        if state.is_terminal() && lines.is_empty() {
+            return Ok(state);
+        }
+        std::thread::sleep(poll);
+    }
 }
 
 /// [`request`] with an optional attachment on the query; returns the answer and the reply's

@@ -31,6 +31,8 @@ use crate::membership::{command, Change, Membership, MembershipError};
 use crate::metrics::{self, MetricsRecord};
 use crate::spec::Job;
 
+mod queue;
+
 /// An error that stops the service; names what failed.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
@@ -261,7 +263,13 @@ impl Service {
 
     /// The status of every job the service knows (finished ones from the journal).
     pub fn statuses(&self) -> Result<Vec<joyra_wire::JobStatus>, ServiceError> {
-        Ok(self.journal.jobs()?.iter().map(JobRecord::status).collect())
+        let mut all: Vec<_> = self.journal.jobs()?.iter().map(JobRecord::status).collect();
+        for (id, message) in self.live_messages() {
+            if let Some(s) = all.iter_mut().find(|s| &s.job == id) {
+                s.message = message.to_string();
+            }
+        }
+        Ok(all)
     }
 
     /// Validates and queues a job from spec text, idempotently under the default key
@@ -1011,46 +1019,6 @@ impl Service {
         // Host-major order: same-host ranks are neighbours (iceoryx2 levels first).
         out.sort_by(|a, b| (&a.host, &a.worker).cmp(&(&b.host, &b.worker)));
         out
-    }
-
-    fn schedule(&mut self) -> Result<(), ServiceError> {
-        let waiting: Vec<JobId> = self
-            .jobs
-            .iter()
-            .filter(|(_, l)| matches!(l.rec.state, JobState::Queued | JobState::Reforming))
-            .map(|(id, _)| id.clone())
-            .collect();
-        for id in waiting {
-            let (want, min, hosts, grace_over, micro) = {
-                let l = &self.jobs[&id];
-                let stage = &l.rec.job.stages[usize::from(l.rec.stage - 1)];
-                (
-                    l.rec.job.workers as usize,
-                    l.rec.job.min_workers as usize,
-                    l.rec.job.hosts.clone(),
-                    l.waiting_since.elapsed() >= self.cfg.replacement_grace,
-                    stage.micro_batches as usize,
-                )
-            };
-            let idle = self.idle_workers(&hosts);
-            let mut n = idle.len().min(want);
-            if n < want && !grace_over {
-                continue;
-            }
-            // A world size must divide the fixed micro-batches (bit-identical results).
-            while n > min && micro % n != 0 {
-                n -= 1;
-            }
-            if n < min || n == 0 {
-                continue;
-            }
-            let mut peers: Vec<Peer> = idle.into_iter().take(n).collect();
-            for (r, p) in peers.iter_mut().enumerate() {
-                p.rank = r as u32;
-            }
-            self.form(&id, peers)?;
-        }
-        Ok(())
     }
 
     fn form(&mut self, id: &JobId, peers: Vec<Peer>) -> Result<(), ServiceError> {

@@ -318,6 +318,13 @@ pub struct WorkersSpec {
     /// How many times a job may re-form before it fails.
     #[serde(default = "default_restarts")]
     pub max_restarts: u32,
+    /// Queue order: a higher priority is placed first; first submitted first within one.
+    #[serde(default)]
+    pub priority: i32,
+    /// Fail the job if it has not started this long after its submission (ms; absent:
+    /// wait as long as it takes).
+    #[serde(default)]
+    pub queue_timeout_ms: Option<u64>,
 }
 
 fn default_count() -> u32 {
@@ -342,6 +349,8 @@ impl Default for WorkersSpec {
             collective_deadline_ms: default_deadline(),
             step_timeout_ms: default_step_timeout(),
             max_restarts: default_restarts(),
+            priority: 0,
+            queue_timeout_ms: None,
         }
     }
 }

@@ -1,5 +1,5 @@
-//! The coordinator's storage root: every path a submitted job names (its base directory, run
-//! directory, data, checkpoints, the checkpoint it starts from) must resolve inside it, so a
+//! The coordinator's storage root: every path a submitted job names (its run directory, data,
+//! checkpoints, the checkpoint it starts from) must resolve inside it, so a
 //! client cannot make the coordinator or its workers read or write anywhere else.
 //!
 //! The check is lexical (after `.` and `..` are resolved) and then physical: the deepest
@@ -72,11 +72,10 @@ impl StorageRoot {
         &self.root
     }
 
-    /// A submission's base directory: a relative one is taken inside the root; an absolute
-    /// one must lie inside it. The error names `base_dir`.
+    /// A submission's base directory: a relative one is taken inside the root, an absolute
+    /// one as it is (it only anchors relative paths; the paths themselves are checked).
     pub fn base_dir(&self, base_dir: &Path) -> Result<PathBuf, String> {
         let joined = self.root.join(base_dir);
-        self.check_written("base_dir", base_dir, &joined)?;
         lexical(&joined).ok_or_else(|| self.outside("base_dir", base_dir))
     }
 
@@ -111,7 +110,6 @@ impl StorageRoot {
     pub fn confine(&self, job: &Job) -> Result<(), String> {
         let spec = &job.spec;
         let raw = |p: &Path| job.base_dir.join(p);
-        self.check("base_dir", &job.base_dir)?;
         self.check_written("run_dir", &spec.run_dir, &raw(&spec.run_dir))?;
         self.check_written("data.root", &spec.data.root, &raw(&spec.data.root))?;
         let data_root = raw(&spec.data.root);
@@ -196,9 +194,16 @@ mod tests {
         .unwrap_err();
         assert!(why.starts_with("model.init_from"), "{why}");
         let why = job(&root, &spec("r", ""), Path::new("/")).unwrap_err();
-        assert!(why.starts_with("base_dir"), "{why}");
+        assert!(why.starts_with("run_dir = \"r\""), "{why}");
         let why = job(&root, &spec("r", ""), Path::new("../..")).unwrap_err();
-        assert!(why.starts_with("base_dir"), "{why}");
+        assert!(why.starts_with("run_dir = \"r\""), "{why}");
+        // An absolute spec elsewhere whose paths are all inside the root is fine.
+        let inside = root.path().join("runs/t");
+        let text = spec(inside.to_str().expect("utf-8"), "").replace(
+            "root = \"data\"",
+            &format!("root = {:?}", root.path().join("d")),
+        );
+        job(&root, &text, Path::new("/etc/joyra")).expect("absolute paths inside");
     }
 
     #[test]

@@ -48,6 +48,7 @@ spec:
             - --namespace={{ .Values.namespace }}
             - --state-dir=/var/lib/joyra
             - --replacement-grace-ms={{ .Values.coordinator.replacementGraceMs }}
+            - --storage-root=/data
           ports:
             - name: zenoh
               containerPort: {{ .Values.coordinator.port }}

@@ -5,6 +5,9 @@
 //! training loop for rehearsals and tests ([`synthetic`]), per-step metrics and plots
 //! ([`metrics`]), local mode ([`local`]), the job's end — evaluation and promotion of the
 //! final checkpoint through the deploy crate ([`job_end`]) — and the subcommands ([`cli`]).
+//! The control plane's security: the storage root a job's paths cannot leave ([`storage`]),
+//! job owners and admins ([`security`]), the cluster's CA, certificates and zenoh access
+//! control ([`keys`], `joyra keys cluster`) and `--zenoh-config` ([`transport`]).
 //!
 //! It must not compute gradients or touch model parameters: workers train; the coordinator
 //! decides who trains what, from which checkpoint, and remembers it across restarts.

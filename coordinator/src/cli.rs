@@ -138,6 +138,16 @@ pub enum Command {
         /// A user who may cancel and read every job (repeatable); others only their own.
         #[arg(long = "admin", value_name = "USER")]
         admins: Vec<String>,
+        /// Do not run a succeeded job's `[evaluation]` here (by default the coordinator
+        /// evaluates the final checkpoint itself and journals the result).
+        #[arg(long)]
+        no_evaluate: bool,
+        /// After evaluating, run the job's `[promotion]` gate and promote to this robot.
+        #[arg(long)]
+        robot: Option<String>,
+        /// Secret key to sign policy exports with (default <run_dir>/keys, generated).
+        #[arg(long)]
+        signing_key: Option<PathBuf>,
     },
     /// Submit a job spec to the coordinator. Idempotent: submitting the same spec again
     /// (a retry after a timeout) answers with the job the first submit created.
@@ -308,6 +318,9 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
             replacement_grace_ms,
             storage_root,
             admins,
+            no_evaluate,
+            robot,
+            signing_key,
         } => {
             if zenoh.listen.is_empty() {
                 zenoh.listen.push("tcp/127.0.0.1:7447".into());
@@ -320,6 +333,12 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
             tracing::info!(root = %root.path().display(), "storage root: job paths must stay inside it");
             cfg.storage_root = Some(root);
             cfg.access = crate::security::Access { admins };
+            cfg.job_end = (!no_evaluate).then(|| crate::job_end::JobEndOptions {
+                signing_key,
+                robot,
+                jobs: 1,
+                ..Default::default()
+            });
             let mut service = Service::new(session, cfg)?;
             tracing::info!(listen = ?zenoh.listen, "coordinator up");
             let stop = AtomicBool::new(false);

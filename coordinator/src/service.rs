@@ -31,6 +31,7 @@ use crate::membership::{command, Change, Membership, MembershipError};
 use crate::metrics::{self, MetricsRecord};
 use crate::spec::Job;
 
+mod job_end;
 mod queue;
 
 /// An error that stops the service; names what failed.
@@ -71,6 +72,9 @@ pub struct ServiceConfig {
     pub storage_root: Option<crate::storage::StorageRoot>,
     /// Who may cancel and read which jobs.
     pub access: crate::security::Access,
+    /// Run a succeeded job's `[evaluation]` and `[promotion]` on the coordinator with these
+    /// options (`None`: not here; local mode runs them after the service).
+    pub job_end: Option<crate::job_end::JobEndOptions>,
 }
 
 impl ServiceConfig {
@@ -84,6 +88,7 @@ impl ServiceConfig {
             settle: Duration::from_millis(1500),
             storage_root: None,
             access: Default::default(),
+            job_end: None,
         }
     }
 }
@@ -114,6 +119,8 @@ pub struct Service {
     /// Workers that failed a command recently, skipped until the instant.
     suspect: BTreeMap<WorkerId, Instant>,
     last_busy_check: Instant,
+    /// Evaluations of finished jobs under way ([`job_end`]).
+    job_ends: Vec<job_end::Running>,
 }
 
 /// The SHA-256 (hex) of a submission: the spec text, a NUL, and the base directory its
@@ -226,6 +233,7 @@ impl Service {
             busy,
             suspect: BTreeMap::new(),
             last_busy_check: now,
+            job_ends: Vec::new(),
         })
     }
 
@@ -256,6 +264,7 @@ impl Service {
             }
         }
         self.check_deadlines()?;
+        self.poll_job_ends()?;
         self.release_idle_workers();
         self.schedule()?;
         Ok(())
@@ -835,7 +844,9 @@ impl Service {
                 ),
             )?;
             tracing::info!(job = %id, "succeeded");
-            self.jobs.remove(id);
+            if let Some(done) = self.jobs.remove(id) {
+                self.start_job_end(&done.rec)?;
+            }
         } else {
             live.rec.stage = stage + 1;
             live.rec.step = 0;

@@ -60,6 +60,12 @@ pub enum ClientError {
         /// The wait.
         timeout_ms: u64,
     },
+    /// The coordinator refused the request; `message` says why.
+    #[error("{message}")]
+    Refused {
+        /// The coordinator's reason.
+        message: String,
+    },
     /// The answer did not decode.
     #[error("the coordinator's answer on {key} does not decode: {message}")]
     Garbage {
@@ -70,17 +76,28 @@ pub enum ClientError {
     },
 }
 
-/// Opens a zenoh session with `settings`.
+/// Opens a zenoh session with `settings` ([`crate::transport::zenoh_config`]).
 pub fn open_session(settings: &ZenohSettings) -> Result<Session, ClientError> {
-    let config = settings.to_json5();
-    let cfg = zenoh::Config::from_json5(&config).map_err(|e| ClientError::Open {
+    let config = match &settings.config_file {
+        Some(f) => format!("{} under {}", settings.to_json5(), f.display()),
+        None => settings.to_json5(),
+    };
+    let cfg = crate::transport::zenoh_config(settings).map_err(|message| ClientError::Open {
         config: config.clone(),
-        message: e.to_string(),
+        message,
     })?;
     zenoh::open(cfg).wait().map_err(|e| ClientError::Open {
         config,
         message: e.to_string(),
     })
+}
+
+/// The user a client acts as when it names none: `$JOYRA_USER`, else `$USER`, else `local`.
+pub fn default_user() -> String {
+    ["JOYRA_USER", "USER"]
+        .iter()
+        .find_map(|v| std::env::var(v).ok().filter(|u| !u.is_empty()))
+        .unwrap_or_else(|| "local".to_string())
 }
 
 /// Waits until the coordinator's liveliness token is visible (so its queryable is routed),
@@ -93,7 +110,19 @@ pub fn request(
     req: &ClientRequest,
     timeout: Duration,
 ) -> Result<ClientResponse, ClientError> {
-    request_with(session, keys, req, None, timeout).map(|(resp, _)| resp)
+    request_as(session, keys, &default_user(), req, timeout)
+}
+
+/// [`request`] as user `user` (on [`Keys::api_as`]; with TLS and access control the
+/// client's certificate must carry that name).
+pub fn request_as(
+    session: &Session,
+    keys: &Keys,
+    user: &str,
+    req: &ClientRequest,
+    timeout: Duration,
+) -> Result<ClientResponse, ClientError> {
+    request_with(session, keys, user, req, None, timeout).map(|(resp, _)| resp)
 }
 
 /// Submits a job spec under `idempotency_key` and returns the coordinator's answer and its
@@ -102,6 +131,7 @@ pub fn request(
 pub fn submit(
     session: &Session,
     keys: &Keys,
+    user: &str,
     spec_toml: String,
     base_dir: PathBuf,
     idempotency_key: &str,
@@ -119,7 +149,7 @@ pub fn submit(
         spec_toml,
         base_dir,
     };
-    let (resp, attachment) = request_with(session, keys, &req, Some(ticket), timeout)?;
+    let (resp, attachment) = request_with(session, keys, user, &req, Some(ticket), timeout)?;
     let receipt = match attachment {
         Some(bytes) => Some(
             decode::<SubmitReceipt>(&bytes)
@@ -130,16 +160,62 @@ pub fn submit(
     Ok((resp, receipt))
 }
 
+/// Prints `job`'s log lines as they come (the journal, with each worker's own lines tagged
+/// `[worker rank N]`), asking every `poll`, until the job has ended and every line is out;
+/// returns its final state. One request may wait up to `timeout`.
+pub fn follow_logs(
+    session: &Session,
+    keys: &Keys,
+    user: &str,
+    job: &joyra_wire::JobId,
+    poll: Duration,
+    timeout: Duration,
+    print: &mut dyn FnMut(&joyra_wire::LogLine),
+) -> Result<JobState, ClientError> {
+    let mut since = 0;
+    let unexpected = |what: &str, r: ClientResponse| match r {
+        ClientResponse::Error { message } => ClientError::Refused { message },
+        other => ClientError::Garbage {
+            key: keys.api_as(user),
+            message: format!("{what}: unexpected answer {other:?}"),
+        },
+    };
+    loop {
+        let req = ClientRequest::Logs {
+            job: job.clone(),
+            since,
+        };
+        let (lines, next) = match request_as(session, keys, user, &req, timeout)? {
+            ClientResponse::Logs { lines, next } => (lines, next),
+            other => return Err(unexpected("logs", other)),
+        };
+        lines.iter().for_each(&mut *print);
+        since = next;
+        let req = ClientRequest::Status {
+            job: Some(job.clone()),
+        };
+        let state = match request_as(session, keys, user, &req, timeout)? {
+            ClientResponse::Status { jobs } if jobs.len() == 1 => jobs[0].state,
+            other => return Err(unexpected("status", other)),
+        };
+        if state.is_terminal() && lines.is_empty() {
+            return Ok(state);
+        }
+        std::thread::sleep(poll);
+    }
+}
+
 /// [`request`] with an optional attachment on the query; returns the answer and the reply's
 /// attachment.
 fn request_with(
     session: &Session,
     keys: &Keys,
+    user: &str,
     req: &ClientRequest,
     attachment: Option<Vec<u8>>,
     timeout: Duration,
 ) -> Result<(ClientResponse, Option<Vec<u8>>), ClientError> {
-    let key = keys.api();
+    let key = keys.api_as(user);
     let no_answer = || ClientError::NoAnswer {
         key: key.clone(),
         timeout_ms: timeout.as_millis() as u64,

@@ -5,6 +5,9 @@
 //! training loop for rehearsals and tests ([`synthetic`]), per-step metrics and plots
 //! ([`metrics`]), local mode ([`local`]), the job's end — evaluation and promotion of the
 //! final checkpoint through the deploy crate ([`job_end`]) — and the subcommands ([`cli`]).
+//! The control plane's security: the storage root a job's paths cannot leave ([`storage`]),
+//! job owners and admins ([`security`]), the cluster's CA, certificates and zenoh access
+//! control ([`keys`], `joyra keys cluster`) and `--zenoh-config` ([`transport`]).
 //!
 //! It must not compute gradients or touch model parameters: workers train; the coordinator
 //! decides who trains what, from which checkpoint, and remembers it across restarts.
@@ -15,10 +18,14 @@ pub mod cli;
 pub mod client;
 pub mod job_end;
 pub mod journal;
+pub mod keys;
 pub mod local;
 pub mod membership;
 pub mod metrics;
 pub mod quickstart;
+pub mod security;
 pub mod service;
 pub mod spec;
+pub mod storage;
 pub mod synthetic;
+pub mod transport;

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 
 use joyra_wire::{
     CheckpointPlan, EarlyFrames, LossKind, LrSchedule, MixtureEntry, ModelPlan, SourcePlan,
-    StagePlan, ZenohSettings,
+    StagePlan,
 };
 use serde::{Deserialize, Serialize};
 
@@ -83,9 +83,10 @@ pub struct JobSpec {
     /// The workers.
     #[serde(default)]
     pub workers: WorkersSpec,
-    /// The zenoh settings local mode and the chart use.
-    #[serde(default)]
-    pub zenoh: ZenohSettings,
+    /// Refused when present: how a process reaches zenoh is its own (`--zenoh-config`, its
+    /// flags), not a job's; the field only exists to say so by name.
+    #[serde(default, skip_serializing)]
+    pub zenoh: Option<toml::Value>,
 }
 
 /// `[model]`: a named config and overrides of its fields.
@@ -317,6 +318,13 @@ pub struct WorkersSpec {
     /// How many times a job may re-form before it fails.
     #[serde(default = "default_restarts")]
     pub max_restarts: u32,
+    /// Queue order: a higher priority is placed first; first submitted first within one.
+    #[serde(default)]
+    pub priority: i32,
+    /// Fail the job if it has not started this long after its submission (ms; absent:
+    /// wait as long as it takes).
+    #[serde(default)]
+    pub queue_timeout_ms: Option<u64>,
 }
 
 fn default_count() -> u32 {
@@ -341,6 +349,8 @@ impl Default for WorkersSpec {
             collective_deadline_ms: default_deadline(),
             step_timeout_ms: default_step_timeout(),
             max_restarts: default_restarts(),
+            priority: 0,
+            queue_timeout_ms: None,
         }
     }
 }
@@ -407,6 +417,14 @@ impl Job {
             message,
         };
         let base_dir = absolute(base_dir);
+        if spec.zenoh.is_some() {
+            return Err(bad(
+                "zenoh".into(),
+                "a job spec no longer carries zenoh settings: each process takes its own \
+                 (--connect/--listen, --zenoh-config FILE; docs/security.md); remove the table"
+                    .into(),
+            ));
+        }
         if spec.name.is_empty()
             || !spec
                 .name

@@ -56,12 +56,8 @@ hosts = ["a"]
 collective_deadline_ms = 1000
 step_timeout_ms = 1000
 max_restarts = 1
-[zenoh]
-mode = "peer"
-listen = ["tcp/127.0.0.1:0"]
-connect = []
-multicast_scouting = false
-lease_ms = 1000
+priority = 1
+queue_timeout_ms = 1000
 "#;
 
 /// Tables whose keys are the user's (source names, model fields): documented by their own rows.

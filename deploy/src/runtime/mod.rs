@@ -24,6 +24,7 @@ pub mod cli;
 pub mod control;
 pub mod episode;
 pub mod keypose_oracle;
+pub mod notice;
 pub mod policy;
 pub mod robot;
 pub mod waypoint_phase;

@@ -55,10 +55,40 @@ struct Current {
 /// MCAP data; a group spread over several hosts all-reduces over this same session under
 /// `keys.collective(job, generation)`, ranks of one host over iceoryx2.
 pub fn model_runner(session: &Session, keys: &Keys) -> Box<dyn StageRunner> {
-    Box::new(joyra_worker::runner::ModelRunner::with_session(
-        session.clone(),
-        keys.clone(),
-    ))
+    model_runner_preemptible(session, keys, Arc::new(AtomicBool::new(false)))
+}
+
+/// [`model_runner`] that, once `preempt` is set (SIGTERM), finishes its step, commits a
+/// checkpoint there and stops (`joyra_worker::runner::ModelRunner::preempt`).
+pub fn model_runner_preemptible(
+    session: &Session,
+    keys: &Keys,
+    preempt: Arc<AtomicBool>,
+) -> Box<dyn StageRunner> {
+    let mut r = joyra_worker::runner::ModelRunner::with_session(session.clone(), keys.clone());
+    r.preempt = preempt;
+    Box::new(r)
+}
+
+/// Exits the process with status 1 if it is still running `grace` after `term` was set: the
+/// bound on a preempted worker's last step and checkpoint. Returns at once; a named thread
+/// waits.
+pub fn exit_after_grace(term: Arc<AtomicBool>, grace: Duration) -> std::io::Result<()> {
+    std::thread::Builder::new()
+        .name("term-grace".into())
+        .spawn(move || {
+            while !term.load(Ordering::Relaxed) {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            tracing::info!(grace_secs = grace.as_secs_f64(), "SIGTERM: finishing the step");
+            std::thread::sleep(grace);
+            tracing::error!(
+                grace_secs = grace.as_secs_f64(),
+                "the grace period after SIGTERM is over before the stage stopped; exiting"
+            );
+            std::process::exit(1);
+        })
+        .map(|_| ())
 }
 
 /// Serves the worker protocol for `worker` on `session` until `shutdown` is set, running
@@ -70,6 +100,29 @@ pub fn serve(
     host: String,
     runner: Box<dyn StageRunner>,
     shutdown: &AtomicBool,
+) -> Result<(), AgentError> {
+    serve_draining(
+        session,
+        keys,
+        worker,
+        host,
+        runner,
+        shutdown,
+        &AtomicBool::new(false),
+    )
+}
+
+/// [`serve`] that also ends once `drain` is set (SIGTERM) and no stage runs: from then on it
+/// refuses new runs, and lets the running one end by itself (a preemptible runner stops at
+/// its next step boundary with a checkpoint).
+pub fn serve_draining(
+    session: &Session,
+    keys: &Keys,
+    worker: WorkerId,
+    host: String,
+    runner: Box<dyn StageRunner>,
+    shutdown: &AtomicBool,
+    drain: &AtomicBool,
 ) -> Result<(), AgentError> {
     if worker.is_empty() || worker.contains(['/', '*', '$', '?', '#']) {
         return Err(AgentError::BadWorkerId(worker));
@@ -97,6 +150,11 @@ pub fn serve(
     let current: Arc<Mutex<Option<Current>>> = Arc::new(Mutex::new(None));
     let mut threads: Vec<std::thread::JoinHandle<()>> = Vec::new();
     while !shutdown.load(Ordering::Relaxed) {
+        let draining = drain.load(Ordering::Relaxed);
+        if draining && lock(&current).is_none() {
+            tracing::info!(%worker, "drained: no stage runs; leaving");
+            break;
+        }
         let query = match queryable.recv_timeout(Duration::from_millis(50)) {
             Ok(Some(q)) => q,
             Ok(None) => continue,
@@ -136,7 +194,11 @@ pub fn serve(
             }
             Ok(WorkerCommand::Run(order)) => {
                 let mut cur = lock(&current);
-                if let Some(c) = cur.as_ref() {
+                if drain.load(Ordering::Relaxed) {
+                    WorkerReply::Refused {
+                        reason: "leaving (SIGTERM)".to_string(),
+                    }
+                } else if let Some(c) = cur.as_ref() {
                     WorkerReply::Refused {
                         reason: format!("busy with {} generation {}", c.job, c.generation),
                     }

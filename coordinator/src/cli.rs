@@ -168,6 +168,10 @@ pub enum Command {
         /// Synthetic runner: sleep this long per step (ms).
         #[arg(long, default_value_t = 0)]
         step_delay_ms: u64,
+        /// On SIGTERM: finish the step, commit a checkpoint, exit 0; exit 1 if that takes
+        /// longer than this (seconds).
+        #[arg(long, default_value_t = 30)]
+        term_grace_secs: u64,
     },
     /// Train a job on this machine.
     Train {
@@ -232,6 +236,15 @@ fn runner(
     }
 }
 
+/// A flag that SIGTERM and SIGINT set.
+fn term_flag() -> std::io::Result<Arc<AtomicBool>> {
+    let flag = Arc::new(AtomicBool::new(false));
+    for signal in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        signal_hook::flag::register(signal, flag.clone())?;
+    }
+    Ok(flag)
+}
+
 fn print_status(jobs: &[JobStatus]) {
     println!(
         "{:<24} {:<10} {:>5} {:>13} {:>4}  workers / message",
@@ -284,8 +297,11 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
             cfg.replacement_grace = Duration::from_millis(replacement_grace_ms);
             let mut service = Service::new(session, cfg)?;
             tracing::info!(listen = ?zenoh.listen, "coordinator up");
-            let stop = AtomicBool::new(false);
+            // SIGTERM/SIGINT end the service loop between two ticks: every transition is
+            // journalled already, so a restarted coordinator carries on.
+            let stop = term_flag()?;
             service.run(&stop)?;
+            tracing::info!("coordinator stopped by a signal; the journal is committed");
         }
         Command::Submit {
             spec,
@@ -361,18 +377,28 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
             host,
             runner: kind,
             step_delay_ms,
+            term_grace_secs,
         } => {
             let host = host.unwrap_or_else(host_name);
             let id = id.unwrap_or_else(|| format!("{host}-{}", std::process::id()));
             let session = open_session(&zenoh.settings())?;
             let shutdown = Arc::new(AtomicBool::new(false));
-            crate::agent::serve(
+            let term = term_flag()?;
+            crate::agent::exit_after_grace(term.clone(), Duration::from_secs(term_grace_secs))?;
+            let runner = match (kind, &term) {
+                (RunnerArg::Model, t) => {
+                    crate::agent::model_runner_preemptible(&session, &zenoh.keys(), t.clone())
+                }
+                _ => runner(kind, step_delay_ms, Some((&session, &zenoh.keys()))),
+            };
+            crate::agent::serve_draining(
                 &session,
                 &zenoh.keys(),
                 id,
                 host,
-                runner(kind, step_delay_ms, Some((&session, &zenoh.keys()))),
+                runner,
                 &shutdown,
+                &term,
             )?;
         }
         Command::Train {

@@ -988,8 +988,9 @@ impl Service {
             if n < want && !grace_over {
                 continue;
             }
-            // A world size must divide the fixed micro-batches (bit-identical results).
-            while n > min && micro % n != 0 {
+            // A world size must divide the fixed micro-batches (bit-identical results; with
+            // a power-of-two M that makes it a power of two, which the collective needs).
+            while n > 0 && micro % n != 0 {
                 n -= 1;
             }
             if n < min || n == 0 {

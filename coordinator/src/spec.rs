@@ -523,6 +523,17 @@ impl Job {
         if w.count == 0 {
             return Err(bad("workers.count".into(), "must be at least 1".into()));
         }
+        if !w.count.is_power_of_two() {
+            return Err(bad(
+                "workers.count".into(),
+                format!(
+                    "{} is not a power of two (1, 2, 4, 8, …): the all-reduce's fixed \
+                     summation tree, which gives every worker count one worker's bits, pairs \
+                     ranks by halving",
+                    w.count
+                ),
+            ));
+        }
         let min_workers = w.min_count.unwrap_or(w.count);
         if min_workers == 0 || min_workers > w.count {
             return Err(bad(
@@ -1005,6 +1016,20 @@ weights = { sim = 0.5, real = 0.5 }
                 assert!(message.contains("unknown source"));
             }
             other => panic!("wrong result {other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_worker_count_the_collective_cannot_run_is_refused_naming_the_key() {
+        for count in [3, 5, 6] {
+            let bad = format!("{GOOD}\n[workers]\ncount = {count}\nmin_count = 1\n");
+            match job(&bad) {
+                Err(SpecError::Invalid { key, message, .. }) => {
+                    assert_eq!(key, "workers.count");
+                    assert!(message.contains("power of two"), "{message}");
+                }
+                other => panic!("count {count}: wrong result {other:?}"),
+            }
         }
     }
 

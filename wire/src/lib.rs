@@ -223,9 +223,11 @@ impl Default for ZenohSettings {
 
 impl ZenohSettings {
     /// Renders the settings as a zenoh JSON5 configuration (`zenoh::Config::from_json5`).
-    /// Gossip scouting follows multicast: off unless asked for, so only the listed endpoints
-    /// connect. An empty `listen` means no listener at all (an embedded, local-only session,
-    /// or one that only connects out).
+    /// Multicast scouting is off unless asked for. Gossip is on with multicast, and for a
+    /// peer that listens ([`ZenohSettings::gossips`]): peers that connect to one coordinator
+    /// learn each other's listeners from it and connect directly, so a group spread over hosts
+    /// meets without a router and its gradients are not relayed. An empty `listen` means no
+    /// listener at all (an embedded, local-only session, or one that only connects out).
     pub fn to_json5(&self) -> String {
         let mode = match self.mode {
             ZenohMode::Peer => "peer",
@@ -237,7 +239,7 @@ impl ZenohSettings {
             "{{ mode: \"{mode}\", connect: {{ endpoints: {} }}, scouting: {{ multicast: {{ enabled: {} }}, gossip: {{ enabled: {} }} }}, transport: {{ link: {{ tx: {{ lease: {} }} }} }}",
             list(&self.connect),
             self.multicast_scouting,
-            self.multicast_scouting,
+            self.gossips(),
             self.lease_ms.max(100),
         );
         cfg.push_str(&format!(
@@ -245,6 +247,13 @@ impl ZenohSettings {
             list(&self.listen)
         ));
         cfg
+    }
+
+    /// Whether the session gossips: with multicast scouting, or as a listening peer (only a
+    /// session others can reach is worth telling about; one that only connects out stays
+    /// on its listed endpoints).
+    pub fn gossips(&self) -> bool {
+        self.multicast_scouting || (self.mode == ZenohMode::Peer && !self.listen.is_empty())
     }
 }
 
@@ -862,5 +871,17 @@ mod tests {
         assert!(j.contains("mode: \"peer\""));
         assert!(j.contains("multicast: { enabled: false }"));
         assert!(j.contains("[\"tcp/127.0.0.1:7447\"]"));
+        assert!(j.contains("gossip: { enabled: true }"), "a listening peer gossips");
+        let out_only = ZenohSettings {
+            connect: vec!["tcp/127.0.0.1:7447".into()],
+            ..Default::default()
+        };
+        assert!(out_only.to_json5().contains("gossip: { enabled: false }"));
+        let client = ZenohSettings {
+            mode: ZenohMode::Client,
+            listen: vec!["tcp/127.0.0.1:7448".into()],
+            ..Default::default()
+        };
+        assert!(!client.gossips());
     }
 }

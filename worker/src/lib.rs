@@ -15,12 +15,14 @@
 //!   multi-process tests and the `allreduce` benchmark; [`cli`]: `joyra collective …`.
 //! - [`data`]: the job's prepared data (index, norm stats, tokenizers) and
 //!   [`data::DatasetExamples`], the MCAP-backed example source; [`runner`]:
-//!   [`runner::ModelRunner`], the real `joyra_wire::StageRunner`.
+//!   [`runner::ModelRunner`], the real `joyra_wire::StageRunner`; [`group`]: the collective
+//!   a stage's host layout needs (iceoryx2, zenoh, or both).
 #![deny(missing_docs)]
 
 pub mod cli;
 pub mod collective;
 pub mod data;
+pub mod group;
 pub mod peer;
 pub mod pixel_ridge;
 pub mod rank;

@@ -2,7 +2,8 @@
 //! MCAP data with the VLA model — prepare the data ([`crate::data::prepare`]), build or
 //! resume the model and AdamW, build the [`MixtureSampler`] from the plan's mixture, connect
 //! the collective for the world (W = 1: [`Local`]; all ranks on one host: iceoryx2; otherwise
-//! zenoh over the agent's session), then run the steps, reporting each step and checkpoint
+//! [`HierLink`]: same-host levels over iceoryx2, the rest over the agent's zenoh session),
+//! then run the steps, reporting each step and checkpoint
 //! and looking at `stop` before every step. By default the gradient is all-reduced in
 //! [`ModelRunner::bucket_len`] buckets on a communication thread (which builds the collective
 //! itself: iceoryx2's ports are not `Send`), each bucket as soon as backward of the last
@@ -25,6 +26,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 use joyra_checkpoint::{ManifestFields, Retention, Store};
@@ -39,9 +41,8 @@ use joyra_wire::{
     EventKind, Keys, LossKind, RunError, RunStage, StagePlan, StageRunner, StepMetrics,
 };
 
-use crate::collective::iceoryx2::IceLink;
-use crate::collective::zenoh::ZenohLink;
-use crate::collective::{partners, Collective, CollectiveError, Local, RecursiveHalving};
+use crate::collective::CollectiveError;
+use crate::group::{connect_collective, host_indices, ice_group, GroupPlan};
 use crate::data::{self, DataError, DatasetExamples, Prepared, StageNeeds};
 use crate::train::overlap::{CommThread, DEFAULT_BUCKET_LEN};
 use crate::train::{
@@ -64,6 +65,10 @@ pub struct ModelRunner {
     /// Reduce each bucket on a communication thread while backward runs (the default);
     /// `false`: inline after backward.
     pub overlap: bool,
+    /// Set when the process is told to go (SIGTERM, a preemption): the stage finishes the
+    /// step it is in, commits a checkpoint there (any rank: all hold the same state) unless
+    /// rank 0's cadence already did, and returns [`RunError::Stopped`].
+    pub preempt: Arc<AtomicBool>,
 }
 
 impl ModelRunner {
@@ -75,6 +80,7 @@ impl ModelRunner {
             progress: false,
             bucket_len: BUCKET_LEN,
             overlap: true,
+            preempt: Arc::new(AtomicBool::new(false)),
         }
     }
 
@@ -87,6 +93,7 @@ impl ModelRunner {
             progress: false,
             bucket_len: BUCKET_LEN,
             overlap: true,
+            preempt: Arc::new(AtomicBool::new(false)),
         }
     }
 }
@@ -448,77 +455,24 @@ fn commit(
     Ok(id)
 }
 
-/// A group name usable by iceoryx2 services: the job and generation, only safe characters.
-fn ice_group(order: &RunStage) -> String {
-    let job: String = order
-        .job
-        .0
-        .chars()
-        .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
-        .collect();
-    format!("joyra_{job}_g{}", order.generation)
-}
-
-/// How a rank reaches its group: everything [`connect_collective`] needs, `Send`, so that the
-/// communication thread can connect by itself.
-#[derive(Clone)]
-struct GroupPlan {
-    group: String,
-    rank: usize,
-    world: usize,
-    one_host: bool,
-    session: Option<zenoh::Session>,
-    prefix: String,
-    n_params: usize,
-}
-
 impl ModelRunner {
     fn group_plan(&self, order: &RunStage, n_params: usize) -> Result<GroupPlan, RunError> {
-        let (rank, world) = (order.rank as usize, order.peers.len());
-        let one_host = order.peers.windows(2).all(|p| p[0].host == p[1].host);
-        if world > 1 && !one_host && self.session.is_none() {
+        let hosts = host_indices(order)?;
+        let one_host = hosts.iter().all(|&h| h == 0);
+        if hosts.len() > 1 && !one_host && self.session.is_none() {
             return Err(fatal(
                 "ranks on several hosts need a zenoh session (ModelRunner::with_session)",
             ));
         }
         Ok(GroupPlan {
             group: ice_group(order),
-            rank,
-            world,
-            one_host,
+            rank: order.rank as usize,
+            hosts,
             session: self.session.clone(),
             prefix: self.keys.collective(&order.job, order.generation),
             n_params,
         })
     }
-}
-
-/// Connects the collective of `plan` (W = 1: [`Local`]; one host: iceoryx2; else zenoh).
-fn connect_collective(plan: &GroupPlan) -> Result<Box<dyn Collective>, CollectiveError> {
-    let (rank, world) = (plan.rank, plan.world);
-    if world <= 1 {
-        return Ok(Box::new(Local));
-    }
-    if plan.one_host {
-        let link = IceLink::connect(&plan.group, rank, world, plan.n_params, SETUP_TIMEOUT)?;
-        return Ok(Box::new(RecursiveHalving::new(link, rank, world)?));
-    }
-    let session = plan
-        .session
-        .clone()
-        .ok_or_else(|| CollectiveError::Transport {
-            transport: "zenoh",
-            op: format!("connect rank {rank} of {world}"),
-            detail: "ranks on several hosts need a zenoh session".into(),
-        })?;
-    let link = ZenohLink::with_session(
-        session,
-        &plan.prefix,
-        rank,
-        &partners(rank, world),
-        SETUP_TIMEOUT,
-    )?;
-    Ok(Box::new(RecursiveHalving::new(link, rank, world)?))
 }
 
 impl StageRunner for ModelRunner {
@@ -683,9 +637,43 @@ impl StageRunner for ModelRunner {
         };
         bar.set_position(start_step);
         let mut parent = None;
+        let mut last_losses = BTreeMap::new();
         for step in start_step..plan.steps {
             if stop.load(Ordering::Relaxed) {
                 bar.finish_and_clear();
+                return Err(RunError::Stopped);
+            }
+            if self.preempt.load(Ordering::Relaxed) {
+                bar.finish_and_clear();
+                // `step` steps are done; at the cadence rank 0 committed them already.
+                let every = plan.checkpoint.every_steps;
+                let on_cadence = every > 0 && step % every == 0;
+                let text = if step == start_step {
+                    format!("preempted before step {step}: nothing new to commit")
+                } else if on_cadence {
+                    format!("preempted after step {step}: rank 0 committed it at its cadence")
+                } else {
+                    let id = commit(
+                        &store,
+                        &vla,
+                        &optim,
+                        ema.as_ref(),
+                        &sampler,
+                        order,
+                        &prepared,
+                        step,
+                        &last_losses,
+                        parent.take(),
+                    )?;
+                    report(EventKind::Checkpoint {
+                        stage: plan.stage,
+                        step,
+                        path: store.dir(&id),
+                    });
+                    format!("preempted after step {step}: committed checkpoint {id}")
+                };
+                tracing::info!(rank, "{text}");
+                report(EventKind::Log { text });
                 return Err(RunError::Stopped);
             }
             let ReducedStep {
@@ -766,6 +754,7 @@ impl StageRunner for ModelRunner {
                 });
                 parent = Some(id);
             }
+            last_losses = losses;
             bar.inc(1);
         }
         bar.finish_and_clear();

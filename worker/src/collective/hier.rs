@@ -1,24 +1,36 @@
-//! The hierarchical link: ranks ordered host-major, the first tree levels inside a host over
-//! iceoryx2, the rest across hosts over zenoh.
+//! The hierarchical link: ranks ordered host-major, the tree levels whose partners share a
+//! host over iceoryx2, the rest across hosts over zenoh.
 //!
-//! With `L` ranks per host (a power of two), rank `g` is local rank `g mod L` of host
-//! `g / L`; its partners at distances `1 … L/2` share its host, those at `L, 2L, …` do not.
-//! The tree is the same whichever transport carries a level, so the bits are the same as
-//! with one transport. This module must not choose the layout: the coordinator assigns ranks.
+//! Every rank knows the host of every rank of the group ([`HierLink::with_session`] takes
+//! them as host indices, [`HierLink::connect_with`] the uniform layout of `L` ranks per
+//! host). At partner distance `d` rank `r` meets `r ⊕ d`: when both sit on one host that
+//! level runs over iceoryx2 (one group per host, `{group}-h{host}`, global ranks), otherwise
+//! over zenoh. With `L` ranks per host (a power of two) the first `log2 L` levels are inside a
+//! host; uneven layouts work too, level by level. The tree is the same whichever transport
+//! carries a level, so the bits equal one transport's. This module must not choose the
+//! layout: the coordinator assigns ranks.
 
 use std::time::Duration;
 
 use super::iceoryx2::{IceLink, IceOptions};
 use super::zenoh::{ZenohLink, ZenohOptions};
-use super::{check_world, CollectiveError, Exchanged, Link, RecvOp, Tag, Until};
+use super::{check_world, partners, CollectiveError, Exchanged, Link, RecvOp, Tag, Until};
 
 /// A link whose same-host levels use iceoryx2 and whose cross-host levels use zenoh.
 #[derive(Debug)]
 pub struct HierLink {
     rank: usize,
-    local_world: usize,
+    /// The host index of every rank.
+    hosts: Vec<usize>,
     local: Option<IceLink>,
     remote: Option<ZenohLink>,
+}
+
+/// This rank's partners split by transport: (same host, other hosts).
+fn split_partners(rank: usize, hosts: &[usize]) -> (Vec<usize>, Vec<usize>) {
+    partners(rank, hosts.len())
+        .into_iter()
+        .partition(|&p| hosts[p] == hosts[rank])
 }
 
 impl HierLink {
@@ -66,59 +78,108 @@ impl HierLink {
                 reason: "more ranks per host than ranks in all",
             });
         }
-        let host = rank / local_world;
-        let local = if local_world > 1 {
-            let g = format!("{group}-h{host}");
-            Some(IceLink::connect_with(
-                &g,
-                rank % local_world,
-                local_world,
-                max_len,
-                ice,
-                setup_timeout,
-            )?)
-        } else {
-            None
-        };
-        let mut remote_partners = Vec::new();
-        let mut d = local_world;
-        while d < world {
-            remote_partners.push(rank ^ d);
-            d <<= 1;
-        }
-        let remote = if remote_partners.is_empty() {
+        let hosts: Vec<usize> = (0..world).map(|r| r / local_world).collect();
+        let (same, other) = split_partners(rank, &hosts);
+        let local = Self::connect_local(group, rank, &hosts, &same, max_len, ice, setup_timeout)?;
+        let remote = if other.is_empty() {
             None
         } else {
             Some(ZenohLink::connect(
                 group,
                 rank,
-                &remote_partners,
+                &other,
                 zenoh,
                 setup_timeout,
             )?)
         };
         Ok(Self {
             rank,
-            local_world,
+            hosts,
             local,
             remote,
         })
     }
 
+    /// Connects global `rank` of a group whose rank `r` runs on host `hosts[r]` (host-major:
+    /// same-host ranks are neighbours): same-host partners over iceoryx2 (services named after
+    /// `group`), the others over zenoh on `session` under `prefix` (the worker's own session,
+    /// in peer or client mode). `hosts.len()` is the world size, a power of two.
+    pub fn with_session(
+        group: &str,
+        session: ::zenoh::Session,
+        prefix: &str,
+        rank: usize,
+        hosts: &[usize],
+        max_len: usize,
+        setup_timeout: Duration,
+    ) -> Result<Self, CollectiveError> {
+        check_world(rank, hosts.len())?;
+        let (same, other) = split_partners(rank, hosts);
+        let local = Self::connect_local(
+            group,
+            rank,
+            hosts,
+            &same,
+            max_len,
+            &IceOptions::default(),
+            setup_timeout,
+        )?;
+        let remote = if other.is_empty() {
+            None
+        } else {
+            Some(ZenohLink::with_session(
+                session,
+                prefix,
+                rank,
+                &other,
+                setup_timeout,
+            )?)
+        };
+        Ok(Self {
+            rank,
+            hosts: hosts.to_vec(),
+            local,
+            remote,
+        })
+    }
+
+    /// The iceoryx2 link of this rank's host group, if it has same-host partners.
+    fn connect_local(
+        group: &str,
+        rank: usize,
+        hosts: &[usize],
+        same: &[usize],
+        max_len: usize,
+        ice: &IceOptions,
+        setup_timeout: Duration,
+    ) -> Result<Option<IceLink>, CollectiveError> {
+        if same.is_empty() {
+            return Ok(None);
+        }
+        let g = format!("{group}-h{}", hosts[rank]);
+        IceLink::connect_partners(&g, rank, hosts.len(), same, max_len, ice, setup_timeout)
+            .map(Some)
+    }
+
+    /// How many of this rank's partners share its host, and how many do not.
+    pub fn partner_counts(&self) -> (usize, usize) {
+        let (same, other) = split_partners(self.rank, &self.hosts);
+        (same.len(), other.len())
+    }
+
     fn route(&mut self, peer: usize) -> Result<(&mut dyn Link, usize), CollectiveError> {
-        let same_host = peer / self.local_world == self.rank / self.local_world;
+        let same_host = self.hosts.get(peer) == self.hosts.get(self.rank);
         let missing = CollectiveError::World {
-            world: self.local_world,
+            world: self.hosts.len(),
             rank: peer,
             reason: "no link to this partner",
         };
-        if same_host {
-            let l = self.local.as_mut().ok_or(missing)?;
-            Ok((l, peer % self.local_world))
+        let link: &mut dyn Link = if same_host {
+            self.local.as_mut().ok_or(missing)?
         } else {
-            let l = self.remote.as_mut().ok_or(missing)?;
-            Ok((l, peer))
-        }
+            self.remote.as_mut().ok_or(missing)?
+        };
+        Ok((link, peer))
     }
 }
 
@@ -139,7 +200,7 @@ impl Link for HierLink {
     ) -> Result<Duration, CollectiveError> {
         let (link, p) = self.route(peer)?;
         link.recv(p, tag, step, until, op, dst)
-            .map_err(|e| global_peer(e, peer))
+
     }
 
     fn exchange(
@@ -154,42 +215,6 @@ impl Link for HierLink {
     ) -> Result<Exchanged, CollectiveError> {
         let (link, p) = self.route(peer)?;
         link.exchange(p, tag, step, until, data, op, dst)
-            .map_err(|e| global_peer(e, peer))
-    }
-}
 
-/// Renames the peer of a wait error to its global rank (the iceoryx2 link counts local ranks).
-fn global_peer(e: CollectiveError, peer: usize) -> CollectiveError {
-    match e {
-        CollectiveError::Timeout {
-            step,
-            round,
-            phase,
-            waited_ms,
-            ..
-        } => CollectiveError::Timeout {
-            peer,
-            step,
-            round,
-            phase,
-            waited_ms,
-        },
-        CollectiveError::Cancelled {
-            step,
-            round,
-            phase,
-            waited_ms,
-            ..
-        } => CollectiveError::Cancelled {
-            peer,
-            step,
-            round,
-            phase,
-            waited_ms,
-        },
-        CollectiveError::PeerLost { step, detail, .. } => {
-            CollectiveError::PeerLost { peer, step, detail }
-        }
-        other => other,
     }
 }

@@ -197,6 +197,29 @@ impl IceLink {
         setup_timeout: Duration,
     ) -> Result<Self, CollectiveError> {
         super::check_world(rank, world)?;
+        Self::connect_partners(
+            group,
+            rank,
+            world,
+            &partners(rank, world),
+            max_len,
+            options,
+            setup_timeout,
+        )
+    }
+
+    /// Connects `rank` to the given `partner_ranks` only (ranks of a larger group of `world`
+    /// ranks: a host's share of a group spread over hosts). Every rank of `group` must pass
+    /// the same `world` (it sizes the shared services).
+    pub fn connect_partners(
+        group: &str,
+        rank: usize,
+        world: usize,
+        partner_ranks: &[usize],
+        max_len: usize,
+        options: &IceOptions,
+        setup_timeout: Duration,
+    ) -> Result<Self, CollectiveError> {
         let chunk_len = options.chunk_len.max(1);
         let window = options.window.max(1);
         let queue = buffer_for(window);
@@ -247,7 +270,7 @@ impl IceLink {
         // the segment (power-of-two allocation).
         let slice_len = max_len.div_ceil(2).clamp(1, chunk_len);
         let mut ps = Vec::new();
-        for peer in partners(rank, world) {
+        for &peer in partner_ranks {
             let out_service = open_pubsub(rank, peer)?;
             let in_service = open_pubsub(peer, rank)?;
             let publisher = out_service

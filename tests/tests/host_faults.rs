@@ -1,0 +1,143 @@
+//! Faults across simulated hosts with the real `tiny` model and the real binaries: SIGTERM
+//! of a worker and of the coordinator (preemption: finish the step, commit, exit 0), and a
+//! host's link going down mid-stage. Each ends in a finished job whose final parameters
+//! equal one uninterrupted worker's (`joyra train --local`) bit for bit.
+//!
+//! New fault tests across hosts go here; plain training across hosts in `across_hosts.rs`.
+
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use joyra_checkpoint::Store;
+use joyra_tests::cluster::{
+    differing_values, final_checkpoint, model_bits, model_spec_text, reference_bits,
+    shared_data, Cluster, TensorBits,
+};
+use joyra_wire::JobState;
+
+/// Steps per stage (checkpoints every 2).
+const STEPS: u64 = 6;
+/// Micro-batches per global batch.
+const MICRO: u32 = 2;
+
+/// The spec of this file's jobs: W = 2 wanted, 1 required, a 10 s collective deadline.
+fn spec() -> String {
+    model_spec_text("faults", shared_data(), STEPS, 2, MICRO, 10_000)
+}
+
+/// W = 1's final tensors, computed once for the file's tests.
+fn reference() -> &'static Vec<TensorBits> {
+    static REF: OnceLock<Vec<TensorBits>> = OnceLock::new();
+    REF.get_or_init(|| {
+        let c = Cluster::new("fault-ref", 1);
+        reference_bits(&c.hosts, &spec())
+    })
+}
+
+/// A coordinator on host 0 and peer-mode workers `w1` (host 1, rank 0) and `w2` (host 2,
+/// rank 1), the job submitted; returns the cluster, the job and its directory.
+fn two_host_job(test: &str) -> (Cluster, String, std::path::PathBuf) {
+    let mut c = Cluster::new(test, 3);
+    c.coordinator(&[]);
+    c.peer_worker(1, "w1");
+    c.peer_worker(2, "w2");
+    let (job, dir) = c.submit(test, &spec());
+    (c, job, dir)
+}
+
+/// Waits for a verified checkpoint of `stage` past step `after` under the job's run dir.
+fn wait_checkpoint(c: &Cluster, dir: &std::path::Path, stage: u8, after: u64) {
+    let start = Instant::now();
+    loop {
+        let hit = std::fs::read_dir(dir.join("run/checkpoints"))
+            .ok()
+            .and_then(|mut d| d.next())
+            .and_then(|e| e.ok())
+            .and_then(|e| Store::open(e.path().join(format!("stage{stage}"))).ok())
+            .and_then(|s| s.latest_valid().ok().flatten())
+            .and_then(|(id, _)| {
+                id.as_str()
+                    .strip_prefix(&format!("s{stage}-"))?
+                    .parse::<u64>()
+                    .ok()
+            })
+            .is_some_and(|step| step > after);
+        if hit {
+            return;
+        }
+        if start.elapsed() > Duration::from_secs(120) {
+            c.hosts.dump_logs(60);
+            panic!("no stage-{stage} checkpoint past step {after} within 120 s");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Waits for the job's end, which must be a success, and compares with the reference.
+fn finish_equal(c: &Cluster, job: &str, dir: &std::path::Path, what: &str) -> String {
+    let s = c.wait_for(job, "the job's end", Duration::from_secs(180), |s| {
+        s.state.is_terminal()
+    });
+    let logs = c.logs(job);
+    if s.state != JobState::Succeeded {
+        c.hosts.dump_logs(60);
+        panic!("{what}: the job ended {s:?}\n{logs}");
+    }
+    let got = model_bits(&final_checkpoint(&dir.join("run")));
+    let diff = differing_values(&got, reference());
+    if diff != 0 {
+        c.hosts.dump_logs(40);
+        panic!("{what}: {diff} values differ from W = 1\n{logs}");
+    }
+    logs
+}
+
+#[test]
+fn sigterm_of_a_worker_commits_exits_zero_and_the_job_resumes_with_the_same_bits() {
+    let (mut c, job, dir) = two_host_job("sigterm-worker");
+    wait_checkpoint(&c, &dir, 2, 0);
+    // Rank 1 goes: any rank can commit (every rank holds the same state).
+    c.hosts.signal("w2", "TERM");
+    let t = Instant::now();
+    let status = c.hosts.wait_exit("w2", Duration::from_secs(30));
+    let log = c.hosts.log("w2");
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "w2 exited {status:?} within 30 s of SIGTERM:\n{log}"
+    );
+    assert!(log.contains("preempted"), "w2 said what it did:\n{log}");
+    eprintln!("w2 left {:?} after SIGTERM", t.elapsed());
+    let logs = finish_equal(&c, &job, &dir, "SIGTERM of w2");
+    assert!(logs.contains("preempted"), "the job's log has it:\n{logs}");
+}
+
+#[test]
+fn sigterm_of_the_coordinator_exits_zero_and_a_restarted_one_finishes_the_job() {
+    let (mut c, job, dir) = two_host_job("sigterm-coord");
+    wait_checkpoint(&c, &dir, 1, 0);
+    c.hosts.signal("coordinator", "TERM");
+    let status = c.hosts.wait_exit("coordinator", Duration::from_secs(30));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "the coordinator exited {status:?} within 30 s of SIGTERM:\n{}",
+        c.hosts.log("coordinator")
+    );
+    c.coordinator(&[]);
+    finish_equal(&c, &job, &dir, "SIGTERM of the coordinator");
+}
+
+#[test]
+fn a_host_whose_link_goes_down_mid_stage_is_dropped_and_the_job_ends_with_the_same_bits() {
+    let (c, job, dir) = two_host_job("link-down");
+    wait_checkpoint(&c, &dir, 2, 0);
+    c.hosts.set_link(2, false);
+    let t = Instant::now();
+    let s = c.wait_for(&job, "a re-form without w2", Duration::from_secs(60), |s| {
+        s.state == JobState::Running && s.workers == vec!["w1".to_string()]
+    });
+    eprintln!("re-formed without w2 {:?} after its link went down: {s:?}", t.elapsed());
+    // The link comes back: w2 is a candidate again at the next formation.
+    c.hosts.set_link(2, true);
+    let logs = finish_equal(&c, &job, &dir, "link down");
+    assert!(logs.contains("w2"), "{logs}");
+}

@@ -38,12 +38,12 @@ pub fn joyra_bin() -> PathBuf {
     bin
 }
 
-/// The training data every host test shares (the tiny quickstart's four sources),
-/// generated once per target directory.
+/// The training data every host test shares (the tiny quickstart's four sources, seed 11),
+/// generated once into the temporary directory and kept for later runs.
 pub fn shared_data() -> &'static Path {
     static DATA: OnceLock<PathBuf> = OnceLock::new();
     DATA.get_or_init(|| {
-        let root = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("joyra-host-data-v1");
+        let root = std::env::temp_dir().join("joyra-host-data-v1");
         let done = root.join("complete");
         if !done.exists() {
             let tmp = root.with_extension(format!("tmp{}", std::process::id()));
@@ -216,7 +216,17 @@ impl Cluster {
             "500",
         ];
         args.extend_from_slice(extra);
+        let before = self.hosts.log("coordinator").matches("coordinator up").count();
         self.hosts.spawn(0, "coordinator", &joyra_bin(), &args);
+        // Clients of a router cannot open their session before it listens.
+        let start = Instant::now();
+        while self.hosts.log("coordinator").matches("coordinator up").count() == before {
+            if start.elapsed() > Duration::from_secs(30) {
+                self.hosts.dump_logs(40);
+                panic!("the coordinator did not come up within 30 s");
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
     }
 
     /// Starts `joyra worker --id ID` on host `h` in peer mode, listening on the host's
@@ -232,6 +242,26 @@ impl Cluster {
         let mut args = vec!["worker", "--connect", &ep, "--id", id, "--host", &host];
         args.extend_from_slice(extra);
         self.hosts.spawn(h, id, &joyra_bin(), &args);
+    }
+
+    /// Waits until the coordinator has logged every worker of `ids` as joined.
+    pub fn wait_joined(&self, ids: &[&str]) {
+        let start = Instant::now();
+        loop {
+            let log = self.hosts.log("coordinator");
+            let missing: Vec<&&str> = ids
+                .iter()
+                .filter(|id| !log.contains(&format!("worker joined worker={id} ")))
+                .collect();
+            if missing.is_empty() {
+                return;
+            }
+            if start.elapsed() > Duration::from_secs(60) {
+                self.hosts.dump_logs(40);
+                panic!("workers {missing:?} did not join within 60 s");
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
     }
 
     /// Runs the client `joyra ARGS --connect <coordinator>` on host 0.

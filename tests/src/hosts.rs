@@ -1,16 +1,19 @@
 //! Simulated hosts: each a Linux network namespace with its own address on a veth link to a
-//! bridge (in a switch namespace of its own), and, for every process started on it, its own
-//! mount and UTS namespaces with a private `/dev/shm` (a tmpfs), a private
-//! `/tmp/iceoryx2` (bind-mounted from the host's directory), its own host name and working
+//! bridge (in a switch namespace of its own), and its own tmpfs for `/dev/shm`; every
+//! process started on it runs in its own mount and UTS namespaces where the host's tmpfs is
+//! `/dev/shm` and the host's directory is `/tmp/iceoryx2` (bind mounts: the processes of one
+//! host share them, those of other hosts cannot see them), with the host's name and working
 //! directory. So iceoryx2 cannot cross hosts by accident, zenoh must go over the host's
 //! address, and nothing but the namespaces is shared between hosts and the machine: the
 //! file system under the test's directory stands for shared storage (the job's data and
 //! checkpoints), as a cluster's network file system would.
 //!
 //! [`Hosts`] creates them, starts processes inside, and always removes both (on drop, also
-//! when a test fails or panics): every process it started is killed and waited for, then the
-//! namespaces are deleted (their links go with them). Namespaces a killed test run left
-//! behind (named `jt-<pid>-…` for a process that is gone) are removed on the next start.
+//! when a test fails or panics; a killed test takes its processes along, by their parent-death
+//! signal): every process it started is killed and waited for, then the
+//! namespaces are deleted (their links go with them) and the tmpfs unmounted. Namespaces and
+//! mounts a killed test run left behind (named `jt-<pid>-…` for a process that is gone) are
+//! removed on the next start.
 //! Creating namespaces needs root and iproute2 (`ip`, `unshare`, `mount`); when that fails,
 //! [`Hosts::new`] panics saying which command failed and why: a host test never skips.
 
@@ -57,6 +60,7 @@ pub struct Hosts {
     procs: Vec<Proc>,
     labels: Vec<String>,
     namespaces: Vec<String>,
+    mounts: Vec<PathBuf>,
     dir: tempfile::TempDir,
 }
 
@@ -78,6 +82,34 @@ fn sh(program: &str, args: &[&str]) -> Result<(), String> {
     }
 }
 
+/// True when `name` is `jt-<pid>-…` of a process that is gone.
+fn stale(name: &str) -> bool {
+    name.strip_prefix("jt-")
+        .and_then(|r| r.split('-').next())
+        .and_then(|p| p.parse::<u32>().ok())
+        .is_some_and(|pid| !Path::new(&format!("/proc/{pid}")).exists())
+}
+
+/// Unmounts the hosts' tmpfs mounts of test processes that are gone.
+fn remove_stale_mounts() {
+    let tmp = std::env::temp_dir();
+    let Ok(mounts) = std::fs::read_to_string("/proc/mounts") else {
+        return;
+    };
+    for line in mounts.lines() {
+        let Some(point) = line.split(' ').nth(1) else {
+            continue;
+        };
+        let Ok(rest) = Path::new(point).strip_prefix(&tmp) else {
+            continue;
+        };
+        let top = rest.iter().next().and_then(|c| c.to_str()).unwrap_or("");
+        if stale(top) {
+            let _ = sh("umount", &["-l", point]);
+        }
+    }
+}
+
 /// Deletes the namespaces (`jt-<pid>-…`) of test processes that are gone.
 fn remove_stale_namespaces() {
     let Ok(entries) = std::fs::read_dir("/run/netns") else {
@@ -85,14 +117,7 @@ fn remove_stale_namespaces() {
     };
     for e in entries.flatten() {
         let name = e.file_name().to_string_lossy().into_owned();
-        let Some(pid) = name
-            .strip_prefix("jt-")
-            .and_then(|r| r.split('-').next())
-            .and_then(|p| p.parse::<u32>().ok())
-        else {
-            continue;
-        };
-        if !Path::new(&format!("/proc/{pid}")).exists() {
+        if stale(&name) {
             let _ = sh("ip", &["netns", "del", &name]);
         }
     }
@@ -115,10 +140,11 @@ impl Hosts {
     /// [`new`](Self::new) that returns why it failed instead of panicking.
     pub fn try_new(test: &str, n: usize) -> Result<Hosts, String> {
         remove_stale_namespaces();
+        remove_stale_mounts();
         let set = SETS.fetch_add(1, Ordering::Relaxed);
         let prefix = format!("jt-{}-{set}", std::process::id());
         let dir = tempfile::Builder::new()
-            .prefix(&format!("joyra-{test}-"))
+            .prefix(&format!("{prefix}-{test}-"))
             .tempdir()
             .map_err(|e| format!("temporary directory: {e}"))?;
         std::fs::create_dir_all(ICEORYX2_ROOT).map_err(|e| format!("{ICEORYX2_ROOT}: {e}"))?;
@@ -129,6 +155,7 @@ impl Hosts {
             procs: Vec::new(),
             labels: Vec::new(),
             namespaces: Vec::new(),
+            mounts: Vec::new(),
             dir,
         };
         // Each set gets its own /24 (namespaces isolate them anyway; distinct subnets keep
@@ -160,10 +187,15 @@ impl Hosts {
             sh("ip", &["-n", &netns, "link", "set", "eth0", "up"])?;
             sh("ip", &["-n", &netns, "link", "set", "lo", "up"])?;
             let hdir = me.dir.path().join(&name);
-            for sub in ["work", "iceoryx2"] {
+            for sub in ["work", "iceoryx2", "shm"] {
                 std::fs::create_dir_all(hdir.join(sub))
                     .map_err(|e| format!("{}: {e}", hdir.join(sub).display()))?;
             }
+            let shm = hdir.join("shm");
+            let shm_str = shm.to_str().ok_or("a non-UTF-8 temporary directory")?;
+            let opts = format!("size={SHM_SIZE},mode=1777");
+            sh("mount", &["-t", "tmpfs", "-o", &opts, "joyra-shm", shm_str])?;
+            me.mounts.push(shm);
             me.hosts.push(Host {
                 name,
                 netns,
@@ -173,12 +205,14 @@ impl Hosts {
         }
         // Prove the wrapper works before a test relies on it: a private /dev/shm per host.
         for i in 0..n {
+            let probe = format!("joyra-probe-{}", me.hosts[i].name);
+            let script = format!("touch /dev/shm/{probe} && ls /dev/shm");
             let out = me
-                .command(i, Path::new("sh"), &["-c", "touch /dev/shm/joyra-probe && ls /dev/shm"])
+                .command(i, Path::new("sh"), &["-c", &script])
                 .output()
                 .map_err(|e| format!("run a probe on {}: {e}", me.hosts[i].name))?;
             let listed = String::from_utf8_lossy(&out.stdout).trim().to_string();
-            if !out.status.success() || listed != "joyra-probe" {
+            if !out.status.success() || listed != probe {
                 return Err(format!(
                     "the host wrapper on {} did not give a private /dev/shm (status {}, saw \
                      {listed:?}): {}",
@@ -211,24 +245,26 @@ impl Hosts {
         self.dir.path()
     }
 
-    /// A command that runs `program ARGS` on host `i`: in its network namespace, with a
-    /// private `/dev/shm` and `/tmp/iceoryx2`, its host name, in its working directory.
+    /// A command that runs `program ARGS` on host `i`: in its network namespace, with the
+    /// host's `/dev/shm` and `/tmp/iceoryx2`, its host name, in its working directory.
     pub fn command(&self, i: usize, program: &Path, args: &[&str]) -> Command {
         let h = &self.hosts[i];
         let script = format!(
-            "set -e; mount -t tmpfs -o size={SHM_SIZE},mode=1777 joyra-shm /dev/shm; \
+            "set -e; mount --bind \"$JOYRA_HOST_DIR/shm\" /dev/shm; \
              mount --bind \"$JOYRA_HOST_DIR/iceoryx2\" {ICEORYX2_ROOT}; \
              hostname \"$JOYRA_HOST_NAME\"; cd \"$JOYRA_HOST_DIR/work\"; exec \"$@\""
         );
-        let mut c = Command::new("ip");
-        c.args(["netns", "exec", &h.netns])
+        // The process dies with the test (pdeathsig) even when the test is killed.
+        let mut c = Command::new("setpriv");
+        c.args(["--pdeathsig", "KILL", "ip", "netns", "exec", &h.netns])
             .args(["unshare", "--mount", "--uts", "--propagation", "private"])
             .args(["sh", "-c", &script, "joyra-host"])
             .arg(program)
             .args(args)
             .env("JOYRA_HOST_DIR", &h.dir)
             .env("JOYRA_HOST_NAME", &h.name)
-            .env("HOSTNAME", &h.name);
+            .env("HOSTNAME", &h.name)
+            .env("NO_COLOR", "1");
         c
     }
 
@@ -360,6 +396,11 @@ impl Drop for Hosts {
         }
         for ns in self.namespaces.iter().rev() {
             if let Err(e) = sh("ip", &["netns", "del", ns]) {
+                eprintln!("cleaning up simulated hosts: {e}");
+            }
+        }
+        for m in &self.mounts {
+            if let Err(e) = sh("umount", &["-l", &m.to_string_lossy()]) {
                 eprintln!("cleaning up simulated hosts: {e}");
             }
         }

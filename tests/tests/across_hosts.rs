@@ -61,6 +61,12 @@ fn train_across(test: &str, per_host: &[usize], router: bool) -> Run {
         }
     }
     let w: usize = per_host.iter().sum();
+    let ids: Vec<String> = per_host
+        .iter()
+        .enumerate()
+        .flat_map(|(h, &n)| (0..n).map(move |k| format!("w{}{k}", h + 1)))
+        .collect();
+    c.wait_joined(&ids.iter().map(String::as_str).collect::<Vec<_>>());
     let t = Instant::now();
     let rx0 = c.hosts.rx_bytes(0);
     let (job, dir) = c.submit(test, &spec(w as u32));
@@ -77,8 +83,11 @@ fn train_across(test: &str, per_host: &[usize], router: bool) -> Run {
         c.hosts.dump_logs(60);
         panic!("{test} ended {s:?}\n{logs}");
     }
-    assert_eq!(s.workers.len(), w, "the group kept all {w} workers: {s:?}\n{logs}");
-    assert_eq!(s.generation, 3, "one generation a stage, no re-form:\n{logs}");
+    // One generation a stage, each of all W workers in host-major order, no re-form.
+    let quoted: Vec<String> = ids.iter().map(|id| format!("\"{id}\"")).collect();
+    let ranks = format!("ranks [{}]", quoted.join(", "));
+    assert_eq!(s.generation, 3, "one generation a stage:\n{logs}");
+    assert_eq!(logs.matches(&ranks).count(), 3, "{ranks} in every stage:\n{logs}");
     // Every worker used the transports its layout asks for.
     for (h, &n) in per_host.iter().enumerate() {
         for k in 0..n {

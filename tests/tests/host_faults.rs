@@ -41,6 +41,7 @@ fn two_host_job(test: &str) -> (Cluster, String, std::path::PathBuf) {
     c.coordinator(&[]);
     c.peer_worker(1, "w1");
     c.peer_worker(2, "w2");
+    c.wait_joined(&["w1", "w2"]);
     let (job, dir) = c.submit(test, &spec());
     (c, job, dir)
 }

@@ -80,7 +80,10 @@ pub fn exit_after_grace(term: Arc<AtomicBool>, grace: Duration) -> std::io::Resu
             while !term.load(Ordering::Relaxed) {
                 std::thread::sleep(Duration::from_millis(50));
             }
-            tracing::info!(grace_secs = grace.as_secs_f64(), "SIGTERM: finishing the step");
+            tracing::info!(
+                grace_secs = grace.as_secs_f64(),
+                "SIGTERM: finishing the step"
+            );
             std::thread::sleep(grace);
             tracing::error!(
                 grace_secs = grace.as_secs_f64(),

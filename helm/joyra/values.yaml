@@ -26,7 +26,9 @@ coordinator:
 worker:
   # Replicas of the worker StatefulSet; pod ordinal N gets worker id joyra-worker-N.
   replicas: 2
-  # zenoh mode of workers ("client" of the coordinator's router, or "peer").
+  # zenoh mode of workers: "client" of the coordinator's router (every gradient byte between
+  # pods goes through the coordinator), or "peer": each worker listens on its pod IP and its
+  # partners connect to it directly (they learn the address from the coordinator by gossip).
   mode: client
   # The training loop ("synthetic" until the model runner is wired in).
   runner: synthetic

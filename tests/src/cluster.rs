@@ -216,11 +216,21 @@ impl Cluster {
             "500",
         ];
         args.extend_from_slice(extra);
-        let before = self.hosts.log("coordinator").matches("coordinator up").count();
+        let before = self
+            .hosts
+            .log("coordinator")
+            .matches("coordinator up")
+            .count();
         self.hosts.spawn(0, "coordinator", &joyra_bin(), &args);
         // Clients of a router cannot open their session before it listens.
         let start = Instant::now();
-        while self.hosts.log("coordinator").matches("coordinator up").count() == before {
+        while self
+            .hosts
+            .log("coordinator")
+            .matches("coordinator up")
+            .count()
+            == before
+        {
             if start.elapsed() > Duration::from_secs(30) {
                 self.hosts.dump_logs(40);
                 panic!("the coordinator did not come up within 30 s");

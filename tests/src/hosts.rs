@@ -348,8 +348,11 @@ impl Hosts {
     /// Takes host `i`'s link down (`up = false`) or up again.
     pub fn set_link(&self, i: usize, up: bool) {
         let state = if up { "up" } else { "down" };
-        sh("ip", &["-n", &self.hosts[i].netns, "link", "set", "eth0", state])
-            .unwrap_or_else(|e| panic!("link of {}: {e}", self.hosts[i].name));
+        sh(
+            "ip",
+            &["-n", &self.hosts[i].netns, "link", "set", "eth0", state],
+        )
+        .unwrap_or_else(|e| panic!("link of {}: {e}", self.hosts[i].name));
     }
 
     /// Bytes host `i` has received on its link so far (the kernel's count for `eth0`).

@@ -10,8 +10,8 @@ use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use joyra_tests::cluster::{
-    differing_values, final_checkpoint, model_bits, model_spec_text, reference_bits,
-    shared_data, Cluster, TensorBits,
+    differing_values, final_checkpoint, model_bits, model_spec_text, reference_bits, shared_data,
+    Cluster, TensorBits,
 };
 use joyra_wire::JobState;
 
@@ -87,12 +87,20 @@ fn train_across(test: &str, per_host: &[usize], router: bool) -> Run {
     let quoted: Vec<String> = ids.iter().map(|id| format!("\"{id}\"")).collect();
     let ranks = format!("ranks [{}]", quoted.join(", "));
     assert_eq!(s.generation, 3, "one generation a stage:\n{logs}");
-    assert_eq!(logs.matches(&ranks).count(), 3, "{ranks} in every stage:\n{logs}");
+    assert_eq!(
+        logs.matches(&ranks).count(),
+        3,
+        "{ranks} in every stage:\n{logs}"
+    );
     // Every worker used the transports its layout asks for.
     for (h, &n) in per_host.iter().enumerate() {
         for k in 0..n {
             let log = c.hosts.log(&format!("w{}{k}", h + 1));
-            let want_ice = if n > 1 { "iceoryx2_levels=1" } else { "iceoryx2_levels=0" };
+            let want_ice = if n > 1 {
+                "iceoryx2_levels=1"
+            } else {
+                "iceoryx2_levels=0"
+            };
             assert!(
                 log.contains("hierarchical all-reduce") && log.contains(want_ice),
                 "w{}{k}: expected {want_ice}:\n{log}",
@@ -117,7 +125,10 @@ fn assert_equal_to_reference(test: &str, got: &[TensorBits]) {
     let want = reference();
     let diff = differing_values(got, want);
     let total: usize = want.iter().map(|t| t.2.len()).sum();
-    assert_eq!(diff, 0, "{test}: {diff} of {total} values differ from W = 1");
+    assert_eq!(
+        diff, 0,
+        "{test}: {diff} of {total} values differ from W = 1"
+    );
 }
 
 #[test]

@@ -10,8 +10,8 @@ use std::time::{Duration, Instant};
 
 use joyra_checkpoint::Store;
 use joyra_tests::cluster::{
-    differing_values, final_checkpoint, model_bits, model_spec_text, reference_bits,
-    shared_data, Cluster, TensorBits,
+    differing_values, final_checkpoint, model_bits, model_spec_text, reference_bits, shared_data,
+    Cluster, TensorBits,
 };
 use joyra_wire::JobState;
 
@@ -109,6 +109,7 @@ fn sigterm_of_a_worker_commits_exits_zero_and_the_job_resumes_with_the_same_bits
     assert!(log.contains("preempted"), "w2 said what it did:\n{log}");
     eprintln!("w2 left {:?} after SIGTERM", t.elapsed());
     let logs = finish_equal(&c, &job, &dir, "SIGTERM of w2");
+    eprintln!("{logs}");
     assert!(logs.contains("preempted"), "the job's log has it:\n{logs}");
 }
 
@@ -136,7 +137,10 @@ fn a_host_whose_link_goes_down_mid_stage_is_dropped_and_the_job_ends_with_the_sa
     let s = c.wait_for(&job, "a re-form without w2", Duration::from_secs(60), |s| {
         s.state == JobState::Running && s.workers == vec!["w1".to_string()]
     });
-    eprintln!("re-formed without w2 {:?} after its link went down: {s:?}", t.elapsed());
+    eprintln!(
+        "re-formed without w2 {:?} after its link went down: {s:?}",
+        t.elapsed()
+    );
     // The link comes back: w2 is a candidate again at the next formation.
     c.hosts.set_link(2, true);
     let logs = finish_equal(&c, &job, &dir, "link down");

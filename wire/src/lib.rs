@@ -871,7 +871,10 @@ mod tests {
         assert!(j.contains("mode: \"peer\""));
         assert!(j.contains("multicast: { enabled: false }"));
         assert!(j.contains("[\"tcp/127.0.0.1:7447\"]"));
-        assert!(j.contains("gossip: { enabled: true }"), "a listening peer gossips");
+        assert!(
+            j.contains("gossip: { enabled: true }"),
+            "a listening peer gossips"
+        );
         let out_only = ZenohSettings {
             connect: vec!["tcp/127.0.0.1:7447".into()],
             ..Default::default()

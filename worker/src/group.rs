@@ -6,7 +6,7 @@
 //! do not depend on how the ranks are spread. It must not decide membership: the coordinator
 //! orders ranks host-major.
 
-use joyra_wire::{RunError, RunStage};
+use joyra_wire::{Peer, RunError, RunStage};
 
 use crate::collective::hier::HierLink;
 use crate::collective::iceoryx2::IceLink;
@@ -48,19 +48,15 @@ pub struct GroupPlan {
 
 /// The host index of every peer, in rank order: a new index wherever the host name changes.
 /// Errors when a host's ranks are not neighbours (the coordinator orders ranks host-major).
-pub fn host_indices(order: &RunStage) -> Result<Vec<usize>, RunError> {
-    let mut out: Vec<usize> = Vec::with_capacity(order.peers.len());
-    for (r, p) in order.peers.iter().enumerate() {
+pub fn host_indices(peers: &[Peer]) -> Result<Vec<usize>, RunError> {
+    let mut out: Vec<usize> = Vec::with_capacity(peers.len());
+    for (r, p) in peers.iter().enumerate() {
         let index = match r {
             0 => 0,
-            _ if p.host == order.peers[r - 1].host => out[r - 1],
+            _ if p.host == peers[r - 1].host => out[r - 1],
             _ => out[r - 1] + 1,
         };
-        if order.peers[..r]
-            .iter()
-            .zip(&out)
-            .any(|(q, &i)| q.host == p.host && i != index)
-        {
+        if peers[..r].iter().any(|q| q.host == p.host) && index != out[r - 1] {
             return Err(fatal(format!(
                 "ranks of host {} are not neighbours in the group (rank {r}): ranks must be \
                  ordered host-major",
@@ -110,4 +106,38 @@ pub fn connect_collective(plan: &GroupPlan) -> Result<Box<dyn Collective>, Colle
         "hierarchical all-reduce"
     );
     Ok(Box::new(RecursiveHalving::new(link, rank, world)?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn peers(hosts: &[&str]) -> Vec<Peer> {
+        hosts
+            .iter()
+            .enumerate()
+            .map(|(r, h)| Peer {
+                rank: r as u32,
+                worker: format!("w{r}"),
+                host: h.to_string(),
+            })
+            .collect()
+    }
+
+    #[test]
+    fn host_major_ranks_get_one_index_per_host() {
+        let got = host_indices(&peers(&["a", "a", "b", "b"])).expect("host-major");
+        assert_eq!(got, vec![0, 0, 1, 1]);
+        let got = host_indices(&peers(&["a", "b", "b", "c"])).expect("uneven");
+        assert_eq!(got, vec![0, 1, 1, 2]);
+        assert_eq!(host_indices(&peers(&["x"])).expect("one"), vec![0]);
+    }
+
+    #[test]
+    fn a_host_split_across_the_rank_order_is_refused_naming_it() {
+        match host_indices(&peers(&["a", "b", "a", "b"])) {
+            Err(RunError::Fatal(m)) => assert!(m.contains("host a") && m.contains("rank 2"), "{m}"),
+            other => panic!("{other:?}"),
+        }
+    }
 }

@@ -42,8 +42,8 @@ use joyra_wire::{
 };
 
 use crate::collective::CollectiveError;
-use crate::group::{connect_collective, host_indices, ice_group, GroupPlan};
 use crate::data::{self, DataError, DatasetExamples, Prepared, StageNeeds};
+use crate::group::{connect_collective, host_indices, ice_group, GroupPlan};
 use crate::train::overlap::{CommThread, DEFAULT_BUCKET_LEN};
 use crate::train::{
     checkpoint_id, commit_state, resume, ReducedStep, Reducer, Stepper, TrainError,
@@ -457,7 +457,7 @@ fn commit(
 
 impl ModelRunner {
     fn group_plan(&self, order: &RunStage, n_params: usize) -> Result<GroupPlan, RunError> {
-        let hosts = host_indices(order)?;
+        let hosts = host_indices(&order.peers)?;
         let one_host = hosts.iter().all(|&h| h == 0);
         if hosts.len() > 1 && !one_host && self.session.is_none() {
             return Err(fatal(

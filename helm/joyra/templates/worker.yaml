@@ -49,6 +49,7 @@ spec:
             - >-
               exec joyra worker --id="${POD_NAME}" --host="${POD_NAME}"
               --mode={{ .Values.worker.mode }}
+              {{- if eq .Values.worker.mode "peer" }} --listen=tcp/${POD_IP}:7448{{ end }}
               --connect={{ include "joyra.coordinatorEndpoint" . }}
               --namespace={{ .Values.namespace }}
               --runner={{ .Values.worker.runner }}
@@ -61,6 +62,10 @@ spec:
               valueFrom:
                 fieldRef:
                   fieldPath: spec.nodeName
+            - name: POD_IP
+              valueFrom:
+                fieldRef:
+                  fieldPath: status.podIP
           resources:
             {{- toYaml .Values.worker.resources | nindent 12 }}
           volumeMounts:

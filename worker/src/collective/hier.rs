@@ -200,7 +200,6 @@ impl Link for HierLink {
     ) -> Result<Duration, CollectiveError> {
         let (link, p) = self.route(peer)?;
         link.recv(p, tag, step, until, op, dst)
-
     }
 
     fn exchange(
@@ -215,6 +214,5 @@ impl Link for HierLink {
     ) -> Result<Exchanged, CollectiveError> {
         let (link, p) = self.route(peer)?;
         link.exchange(p, tag, step, until, data, op, dst)
-
     }
 }

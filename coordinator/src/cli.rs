@@ -236,10 +236,12 @@ fn runner(
     }
 }
 
-/// A flag that SIGTERM and SIGINT set.
+/// A flag that SIGTERM and SIGINT set; a second one of them exits at once (status 1).
 fn term_flag() -> std::io::Result<Arc<AtomicBool>> {
     let flag = Arc::new(AtomicBool::new(false));
     for signal in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        // Registered first, so it sees the flag as the previous signal left it.
+        signal_hook::flag::register_conditional_shutdown(signal, 1, flag.clone())?;
         signal_hook::flag::register(signal, flag.clone())?;
     }
     Ok(flag)

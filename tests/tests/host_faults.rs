@@ -144,5 +144,5 @@ fn a_host_whose_link_goes_down_mid_stage_is_dropped_and_the_job_ends_with_the_sa
     // The link comes back: w2 is a candidate again at the next formation.
     c.hosts.set_link(2, true);
     let logs = finish_equal(&c, &job, &dir, "link down");
-    assert!(logs.contains("w2"), "{logs}");
+    assert!(logs.contains("re-forming"), "the loss was seen:\n{logs}");
 }

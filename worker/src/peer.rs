@@ -41,9 +41,13 @@ pub struct GroupArgs {
     /// Ranks per host for `hier` (a power of two).
     #[arg(long, default_value_t = 1)]
     pub local_world: usize,
-    /// zenoh: rank r listens on tcp/127.0.0.1:(base_port + r).
+    /// zenoh: rank r listens on tcp/ADDR_r:(base_port + r).
     #[arg(long, default_value_t = 17447)]
     pub base_port: u16,
+    /// zenoh: each rank's IP address, comma-separated, in rank order (default: all
+    /// 127.0.0.1; other addresses put ranks on other hosts, e.g. simulated ones).
+    #[arg(long, value_delimiter = ',')]
+    pub addrs: Vec<String>,
     /// Largest buffer to be reduced, in f32 elements (sizes shared-memory segments).
     #[arg(long, default_value_t = 1 << 16)]
     pub max_len: usize,
@@ -66,7 +70,10 @@ pub fn connect(args: &GroupArgs) -> Result<Box<dyn Collective>, CollectiveError>
     }
     let zenoh = ZenohOptions {
         endpoints: (0..args.world)
-            .map(|r| format!("tcp/127.0.0.1:{}", args.base_port as usize + r))
+            .map(|r| {
+                let addr = args.addrs.get(r).map_or("127.0.0.1", String::as_str);
+                format!("tcp/{addr}:{}", args.base_port as usize + r)
+            })
             .collect(),
         lease_ms: 1000,
     };

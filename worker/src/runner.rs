@@ -1,10 +1,10 @@
 //! [`ModelRunner`], the real [`StageRunner`]: one rank trains one stage of a job on the job's
 //! MCAP data with the VLA model — prepare the data ([`crate::data::prepare`]), build or
 //! resume the model and AdamW, build the [`MixtureSampler`] from the plan's mixture, connect
-//! the collective for the world (W = 1: [`Local`]; all ranks on one host: iceoryx2; otherwise
-//! [`HierLink`]: same-host levels over iceoryx2, the rest over the agent's zenoh session),
-//! then run the steps, reporting each step and checkpoint
-//! and looking at `stop` before every step. By default the gradient is all-reduced in
+//! the collective for the world ([`crate::group`]: W = 1 none; all ranks on one host:
+//! iceoryx2; otherwise same-host levels over iceoryx2, the rest over the agent's zenoh
+//! session), then run the steps, reporting each step and checkpoint and looking at `stop`
+//! (and [`ModelRunner::preempt`]) before every step. By default the gradient is all-reduced in
 //! [`ModelRunner::bucket_len`] buckets on a communication thread (which builds the collective
 //! itself: iceoryx2's ports are not `Send`), each bucket as soon as backward of the last
 //! micro-batch has finished it ([`crate::train::overlap`]); `overlap = false` reduces inline

@@ -387,11 +387,14 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
             let shutdown = Arc::new(AtomicBool::new(false));
             let term = term_flag()?;
             crate::agent::exit_after_grace(term.clone(), Duration::from_secs(term_grace_secs))?;
-            let runner = match (kind, &term) {
-                (RunnerArg::Model, t) => {
-                    crate::agent::model_runner_preemptible(&session, &zenoh.keys(), t.clone())
+            // The model runner stops itself at its next step boundary on SIGTERM.
+            let runner = match kind {
+                RunnerArg::Model => {
+                    crate::agent::model_runner_preemptible(&session, &zenoh.keys(), term.clone())
                 }
-                _ => runner(kind, step_delay_ms, Some((&session, &zenoh.keys()))),
+                RunnerArg::Synthetic => {
+                    runner(kind, step_delay_ms, Some((&session, &zenoh.keys())))
+                }
             };
             crate::agent::serve_draining(
                 &session,

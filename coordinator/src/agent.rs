@@ -111,13 +111,15 @@ pub fn serve(
         host,
         runner,
         shutdown,
-        &AtomicBool::new(false),
+        Arc::new(AtomicBool::new(false)),
     )
 }
 
 /// [`serve`] that also ends once `drain` is set (SIGTERM) and no stage runs: from then on it
 /// refuses new runs, and lets the running one end by itself (a preemptible runner stops at
-/// its next step boundary with a checkpoint).
+/// its next step boundary with a checkpoint). A run that stops because of the drain sends
+/// no `Stopped`: the coordinator learns of the leave from the liveliness token, which goes
+/// with the process, so it never counts the leaving worker as idle.
 pub fn serve_draining(
     session: &Session,
     keys: &Keys,
@@ -125,7 +127,7 @@ pub fn serve_draining(
     host: String,
     runner: Box<dyn StageRunner>,
     shutdown: &AtomicBool,
-    drain: &AtomicBool,
+    drain: Arc<AtomicBool>,
 ) -> Result<(), AgentError> {
     if worker.is_empty() || worker.contains(['/', '*', '$', '?', '#']) {
         return Err(AgentError::BadWorkerId(worker));
@@ -223,12 +225,13 @@ pub fn serve_draining(
                         stop: stop.clone(),
                     });
                     drop(cur);
-                    let (session, keys, worker, runner, slot) = (
+                    let (session, keys, worker, runner, slot, leaving) = (
                         session.clone(),
                         keys.clone(),
                         worker.clone(),
                         runner.clone(),
                         current.clone(),
+                        drain.clone(),
                     );
                     let spawned = std::thread::Builder::new()
                         .name(format!("stage-{}-{}", order.job, order.generation))
@@ -255,7 +258,11 @@ pub fn serve_draining(
                             // Free the worker before saying so: the coordinator may re-use it
                             // the instant it hears.
                             *lock(&slot) = None;
-                            publish(end_event(stage, result));
+                            let drained = leaving.load(Ordering::Relaxed)
+                                && matches!(result, Err(RunError::Stopped));
+                            if !drained {
+                                publish(end_event(stage, result));
+                            }
                         });
                     match spawned {
                         Ok(h) => {

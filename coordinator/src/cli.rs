@@ -403,7 +403,7 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
                 host,
                 runner,
                 &shutdown,
-                &term,
+                term,
             )?;
         }
         Command::Train {

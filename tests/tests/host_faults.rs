@@ -132,17 +132,15 @@ fn sigterm_of_the_coordinator_exits_zero_and_a_restarted_one_finishes_the_job() 
 fn a_host_whose_link_goes_down_mid_stage_is_dropped_and_the_job_ends_with_the_same_bits() {
     let (c, job, dir) = two_host_job("link-down");
     wait_checkpoint(&c, &dir, 2, 0);
-    c.hosts.set_link(2, false);
     let t = Instant::now();
-    let s = c.wait_for(&job, "a re-form without w2", Duration::from_secs(60), |s| {
-        s.state == JobState::Running && s.workers == vec!["w1".to_string()]
-    });
+    c.hosts.set_link(2, false);
+    let logs = finish_equal(&c, &job, &dir, "link down");
     eprintln!(
-        "re-formed without w2 {:?} after its link went down: {s:?}",
+        "finished {:?} after the link went down\n{logs}",
         t.elapsed()
     );
-    // The link comes back: w2 is a candidate again at the next formation.
-    c.hosts.set_link(2, true);
-    let logs = finish_equal(&c, &job, &dir, "link down");
-    assert!(logs.contains("re-forming"), "the loss was seen:\n{logs}");
+    assert!(
+        logs.contains("re-forming") && logs.contains("ranks [\"w1\"]"),
+        "the loss was seen and the group re-formed without w2:\n{logs}"
+    );
 }

@@ -208,6 +208,10 @@ pub enum Command {
         /// Synthetic runner: sleep this long per step (ms).
         #[arg(long, default_value_t = 0)]
         step_delay_ms: u64,
+        /// On SIGTERM: finish the step, commit a checkpoint, exit 0; exit 1 if that takes
+        /// longer than this (seconds).
+        #[arg(long, default_value_t = 30)]
+        term_grace_secs: u64,
     },
     /// Train a job on this machine.
     Train {
@@ -270,6 +274,17 @@ fn runner(
             step_delay: Duration::from_millis(step_delay_ms),
         }),
     }
+}
+
+/// A flag that SIGTERM and SIGINT set; a second one of them exits at once (status 1).
+fn term_flag() -> std::io::Result<Arc<AtomicBool>> {
+    let flag = Arc::new(AtomicBool::new(false));
+    for signal in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        // Registered first, so it sees the flag as the previous signal left it.
+        signal_hook::flag::register_conditional_shutdown(signal, 1, flag.clone())?;
+        signal_hook::flag::register(signal, flag.clone())?;
+    }
+    Ok(flag)
 }
 
 fn print_status(jobs: &[JobStatus]) {
@@ -341,8 +356,11 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
             });
             let mut service = Service::new(session, cfg)?;
             tracing::info!(listen = ?zenoh.listen, "coordinator up");
-            let stop = AtomicBool::new(false);
+            // SIGTERM/SIGINT end the service loop between two ticks: every transition is
+            // journalled already, so a restarted coordinator carries on.
+            let stop = term_flag()?;
             service.run(&stop)?;
+            tracing::info!("coordinator stopped by a signal; the journal is committed");
         }
         Command::Submit {
             spec,
@@ -440,18 +458,31 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
             host,
             runner: kind,
             step_delay_ms,
+            term_grace_secs,
         } => {
             let host = host.unwrap_or_else(host_name);
             let id = id.unwrap_or_else(|| format!("{host}-{}", std::process::id()));
             let session = open_session(&zenoh.settings())?;
             let shutdown = Arc::new(AtomicBool::new(false));
-            crate::agent::serve(
+            let term = term_flag()?;
+            crate::agent::exit_after_grace(term.clone(), Duration::from_secs(term_grace_secs))?;
+            // The model runner stops itself at its next step boundary on SIGTERM.
+            let runner = match kind {
+                RunnerArg::Model => {
+                    crate::agent::model_runner_preemptible(&session, &zenoh.keys(), term.clone())
+                }
+                RunnerArg::Synthetic => {
+                    runner(kind, step_delay_ms, Some((&session, &zenoh.keys())))
+                }
+            };
+            crate::agent::serve_draining(
                 &session,
                 &zenoh.keys(),
                 id,
                 host,
-                runner(kind, step_delay_ms, Some((&session, &zenoh.keys()))),
+                runner,
                 &shutdown,
+                term,
             )?;
         }
         Command::Train {

@@ -126,11 +126,13 @@ impl Service {
                 if n < want && !grace_over {
                     0
                 } else {
-                    // A world size must divide the fixed micro-batches (bit-identical results).
-                    while n > min && micro % n != 0 {
+                    // A world size must divide the fixed micro-batches (bit-identical results;
+                    // with a power-of-two M that makes it a power of two, which the collective
+                    // needs), even below `min` (then the job waits).
+                    while n > 0 && micro % n != 0 {
                         n -= 1;
                     }
-                    if n < min {
+                    if n < min.max(1) {
                         0
                     } else {
                         n

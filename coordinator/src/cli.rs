@@ -1,5 +1,6 @@
-//! The coordinator's subcommands of `joyra`: `coordinator`, `submit`, `status`, `cancel`,
-//! `logs`, `worker` and `train --local`, as clap derive structs and one [`run`].
+//! The coordinator's subcommands of `joyra`: the processes (`coordinator`, `worker`, `train
+//! --local`; [`run`]) and `job submit|status|cancel|logs|validate` ([`run_job`]), as clap
+//! derive structs.
 //!
 //! It must not hold logic of its own: it parses, calls the library and prints.
 
@@ -117,7 +118,7 @@ pub enum RunnerArg {
     Synthetic,
 }
 
-/// The coordinator's subcommands.
+/// The processes of a cluster and local training: `coordinator`, `worker`, `train --local`.
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Run the coordinator service.
@@ -148,48 +149,6 @@ pub enum Command {
         /// Secret key to sign policy exports with (default <run_dir>/keys, generated).
         #[arg(long)]
         signing_key: Option<PathBuf>,
-    },
-    /// Submit a job spec to the coordinator. Idempotent: submitting the same spec again
-    /// (a retry after a timeout) answers with the job the first submit created.
-    Submit {
-        /// The job spec (TOML).
-        spec: PathBuf,
-        /// The submission's idempotency key: every submit under one key gets the one job it
-        /// first created. Default: the job name and the SHA-256 of the spec text and its
-        /// directory. Pass a new key to run a finished job's spec again.
-        #[arg(long)]
-        idempotency_key: Option<String>,
-        /// Client settings.
-        #[command(flatten)]
-        client: ClientArgs,
-    },
-    /// Show the status of one job or all.
-    Status {
-        /// The job (all when absent).
-        job: Option<String>,
-        /// Client settings.
-        #[command(flatten)]
-        client: ClientArgs,
-    },
-    /// Cancel a job.
-    Cancel {
-        /// The job.
-        job: String,
-        /// Client settings.
-        #[command(flatten)]
-        client: ClientArgs,
-    },
-    /// Print a job's log.
-    Logs {
-        /// The job.
-        job: String,
-        /// Keep printing lines as they come (workers' own tagged by worker and rank) until
-        /// the job ends.
-        #[arg(long)]
-        follow: bool,
-        /// Client settings.
-        #[command(flatten)]
-        client: ClientArgs,
     },
     /// Run a worker process (one rank at a time).
     Worker {
@@ -251,6 +210,53 @@ pub enum Command {
         /// Evaluation threads (results do not depend on it).
         #[arg(long, default_value_t = 2)]
         eval_jobs: usize,
+    },
+}
+
+/// `joyra job …`: what a client asks a coordinator, and the spec check.
+#[derive(Debug, Subcommand)]
+pub enum JobCommand {
+    /// Submit a job spec to the coordinator. Idempotent: submitting the same spec again
+    /// (a retry after a timeout) answers with the job the first submit created.
+    Submit {
+        /// The job spec (TOML).
+        spec: PathBuf,
+        /// The submission's idempotency key: every submit under one key gets the one job it
+        /// first created. Default: the job name and the SHA-256 of the spec text and its
+        /// directory. Pass a new key to run a finished job's spec again.
+        #[arg(long)]
+        idempotency_key: Option<String>,
+        /// Client settings.
+        #[command(flatten)]
+        client: ClientArgs,
+    },
+    /// Show the status of one job or all.
+    Status {
+        /// The job (all when absent).
+        job: Option<String>,
+        /// Client settings.
+        #[command(flatten)]
+        client: ClientArgs,
+    },
+    /// Cancel a job.
+    Cancel {
+        /// The job.
+        job: String,
+        /// Client settings.
+        #[command(flatten)]
+        client: ClientArgs,
+    },
+    /// Print a job's log.
+    Logs {
+        /// The job.
+        job: String,
+        /// Keep printing lines as they come (workers' own tagged by worker and rank) until
+        /// the job ends.
+        #[arg(long)]
+        follow: bool,
+        /// Client settings.
+        #[command(flatten)]
+        client: ClientArgs,
     },
     /// Validate a job spec and print its stage plans.
     Validate {
@@ -362,96 +368,6 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
             service.run(&stop)?;
             tracing::info!("coordinator stopped by a signal; the journal is committed");
         }
-        Command::Submit {
-            spec,
-            idempotency_key,
-            client,
-        } => {
-            // Validate here first: the error names the user's file, not "<submitted>".
-            let job = Job::load(&spec)?;
-            let text = std::fs::read_to_string(&spec)?;
-            let key = idempotency_key.unwrap_or_else(|| {
-                default_submission_key(&job.name, &spec_digest(&text, &job.base_dir))
-            });
-            let session = open_session(&client.zenoh.settings())?;
-            let (resp, receipt) = submit(
-                &session,
-                &client.zenoh.keys(),
-                &client.user(),
-                text,
-                job.base_dir.clone(),
-                &key,
-                Duration::from_millis(client.timeout_ms),
-            )?;
-            if client.json {
-                println!("{}", serde_json::to_string_pretty(&resp)?);
-            }
-            match (&resp, &receipt) {
-                (ClientResponse::Error { message }, _) => anyhow::bail!("{message}"),
-                (ClientResponse::Submitted { job }, Some(r)) if r.existing => eprintln!(
-                    "{job} was already submitted under idempotency key {:?} ({}): \
-                     answered with it, nothing new started",
-                    r.idempotency_key,
-                    format!("{:?}", r.state).to_lowercase()
-                ),
-                _ => {}
-            }
-            if let (ClientResponse::Submitted { job }, false) = (&resp, client.json) {
-                println!("{job}");
-            }
-        }
-        Command::Status { job, client } => {
-            let resp = client_call(
-                &client,
-                ClientRequest::Status {
-                    job: job.map(JobId),
-                },
-            )?;
-            if let (ClientResponse::Status { jobs }, false) = (&resp, client.json) {
-                print_status(jobs);
-            }
-        }
-        Command::Cancel { job, client } => {
-            let resp = client_call(&client, ClientRequest::Cancel { job: JobId(job) })?;
-            if let (ClientResponse::Cancelled { job, state }, false) = (&resp, client.json) {
-                println!("{job} {}", format!("{state:?}").to_lowercase());
-            }
-        }
-        Command::Logs {
-            job,
-            follow: true,
-            client,
-        } => {
-            let session = open_session(&client.zenoh.settings())?;
-            let state = crate::client::follow_logs(
-                &session,
-                &client.zenoh.keys(),
-                &client.user(),
-                &JobId(job.clone()),
-                Duration::from_millis(500),
-                Duration::from_millis(client.timeout_ms),
-                &mut |l| println!("{} {}", l.unix_ms, l.text),
-            )?;
-            eprintln!("{job} {}", format!("{state:?}").to_lowercase());
-        }
-        Command::Logs {
-            job,
-            follow: false,
-            client,
-        } => {
-            let resp = client_call(
-                &client,
-                ClientRequest::Logs {
-                    job: JobId(job),
-                    since: 0,
-                },
-            )?;
-            if let (ClientResponse::Logs { lines, .. }, false) = (&resp, client.json) {
-                for l in lines {
-                    println!("{} {}", l.unix_ms, l.text);
-                }
-            }
-        }
         Command::Worker {
             zenoh,
             id,
@@ -543,7 +459,104 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
                 }
             }
         }
-        Command::Validate { spec } => {
+    }
+    Ok(())
+}
+
+/// Runs one of the `joyra job` subcommands.
+pub fn run_job(cmd: JobCommand) -> anyhow::Result<()> {
+    match cmd {
+        JobCommand::Submit {
+            spec,
+            idempotency_key,
+            client,
+        } => {
+            // Validate here first: the error names the user's file, not "<submitted>".
+            let job = Job::load(&spec)?;
+            let text = std::fs::read_to_string(&spec)?;
+            let key = idempotency_key.unwrap_or_else(|| {
+                default_submission_key(&job.name, &spec_digest(&text, &job.base_dir))
+            });
+            let session = open_session(&client.zenoh.settings())?;
+            let (resp, receipt) = submit(
+                &session,
+                &client.zenoh.keys(),
+                &client.user(),
+                text,
+                job.base_dir.clone(),
+                &key,
+                Duration::from_millis(client.timeout_ms),
+            )?;
+            if client.json {
+                println!("{}", serde_json::to_string_pretty(&resp)?);
+            }
+            match (&resp, &receipt) {
+                (ClientResponse::Error { message }, _) => anyhow::bail!("{message}"),
+                (ClientResponse::Submitted { job }, Some(r)) if r.existing => eprintln!(
+                    "{job} was already submitted under idempotency key {:?} ({}): \
+                     answered with it, nothing new started",
+                    r.idempotency_key,
+                    format!("{:?}", r.state).to_lowercase()
+                ),
+                _ => {}
+            }
+            if let (ClientResponse::Submitted { job }, false) = (&resp, client.json) {
+                println!("{job}");
+            }
+        }
+        JobCommand::Status { job, client } => {
+            let resp = client_call(
+                &client,
+                ClientRequest::Status {
+                    job: job.map(JobId),
+                },
+            )?;
+            if let (ClientResponse::Status { jobs }, false) = (&resp, client.json) {
+                print_status(jobs);
+            }
+        }
+        JobCommand::Cancel { job, client } => {
+            let resp = client_call(&client, ClientRequest::Cancel { job: JobId(job) })?;
+            if let (ClientResponse::Cancelled { job, state }, false) = (&resp, client.json) {
+                println!("{job} {}", format!("{state:?}").to_lowercase());
+            }
+        }
+        JobCommand::Logs {
+            job,
+            follow: true,
+            client,
+        } => {
+            let session = open_session(&client.zenoh.settings())?;
+            let state = crate::client::follow_logs(
+                &session,
+                &client.zenoh.keys(),
+                &client.user(),
+                &JobId(job.clone()),
+                Duration::from_millis(500),
+                Duration::from_millis(client.timeout_ms),
+                &mut |l| println!("{} {}", l.unix_ms, l.text),
+            )?;
+            eprintln!("{job} {}", format!("{state:?}").to_lowercase());
+        }
+        JobCommand::Logs {
+            job,
+            follow: false,
+            client,
+        } => {
+            let resp = client_call(
+                &client,
+                ClientRequest::Logs {
+                    job: JobId(job),
+                    since: 0,
+                },
+            )?;
+            if let (ClientResponse::Logs { lines, .. }, false) = (&resp, client.json) {
+                for l in lines {
+                    println!("{} {}", l.unix_ms, l.text);
+                }
+            }
+        }
+        JobCommand::Validate { spec } => {
             let job = Job::load(&spec)?;
             println!("{}", serde_json::to_string_pretty(&job.stages)?);
             eprintln!(

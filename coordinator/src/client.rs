@@ -8,7 +8,7 @@
 //! both ride beside the `joyra-wire` payload, which stays unchanged (a coordinator that
 //! predates them ignores the ticket and sends no receipt).
 //!
-//! It must not interpret answers beyond decoding them; `joyra submit|status|cancel|logs`
+//! It must not interpret answers beyond decoding them; `joyra job submit|status|cancel|logs`
 //! print them.
 
 use std::path::PathBuf;

@@ -186,7 +186,7 @@ impl JobRecord {
         }
     }
 
-    /// The status `joyra status` shows.
+    /// The status `joyra job status` shows.
     pub fn status(&self) -> JobStatus {
         JobStatus {
             job: self.id.clone(),

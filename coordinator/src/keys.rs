@@ -39,7 +39,7 @@ pub struct ClusterArgs {
     /// A worker identity (repeatable). Default: one, `worker`.
     #[arg(long = "worker", value_name = "NAME")]
     pub workers: Vec<String>,
-    /// A client identity, the user name `joyra submit --user` acts as (repeatable).
+    /// A client identity, the user name `joyra job submit --user` acts as (repeatable).
     /// Default: one, `client`.
     #[arg(long = "client", value_name = "NAME")]
     pub clients: Vec<String>,

@@ -17,9 +17,11 @@ struct Cli {
 enum Command {
     /// Print the parameter counts of the named model configs (tiny, small, base).
     Model,
-    /// Jobs: coordinator, worker, train --local, submit, status, cancel, logs, validate.
+    /// The processes: coordinator, worker, train --local.
     #[command(flatten)]
-    Jobs(joyra_coordinator::cli::Command),
+    Processes(joyra_coordinator::cli::Command),
+    /// Jobs on a coordinator: `job submit|status|cancel|logs|validate`.
+    Job(JobArgs),
     /// The simulated world: `sim render`, `sim contact-sheet`.
     Sim(joyra_deploy::cli::SimArgs),
     /// Training data: `data generate`, `data index`, `data stats`.
@@ -34,6 +36,13 @@ enum Command {
     Keys(KeysArgs),
     /// Data → train stages 1–3 locally → evaluate → promote, in one command.
     Quickstart(joyra_coordinator::quickstart::QuickstartArgs),
+}
+
+/// `joyra job`: what a client asks a coordinator.
+#[derive(clap::Args)]
+struct JobArgs {
+    #[command(subcommand)]
+    command: joyra_coordinator::cli::JobCommand,
 }
 
 /// `joyra policy`: a signed policy's life before the robot.
@@ -75,7 +84,12 @@ enum RobotCommand {
 
 /// Old spellings, kept for one release: the first arguments they start with and what they
 /// now are. `joyra robot --sim …` (a flag right after `robot`) is `joyra robot run --sim …`.
-const LEGACY: [(&str, &[&str]); 6] = [
+const LEGACY: [(&str, &[&str]); 11] = [
+    ("submit", &["job", "submit"]),
+    ("status", &["job", "status"]),
+    ("cancel", &["job", "cancel"]),
+    ("logs", &["job", "logs"]),
+    ("validate", &["job", "validate"]),
     ("eval", &["policy", "eval"]),
     ("dagger", &["policy", "dagger"]),
     ("policy-init", &["policy", "init"]),
@@ -158,7 +172,8 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse_from(modern(std::env::args_os().collect()));
     let result: anyhow::Result<()> = match cli.command {
         Command::Model => print_model_configs(),
-        Command::Jobs(cmd) => joyra_coordinator::cli::run(cmd),
+        Command::Processes(cmd) => joyra_coordinator::cli::run(cmd),
+        Command::Job(a) => joyra_coordinator::cli::run_job(a.command),
         Command::Sim(a) => joyra_deploy::cli::run_sim(&a).map_err(Into::into),
         Command::Data(a) => match a.command {
             DataCommand::Generate(command) => {
@@ -272,6 +287,17 @@ mod tests {
             ["joyra", "robot", "--help"]
         );
         assert_eq!(args(&["joyra", "model"]), ["joyra", "model"]);
+        assert_eq!(
+            args(&["joyra", "submit", "job.toml", "--connect", "tcp/h:7447"]),
+            [
+                "joyra",
+                "job",
+                "submit",
+                "job.toml",
+                "--connect",
+                "tcp/h:7447"
+            ]
+        );
     }
 
     #[derive(Debug, thiserror::Error)]

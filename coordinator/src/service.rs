@@ -135,7 +135,7 @@ pub fn spec_digest(spec_toml: &str, base_dir: &Path) -> String {
 }
 
 /// The idempotency key of a submit that names none: `<job name>@sha256:<spec digest>`, so
-/// re-running `joyra submit` on the same file (a retry after a lost reply) finds the job the
+/// re-running `joyra job submit` on the same file (a retry after a lost reply) finds the job the
 /// first run created.
 pub fn default_submission_key(job_name: &str, spec_digest: &str) -> String {
     format!("{job_name}@sha256:{spec_digest}")
@@ -164,7 +164,7 @@ fn reforming_line(rec: &JobRecord, reason: &str) -> String {
     )
 }
 
-/// A job state as `joyra status` prints it.
+/// A job state as `joyra job status` prints it.
 fn state_name(state: JobState) -> String {
     format!("{state:?}").to_lowercase()
 }

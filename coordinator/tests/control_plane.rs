@@ -182,7 +182,7 @@ fn a_hung_worker_is_declared_lost_by_the_lease_and_the_job_goes_on() {
     assert_eq!(final_params(&s), reference_params(&w, &spec));
 }
 
-/// Regression: `joyra submit` retried after a lost reply started a second job.
+/// Regression: `joyra job submit` retried after a lost reply started a second job.
 #[test]
 fn a_repeated_submit_is_answered_with_the_same_job_also_after_a_restart() {
     let (mut w, spec, job) = World::with_long_job("idem");

@@ -1,6 +1,6 @@
 //! The job queue between real processes: two jobs run at once on disjoint workers; later
 //! ones wait, in priority order and first come first served within a priority, saying why
-//! in `joyra status`, and run when a worker frees; a job that cannot be placed (more workers
+//! in `joyra job status`, and run when a worker frees; a job that cannot be placed (more workers
 //! than the cluster has) fails at its queue timeout with the reason; `logs --follow` streams
 //! a job's journal until it ends.
 

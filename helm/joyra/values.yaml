@@ -46,7 +46,7 @@ data:
   existingClaim: ""
 
 # The job spec mounted from a ConfigMap at /etc/joyra/job.toml (submit it with
-# `joyra submit /etc/joyra/job.toml --connect tcp/<release>-coordinator:7447`).
+# `joyra job submit /etc/joyra/job.toml --connect tcp/<release>-coordinator:7447`).
 job:
   submitOnStart: true
   spec: |

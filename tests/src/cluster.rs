@@ -295,7 +295,7 @@ impl Cluster {
         (String::from_utf8_lossy(&out.stdout).trim().to_string(), dir)
     }
 
-    /// One job's status (`joyra status JOB --json`); `None` while the client cannot reach
+    /// One job's status (`joyra job status JOB --json`); `None` while the client cannot reach
     /// the coordinator.
     pub fn status(&self, job: &str) -> Option<JobStatus> {
         let out = self.client(&["status", job, "--json"]);
@@ -331,7 +331,7 @@ impl Cluster {
         }
     }
 
-    /// `job`'s journal lines (`joyra logs JOB`).
+    /// `job`'s journal lines (`joyra job logs JOB`).
     pub fn logs(&self, job: &str) -> String {
         let out = self.client(&["logs", job]);
         String::from_utf8_lossy(&out.stdout).into_owned()

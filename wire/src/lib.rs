@@ -1,4 +1,4 @@
-//! joyra-wire: the messages the coordinator, its clients (`joyra submit/status/cancel/logs`)
+//! joyra-wire: the messages the coordinator, its clients (`joyra job submit/status/cancel/logs`)
 //! and its workers exchange over zenoh — key expressions, the client API, the stage plan a
 //! worker runs, and the events a worker reports — all as serde types encoded as JSON.
 //!
@@ -284,10 +284,10 @@ impl ZenohSettings {
 }
 
 // ---------------------------------------------------------------------------------------
-// Client API: joyra submit / status / cancel / logs.
+// Client API: joyra job submit / status / cancel / logs.
 // ---------------------------------------------------------------------------------------
 
-/// A request from a client (`joyra submit|status|cancel|logs`) to the coordinator.
+/// A request from a client (`joyra job submit|status|cancel|logs`) to the coordinator.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "op", rename_all = "snake_case")]
 pub enum ClientRequest {
@@ -381,7 +381,7 @@ impl JobState {
     }
 }
 
-/// One job's status as `joyra status` shows it.
+/// One job's status as `joyra job status` shows it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct JobStatus {
     /// The job.

@@ -12,7 +12,7 @@
 //!   what it waited for.
 //!
 //! Several jobs run at once on disjoint workers: a worker in a group is never idle.
-//! Why a job waits is its status message (`joyra status`), kept in memory, not journalled.
+//! Why a job waits is its status message (`joyra job status`), kept in memory, not journalled.
 
 use joyra_wire::{JobId, JobState, Peer};
 

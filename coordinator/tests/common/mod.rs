@@ -262,7 +262,7 @@ impl World {
         (w, spec, job)
     }
 
-    /// `joyra submit SPEC EXTRA…`, which must succeed; returns the job id it prints.
+    /// `joyra job submit SPEC EXTRA…`, which must succeed; returns the job id it prints.
     pub fn submit_with(&self, spec: &Path, extra: &[&str]) -> String {
         let mut args = vec!["submit", spec.to_str().expect("utf-8")];
         args.extend_from_slice(extra);
@@ -274,12 +274,12 @@ impl World {
         String::from_utf8_lossy(&out.stdout).trim().to_string()
     }
 
-    /// `joyra submit SPEC`, which must succeed; returns the job id it prints.
+    /// `joyra job submit SPEC`, which must succeed; returns the job id it prints.
     pub fn submit(&self, spec: &Path) -> String {
         self.submit_with(spec, &[])
     }
 
-    /// Every job's status (`joyra status --json`).
+    /// Every job's status (`joyra job status --json`).
     pub fn statuses(&self) -> Vec<JobStatus> {
         let out = self.client(&["status", "--json"]);
         assert!(
@@ -293,7 +293,7 @@ impl World {
         }
     }
 
-    /// One job's status (`joyra status JOB --json`).
+    /// One job's status (`joyra job status JOB --json`).
     pub fn status(&self, job: &str) -> JobStatus {
         let out = self.client(&["status", job, "--json"]);
         assert!(
@@ -330,7 +330,7 @@ impl World {
         }
     }
 
-    /// `job`'s journal lines (`joyra logs JOB`).
+    /// `job`'s journal lines (`joyra job logs JOB`).
     pub fn logs(&self, job: &str) -> String {
         let out = self.client(&["logs", job]);
         assert!(

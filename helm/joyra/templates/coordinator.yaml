@@ -74,7 +74,7 @@ spec:
           command: ["/bin/sh", "-c"]
           args:
             - >-
-              joyra submit /etc/joyra/job.toml --namespace={{ .Values.namespace }}
+              joyra job submit /etc/joyra/job.toml --namespace={{ .Values.namespace }}
               --connect=tcp/127.0.0.1:{{ .Values.coordinator.port }} --timeout-ms=60000
               && exec sleep infinity
           resources:

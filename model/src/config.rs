@@ -536,16 +536,12 @@ impl ModelConfig {
         if self.pixel_ridge_clusters == 0 {
             return bad("pixel_ridge_clusters", "must be at least 1".into());
         }
-        if self.pixel_ridge > 0
-            && self.pixel_ridge < MIN_FIT_FRAMES * self.pixel_ridge_clusters
-        {
+        if self.pixel_ridge > 0 && self.pixel_ridge < MIN_FIT_FRAMES * self.pixel_ridge_clusters {
             return bad(
                 "pixel_ridge",
                 format!(
                     "{} frames for {} clusters: each cluster's ridge needs at least {}",
-                    self.pixel_ridge,
-                    self.pixel_ridge_clusters,
-                    MIN_FIT_FRAMES
+                    self.pixel_ridge, self.pixel_ridge_clusters, MIN_FIT_FRAMES
                 ),
             );
         }
@@ -606,9 +602,7 @@ impl ModelConfig {
                 "keyframe_ridge",
                 format!(
                     "{} episodes for {} clusters: each cluster's ridge needs at least {}",
-                    self.keyframe_ridge,
-                    self.pixel_ridge_clusters,
-                    MIN_FIT_FRAMES
+                    self.keyframe_ridge, self.pixel_ridge_clusters, MIN_FIT_FRAMES
                 ),
             );
         }

@@ -19,6 +19,10 @@ use crate::params::{Init, ParamId};
 use crate::pixel_ridge::PixelRidge;
 use crate::tape::NodeId;
 
+mod infer;
+
+pub use infer::{ContextForm, ExpertInfer};
+
 /// The expert's parameters. See the module doc.
 #[derive(Debug, Clone)]
 pub struct Expert {

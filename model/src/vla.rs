@@ -23,7 +23,7 @@ use crate::backend::{Backend, CpuBackend, View, ViewMut};
 use crate::batch::{Example, KEYPOSE_DIM};
 use crate::config::{KeyposeSource, ModelConfig};
 use crate::error::ModelError;
-use crate::expert::{Expert, ExpertRows};
+use crate::expert::{Expert, ExpertInfer, ExpertRows};
 use crate::flow;
 use crate::kernels;
 use crate::layers::{Builder, Graph};
@@ -70,6 +70,7 @@ pub struct Vla {
     input: BackboneInput,
     cache: KvCache,
     host: Vec<f32>,
+    expert_run: ExpertInfer,
     noise_scale: f32,
 }
 
@@ -123,6 +124,7 @@ impl Vla {
             input: BackboneInput::default(),
             cache: KvCache::default(),
             host: Vec::new(),
+            expert_run: ExpertInfer::default(),
             noise_scale: 1.0,
         })
     }

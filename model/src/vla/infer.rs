@@ -161,39 +161,37 @@ impl Vla {
             let tok = sum_tokens(&mut g, [patch_tok, ridge_tok]);
             tok.map(|t| g.tape.value(g.store.flat(), t).to_vec())
         };
+        // The flow's steps run off the tape (`crate::expert::ExpertInfer`): the context's
+        // LayerNorm once per chunk, AdaLN's modulation in the cheaper exact form.
+        self.expert_run.prepare(&self.expert, &ze_host, None);
         for k in 0..steps {
             let tau = k as f32 * dtau;
-            self.tape.reset();
-            let mut g = Graph {
-                tape: &mut self.tape,
-                store: &self.store,
-            };
-            let zn = g.input(nz, de, &ze_host);
-            let s = g.input(1, self.cfg.state_len(), expert_state);
-            let x = g.input(self.cfg.horizon, ACTION_DIM, &a);
-            let extra = kp_host.as_ref().map(|t| g.input(1, de, t));
-            let (vn, state_out) = self.expert.forward(
-                &mut g,
-                zn,
-                &[ExpertRows {
-                    z_off: 0,
-                    z_len: nz,
-                }],
-                s,
-                extra,
-                x,
-                &[tau],
+            self.expert_run.velocity(
+                self.tape.backend(),
+                &self.expert,
+                &self.store,
+                expert_state,
+                kp_host.as_deref(),
+                &a,
+                tau,
+                &mut v,
             );
-            v.copy_from_slice(g.tape.value(g.store.flat(), vn));
             // The keypose head's reading, once, at the last step.
             if k + 1 == steps {
                 if let Some(head) = self.expert.keypose.as_ref() {
                     let features = match self.cfg.keypose_source {
-                        KeyposeSource::Expert => Some(state_out),
-                        KeyposeSource::Keypoints => extra,
+                        KeyposeSource::Expert => Some(self.expert_run.state_out()),
+                        KeyposeSource::Keypoints => kp_host.as_deref(),
                     };
                     if let Some(f) = features {
-                        let y = head.forward(&mut g, f, s);
+                        self.tape.reset();
+                        let mut g = Graph {
+                            tape: &mut self.tape,
+                            store: &self.store,
+                        };
+                        let fx = g.input(1, de, f);
+                        let s = g.input(1, self.cfg.state_len(), expert_state);
+                        let y = head.forward(&mut g, fx, s);
                         keypose = Some(g.tape.value(g.store.flat(), y).to_vec());
                     }
                 }

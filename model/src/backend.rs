@@ -4,9 +4,9 @@
 //! this model's small shapes (shared/notes/deps.md) and its blocking may depend on the thread
 //! count, so it is used only above an opt-in threshold. Instead, a product of at least
 //! [`SPLIT_MIN_MACS`] multiply-adds is cut into [`SPLIT_PARTS`] fixed pieces along its output
-//! rows (a single-row product from [`SPLIT_MIN_MACS_ROW`] on: along its output columns; few
-//! rows are never cut, each piece would pack the whole other operand again) — the cut depends on the shape alone, never
-//! on the thread count — and the pieces run under `rayon::join`: on a one-thread pool they run
+//! rows (a product of fewer rows from [`SPLIT_MIN_MACS_FEW`] on, and a single row from
+//! [`SPLIT_MIN_MACS_ROW`] on: along its output columns, each piece reading half of the right
+//! operand) — the cut depends on the shape alone, never on the thread count — and the pieces run under `rayon::join`: on a one-thread pool they run
 //! one after the other, on two threads side by side, and every output element is the same
 //! sequential faer reduction either way, so the bits do not depend on the thread count.
 //!
@@ -121,6 +121,10 @@ pub const SPLIT_MIN_MACS: usize = 1 << 20;
 /// columns from this many multiply-adds on: each piece then streams half of the weights.
 pub const SPLIT_MIN_MACS_ROW: usize = 1 << 18;
 
+/// A product of fewer than 64 rows (the expert's latents at inference, the LM head's target
+/// rows) is cut along its output columns from this many multiply-adds on.
+pub const SPLIT_MIN_MACS_FEW: usize = 1 << 19;
+
 /// Pieces a large product is cut into (fixed: the cut must not depend on the thread count).
 pub const SPLIT_PARTS: usize = 2;
 
@@ -186,7 +190,7 @@ impl CpuBackend {
     }
 
     /// Cut a product into its fixed pieces (module doc) and run them under `rayon::join`:
-    /// along the output rows when there are enough, along the columns of a single row.
+    /// along the output rows when there are enough, else along the columns.
     fn split(
         &self,
         c: MatMut<'_, f32>,
@@ -206,7 +210,9 @@ impl CpuBackend {
                 || self.piece(c0, a0, b, alpha, beta),
                 || self.piece(c1, a1, b, alpha, beta),
             );
-        } else if m == 1 && n >= 4 * SPLIT_ALIGN && macs >= SPLIT_MIN_MACS_ROW {
+        } else if n >= 4 * SPLIT_ALIGN
+            && ((m == 1 && macs >= SPLIT_MIN_MACS_ROW) || macs >= SPLIT_MIN_MACS_FEW)
+        {
             let q = cut(n);
             let (c0, c1) = c.split_at_col_mut(q);
             let (b0, b1) = b.split_at_col(q);

@@ -7,8 +7,9 @@
 //! gradients straight into the flat gradient buffer (same layout), so nothing is copied.
 //!
 //! Buffers are kept between steps: [`Tape::reset`] only rewinds the list, and the next forward
-//! reuses each node's value/gradient/auxiliary vectors (a `clear` + `resize` within capacity),
-//! so a training step of fixed shapes allocates nothing in the steady state. Every matrix
+//! reuses each node's value/gradient/auxiliary vectors (a `resize` within capacity: values
+//! are overwritten in full, only gradients are cleared), so a training step of fixed shapes
+//! allocates nothing and clears no value in the steady state. Every matrix
 //! product goes through the [`Backend`] seam. All reductions run sequentially in a fixed
 //! order, so the same inputs give the same bits.
 //!
@@ -19,6 +20,7 @@ use crate::backend::{Backend, CpuBackend, View, ViewMut};
 use crate::kernels;
 use crate::params::{ParamId, ParamStore};
 
+mod attention;
 mod backward;
 mod node;
 
@@ -32,6 +34,7 @@ pub struct Tape {
     idx: Vec<usize>,
     fv: Vec<f32>,
     scratch: Vec<f32>,
+    seg_scratch: Vec<Vec<f32>>,
     backend: Box<dyn Backend>,
 }
 
@@ -86,6 +89,12 @@ fn reuse(v: &mut Vec<f32>, n: usize) {
     v.resize(n, 0.0);
 }
 
+/// Length `n` without clearing: for buffers every op overwrites in full (no memset in the
+/// steady state, where each node keeps its shape from step to step).
+fn fit(v: &mut Vec<f32>, n: usize) {
+    v.resize(n, 0.0);
+}
+
 impl Tape {
     /// An empty tape on a backend.
     pub fn new(backend: Box<dyn Backend>) -> Self {
@@ -95,6 +104,7 @@ impl Tape {
             idx: Vec::new(),
             fv: Vec::new(),
             scratch: Vec::new(),
+            seg_scratch: Vec::new(),
             backend,
         }
     }
@@ -169,7 +179,7 @@ impl Tape {
         n.cols = cols;
         n.needs_grad = needs_grad;
         if own_value {
-            reuse(&mut n.value, rows * cols);
+            fit(&mut n.value, rows * cols);
         } else {
             n.value.clear();
         }
@@ -203,6 +213,7 @@ impl Tape {
         fill: impl FnOnce(&mut [f32]),
     ) -> NodeId {
         let id = self.push(Op::Input, rows, cols, false, true);
+        reuse(&mut self.nodes[id.0].value, rows * cols);
         fill(&mut self.nodes[id.0].value);
         id
     }
@@ -357,7 +368,7 @@ impl Tape {
         let id = self.push(Op::RmsNorm { x, gain, eps }, r, c, ng, true);
         let (before, rest) = self.nodes.split_at_mut(id.0);
         let node = &mut rest[0];
-        reuse(&mut node.aux, r);
+        fit(&mut node.aux, r);
         let xv = value(before, params, x);
         let gv = value(before, params, gain);
         for ((orow, xrow), a) in node
@@ -378,7 +389,7 @@ impl Tape {
         let id = self.push(Op::LayerNorm { x, eps }, r, c, ng, true);
         let (before, rest) = self.nodes.split_at_mut(id.0);
         let node = &mut rest[0];
-        reuse(&mut node.aux, r);
+        fit(&mut node.aux, r);
         let xv = value(before, params, x);
         for ((orow, xrow), a) in node
             .value
@@ -518,33 +529,21 @@ impl Tape {
         );
         let (before, rest) = self.nodes.split_at_mut(id.0);
         let node = &mut rest[0];
-        reuse(&mut node.aux, probs);
-        let qv = value(before, params, q);
-        let kv = value(before, params, k);
-        let vv = value(before, params, v);
-        let dh = d / heads;
-        let scale = 1.0 / (dh as f32).sqrt();
-        let mut at = 0;
-        for s in segs {
-            for h in 0..heads {
-                let p = &mut node.aux[at..at + s.q_len * s.k_len];
-                at += s.q_len * s.k_len;
-                if s.q_len == 0 || s.k_len == 0 {
-                    continue;
-                }
-                let qh = View::strided(&qv[s.q_off * d + h * dh..], s.q_len, dh, d);
-                let kh = View::strided(&kv[s.k_off * d + h * dh..], s.k_len, dh, d);
-                let vh = View::strided(&vv[s.k_off * d + h * dh..], s.k_len, dh, d);
-                self.backend
-                    .gemm(ViewMut::new(p, s.q_len, s.k_len), qh, kh.t(), scale, false);
-                for (i, row) in p.chunks_exact_mut(s.k_len).enumerate() {
-                    kernels::softmax_row(row, s.visible(i));
-                }
-                let out = ViewMut::strided(&mut node.value[s.q_off * d + h * dh..], s.q_len, dh, d);
-                self.backend
-                    .gemm(out, View::new(p, s.q_len, s.k_len), vh, 1.0, false);
-            }
-        }
+        fit(&mut node.aux, probs);
+        let x = attention::AttnIn {
+            d,
+            heads,
+            q: value(before, params, q),
+            k: value(before, params, k),
+            v: value(before, params, v),
+        };
+        attention::forward(
+            self.backend.as_ref(),
+            &x,
+            segs,
+            &mut node.value,
+            &mut node.aux,
+        );
         id
     }
 
@@ -593,7 +592,7 @@ impl Tape {
         );
         let (before, rest) = self.nodes.split_at_mut(id.0);
         let node = &mut rest[0];
-        reuse(&mut node.aux, r);
+        fit(&mut node.aux, r);
         let lv = value(before, params, logits);
         let mut total = 0.0f64;
         let mut wsum = 0.0f64;

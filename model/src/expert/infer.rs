@@ -92,7 +92,6 @@ fn linear(be: &dyn Backend, store: &ParamStore, lin: &Linear, x: &[f32], y: &mut
     let v = store.view(lin.w);
     let (din, dout) = (v.shape[0], v.shape[1]);
     let rows = x.len() / din;
-    y.clear();
     y.resize(rows * dout, 0.0);
     be.gemm(
         ViewMut::new(y, rows, dout),
@@ -112,7 +111,6 @@ fn linear(be: &dyn Backend, store: &ParamStore, lin: &Linear, x: &[f32], y: &mut
 /// RMSNorm of every row of `x` into `y`.
 fn rmsnorm(x: &[f32], gain: &[f32], eps: f32, y: &mut Vec<f32>) {
     let d = gain.len();
-    y.clear();
     y.resize(x.len(), 0.0);
     for (yr, xr) in y.chunks_exact_mut(d).zip(x.chunks_exact(d)) {
         kernels::rmsnorm_row(xr, gain, eps, yr);
@@ -142,9 +140,7 @@ fn head(be: &dyn Backend, x: &HeadIn<'_>, form: ContextForm, hd: usize, hs: &mut
     let (l, nz, d, dh) = (x.l, x.nz, x.d, x.dh);
     let kc = l + nz;
     let c0 = hd * dh;
-    hs.s.clear();
     hs.s.resize(l * kc, 0.0);
-    hs.out.clear();
     hs.out.resize(l * dh, 0.0);
     let qh = View::strided(&x.q[c0..], l, dh, d);
     be.gemm(
@@ -165,7 +161,6 @@ fn head(be: &dyn Backend, x: &HeadIn<'_>, form: ContextForm, hd: usize, hs: &mut
             );
         }
         ContextForm::OntoQueries => {
-            hs.a.clear();
             hs.a.resize(l * d, 0.0);
             // A = Q_h·W_k,hᵀ (W_k is stored d_in × d_out; head h owns its columns).
             be.gemm(
@@ -216,7 +211,6 @@ fn head(be: &dyn Backend, x: &HeadIn<'_>, form: ContextForm, hd: usize, hs: &mut
             );
         }
         ContextForm::OntoQueries => {
-            hs.a.clear();
             hs.a.resize(l * d, 0.0);
             be.gemm(
                 ViewMut::new(&mut hs.a, l, d),
@@ -253,7 +247,6 @@ impl ExpertInfer {
         self.form = form.unwrap_or_else(|| ContextForm::cheaper(l, self.nz, d, heads));
         // Every block normalises the same context with the same epsilon: once per chunk.
         let eps = expert.blocks.first().map_or(1e-5, |b| b.ada_z.eps);
-        self.n.clear();
         self.n.resize(ze.len(), 0.0);
         for (o, z) in self.n.chunks_exact_mut(d).zip(ze.chunks_exact(d)) {
             kernels::layernorm_row(z, eps, o);
@@ -289,7 +282,6 @@ impl ExpertInfer {
         let (f, hz) = (expert.n_future, expert.horizon);
         let l = 1 + f + hz;
         let s = self;
-        s.tf.clear();
         s.tf.resize(expert.time_dim, 0.0);
         time_features(tau, expert.time_dim, &mut s.tf);
         linear(be, store, &expert.time1, &s.tf, &mut s.t1);
@@ -371,7 +363,6 @@ impl ExpertInfer {
                 .par_iter_mut()
                 .enumerate()
                 .for_each(|(hd, hs)| head(be, &input, form, hd, hs));
-            s.att.clear();
             s.att.resize(l * d, 0.0);
             for (hd, hs) in s.heads.iter().enumerate() {
                 for (ar, or) in s.att.chunks_exact_mut(d).zip(hs.out.chunks_exact(dh)) {

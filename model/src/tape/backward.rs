@@ -268,81 +268,83 @@ impl Tape {
                 segs,
             } => {
                 let d = node.cols;
-                let dh = d / heads;
-                let scale = 1.0 / (dh as f32).sqrt();
+                let segs_v: Vec<Segment> = (0..segs.len / 6)
+                    .map(|si| {
+                        let b = segs.start + si * 6;
+                        Segment {
+                            q_off: self.idx[b],
+                            q_len: self.idx[b + 1],
+                            k_off: self.idx[b + 2],
+                            k_len: self.idx[b + 3],
+                            prefix: self.idx[b + 4],
+                            causal_shift: self.idx[b + 5],
+                        }
+                    })
+                    .collect();
                 let mut sq = take_slot(nodes, q);
                 let mut sk = take_slot(nodes, k);
                 let mut sv = take_slot(nodes, v);
-                let (qv, kv, vv) = (
-                    value(nodes, params, q),
-                    value(nodes, params, k),
-                    value(nodes, params, v),
-                );
-                let mut at = 0;
-                for si in 0..segs.len / 6 {
-                    let b = segs.start + si * 6;
-                    let s = Segment {
-                        q_off: self.idx[b],
-                        q_len: self.idx[b + 1],
-                        k_off: self.idx[b + 2],
-                        k_len: self.idx[b + 3],
-                        prefix: self.idx[b + 4],
-                        causal_shift: self.idx[b + 5],
-                    };
-                    for h in 0..heads {
-                        let pl = s.q_len * s.k_len;
+                let x = attention::AttnIn {
+                    d,
+                    heads,
+                    q: value(nodes, params, q),
+                    k: value(nodes, params, k),
+                    v: value(nodes, params, v),
+                };
+                let be = self.backend.as_ref();
+                let is_param = |s: &Slot| matches!(s, Slot::Param(..));
+                if attention::disjoint(&segs_v)
+                    && !is_param(&sq)
+                    && !is_param(&sk)
+                    && !is_param(&sv)
+                {
+                    let (gq, gk, gv) = (node_buf(&mut sq), node_buf(&mut sk), node_buf(&mut sv));
+                    attention::backward(
+                        be,
+                        &x,
+                        &segs_v,
+                        g,
+                        &node.aux,
+                        gq,
+                        gk,
+                        gv,
+                        &mut self.seg_scratch,
+                    );
+                } else {
+                    let mut at = 0;
+                    for s in &segs_v {
+                        let pl = heads * s.q_len * s.k_len;
                         let p = &node.aux[at..at + pl];
                         at += pl;
-                        if pl == 0 {
-                            continue;
-                        }
-                        let go = View::strided(&g[s.q_off * d + h * dh..], s.q_len, dh, d);
-                        if let Some(gv_) = slot_mut(&mut sv, grads) {
-                            // dV = Pᵀ · dO
-                            let out =
-                                ViewMut::strided(&mut gv_[s.k_off * d + h * dh..], s.k_len, dh, d);
-                            self.backend.gemm(
-                                out,
-                                View::new(p, s.q_len, s.k_len).t(),
-                                go,
-                                1.0,
-                                true,
-                            );
-                        }
-                        // dP = dO · Vᵀ, then dS = P ⊙ (dP − rowsum(dP ⊙ P)).
-                        reuse(scratch, pl);
-                        let vh = View::strided(&vv[s.k_off * d + h * dh..], s.k_len, dh, d);
-                        self.backend.gemm(
-                            ViewMut::new(scratch, s.q_len, s.k_len),
-                            go,
-                            vh.t(),
-                            1.0,
-                            false,
-                        );
-                        for (ds, pr) in scratch
-                            .chunks_exact_mut(s.k_len)
-                            .zip(p.chunks_exact(s.k_len))
-                        {
-                            let mut dot = 0.0f32;
-                            for (&a, &b) in ds.iter().zip(pr) {
-                                dot += a * b;
-                            }
-                            for (a, &b) in ds.iter_mut().zip(pr) {
-                                *a = b * (*a - dot);
-                            }
-                        }
-                        let dsv = View::new(scratch, s.q_len, s.k_len);
-                        if let Some(gq) = slot_mut(&mut sq, grads) {
-                            let kh = View::strided(&kv[s.k_off * d + h * dh..], s.k_len, dh, d);
-                            let out =
-                                ViewMut::strided(&mut gq[s.q_off * d + h * dh..], s.q_len, dh, d);
-                            self.backend.gemm(out, dsv, kh, scale, true);
-                        }
-                        if let Some(gk) = slot_mut(&mut sk, grads) {
-                            let qh = View::strided(&qv[s.q_off * d + h * dh..], s.q_len, dh, d);
-                            let out =
-                                ViewMut::strided(&mut gk[s.k_off * d + h * dh..], s.k_len, dh, d);
-                            self.backend.gemm(out, dsv.t(), qh, scale, true);
+                        // Each input's gradient in turn (two may share the flat buffer).
+                        for which in 0..3 {
+                            let (slot, off) = match which {
+                                0 => (&mut sq, s.q_off),
+                                1 => (&mut sk, s.k_off),
+                                _ => (&mut sv, s.k_off),
+                            };
+                            let Some(buf) = slot_mut(slot, grads) else {
+                                continue;
+                            };
+                            let blk = &mut buf[off * d..];
+                            let gr = match which {
+                                0 => attention::SegGrads {
+                                    q: Some(blk),
+                                    k: None,
+                                    v: None,
+                                },
+                                1 => attention::SegGrads {
+                                    q: None,
+                                    k: Some(blk),
+                                    v: None,
+                                },
+                                _ => attention::SegGrads {
+                                    q: None,
+                                    k: None,
+                                    v: Some(blk),
+                                },
+                            };
+                            attention::backward_one(be, &x, s, g, p, gr, scratch);
                         }
                     }
                 }
@@ -397,5 +399,13 @@ impl Tape {
                 restore(nodes, s);
             }
         }
+    }
+}
+
+/// The buffer of a node's gradient slot (`None` for no gradient or a parameter's range).
+fn node_buf(s: &mut Slot) -> Option<&mut [f32]> {
+    match s {
+        Slot::Node(_, v) => Some(v.as_mut_slice()),
+        _ => None,
     }
 }

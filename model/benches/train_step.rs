@@ -1,12 +1,15 @@
 //! Train-step and inference benchmark of the policy (not a test): parameter counts, train-step
 //! ms/step and samples/s for tiny/small/base at stated micro-batch sizes, inference ms per
 //! action chunk (subtask decode from the KV cache + 10 Euler steps, prefix once), and faer GEMM
-//! GFLOP/s at the model's own shapes beside the machine's AVX-512 FMA peak (≈166 GF/s/core,
-//! shared/notes/deps.md). Train step and inference run in a rayon pool of 1, then 2 threads
-//! (the backend's fixed GEMM pieces; identical bits either way), with the speed-up printed.
+//! GFLOP/s at the model's own shapes beside the FMA peak of the CPU it runs on (its vector
+//! width read from /proc/cpuinfo: AVX-512 or AVX2). Train step and inference run in a rayon
+//! pool of 1, then 2 threads (identical bits either way), with the speed-up printed. Where
+//! `python3 -c "import torch"` works, the PyTorch peer (`benches/peers/vla_torch.py`, the same
+//! architecture) runs the same step in the same run, and the ratios are printed.
 //!
 //! Run: `cargo bench -p joyra-model --bench train_step` (add `-- quick` for fewer repeats,
-//! `-- gemm` for the GEMM table only, `-- infer` for the `small` inference figures only).
+//! `-- gemm` for the GEMM table only, `-- infer` for the `small` inference figures only,
+//! `-- no-peer` to skip PyTorch).
 
 #[path = "../tests/common/mod.rs"]
 mod common;
@@ -17,7 +20,95 @@ use joyra_model::config::ModelConfig;
 use joyra_model::loss::StageLoss;
 use joyra_model::optim::{AdamW, AdamWConfig};
 use joyra_model::vla::Vla;
+use std::process::Command;
 use std::time::Instant;
+
+/// What /proc/cpuinfo says about the vector units and the clock.
+struct Cpu {
+    model: String,
+    avx512: bool,
+    avx2_fma: bool,
+    ghz: f64,
+}
+
+impl Cpu {
+    fn detect() -> Self {
+        let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+        let field = |key: &str| {
+            info.lines()
+                .find(|l| l.starts_with(key))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|v| v.trim().to_string())
+                .unwrap_or_default()
+        };
+        let flags = field("flags");
+        let has = |f: &str| flags.split_whitespace().any(|x| x == f);
+        Cpu {
+            model: field("model name"),
+            avx512: has("avx512f"),
+            avx2_fma: has("avx2") && has("fma"),
+            ghz: field("cpu MHz").parse::<f64>().unwrap_or(0.0) / 1e3,
+        }
+    }
+    /// f32 flops per cycle and core: two FMA units of 16 (AVX-512) or 8 (AVX2) lanes.
+    fn flops_per_cycle(&self) -> f64 {
+        if self.avx512 {
+            64.0
+        } else if self.avx2_fma {
+            32.0
+        } else {
+            16.0
+        }
+    }
+    fn width(&self) -> &'static str {
+        if self.avx512 {
+            "AVX-512"
+        } else if self.avx2_fma {
+            "AVX2+FMA"
+        } else {
+            "SSE"
+        }
+    }
+    fn peak_gflops(&self) -> f64 {
+        self.flops_per_cycle() * self.ghz
+    }
+}
+
+/// The PyTorch peer's script, if its Python has torch.
+fn peer_script() -> Option<std::path::PathBuf> {
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../benches/peers/vla_torch.py");
+    let ok = Command::new("python3")
+        .args(["-c", "import torch"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    (ok && script.exists()).then_some(script)
+}
+
+/// The peer's median ms per step for `config` at `threads`, with the bench's mean token counts.
+fn peer_ms(
+    script: &std::path::Path,
+    config: &str,
+    batch: usize,
+    threads: usize,
+    reps: usize,
+    tokens: [usize; 3],
+) -> Option<f64> {
+    let out = Command::new("python3")
+        .arg(script)
+        .args(["--config", config])
+        .args(["--batch", &batch.to_string()])
+        .args(["--threads", &threads.to_string()])
+        .args(["--reps", &reps.to_string()])
+        .args(["--prefix-tokens", &tokens[0].to_string()])
+        .args(["--target-tokens", &tokens[1].to_string()])
+        .args(["--visible-targets", &tokens[2].to_string()])
+        .output()
+        .ok()?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    let v: serde_json::Value = serde_json::from_str(text.lines().last()?).ok()?;
+    v.get("ms_per_step")?.as_f64()
+}
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).expect("finite timings"));
@@ -84,7 +175,25 @@ fn pool(threads: usize) -> rayon::ThreadPool {
 
 fn main() {
     let quick = std::env::args().any(|a| a == "quick");
+    let cpu = Cpu::detect();
     println!("joyra-model train_step bench (backend cpu-faer: Par::Seq pieces; 1 and 2 rayon threads in the same run)");
+    println!(
+        "CPU: {} | {} | {:.2} GHz (cpuinfo) | FMA peak {:.0} flops/cycle ≈ {:.0} GF/s per core (boost clocks go above it)",
+        cpu.model,
+        cpu.width(),
+        cpu.ghz,
+        cpu.flops_per_cycle(),
+        cpu.peak_gflops()
+    );
+    let peer = if std::env::args().any(|a| a == "no-peer") {
+        None
+    } else {
+        peer_script()
+    };
+    match &peer {
+        Some(p) => println!("peer: PyTorch, {} (same architecture, eager)", p.display()),
+        None => println!("peer: none (python3 without torch, or `no-peer`)"),
+    }
     let gemm_only = std::env::args().any(|a| a == "gemm");
     let infer_only = std::env::args().any(|a| a == "infer");
     let plans: [(&str, usize, usize); 3] = [("tiny", 8, 20), ("small", 8, 5), ("base", 2, 2)];
@@ -110,7 +219,16 @@ fn main() {
         let stage = StageLoss::Stage2 { alpha: 1.0 };
         let reps = if quick { reps.min(3) } else { reps };
         let reps = if infer_only { 0 } else { reps };
+        let mean = |f: &dyn Fn(&joyra_model::batch::Example) -> usize| {
+            (ex.iter().map(f).sum::<usize>() as f64 / batch as f64).round() as usize
+        };
+        let tokens = [
+            mean(&|e| e.prefix_tokens.len()),
+            mean(&|e| e.target_tokens.len()),
+            mean(&|e| e.expert_visible_targets),
+        ];
         let mut train_ms = Vec::new();
+        let mut peer_train = Vec::new();
         for threads in [1, 2] {
             if reps == 0 {
                 break;
@@ -134,10 +252,25 @@ fn main() {
                 vla.param_count(),
                 batch as f64 / ms * 1e3
             );
+            if let Some(p) = peer.as_deref().filter(|_| name != "tiny") {
+                if let Some(pm) = peer_ms(p, name, batch, threads, reps, tokens) {
+                    peer_train.push(pm);
+                    println!(
+                        "{name:>5}: PyTorch peer, same step, {threads} thread(s): {pm:8.1} ms/step | joyra {:.2}× the peer's speed",
+                        pm / ms
+                    );
+                }
+            }
         }
         if let [one, two] = train_ms[..] {
             println!(
                 "{name:>5}: train step 1→2 threads speed-up {:.2}×",
+                one / two
+            );
+        }
+        if let [one, two] = peer_train[..] {
+            println!(
+                "{name:>5}: PyTorch peer 1→2 threads speed-up {:.2}×",
                 one / two
             );
         }
@@ -188,13 +321,12 @@ fn main() {
     if infer_only {
         return;
     }
-    #[cfg(target_arch = "x86_64")]
+    let peak = cpu.peak_gflops();
     println!(
-        "CPU: avx512f {} | avx2+fma {} (faer's micro-kernels follow: on AVX2 alone the FMA peak is about half the AVX-512 one)",
-        std::arch::is_x86_feature_detected!("avx512f"),
-        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        "GEMM GFLOP/s at the model's shapes (faer, one call, 1-thread pool; {} peak ≈ {peak:.0} GF/s/core at {:.2} GHz):",
+        cpu.width(),
+        cpu.ghz
     );
-    println!("GEMM GFLOP/s at the model's shapes (faer, one call, 1-thread pool; peak ≈ 166 GF/s/core AVX-512 FMA):");
     let shapes = [
         ("small qkv/o   [8·~140, 256]·[256, 256]", 1120, 256, 256),
         ("small mlp up  [8·~140, 256]·[256, 1024]", 1120, 256, 1024),
@@ -214,7 +346,7 @@ fn main() {
         let gf2 = pool(2).install(|| gemm_gflops(m, k, n, reps));
         println!(
             "  {label:<44} {gf:7.1} GF/s ({:4.0}% of peak) | 2 threads {gf2:7.1} GF/s",
-            gf / 166.0 * 100.0
+            gf / peak * 100.0
         );
     }
 }

@@ -19,6 +19,10 @@
 use crate::backend::{Backend, CpuBackend, View, ViewMut};
 use crate::kernels;
 use crate::params::{ParamId, ParamStore};
+use rayon::prelude::*;
+
+/// Elements per piece of the elementwise activations that run in parallel.
+const ELEM_CHUNK: usize = 1 << 14;
 
 mod attention;
 mod backward;
@@ -335,14 +339,27 @@ impl Tape {
         id
     }
 
-    fn unary(&mut self, params: &[f32], x: NodeId, op: Op, f: impl Fn(f32) -> f32) -> NodeId {
+    fn unary(
+        &mut self,
+        params: &[f32],
+        x: NodeId,
+        op: Op,
+        f: impl Fn(f32) -> f32 + Sync,
+    ) -> NodeId {
         let (r, c) = self.shape(x);
         let ng = self.ng(x);
         let id = self.push(op, r, c, ng, true);
         let (before, rest) = self.nodes.split_at_mut(id.0);
-        for (o, &xi) in rest[0].value.iter_mut().zip(value(before, params, x)) {
-            *o = f(xi);
-        }
+        // Fixed chunks in parallel: elementwise, so the same bits on any pool.
+        rest[0]
+            .value
+            .par_chunks_mut(ELEM_CHUNK)
+            .zip(value(before, params, x).par_chunks(ELEM_CHUNK))
+            .for_each(|(o, xs)| {
+                for (o, &xi) in o.iter_mut().zip(xs) {
+                    *o = f(xi);
+                }
+            });
         id
     }
 

@@ -97,22 +97,36 @@ impl Tape {
                 let mut sa = take_slot(nodes, a);
                 let mut sb = take_slot(nodes, b);
                 let gv = View::new(g, m, n);
-                if let Some(ga) = slot_mut(&mut sa, grads) {
-                    // dA = dC · Bᵀ   (B: k×n)   or   dC · B   (B stored n×k)
-                    let bv = View::new(value(nodes, params, b), br, bc);
-                    let bv = if trans_b { bv } else { bv.t() };
-                    self.backend.gemm(ViewMut::new(ga, m, k), gv, bv, 1.0, true);
-                }
-                if let Some(gb) = slot_mut(&mut sb, grads) {
-                    let av = View::new(value(nodes, params, a), m, k);
-                    if trans_b {
-                        // B stored n×k: dB = dCᵀ · A
-                        self.backend
-                            .gemm(ViewMut::new(gb, br, bc), gv.t(), av, 1.0, true);
-                    } else {
-                        // dB = Aᵀ · dC
-                        self.backend
-                            .gemm(ViewMut::new(gb, br, bc), av.t(), gv, 1.0, true);
+                let be = self.backend.as_ref();
+                let av = View::new(value(nodes, params, a), m, k);
+                let bv = View::new(value(nodes, params, b), br, bc);
+                // dA = dC · Bᵀ (B: k×n) or dC · B (B stored n×k).
+                let da = |ga: &mut [f32]| {
+                    let bt = if trans_b { bv } else { bv.t() };
+                    be.gemm(ViewMut::new(ga, m, k), gv, bt, 1.0, true);
+                };
+                // dB = Aᵀ · dC, or dCᵀ · A when B is stored n×k.
+                let db = |gb: &mut [f32]| {
+                    let (x, y) = if trans_b { (gv.t(), av) } else { (av.t(), gv) };
+                    be.gemm(ViewMut::new(gb, br, bc), x, y, 1.0, true);
+                };
+                // The two products are independent: side by side when they write different
+                // buffers (a node's gradient and a parameter's range, or two nodes').
+                match (&mut sa, &mut sb) {
+                    (Slot::Node(_, ga), Slot::Param(off, len)) => {
+                        let gb = &mut grads[*off..*off + *len];
+                        rayon::join(|| da(ga), || db(gb));
+                    }
+                    (Slot::Node(_, ga), Slot::Node(_, gb)) => {
+                        rayon::join(|| da(ga), || db(gb));
+                    }
+                    _ => {
+                        if let Some(ga) = slot_mut(&mut sa, grads) {
+                            da(ga);
+                        }
+                        if let Some(gb) = slot_mut(&mut sb, grads) {
+                            db(gb);
+                        }
                     }
                 }
                 restore(nodes, sa);
@@ -166,15 +180,24 @@ impl Tape {
                 let mut s = take_slot(nodes, x);
                 if let Some(gx) = slot_mut(&mut s, grads) {
                     let xv = value(nodes, params, x);
-                    // Two monomorphic loops (not a fn pointer) so that each vectorises.
+                    // Two monomorphic loops (not a fn pointer) so that each vectorises;
+                    // fixed chunks in parallel (elementwise: the same bits on any pool).
+                    let work = gx
+                        .par_chunks_mut(ELEM_CHUNK)
+                        .zip(g.par_chunks(ELEM_CHUNK))
+                        .zip(xv.par_chunks(ELEM_CHUNK));
                     if gelu {
-                        for ((d, &gi), &xi) in gx.iter_mut().zip(g).zip(xv) {
-                            *d += gi * kernels::gelu_grad(xi);
-                        }
+                        work.for_each(|((gx, g), xv)| {
+                            for ((d, &gi), &xi) in gx.iter_mut().zip(g).zip(xv) {
+                                *d += gi * kernels::gelu_grad(xi);
+                            }
+                        });
                     } else {
-                        for ((d, &gi), &xi) in gx.iter_mut().zip(g).zip(xv) {
-                            *d += gi * kernels::silu_grad(xi);
-                        }
+                        work.for_each(|((gx, g), xv)| {
+                            for ((d, &gi), &xi) in gx.iter_mut().zip(g).zip(xv) {
+                                *d += gi * kernels::silu_grad(xi);
+                            }
+                        });
                     }
                 }
                 restore(nodes, s);
@@ -185,24 +208,43 @@ impl Tape {
                 let mut sg = take_slot(nodes, gain);
                 let xv = value(nodes, params, x);
                 let gv = value(nodes, params, gain);
-                for (ri, (grow, xrow)) in g.chunks_exact(c).zip(xv.chunks_exact(c)).enumerate() {
-                    let r = node.aux[ri];
-                    if let Some(gg) = slot_mut(&mut sg, grads) {
+                let aux = &node.aux;
+                if let Some(gg) = slot_mut(&mut sg, grads) {
+                    // The gain's gradient sums over rows in row order.
+                    for (ri, (grow, xrow)) in g.chunks_exact(c).zip(xv.chunks_exact(c)).enumerate()
+                    {
+                        let r = aux[ri];
                         for ((d, &gi), &xi) in gg.iter_mut().zip(grow).zip(xrow) {
                             *d += gi * xi * r;
                         }
                     }
-                    if let Some(gx) = slot_mut(&mut sx, grads) {
-                        let mut dot = 0.0f32;
-                        for ((&gi, &xi), &gn) in grow.iter().zip(xrow).zip(gv) {
-                            dot += gi * gn * xi * r;
-                        }
-                        let mean = dot / c as f32;
-                        let dxr = &mut gx[ri * c..(ri + 1) * c];
-                        for (((d, &gi), &xi), &gn) in dxr.iter_mut().zip(grow).zip(xrow).zip(gv) {
-                            *d += r * (gi * gn - xi * r * mean);
-                        }
-                    }
+                }
+                if let Some(gx) = slot_mut(&mut sx, grads) {
+                    // Rows are independent: fixed blocks of them in parallel.
+                    let rows = (ELEM_CHUNK / c).max(1);
+                    gx.par_chunks_mut(rows * c)
+                        .zip(g.par_chunks(rows * c))
+                        .zip(xv.par_chunks(rows * c))
+                        .zip(aux.par_chunks(rows))
+                        .for_each(|(((gx, g), xv), aux)| {
+                            for (((dxr, grow), xrow), &r) in gx
+                                .chunks_exact_mut(c)
+                                .zip(g.chunks_exact(c))
+                                .zip(xv.chunks_exact(c))
+                                .zip(aux)
+                            {
+                                let mut dot = 0.0f32;
+                                for ((&gi, &xi), &gn) in grow.iter().zip(xrow).zip(gv) {
+                                    dot += gi * gn * xi * r;
+                                }
+                                let mean = dot / c as f32;
+                                for (((d, &gi), &xi), &gn) in
+                                    dxr.iter_mut().zip(grow).zip(xrow).zip(gv)
+                                {
+                                    *d += r * (gi * gn - xi * r * mean);
+                                }
+                            }
+                        });
                 }
                 restore(nodes, sx);
                 restore(nodes, sg);

@@ -218,6 +218,30 @@ fn attention_prefix_lm_and_full() {
         let o = t.attention(st.flat(), qn, kn, vn, 2, &segs);
         reduce(t, st, o, 6)
     });
+    // Inputs that are nodes, not parameters: the backward's per-segment parallel path.
+    check(
+        "attention (segments in parallel)",
+        &mut s.store,
+        &move |t, st| {
+            let (qp, kp, vp) = (t.param(st, q), t.param(st, k), t.param(st, v));
+            let qn = t.scale_shift(st.flat(), qp, 1.5, 0.1);
+            let kn = t.scale_shift(st.flat(), kp, 0.7, 0.0);
+            let vn = t.scale_shift(st.flat(), vp, 1.0, -0.2);
+            let segs = [
+                Segment {
+                    q_off: 0,
+                    q_len: 4,
+                    k_off: 0,
+                    k_len: 4,
+                    prefix: 2,
+                    causal_shift: 0,
+                },
+                Segment::full(4, 3, 4, 3),
+            ];
+            let o = t.attention(st.flat(), qn, kn, vn, 2, &segs);
+            reduce(t, st, o, 6)
+        },
+    );
 }
 
 #[test]

@@ -34,11 +34,11 @@ pub(super) fn disjoint(segs: &[Segment]) -> bool {
 }
 
 /// Cut `buf` (rows of width `d`) into the blocks `ranges` (increasing, disjoint `(off, len)`).
-fn blocks<'a>(
-    mut buf: &'a mut [f32],
+fn blocks(
+    mut buf: &mut [f32],
     ranges: impl Iterator<Item = (usize, usize)>,
     d: usize,
-) -> Vec<&'a mut [f32]> {
+) -> Vec<&mut [f32]> {
     let mut at = 0;
     let mut out = Vec::new();
     for (off, len) in ranges {

@@ -18,10 +18,13 @@ import json
 import math
 import statistics
 import time
+import warnings
 
-import torch
-import torch.nn.functional as F
-from torch import nn
+warnings.filterwarnings("ignore", message="Failed to initialize NumPy")
+
+import torch  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+from torch import nn  # noqa: E402
 
 ACTION_DIM = 32
 

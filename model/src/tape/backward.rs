@@ -97,22 +97,36 @@ impl Tape {
                 let mut sa = take_slot(nodes, a);
                 let mut sb = take_slot(nodes, b);
                 let gv = View::new(g, m, n);
-                if let Some(ga) = slot_mut(&mut sa, grads) {
-                    // dA = dC · Bᵀ   (B: k×n)   or   dC · B   (B stored n×k)
-                    let bv = View::new(value(nodes, params, b), br, bc);
-                    let bv = if trans_b { bv } else { bv.t() };
-                    self.backend.gemm(ViewMut::new(ga, m, k), gv, bv, 1.0, true);
-                }
-                if let Some(gb) = slot_mut(&mut sb, grads) {
-                    let av = View::new(value(nodes, params, a), m, k);
-                    if trans_b {
-                        // B stored n×k: dB = dCᵀ · A
-                        self.backend
-                            .gemm(ViewMut::new(gb, br, bc), gv.t(), av, 1.0, true);
-                    } else {
-                        // dB = Aᵀ · dC
-                        self.backend
-                            .gemm(ViewMut::new(gb, br, bc), av.t(), gv, 1.0, true);
+                let be = self.backend.as_ref();
+                let av = View::new(value(nodes, params, a), m, k);
+                let bv = View::new(value(nodes, params, b), br, bc);
+                // dA = dC · Bᵀ (B: k×n) or dC · B (B stored n×k).
+                let da = |ga: &mut [f32]| {
+                    let bt = if trans_b { bv } else { bv.t() };
+                    be.gemm(ViewMut::new(ga, m, k), gv, bt, 1.0, true);
+                };
+                // dB = Aᵀ · dC, or dCᵀ · A when B is stored n×k.
+                let db = |gb: &mut [f32]| {
+                    let (x, y) = if trans_b { (gv.t(), av) } else { (av.t(), gv) };
+                    be.gemm(ViewMut::new(gb, br, bc), x, y, 1.0, true);
+                };
+                // The two products are independent: side by side when they write different
+                // buffers (a node's gradient and a parameter's range, or two nodes').
+                match (&mut sa, &mut sb) {
+                    (Slot::Node(_, ga), Slot::Param(off, len)) => {
+                        let gb = &mut grads[*off..*off + *len];
+                        rayon::join(|| da(ga), || db(gb));
+                    }
+                    (Slot::Node(_, ga), Slot::Node(_, gb)) => {
+                        rayon::join(|| da(ga), || db(gb));
+                    }
+                    _ => {
+                        if let Some(ga) = slot_mut(&mut sa, grads) {
+                            da(ga);
+                        }
+                        if let Some(gb) = slot_mut(&mut sb, grads) {
+                            db(gb);
+                        }
                     }
                 }
                 restore(nodes, sa);
@@ -166,15 +180,24 @@ impl Tape {
                 let mut s = take_slot(nodes, x);
                 if let Some(gx) = slot_mut(&mut s, grads) {
                     let xv = value(nodes, params, x);
-                    // Two monomorphic loops (not a fn pointer) so that each vectorises.
+                    // Two monomorphic loops (not a fn pointer) so that each vectorises;
+                    // fixed chunks in parallel (elementwise: the same bits on any pool).
+                    let work = gx
+                        .par_chunks_mut(ELEM_CHUNK)
+                        .zip(g.par_chunks(ELEM_CHUNK))
+                        .zip(xv.par_chunks(ELEM_CHUNK));
                     if gelu {
-                        for ((d, &gi), &xi) in gx.iter_mut().zip(g).zip(xv) {
-                            *d += gi * kernels::gelu_grad(xi);
-                        }
+                        work.for_each(|((gx, g), xv)| {
+                            for ((d, &gi), &xi) in gx.iter_mut().zip(g).zip(xv) {
+                                *d += gi * kernels::gelu_grad(xi);
+                            }
+                        });
                     } else {
-                        for ((d, &gi), &xi) in gx.iter_mut().zip(g).zip(xv) {
-                            *d += gi * kernels::silu_grad(xi);
-                        }
+                        work.for_each(|((gx, g), xv)| {
+                            for ((d, &gi), &xi) in gx.iter_mut().zip(g).zip(xv) {
+                                *d += gi * kernels::silu_grad(xi);
+                            }
+                        });
                     }
                 }
                 restore(nodes, s);
@@ -185,24 +208,43 @@ impl Tape {
                 let mut sg = take_slot(nodes, gain);
                 let xv = value(nodes, params, x);
                 let gv = value(nodes, params, gain);
-                for (ri, (grow, xrow)) in g.chunks_exact(c).zip(xv.chunks_exact(c)).enumerate() {
-                    let r = node.aux[ri];
-                    if let Some(gg) = slot_mut(&mut sg, grads) {
+                let aux = &node.aux;
+                if let Some(gg) = slot_mut(&mut sg, grads) {
+                    // The gain's gradient sums over rows in row order.
+                    for (ri, (grow, xrow)) in g.chunks_exact(c).zip(xv.chunks_exact(c)).enumerate()
+                    {
+                        let r = aux[ri];
                         for ((d, &gi), &xi) in gg.iter_mut().zip(grow).zip(xrow) {
                             *d += gi * xi * r;
                         }
                     }
-                    if let Some(gx) = slot_mut(&mut sx, grads) {
-                        let mut dot = 0.0f32;
-                        for ((&gi, &xi), &gn) in grow.iter().zip(xrow).zip(gv) {
-                            dot += gi * gn * xi * r;
-                        }
-                        let mean = dot / c as f32;
-                        let dxr = &mut gx[ri * c..(ri + 1) * c];
-                        for (((d, &gi), &xi), &gn) in dxr.iter_mut().zip(grow).zip(xrow).zip(gv) {
-                            *d += r * (gi * gn - xi * r * mean);
-                        }
-                    }
+                }
+                if let Some(gx) = slot_mut(&mut sx, grads) {
+                    // Rows are independent: fixed blocks of them in parallel.
+                    let rows = (ELEM_CHUNK / c).max(1);
+                    gx.par_chunks_mut(rows * c)
+                        .zip(g.par_chunks(rows * c))
+                        .zip(xv.par_chunks(rows * c))
+                        .zip(aux.par_chunks(rows))
+                        .for_each(|(((gx, g), xv), aux)| {
+                            for (((dxr, grow), xrow), &r) in gx
+                                .chunks_exact_mut(c)
+                                .zip(g.chunks_exact(c))
+                                .zip(xv.chunks_exact(c))
+                                .zip(aux)
+                            {
+                                let mut dot = 0.0f32;
+                                for ((&gi, &xi), &gn) in grow.iter().zip(xrow).zip(gv) {
+                                    dot += gi * gn * xi * r;
+                                }
+                                let mean = dot / c as f32;
+                                for (((d, &gi), &xi), &gn) in
+                                    dxr.iter_mut().zip(grow).zip(xrow).zip(gv)
+                                {
+                                    *d += r * (gi * gn - xi * r * mean);
+                                }
+                            }
+                        });
                 }
                 restore(nodes, sx);
                 restore(nodes, sg);
@@ -268,81 +310,83 @@ impl Tape {
                 segs,
             } => {
                 let d = node.cols;
-                let dh = d / heads;
-                let scale = 1.0 / (dh as f32).sqrt();
+                let segs_v: Vec<Segment> = (0..segs.len / 6)
+                    .map(|si| {
+                        let b = segs.start + si * 6;
+                        Segment {
+                            q_off: self.idx[b],
+                            q_len: self.idx[b + 1],
+                            k_off: self.idx[b + 2],
+                            k_len: self.idx[b + 3],
+                            prefix: self.idx[b + 4],
+                            causal_shift: self.idx[b + 5],
+                        }
+                    })
+                    .collect();
                 let mut sq = take_slot(nodes, q);
                 let mut sk = take_slot(nodes, k);
                 let mut sv = take_slot(nodes, v);
-                let (qv, kv, vv) = (
-                    value(nodes, params, q),
-                    value(nodes, params, k),
-                    value(nodes, params, v),
-                );
-                let mut at = 0;
-                for si in 0..segs.len / 6 {
-                    let b = segs.start + si * 6;
-                    let s = Segment {
-                        q_off: self.idx[b],
-                        q_len: self.idx[b + 1],
-                        k_off: self.idx[b + 2],
-                        k_len: self.idx[b + 3],
-                        prefix: self.idx[b + 4],
-                        causal_shift: self.idx[b + 5],
-                    };
-                    for h in 0..heads {
-                        let pl = s.q_len * s.k_len;
+                let x = attention::AttnIn {
+                    d,
+                    heads,
+                    q: value(nodes, params, q),
+                    k: value(nodes, params, k),
+                    v: value(nodes, params, v),
+                };
+                let be = self.backend.as_ref();
+                let is_param = |s: &Slot| matches!(s, Slot::Param(..));
+                if attention::disjoint(&segs_v)
+                    && !is_param(&sq)
+                    && !is_param(&sk)
+                    && !is_param(&sv)
+                {
+                    let (gq, gk, gv) = (node_buf(&mut sq), node_buf(&mut sk), node_buf(&mut sv));
+                    attention::backward(
+                        be,
+                        &x,
+                        &segs_v,
+                        g,
+                        &node.aux,
+                        gq,
+                        gk,
+                        gv,
+                        &mut self.seg_scratch,
+                    );
+                } else {
+                    let mut at = 0;
+                    for s in &segs_v {
+                        let pl = heads * s.q_len * s.k_len;
                         let p = &node.aux[at..at + pl];
                         at += pl;
-                        if pl == 0 {
-                            continue;
-                        }
-                        let go = View::strided(&g[s.q_off * d + h * dh..], s.q_len, dh, d);
-                        if let Some(gv_) = slot_mut(&mut sv, grads) {
-                            // dV = Pᵀ · dO
-                            let out =
-                                ViewMut::strided(&mut gv_[s.k_off * d + h * dh..], s.k_len, dh, d);
-                            self.backend.gemm(
-                                out,
-                                View::new(p, s.q_len, s.k_len).t(),
-                                go,
-                                1.0,
-                                true,
-                            );
-                        }
-                        // dP = dO · Vᵀ, then dS = P ⊙ (dP − rowsum(dP ⊙ P)).
-                        reuse(scratch, pl);
-                        let vh = View::strided(&vv[s.k_off * d + h * dh..], s.k_len, dh, d);
-                        self.backend.gemm(
-                            ViewMut::new(scratch, s.q_len, s.k_len),
-                            go,
-                            vh.t(),
-                            1.0,
-                            false,
-                        );
-                        for (ds, pr) in scratch
-                            .chunks_exact_mut(s.k_len)
-                            .zip(p.chunks_exact(s.k_len))
-                        {
-                            let mut dot = 0.0f32;
-                            for (&a, &b) in ds.iter().zip(pr) {
-                                dot += a * b;
-                            }
-                            for (a, &b) in ds.iter_mut().zip(pr) {
-                                *a = b * (*a - dot);
-                            }
-                        }
-                        let dsv = View::new(scratch, s.q_len, s.k_len);
-                        if let Some(gq) = slot_mut(&mut sq, grads) {
-                            let kh = View::strided(&kv[s.k_off * d + h * dh..], s.k_len, dh, d);
-                            let out =
-                                ViewMut::strided(&mut gq[s.q_off * d + h * dh..], s.q_len, dh, d);
-                            self.backend.gemm(out, dsv, kh, scale, true);
-                        }
-                        if let Some(gk) = slot_mut(&mut sk, grads) {
-                            let qh = View::strided(&qv[s.q_off * d + h * dh..], s.q_len, dh, d);
-                            let out =
-                                ViewMut::strided(&mut gk[s.k_off * d + h * dh..], s.k_len, dh, d);
-                            self.backend.gemm(out, dsv.t(), qh, scale, true);
+                        // Each input's gradient in turn (two may share the flat buffer).
+                        for which in 0..3 {
+                            let (slot, off) = match which {
+                                0 => (&mut sq, s.q_off),
+                                1 => (&mut sk, s.k_off),
+                                _ => (&mut sv, s.k_off),
+                            };
+                            let Some(buf) = slot_mut(slot, grads) else {
+                                continue;
+                            };
+                            let blk = &mut buf[off * d..];
+                            let gr = match which {
+                                0 => attention::SegGrads {
+                                    q: Some(blk),
+                                    k: None,
+                                    v: None,
+                                },
+                                1 => attention::SegGrads {
+                                    q: None,
+                                    k: Some(blk),
+                                    v: None,
+                                },
+                                _ => attention::SegGrads {
+                                    q: None,
+                                    k: None,
+                                    v: Some(blk),
+                                },
+                            };
+                            attention::backward_one(be, &x, s, g, p, gr, scratch);
                         }
                     }
                 }
@@ -397,5 +441,13 @@ impl Tape {
                 restore(nodes, s);
             }
         }
+    }
+}
+
+/// The buffer of a node's gradient slot (`None` for no gradient or a parameter's range).
+fn node_buf(s: &mut Slot) -> Option<&mut [f32]> {
+    match s {
+        Slot::Node(_, v) => Some(v.as_mut_slice()),
+        _ => None,
     }
 }

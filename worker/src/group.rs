@@ -8,10 +8,12 @@
 
 use joyra_wire::{Peer, RunError, RunStage};
 
+/// How long a rank waits for its partners to appear when the collective is set up.
+pub const SETUP_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(60);
+
 use crate::collective::hier::HierLink;
 use crate::collective::iceoryx2::IceLink;
 use crate::collective::{Collective, CollectiveError, Local, RecursiveHalving};
-use crate::runner::SETUP_TIMEOUT;
 
 fn fatal(e: impl std::fmt::Display) -> RunError {
     RunError::Fatal(e.to_string())

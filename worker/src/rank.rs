@@ -7,6 +7,7 @@
 //! (parameters, micro-batch m, noise seed of m), and the sum is the fixed tree over m.
 //! This module must not read files or talk to the coordinator.
 
+use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
@@ -17,8 +18,57 @@ use joyra_model::vla::Vla;
 use joyra_sampler::{MixtureSampler, SampleRef};
 
 use crate::collective::tree::TreeAccumulator;
-use crate::collective::{Collective, CommStats};
-use crate::train::TrainError;
+use crate::collective::{Collective, CollectiveError, CommStats};
+
+/// Why training stopped.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum TrainError {
+    /// A collective failed (peer lost, timeout): the step did not complete.
+    #[error("collective: {0}")]
+    Collective(#[from] CollectiveError),
+    /// The model refused an input or a buffer.
+    #[error("model: {0}")]
+    Model(#[from] joyra_model::error::ModelError),
+    /// The sampler refused a stage, step or rank.
+    #[error("sampler: {0}")]
+    Sampler(#[from] joyra_sampler::SamplerError),
+    /// A checkpoint could not be written or read.
+    #[error("checkpoint: {0}")]
+    Checkpoint(#[from] joyra_checkpoint::Error),
+    /// A checkpoint does not fit this run.
+    #[error("checkpoint {id}: {what}")]
+    Resume {
+        /// The checkpoint.
+        id: String,
+        /// What does not fit.
+        what: String,
+    },
+    /// An example could not be produced.
+    #[error("example {sample:?}: {what}")]
+    Example {
+        /// The sample.
+        sample: SampleRef,
+        /// Why.
+        what: String,
+    },
+    /// The bucketed reduce saw a gradient bucket that backward did not finish exactly once.
+    #[error("gradient bucket {bucket}: {what}")]
+    Bucket {
+        /// The bucket index.
+        bucket: usize,
+        /// What was wrong.
+        what: String,
+    },
+    /// Writing metrics failed.
+    #[error("write {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+}
 
 /// Turns a sampler's [`SampleRef`] into the model's [`Example`] (the loader's job).
 pub trait ExampleSource {

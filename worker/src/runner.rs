@@ -51,8 +51,7 @@ use crate::train::{
 
 /// Elements per gradient bucket of the all-reduce by default (4 MB of `f32`).
 pub const BUCKET_LEN: usize = DEFAULT_BUCKET_LEN;
-/// How long a rank waits for its partners to appear when the collective is set up.
-pub const SETUP_TIMEOUT: Duration = Duration::from_secs(60);
+pub use crate::group::SETUP_TIMEOUT;
 
 /// The real stage runner (see the module docs).
 pub struct ModelRunner {

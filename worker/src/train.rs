@@ -29,62 +29,14 @@ use joyra_sampler::mixture::mix64;
 use joyra_sampler::{ExhaustPolicy, MixtureSampler, SampleRef, SourceSpec, StageMixture, Weight};
 use joyra_wire::StepMetrics;
 
-use crate::collective::{Collective, CollectiveError};
+use crate::collective::Collective;
 use crate::rank::{ExampleSource, RankStep, StepOutcome};
 
 pub mod overlap;
 
 use overlap::{CommThread, OverlapStep, StepEvent};
 
-/// Why training stopped.
-#[derive(Debug, thiserror::Error)]
-#[non_exhaustive]
-pub enum TrainError {
-    /// A collective failed (peer lost, timeout): the step did not complete.
-    #[error("collective: {0}")]
-    Collective(#[from] CollectiveError),
-    /// The model refused an input or a buffer.
-    #[error("model: {0}")]
-    Model(#[from] joyra_model::error::ModelError),
-    /// The sampler refused a stage, step or rank.
-    #[error("sampler: {0}")]
-    Sampler(#[from] joyra_sampler::SamplerError),
-    /// A checkpoint could not be written or read.
-    #[error("checkpoint: {0}")]
-    Checkpoint(#[from] joyra_checkpoint::Error),
-    /// A checkpoint does not fit this run.
-    #[error("checkpoint {id}: {what}")]
-    Resume {
-        /// The checkpoint.
-        id: String,
-        /// What does not fit.
-        what: String,
-    },
-    /// An example could not be produced.
-    #[error("example {sample:?}: {what}")]
-    Example {
-        /// The sample.
-        sample: SampleRef,
-        /// Why.
-        what: String,
-    },
-    /// The bucketed reduce saw a gradient bucket that backward did not finish exactly once.
-    #[error("gradient bucket {bucket}: {what}")]
-    Bucket {
-        /// The bucket index.
-        bucket: usize,
-        /// What was wrong.
-        what: String,
-    },
-    /// Writing metrics failed.
-    #[error("write {path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The cause.
-        source: std::io::Error,
-    },
-}
+pub use crate::rank::TrainError;
 
 /// What a stage run needs besides the model, optimiser, sampler and collective.
 #[derive(Debug, Clone)]

@@ -14,7 +14,30 @@ use std::path::{Path, PathBuf};
 use ed25519_dalek::{Signature, Signer, SigningKey, Verifier, VerifyingKey};
 use serde::{Deserialize, Serialize};
 
-use super::robot::PromotionNotice;
+/// What a promotion tells the robot.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "action", rename_all = "snake_case")]
+pub enum PromotionNotice {
+    /// Run the policy export at `path` (a shared path).
+    Promote {
+        /// sha256 of its `policy.json` (hex).
+        digest: String,
+        /// Size of its `policy.json`, bytes.
+        manifest_bytes: u64,
+        /// The policy directory.
+        path: PathBuf,
+    },
+    /// Fetch the policy with this digest in chunks from the zenoh queryable a
+    /// `robot::PolicyServer` declares (for a robot with no shared disk), then run it.
+    PromoteStreamed {
+        /// sha256 of its `policy.json` (hex).
+        digest: String,
+        /// Size of its `policy.json`, bytes.
+        manifest_bytes: u64,
+    },
+    /// Go back to the previous policy.
+    Rollback,
+}
 
 /// What a robot runtime receives on its promote key.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

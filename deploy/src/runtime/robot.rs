@@ -32,30 +32,7 @@ use crate::sim::render::Renderer;
 use crate::sim::tasks::{Setting, Task};
 use crate::sim::CONTROL_HZ;
 
-/// What a promotion tells the robot.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "action", rename_all = "snake_case")]
-pub enum PromotionNotice {
-    /// Run the policy export at `path` (a shared path).
-    Promote {
-        /// sha256 of its `policy.json` (hex).
-        digest: String,
-        /// Size of its `policy.json`, bytes.
-        manifest_bytes: u64,
-        /// The policy directory.
-        path: PathBuf,
-    },
-    /// Fetch the policy with this digest in chunks from the zenoh queryable a
-    /// [`PolicyServer`] declares (for a robot with no shared disk), then run it.
-    PromoteStreamed {
-        /// sha256 of its `policy.json` (hex).
-        digest: String,
-        /// Size of its `policy.json`, bytes.
-        manifest_bytes: u64,
-    },
-    /// Go back to the previous policy.
-    Rollback,
-}
+pub use super::notice::PromotionNotice;
 
 /// Bytes per streamed chunk.
 pub const CHUNK_BYTES: usize = 1 << 20;

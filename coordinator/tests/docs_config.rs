@@ -106,6 +106,8 @@ fn every_job_key_is_documented_and_every_documented_key_exists() {
     let spec: JobSpec = toml::from_str(EVERY_KEY).expect("the every-key spec parses");
     let mut code = BTreeSet::new();
     collect("", &serde_json::to_value(&spec).expect("json"), &mut code);
+    // Keys the spec parses only to refuse by name (never serialised); documented as refused.
+    code.insert("zenoh".to_string());
     let docs: BTreeSet<String> = documented()
         .into_iter()
         .filter(|k| !k.starts_with("model.overrides."))

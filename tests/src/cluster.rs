@@ -201,17 +201,24 @@ impl Cluster {
     }
 
     /// Starts `joyra coordinator` on host 0 listening on its address, its journal under
-    /// `state/`, a 500 ms replacement grace, with `extra` arguments (e.g. `--mode router`).
+    /// `state/`, a 500 ms replacement grace, the temporary directory as its storage root, with
+    /// `extra` arguments (e.g. `--mode router`).
     pub fn coordinator(&mut self, extra: &[&str]) {
         let state = self.hosts.dir().join("state");
         let state = state.to_str().expect("utf-8").to_string();
         let ep = self.endpoint.clone();
+        // The jobs' directories (under the hosts' directory) and the shared data cache both
+        // lie under the temporary directory: the coordinator's storage root.
+        let root = std::env::temp_dir();
+        let root = root.to_str().expect("utf-8").to_string();
         let mut args = vec![
             "coordinator",
             "--listen",
             &ep,
             "--state-dir",
             &state,
+            "--storage-root",
+            &root,
             "--replacement-grace-ms",
             "500",
         ];

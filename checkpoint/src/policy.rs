@@ -28,6 +28,8 @@ pub const TOKENIZER_FILE: &str = "tokenizer.json";
 pub const ACTION_SPACE_FILE: &str = "action_space.json";
 /// Model configuration (JSON).
 pub const MODEL_CONFIG_FILE: &str = "model_config.json";
+/// How the policy runs when deployed: actions per re-plan, noise scale, gates (JSON).
+pub const RUN_SETTINGS_FILE: &str = "run_settings.json";
 /// The policy manifest.
 pub const POLICY_MANIFEST_FILE: &str = "policy.json";
 /// Signature over the policy manifest digest.
@@ -50,6 +52,8 @@ pub struct PolicyInputs<'a> {
     pub tokenizer: &'a Value,
     /// Action-space specification.
     pub action_space: &'a Value,
+    /// Run settings of the deployed policy (an object; `{}`: the runtime's defaults).
+    pub run_settings: &'a Value,
 }
 
 /// A policy directory's `policy.json`.
@@ -86,6 +90,8 @@ pub struct LoadedPolicy {
     pub tokenizer: Value,
     /// Action-space specification.
     pub action_space: Value,
+    /// Run settings (`{}` for a policy exported before they existed).
+    pub run_settings: Value,
 }
 
 fn json_bytes(path: &Path, v: &Value) -> Result<Vec<u8>> {
@@ -136,6 +142,7 @@ pub fn export_policy(
             (TOKENIZER_FILE, inputs.tokenizer),
             (ACTION_SPACE_FILE, inputs.action_space),
             (MODEL_CONFIG_FILE, inputs.model_config),
+            (RUN_SETTINGS_FILE, inputs.run_settings),
         ] {
             let path = tmp.join(fname);
             let bytes = json_bytes(&path, v)?;
@@ -248,6 +255,11 @@ pub fn load_policy(dir: &Path, key: &VerifyingKey) -> Result<LoadedPolicy> {
         norm_stats: read_json(NORM_STATS_FILE)?,
         tokenizer: read_json(TOKENIZER_FILE)?,
         action_space: read_json(ACTION_SPACE_FILE)?,
+        run_settings: if manifest.files.contains_key(RUN_SETTINGS_FILE) {
+            read_json(RUN_SETTINGS_FILE)?
+        } else {
+            Value::Object(Default::default())
+        },
         manifest_sha256: fsio::sha256_hex(&mbytes),
         manifest,
         weights,

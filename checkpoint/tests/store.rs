@@ -386,6 +386,7 @@ fn signed_checkpoints_and_policies_refuse_unsigned_foreign_and_tampered() {
         norm_stats: &norm,
         tokenizer: &tok,
         action_space: &act,
+        run_settings: &serde_json::json!({ "n_action_steps": 8 }),
     };
     let pdir = t.path().join("policy-c2");
     policy::export_policy(&pdir, &inputs, &sk).unwrap();
@@ -395,6 +396,7 @@ fn signed_checkpoints_and_policies_refuse_unsigned_foreign_and_tampered() {
         &values(12, 2.0)[..]
     );
     assert_eq!(p.norm_stats, norm);
+    assert_eq!(p.run_settings["n_action_steps"], 8);
     assert!(
         p.weights.get("adamw.m.blocks.0.attn.wq").is_err(),
         "no optimiser state in a policy"

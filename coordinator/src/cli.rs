@@ -204,7 +204,7 @@ pub enum Command {
         #[arg(long)]
         robot_endpoint: Option<String>,
         /// Evaluation: actions executed per chunk before re-planning. Default: the policy's
-        /// `n_action_steps` (the model config's; a job sets it in `[model] overrides`), else 4.
+        /// `n_action_steps` (a job sets it in `[policy]`), else 4.
         #[arg(long, value_name = "N")]
         replan_every: Option<usize>,
         /// Evaluation threads (results do not depend on it).

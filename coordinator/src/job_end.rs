@@ -15,7 +15,7 @@ use joyra_checkpoint::signing::{
 use joyra_deploy::eval::{self, report, EvalOptions};
 use joyra_deploy::promote::{evaluate_and_promote, Gate};
 use joyra_deploy::runtime::cli::parse_tasks;
-use joyra_deploy::runtime::policy::export_checkpoint;
+use joyra_deploy::runtime::policy::{export_checkpoint_with, ExportOptions};
 use joyra_model::action_space::Embodiment;
 
 use crate::spec::Job;
@@ -49,8 +49,8 @@ pub struct JobEndOptions {
     pub promotions_dir: Option<PathBuf>,
     /// Tell a running robot runtime at this zenoh endpoint.
     pub robot_endpoint: Option<String>,
-    /// Actions executed per chunk before re-planning; `None`: the exported policy's
-    /// `n_action_steps`, else 4.
+    /// Actions executed per chunk before re-planning; `None`: the job's `[policy]
+    /// n_action_steps`, else 4.
     pub replan_every: Option<usize>,
     /// Evaluation threads.
     pub jobs: usize,
@@ -137,7 +137,12 @@ pub fn run(
         std::fs::create_dir_all(parent).map_err(fail("export"))?;
     }
     let embodiments = [Embodiment::G1Gripper, Embodiment::G1Dexterous];
-    export_checkpoint(checkpoint, &policy_dir, &embodiments, &sk).map_err(fail("export"))?;
+    let export = ExportOptions {
+        run_settings: job.spec.policy,
+        ..ExportOptions::default()
+    };
+    export_checkpoint_with(checkpoint, &policy_dir, &embodiments, &sk, &export)
+        .map_err(fail("export"))?;
     let report_dir = job.run_dir.join("eval").join(name);
     eo.record_dir = Some(report_dir.join("rollouts"));
     let (average_success, promoted) = match &opts.robot {

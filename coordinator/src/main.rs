@@ -155,7 +155,7 @@ fn print_model_configs() -> anyhow::Result<()> {
         let n = joyra_model::vla::param_count(&cfg)?;
         println!(
             "{name:>5}: {n:>12} parameters (d_model {}, {} layers)",
-            cfg.d_model, cfg.n_layers
+            cfg.backbone.d_model, cfg.backbone.n_layers
         );
     }
     Ok(())

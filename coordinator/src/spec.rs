@@ -12,11 +12,16 @@ use std::path::{Path, PathBuf};
 mod job;
 pub use job::{parse_spec, Job};
 
+use joyra_deploy::runtime::policy::RunSettings;
 use joyra_wire::{
     CheckpointPlan, EarlyFrames, LossKind, LrSchedule, MixtureEntry, ModelPlan, SourcePlan,
     StagePlan,
 };
 use serde::{Deserialize, Serialize};
+
+fn is_default_run(r: &RunSettings) -> bool {
+    *r == RunSettings::default()
+}
 
 /// The named model configs a job may ask for.
 pub const MODEL_CONFIGS: [&str; 3] = ["tiny", "small", "base"];
@@ -83,6 +88,10 @@ pub struct JobSpec {
     /// The promotion gate.
     #[serde(default)]
     pub promotion: Option<PromotionSpec>,
+    /// How the exported policy runs (`joyra_deploy::runtime::policy::RunSettings`): actions per
+    /// re-plan, noise scale, gripper gate; written beside its weights at export.
+    #[serde(default, skip_serializing_if = "is_default_run")]
+    pub policy: RunSettings,
     /// The workers.
     #[serde(default)]
     pub workers: WorkersSpec,
@@ -98,7 +107,7 @@ pub struct JobSpec {
 pub struct ModelSpec {
     /// `tiny`, `small` or `base`.
     pub config: String,
-    /// Field overrides, e.g. `{ d_model = 96 }`.
+    /// Field overrides by path, e.g. `{ backbone.d_model = 96, expert = { layers = 2 } }`.
     #[serde(default)]
     pub overrides: BTreeMap<String, toml::Value>,
     /// Fine-tune: start the first stage from this checkpoint directory (relative to the job
@@ -409,12 +418,22 @@ weights = { sim = 0.5, real = 0.5 }
 
     #[test]
     fn a_job_without_an_nll_stage_builds_its_policy_without_subtask_text() {
-        let text = |j: &Job| j.stages[0].model.overrides.get("subtask_text").cloned();
-        assert_eq!(
-            text(&job(GOOD).expect("valid")),
-            None,
-            "stage 1 teaches text"
-        );
+        // Whether stage `i`'s policy states its subtask, with the plan's overrides applied.
+        let text_at = |j: &Job, i: usize| {
+            let o: serde_json::Map<String, serde_json::Value> = j.stages[i]
+                .model
+                .overrides
+                .iter()
+                .map(|(k, v)| (k.clone(), v.clone()))
+                .collect();
+            joyra_model::config::ModelConfig::tiny()
+                .with_overrides(&o)
+                .expect("overrides apply")
+                .backbone
+                .subtask_text
+        };
+        let text = |j: &Job| text_at(j, 0);
+        assert!(text(&job(GOOD).expect("valid")), "stage 1 teaches text");
         let flow_only = GOOD
             .replacen(
                 "[[stages]]\nsteps = 10",
@@ -428,21 +447,24 @@ weights = { sim = 0.5, real = 0.5 }
             );
         let j = job(&flow_only).expect("valid");
         assert_eq!(j.stages[1].loss, LossKind::Flow);
-        for st in &j.stages {
-            assert_eq!(
-                st.model.overrides.get("subtask_text"),
-                Some(&serde_json::Value::Bool(false))
-            );
+        for i in 0..j.stages.len() {
+            assert!(!text_at(&j, i), "stage {i}");
         }
         // The spec's own word wins.
         let forced = flow_only.replace(
             "config = \"tiny\"",
-            "config = \"tiny\"\noverrides = { subtask_text = true }",
+            "config = \"tiny\"\noverrides = { backbone.subtask_text = true }",
         );
-        assert_eq!(
-            text(&job(&forced).expect("valid")),
-            Some(serde_json::Value::Bool(true))
+        assert!(text(&job(&forced).expect("valid")));
+        // An override the model does not have is refused at validation, by its path.
+        let unknown = GOOD.replace(
+            "config = \"tiny\"",
+            "config = \"tiny\"\noverrides = { expert.layerz = 2 }",
         );
+        match job(&unknown) {
+            Err(SpecError::Invalid { key, .. }) => assert_eq!(key, "model.overrides.expert.layerz"),
+            other => panic!("wrong result {other:?}"),
+        }
     }
 
     #[test]

@@ -14,7 +14,7 @@ seed = 1
 run_dir = "runs/all"
 [model]
 config = "tiny"
-overrides = { d_model = 32 }
+overrides = { backbone.d_model = 32 }
 init_from = "ckpt"
 refit_keyframes = true
 [data]
@@ -46,6 +46,10 @@ tasks = ["cup"]
 trials = 1
 setting = "easy"
 seed = 100
+[policy]
+n_action_steps = 8
+noise_scale = 0.0
+gripper_gate = true
 [promotion]
 min_success = 0.5
 beat_promoted_by = 0.0

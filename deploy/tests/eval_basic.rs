@@ -275,7 +275,7 @@ fn a_job_can_end_with_automatic_evaluation_and_promotion() {
     );
 }
 
-/// A policy exported with `n_action_steps` and `inference_noise_scale` is evaluated at them
+/// A policy exported with run settings `n_action_steps` and `noise_scale` is evaluated at them
 /// when the options say nothing, exactly as when they name the same values; what the options
 /// name wins.
 #[test]
@@ -284,9 +284,9 @@ fn evaluation_runs_a_policy_at_its_own_inference_settings_unless_told_otherwise(
     let p = export_tiny(
         &f,
         "policy-own-settings",
-        |cfg| {
-            cfg.n_action_steps = Some(2);
-            cfg.inference_noise_scale = Some(0.0);
+        |_, run| {
+            run.n_action_steps = Some(2);
+            run.noise_scale = Some(0.0);
         },
         |_| {},
     );
@@ -327,9 +327,9 @@ fn the_keypose_oracle_measures_without_changing_the_policy_and_replaces_the_read
     let p = export_tiny(
         &f,
         "policy-ridge",
-        |cfg| {
-            cfg.pixel_ridge = 16;
-            cfg.inference_noise_scale = Some(0.0);
+        |cfg, run| {
+            cfg.readouts.pixel_ridge.frames = 16;
+            run.noise_scale = Some(0.0);
         },
         |vla| {
             let moved: Vec<(String, Vec<f32>)> = vla
@@ -395,21 +395,26 @@ fn the_keypose_oracle_measures_without_changing_the_policy_and_replaces_the_read
     assert!(err.to_string().contains("pixel_ridge"), "{err}");
 }
 
-/// Exports a tiny policy with `edit` applied to its config and then to its weights, at
+/// Exports a tiny policy with `config` applied to its model config and run settings, then
+/// `weights` to its weights, at
 /// `f.root/name`, signed with the fixture's key.
 fn export_tiny(
     f: &Fixture,
     name: &str,
-    config: impl FnOnce(&mut joyra_model::config::ModelConfig),
+    config: impl FnOnce(
+        &mut joyra_model::config::ModelConfig,
+        &mut joyra_deploy::runtime::policy::RunSettings,
+    ),
     weights: impl FnOnce(&mut joyra_model::vla::Vla),
 ) -> PathBuf {
     use joyra_deploy::runtime::plain_tokenizers;
     use joyra_deploy::runtime::policy::{export_vla, ActionSpaceSpec, ExportParts};
     use joyra_model::normalize::{EmbodimentStats, NormStats};
     let mut cfg = joyra_model::config::ModelConfig::tiny();
-    let tokenizers = plain_tokenizers(cfg.horizon).expect("tokenizers");
+    let tokenizers = plain_tokenizers(cfg.flow.horizon).expect("tokenizers");
     cfg = cfg.with_vocab_size(tokenizers.vocab_size());
-    config(&mut cfg);
+    let mut run = joyra_deploy::runtime::policy::RunSettings::default();
+    config(&mut cfg, &mut run);
     let mut vla = joyra_model::vla::Vla::new(cfg, 5).expect("vla");
     weights(&mut vla);
     let mut norm = NormStats::new();
@@ -424,6 +429,7 @@ fn export_tiny(
             action_space: &ActionSpaceSpec::unified(&[Embodiment::G1Gripper]),
             source_checkpoint: "test",
             source_manifest_sha256: &"0".repeat(64),
+            run_settings: &run,
         },
         &f.sk,
     )

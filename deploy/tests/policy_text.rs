@@ -18,7 +18,7 @@ const G1: Embodiment = Embodiment::G1Gripper;
 
 fn export(dir: &std::path::Path, subtask_text: bool, relative: bool) -> Policy {
     let mut base = ModelConfig::tiny();
-    base.subtask_text = subtask_text;
+    base.backbone.subtask_text = subtask_text;
     let mut norm = NormStats::new();
     norm.relative_actions = relative;
     norm.insert(G1, EmbodimentStats::default());
@@ -39,8 +39,8 @@ fn export_edited(
     let keys = generate_keypair(&dir.join("keys")).expect("keys");
     let sk = load_signing_key(&keys.secret_path).expect("secret key");
     let vk = load_verifying_key(&keys.public_path).expect("public key");
-    let tokenizers = plain_tokenizers(base.horizon).expect("tokenizers");
-    let perturb = base.state_history > 0;
+    let tokenizers = plain_tokenizers(base.flow.horizon).expect("tokenizers");
+    let perturb = base.expert.state_history > 0;
     let mut vla = Vla::new(base.with_vocab_size(tokenizers.vocab_size()), 3).expect("vla");
     if perturb {
         // Zero-initialised output layers make a fresh model deaf to its inputs: perturb every
@@ -64,6 +64,7 @@ fn export_edited(
             action_space: &ActionSpaceSpec::unified(&[G1]),
             source_checkpoint: "test",
             source_manifest_sha256: &"0".repeat(64),
+            run_settings: &Default::default(),
         },
         &sk,
     )
@@ -103,7 +104,7 @@ fn a_policy_without_subtask_text_sees_bos_sep_and_decodes_nothing() {
         let dir = tempfile::tempdir().expect("tempdir");
         let mut p = export(dir.path(), subtask_text, relative);
         assert_eq!(
-            p.config().subtask_text,
+            p.config().backbone.subtask_text,
             subtask_text,
             "the export keeps the flag"
         );
@@ -141,8 +142,8 @@ fn a_policy_with_state_history_sees_the_motion_since_earlier_ticks() {
     let rgb = vec![90u8; 16 * 16 * 3];
     let images = two_cameras(&rgb);
     let mut base = ModelConfig::tiny();
-    base.state_history = 2;
-    base.state_history_stride = 3;
+    base.expert.state_history = 2;
+    base.expert.state_history_stride = 3;
     let dim = joyra_model::normalize::DimStats {
         q01: -1.0,
         q99: 1.0,
@@ -161,7 +162,11 @@ fn a_policy_with_state_history_sees_the_motion_since_earlier_ticks() {
     );
     let dir = tempfile::tempdir().expect("tempdir");
     let mut p = export_with(dir.path(), base, &norm);
-    assert_eq!(p.config().state_history, 2, "the export keeps the history");
+    assert_eq!(
+        p.config().expert.state_history,
+        2,
+        "the export keeps the history"
+    );
     let state = [0.2f32; ACTION_DIM];
     let obs = |history: &[[f32; ACTION_DIM]]| -> Vec<f32> {
         let o = PolicyObservation {
@@ -240,8 +245,8 @@ fn the_keyframes_give_each_arm_the_pose_of_its_phase_from_where_it_is() {
     use joyra_model::batch::{KEYFRAMES, KEYFRAME_DIM};
     let tmp = tempfile::tempdir().expect("tempdir");
     let mut base = ModelConfig::tiny();
-    base.pixel_ridge = 16;
-    base.keyframe_ridge = 16;
+    base.readouts.pixel_ridge.frames = 16;
+    base.readouts.pixel_ridge.keyframes = 16;
     // Keyframe k of arm a, axis j (units of 10 cm from the first state): a + k/10 + j/100.
     let kf: Vec<f32> = (0..KEYFRAME_DIM)
         .map(|i| {
@@ -345,8 +350,8 @@ fn moved_only(
 fn the_keypose_prior_glides_the_chunk_toward_the_keypose_it_is_given() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let mut base = ModelConfig::tiny();
-    base.pixel_ridge = 16;
-    base.keypose_prior_m_per_step = Some(0.0125);
+    base.readouts.pixel_ridge.frames = 16;
+    base.readouts.action_prior.m_per_step = Some(0.0125);
     let mut norm = NormStats::new();
     norm.insert(G1, EmbodimentStats::default());
     let mut policy = export_edited(tmp.path(), base.clone(), &norm, |vla| {
@@ -371,7 +376,7 @@ fn the_keypose_prior_glides_the_chunk_toward_the_keypose_it_is_given() {
     };
     let still = act([0.0; 6]);
     let moved = act([0.0, 0.0, 0.0, 0.3, 0.0, 0.0]);
-    assert_eq!(still.len(), base.horizon);
+    assert_eq!(still.len(), base.flow.horizon);
     moved_only(&still, &moved, 6, |k| (0.0125 * (k + 1) as f32).min(0.03));
 }
 
@@ -384,10 +389,10 @@ fn the_keypose_prior_turns_the_chunk_toward_the_keyframes_rotation() {
     use joyra_model::batch::{KEYFRAMES, KEYFRAME_DIM};
     let tmp = tempfile::tempdir().expect("tempdir");
     let mut base = ModelConfig::tiny();
-    base.pixel_ridge = 16;
-    base.keyframe_ridge = 16;
-    base.keypose_prior_m_per_step = Some(0.0125);
-    base.keypose_prior_rad_per_step = Some(0.075);
+    base.readouts.pixel_ridge.frames = 16;
+    base.readouts.pixel_ridge.keyframes = 16;
+    base.readouts.action_prior.m_per_step = Some(0.0125);
+    base.readouts.action_prior.rad_per_step = Some(0.075);
     let mut norm = NormStats::new();
     norm.insert(G1, EmbodimentStats::default());
     let mut kf = vec![0.0f32; 2 * KEYFRAME_DIM];
@@ -432,11 +437,11 @@ fn a_waypoint_policy_heads_for_the_waypoint_of_its_phase_and_advances_on_arrival
     use joyra_sampler::waypoints::{CLOSED_AT, ROTATIONS_AT};
     let tmp = tempfile::tempdir().expect("tempdir");
     let mut base = ModelConfig::tiny();
-    base.pixel_ridge = 16;
-    base.keyframe_ridge = 16;
-    base.keypose_prior_m_per_step = Some(0.0125);
-    base.keypose_prior_rad_per_step = Some(0.075);
-    base.keyframe_waypoints = true;
+    base.readouts.pixel_ridge.frames = 16;
+    base.readouts.pixel_ridge.keyframes = 16;
+    base.readouts.action_prior.m_per_step = Some(0.0125);
+    base.readouts.action_prior.rad_per_step = Some(0.075);
+    base.readouts.pixel_ridge.waypoints = true;
     let mut norm = NormStats::new();
     norm.insert(G1, EmbodimentStats::default());
     let mut w = vec![0.0f32; WAYPOINT_DIM];

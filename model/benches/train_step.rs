@@ -139,30 +139,39 @@ fn gemm_gflops(m: usize, k: usize, n: usize, reps: usize) -> f64 {
 /// `n` rows, `gen` decoded tokens, the context projection and `flow_steps` expert passes. The
 /// element-wise work (norms, activations, softmax) is left out: it is O(rows·width).
 fn chunk_flops(c: &ModelConfig, n: usize, gen: usize) -> f64 {
-    let (d, ff, de, eff) = (c.d_model, c.d_ff, c.expert_d_model, c.expert_d_ff);
-    let mut macs = c.image_tokens() * c.patch_dim() * d + d * c.vocab_size;
-    macs += c.n_layers * (4 * n * d * d + 2 * n * d * ff + 2 * n * n * d);
+    let (d, ff, de, eff) = (
+        c.backbone.d_model,
+        c.backbone.d_ff,
+        c.expert.d_model,
+        c.expert.d_ff,
+    );
+    let mut macs = c.image_tokens() * c.patch_dim() * d + d * c.backbone.vocab_size;
+    macs += c.backbone.n_layers * (4 * n * d * d + 2 * n * d * ff + 2 * n * n * d);
     for t in 0..gen {
         let ctx = n + t + 1;
-        macs += c.n_layers * (4 * d * d + 2 * d * ff + 2 * ctx * d) + d * c.vocab_size;
+        macs += c.backbone.n_layers * (4 * d * d + 2 * d * ff + 2 * ctx * d)
+            + d * c.backbone.vocab_size;
     }
     let nz = n + gen;
     macs += nz * d * de;
-    let (h, l) = (c.horizon, 1 + c.n_future_tokens + c.horizon);
+    let (h, l) = (
+        c.flow.horizon,
+        1 + c.expert.n_future_tokens + c.flow.horizon,
+    );
     let nkv = l + nz;
-    let per_step = c.time_embed_dim * de
+    let per_step = c.expert.time_embed_dim * de
         + 2 * de * de
         + ACTION_DIM * de
         + h * ACTION_DIM * de
         + h * de * de
-        + c.expert_layers
+        + c.expert.layers
             * (2 * de * de
                 + 2 * l * de * de
                 + 2 * nkv * de * de
                 + 2 * l * nkv * de
                 + 2 * l * de * eff)
         + h * de * ACTION_DIM;
-    macs += c.flow_steps * per_step;
+    macs += c.flow.steps * per_step;
     2.0 * macs as f64
 }
 
@@ -308,7 +317,7 @@ fn main() {
             let gf = chunk_flops(&cfg, n_rows, ntok);
             println!(
                 "{name:>5}: inference, {threads} thread(s): {ms:8.2} ms/chunk (prefix {n_rows} tokens once, {ntok} subtask tokens from the KV cache, {} Euler steps; median of {n_inf}) | {:.3} GFLOP/chunk in products, {:.1} GF/s",
-                cfg.flow_steps,
+                cfg.flow.steps,
                 gf / 1e9,
                 gf / 1e9 / (ms / 1e3)
             );

@@ -30,9 +30,9 @@ pub struct PriorSpeed {
 impl PriorSpeed {
     /// The config's prior; `None` without one.
     pub fn of(cfg: &ModelConfig) -> Option<PriorSpeed> {
-        cfg.keypose_prior_m_per_step.map(|m| PriorSpeed {
+        cfg.readouts.action_prior.m_per_step.map(|m| PriorSpeed {
             m_per_step: m,
-            rad_per_step: cfg.keypose_prior_rad_per_step,
+            rad_per_step: cfg.readouts.action_prior.rad_per_step,
         })
     }
 }

@@ -99,7 +99,7 @@ fn sincos_1d(pos: f32, out: &mut [f32]) {
     }
 }
 
-/// The starting position table of `cfg.sincos_positions`, `[max_seq, d_model]` row-major.
+/// The starting position table of `cfg.backbone.sincos_positions`, `[max_seq, d_model]` row-major.
 /// Sequence position `c·g² + r·g + k` (camera `c`, patch row `r`, column `k` of a `g × g`
 /// grid) gets the camera code in the first quarter of the width and the row and column codes
 /// in three-eighths each (MAE's 2-D table, plus the camera); the positions after the images
@@ -107,8 +107,8 @@ fn sincos_1d(pos: f32, out: &mut [f32]) {
 /// with fewer cameras than the config (a web image) starts its tokens earlier, at rows coded
 /// as patches: the table is learned from there.
 pub fn sincos_table(cfg: &ModelConfig) -> Vec<f32> {
-    let d = cfg.d_model;
-    let g = cfg.image_size / cfg.patch_size.max(1);
+    let d = cfg.backbone.d_model;
+    let g = cfg.backbone.image_size / cfg.backbone.patch_size.max(1);
     let per_image = g * g;
     let n_img = cfg.image_tokens();
     let d_cam = d / 4;
@@ -154,16 +154,16 @@ pub fn patchify(img: &[f32], s: usize, p: usize, out: &mut Vec<f32>) {
 impl Backbone {
     /// Register every parameter under `backbone.`.
     pub fn new(bld: &mut Builder<'_>, cfg: &ModelConfig) -> Self {
-        let d = cfg.d_model;
+        let d = cfg.backbone.d_model;
         let std = bld.std;
         let patch = Linear::new(bld, "backbone.patch_embed", cfg.patch_dim(), d, true);
         let tok_emb = bld.reg(
             "backbone.tok_embed",
-            &[cfg.vocab_size, d],
+            &[cfg.backbone.vocab_size, d],
             Init::Normal(std),
             false,
         );
-        let pos = if cfg.sincos_positions {
+        let pos = if cfg.backbone.sincos_positions {
             bld.reg_values(
                 "backbone.pos_embed",
                 &[cfg.max_seq(), d],
@@ -178,14 +178,14 @@ impl Backbone {
                 false,
             )
         };
-        let blocks = (0..cfg.n_layers)
+        let blocks = (0..cfg.backbone.n_layers)
             .map(|i| {
                 TransformerBlock::new(
                     bld,
                     &format!("backbone.layers.{i}"),
                     d,
-                    cfg.n_heads,
-                    cfg.d_ff,
+                    cfg.backbone.n_heads,
+                    cfg.backbone.d_ff,
                     cfg.norm_eps,
                 )
             })
@@ -198,8 +198,8 @@ impl Backbone {
             blocks,
             final_norm,
             d,
-            heads: cfg.n_heads,
-            vocab: cfg.vocab_size,
+            heads: cfg.backbone.n_heads,
+            vocab: cfg.backbone.vocab_size,
         }
     }
 

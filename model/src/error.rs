@@ -48,6 +48,14 @@ pub enum ModelError {
         /// Why it is invalid.
         reason: String,
     },
+    /// An override of a config field that the config does not have or cannot take.
+    #[error("model.overrides.{key}: {reason}")]
+    Override {
+        /// The field's dotted path (`expert.layers`).
+        key: String,
+        /// Why it is refused.
+        reason: String,
+    },
     /// A training hyperparameter out of its range (the EMA's decay).
     #[error("`{name}`: {reason}")]
     BadHyperparameter {

@@ -95,7 +95,7 @@ pub struct ExpertRows {
 impl Expert {
     /// Register every parameter under `expert.`.
     pub fn new(bld: &mut Builder<'_>, cfg: &ModelConfig) -> Self {
-        let d = cfg.expert_d_model;
+        let d = cfg.expert.d_model;
         let std = bld.std;
         let state_enc = Linear::new(bld, "expert.state_enc", cfg.state_len(), d, true);
         let act_in = Linear::new(bld, "expert.action_enc.w1", ACTION_DIM, d, true);
@@ -103,27 +103,33 @@ impl Expert {
         let act_out = Linear::new(bld, "expert.action_enc.w3", d, d, true);
         let future = bld.reg(
             "expert.future_tokens",
-            &[cfg.n_future_tokens.max(1), d],
+            &[cfg.expert.n_future_tokens.max(1), d],
             Init::Normal(std),
             false,
         );
         let act_pos = bld.reg(
             "expert.action_pos",
-            &[cfg.horizon, d],
+            &[cfg.flow.horizon, d],
             Init::Normal(std),
             false,
         );
-        let time1 = Linear::new(bld, "expert.time_mlp.fc1", cfg.time_embed_dim, d, true);
+        let time1 = Linear::new(
+            bld,
+            "expert.time_mlp.fc1",
+            cfg.expert.time_embed_dim,
+            d,
+            true,
+        );
         let time2 = Linear::new(bld, "expert.time_mlp.fc2", d, d, true);
-        let z_proj = Linear::new(bld, "expert.z_proj", cfg.d_model, d, true);
-        let blocks = (0..cfg.expert_layers)
+        let z_proj = Linear::new(bld, "expert.z_proj", cfg.backbone.d_model, d, true);
+        let blocks = (0..cfg.expert.layers)
             .map(|i| {
                 PerceiverBlock::new(
                     bld,
                     &format!("expert.blocks.{i}"),
                     d,
-                    cfg.expert_heads,
-                    cfg.expert_d_ff,
+                    cfg.expert.heads,
+                    cfg.expert.d_ff,
                     d,
                     cfg.norm_eps,
                 )
@@ -164,9 +170,9 @@ impl Expert {
             keyframe_ridge,
             keypose,
             d,
-            time_dim: cfg.time_embed_dim,
-            n_future: cfg.n_future_tokens,
-            horizon: cfg.horizon,
+            time_dim: cfg.expert.time_embed_dim,
+            n_future: cfg.expert.n_future_tokens,
+            horizon: cfg.flow.horizon,
         }
     }
 

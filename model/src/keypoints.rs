@@ -39,18 +39,24 @@ impl SpatialKeypoints {
     /// Register `expert.keypoints.key` and `expert.keypoints.proj.{c}`; `None` when the
     /// config asks for no keypoints.
     pub fn new(bld: &mut Builder<'_>, cfg: &ModelConfig) -> Option<Self> {
-        let k = cfg.keypoints;
+        let k = cfg.readouts.keypoints.count;
         if k == 0 {
             return None;
         }
-        let key = Linear::new(bld, "expert.keypoints.key", cfg.d_model, 2 * k, false);
+        let key = Linear::new(
+            bld,
+            "expert.keypoints.key",
+            cfg.backbone.d_model,
+            2 * k,
+            false,
+        );
         let proj = camera_projections(bld, "expert.keypoints", cfg, 2 * k);
-        let grid = cfg.image_size / cfg.patch_size.max(1);
+        let grid = cfg.backbone.image_size / cfg.backbone.patch_size.max(1);
         Some(SpatialKeypoints {
             key,
             proj,
             k,
-            n_cameras: cfg.n_cameras,
+            n_cameras: cfg.backbone.n_cameras,
             per_image: grid * grid,
             grid,
         })
@@ -96,13 +102,13 @@ pub(crate) fn camera_projections(
     cfg: &ModelConfig,
     width: usize,
 ) -> Vec<Linear> {
-    (0..cfg.n_cameras)
+    (0..cfg.backbone.n_cameras)
         .map(|c| {
             Linear::new(
                 bld,
                 &format!("{prefix}.proj.{c}"),
                 width,
-                cfg.expert_d_model,
+                cfg.expert.d_model,
                 true,
             )
         })

@@ -42,16 +42,16 @@ impl KeyposeHead {
     /// Register `expert.keypose.{from_keypoints | from_expert, from_state, out}` (the first
     /// named after `keypose_source`); `None` when the config's `keypose_weight` is 0.
     pub fn new(bld: &mut Builder<'_>, cfg: &ModelConfig) -> Option<Self> {
-        if cfg.keypose_weight <= 0.0 {
+        if cfg.readouts.keypose.weight <= 0.0 {
             return None;
         }
-        let h = cfg.keypose_hidden;
-        let features = match cfg.keypose_source {
+        let h = cfg.readouts.keypose.hidden;
+        let features = match cfg.readouts.keypose.source {
             KeyposeSource::Keypoints => "expert.keypose.from_keypoints",
             KeyposeSource::Expert => "expert.keypose.from_expert",
         };
         Some(KeyposeHead {
-            from_features: Linear::new(bld, features, cfg.expert_d_model, h, true),
+            from_features: Linear::new(bld, features, cfg.expert.d_model, h, true),
             from_state: Linear::new(bld, "expert.keypose.from_state", cfg.state_len(), h, false),
             out: Linear::new(bld, "expert.keypose.out", h, KEYPOSE_DIM, true),
         })

@@ -187,9 +187,9 @@ impl PixelRidge {
     /// ([`Target::KeyframePoses`]); with `keyframe_waypoints` they are the waypoints
     /// ([`Target::Waypoints`]).
     pub fn keyframes(bld: &mut Builder<'_>, cfg: &ModelConfig) -> Option<Self> {
-        let target = if cfg.keyframe_waypoints {
+        let target = if cfg.readouts.pixel_ridge.waypoints {
             Target::Waypoints
-        } else if cfg.keypose_prior_rad_per_step.is_some() {
+        } else if cfg.readouts.action_prior.rad_per_step.is_some() {
             Target::KeyframePoses
         } else {
             Target::Keyframes
@@ -199,22 +199,24 @@ impl PixelRidge {
 
     fn register(bld: &mut Builder<'_>, cfg: &ModelConfig, target: Target) -> Option<Self> {
         let wanted = match target {
-            Target::NextKeypose => cfg.pixel_ridge,
-            Target::Keyframes | Target::KeyframePoses | Target::Waypoints => cfg.keyframe_ridge,
+            Target::NextKeypose => cfg.readouts.pixel_ridge.frames,
+            Target::Keyframes | Target::KeyframePoses | Target::Waypoints => {
+                cfg.readouts.pixel_ridge.keyframes
+            }
         };
         if wanted == 0 {
             return None;
         }
         let (dim, pre) = (target.dim(), target.prefix());
-        let k = cfg.pixel_ridge_clusters.max(1);
-        let p = cfg.n_cameras * 3 * cfg.image_size * cfg.image_size;
+        let k = cfg.readouts.pixel_ridge.clusters.max(1);
+        let p = cfg.backbone.n_cameras * 3 * cfg.backbone.image_size * cfg.backbone.image_size;
         let w = bld.reg(&format!("{pre}.w"), &[k * p, dim], Init::Zeros, false);
         let b = bld.reg(&format!("{pre}.b"), &[k * dim], Init::Zeros, false);
         let proj = (target == Target::NextKeypose)
-            .then(|| Linear::new(bld, &format!("{pre}.proj"), dim, cfg.expert_d_model, true));
+            .then(|| Linear::new(bld, &format!("{pre}.proj"), dim, cfg.expert.d_model, true));
         // Registered after the projection, so that a config with one cluster keeps the
         // layout it had before clusters existed.
-        let by_task = cfg.pixel_ridge_route == RidgeRoute::Task;
+        let by_task = cfg.readouts.pixel_ridge.route == RidgeRoute::Task;
         let centroids = (k > 1 && !by_task)
             .then(|| bld.reg(&format!("{pre}.centroids"), &[k, p], Init::Zeros, false));
         let router = (k > 1 && by_task).then(|| {
@@ -230,8 +232,8 @@ impl PixelRidge {
             centroids,
             router,
             proj,
-            n_cameras: cfg.n_cameras,
-            side: cfg.image_size,
+            n_cameras: cfg.backbone.n_cameras,
+            side: cfg.backbone.image_size,
             clusters: k,
         })
     }

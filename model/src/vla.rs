@@ -176,9 +176,9 @@ impl Vla {
             frames,
             ridge.target,
             tasks,
-            self.cfg.n_cameras,
-            self.cfg.image_size,
-            self.cfg.pixel_ridge_clusters,
+            self.cfg.backbone.n_cameras,
+            self.cfg.backbone.image_size,
+            self.cfg.readouts.pixel_ridge.clusters,
             progress,
         )?;
         ridge.load(&mut self.store, &fitted)?;

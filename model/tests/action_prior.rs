@@ -78,8 +78,8 @@ fn inference_adds_the_prior_back_on_realised_elements() {
 #[test]
 fn a_config_with_the_prior_refuses_an_example_without_it() {
     let mut cfg = ModelConfig::tiny();
-    cfg.pixel_ridge = 64;
-    cfg.keypose_prior_m_per_step = Some(0.0125);
+    cfg.readouts.pixel_ridge.frames = 64;
+    cfg.readouts.action_prior.m_per_step = Some(0.0125);
     cfg.validate().expect("valid with pixel_ridge");
     let mut vla = Vla::new(cfg.clone(), 7).expect("valid config");
     let ex = common::batch(&cfg, 0, 2);
@@ -93,6 +93,6 @@ fn a_config_with_the_prior_refuses_an_example_without_it() {
     let e = vla.loss(&short, &StageLoss::Stage3, 1).unwrap_err();
     assert!(e.to_string().contains("3 values"), "{e}");
     // Without the prior in the config, a model must refuse a zero step.
-    cfg.keypose_prior_m_per_step = Some(0.0);
+    cfg.readouts.action_prior.m_per_step = Some(0.0);
     assert!(cfg.validate().is_err());
 }

@@ -202,7 +202,7 @@ fn kv_cached_decoding_matches_the_full_forward() {
     full.target_tokens.extend(&inf.subtask_tokens);
     full.target_mask = vec![1.0; full.target_tokens.len()];
     let h = vla.hidden_states(&full).expect("valid");
-    let d = cfg.d_model;
+    let d = cfg.backbone.d_model;
     let emb = vla
         .params()
         .get_named("backbone.tok_embed")
@@ -211,7 +211,7 @@ fn kv_cached_decoding_matches_the_full_forward() {
     let p = cfg.image_tokens() + e.prefix_tokens.len();
     for (j, &t) in inf.subtask_tokens.iter().enumerate() {
         let row = &h[(p + j) * d..(p + j + 1) * d];
-        let logits: Vec<f32> = (0..cfg.vocab_size)
+        let logits: Vec<f32> = (0..cfg.backbone.vocab_size)
             .map(|v| {
                 row.iter()
                     .zip(&emb[v * d..(v + 1) * d])
@@ -234,7 +234,7 @@ fn zero_starting_noise_gives_the_same_chunk_for_every_seed() {
     let (cfg, mut vla) = tiny();
     let mut e = common::example(&cfg, 502, 0);
     let m = Embodiment::SingleArmGripper.mask();
-    e.action_mask = (0..cfg.horizon)
+    e.action_mask = (0..cfg.flow.horizon)
         .flat_map(|_| m.iter().map(|&b| if b { 1.0 } else { 0.0 }))
         .collect();
     let sampled = vla.infer(&e, 2, common::EOS, 3).expect("valid");
@@ -264,7 +264,7 @@ fn inference_zeroes_unrealised_dimensions() {
     let (cfg, mut vla) = tiny();
     let mut e = common::example(&cfg, 501, 0);
     let m = Embodiment::SingleArmGripper.mask();
-    e.action_mask = (0..cfg.horizon)
+    e.action_mask = (0..cfg.flow.horizon)
         .flat_map(|_| m.iter().map(|&b| if b { 1.0 } else { 0.0 }))
         .collect();
     let inf = vla.infer(&e, 3, common::EOS, 9).expect("valid");
@@ -300,7 +300,7 @@ fn bad_examples_are_errors_not_panics() {
         "{err}"
     );
     let mut e = good.clone();
-    e.target_tokens[1] = cfg.vocab_size as u32;
+    e.target_tokens[1] = cfg.backbone.vocab_size as u32;
     assert!(matches!(
         vla.loss(&[e], &StageLoss::Stage1, 0),
         Err(ModelError::BadExample {
@@ -483,10 +483,10 @@ fn inference_reproduces_the_overfit_action_chunks() {
 fn sincos_positions_start_the_table_at_a_2d_code() {
     use joyra_model::backbone::sincos_table;
     let mut cfg = ModelConfig::tiny();
-    cfg.sincos_positions = true;
+    cfg.backbone.sincos_positions = true;
     let vla = Vla::new(cfg.clone(), 21).expect("valid");
     let table = sincos_table(&cfg);
-    let d = cfg.d_model;
+    let d = cfg.backbone.d_model;
     assert_eq!(table.len(), cfg.max_seq() * d);
     let got = vla
         .params()
@@ -496,7 +496,7 @@ fn sincos_positions_start_the_table_at_a_2d_code() {
     let rms = (table.iter().map(|v| v * v).sum::<f32>() / table.len() as f32).sqrt();
     assert!((rms - 0.1).abs() < 1e-4, "rms {rms}");
 
-    let g = cfg.image_size / cfg.patch_size;
+    let g = cfg.backbone.image_size / cfg.backbone.patch_size;
     assert!(g >= 2, "tiny has a grid to test on");
     let row = |p: usize| &table[p * d..(p + 1) * d];
     let dist = |a: usize, b: usize| -> f32 {
@@ -533,7 +533,7 @@ fn sincos_positions_start_the_table_at_a_2d_code() {
 fn without_proprioception_the_state_changes_nothing() {
     let check = |proprioception: bool| -> (bool, bool, bool) {
         let mut cfg = ModelConfig::tiny();
-        cfg.proprioception = proprioception;
+        cfg.expert.proprioception = proprioception;
         let mut vla = Vla::new(cfg.clone(), 21).expect("valid");
         // The velocity head starts at zero (the chunk ignores every input then): give it
         // values, so that what reaches the expert shows in the output.
@@ -569,12 +569,12 @@ fn without_proprioception_the_state_changes_nothing() {
 /// opposite chunks; the mean chunk value each gets afterwards (noise 0).
 fn fit_by_images(cfg: &ModelConfig, a_img: Vec<f32>, b_img: Vec<f32>, steps: u64) -> (f32, f32) {
     let mut cfg = cfg.clone();
-    cfg.proprioception = false;
+    cfg.expert.proprioception = false;
     let mut vla = Vla::new(cfg.clone(), 21).expect("valid");
     let base = common::example(&cfg, 40, 0);
     let make = |img: &Vec<f32>, sign: f32| {
         let mut e = base.clone();
-        e.images = vec![img.clone(); cfg.n_cameras];
+        e.images = vec![img.clone(); cfg.backbone.n_cameras];
         for (a, m) in e.actions.iter_mut().zip(&e.action_mask) {
             *a = if *m > 0.0 { sign * 0.8 } else { 0.0 };
         }
@@ -612,7 +612,7 @@ fn spot(s: usize, p: usize, bg: f32, fg: f32, cell: Option<(usize, usize)>) -> V
 
 /// [`fit_by_images`] on the same bright patch at grid cell (0, 0) and at (1, 1).
 fn fit_where(cfg: &ModelConfig, steps: u64) -> (f32, f32) {
-    let (s, p) = (cfg.image_size, cfg.patch_size);
+    let (s, p) = (cfg.backbone.image_size, cfg.backbone.patch_size);
     fit_by_images(
         cfg,
         spot(s, p, -0.3, 0.9, Some((0, 0))),
@@ -627,7 +627,7 @@ fn fit_where(cfg: &ModelConfig, steps: u64) -> (f32, f32) {
 #[test]
 fn the_chunk_can_be_learned_from_what_the_images_show() {
     let cfg = ModelConfig::tiny();
-    let (s, p) = (cfg.image_size, cfg.patch_size);
+    let (s, p) = (cfg.backbone.image_size, cfg.backbone.patch_size);
     let (a, b) = fit_by_images(
         &cfg,
         spot(s, p, 0.8, 0.0, None),
@@ -661,7 +661,7 @@ fn the_chunk_can_be_learned_from_where_the_images_show_something() {
 #[test]
 fn keypoints_learn_where_the_images_show_something() {
     let mut cfg = ModelConfig::tiny();
-    cfg.keypoints = 4;
+    cfg.readouts.keypoints.count = 4;
     let (a, b) = fit_where(&cfg, 600);
     assert!(
         a > 0.4 && b < -0.4,
@@ -676,11 +676,11 @@ fn keypoints_learn_where_the_images_show_something() {
 #[test]
 fn the_keypose_head_adds_its_weighted_loss_and_leaves_the_flow_alone() {
     let mut plain = ModelConfig::tiny();
-    plain.keypoints = 2;
+    plain.readouts.keypoints.count = 2;
     the_keypose_head_leaves_the_flow_alone(plain.clone(), KeyposeSource::Keypoints);
     // On the expert's state row, with two draws per example and no keypoints at all.
-    plain.keypoints = 0;
-    plain.flow_samples = 2;
+    plain.readouts.keypoints.count = 0;
+    plain.flow.samples = 2;
     the_keypose_head_leaves_the_flow_alone(plain, KeyposeSource::Expert);
 }
 
@@ -688,10 +688,10 @@ fn the_keypose_head_adds_its_weighted_loss_and_leaves_the_flow_alone() {
 fn inference_reads_the_keypose_head_without_changing_the_actions() {
     for (source, keypoints) in [(KeyposeSource::Keypoints, 2), (KeyposeSource::Expert, 0)] {
         let mut plain = ModelConfig::tiny();
-        plain.keypoints = keypoints;
+        plain.readouts.keypoints.count = keypoints;
         let mut with = plain.clone();
-        with.keypose_weight = 0.5;
-        with.keypose_source = source;
+        with.readouts.keypose.weight = 0.5;
+        with.readouts.keypose.source = source;
         let mut a = Vla::new(plain.clone(), 41).expect("valid");
         let mut b = Vla::new(with, 41).expect("valid");
         let e = common::example(&plain, 9, 1);
@@ -715,8 +715,8 @@ fn inference_reads_the_keypose_head_without_changing_the_actions() {
 
 fn the_keypose_head_leaves_the_flow_alone(plain: ModelConfig, source: KeyposeSource) {
     let mut with = plain.clone();
-    with.keypose_weight = 0.5;
-    with.keypose_source = source;
+    with.readouts.keypose.weight = 0.5;
+    with.readouts.keypose.source = source;
     let mut a = Vla::new(plain.clone(), 31).expect("valid");
     let mut b = Vla::new(with.clone(), 31).expect("valid");
     assert!(b.param_count() > a.param_count());
@@ -773,7 +773,7 @@ fn the_keypose_head_leaves_the_flow_alone(plain: ModelConfig, source: KeyposeSou
 #[test]
 fn keypose_configs_and_labels_are_checked() {
     let mut cfg = ModelConfig::tiny();
-    cfg.keypose_weight = 0.5;
+    cfg.readouts.keypose.weight = 0.5;
     assert!(matches!(
         Vla::new(cfg.clone(), 1),
         Err(ModelError::InvalidConfig {
@@ -783,10 +783,10 @@ fn keypose_configs_and_labels_are_checked() {
     ));
     // On the expert's state row it needs no keypoints.
     let mut on_expert = cfg.clone();
-    on_expert.keypose_source = KeyposeSource::Expert;
+    on_expert.readouts.keypose.source = KeyposeSource::Expert;
     assert!(Vla::new(on_expert, 1).is_ok());
-    cfg.keypoints = 2;
-    cfg.keypose_weight = f32::NAN;
+    cfg.readouts.keypoints.count = 2;
+    cfg.readouts.keypose.weight = f32::NAN;
     assert!(matches!(
         Vla::new(cfg.clone(), 1),
         Err(ModelError::InvalidConfig {
@@ -794,7 +794,7 @@ fn keypose_configs_and_labels_are_checked() {
             ..
         })
     ));
-    cfg.keypose_weight = 0.5;
+    cfg.readouts.keypose.weight = 0.5;
     let mut vla = Vla::new(cfg.clone(), 1).expect("valid");
     let mut e = common::example(&cfg, 5, 0);
     e.keypose.pop();
@@ -821,8 +821,8 @@ fn keypose_configs_and_labels_are_checked() {
 /// same two numbers: what a linear read-out of the pixels can recover exactly.
 fn latent_scene_frames(cfg: &ModelConfig, n: usize, seed: u64) -> Vec<Example> {
     let mut r = ChaCha8Rng::seed_from_u64(7);
-    let per = 3 * cfg.image_size * cfg.image_size;
-    let patterns: Vec<Vec<f32>> = (0..2 * cfg.n_cameras)
+    let per = 3 * cfg.backbone.image_size * cfg.backbone.image_size;
+    let patterns: Vec<Vec<f32>> = (0..2 * cfg.backbone.n_cameras)
         .map(|_| (0..per).map(|_| r.gen_range(-0.4..0.4)).collect())
         .collect();
     let mix = [
@@ -860,7 +860,7 @@ fn latent_scene_frames(cfg: &ModelConfig, n: usize, seed: u64) -> Vec<Example> {
 #[test]
 fn the_pixel_ridge_is_fitted_once_and_training_leaves_it_alone() {
     let mut cfg = ModelConfig::tiny();
-    cfg.pixel_ridge = 120;
+    cfg.readouts.pixel_ridge.frames = 120;
     let mut vla = Vla::new(cfg.clone(), 5).expect("valid");
     assert!(vla.needs_pixel_ridge_fit());
     let frames = latent_scene_frames(&cfg, 120, 1);
@@ -986,11 +986,11 @@ fn ridge_error(
 #[test]
 fn the_grouped_pixel_ridge_reads_each_scene_with_its_own_map() {
     let mut cfg = ModelConfig::tiny();
-    cfg.pixel_ridge = 240;
+    cfg.readouts.pixel_ridge.frames = 240;
     let train = two_scene_frames(&cfg, 120, 1);
     let held_out = two_scene_frames(&cfg, 10, 5);
     let (pooled, _) = ridge_error(&cfg, &train, None, &held_out);
-    cfg.pixel_ridge_clusters = 2;
+    cfg.readouts.pixel_ridge.clusters = 2;
     let (clustered, fit) = ridge_error(&cfg, &train, None, &held_out);
     assert_eq!(
         fit.cluster_sizes,
@@ -1002,7 +1002,7 @@ fn the_grouped_pixel_ridge_reads_each_scene_with_its_own_map() {
         pooled > 10.0 * clustered,
         "pooled {pooled} vs clustered {clustered}"
     );
-    cfg.pixel_ridge_route = RidgeRoute::Task;
+    cfg.readouts.pixel_ridge.route = RidgeRoute::Task;
     let tasks: Vec<usize> = (0..240).map(|i| i / 120).collect();
     let (routed, fit) = ridge_error(&cfg, &train, Some(&tasks), &held_out);
     assert_eq!(fit.route_accuracy, Some(1.0), "the router finds the scene");
@@ -1026,8 +1026,8 @@ fn the_grouped_pixel_ridge_reads_each_scene_with_its_own_map() {
 fn the_keyframe_ridge_reads_every_keyframe_from_the_first_frame() {
     use joyra_model::batch::KEYFRAME_DIM;
     let mut cfg = ModelConfig::tiny();
-    cfg.pixel_ridge = 120;
-    cfg.keyframe_ridge = 120;
+    cfg.readouts.pixel_ridge.frames = 120;
+    cfg.readouts.pixel_ridge.keyframes = 120;
     let mut vla = Vla::new(cfg.clone(), 5).expect("valid");
     assert!(vla.needs_keyframe_fit() && vla.needs_pixel_ridge_fit());
     // Keyframes linear in the scene's two latents, read back from its keypose label.
@@ -1073,7 +1073,7 @@ fn the_keyframe_ridge_reads_every_keyframe_from_the_first_frame() {
         .fit_keyframe_ridge(&refs, None, &mut |_| {})
         .is_err());
     let mut bad = ModelConfig::tiny();
-    bad.keyframe_ridge = 120;
+    bad.readouts.pixel_ridge.keyframes = 120;
     let err = Vla::new(bad, 5).expect_err("no pixel read-out");
     assert!(err.to_string().contains("keyframe_ridge"), "{err}");
 }

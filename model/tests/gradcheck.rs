@@ -325,14 +325,14 @@ fn whole_tiny_model_matches_finite_differences() {
 #[test]
 fn several_flow_draws_per_example_match_finite_differences() {
     let mut cfg = ModelConfig::tiny();
-    cfg.flow_samples = 3;
+    cfg.flow.samples = 3;
     whole_model_matches_finite_differences(cfg, StageLoss::Stage2 { alpha: 0.7 });
 }
 
 #[test]
 fn past_state_motions_match_finite_differences() {
     let mut cfg = ModelConfig::tiny();
-    cfg.state_history = 2;
+    cfg.expert.state_history = 2;
     whole_model_matches_finite_differences(cfg, StageLoss::Stage2 { alpha: 0.7 });
 }
 
@@ -341,7 +341,7 @@ fn past_state_motions_match_finite_differences() {
 #[test]
 fn spatial_keypoints_match_finite_differences() {
     let mut cfg = ModelConfig::tiny();
-    cfg.keypoints = 2;
+    cfg.readouts.keypoints.count = 2;
     whole_model_matches_finite_differences(cfg, StageLoss::Stage2 { alpha: 0.7 });
 }
 
@@ -353,21 +353,21 @@ fn spatial_keypoints_match_finite_differences() {
 #[test]
 fn pixel_ridge_matches_finite_differences_and_holds_its_fit_constant() {
     let mut cfg = ModelConfig::tiny();
-    cfg.pixel_ridge = 16;
+    cfg.readouts.pixel_ridge.frames = 16;
     let fixed = ["expert.pixel_ridge.w", "expert.pixel_ridge.b"];
     check_whole_model(cfg.clone(), StageLoss::Stage3, &fixed);
-    cfg.keypoints = 2;
-    cfg.keypose_weight = 0.7;
-    cfg.keypose_hidden = 8;
+    cfg.readouts.keypoints.count = 2;
+    cfg.readouts.keypose.weight = 0.7;
+    cfg.readouts.keypose.hidden = 8;
     check_whole_model(cfg, StageLoss::Stage2 { alpha: 0.7 }, &fixed);
 }
 
 #[test]
 fn keypose_head_matches_finite_differences() {
     let mut cfg = ModelConfig::tiny();
-    cfg.keypoints = 2;
-    cfg.keypose_weight = 0.7;
-    cfg.keypose_hidden = 8;
+    cfg.readouts.keypoints.count = 2;
+    cfg.readouts.keypose.weight = 0.7;
+    cfg.readouts.keypose.hidden = 8;
     whole_model_matches_finite_differences(cfg.clone(), StageLoss::Stage3);
     whole_model_matches_finite_differences(cfg, StageLoss::Stage2 { alpha: 0.7 });
 }
@@ -376,12 +376,12 @@ fn keypose_head_matches_finite_differences() {
 fn keypose_head_on_the_expert_matches_finite_differences() {
     // No keypoints at all: the head reads the expert's state row, every flow draw.
     let mut cfg = ModelConfig::tiny();
-    cfg.keypose_weight = 0.7;
-    cfg.keypose_hidden = 8;
-    cfg.keypose_source = KeyposeSource::Expert;
-    cfg.flow_samples = 2;
+    cfg.readouts.keypose.weight = 0.7;
+    cfg.readouts.keypose.hidden = 8;
+    cfg.readouts.keypose.source = KeyposeSource::Expert;
+    cfg.flow.samples = 2;
     whole_model_matches_finite_differences(cfg.clone(), StageLoss::Stage3);
-    cfg.keypoints = 2;
+    cfg.readouts.keypoints.count = 2;
     whole_model_matches_finite_differences(cfg, StageLoss::Stage2 { alpha: 0.7 });
 }
 

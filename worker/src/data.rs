@@ -215,19 +215,19 @@ fn gather(sources: &[(String, PathBuf)], combined: &Path) -> Result<(), DataErro
 
 /// The text vocabulary size (specials and bytes included) the recipe asks for a model.
 fn text_vocab(cfg: &ModelConfig) -> usize {
-    joyra_model::tokens::text::MIN_VOCAB + (cfg.d_model * 4).clamp(128, 8192)
+    joyra_model::tokens::text::MIN_VOCAB + (cfg.backbone.d_model * 4).clamp(128, 8192)
 }
 
 /// The FAST configuration for a model: its horizon, the unified action space, scale 10 and
 /// the alphabet plus a merge budget that grows with the model.
 fn fast_config(cfg: &ModelConfig) -> FastConfig {
     let mut c = FastConfig {
-        horizon: cfg.horizon,
+        horizon: cfg.flow.horizon,
         action_dim: ACTION_DIM,
         scale: 10.0,
         vocab_size: 0,
     };
-    c.vocab_size = c.alphabet_size() + (cfg.d_model * 2).clamp(64, 1024);
+    c.vocab_size = c.alphabet_size() + (cfg.backbone.d_model * 2).clamp(64, 1024);
     c
 }
 
@@ -239,7 +239,7 @@ fn train_tokenizers(
 ) -> Result<Tokenizers, DataError> {
     let mut text: Vec<String> = Vec::new();
     let mut chunks: Vec<Vec<f32>> = Vec::new();
-    let h = cfg.horizon;
+    let h = cfg.flow.horizon;
     let total_frames: u64 = [Source::Human, Source::Sim, Source::Real]
         .iter()
         .map(|&s| index.source_len(s))
@@ -402,8 +402,8 @@ pub fn prepare_with(
         .collect();
     let mut h = sha2::Sha256::new();
     h.update(PREPARE_VERSION.to_le_bytes());
-    h.update(cfg.horizon.to_le_bytes());
-    if cfg.per_step_action_stats {
+    h.update(cfg.flow.horizon.to_le_bytes());
+    if cfg.flow.per_step_action_stats {
         // Only then, so that the fingerprints of pooled preparations stay as they were.
         h.update(b"per-step action stats");
     }
@@ -461,14 +461,14 @@ pub fn prepare_with(
             let stats = if stats_subset {
                 compute_stats_from(
                     &index,
-                    Some(cfg.horizon),
-                    cfg.per_step_action_stats,
+                    Some(cfg.flow.horizon),
+                    cfg.flow.per_step_action_stats,
                     &stats_kinds,
                 )?
-            } else if cfg.per_step_action_stats {
-                compute_stats_per_step(&index, cfg.horizon)?
+            } else if cfg.flow.per_step_action_stats {
+                compute_stats_per_step(&index, cfg.flow.horizon)?
             } else {
-                compute_stats_with(&index, Some(cfg.horizon))?
+                compute_stats_with(&index, Some(cfg.flow.horizon))?
             };
             let tok = train_tokenizers(&index, &stats, cfg)?;
             let (n, t) = (stats.to_json()?, tok.to_json()?);
@@ -526,18 +526,18 @@ impl DatasetExamples {
             prepared.index.clone(),
             prepared.stats.clone(),
             sampler,
-            cfg.horizon,
+            cfg.flow.horizon,
         )?
-        .with_state_history(cfg.state_history, cfg.state_history_stride)
+        .with_state_history(cfg.expert.state_history, cfg.expert.state_history_stride)
         // The next-keypose label, only for a model that has the auxiliary head or the fitted
         // pixel read-out (`ModelConfig::pixel_ridge`, fitted on it).
-        .with_keyposes(cfg.keypose_weight > 0.0 || cfg.pixel_ridge > 0)
+        .with_keyposes(cfg.readouts.keypose.weight > 0.0 || cfg.readouts.pixel_ridge.frames > 0)
         // The keyframes, only for a model with their read-out (fitted on first frames).
-        .with_keyframes(cfg.keyframe_ridge > 0)
+        .with_keyframes(cfg.readouts.pixel_ridge.keyframes > 0)
         // The rotations, only for a keypose prior that turns the hands too.
-        .with_key_rotations(cfg.keypose_prior_rad_per_step.is_some())
+        .with_key_rotations(cfg.readouts.action_prior.rad_per_step.is_some())
         // All of them at the demonstration's waypoints, not only its toggles.
-        .with_waypoints(cfg.keyframe_waypoints);
+        .with_waypoints(cfg.readouts.pixel_ridge.waypoints);
         let reader = match needs.early_frames {
             Some(e) => reader.with_early_frames(e.ticks as usize, e.fraction),
             None => reader,
@@ -546,15 +546,16 @@ impl DatasetExamples {
             reader: Mutex::new(reader),
             tokenizers: prepared.tokenizers.clone(),
             limits: ExampleLimits {
-                image_size: cfg.image_size,
+                image_size: cfg.backbone.image_size,
                 with_fast: needs.fast_targets,
-                max_prefix: cfg.max_prefix_tokens,
-                max_target: cfg.max_target_tokens.max(3),
+                max_prefix: cfg.backbone.max_prefix_tokens,
+                max_target: cfg.backbone.max_target_tokens.max(3),
             },
-            n_cameras: cfg.n_cameras,
-            subtask_text: cfg.subtask_text,
+            n_cameras: cfg.backbone.n_cameras,
+            subtask_text: cfg.backbone.subtask_text,
             state_len: cfg.state_len(),
-            prior: PriorSpeed::of(cfg).map(|speed| (prepared.stats.clone(), speed, cfg.horizon)),
+            prior: PriorSpeed::of(cfg)
+                .map(|speed| (prepared.stats.clone(), speed, cfg.flow.horizon)),
         })
     }
 }

@@ -47,7 +47,9 @@ pub fn fit_if_needed(
     let stage = sampler.stage(0)?;
     let want = vla
         .config()
+        .readouts
         .pixel_ridge
+        .frames
         .min(stage.steps as usize * stage.batch_size);
     let mut chosen = Vec::with_capacity(want);
     for step in 0..stage.steps {
@@ -57,7 +59,7 @@ pub fn fit_if_needed(
         let slice = sampler.rank_slice(0, step, 0, 1)?;
         chosen.extend(slice.into_iter().take(want - chosen.len()));
     }
-    let by_task = vla.config().pixel_ridge_route == RidgeRoute::Task;
+    let by_task = vla.config().readouts.pixel_ridge.route == RidgeRoute::Task;
     let (frames, tasks) = read_frames(
         &chosen, "frames", by_task, sampler, index, examples, progress,
     )?;
@@ -94,12 +96,17 @@ pub fn fit_keyframes_if_needed(
             }
         }
     }
-    let want = vla.config().keyframe_ridge.min(starts.len());
+    let want = vla
+        .config()
+        .readouts
+        .pixel_ridge
+        .keyframes
+        .min(starts.len());
     // Evenly spread: episode ⌊j · len / want⌋ for j < want.
     let chosen: Vec<SampleRef> = (0..want)
         .map(|j| starts[j * starts.len() / want.max(1)])
         .collect();
-    let by_task = vla.config().pixel_ridge_route == RidgeRoute::Task;
+    let by_task = vla.config().readouts.pixel_ridge.route == RidgeRoute::Task;
     let (frames, tasks) = read_frames(
         &chosen,
         "first frames",

@@ -109,26 +109,18 @@ fn train_err(e: TrainError) -> RunError {
     }
 }
 
-/// The model config a plan names, with its overrides applied field by field (unknown fields
-/// and wrong types are errors) and validated.
+/// The model config a plan names, with its overrides merged in (dotted paths or nested
+/// tables: `ModelConfig::with_overrides`; unknown fields and wrong types are errors) and
+/// validated.
 pub fn model_config(plan: &StagePlan) -> Result<ModelConfig, RunError> {
     let base = ModelConfig::named(&plan.model.config).map_err(fatal)?;
-    if plan.model.overrides.is_empty() {
-        return Ok(base);
-    }
-    let mut v = serde_json::to_value(&base).map_err(fatal)?;
-    let obj = v
-        .as_object_mut()
-        .ok_or_else(|| fatal("model config is not an object"))?;
-    let known = ModelConfig::field_names();
-    for (k, val) in &plan.model.overrides {
-        if !known.contains(k) {
-            return Err(fatal(format!("model.overrides.{k}: no such config field")));
-        }
-        obj.insert(k.clone(), val.clone());
-    }
-    let cfg: ModelConfig =
-        serde_json::from_value(v).map_err(|e| fatal(format!("model.overrides: {e}")))?;
+    let overrides: serde_json::Map<String, serde_json::Value> = plan
+        .model
+        .overrides
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    let cfg = base.with_overrides(&overrides).map_err(fatal)?;
     cfg.validate().map_err(fatal)?;
     Ok(cfg)
 }

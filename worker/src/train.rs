@@ -491,20 +491,21 @@ impl ExampleSource for SyntheticExamples {
             state
         };
         let mut unit = move || (next() >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0;
-        let img = 3 * c.image_size * c.image_size;
-        let images = (0..c.n_cameras)
+        let img = 3 * c.backbone.image_size * c.backbone.image_size;
+        let images = (0..c.backbone.n_cameras)
             .map(|_| (0..img).map(|_| unit()).collect())
             .collect();
-        let vocab = c.vocab_size.max(2) as f32;
+        let vocab = c.backbone.vocab_size.max(2) as f32;
         let mut tok = |n: usize| -> Vec<u32> {
             (0..n)
                 .map(|_| {
-                    (((unit() + 1.0) * 0.5 * (vocab - 1.0)) as u32).min(c.vocab_size as u32 - 1)
+                    (((unit() + 1.0) * 0.5 * (vocab - 1.0)) as u32)
+                        .min(c.backbone.vocab_size as u32 - 1)
                 })
                 .collect()
         };
-        let prefix_tokens = tok(c.max_prefix_tokens.min(4));
-        let target_tokens = tok(c.max_target_tokens.min(6));
+        let prefix_tokens = tok(c.backbone.max_prefix_tokens.min(4));
+        let target_tokens = tok(c.backbone.max_target_tokens.min(6));
         let target_mask = vec![1.0; target_tokens.len()];
         let state_v: Vec<f32> = (0..joyra_model::action_space::ACTION_DIM)
             .map(|_| unit())

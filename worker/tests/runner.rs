@@ -649,13 +649,16 @@ fn the_weight_average_is_checkpointed_resumed_and_exported() {
             p.manifest.source_checkpoint
         );
     }
-    // The inference settings an export may carry go into its model config, and nothing else
+    // The run settings an export may carry go into its run_settings.json, and nothing else
     // changes: the same EMA bits, and the loaded policy runs at them.
     let out = t.path().join("policy-deploy");
-    let opts = ExportOptions {
+    let settings = joyra_deploy::runtime::policy::RunSettings {
         n_action_steps: Some(8),
         noise_scale: Some(0.0),
-        gripper_gate: Some(true),
+        gripper_gate: true,
+    };
+    let opts = ExportOptions {
+        run_settings: settings,
         ..ExportOptions::default()
     };
     export_checkpoint_with(&a, &out, &emb, &sk, &opts).expect("export with settings");
@@ -663,12 +666,11 @@ fn the_weight_average_is_checkpointed_resumed_and_exported() {
     let cfg: joyra_model::config::ModelConfig =
         serde_json::from_value(p.model_config.clone()).expect("cfg");
     assert_eq!(
-        (
-            cfg.n_action_steps,
-            cfg.inference_noise_scale,
-            cfg.waypoint_gripper_gate
-        ),
-        (Some(8), Some(0.0), true)
+        serde_json::from_value::<joyra_deploy::runtime::policy::RunSettings>(
+            p.run_settings.clone()
+        )
+        .expect("run settings"),
+        settings
     );
     let vla = joyra_model::vla::Vla::new(cfg, 0).expect("vla");
     let mut got = Vec::new();
@@ -689,7 +691,10 @@ fn the_weight_average_is_checkpointed_resumed_and_exported() {
         (Some(8), 0.0)
     );
     let bad = ExportOptions {
-        n_action_steps: Some(0),
+        run_settings: joyra_deploy::runtime::policy::RunSettings {
+            n_action_steps: Some(0),
+            ..settings
+        },
         ..ExportOptions::default()
     };
     let e = export_checkpoint_with(&a, &t.path().join("policy-bad"), &emb, &sk, &bad)
@@ -803,9 +808,6 @@ fn a_fine_tuned_job_starts_from_the_checkpoints_weights_statistics_and_tokenizer
     }
 }
 
-/// `[model] overrides` may name every config field, the optional inference settings
-/// (`n_action_steps`, `inference_noise_scale`, absent from a config's JSON while unset) too;
-/// an unknown name is refused.
 /// The fixed pixel read-out (`ModelConfig::pixel_ridge`) is fitted before the first stage's
 /// first step, on that stage's own frames, and only then: the checkpoint carries a non-zero
 /// fit, the next stage starts from it and ends with the same bits (neither refitted nor
@@ -824,7 +826,7 @@ fn the_pixel_ridge_is_fitted_once_before_the_first_stage_and_carried_after() {
         let mut p = plan(stage, 5, 0, ckpt);
         p.model
             .overrides
-            .insert("pixel_ridge".into(), serde_json::json!(40));
+            .insert("readouts.pixel_ridge.frames".into(), serde_json::json!(40));
         p
     };
     let o = order(
@@ -857,25 +859,30 @@ fn the_pixel_ridge_is_fitted_once_before_the_first_stage_and_carried_after() {
     assert_eq!(ridge(&s3), fit, "stage 3 kept the fit");
 }
 
+/// `[model] overrides` set nested fields by dotted path or by table, the optional ones too;
+/// an unknown path is refused by its name.
 #[test]
-fn overrides_reach_the_optional_inference_fields_and_refuse_unknown_ones() {
+fn overrides_reach_nested_and_optional_fields_and_refuse_unknown_ones() {
     use joyra_worker::runner::model_config;
     let t = tempfile::tempdir().expect("temp dir");
     let mut p = plan(3, 1, 1, t.path());
     p.model
         .overrides
-        .insert("n_action_steps".into(), serde_json::json!(8));
-    p.model
-        .overrides
-        .insert("inference_noise_scale".into(), serde_json::json!(0.0));
+        .insert("expert.layers".into(), serde_json::json!(3));
+    p.model.overrides.insert(
+        "readouts".into(),
+        serde_json::json!({ "pixel_ridge": { "frames": 32, "input_label_noise_m": 0.005 } }),
+    );
     let cfg = model_config(&p).expect("overrides apply");
-    assert_eq!(cfg.n_action_steps, Some(8));
-    assert_eq!(cfg.inference_noise_scale, Some(0.0));
+    assert_eq!(cfg.expert.layers, 3);
+    assert_eq!(cfg.readouts.pixel_ridge.frames, 32);
+    assert_eq!(cfg.readouts.pixel_ridge.input_label_noise_m, Some(0.005));
+    assert_eq!(cfg.expert.heads, 2, "the rest is the preset's");
     p.model
         .overrides
-        .insert("n_action_stepz".into(), serde_json::json!(8));
+        .insert("expert.layerz".into(), serde_json::json!(8));
     match model_config(&p) {
-        Err(RunError::Fatal(m)) => assert!(m.contains("n_action_stepz"), "{m}"),
+        Err(RunError::Fatal(m)) => assert!(m.contains("expert.layerz"), "{m}"),
         other => panic!("wrong result {other:?}"),
     }
 }
@@ -890,11 +897,12 @@ fn a_checkpoint_without_a_keyframes_readout_gains_one_when_fine_tuned() {
     let with = |p: &mut StagePlan, keyframes: Option<usize>| {
         p.model
             .overrides
-            .insert("pixel_ridge".into(), serde_json::json!(32));
+            .insert("readouts.pixel_ridge.frames".into(), serde_json::json!(32));
         if let Some(k) = keyframes {
-            p.model
-                .overrides
-                .insert("keyframe_ridge".into(), serde_json::json!(k));
+            p.model.overrides.insert(
+                "readouts.pixel_ridge.keyframes".into(),
+                serde_json::json!(k),
+            );
         }
     };
     let mut base = plan(3, 4, 4, &t.path().join("ckpt-base"));
@@ -939,9 +947,15 @@ fn a_checkpoint_without_a_keyframes_readout_gains_one_when_fine_tuned() {
     with(&mut again, Some(16));
     let waypoints = |p: &mut StagePlan| {
         for (k, v) in [
-            ("keypose_prior_m_per_step", serde_json::json!(0.0125)),
-            ("keypose_prior_rad_per_step", serde_json::json!(0.075)),
-            ("keyframe_waypoints", serde_json::json!(true)),
+            (
+                "readouts.action_prior.m_per_step",
+                serde_json::json!(0.0125),
+            ),
+            (
+                "readouts.action_prior.rad_per_step",
+                serde_json::json!(0.075),
+            ),
+            ("readouts.pixel_ridge.waypoints", serde_json::json!(true)),
         ] {
             p.model.overrides.insert(k.into(), v);
         }

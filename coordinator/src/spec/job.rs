@@ -107,17 +107,44 @@ impl Job {
             overrides.insert(k.clone(), j);
         }
         // A job with no NLL stage never teaches the policy its subtask text, so the policy is
-        // built without it (ModelConfig::subtask_text) unless the spec says otherwise.
+        // built without it (`backbone.subtask_text`) unless the spec says otherwise.
         let any_text = spec
             .stages
             .iter()
             .enumerate()
             .any(|(i, st)| stage_loss_kind(st, i) != LossKind::Flow);
-        if !any_text {
-            overrides
-                .entry("subtask_text".to_string())
-                .or_insert(serde_json::Value::Bool(false));
+        let says_text = overrides.contains_key("backbone.subtask_text")
+            || overrides
+                .get("backbone")
+                .is_some_and(|b| b.get("subtask_text").is_some());
+        if !any_text && !says_text {
+            overrides.insert(
+                "backbone.subtask_text".to_string(),
+                serde_json::Value::Bool(false),
+            );
         }
+        // The overrides must make a config the model takes: refused here, by path, not at run time.
+        let merged: serde_json::Map<String, serde_json::Value> = overrides
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        let cfg = joyra_model::config::ModelConfig::named(&spec.model.config)
+            .and_then(|c| c.with_overrides(&merged))
+            .map_err(|e| match e {
+                joyra_model::error::ModelError::Override { key, reason } => {
+                    bad(format!("model.overrides.{key}"), reason)
+                }
+                other => bad("model.overrides".into(), other.to_string()),
+            })?;
+        cfg.validate().map_err(|e| match e {
+            joyra_model::error::ModelError::InvalidConfig { key, reason } => {
+                bad(format!("model.overrides.{key}"), reason)
+            }
+            other => bad("model.overrides".into(), other.to_string()),
+        })?;
+        spec.policy
+            .validate()
+            .map_err(|why| bad("policy".into(), why))?;
         let init_from = spec.model.init_from.as_ref().map(|p| resolve(&base_dir, p));
         if init_from.is_some() && !spec.data.stats_from.is_empty() {
             return Err(bad(

@@ -303,8 +303,8 @@ pub fn trial_env_config(
     policy: &Policy,
 ) -> EnvConfig {
     let mut c = EnvConfig::new(task, setting, seed, embodiment);
-    c.image_size = image_side(policy.config().image_size);
-    c.wrist_cameras = policy.config().n_cameras > 1;
+    c.image_size = image_side(policy.config().backbone.image_size);
+    c.wrist_cameras = policy.config().backbone.n_cameras > 1;
     c
 }
 
@@ -467,7 +467,7 @@ pub fn evaluate(
     // setting it here refuses a bad one before any trial.
     first.set_noise_scale(settings.noise_scale)?;
     first.check_fits(opts.embodiment)?;
-    if opts.keypose_oracle == OracleMode::Use && first.config().pixel_ridge == 0 {
+    if opts.keypose_oracle == OracleMode::Use && first.config().readouts.pixel_ridge.frames == 0 {
         return Err(EvalError::Options(
             "--keypose-oracle use: the policy has no pixel read-out (`pixel_ridge`) for the \
              oracle to replace"

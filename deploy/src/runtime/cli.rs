@@ -574,17 +574,17 @@ pub struct PolicyExportArgs {
     #[arg(long)]
     pub raw_weights: bool,
     /// Actions per chunk the policy executes before re-planning when `joyra policy eval` and
-    /// `joyra robot` are not given `--replan-every` (LeRobot's `n_action_steps`); default:
-    /// the checkpoint's, else 4.
+    /// `joyra robot` are not given `--replan-every` (LeRobot's `n_action_steps`; the policy's
+    /// `run_settings.json`); default: 4.
     #[arg(long, value_name = "N")]
     pub n_action_steps: Option<usize>,
     /// The starting-noise scale it runs at when they are not given `--noise-scale`;
-    /// default: the checkpoint's, else 1.
+    /// default: 1.
     #[arg(long, value_name = "S")]
     pub noise_scale: Option<f32>,
     /// Gate the chunk's gripper commands by the waypoints' read-out (`on`) or not (`off`),
     /// for a policy that reads waypoints (`deploy/src/runtime/waypoint_phase.rs`); default:
-    /// the checkpoint's, else off.
+    /// off.
     #[arg(long, value_name = "on|off")]
     pub gripper_gate: Option<String>,
 }
@@ -615,18 +615,19 @@ pub fn run_policy_export(args: &PolicyExportArgs) -> Result<String, CliError> {
         } else {
             ExportWeights::PreferEma
         },
-        n_action_steps: args.n_action_steps,
-        noise_scale: args.noise_scale,
-        gripper_gate: match args.gripper_gate.as_deref() {
-            None => None,
-            Some("on") => Some(true),
-            Some("off") => Some(false),
-            Some(other) => {
-                return Err(CliError::Arg {
-                    arg: "--gripper-gate",
-                    why: format!("`{other}`: expected on or off"),
-                })
-            }
+        run_settings: crate::runtime::policy::RunSettings {
+            n_action_steps: args.n_action_steps,
+            noise_scale: args.noise_scale,
+            gripper_gate: match args.gripper_gate.as_deref() {
+                None | Some("off") => false,
+                Some("on") => true,
+                Some(other) => {
+                    return Err(CliError::Arg {
+                        arg: "--gripper-gate",
+                        why: format!("`{other}`: expected on or off"),
+                    })
+                }
+            },
         },
     };
     let (digest, own) =

@@ -72,7 +72,7 @@ pub fn initial_policy(
     key: &SigningKey,
 ) -> Result<String, PolicyError> {
     let base = ModelConfig::named(config)?;
-    let tokenizers = plain_tokenizers(base.horizon)?;
+    let tokenizers = plain_tokenizers(base.flow.horizon)?;
     let cfg = base.with_vocab_size(tokenizers.vocab_size());
     let vla = Vla::new(cfg, seed)?;
     let mut norm = NormStats::new();
@@ -90,6 +90,7 @@ pub fn initial_policy(
             action_space: &spec,
             source_checkpoint: &source,
             source_manifest_sha256: &"0".repeat(64),
+            run_settings: &policy::RunSettings::default(),
         },
         key,
     )

@@ -10,10 +10,12 @@
 use std::path::Path;
 
 mod export;
+mod run_settings;
 pub use export::{
     export_checkpoint, export_checkpoint_with, export_vla, ExportOptions, ExportParts,
     ExportWeights,
 };
+pub use run_settings::RunSettings;
 
 use ed25519_dalek::{SigningKey, VerifyingKey};
 use joyra_checkpoint::policy::{load_policy, PolicyInputs};
@@ -33,7 +35,7 @@ use serde::{Deserialize, Serialize};
 use super::waypoint_phase::WaypointPhase;
 
 /// Actions executed per chunk before re-planning when neither the caller nor the policy
-/// (`ModelConfig::n_action_steps`) says.
+/// ([`RunSettings::n_action_steps`]) says.
 pub const DEFAULT_REPLAN_EVERY: usize = 4;
 
 /// Errors of loading or running a policy; each names what and where.
@@ -211,6 +213,7 @@ pub struct Policy {
     spec: ActionSpaceSpec,
     digest: String,
     source: String,
+    settings: RunSettings,
 }
 
 fn part<T: serde::de::DeserializeOwned>(
@@ -242,19 +245,24 @@ impl Policy {
             why: e.to_string(),
         })?;
         let tokenizers: Tokenizers = part(dir, "tokenizer.json", loaded.tokenizer.clone())?;
-        if tokenizers.vocab_size() > cfg.vocab_size {
+        if tokenizers.vocab_size() > cfg.backbone.vocab_size {
             return Err(PolicyError::Part {
                 dir: dir.display().to_string(),
                 part: "tokenizer.json",
                 why: format!(
                     "vocabulary of {} ids exceeds the model's {}",
                     tokenizers.vocab_size(),
-                    cfg.vocab_size
+                    cfg.backbone.vocab_size
                 ),
             });
         }
         let spec: ActionSpaceSpec = part(dir, "action_space.json", loaded.action_space.clone())?;
-        let noise_scale = cfg.inference_noise_scale;
+        let settings: RunSettings = part(dir, "run_settings.json", loaded.run_settings.clone())?;
+        settings.validate().map_err(|why| PolicyError::Part {
+            dir: dir.display().to_string(),
+            part: "run_settings.json",
+            why,
+        })?;
         let mut vla = Vla::new(cfg, 0)?;
         let names: Vec<String> = vla.params().iter().map(|(n, _, _)| n.to_string()).collect();
         for name in names {
@@ -262,7 +270,7 @@ impl Policy {
             vla.params_mut().load_named(&name, t.data)?;
         }
         // The policy starts at the noise scale it was exported to run at.
-        if let Some(s) = noise_scale {
+        if let Some(s) = settings.noise_scale {
             vla.set_noise_scale(s)?;
         }
         Ok(Policy {
@@ -272,6 +280,7 @@ impl Policy {
             spec,
             digest: loaded.manifest_sha256,
             source: loaded.manifest.source_checkpoint,
+            settings,
         })
     }
 
@@ -321,15 +330,15 @@ impl Policy {
         embodiment: Embodiment,
     ) -> Result<Example, PolicyError> {
         let cfg = self.vla.config();
-        if obs.images.len() < cfg.n_cameras {
+        if obs.images.len() < cfg.backbone.n_cameras {
             return Err(PolicyError::Observation(format!(
                 "{} camera images, the policy needs {}",
                 obs.images.len(),
-                cfg.n_cameras
+                cfg.backbone.n_cameras
             )));
         }
-        let stride = cfg.state_history_stride.max(1);
-        let past: Vec<&[f32]> = (1..=cfg.state_history)
+        let stride = cfg.expert.state_history_stride.max(1);
+        let past: Vec<&[f32]> = (1..=cfg.expert.state_history)
             .map(|j| {
                 let back = j * stride;
                 let h = obs.history;
@@ -343,13 +352,13 @@ impl Policy {
             .norm
             .encode_state(embodiment, obs.state, &past, stride)?;
         let limits = ExampleLimits {
-            image_size: cfg.image_size,
+            image_size: cfg.backbone.image_size,
             with_fast: false,
-            max_prefix: cfg.max_prefix_tokens,
-            max_target: cfg.max_target_tokens.max(3),
+            max_prefix: cfg.backbone.max_prefix_tokens,
+            max_target: cfg.backbone.max_target_tokens.max(3),
         };
         let input = ExampleInput {
-            images: &obs.images[..cfg.n_cameras],
+            images: &obs.images[..cfg.backbone.n_cameras],
             instruction: obs.instruction,
             subtask: None,
             vqa: None,
@@ -359,7 +368,7 @@ impl Policy {
         let mut ex = self.tokenizers.build_example(&input, &limits)?;
         // With subtask text the policy decodes it after BOS; without (a policy never trained
         // on text), the expert sees what training showed it: BOS and SEP, nothing between.
-        ex.target_tokens = if cfg.subtask_text {
+        ex.target_tokens = if cfg.backbone.subtask_text {
             vec![self.tokenizers.bos_id()]
         } else {
             vec![self.tokenizers.bos_id(), self.tokenizers.sep_id()]
@@ -375,10 +384,15 @@ impl Policy {
         Ok(self.vla.set_noise_scale(scale)?)
     }
 
+    /// The run settings the policy was exported with.
+    pub fn run_settings(&self) -> &RunSettings {
+        &self.settings
+    }
+
     /// Actions per chunk the policy was exported to execute before re-planning
-    /// ([`ModelConfig::n_action_steps`]); `None`: the runtime's default.
+    /// ([`RunSettings::n_action_steps`]); `None`: the runtime's default.
     pub fn n_action_steps(&self) -> Option<usize> {
-        self.vla.config().n_action_steps
+        self.settings.n_action_steps
     }
 
     /// The re-plan interval to run this policy at: `asked` where given, else its own
@@ -390,7 +404,7 @@ impl Policy {
     }
 
     /// The flow's starting-noise scale this policy runs at ([`Policy::set_noise_scale`]; a
-    /// freshly loaded one runs at its config's `inference_noise_scale`, else 1).
+    /// freshly loaded one runs at its [`RunSettings::noise_scale`], else 1).
     pub fn noise_scale(&self) -> f32 {
         self.vla.noise_scale()
     }
@@ -428,7 +442,7 @@ impl Policy {
             } else {
                 (ex.keypose.clone(), ex.keypose_mask.clone())
             };
-            let horizon = self.vla.config().horizon;
+            let horizon = self.vla.config().flow.horizon;
             ex.action_prior = keypose_prior(
                 &self.norm,
                 embodiment,
@@ -440,8 +454,8 @@ impl Policy {
             )?;
         }
         let cfg = self.vla.config();
-        let budget = if cfg.subtask_text {
-            cfg.max_target_tokens.saturating_sub(1)
+        let budget = if cfg.backbone.subtask_text {
+            cfg.backbone.max_target_tokens.saturating_sub(1)
         } else {
             0
         };
@@ -465,7 +479,7 @@ impl Policy {
                 a
             })
             .collect();
-        if let (true, Some(w)) = (self.vla.config().waypoint_gripper_gate, &waypoints) {
+        if let (true, Some(w)) = (self.settings.gripper_gate, &waypoints) {
             let first = obs.history.first().unwrap_or(obs.state);
             waypoint_phase.gate_grippers(
                 w,
@@ -515,20 +529,20 @@ impl Policy {
         first: &[ImageInput<'_>],
     ) -> Result<Option<Vec<f32>>, PolicyError> {
         let cfg = self.vla.config();
-        if cfg.keyframe_ridge == 0 {
+        if cfg.readouts.pixel_ridge.keyframes == 0 {
             return Ok(None);
         }
-        if first.len() < cfg.n_cameras {
+        if first.len() < cfg.backbone.n_cameras {
             return Err(PolicyError::Observation(format!(
                 "{} first-frame images, the policy needs {}",
                 first.len(),
-                cfg.n_cameras
+                cfg.backbone.n_cameras
             )));
         }
-        let images = first[..cfg.n_cameras]
+        let images = first[..cfg.backbone.n_cameras]
             .iter()
             .enumerate()
-            .map(|(i, im)| resize_to_chw(i, im, cfg.image_size))
+            .map(|(i, im)| resize_to_chw(i, im, cfg.backbone.image_size))
             .collect::<Result<Vec<_>, _>>()?;
         Ok(self.vla.keyframe_prediction(&images))
     }

@@ -608,7 +608,10 @@ pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotRepo
     first
         .check_fits(opts.embodiment)
         .map_err(|e| e.to_string())?;
-    let cfg0 = (first.config().image_size, first.config().n_cameras);
+    let cfg0 = (
+        first.config().backbone.image_size,
+        first.config().backbone.n_cameras,
+    );
     let slot = Arc::new(PolicySlot::new(first));
     let session = zenoh::open(zenoh_config(
         opts.zenoh_config.as_deref(),

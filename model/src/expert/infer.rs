@@ -420,13 +420,13 @@ mod tests {
         let mut r = ChaCha8Rng::seed_from_u64(11);
         let flat: Vec<f32> = (0..store.len()).map(|_| r.gen_range(-0.08..0.08)).collect();
         store.load_flat(&flat).expect("same length");
-        let d = cfg.expert_d_model;
+        let d = cfg.expert.d_model;
         let nz = 137;
         let ze: Vec<f32> = (0..nz * d).map(|_| r.gen_range(-2.0..2.0)).collect();
         let state: Vec<f32> = (0..cfg.state_len())
             .map(|_| r.gen_range(-1.0..1.0))
             .collect();
-        let noisy: Vec<f32> = (0..cfg.horizon * ACTION_DIM)
+        let noisy: Vec<f32> = (0..cfg.flow.horizon * ACTION_DIM)
             .map(|_| r.gen_range(-1.5..1.5))
             .collect();
         let extra: Vec<f32> = (0..d).map(|_| r.gen_range(-0.5..0.5)).collect();
@@ -439,7 +439,7 @@ mod tests {
                 };
                 let zn = g.input(nz, d, &ze);
                 let s = g.input(1, cfg.state_len(), &state);
-                let x = g.input(cfg.horizon, ACTION_DIM, &noisy);
+                let x = g.input(cfg.flow.horizon, ACTION_DIM, &noisy);
                 let e = g.input(1, d, &extra);
                 let rows = [ExpertRows {
                     z_off: 0,

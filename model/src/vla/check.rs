@@ -14,17 +14,17 @@ impl Vla {
                 reason,
             })
         };
-        if e.images.len() != c.n_cameras {
+        if e.images.len() != c.backbone.n_cameras {
             return bad(
                 "images",
                 format!(
                     "{} camera views, the config has {}",
                     e.images.len(),
-                    c.n_cameras
+                    c.backbone.n_cameras
                 ),
             );
         }
-        let img_len = 3 * c.image_size * c.image_size;
+        let img_len = 3 * c.backbone.image_size * c.backbone.image_size;
         for (k, im) in e.images.iter().enumerate() {
             if im.len() != img_len {
                 return bad(
@@ -32,8 +32,8 @@ impl Vla {
                     format!(
                         "view {k} has {} values, expected 3×{}×{} = {img_len}",
                         im.len(),
-                        c.image_size,
-                        c.image_size
+                        c.backbone.image_size,
+                        c.backbone.image_size
                     ),
                 );
             }
@@ -41,23 +41,23 @@ impl Vla {
                 return bad("images", format!("view {k} holds a non-finite value"));
             }
         }
-        if e.prefix_tokens.len() > c.max_prefix_tokens {
+        if e.prefix_tokens.len() > c.backbone.max_prefix_tokens {
             return bad(
                 "prefix_tokens",
                 format!(
                     "{} tokens, at most {}",
                     e.prefix_tokens.len(),
-                    c.max_prefix_tokens
+                    c.backbone.max_prefix_tokens
                 ),
             );
         }
-        if e.target_tokens.len() > c.max_target_tokens {
+        if e.target_tokens.len() > c.backbone.max_target_tokens {
             return bad(
                 "target_tokens",
                 format!(
                     "{} tokens, at most {}",
                     e.target_tokens.len(),
-                    c.max_target_tokens
+                    c.backbone.max_target_tokens
                 ),
             );
         }
@@ -68,13 +68,13 @@ impl Vla {
             if let Some((j, t)) = toks
                 .iter()
                 .enumerate()
-                .find(|(_, &t)| t as usize >= c.vocab_size)
+                .find(|(_, &t)| t as usize >= c.backbone.vocab_size)
             {
                 return bad(
                     field,
                     format!(
                         "token {j} is id {t}, outside the vocabulary of {}",
-                        c.vocab_size
+                        c.backbone.vocab_size
                     ),
                 );
             }
@@ -112,7 +112,7 @@ impl Vla {
                     "{} values (must be {}: s_t and {} motions of {ACTION_DIM}, finite)",
                     e.state.len(),
                     c.state_len(),
-                    c.state_history
+                    c.expert.state_history
                 ),
             );
         }
@@ -122,7 +122,7 @@ impl Vla {
                 format!(
                     "{} values, expected 0 or {}×{ACTION_DIM} = {}",
                     e.actions.len(),
-                    c.horizon,
+                    c.flow.horizon,
                     c.chunk_len()
                 ),
             );
@@ -167,7 +167,7 @@ impl Vla {
                 ),
             );
         }
-        if c.keypose_prior_m_per_step.is_some()
+        if c.readouts.action_prior.m_per_step.is_some()
             && e.action_prior.is_empty()
             && !e.actions.is_empty()
         {

@@ -13,7 +13,12 @@ impl Vla {
         let mut off = 0;
         for e in examples {
             for im in &e.images {
-                patchify(im, c.image_size, c.patch_size, &mut inp.patches);
+                patchify(
+                    im,
+                    c.backbone.image_size,
+                    c.backbone.patch_size,
+                    &mut inp.patches,
+                );
             }
             let nt = n_targets(e);
             inp.tokens
@@ -101,9 +106,9 @@ impl Vla {
                 })
                 .collect();
             if !flow_ex.is_empty() {
-                let h = self.cfg.horizon;
+                let h = self.cfg.flow.horizon;
                 let chunk = self.cfg.chunk_len();
-                let draws = self.cfg.flow_samples;
+                let draws = self.cfg.flow.samples;
                 let mut z_rows = Vec::new();
                 let nb = flow_ex.len() * draws;
                 let mut erows = Vec::with_capacity(nb);
@@ -146,7 +151,11 @@ impl Vla {
                         // Each draw gets its own copy of the context rows (the expert modulates
                         // them by its τ); the gather's backward sums the copies' gradients.
                         z_rows.extend(l.off..l.off + zl);
-                        let tau = flow::sample_tau(&mut rng, self.cfg.tau_beta_a, self.cfg.tau_max);
+                        let tau = flow::sample_tau(
+                            &mut rng,
+                            self.cfg.flow.tau_beta_a,
+                            self.cfg.flow.tau_max,
+                        );
                         flow::sample_noise(&mut rng, &mut noise);
                         flow::interpolate(
                             tau,
@@ -157,7 +166,7 @@ impl Vla {
                         );
                         taus.push(tau);
                         // Without proprioception the expert's state token sees zeros.
-                        if self.cfg.proprioception {
+                        if self.cfg.expert.proprioception {
                             state.extend_from_slice(&e.state);
                         } else {
                             state.resize(state.len() + e.state.len(), 0.0);
@@ -183,7 +192,7 @@ impl Vla {
                     .map(|&i| examples[i].images.as_slice())
                     .collect();
                 let ridge_tok = self.expert.pixel_ridge.as_ref().and_then(|pr| {
-                    match self.cfg.ridge_input_label_noise_m {
+                    match self.cfg.readouts.pixel_ridge.input_label_noise_m {
                         None => pr.forward(&mut g, &images),
                         // The label, off by seeded noise: what the keyframes give at run time.
                         Some(sigma) => {
@@ -223,7 +232,7 @@ impl Vla {
                     self.expert.keypose.as_ref(),
                     tok,
                     labels.as_ref(),
-                    self.cfg.keypose_source,
+                    self.cfg.readouts.keypose.source,
                 ) {
                     let n = flow_ex.len();
                     let first_draws: Vec<usize> = (0..n).map(|j| j * draws).collect();
@@ -233,7 +242,7 @@ impl Vla {
                     let ym = g.input(n, KEYPOSE_DIM, km);
                     let kl = g.masked_mse(pred, yt, ym);
                     report.keypose = Some(term_value(&g, kl, "keypose")?);
-                    terms.push((kl, self.cfg.keypose_weight));
+                    terms.push((kl, self.cfg.readouts.keypose.weight));
                 }
                 let extra = tok.map(|tok| {
                     let per_draw: Vec<usize> = (0..nb).map(|j| j / draws).collect();
@@ -245,7 +254,7 @@ impl Vla {
                 if let (Some(head), Some((ky, km)), KeyposeSource::Expert) = (
                     self.expert.keypose.as_ref(),
                     labels.as_ref(),
-                    self.cfg.keypose_source,
+                    self.cfg.readouts.keypose.source,
                 ) {
                     let per_draw: Vec<usize> = (0..nb).map(|j| j / draws).collect();
                     let (mut yd, mut md) = (
@@ -261,7 +270,7 @@ impl Vla {
                     let ym = g.input(nb, KEYPOSE_DIM, &md);
                     let kl = g.masked_mse(pred, yt, ym);
                     report.keypose = Some(term_value(&g, kl, "keypose")?);
-                    terms.push((kl, self.cfg.keypose_weight));
+                    terms.push((kl, self.cfg.readouts.keypose.weight));
                 }
                 let t = g.input(nb * h, ACTION_DIM, &target);
                 let m = g.input(nb * h, ACTION_DIM, &mask);

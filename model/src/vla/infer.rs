@@ -46,7 +46,7 @@ impl Vla {
         noise_seed: u64,
     ) -> Result<Inference, ModelError> {
         self.check_example(0, example)?;
-        let d = self.cfg.d_model;
+        let d = self.cfg.backbone.d_model;
         self.pack(std::slice::from_ref(example), |e| e.target_tokens.len());
         self.tape.reset();
         let patch_dim = self.cfg.patch_dim();
@@ -64,7 +64,7 @@ impl Vla {
         let mut z = std::mem::take(&mut self.host);
         z.clear();
         z.extend_from_slice(self.tape.value(params, out.hidden));
-        let vocab = self.cfg.vocab_size;
+        let vocab = self.cfg.backbone.vocab_size;
         let mut logits = vec![0.0; vocab];
         let mut hidden = Vec::with_capacity(d);
         self.tape.backend().gemm(
@@ -105,10 +105,10 @@ impl Vla {
         }
         let noise0 = a.clone();
         let mask = (example.action_mask.len() == chunk).then(|| example.action_mask.clone());
-        let steps = self.cfg.flow_steps;
+        let steps = self.cfg.flow.steps;
         // Without proprioception the expert's state token sees zeros.
         let blank_state;
-        let expert_state: &[f32] = if self.cfg.proprioception {
+        let expert_state: &[f32] = if self.cfg.expert.proprioception {
             &example.state
         } else {
             blank_state = vec![0.0; example.state.len()];
@@ -118,7 +118,7 @@ impl Vla {
         let mut v = vec![0.0; chunk];
         let mut keypose = None;
         // The context's projection does not depend on τ: once per chunk.
-        let de = self.cfg.expert_d_model;
+        let de = self.cfg.expert.d_model;
         self.tape.reset();
         let ze_host = {
             let mut g = Graph {
@@ -179,7 +179,7 @@ impl Vla {
             // The keypose head's reading, once, at the last step.
             if k + 1 == steps {
                 if let Some(head) = self.expert.keypose.as_ref() {
-                    let features = match self.cfg.keypose_source {
+                    let features = match self.cfg.readouts.keypose.source {
                         KeyposeSource::Expert => Some(self.expert_run.state_out()),
                         KeyposeSource::Keypoints => kp_host.as_deref(),
                     };

@@ -17,19 +17,19 @@ pub const EOS: u32 = 2;
 /// masked by the G1-gripper embodiment with the last `padded_steps` steps padded.
 pub fn example(cfg: &ModelConfig, seed: u64, padded_steps: usize) -> Example {
     let mut r = ChaCha8Rng::seed_from_u64(seed);
-    let n = 3 * cfg.image_size * cfg.image_size;
-    let images = (0..cfg.n_cameras)
+    let n = 3 * cfg.backbone.image_size * cfg.backbone.image_size;
+    let images = (0..cfg.backbone.n_cameras)
         .map(|_| (0..n).map(|_| r.gen_range(-1.0..1.0)).collect())
         .collect();
-    let np = r.gen_range(2..=cfg.max_prefix_tokens.min(5));
-    let v = cfg.vocab_size as u32;
+    let np = r.gen_range(2..=cfg.backbone.max_prefix_tokens.min(5));
+    let v = cfg.backbone.vocab_size as u32;
     let prefix_tokens = (0..np).map(|_| r.gen_range(3..v)).collect();
     let ns = r.gen_range(1..=3);
     let mut target_tokens = vec![BOS];
     target_tokens.extend((0..ns).map(|_| r.gen_range(3..v)));
     target_tokens.push(EOS);
     let visible = target_tokens.len();
-    let nf = (cfg.max_target_tokens - visible).min(3);
+    let nf = (cfg.backbone.max_target_tokens - visible).min(3);
     target_tokens.extend((0..nf).map(|_| r.gen_range(3..v)));
     let mut target_mask = vec![1.0; target_tokens.len()];
     target_mask[0] = 0.0;
@@ -37,7 +37,7 @@ pub fn example(cfg: &ModelConfig, seed: u64, padded_steps: usize) -> Example {
         .map(|_| r.gen_range(-1.0..1.0))
         .collect();
     let emb = Embodiment::G1Gripper.mask();
-    let h = cfg.horizon;
+    let h = cfg.flow.horizon;
     let phase: f32 = r.gen_range(0.0..std::f32::consts::TAU);
     let mut actions = vec![0.0; h * ACTION_DIM];
     let mut action_mask = vec![0.0; h * ACTION_DIM];

@@ -16,6 +16,8 @@ pub struct ExportParts<'a> {
     pub source_checkpoint: &'a str,
     /// That checkpoint's manifest sha256 (hex).
     pub source_manifest_sha256: &'a str,
+    /// How the deployed policy runs.
+    pub run_settings: &'a RunSettings,
 }
 
 fn json<T: Serialize>(what: &'static str, v: &T) -> Result<serde_json::Value, PolicyError> {
@@ -39,6 +41,15 @@ pub fn export_vla(
     let norm_stats = json("norm_stats.json", parts.norm)?;
     let tokenizer = json("tokenizer.json", parts.tokenizers)?;
     let action_space = json("action_space.json", parts.action_space)?;
+    parts
+        .run_settings
+        .validate()
+        .map_err(|why| PolicyError::Part {
+            dir: out_dir.display().to_string(),
+            part: "run_settings.json",
+            why,
+        })?;
+    let run_settings = json("run_settings.json", parts.run_settings)?;
     let inputs = PolicyInputs {
         source_checkpoint: parts.source_checkpoint,
         source_manifest_sha256: parts.source_manifest_sha256,
@@ -47,6 +58,7 @@ pub fn export_vla(
         norm_stats: &norm_stats,
         tokenizer: &tokenizer,
         action_space: &action_space,
+        run_settings: &run_settings,
     };
     let verify = |source| PolicyError::Verify {
         dir: out_dir.display().to_string(),
@@ -73,27 +85,20 @@ pub enum ExportWeights {
     Raw,
 }
 
-/// How [`export_checkpoint_with`] exports: which weights, and the inference settings written
-/// into the policy's model config (`None`: keep the checkpoint's).
+/// How [`export_checkpoint_with`] exports: which weights, and the policy's run settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ExportOptions {
     /// Which weights.
     pub weights: ExportWeights,
-    /// [`ModelConfig::n_action_steps`] of the export.
-    pub n_action_steps: Option<usize>,
-    /// [`ModelConfig::inference_noise_scale`] of the export.
-    pub noise_scale: Option<f32>,
-    /// [`ModelConfig::waypoint_gripper_gate`] of the export.
-    pub gripper_gate: Option<bool>,
+    /// The run settings written beside the weights.
+    pub run_settings: RunSettings,
 }
 
 impl Default for ExportOptions {
     fn default() -> Self {
         ExportOptions {
             weights: ExportWeights::PreferEma,
-            n_action_steps: None,
-            noise_scale: None,
-            gripper_gate: None,
+            run_settings: RunSettings::default(),
         }
     }
 }
@@ -120,8 +125,8 @@ pub fn export_checkpoint(
 /// source then reads `<id> (EMA <decay>)`), the manifest's model config, and the checkpoint's
 /// `norm_stats.json` / `tokenizer.json` extra files (identity statistics for `embodiments` and
 /// plain tokenizers where it has none). Returns the digest and whether the checkpoint carried
-/// its own statistics and tokenizer. `opts` may set the config's inference settings
-/// ([`ExportOptions`]); the weights do not depend on them.
+/// its own statistics and tokenizer. `opts` gives the run settings ([`ExportOptions`]); the
+/// weights do not depend on them.
 pub fn export_checkpoint_with(
     ckpt_dir: &Path,
     out_dir: &Path,
@@ -148,20 +153,11 @@ pub fn export_checkpoint_with(
     };
     let store = joyra_checkpoint::Store::open(store_dir).map_err(verify)?;
     let loaded = store.load(id).map_err(verify)?;
-    let mut cfg: ModelConfig = part(
+    let cfg: ModelConfig = part(
         ckpt_dir,
         "model_config",
         loaded.manifest().model_config.clone(),
     )?;
-    if let Some(n) = opts.n_action_steps {
-        cfg.n_action_steps = Some(n);
-    }
-    if let Some(s) = opts.noise_scale {
-        cfg.inference_noise_scale = Some(s);
-    }
-    if let Some(g) = opts.gripper_gate {
-        cfg.waypoint_gripper_gate = g;
-    }
     let mut vla = Vla::new(cfg.clone(), 0)?;
     let names: Vec<String> = vla.params().iter().map(|(n, _, _)| n.to_string()).collect();
     for name in names {
@@ -194,17 +190,21 @@ pub fn export_checkpoint_with(
             for &e in embodiments {
                 norm.insert(e, joyra_model::normalize::EmbodimentStats::default());
             }
-            (norm, crate::runtime::plain_tokenizers(cfg.horizon)?, false)
+            (
+                norm,
+                crate::runtime::plain_tokenizers(cfg.flow.horizon)?,
+                false,
+            )
         }
     };
-    if tokenizers.vocab_size() > cfg.vocab_size {
+    if tokenizers.vocab_size() > cfg.backbone.vocab_size {
         return Err(PolicyError::Part {
             dir: ckpt_dir.display().to_string(),
             part: "tokenizer",
             why: format!(
                 "vocabulary of {} ids exceeds the model's {}",
                 tokenizers.vocab_size(),
-                cfg.vocab_size
+                cfg.backbone.vocab_size
             ),
         });
     }
@@ -218,6 +218,7 @@ pub fn export_checkpoint_with(
             action_space: &spec,
             source_checkpoint: &source,
             source_manifest_sha256: loaded.manifest_sha256(),
+            run_settings: &opts.run_settings,
         },
         key,
     )?;

@@ -62,7 +62,7 @@ fn recorded_actions_through_the_normalisation_round_trip_solve_every_task() {
                 continue;
             }
             let mut cfg = EnvConfig::new(task, Setting::Easy, ep.meta.seed, Embodiment::G1Gripper);
-            cfg.backbone.image_size = SIZE;
+            cfg.image_size = SIZE;
             let mut env = Env::new(cfg).expect("env");
             let mut worst_state = 0.0f32;
             for (k, frame) in ep.frames.iter().enumerate() {

@@ -23,7 +23,7 @@ fn the_tiny_quickstart_runs_end_to_end() {
     let mut train = |spec: &std::path::Path| -> Result<Option<std::path::PathBuf>, String> {
         let text = std::fs::read_to_string(spec).map_err(|e| e.to_string())?;
         spec_seen = Some(text);
-        let tokenizers = joyra_deploy::runtime::plain_tokenizers(ModelConfig::tiny().horizon)
+        let tokenizers = joyra_deploy::runtime::plain_tokenizers(ModelConfig::tiny().flow.horizon)
             .map_err(|e| e.to_string())?;
         let cfg = ModelConfig::tiny().with_vocab_size(tokenizers.vocab_size());
         let vla = Vla::new(cfg.clone(), 42).map_err(|e| e.to_string())?;

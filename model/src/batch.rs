@@ -38,7 +38,7 @@ pub struct Example {
     /// sampler's `episode_keyframes`): the label of the keyframes' read-out
     /// (`ModelConfig::keyframe_ridge`), fitted on first frames; empty when the example has none.
     pub keyframes: Vec<f32>,
-    /// The keypose prior (`crate::action_prior`, `ModelConfig::keypose_prior_m_per_step`):
+    /// The keypose prior (`crate::readouts::action_prior`, `ModelConfig::keypose_prior_m_per_step`):
     /// the chunk a glide toward the next keypose would be, normalised as `actions`; the flow
     /// models `actions` less it, and inference adds it back. Empty without the prior.
     pub action_prior: Vec<f32>,

@@ -12,11 +12,8 @@
 
 use crate::action_space::ACTION_DIM;
 use crate::config::ModelConfig;
-use crate::keypoints::SpatialKeypoints;
-use crate::keypose::KeyposeHead;
 use crate::layers::{Builder, Graph, Linear, PerceiverBlock, PerceiverRows, RmsNorm};
 use crate::params::{Init, ParamId};
-use crate::pixel_ridge::PixelRidge;
 use crate::tape::NodeId;
 
 mod infer;
@@ -50,17 +47,6 @@ pub struct Expert {
     pub final_norm: RmsNorm,
     /// Velocity head `d_e → ACTION_DIM`.
     pub head: Linear,
-    /// The spatial-softmax keypoints added to the state token (`ModelConfig::keypoints`).
-    pub keypoints: Option<SpatialKeypoints>,
-    /// The read-out fitted by least squares before training, held fixed
-    /// (`ModelConfig::pixel_ridge`).
-    pub pixel_ridge: Option<PixelRidge>,
-    /// The fitted read-out of the episode's keyframes from its first frame
-    /// (`ModelConfig::keyframe_ridge`); inference never runs it (`deploy`'s policy does, once
-    /// per episode, through `Vla::keyframe_prediction`).
-    pub keyframe_ridge: Option<PixelRidge>,
-    /// The auxiliary keypose head (`ModelConfig::keypose_weight`); training only.
-    pub keypose: Option<KeyposeHead>,
     /// Expert width.
     pub d: usize,
     /// Sinusoid width.
@@ -144,14 +130,6 @@ impl Expert {
             true,
             Init::Zeros,
         );
-        // Registered last, so that a config without keypoints keeps the older layout.
-        let keypoints = SpatialKeypoints::new(bld, cfg);
-        // … and the keypose head after them.
-        let keypose = KeyposeHead::new(bld, cfg);
-        // … and the fitted pixel read-out after it.
-        let pixel_ridge = PixelRidge::new(bld, cfg);
-        // … and the keyframes' read-out after that.
-        let keyframe_ridge = PixelRidge::keyframes(bld, cfg);
         Expert {
             state_enc,
             act_in,
@@ -165,10 +143,6 @@ impl Expert {
             blocks,
             final_norm,
             head,
-            keypoints,
-            pixel_ridge,
-            keyframe_ridge,
-            keypose,
             d,
             time_dim: cfg.expert.time_embed_dim,
             n_future: cfg.expert.n_future_tokens,
@@ -183,10 +157,10 @@ impl Expert {
 
     /// The velocity `v = f_θ(z, a^τ, τ)` for B examples: `ze` is `Nz × d_e`, the context rows
     /// of all examples through [`Expert::project_context`], `state` `B × cfg.state_len()`,
-    /// `noisy` `(B·H) × 32`, `tau` one per example, `extra` (`B × d_e`, the keypoint token)
-    /// added to the state token. Returns the velocity node, `(B·H) × 32`, rows in (example,
+    /// `noisy` `(B·H) × 32`, `tau` one per example, `extra` (`B × d_e`, the read-outs' token,
+    /// `crate::readouts`) added to the state token. Returns the velocity node, `(B·H) × 32`, rows in (example,
     /// step) order, and the last block's output at each example's state token (`B × d_e`):
-    /// what the keypose head reads when `ModelConfig::keypose_source` is `expert`.
+    /// what the keypose head reads when `readouts.keypose.source` is `expert`.
     #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,

@@ -19,7 +19,7 @@
 //!   with backward reduces them while backward goes on); `loss(…)` is the
 //!   forward only; `infer(&example, max_subtask_tokens, eos, noise_seed) -> Inference
 //!   { subtask_tokens, actions }` generates the subtask greedily from the KV-cached prefix, then
-//!   the `horizon × ACTION_DIM` chunk by `flow_steps` Euler steps from noise (τ = 0) to data.
+//!   the `horizon × ACTION_DIM` chunk by `flow.steps` Euler steps from noise (τ = 0) to data.
 //! - [`params::ParamStore`]: ONE flat `Vec<f32>` with named views (`backbone.layers.0.attn.wq.w`);
 //!   `iter()` → (name, shape, values), `flat()` / `flat_mut()`, `len()`, `load_named(name, values)`.
 //! - [`loss::StageLoss`] (`Stage1`, `Stage2 { alpha }`, `Stage3`) and [`loss::LossReport`]
@@ -29,10 +29,12 @@
 //!   of the weights a policy is exported with.
 //! - Below them: [`tape`] (reverse-mode autodiff, a Wengert list), [`backend`] (the GEMM seam,
 //!   faer on the CPU), [`layers`], [`backbone`], [`expert`], [`flow`], [`kernels`].
+//! - Beside the paper's blocks: [`readouts`], the add-ons a config may switch on (keypoints,
+//!   the fitted pixel read-outs, the keypose head, the keypose prior), each behind
+//!   [`readouts::Readout`].
 //!
 //! The input type is [`batch::Example`]; the tokenizers ([`tokens`]) build it.
 
-pub mod action_prior;
 pub mod action_space;
 pub mod backbone;
 pub mod backend;
@@ -43,14 +45,12 @@ pub mod error;
 pub mod expert;
 pub mod flow;
 pub mod kernels;
-pub mod keypoints;
-pub mod keypose;
 pub mod layers;
 pub mod loss;
 pub mod normalize;
 pub mod optim;
 pub mod params;
-pub mod pixel_ridge;
+pub mod readouts;
 pub mod tape;
 pub mod tokens;
 pub mod vla;

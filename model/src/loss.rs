@@ -7,7 +7,7 @@
 //! - Stage 3 (post-training): flow only.
 //!
 //! With `ModelConfig::keypose_weight > 0` every stage with a flow term also adds the weight
-//! times the keypose head's masked MSE (`crate::keypose`).
+//! times the keypose head's masked MSE (`crate::readouts::keypose`).
 //!
 //! The flow term is the masked MSE `Σ m·(v − (ω − a))² / Σ m` over every action element of the
 //! micro-batch (unrealised dimensions and padded steps have m = 0), not a plain mean. A term

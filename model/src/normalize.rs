@@ -197,7 +197,7 @@ pub enum NormError {
         steps: usize,
     },
     /// The keypose prior was asked of a keypose or a step it cannot use
-    /// (`crate::action_prior::keypose_prior`).
+    /// (`crate::readouts::action_prior::keypose_prior`).
     #[error("keypose prior: {0}")]
     Prior(String),
     /// The values are not a whole number of [`ACTION_DIM`]-vectors.

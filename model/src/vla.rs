@@ -20,7 +20,7 @@
 use crate::action_space::ACTION_DIM;
 use crate::backbone::{patchify, Backbone, BackboneInput, KvCache, SeqLayout};
 use crate::backend::{Backend, CpuBackend, View, ViewMut};
-use crate::batch::{Example, KEYPOSE_DIM};
+use crate::batch::Example;
 use crate::config::{KeyposeSource, ModelConfig};
 use crate::error::ModelError;
 use crate::expert::{Expert, ExpertInfer, ExpertRows};
@@ -29,6 +29,7 @@ use crate::kernels;
 use crate::layers::{Builder, Graph};
 use crate::loss::{LossReport, StageLoss};
 use crate::params::ParamStore;
+use crate::readouts::{LossInputs, Pass, Readouts, TokenInputs};
 use crate::tape::{NodeId, Tape};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -36,9 +37,6 @@ use rand_chacha::ChaCha8Rng;
 mod check;
 mod forward;
 mod infer;
-
-/// Mixed into the flow's noise seed for the label noise of `ModelConfig::ridge_input_label_noise_m`.
-const LABEL_NOISE_SALT: u64 = 0x6b65_7970_6f73_655f; // "keypose_"
 
 /// What [`Vla::infer`] returns.
 #[derive(Debug, Clone, PartialEq)]
@@ -66,6 +64,7 @@ pub struct Vla {
     store: ParamStore,
     backbone: Backbone,
     expert: Expert,
+    readouts: Readouts,
     tape: Tape,
     input: BackboneInput,
     cache: KvCache,
@@ -115,11 +114,13 @@ impl Vla {
         };
         let backbone = Backbone::new(&mut bld, &cfg);
         let expert = Expert::new(&mut bld, &cfg);
+        let readouts = Readouts::new(&mut bld, &cfg);
         Ok(Vla {
             cfg,
             store,
             backbone,
             expert,
+            readouts,
             tape: Tape::new(backend),
             input: BackboneInput::default(),
             cache: KvCache::default(),
@@ -142,37 +143,37 @@ impl Vla {
     /// Whether the config has a fixed pixel read-out (`ModelConfig::pixel_ridge`) that is not
     /// fitted yet: a fresh model's; a loaded checkpoint carries its fit.
     pub fn needs_pixel_ridge_fit(&self) -> bool {
-        self.expert
+        self.readouts
             .pixel_ridge
             .as_ref()
             .is_some_and(|r| !r.is_fitted(&self.store))
     }
 
     /// Fit the fixed pixel read-out on `frames` and write it into the parameters
-    /// (`crate::pixel_ridge::fit`: `tasks`, each frame's task index, for routing by task;
+    /// (`crate::readouts::pixel_ridge::fit`: `tasks`, each frame's task index, for routing by task;
     /// `progress` hearing a line per phase); `Ok(None)` for a config without one.
     pub fn fit_pixel_ridge(
         &mut self,
         frames: &[&Example],
         tasks: Option<&[usize]>,
         progress: &mut dyn FnMut(String),
-    ) -> Result<Option<crate::pixel_ridge::RidgeFit>, ModelError> {
-        let ridge = self.expert.pixel_ridge.clone();
+    ) -> Result<Option<crate::readouts::pixel_ridge::RidgeFit>, ModelError> {
+        let ridge = self.readouts.pixel_ridge.clone();
         self.fit_ridge(ridge, frames, tasks, progress)
     }
 
     /// Fit `ridge` (one of the expert's fitted read-outs, for its target) and load the fit.
     fn fit_ridge(
         &mut self,
-        ridge: Option<crate::pixel_ridge::PixelRidge>,
+        ridge: Option<crate::readouts::pixel_ridge::PixelRidge>,
         frames: &[&Example],
         tasks: Option<&[usize]>,
         progress: &mut dyn FnMut(String),
-    ) -> Result<Option<crate::pixel_ridge::RidgeFit>, ModelError> {
+    ) -> Result<Option<crate::readouts::pixel_ridge::RidgeFit>, ModelError> {
         let Some(ridge) = ridge else {
             return Ok(None);
         };
-        let fitted = crate::pixel_ridge::fit(
+        let fitted = crate::readouts::pixel_ridge::fit(
             frames,
             ridge.target,
             tasks,
@@ -188,7 +189,7 @@ impl Vla {
     /// Whether the config has a keyframes' read-out (`ModelConfig::keyframe_ridge`) not yet
     /// fitted.
     pub fn needs_keyframe_fit(&self) -> bool {
-        self.expert
+        self.readouts
             .keyframe_ridge
             .as_ref()
             .is_some_and(|r| !r.is_fitted(&self.store))
@@ -202,8 +203,8 @@ impl Vla {
         frames: &[&Example],
         tasks: Option<&[usize]>,
         progress: &mut dyn FnMut(String),
-    ) -> Result<Option<crate::pixel_ridge::RidgeFit>, ModelError> {
-        let ridge = self.expert.keyframe_ridge.clone();
+    ) -> Result<Option<crate::readouts::pixel_ridge::RidgeFit>, ModelError> {
+        let ridge = self.readouts.keyframe_ridge.clone();
         self.fit_ridge(ridge, frames, tasks, progress)
     }
 
@@ -212,7 +213,7 @@ impl Vla {
     /// order as offsets from the first frame's state (units of 10 cm, layout `[arm][k][xyz]`);
     /// `None` for a config without one.
     pub fn keyframe_prediction(&self, images: &[Vec<f32>]) -> Option<Vec<f32>> {
-        self.expert
+        self.readouts
             .keyframe_ridge
             .as_ref()
             .map(|r| r.predict(&self.store, &[images]))
@@ -221,7 +222,7 @@ impl Vla {
     /// The fixed pixel read-out's prediction for `example` (its next keypose, the units of
     /// `Example::keypose`); `None` for a config without one.
     pub fn pixel_ridge_prediction(&self, example: &Example) -> Option<Vec<f32>> {
-        self.expert
+        self.readouts
             .pixel_ridge
             .as_ref()
             .map(|r| r.predict(&self.store, &[example.images.as_slice()]))
@@ -241,10 +242,4 @@ impl Vla {
     pub fn tape_capacity_floats(&self) -> usize {
         self.tape.capacity_floats()
     }
-}
-
-/// The sum of the read-out tokens a config has (patch keypoints, the fitted pixel read-out),
-/// in that order; `None` when it has none.
-fn sum_tokens(g: &mut Graph<'_>, toks: [Option<NodeId>; 2]) -> Option<NodeId> {
-    toks.into_iter().flatten().reduce(|a, b| g.add(a, b))
 }

@@ -1,4 +1,4 @@
-//! The keypose prior (`joyra_model::action_prior`) in the model: the flow learns the chunk
+//! The keypose prior (`joyra_model::readouts::action_prior`) in the model: the flow learns the chunk
 //! less the prior, inference adds it back, and a config with the prior refuses a training
 //! example that lacks it.
 

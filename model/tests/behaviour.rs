@@ -960,7 +960,7 @@ fn ridge_error(
     train: &[Example],
     tasks: Option<&[usize]>,
     held_out: &[Example],
-) -> (f32, joyra_model::pixel_ridge::RidgeFit) {
+) -> (f32, joyra_model::readouts::pixel_ridge::RidgeFit) {
     let refs: Vec<&Example> = train.iter().collect();
     let mut vla = Vla::new(cfg.clone(), 5).expect("valid");
     let fit = vla

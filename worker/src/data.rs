@@ -17,11 +17,11 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
-use joyra_model::action_prior::{keypose_prior, PriorSpeed};
 use joyra_model::action_space::ACTION_DIM;
 use joyra_model::batch::Example;
 use joyra_model::config::ModelConfig;
 use joyra_model::normalize::NormStats;
+use joyra_model::readouts::action_prior::{keypose_prior, PriorSpeed};
 use joyra_model::tokens::{
     ExampleInput, ExampleLimits, FastConfig, FastTokenizer, ImageInput, LocationTokenizer,
     TextTokenizer, Tokenizers,

@@ -1,5 +1,5 @@
 //! The fit of the model's fixed pixel read-out (`ModelConfig::pixel_ridge`,
-//! `joyra_model::pixel_ridge`) before a stage's first step: the frames are the first batches,
+//! `joyra_model::readouts::pixel_ridge`) before a stage's first step: the frames are the first batches,
 //! in order (steps 0, 1, … at world size 1), of the stage's mixture on a stream of its own
 //! (`runner::pixel_ridge_sampler`: another seed, so not the frames the stage trains on, and
 //! the expert learns from the read-out's out-of-sample answers, as it gets them at run time),
@@ -15,7 +15,7 @@ use crate::rank::ExampleSource;
 use crate::train::TrainError;
 use joyra_model::batch::Example;
 use joyra_model::config::RidgeRoute;
-use joyra_model::pixel_ridge::RidgeFit;
+use joyra_model::readouts::pixel_ridge::RidgeFit;
 use joyra_model::vla::Vla;
 use joyra_sampler::episode::Source;
 use joyra_sampler::{DatasetIndex, MixtureSampler, SampleRef};

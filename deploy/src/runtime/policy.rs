@@ -20,12 +20,12 @@ pub use run_settings::RunSettings;
 use ed25519_dalek::{SigningKey, VerifyingKey};
 use joyra_checkpoint::policy::{load_policy, PolicyInputs};
 use joyra_checkpoint::{export_policy, TensorRef};
-use joyra_model::action_prior::{keypose_prior, PriorSpeed};
 use joyra_model::action_space::{Embodiment, ACTION_DIM};
 use joyra_model::batch::Example;
 use joyra_model::batch::{KEYFRAMES, KEYFRAME_DIM, WAYPOINTS, WAYPOINT_DIM};
 use joyra_model::config::ModelConfig;
 use joyra_model::normalize::{NormStats, Quantity};
+use joyra_model::readouts::action_prior::{keypose_prior, PriorSpeed};
 use joyra_model::tokens::{resize_to_chw, ExampleInput, ExampleLimits, ImageInput, Tokenizers};
 use joyra_model::vla::Vla;
 use joyra_sampler::keyposes::{arm_realised, KEYPOSE_ARMS, KEYPOSE_SCALE_M, KEY_ROTATION_DIMS};
@@ -432,7 +432,7 @@ impl Policy {
             ex.keypose = k;
         }
         ex.keypose_rotation = rotation;
-        // The keypose prior (`joyra_model::action_prior`) from the keypose the expert is
+        // The keypose prior (`joyra_model::readouts::action_prior`) from the keypose the expert is
         // given: the one above, else the pixel read-out's own.
         if let Some(speed) = PriorSpeed::of(self.vla.config()) {
             let (k, m) = if ex.keypose.is_empty() {
@@ -548,7 +548,7 @@ impl Policy {
     }
 
     /// [`Policy::keyframe_keypose`] and, where the read-out has them
-    /// (`joyra_model::pixel_ridge::Target::KeyframePoses`), the same keyframe's rotation as
+    /// (`joyra_model::readouts::pixel_ridge::Target::KeyframePoses`), the same keyframe's rotation as
     /// each arm's axis-angle offset from the current state in radians (else empty), and the
     /// waypoint phase: for a read-out of waypoints (`ModelConfig::keyframe_waypoints`) the
     /// observation's advanced by [`WaypointPhase::advance`], whose slots it reads in place of

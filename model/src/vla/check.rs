@@ -2,6 +2,7 @@
 //! forward pass, so bad data gets an error naming the field rather than a panic.
 
 use super::*;
+use crate::batch::KEYPOSE_DIM;
 
 impl Vla {
     /// Check one example against the config.

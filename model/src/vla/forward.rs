@@ -129,7 +129,7 @@ impl Vla {
                     // Masked elements (unrealised dimensions, padded steps) carry no data: their
                     // action is taken as 0, so whatever the example holds there changes nothing.
                     masked_actions.clear();
-                    // With the keypose prior (`crate::action_prior`) the flow's data is the
+                    // With the keypose prior (`crate::readouts::action_prior`) the flow's data is the
                     // chunk less the prior.
                     masked_actions.extend(e.actions.iter().zip(&e.action_mask).enumerate().map(
                         |(j, (&a, &m))| {
@@ -179,98 +179,41 @@ impl Vla {
                 let z = g.gather_rows(out.hidden, &z_rows);
                 let s = g.input(nb, self.cfg.state_len(), &state);
                 let x = g.input(nb * h, ACTION_DIM, &noisy);
-                // The keypoint tokens of each flow example (patch and pixel keypoints,
-                // summed), one copy per draw.
-                let patch_tok = self.expert.keypoints.as_ref().map(|kp| {
-                    let image_rows: Vec<usize> =
-                        flow_ex.iter().map(|&i| self.input.layout[i].off).collect();
-                    kp.forward(&mut g, out.hidden, &image_rows)
-                });
-                // The flow examples' camera images, for the read-outs that see the pixels.
-                let images: Vec<&[Vec<f32>]> = flow_ex
-                    .iter()
-                    .map(|&i| examples[i].images.as_slice())
-                    .collect();
-                let ridge_tok = self.expert.pixel_ridge.as_ref().and_then(|pr| {
-                    match self.cfg.readouts.pixel_ridge.input_label_noise_m {
-                        None => pr.forward(&mut g, &images),
-                        // The label, off by seeded noise: what the keyframes give at run time.
-                        Some(sigma) => {
-                            let sd = sigma / crate::batch::KEYPOSE_UNIT_M;
-                            let mut given = Vec::with_capacity(flow_ex.len() * KEYPOSE_DIM);
-                            for &i in &flow_ex {
-                                let e = &examples[i];
-                                let mut rng = flow::example_rng(noise_seed ^ LABEL_NOISE_SALT, i);
-                                for j in 0..KEYPOSE_DIM {
-                                    let l = e.keypose.get(j).copied().unwrap_or(0.0);
-                                    given.push(l + sd * crate::params::standard_normal(&mut rng));
-                                }
-                            }
-                            pr.project(&mut g, &given)
-                        }
-                    }
-                });
-                let tok = sum_tokens(&mut g, [patch_tok, ridge_tok]);
-                // The auxiliary keypose head's labels, one row per example (zeros and a zero
-                // mask where an example has none); `None` when no example is labelled.
-                let labels = self.expert.keypose.as_ref().and_then(|_| {
-                    let n = flow_ex.len();
-                    let (mut ky, mut km) =
-                        (vec![0.0f32; n * KEYPOSE_DIM], vec![0.0f32; n * KEYPOSE_DIM]);
-                    for (j, &i) in flow_ex.iter().enumerate() {
-                        let e = &examples[i];
-                        if e.keypose.len() == KEYPOSE_DIM && e.keypose_mask.len() == KEYPOSE_DIM {
-                            ky[j * KEYPOSE_DIM..(j + 1) * KEYPOSE_DIM].copy_from_slice(&e.keypose);
-                            km[j * KEYPOSE_DIM..(j + 1) * KEYPOSE_DIM]
-                                .copy_from_slice(&e.keypose_mask);
-                        }
-                    }
-                    km.iter().any(|&m| m > 0.0).then_some((ky, km))
-                });
-                // On the keypoint token: once per example, its first draw's state.
-                if let (Some(head), Some(tok), Some((ky, km)), KeyposeSource::Keypoints) = (
-                    self.expert.keypose.as_ref(),
-                    tok,
-                    labels.as_ref(),
-                    self.cfg.readouts.keypose.source,
-                ) {
-                    let n = flow_ex.len();
-                    let first_draws: Vec<usize> = (0..n).map(|j| j * draws).collect();
-                    let sn = g.gather_rows(s, &first_draws);
-                    let pred = head.forward(&mut g, tok, sn);
-                    let yt = g.input(n, KEYPOSE_DIM, ky);
-                    let ym = g.input(n, KEYPOSE_DIM, km);
-                    let kl = g.masked_mse(pred, yt, ym);
-                    report.keypose = Some(term_value(&g, kl, "keypose")?);
-                    terms.push((kl, self.cfg.readouts.keypose.weight));
-                }
+                // The add-ons' token of each flow example (`crate::readouts`), one copy per draw.
+                let flow_examples: Vec<&Example> = flow_ex.iter().map(|&i| &examples[i]).collect();
+                let image_rows: Vec<usize> =
+                    flow_ex.iter().map(|&i| self.input.layout[i].off).collect();
+                let tok = self.readouts.token(
+                    &mut g,
+                    &TokenInputs {
+                        pass: Pass::Train { noise_seed },
+                        hidden: out.hidden,
+                        image_rows: &image_rows,
+                        examples: &flow_examples,
+                        indices: &flow_ex,
+                    },
+                );
                 let extra = tok.map(|tok| {
                     let per_draw: Vec<usize> = (0..nb).map(|j| j / draws).collect();
                     g.gather_rows(tok, &per_draw)
                 });
                 let ze = self.expert.project_context(&mut g, z);
                 let (v, state_out) = self.expert.forward(&mut g, ze, &erows, s, extra, x, &taus);
-                // On the expert's state row: every draw, each with its example's label.
-                if let (Some(head), Some((ky, km)), KeyposeSource::Expert) = (
-                    self.expert.keypose.as_ref(),
-                    labels.as_ref(),
-                    self.cfg.readouts.keypose.source,
-                ) {
-                    let per_draw: Vec<usize> = (0..nb).map(|j| j / draws).collect();
-                    let (mut yd, mut md) = (
-                        Vec::with_capacity(nb * KEYPOSE_DIM),
-                        Vec::with_capacity(nb * KEYPOSE_DIM),
-                    );
-                    for &j in &per_draw {
-                        yd.extend_from_slice(&ky[j * KEYPOSE_DIM..(j + 1) * KEYPOSE_DIM]);
-                        md.extend_from_slice(&km[j * KEYPOSE_DIM..(j + 1) * KEYPOSE_DIM]);
+                let aux = self.readouts.aux_losses(
+                    &mut g,
+                    &LossInputs {
+                        examples: &flow_examples,
+                        token: tok,
+                        state: s,
+                        state_out,
+                        draws,
+                    },
+                )?;
+                for (term, value) in aux {
+                    if term.name == "keypose" {
+                        report.keypose = Some(value);
                     }
-                    let pred = head.forward(&mut g, state_out, s);
-                    let yt = g.input(nb, KEYPOSE_DIM, &yd);
-                    let ym = g.input(nb, KEYPOSE_DIM, &md);
-                    let kl = g.masked_mse(pred, yt, ym);
-                    report.keypose = Some(term_value(&g, kl, "keypose")?);
-                    terms.push((kl, self.cfg.readouts.keypose.weight));
+                    terms.push((term.node, term.weight));
                 }
                 let t = g.input(nb * h, ACTION_DIM, &target);
                 let m = g.input(nb * h, ACTION_DIM, &mask);

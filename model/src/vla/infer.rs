@@ -129,16 +129,15 @@ impl Vla {
             let ze = self.expert.project_context(&mut g, zn);
             g.tape.value(g.store.flat(), ze).to_vec()
         };
-        // The keypoint token (τ-independent too), from the image rows at the start of z.
-        // The pixel keypoints' token is added to it (both are summed in training too).
-        let readouts = self.expert.keypoints.is_some() || self.expert.pixel_ridge.is_some();
-        // The fitted read-out's own prediction, reported whether or not the oracle replaces it.
+        // The fitted read-out's own prediction, reported whether or not the example carries
+        // another next keypose to give the expert.
         let readout = self
-            .expert
+            .readouts
             .pixel_ridge
             .as_ref()
             .map(|pr| pr.predict(&self.store, &[example.images.as_slice()]));
-        let kp_host = if !readouts {
+        // The add-ons' token (τ-independent too), from the image rows at the start of z.
+        let kp_host = if !self.readouts.has_token() {
             None
         } else {
             self.tape.reset();
@@ -146,19 +145,17 @@ impl Vla {
                 tape: &mut self.tape,
                 store: &self.store,
             };
-            let patch_tok = self.expert.keypoints.as_ref().map(|kp| {
-                let zn = g.input(nz, d, &z);
-                kp.forward(&mut g, zn, &[0])
-            });
-            let ridge_tok = self.expert.pixel_ridge.as_ref().and_then(|pr| {
-                let pred = readout.as_deref().unwrap_or_default();
-                if example.keypose.len() == KEYPOSE_DIM {
-                    pr.project(&mut g, &example.keypose)
-                } else {
-                    pr.project(&mut g, pred)
-                }
-            });
-            let tok = sum_tokens(&mut g, [patch_tok, ridge_tok]);
+            let zn = g.input(nz, d, &z);
+            let tok = self.readouts.token(
+                &mut g,
+                &TokenInputs {
+                    pass: Pass::Infer,
+                    hidden: zn,
+                    image_rows: &[0],
+                    examples: &[example],
+                    indices: &[0],
+                },
+            );
             tok.map(|t| g.tape.value(g.store.flat(), t).to_vec())
         };
         // The flow's steps run off the tape (`crate::expert::ExpertInfer`): the context's
@@ -178,7 +175,7 @@ impl Vla {
             );
             // The keypose head's reading, once, at the last step.
             if k + 1 == steps {
-                if let Some(head) = self.expert.keypose.as_ref() {
+                if let Some(head) = self.readouts.keypose.as_ref() {
                     let features = match self.cfg.readouts.keypose.source {
                         KeyposeSource::Expert => Some(self.expert_run.state_out()),
                         KeyposeSource::Keypoints => kp_host.as_deref(),

@@ -36,6 +36,10 @@ pub struct KeyposeHead {
     pub from_state: Linear,
     /// Hidden → the keypose, `keypose_hidden → KEYPOSE_DIM`.
     pub out: Linear,
+    /// What it reads.
+    pub source: KeyposeSource,
+    /// Its loss's weight in the stage's total.
+    pub weight: f32,
 }
 
 impl KeyposeHead {
@@ -54,6 +58,8 @@ impl KeyposeHead {
             from_features: Linear::new(bld, features, cfg.expert.d_model, h, true),
             from_state: Linear::new(bld, "expert.keypose.from_state", cfg.state_len(), h, false),
             out: Linear::new(bld, "expert.keypose.out", h, KEYPOSE_DIM, true),
+            source: cfg.readouts.keypose.source,
+            weight: cfg.readouts.keypose.weight,
         })
     }
 
@@ -65,5 +71,46 @@ impl KeyposeHead {
         let h = g.add(a, b);
         let h = g.gelu(h);
         self.out.forward(g, h)
+    }
+}
+
+impl super::Readout for KeyposeHead {
+    fn name(&self) -> &'static str {
+        "keypose"
+    }
+
+    /// The masked MSE of the predicted next keypose against each example's label: on the
+    /// read-outs' token once per example (its first draw's state), or on the expert's state
+    /// row once per draw.
+    fn aux_loss(&self, g: &mut Graph<'_>, at: &super::LossInputs<'_>) -> Option<super::AuxTerm> {
+        let (ky, km) = super::keypose_labels(at.examples)?;
+        let n = at.examples.len();
+        let (pred, rows, y, m) = match self.source {
+            KeyposeSource::Keypoints => {
+                let tok = at.token?;
+                let first: Vec<usize> = (0..n).map(|j| j * at.draws).collect();
+                let sn = g.gather_rows(at.state, &first);
+                (self.forward(g, tok, sn), n, ky, km)
+            }
+            KeyposeSource::Expert => {
+                let nb = n * at.draws;
+                let (mut yd, mut md) = (
+                    Vec::with_capacity(nb * KEYPOSE_DIM),
+                    Vec::with_capacity(nb * KEYPOSE_DIM),
+                );
+                for j in (0..nb).map(|r| r / at.draws) {
+                    yd.extend_from_slice(&ky[j * KEYPOSE_DIM..(j + 1) * KEYPOSE_DIM]);
+                    md.extend_from_slice(&km[j * KEYPOSE_DIM..(j + 1) * KEYPOSE_DIM]);
+                }
+                (self.forward(g, at.state_out, at.state), nb, yd, md)
+            }
+        };
+        let yt = g.input(rows, KEYPOSE_DIM, &y);
+        let ym = g.input(rows, KEYPOSE_DIM, &m);
+        Some(super::AuxTerm {
+            node: g.masked_mse(pred, yt, ym),
+            weight: self.weight,
+            name: "keypose",
+        })
     }
 }

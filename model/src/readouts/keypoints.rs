@@ -137,3 +137,13 @@ pub(crate) fn sum_camera_projections(
     // A validated config has at least one camera (`n_cameras` must be positive).
     sum.expect("a config with keypoints has at least one camera")
 }
+
+impl super::Readout for SpatialKeypoints {
+    fn name(&self) -> &'static str {
+        "keypoints"
+    }
+
+    fn token(&self, g: &mut Graph<'_>, at: &super::TokenInputs<'_>) -> Option<NodeId> {
+        Some(self.forward(g, at.hidden, at.image_rows))
+    }
+}

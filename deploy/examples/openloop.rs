@@ -115,7 +115,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 waypoint_phase: Default::default(),
                 oracle_keypose: None,
             };
-            let out = policy.act(&obs, ep.meta.embodiment, t as u64)?;
+            let out = policy.plan(&obs, ep.meta.embodiment, t as u64)?;
             if let Some(pred) = out.keypose {
                 let actions: Vec<f32> = ep.frames.iter().flat_map(|f| f.action.clone()).collect();
                 let (label, mask) = next_keyposes(

@@ -112,7 +112,7 @@ fn a_policy_without_subtask_text_sees_bos_sep_and_decodes_nothing() {
         let want = if subtask_text { 1 } else { 2 };
         assert_eq!(ex.target_tokens.len(), want, "subtask_text {subtask_text}");
         assert_eq!(ex.expert_visible_targets, want);
-        let out = p.act(&obs, G1, 7).expect("act");
+        let out = p.plan(&obs, G1, 7).expect("act");
         if !subtask_text {
             assert_eq!(out.subtask, "", "nothing is decoded");
         }
@@ -128,7 +128,7 @@ fn a_policy_without_subtask_text_sees_bos_sep_and_decodes_nothing() {
         if relative {
             let dir2 = tempfile::tempdir().expect("tempdir");
             let mut abs = export(dir2.path(), subtask_text, false);
-            let a = abs.act(&obs, G1, 7).expect("act");
+            let a = abs.plan(&obs, G1, 7).expect("act");
             for (r, q) in out.actions.iter().zip(&a.actions) {
                 assert!((r[0] - q[0] - 0.3).abs() < 1e-5, "{} vs {}", r[0], q[0]);
                 assert!((r[6] - q[6] + 0.2).abs() < 1e-5, "{} vs {}", r[6], q[6]);
@@ -231,7 +231,7 @@ fn a_policy_with_state_history_sees_the_motion_since_earlier_ticks() {
             waypoint_phase: Default::default(),
             oracle_keypose: None,
         };
-        p.act(&o, G1, 5).expect("act").actions
+        p.plan(&o, G1, 5).expect("act").actions
     };
     let (a, b) = (act(&[], &mut p), act(&moving, &mut p));
     assert_ne!(a, b, "a moving hand plans another chunk");
@@ -305,7 +305,7 @@ fn the_keyframes_give_each_arm_the_pose_of_its_phase_from_where_it_is() {
         waypoint_phase: Default::default(),
         oracle_keypose: None,
     };
-    let out = policy.act(&o, G1, 1).expect("act");
+    let out = policy.plan(&o, G1, 1).expect("act");
     let readout = out.readout.expect("a read-out");
     assert!((readout[3] - 0.7).abs() < 1e-5, "{readout:?}");
 }
@@ -372,7 +372,7 @@ fn the_keypose_prior_glides_the_chunk_toward_the_keypose_it_is_given() {
             waypoint_phase: Default::default(),
             oracle_keypose: Some(keypose),
         };
-        policy.act(&o, G1, 1).expect("act").actions
+        policy.plan(&o, G1, 1).expect("act").actions
     };
     let still = act([0.0; 6]);
     let moved = act([0.0, 0.0, 0.0, 0.3, 0.0, 0.0]);
@@ -418,7 +418,7 @@ fn the_keypose_prior_turns_the_chunk_toward_the_keyframes_rotation() {
             waypoint_phase: Default::default(),
             oracle_keypose: None,
         };
-        policy.act(&o, G1, 1).expect("act").actions
+        policy.plan(&o, G1, 1).expect("act").actions
     };
     let without = act(None);
     let with = act(Some(&images));
@@ -475,7 +475,7 @@ fn a_waypoint_policy_heads_for_the_waypoint_of_its_phase_and_advances_on_arrival
             waypoint_phase: phase,
             oracle_keypose: None,
         };
-        policy.act(&o, G1, 1).expect("act")
+        policy.plan(&o, G1, 1).expect("act")
     };
     let rest = [0.0f32; ACTION_DIM];
     let without = act(None, &rest, Default::default());
@@ -498,7 +498,7 @@ fn a_waypoint_policy_heads_for_the_waypoint_of_its_phase_and_advances_on_arrival
         waypoint_phase: with.waypoint_phase,
         oracle_keypose: None,
     };
-    let next = policy.act(&o, G1, 1).expect("act");
+    let next = policy.plan(&o, G1, 1).expect("act");
     assert_eq!(
         next.waypoint_phase.next[1], 2,
         "arrived at waypoint 1; 2 waits for a close"
@@ -506,4 +506,37 @@ fn a_waypoint_policy_heads_for_the_waypoint_of_its_phase_and_advances_on_arrival
     // The read-out now says waypoint 2: 2 cm along x from here (0.2 units of 10 cm).
     let readout = next.readout.expect("a read-out");
     assert!((readout[3] - 0.2).abs() < 1e-5, "{readout:?}");
+}
+
+/// `Policy::act` keeps its own episode: the first call's images are its first frame and its
+/// answer is `plan` of that episode's observation; `reset` starts a new episode, so the same
+/// call after it gives the same bits as the first.
+#[test]
+fn a_policy_keeps_its_episode_between_reset_and_act() {
+    use joyra_deploy::runtime::episode::{Episode, Observation};
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut p = export(dir.path(), true, true);
+    let (rgb_a, rgb_b) = (vec![90u8; 16 * 16 * 3], vec![20u8; 16 * 16 * 3]);
+    let (cams_a, cams_b) = (two_cameras(&rgb_a), two_cameras(&rgb_b));
+    let mut state = [0.0f32; ACTION_DIM];
+    state[0] = 0.3;
+    let at = |images| Observation {
+        images,
+        state: &state,
+        instruction: "pick up the cup",
+    };
+    let first = p.act(&at(&cams_a), G1, 3).expect("act");
+    // By hand: the same episode, planned statelessly.
+    let mut ep = Episode::new(&state);
+    ep.keep_first_frame(&at(&cams_a));
+    let frame = ep.first_frame();
+    let by_hand = p
+        .plan(&ep.observation(&at(&cams_a), &frame, None), G1, 3)
+        .expect("plan");
+    assert_eq!(first, by_hand, "act is plan of its episode");
+    p.executed(&state, &first.actions[0]);
+    let _later = p.act(&at(&cams_b), G1, 3).expect("act later");
+    p.reset();
+    let again = p.act(&at(&cams_a), G1, 3).expect("act after reset");
+    assert_eq!(again, first, "reset starts a new episode");
 }

@@ -468,19 +468,18 @@ pub fn run_episode_observed(
                 instruction: &obs.instruction,
             };
             let oracle_keypose = label.filter(|_| opts.give_oracle).map(|(l, _)| l);
-            let out = episode
-                .act(
-                    &mut lock(&policy),
-                    &now,
-                    embodiment,
-                    mix_seed(opts.noise_seed, replans),
-                    oracle_keypose,
-                )
-                .map_err(|source| ControlError::Policy {
-                    tick,
-                    digest: digest.clone(),
-                    source,
-                })?;
+            episode.keep_first_frame(&now);
+            let out = {
+                let first = episode.first_frame();
+                let seen = episode.observation(&now, &first, oracle_keypose);
+                lock(&policy).plan(&seen, embodiment, mix_seed(opts.noise_seed, replans))
+            }
+            .map_err(|source| ControlError::Policy {
+                tick,
+                digest: digest.clone(),
+                source,
+            })?;
+            episode.planned(&out);
             if let (Some((l, m)), Some(pred)) = (&label, &out.readout) {
                 readout_error
                     .get_or_insert_with(Default::default)

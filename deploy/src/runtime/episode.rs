@@ -1,15 +1,16 @@
 //! [`Episode`]: what a policy remembers of the episode it acts in — the first frame's images
 //! (a keyframes' read-out reads them), the states so far (a policy's past motions), each arm's
-//! gripper toggles by its own commands, and its waypoint phase. A policy's weights are shared
-//! and may be swapped mid-episode; the episode is the control loop's (or a user's), so
-//! [`Episode::act`] takes the policy it asks. Start one with [`Episode::new`] at the first
-//! state, call [`Episode::act`] to plan and [`Episode::executed`] for every action executed.
+//! gripper toggles by its own commands, and its waypoint phase — and the types a policy plans
+//! from and answers with ([`PolicyObservation`], [`PolicyOutput`]). A [`super::policy::Policy`]
+//! keeps one for `Policy::act`; the robot's control loop keeps its own, since it may swap the
+//! policy mid-episode: [`Episode::new`] at the first state, [`Episode::observation`] for the
+//! policy's `plan`, [`Episode::planned`] with its answer, [`Episode::executed`] for every
+//! action executed.
 
-use joyra_model::action_space::{Embodiment, ACTION_DIM};
+use joyra_model::action_space::ACTION_DIM;
 use joyra_model::tokens::ImageInput;
 use joyra_sampler::keyposes::{KEYFRAME_CLOSED_BELOW, KEYPOSE_ARMS};
 
-use super::policy::{Policy, PolicyError, PolicyObservation, PolicyOutput};
 use super::waypoint_phase::WaypointPhase;
 
 /// Each arm's gripper toggles so far in an episode (left, right): its commanded opening
@@ -61,6 +62,62 @@ pub struct Observation<'a> {
     pub instruction: &'a str,
 }
 
+/// What the policy sees at a tick: one RGB8 image per camera (head first), the unified state
+/// in physical units, the instruction.
+#[derive(Debug, Clone, Copy)]
+pub struct PolicyObservation<'a> {
+    /// One image per camera.
+    pub images: &'a [ImageInput<'a>],
+    /// Unified state, physical units, [`ACTION_DIM`] values.
+    pub state: &'a [f32; ACTION_DIM],
+    /// The states of this episode's earlier ticks, oldest first (empty at its first tick).
+    /// A policy with `state_history` takes `s_{t − j·stride}` from it, the first one where
+    /// the episode is younger than that, as training does.
+    pub history: &'a [[f32; ACTION_DIM]],
+    /// The task's instruction.
+    pub instruction: &'a str,
+    /// The images of the episode's first frame (one per camera), for a policy with a
+    /// keyframes' read-out (`ModelConfig::keyframe_ridge`); `None` where the caller has none
+    /// (the policy then falls back to its pixel read-out).
+    pub first_images: Option<&'a [ImageInput<'a>]>,
+    /// Each arm's gripper toggles so far this episode, left and right
+    /// ([`GripperPhase`]): the keyframe each arm heads for next.
+    pub gripper_toggles: [usize; 2],
+    /// Whether each gripper (left, right) is commanded closed now (the same count's state).
+    pub gripper_closed: [bool; 2],
+    /// Each arm's waypoint phase as the last call left it ([`PolicyOutput::waypoint_phase`];
+    /// the default at an episode's start), for a policy that reads waypoints
+    /// (`ModelConfig::keyframe_waypoints`); others ignore it. Its holds count ticks as the
+    /// length of `history`.
+    pub waypoint_phase: WaypointPhase,
+    /// The keypose oracle's label ([`super::keypose_oracle`], evaluation's diagnostic only):
+    /// given, a policy with a pixel read-out hands it to its expert in place of its own
+    /// next keypose. `None` everywhere else.
+    pub oracle_keypose: Option<[f32; 6]>,
+}
+
+/// What the policy answers.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicyOutput {
+    /// The generated subtask text.
+    pub subtask: String,
+    /// The action chunk, `horizon` unified actions in physical units (unrealised dims 0).
+    pub actions: Vec<[f32; ACTION_DIM]>,
+    /// Where the policy's keypose head says each arm grasps or releases next (left, right;
+    /// xyz in metres, the unified vector's frame), for a policy trained with the head; a
+    /// diagnostic (`Inference::keypose`), the actions do not depend on it.
+    pub keypose: Option<[[f32; 3]; 2]>,
+    /// The next keypose the policy's own read-outs give (each arm's, as the offset from its
+    /// state, units of 10 cm, left xyz then right): the keyframes' read-out's for the arm's
+    /// phase where the policy has one and the first frame was given
+    /// ([`Policy::keyframe_keypose`]), else the pixel read-out's (`Inference::readout`);
+    /// reported whether or not the oracle replaced it; a diagnostic.
+    pub readout: Option<Vec<f32>>,
+    /// The waypoint phase after this call ([`WaypointPhase::advance`] from the observation's),
+    /// to hand back with the next observation; the observation's own for other policies.
+    pub waypoint_phase: WaypointPhase,
+}
+
 /// One camera image, owned (the first frame's, kept for the episode).
 #[derive(Debug, Clone)]
 struct OwnedImage {
@@ -99,18 +156,9 @@ impl Episode {
         &self.history
     }
 
-    /// Plans a chunk with `policy` from `obs`: the first call's images are the episode's first
-    /// frame. `oracle_keypose` is evaluation's diagnostic (`PolicyObservation::oracle_keypose`);
-    /// `None` everywhere else.
-    pub fn act(
-        &mut self,
-        policy: &mut Policy,
-        obs: &Observation<'_>,
-        embodiment: Embodiment,
-        noise_seed: u64,
-        oracle_keypose: Option<[f32; 6]>,
-    ) -> Result<PolicyOutput, PolicyError> {
-        let first = self.first.get_or_insert_with(|| {
+    /// Keep `obs`'s images as the episode's first frame, if none is kept yet.
+    pub fn keep_first_frame(&mut self, obs: &Observation<'_>) {
+        self.first.get_or_insert_with(|| {
             obs.images
                 .iter()
                 .map(|i| OwnedImage {
@@ -120,28 +168,47 @@ impl Episode {
                 })
                 .collect()
         });
-        let first_images: Vec<ImageInput> = first
+    }
+
+    /// The episode's first frame as the policy takes it (empty before
+    /// [`Episode::keep_first_frame`]).
+    pub fn first_frame(&self) -> Vec<ImageInput<'_>> {
+        self.first
             .iter()
+            .flatten()
             .map(|i| ImageInput {
                 width: i.width,
                 height: i.height,
                 rgb: &i.rgb,
             })
-            .collect();
-        let pobs = PolicyObservation {
+            .collect()
+    }
+
+    /// What the policy sees at this tick: `obs` and the episode so far (`first`: from
+    /// [`Episode::first_frame`]). `oracle_keypose` is evaluation's diagnostic
+    /// (`PolicyObservation::oracle_keypose`); `None` everywhere else.
+    pub fn observation<'a>(
+        &'a self,
+        obs: &Observation<'a>,
+        first: &'a [ImageInput<'a>],
+        oracle_keypose: Option<[f32; 6]>,
+    ) -> PolicyObservation<'a> {
+        PolicyObservation {
             images: obs.images,
             state: obs.state,
             history: &self.history,
             instruction: obs.instruction,
-            first_images: Some(&first_images),
+            first_images: Some(first),
             gripper_toggles: self.grippers.toggles,
             gripper_closed: self.grippers.closed(),
             waypoint_phase: self.waypoints,
             oracle_keypose,
-        };
-        let out = policy.act(&pobs, embodiment, noise_seed)?;
+        }
+    }
+
+    /// The policy planned `out` from this episode's observation: keep its waypoint phase.
+    pub fn planned(&mut self, out: &PolicyOutput) {
         self.waypoints = out.waypoint_phase;
-        Ok(out)
     }
 
     /// `action` is executed from `state`, this tick's.

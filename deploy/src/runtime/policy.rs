@@ -32,6 +32,8 @@ use joyra_sampler::keyposes::{arm_realised, KEYPOSE_ARMS, KEYPOSE_SCALE_M, KEY_R
 use joyra_sampler::waypoints::{turn_only, ROTATIONS_AT};
 use serde::{Deserialize, Serialize};
 
+use super::episode::{Episode, Observation};
+pub use super::episode::{PolicyObservation, PolicyOutput};
 use super::waypoint_phase::WaypointPhase;
 
 /// Actions executed per chunk before re-planning when neither the caller nor the policy
@@ -148,62 +150,6 @@ impl ActionSpaceSpec {
     }
 }
 
-/// What the policy sees at a tick: one RGB8 image per camera (head first), the unified state
-/// in physical units, the instruction.
-#[derive(Debug, Clone, Copy)]
-pub struct PolicyObservation<'a> {
-    /// One image per camera.
-    pub images: &'a [ImageInput<'a>],
-    /// Unified state, physical units, [`ACTION_DIM`] values.
-    pub state: &'a [f32; ACTION_DIM],
-    /// The states of this episode's earlier ticks, oldest first (empty at its first tick).
-    /// A policy with `state_history` takes `s_{t − j·stride}` from it, the first one where
-    /// the episode is younger than that, as training does.
-    pub history: &'a [[f32; ACTION_DIM]],
-    /// The task's instruction.
-    pub instruction: &'a str,
-    /// The images of the episode's first frame (one per camera), for a policy with a
-    /// keyframes' read-out (`ModelConfig::keyframe_ridge`); `None` where the caller has none
-    /// (the policy then falls back to its pixel read-out).
-    pub first_images: Option<&'a [ImageInput<'a>]>,
-    /// Each arm's gripper toggles so far this episode, left and right
-    /// ([`super::keypose_oracle::GripperPhase`]): the keyframe each arm heads for next.
-    pub gripper_toggles: [usize; 2],
-    /// Whether each gripper (left, right) is commanded closed now (the same count's state).
-    pub gripper_closed: [bool; 2],
-    /// Each arm's waypoint phase as the last call left it ([`PolicyOutput::waypoint_phase`];
-    /// the default at an episode's start), for a policy that reads waypoints
-    /// (`ModelConfig::keyframe_waypoints`); others ignore it. Its holds count ticks as the
-    /// length of `history`.
-    pub waypoint_phase: WaypointPhase,
-    /// The keypose oracle's label ([`super::keypose_oracle`], evaluation's diagnostic only):
-    /// given, a policy with a pixel read-out hands it to its expert in place of its own
-    /// next keypose. `None` everywhere else.
-    pub oracle_keypose: Option<[f32; 6]>,
-}
-
-/// What the policy answers.
-#[derive(Debug, Clone, PartialEq)]
-pub struct PolicyOutput {
-    /// The generated subtask text.
-    pub subtask: String,
-    /// The action chunk, `horizon` unified actions in physical units (unrealised dims 0).
-    pub actions: Vec<[f32; ACTION_DIM]>,
-    /// Where the policy's keypose head says each arm grasps or releases next (left, right;
-    /// xyz in metres, the unified vector's frame), for a policy trained with the head; a
-    /// diagnostic (`Inference::keypose`), the actions do not depend on it.
-    pub keypose: Option<[[f32; 3]; 2]>,
-    /// The next keypose the policy's own read-outs give (each arm's, as the offset from its
-    /// state, units of 10 cm, left xyz then right): the keyframes' read-out's for the arm's
-    /// phase where the policy has one and the first frame was given
-    /// ([`Policy::keyframe_keypose`]), else the pixel read-out's (`Inference::readout`);
-    /// reported whether or not the oracle replaced it; a diagnostic.
-    pub readout: Option<Vec<f32>>,
-    /// The waypoint phase after this call ([`WaypointPhase::advance`] from the observation's),
-    /// to hand back with the next observation; the observation's own for other policies.
-    pub waypoint_phase: WaypointPhase,
-}
-
 /// A loaded, verified policy.
 #[derive(Debug)]
 pub struct Policy {
@@ -214,6 +160,7 @@ pub struct Policy {
     digest: String,
     source: String,
     settings: RunSettings,
+    episode: Option<Episode>,
 }
 
 fn part<T: serde::de::DeserializeOwned>(
@@ -281,6 +228,7 @@ impl Policy {
             digest: loaded.manifest_sha256,
             source: loaded.manifest.source_checkpoint,
             settings,
+            episode: None,
         })
     }
 
@@ -409,11 +357,52 @@ impl Policy {
         self.vla.noise_scale()
     }
 
-    /// One inference: the subtask greedily (up to the config's target budget, stopping at
-    /// SEP, which ends the subtask in training), then the chunk, denormalised for
-    /// `embodiment`. `noise_seed` seeds the flow's starting noise: the same observation and
-    /// seed give the same bits.
+    /// Forget the episode [`Policy::act`] was in: the next call starts one (its images are
+    /// the first frame).
+    pub fn reset(&mut self) {
+        self.episode = None;
+    }
+
+    /// Plans a chunk for `obs` in the policy's own episode (started by the first call after
+    /// [`Policy::reset`] or load): what a user's control loop calls at each re-plan, as
+    /// LeRobot's and openpi's policies are called. Report each action executed with
+    /// [`Policy::executed`], so the episode's states and gripper toggles are the robot's.
     pub fn act(
+        &mut self,
+        obs: &Observation<'_>,
+        embodiment: Embodiment,
+        noise_seed: u64,
+    ) -> Result<PolicyOutput, PolicyError> {
+        let mut ep = self
+            .episode
+            .take()
+            .unwrap_or_else(|| Episode::new(obs.state));
+        ep.keep_first_frame(obs);
+        let out = {
+            let first = ep.first_frame();
+            let pobs = ep.observation(obs, &first, None);
+            self.plan(&pobs, embodiment, noise_seed)
+        };
+        if let Ok(o) = &out {
+            ep.planned(o);
+        }
+        self.episode = Some(ep);
+        out
+    }
+
+    /// `action` was executed from `state` in the episode of [`Policy::act`].
+    pub fn executed(&mut self, state: &[f32; ACTION_DIM], action: &[f32; ACTION_DIM]) {
+        self.episode
+            .get_or_insert_with(|| Episode::new(state))
+            .executed(state, action);
+    }
+
+    /// One inference, stateless: the subtask greedily (up to the config's target budget,
+    /// stopping at SEP, which ends the subtask in training), then the chunk, denormalised for
+    /// `embodiment`. Everything it knows of the episode is in `obs` ([`Episode`] fills it in).
+    /// `noise_seed` seeds the flow's starting noise: the same observation and seed give the
+    /// same bits.
+    pub fn plan(
         &mut self,
         obs: &PolicyObservation<'_>,
         embodiment: Embodiment,

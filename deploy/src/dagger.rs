@@ -31,7 +31,7 @@ use crate::datagen::rollout::trajectory_of;
 use crate::datagen::{common, sim as sim_source, DatagenError};
 use crate::eval::trial_env_config;
 use crate::runtime::control::{
-    mix_seed, run_episode_observed, ControlError, ControlOptions, PolicySlot,
+    mix_seed, run_episode_observed, ControlError, ControlOptions, EpisodeWatcher, PolicySlot,
 };
 use crate::runtime::policy::{Policy, PolicyError};
 use crate::sim::env::Env;
@@ -224,17 +224,14 @@ fn collect_one(
         record: false,
         ensemble: opts.ensemble,
         noise_scale: Some(settings.1),
-        oracle: None,
-        give_oracle: false,
     };
-    let mut snapshots: Vec<Env> = Vec::new();
-    let mut snap = |e: &Env| {
-        if ticks.contains(&e.tick()) {
-            snapshots.push(e.clone());
-        }
+    let mut snap = Snapshots {
+        ticks: &ticks,
+        taken: Vec::new(),
     };
     run_episode_observed(&mut env, slot, &copts, renderer, &mut |_| {}, &mut snap)
         .map_err(rollout_err)?;
+    let snapshots = snap.taken;
     // The loop stops once the task is done: the ticks it never reached come after the end.
     let mut out = Collected {
         after_end: ticks.len() - snapshots.len(),
@@ -397,4 +394,18 @@ pub fn collect(
     bar.finish_and_clear();
     report.seconds = t0.elapsed().as_secs_f64();
     Ok(report)
+}
+
+/// Copies of the world at the takeover ticks, taken before the policy plans them.
+struct Snapshots<'a> {
+    ticks: &'a [u64],
+    taken: Vec<Env>,
+}
+
+impl EpisodeWatcher for Snapshots<'_> {
+    fn before_tick(&mut self, env: &Env) {
+        if self.ticks.contains(&env.tick()) {
+            self.taken.push(env.clone());
+        }
+    }
 }

@@ -318,7 +318,7 @@ fn evaluation_runs_a_policy_at_its_own_inference_settings_unless_told_otherwise(
 
 #[test]
 fn the_keypose_oracle_measures_without_changing_the_policy_and_replaces_the_readout_when_used() {
-    use joyra_deploy::runtime::keypose_oracle::OracleMode;
+    use joyra_deploy::eval::keypose_oracle::OracleMode;
     let f = fixture();
     // A tiny policy with a pixel read-out that was never fitted: it predicts 0 everywhere, so
     // its error against the oracle is the oracle's own label, a reach of some 20 cm. A fresh

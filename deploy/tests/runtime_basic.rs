@@ -157,8 +157,6 @@ fn a_hot_swap_misses_no_tick() {
         record: false,
         ensemble: None,
         noise_scale: None,
-        oracle: None,
-        give_oracle: false,
     };
     let mut seen: Vec<(u64, String)> = Vec::new();
     let mut loader = None;
@@ -335,8 +333,6 @@ fn temporal_ensembling_averages_overlapping_plans() {
             record: true,
             ensemble,
             noise_scale: None,
-            oracle: None,
-            give_oracle: false,
         };
         run_episode(&mut env, &slot, &opts, &mut Renderer::new(), &mut |_| {}).map(|o| {
             o.frames
@@ -379,8 +375,6 @@ fn every_policy_the_loop_runs_takes_its_noise_scale_a_swapped_in_one_too() {
         record: true,
         ensemble: None,
         noise_scale,
-        oracle: None,
-        give_oracle: false,
     };
     let actions = |slot: &PolicySlot, o: &ControlOptions| {
         let mut env = Env::new(cfg.clone()).expect("env");

@@ -777,7 +777,7 @@ fn keypose_configs_and_labels_are_checked() {
     assert!(matches!(
         Vla::new(cfg.clone(), 1),
         Err(ModelError::InvalidConfig {
-            key: "keypose_weight",
+            key: "readouts.keypose.weight",
             ..
         })
     ));
@@ -790,7 +790,7 @@ fn keypose_configs_and_labels_are_checked() {
     assert!(matches!(
         Vla::new(cfg.clone(), 1),
         Err(ModelError::InvalidConfig {
-            key: "keypose_weight",
+            key: "readouts.keypose.weight",
             ..
         })
     ));
@@ -1075,5 +1075,8 @@ fn the_keyframe_ridge_reads_every_keyframe_from_the_first_frame() {
     let mut bad = ModelConfig::tiny();
     bad.readouts.pixel_ridge.keyframes = 120;
     let err = Vla::new(bad, 5).expect_err("no pixel read-out");
-    assert!(err.to_string().contains("keyframe_ridge"), "{err}");
+    assert!(
+        err.to_string().contains("readouts.pixel_ridge.keyframes"),
+        "{err}"
+    );
 }

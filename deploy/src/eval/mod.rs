@@ -7,6 +7,8 @@
 //! It must not decide promotions ([`crate::promote`] does) and must not put timing into the
 //! deterministic results (latency goes to a separate summary).
 
+pub mod diagnostics;
+pub mod keypose_oracle;
 pub mod report;
 
 use std::path::{Path, PathBuf};
@@ -17,8 +19,9 @@ use joyra_sampler::episode::{Episode, EpisodeMeta, Source};
 use serde::{Deserialize, Serialize};
 
 use crate::datagen::common::camera_info;
-use crate::runtime::control::{mix_seed, run_episode, ControlError, ControlOptions, PolicySlot};
-use crate::runtime::keypose_oracle::{KeyposeOracle, OracleMode};
+use crate::runtime::control::{
+    mix_seed, run_episode_observed, ControlError, ControlOptions, PolicySlot,
+};
 use crate::runtime::policy::{Policy, PolicyError};
 use crate::sim::embodiment::{MAX_IMAGE_SIZE, MIN_IMAGE_SIZE};
 use crate::sim::env::{Env, EnvConfig};
@@ -26,6 +29,8 @@ use crate::sim::expert::{self, ExpertOptions};
 use crate::sim::render::Renderer;
 use crate::sim::tasks::{Setting, Task};
 use crate::sim::CONTROL_HZ;
+use diagnostics::Diagnostics;
+use keypose_oracle::{KeyposeOracle, OracleMode};
 
 /// Errors of an evaluation; each names the task and seed where it applies.
 #[derive(Debug, thiserror::Error)]
@@ -106,7 +111,7 @@ pub struct EvalOptions {
     pub noise_scale: Option<f32>,
     /// Temporal ensembling's `m` ([`ControlOptions::ensemble`]); `None`: the newest chunk only.
     pub ensemble: Option<f64>,
-    /// The keypose oracle ([`crate::runtime::keypose_oracle`]): off; `Measure`, the pixel
+    /// The keypose oracle ([`crate::eval::keypose_oracle`]): off; `Measure`, the pixel
     /// read-out's error along every rollout against the label the demonstration of the same
     /// scene gives at the policy's states; `Use`, the expert is given that label in place of
     /// the read-out's (a diagnostic: what a perfect read-out would give the closed loop).
@@ -359,10 +364,12 @@ fn run_trial(
         record: opts.record_dir.is_some(),
         ensemble: opts.ensemble,
         noise_scale: Some(settings.noise_scale),
-        oracle,
-        give_oracle: opts.keypose_oracle == OracleMode::Use,
     };
-    let out = run_episode(&mut env, slot, &copts, renderer, &mut |_| {}).map_err(trial_err)?;
+    let mut watch =
+        Diagnostics::new(&env, oracle).give_oracle(opts.keypose_oracle == OracleMode::Use);
+    let out = run_episode_observed(&mut env, slot, &copts, renderer, &mut |_| {}, &mut watch)
+        .map_err(trial_err)?;
+    let diag = watch.finish(&env);
     let episode = opts.record_dir.as_ref().map(|_| {
         let obs = env.observation();
         let cameras = obs
@@ -401,12 +408,12 @@ fn run_trial(
             score: out.score,
             ticks: out.ticks,
             rubric: out.rubric.iter().map(|(_, d)| *d).collect(),
-            closest_grasp_cm: out.closest_grasp_site_m.map(|m| m * 100.0),
-            start_grasp_cm: out.start_grasp_site_m.map(|m| m * 100.0),
-            grasps: out.grasps,
-            first_close_tick: out.first_close.map(|(t, _)| t),
-            first_close_grasp_cm: out.first_close.and_then(|(_, d)| d).map(|m| m * 100.0),
-            readout_error_cm: out.readout_error.and_then(|e| e.rms_cm()),
+            closest_grasp_cm: diag.closest_grasp_site_m.map(|m| m * 100.0),
+            start_grasp_cm: diag.start_grasp_site_m.map(|m| m * 100.0),
+            grasps: diag.grasps,
+            first_close_tick: diag.first_close.map(|(t, _)| t),
+            first_close_grasp_cm: diag.first_close.and_then(|(_, d)| d).map(|m| m * 100.0),
+            readout_error_cm: diag.readout_error.and_then(|e| e.rms_cm()),
         },
         latencies: out.latencies_us,
         episode,

@@ -10,9 +10,9 @@ use std::sync::Arc;
 
 use joyra_model::action_space::Embodiment;
 
+use crate::eval::keypose_oracle::OracleMode;
 use crate::eval::{self, report, EvalOptions, EvalResults};
 use crate::promote::{self, Gate};
-use crate::runtime::keypose_oracle::OracleMode;
 use crate::runtime::robot::{self, PromotionNotice, RobotOptions};
 use crate::sim::tasks::{Setting, Task};
 

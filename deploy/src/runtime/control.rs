@@ -16,11 +16,10 @@ use joyra_model::tokens::ImageInput;
 use joyra_sampler::episode::{Frame, Image};
 
 use super::episode::{Episode, Observation};
-use super::keypose_oracle::{KeyposeOracle, ReadoutError};
+use super::episode::{GripperPhase, PolicyOutput};
 use super::policy::{Policy, PolicyError, DEFAULT_REPLAN_EVERY};
 use crate::sim::env::{Env, SimError};
 use crate::sim::render::Renderer;
-use crate::sim::robot::{ArmSide, Effector, GRIPPER_CLOSED_BELOW};
 use crate::sim::CONTROL_HZ;
 
 /// Errors of a control loop run.
@@ -183,12 +182,6 @@ pub struct ControlOptions {
     /// promoted policy runs as the one it replaced did, and as evaluation ran it. `None`:
     /// each policy's own setting.
     pub noise_scale: Option<f32>,
-    /// The keypose oracle of this episode's scene ([`super::keypose_oracle`]; evaluation's
-    /// diagnostic, never the robot's): the outcome then reports the pixel read-out's error
-    /// against it along the rollout ([`EpisodeOutcome::readout_error`]).
-    pub oracle: Option<KeyposeOracle>,
-    /// Also hand the oracle's label to the policy in place of its read-out's prediction.
-    pub give_oracle: bool,
 }
 
 impl Default for ControlOptions {
@@ -200,8 +193,6 @@ impl Default for ControlOptions {
             record: false,
             ensemble: None,
             noise_scale: None,
-            oracle: None,
-            give_oracle: false,
         }
     }
 }
@@ -236,22 +227,6 @@ pub struct EpisodeOutcome {
     pub latencies_us: Vec<u64>,
     /// Every tick, when recording.
     pub frames: Vec<Frame>,
-    /// The closest a hand came to a free grasp site over the episode, m
-    /// ([`Env::nearest_grasp_site_m`], before every tick and after the last).
-    pub closest_grasp_site_m: Option<f64>,
-    /// The same before the first tick (the hand at rest): what holding still would score.
-    pub start_grasp_site_m: Option<f64>,
-    /// Grasps made (a hand closing on an object).
-    pub grasps: usize,
-    /// The first time the policy commanded a gripper to close (its opening action crossing
-    /// below one half from open): the tick, and that hand's distance to the nearest free
-    /// grasp site then, m. `None` when no gripper closed (or the embodiment has none). A
-    /// policy that closes on the demonstrations' schedule rather than where its hand is shows
-    /// here as a close far from any site.
-    pub first_close: Option<(u64, Option<f64>)>,
-    /// The pixel read-out's error against the keypose oracle over the episode's re-plans, when
-    /// the options carry an oracle and the policy has a read-out.
-    pub readout_error: Option<ReadoutError>,
 }
 
 /// Whether `m` is a usable temporal-ensembling weight ([`ControlOptions::ensemble`]).
@@ -305,47 +280,6 @@ impl Ensembled {
     }
 }
 
-/// Watches the commanded gripper openings for the first close ([`EpisodeOutcome::first_close`]):
-/// an opening action crossing below [`GRIPPER_CLOSED_BELOW`] from at or above it, on each arm
-/// of the robot that has a gripper (dexterous hands have none).
-struct FirstClose {
-    /// Each gripper's arm, action index and last commanded opening (at first, the state's).
-    grippers: Vec<(ArmSide, usize, f32)>,
-    /// The tick of the first close and that hand's distance to the nearest free grasp site.
-    first: Option<(u64, Option<f64>)>,
-}
-
-impl FirstClose {
-    fn new(env: &Env) -> Self {
-        let state = env.state();
-        let grippers = env
-            .robot
-            .arms
-            .iter()
-            .filter(|a| matches!(a.effector, Effector::Gripper { .. }))
-            .map(|a| {
-                let i = a.side.gripper_index();
-                (a.side, i, state[i])
-            })
-            .collect();
-        FirstClose {
-            grippers,
-            first: None,
-        }
-    }
-
-    /// `action` is about to be executed at `tick`, from the world `env` shows.
-    fn observe(&mut self, env: &Env, tick: u64, action: &[f32; ACTION_DIM]) {
-        let closed = |v: f32| f64::from(v) < GRIPPER_CLOSED_BELOW;
-        for (side, i, last) in self.grippers.iter_mut() {
-            if self.first.is_none() && !closed(*last) && closed(action[*i]) {
-                self.first = Some((tick, env.grasp_site_m_of(*side)));
-            }
-            *last = action[*i];
-        }
-    }
-}
-
 /// SplitMix64 step: the seed of re-plan `r` from a base seed.
 pub fn mix_seed(base: u64, r: u64) -> u64 {
     let mut z = base ^ r.wrapping_mul(0x9E37_79B9_7F4A_7C15);
@@ -353,6 +287,38 @@ pub fn mix_seed(base: u64, r: u64) -> u64 {
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)
 }
+
+/// What watches an episode beside the loop (evaluation's diagnostics, `crate::eval::diagnostics`;
+/// DAgger's snapshots): it sees the world and the plans, and changes nothing but what
+/// [`EpisodeWatcher::keypose_for_policy`] gives the policy. Every method defaults to nothing.
+pub trait EpisodeWatcher {
+    /// The world before a tick is planned and executed.
+    fn before_tick(&mut self, _env: &Env) {}
+    /// The world as the episode left it.
+    fn ended(&mut self, _env: &Env) {}
+    /// At a re-plan: a next keypose to give the policy in place of its read-out's
+    /// (`PolicyObservation::oracle_keypose`); `None`: the policy's own.
+    fn keypose_for_policy(
+        &mut self,
+        _state: &[f32; ACTION_DIM],
+        _grippers: &GripperPhase,
+    ) -> Option<[f32; 6]> {
+        None
+    }
+    /// The policy planned `out` at a re-plan from `state`.
+    fn planned(
+        &mut self,
+        _state: &[f32; ACTION_DIM],
+        _grippers: &GripperPhase,
+        _out: &PolicyOutput,
+    ) {
+    }
+    /// `action` is about to be executed at `tick`, from the world `env` shows.
+    fn executing(&mut self, _env: &Env, _tick: u64, _action: &[f32; ACTION_DIM]) {}
+}
+
+/// A watcher that watches nothing.
+impl EpisodeWatcher for () {}
 
 /// Runs one episode of `env` under the slot's policy until the task is done or out of ticks.
 /// `hook` sees every tick (the robot paces and publishes there). The outcome is a pure
@@ -364,19 +330,18 @@ pub fn run_episode(
     renderer: &mut Renderer,
     hook: &mut dyn FnMut(&TickInfo),
 ) -> Result<EpisodeOutcome, ControlError> {
-    run_episode_observed(env, slot, opts, renderer, hook, &mut |_| {})
+    run_episode_observed(env, slot, opts, renderer, hook, &mut ())
 }
 
-/// As [`run_episode`], and `before_tick` sees the world before every tick is planned and
-/// executed (DAgger copies it there for the expert to take over: [`crate::datagen::dagger`]).
-/// It cannot change the episode.
+/// As [`run_episode`], with `watcher` beside the loop ([`EpisodeWatcher`]: evaluation's
+/// diagnostics, DAgger's snapshots of the world for the expert to take over).
 pub fn run_episode_observed(
     env: &mut Env,
     slot: &PolicySlot,
     opts: &ControlOptions,
     renderer: &mut Renderer,
     hook: &mut dyn FnMut(&TickInfo),
-    before_tick: &mut dyn FnMut(&Env),
+    watcher: &mut dyn EpisodeWatcher,
 ) -> Result<EpisodeOutcome, ControlError> {
     if opts.replan_every == 0 {
         return Err(ControlError::Options(
@@ -415,20 +380,10 @@ pub fn run_episode_observed(
         None => Ok(()),
     };
     at_noise_scale(&policy, &digest, env.tick())?;
-    let start = env.nearest_grasp_site_m();
-    let mut closest: Option<f64> = None;
-    let mut near = |env: &Env| {
-        if let Some(d) = env.nearest_grasp_site_m() {
-            closest = Some(closest.map_or(d, |c: f64| c.min(d)));
-        }
-    };
-    let mut first_close = FirstClose::new(env);
-    let mut readout_error: Option<ReadoutError> = None;
     // What the policy remembers of this episode: first frame, states, toggles, waypoints.
     let mut episode = Episode::new(&env.state());
     while env.tick() < max_ticks {
-        near(env);
-        before_tick(env);
+        watcher.before_tick(env);
         let t0 = Instant::now();
         if let Some(d) = slot.at_tick_boundary() {
             policy = slot.active();
@@ -458,16 +413,12 @@ pub fn run_episode_observed(
                     rgb: b,
                 })
                 .collect();
-            let label = opts
-                .oracle
-                .as_ref()
-                .map(|o| (o.label(&obs.state, episode.grippers()), o.mask()));
             let now = Observation {
                 images: &images,
                 state: &obs.state,
                 instruction: &obs.instruction,
             };
-            let oracle_keypose = label.filter(|_| opts.give_oracle).map(|(l, _)| l);
+            let oracle_keypose = watcher.keypose_for_policy(&obs.state, episode.grippers());
             episode.keep_first_frame(&now);
             let out = {
                 let first = episode.first_frame();
@@ -480,11 +431,7 @@ pub fn run_episode_observed(
                 source,
             })?;
             episode.planned(&out);
-            if let (Some((l, m)), Some(pred)) = (&label, &out.readout) {
-                readout_error
-                    .get_or_insert_with(Default::default)
-                    .add(pred, l, m);
-            }
+            watcher.planned(&obs.state, episode.grippers(), &out);
             if out.actions.is_empty() {
                 return Err(ControlError::Policy {
                     tick,
@@ -514,8 +461,8 @@ pub fn run_episode_observed(
         let action = queue[next];
         next += 1;
         executed += 1;
+        watcher.executing(env, tick, &action);
         episode.executed(&obs.state, &action);
-        first_close.observe(env, tick, &action);
         let result = env.step(&action)?;
         let latency_us = t0.elapsed().as_micros() as u64;
         latencies.push(latency_us);
@@ -548,13 +495,8 @@ pub fn run_episode_observed(
             break;
         }
     }
-    near(env);
+    watcher.ended(env);
     Ok(EpisodeOutcome {
-        closest_grasp_site_m: closest,
-        start_grasp_site_m: start,
-        grasps: env.world.grasps(),
-        first_close: first_close.first,
-        readout_error,
         success: env.success(),
         score: env.rubric_score(),
         rubric: env.rubric(),
@@ -563,61 +505,4 @@ pub fn run_episode_observed(
         latencies_us: latencies,
         frames,
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::sim::env::EnvConfig;
-    use crate::sim::tasks::{Setting, Task};
-    use joyra_model::action_space::Embodiment;
-
-    fn env(embodiment: Embodiment) -> Env {
-        Env::new(EnvConfig::new(Task::Mouse, Setting::Easy, 3, embodiment)).expect("env")
-    }
-
-    #[test]
-    fn the_first_close_is_the_first_opening_command_below_one_half() {
-        let env = env(Embodiment::G1Gripper);
-        let mut w = FirstClose::new(&env);
-        let open = env.state();
-        let mut closing = open;
-        closing[ArmSide::Right.gripper_index()] = 0.6;
-        w.observe(&env, 0, &open);
-        w.observe(&env, 1, &closing);
-        assert_eq!(w.first, None, "0.6 is still open");
-        let mut closed = open;
-        closed[ArmSide::Right.gripper_index()] = 0.1;
-        w.observe(&env, 2, &closed);
-        let d = env.grasp_site_m_of(ArmSide::Right).expect("a free mouse");
-        assert!(d > 0.05, "the hand starts away from the mouse: {d}");
-        assert_eq!(w.first, Some((2, Some(d))));
-        // Later closes (the left hand, or the right again after opening) do not move it.
-        let mut both = closed;
-        both[ArmSide::Left.gripper_index()] = 0.0;
-        w.observe(&env, 3, &open);
-        w.observe(&env, 4, &both);
-        assert_eq!(w.first, Some((2, Some(d))));
-    }
-
-    #[test]
-    fn a_gripper_that_starts_closed_or_is_absent_never_closes() {
-        let env = env(Embodiment::G1Gripper);
-        let mut closed = env.state();
-        closed[ArmSide::Right.gripper_index()] = 0.0;
-        let mut w = FirstClose::new(&env);
-        w.grippers.iter_mut().for_each(|g| g.2 = 0.0);
-        w.observe(&env, 0, &closed);
-        assert_eq!(w.first, None, "no crossing from open");
-        // Dexterous hands realise no gripper dimension: whatever is there is not a close.
-        let env = env_dexterous();
-        let mut w = FirstClose::new(&env);
-        assert!(w.grippers.is_empty());
-        w.observe(&env, 0, &closed);
-        assert_eq!(w.first, None);
-    }
-
-    fn env_dexterous() -> Env {
-        env(Embodiment::G1Dexterous)
-    }
 }

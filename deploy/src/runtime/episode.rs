@@ -90,7 +90,7 @@ pub struct PolicyObservation<'a> {
     /// (`ModelConfig::keyframe_waypoints`); others ignore it. Its holds count ticks as the
     /// length of `history`.
     pub waypoint_phase: WaypointPhase,
-    /// The keypose oracle's label ([`super::keypose_oracle`], evaluation's diagnostic only):
+    /// The keypose oracle's label ([`crate::eval::keypose_oracle`], evaluation's diagnostic only):
     /// given, a policy with a pixel read-out hands it to its expert in place of its own
     /// next keypose. `None` everywhere else.
     pub oracle_keypose: Option<[f32; 6]>,

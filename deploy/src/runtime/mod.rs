@@ -23,7 +23,6 @@
 pub mod cli;
 pub mod control;
 pub mod episode;
-pub mod keypose_oracle;
 pub mod notice;
 pub mod policy;
 pub mod robot;

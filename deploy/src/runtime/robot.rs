@@ -710,8 +710,6 @@ pub fn run_robot(opts: &RobotOptions, stop: Arc<AtomicBool>) -> Result<RobotRepo
             max_ticks: opts.max_ticks,
             ensemble: opts.ensemble,
             noise_scale: opts.noise_scale,
-            oracle: None,
-            give_oracle: false,
         };
         let mut next_tick = 0u64;
         let out = run_episode(&mut env, &slot, &copts, &mut renderer, &mut |t| {

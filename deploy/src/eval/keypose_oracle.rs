@@ -22,7 +22,7 @@
 
 use joyra_model::action_space::ACTION_DIM;
 
-pub use super::episode::GripperPhase;
+pub use crate::runtime::episode::GripperPhase;
 use joyra_sampler::keyposes::{arm_realised, gripper_toggles, KEYPOSE_ARMS, KEYPOSE_SCALE_M};
 
 /// Values of the oracle's answer: xyz of the left arm, then of the right, as the label.

@@ -9,7 +9,8 @@
 
 use joyra_checkpoint::signing::load_verifying_key;
 use joyra_deploy::runtime::policy::Policy;
-use joyra_model::batch::{WAYPOINTS, WAYPOINT_DIM};
+use joyra_model::batch::WAYPOINTS;
+use joyra_model::readouts::labels::KeyframeReadout;
 use joyra_model::tokens::ImageInput;
 use joyra_sampler::keyposes::KEYPOSE_SCALE_M;
 use joyra_sampler::mcap_io::EpisodeFile;
@@ -51,16 +52,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 rgb: &im.rgb,
             })
             .collect();
-        let Some(pred) = policy.keyframe_readout(&images)? else {
-            return Err("the policy has no keyframes' read-out".into());
+        let Some(KeyframeReadout::Waypoints(pred)) = policy.keyframe_readout(&images)? else {
+            return Err("the policy has no waypoints' read-out".into());
         };
-        if pred.len() != WAYPOINT_DIM {
-            return Err(format!(
-                "a read-out of {} values, not waypoints ({WAYPOINT_DIM})",
-                pred.len()
-            )
-            .into());
-        }
+        let pred = pred.as_tensor().to_vec();
         let actions: Vec<f32> = ep.frames.iter().flat_map(|f| f.action.clone()).collect();
         let n = ep.frames.len();
         let (label, _) = episode_waypoints(

@@ -29,6 +29,8 @@ use crate::kernels;
 use crate::layers::{Builder, Graph};
 use crate::loss::{LossReport, StageLoss};
 use crate::params::ParamStore;
+use crate::readouts::labels::{KeyframeReadout, Keyframes, Waypoints};
+use crate::readouts::pixel_ridge::Target;
 use crate::readouts::{LossInputs, Pass, Readouts, TokenInputs};
 use crate::tape::{NodeId, Tape};
 use rand::SeedableRng;
@@ -209,14 +211,24 @@ impl Vla {
     }
 
     /// The keyframes' read-out of an episode's first frame (`images`, one per camera, as
-    /// `Example::images`): `KEYFRAME_DIM` values, each arm's grasp and release poses in
-    /// order as offsets from the first frame's state (units of 10 cm, layout `[arm][k][xyz]`);
+    /// `Example::images`), typed by what it was fitted to (`readouts::labels`): each arm's
+    /// grasp and release poses, or its waypoints, as offsets from the first frame's state;
     /// `None` for a config without one.
-    pub fn keyframe_prediction(&self, images: &[Vec<f32>]) -> Option<Vec<f32>> {
-        self.readouts
-            .keyframe_ridge
-            .as_ref()
-            .map(|r| r.predict(&self.store, &[images]))
+    pub fn keyframe_prediction(
+        &self,
+        images: &[Vec<f32>],
+    ) -> Result<Option<KeyframeReadout>, ModelError> {
+        let Some(r) = self.readouts.keyframe_ridge.as_ref() else {
+            return Ok(None);
+        };
+        let v = r.predict(&self.store, &[images]);
+        Ok(Some(match r.target {
+            Target::Waypoints => KeyframeReadout::Waypoints(Waypoints::from_tensor(v)?),
+            Target::KeyframePoses => KeyframeReadout::Keyframes(Keyframes::from_tensor(v, true)?),
+            Target::Keyframes | Target::NextKeypose => {
+                KeyframeReadout::Keyframes(Keyframes::from_tensor(v, false)?)
+            }
+        }))
     }
 
     /// The fixed pixel read-out's prediction for `example` (its next keypose, the units of

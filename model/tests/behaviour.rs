@@ -1054,9 +1054,12 @@ fn the_keyframe_ridge_reads_every_keyframe_from_the_first_frame() {
     assert!(fit.val_rms < 0.1 * fit.blind_rms, "{fit:?}");
     let (mut err, mut spread) = (0.0f32, 0.0f32);
     for e in with_keyframes(latent_scene_frames(&cfg, 20, 2)) {
-        let p = vla.keyframe_prediction(&e.images).expect("the read-out");
-        assert_eq!(p.len(), KEYFRAME_DIM);
-        for (a, b) in p.iter().zip(&e.keyframes) {
+        let p = match vla.keyframe_prediction(&e.images) {
+            Ok(Some(joyra_model::readouts::labels::KeyframeReadout::Keyframes(k))) => k,
+            other => panic!("a read-out of keyframes: {other:?}"),
+        };
+        assert_eq!(p.as_tensor().len(), KEYFRAME_DIM);
+        for (a, b) in p.as_tensor().iter().zip(&e.keyframes) {
             err += (a - b).powi(2);
             spread += b.powi(2);
         }

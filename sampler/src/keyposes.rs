@@ -6,21 +6,11 @@
 
 use crate::episode::VECTOR_LEN;
 
-/// The unit of a sample's keypose label: offsets are stored divided by this (10 cm), so that a
-/// reach across the workspace is a few units.
-pub const KEYPOSE_SCALE_M: f32 = 0.1;
-
-/// The arms whose next keypose [`next_keyposes`] labels: (xyz of the pose, gripper) indices in
-/// the unified vector, left then right.
-pub const KEYPOSE_ARMS: [(std::ops::Range<usize>, usize); 2] = [(0..3, 12), (6..9, 13)];
-
-/// Whether an embodiment realising `realised` (per unified dimension) has arm `arm`'s pose and
-/// gripper ([`KEYPOSE_ARMS`]): the arms the keypose labels, the keyframes and the oracle cover.
-pub fn arm_realised(realised: &[bool], arm: usize) -> bool {
-    let (xyz, grip) = &KEYPOSE_ARMS[arm];
-    let has = |d: usize| realised.get(d).copied().unwrap_or(false);
-    has(*grip) && xyz.clone().all(has)
-}
+/// The label layout and the unified-vector indices the labels speak of, owned by the model
+/// (`joyra_model::readouts::labels`).
+pub use joyra_model::readouts::labels::{
+    arm_realised, KEYFRAME_CLOSED_BELOW, KEYPOSE_ARMS, KEYPOSE_SCALE_M, KEY_ROTATION_DIMS,
+};
 
 /// A gripper command that moves by more than this between two ticks is a grasp or a release.
 pub const GRIPPER_EVENT: f32 = 0.5;
@@ -96,10 +86,6 @@ fn rotation_dims(realised: &[bool]) -> [Option<std::ops::Range<usize>>; 2] {
     })
 }
 
-/// Where each arm's rotation sits in the unified vector (axis-angle), left then right, in
-/// the order of [`KEYPOSE_ARMS`].
-pub const KEY_ROTATION_DIMS: [std::ops::Range<usize>; 2] = [3..6, 9..12];
-
 /// [`next_keyposes`]'s rotations: the commanded axis-angle of each arm at the same frame, as
 /// the offset from `raw_state`'s, in radians (the relative actions' own form, `a − s` per
 /// component). 6 values (left, right) and the same mask.
@@ -113,16 +99,9 @@ pub fn next_key_rotations(
     at_next_event(actions, frames, t, raw_state, rotation_dims(realised), 1.0)
 }
 
-/// Keyframe slots per arm in [`episode_keyframes`]: more than any task's grasps and releases
-/// by one arm (Croissant Toasting's right arm has the most, 10).
-pub const KEYFRAMES: usize = 12;
-
-/// Values of [`episode_keyframes`]: `2 arms × KEYFRAMES × xyz`.
-pub const KEYFRAME_DIM: usize = 2 * KEYFRAMES * 3;
-
-/// A gripper opening below this is closed (the sim's `GRIPPER_CLOSED_BELOW`); a keyframe is
-/// where an arm's commanded opening crosses it.
-pub const KEYFRAME_CLOSED_BELOW: f32 = 0.5;
+/// Keyframe slots per arm in [`episode_keyframes`] (more than any task's grasps and releases
+/// by one arm) and its values, `2 arms × KEYFRAMES × xyz`: the model's layout.
+pub use joyra_model::batch::{KEYFRAMES, KEYFRAME_DIM};
 
 /// Each toggle of one gripper along `commands` (its commanded openings, tick by tick),
 /// starting from the opening `start`: the ticks where the command crosses

@@ -51,28 +51,15 @@ pub const CORNER_MIN_CHANGE: f32 = 2e-3;
 /// slerp's axis-angle does not count.
 pub const CORNER_MIN_FRACTION: f32 = 0.3;
 
-/// A waypoint this close (metres) to the one before it (the first state's hand before the
-/// first) only turns the hand: the cup's tilt over the container and its return. Only such a
-/// waypoint's rotation is the prior's to follow ([`next_waypoints`]): the others' are set by an
-/// object's yaw, which a linear read-out of the pixels reads poorly (0.94 rad RMS on
-/// the headphones), and the flow turns the hand there as it learned to without them.
-pub const TURN_ONLY_M: f32 = 0.01;
-
 /// A rest of the commanded pose and gripper after a waypoint this many ticks or longer is a
 /// hold (see the module doc); shorter ones (a grip's 6 ticks, a glide's settling) are not.
 pub const HOLD_MIN_TICKS: usize = 10;
 
-/// Ticks per unit of a hold's ticks in [`episode_waypoints`] (a read-out's value near 1).
-pub const HOLD_TICKS_UNIT: f32 = 100.0;
-
-/// Offsets in [`episode_waypoints`]'s layout: rotations, closedness, hold ticks, hold sync.
-pub const ROTATIONS_AT: usize = 2 * WAYPOINTS * 3;
-/// See [`ROTATIONS_AT`].
-pub const CLOSED_AT: usize = 2 * WAYPOINTS * 6;
-/// See [`ROTATIONS_AT`].
-pub const HOLD_TICKS_AT: usize = 2 * WAYPOINTS * 7;
-/// See [`ROTATIONS_AT`].
-pub const HOLD_SYNC_AT: usize = 2 * WAYPOINTS * 8;
+/// The layout of [`episode_waypoints`] and the hold and turn constants, owned by the model
+/// (`joyra_model::readouts::labels`).
+pub use joyra_model::readouts::labels::{
+    turn_only, CLOSED_AT, HOLD_SYNC_AT, HOLD_TICKS_AT, HOLD_TICKS_UNIT, ROTATIONS_AT, TURN_ONLY_M,
+};
 
 /// One waypoint of one arm: its frame, the last frame of the hold after it (its own frame
 /// where it has none) and, for a toggle, the first frame of the rest before it.
@@ -229,21 +216,6 @@ pub fn hold_values(mine: &[Waypoint], other: &[Waypoint], k: usize) -> (f32, f32
     } else {
         (sign * (to - from) as f32 / HOLD_TICKS_UNIT, 0.0)
     }
-}
-
-/// Whether waypoint `k` of `positions` (each waypoint's xyz, any common origin) only turns the
-/// hand: within [`TURN_ONLY_M`] (in the positions' unit, `unit` metres) of waypoint `k − 1`,
-/// or of `start` for `k = 0`.
-pub fn turn_only(positions: &[[f32; 3]], k: usize, start: [f32; 3], unit: f32) -> bool {
-    let Some(here) = positions.get(k) else {
-        return false;
-    };
-    let before = if k == 0 { start } else { positions[k - 1] };
-    let d: f32 = (0..3)
-        .map(|j| (here[j] - before[j]).powi(2))
-        .sum::<f32>()
-        .sqrt();
-    d * unit < TURN_ONLY_M
 }
 
 /// An episode's waypoints seen from `raw_state` (see the module doc for the layout), and the

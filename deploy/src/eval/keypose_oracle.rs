@@ -23,7 +23,8 @@
 use joyra_model::action_space::ACTION_DIM;
 
 pub use crate::runtime::episode::GripperPhase;
-use joyra_sampler::keyposes::{arm_realised, gripper_toggles, KEYPOSE_ARMS, KEYPOSE_SCALE_M};
+use joyra_model::readouts::labels::{arm_realised, KEYPOSE_ARMS, KEYPOSE_SCALE_M};
+use joyra_sampler::keyposes::gripper_toggles;
 
 /// Values of the oracle's answer: xyz of the left arm, then of the right, as the label.
 pub const ORACLE_DIM: usize = 6;

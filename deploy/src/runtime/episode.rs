@@ -8,8 +8,8 @@
 //! action executed.
 
 use joyra_model::action_space::ACTION_DIM;
+use joyra_model::readouts::labels::{KEYFRAME_CLOSED_BELOW, KEYPOSE_ARMS};
 use joyra_model::tokens::ImageInput;
-use joyra_sampler::keyposes::{KEYFRAME_CLOSED_BELOW, KEYPOSE_ARMS};
 
 use super::waypoint_phase::WaypointPhase;
 

@@ -22,14 +22,15 @@ use joyra_checkpoint::policy::{load_policy, PolicyInputs};
 use joyra_checkpoint::{export_policy, TensorRef};
 use joyra_model::action_space::{Embodiment, ACTION_DIM};
 use joyra_model::batch::Example;
-use joyra_model::batch::{KEYFRAMES, KEYFRAME_DIM, WAYPOINTS, WAYPOINT_DIM};
 use joyra_model::config::ModelConfig;
 use joyra_model::normalize::{NormStats, Quantity};
 use joyra_model::readouts::action_prior::{keypose_prior, PriorSpeed};
+use joyra_model::readouts::labels::{
+    arm_realised, turn_only, KeyframeReadout, Waypoints, KEYPOSE_ARMS, KEYPOSE_SCALE_M,
+    KEY_ROTATION_DIMS,
+};
 use joyra_model::tokens::{resize_to_chw, ExampleInput, ExampleLimits, ImageInput, Tokenizers};
 use joyra_model::vla::Vla;
-use joyra_sampler::keyposes::{arm_realised, KEYPOSE_ARMS, KEYPOSE_SCALE_M, KEY_ROTATION_DIMS};
-use joyra_sampler::waypoints::{turn_only, ROTATIONS_AT};
 use serde::{Deserialize, Serialize};
 
 use super::episode::{Episode, Observation};
@@ -509,14 +510,13 @@ impl Policy {
     }
 
     /// The keyframes' read-out of an episode's first frame (`first`, one image per camera,
-    /// head first) as it comes out: the layout of `joyra_sampler::keyposes::episode_keyframes`
-    /// (with the rotations after, `episode_key_rotations`) or of
-    /// `joyra_sampler::waypoints::episode_waypoints`, offsets from the first state; `None` for
-    /// a policy without the read-out. A diagnostic (`deploy/examples/waypoint_readout.rs`).
+    /// head first), typed by what it reads (`joyra_model::readouts::labels`): keyframes (with
+    /// rotations or not) or waypoints, offsets from the first state; `None` for a policy without
+    /// the read-out.
     pub fn keyframe_readout(
         &self,
         first: &[ImageInput<'_>],
-    ) -> Result<Option<Vec<f32>>, PolicyError> {
+    ) -> Result<Option<KeyframeReadout>, PolicyError> {
         let cfg = self.vla.config();
         if cfg.readouts.pixel_ridge.keyframes == 0 {
             return Ok(None);
@@ -533,7 +533,7 @@ impl Policy {
             .enumerate()
             .map(|(i, im)| resize_to_chw(i, im, cfg.backbone.image_size))
             .collect::<Result<Vec<_>, _>>()?;
-        Ok(self.vla.keyframe_prediction(&images))
+        Ok(self.vla.keyframe_prediction(&images)?)
     }
 
     /// [`Policy::keyframe_keypose`] and, where the read-out has them
@@ -557,68 +557,70 @@ impl Policy {
         let s0 = obs.history.first().unwrap_or(obs.state);
         let realised = embodiment.mask();
         let mut out = vec![0.0f32; KEYPOSE_ARMS.len() * 3];
-        if kf.len() == WAYPOINT_DIM {
-            let mut phase = obs.waypoint_phase;
-            phase.advance(
-                obs.history.len(),
-                &kf,
-                s0,
-                obs.state,
-                obs.gripper_closed,
-                obs.gripper_toggles,
-                &realised[..],
-            );
-            let mut rot = vec![0.0f32; out.len()];
-            for (arm, (xyz, _)) in KEYPOSE_ARMS.iter().enumerate() {
-                if !arm_realised(&realised[..], arm) {
-                    continue;
-                }
-                let slot = arm * WAYPOINTS + phase.next[arm];
-                for (j, d) in xyz.clone().enumerate() {
-                    out[arm * 3 + j] = kf[slot * 3 + j] + (s0[d] - obs.state[d]) / KEYPOSE_SCALE_M;
-                }
-                // Only a waypoint that only turns the hand hands the prior its rotation, as
-                // in training (`joyra_sampler::waypoints::next_waypoints`).
-                let positions = super::waypoint_phase::arm_positions(&kf, arm);
-                if !turn_only(&positions, phase.next[arm], [0.0; 3], KEYPOSE_SCALE_M) {
-                    continue;
-                }
-                for (j, d) in KEY_ROTATION_DIMS[arm].clone().enumerate() {
-                    if realised[d] {
-                        rot[arm * 3 + j] = kf[ROTATIONS_AT + slot * 3 + j] + s0[d] - obs.state[d];
+        let kf = match kf {
+            KeyframeReadout::Waypoints(w) => w,
+            KeyframeReadout::Keyframes(k) => {
+                let mut rot = vec![0.0f32; if k.has_rotations() { out.len() } else { 0 }];
+                for (arm, (xyz, _)) in KEYPOSE_ARMS.iter().enumerate() {
+                    if !arm_realised(&realised[..], arm) {
+                        continue;
+                    }
+                    let n = obs.gripper_toggles[arm];
+                    let p = k.position(arm, n);
+                    for (j, d) in xyz.clone().enumerate() {
+                        out[arm * 3 + j] = p[j] + (s0[d] - obs.state[d]) / KEYPOSE_SCALE_M;
+                    }
+                    if let Some(r) = k.rotation(arm, n) {
+                        for (j, d) in KEY_ROTATION_DIMS[arm].clone().enumerate() {
+                            rot[arm * 3 + j] = r[j] + s0[d] - obs.state[d];
+                        }
                     }
                 }
+                return Ok(Some(KeyframeTargets {
+                    xyz: out,
+                    rotation: rot,
+                    phase: obs.waypoint_phase,
+                    waypoints: None,
+                }));
             }
-            return Ok(Some(KeyframeTargets {
-                xyz: out,
-                rotation: rot,
-                phase,
-                waypoints: Some(kf),
-            }));
-        }
-        let with_rotations = kf.len() == 2 * KEYFRAME_DIM;
-        let mut rot = vec![0.0f32; if with_rotations { out.len() } else { 0 }];
+        };
+        let mut phase = obs.waypoint_phase;
+        phase.advance(
+            obs.history.len(),
+            &kf,
+            s0,
+            obs.state,
+            obs.gripper_closed,
+            obs.gripper_toggles,
+            &realised[..],
+        );
+        let mut rot = vec![0.0f32; out.len()];
         for (arm, (xyz, _)) in KEYPOSE_ARMS.iter().enumerate() {
             if !arm_realised(&realised[..], arm) {
                 continue;
             }
-            let k = obs.gripper_toggles[arm].min(KEYFRAMES - 1);
+            let k = phase.next[arm];
+            let p = kf.position(arm, k);
             for (j, d) in xyz.clone().enumerate() {
-                let from_first = kf[(arm * KEYFRAMES + k) * 3 + j];
-                out[arm * 3 + j] = from_first + (s0[d] - obs.state[d]) / KEYPOSE_SCALE_M;
+                out[arm * 3 + j] = p[j] + (s0[d] - obs.state[d]) / KEYPOSE_SCALE_M;
             }
-            if with_rotations {
-                for (j, d) in KEY_ROTATION_DIMS[arm].clone().enumerate() {
-                    let from_first = kf[KEYFRAME_DIM + (arm * KEYFRAMES + k) * 3 + j];
-                    rot[arm * 3 + j] = from_first + s0[d] - obs.state[d];
+            // Only a waypoint that only turns the hand hands the prior its rotation, as in
+            // training (`joyra_sampler::waypoints::next_waypoints`).
+            if !turn_only(&kf.positions(arm), k, [0.0; 3], KEYPOSE_SCALE_M) {
+                continue;
+            }
+            let r = kf.rotation(arm, k);
+            for (j, d) in KEY_ROTATION_DIMS[arm].clone().enumerate() {
+                if realised[d] {
+                    rot[arm * 3 + j] = r[j] + s0[d] - obs.state[d];
                 }
             }
         }
         Ok(Some(KeyframeTargets {
             xyz: out,
             rotation: rot,
-            phase: obs.waypoint_phase,
-            waypoints: None,
+            phase,
+            waypoints: Some(kf),
         }))
     }
 }
@@ -632,5 +634,5 @@ struct KeyframeTargets {
     /// The waypoint phase they were read at.
     phase: WaypointPhase,
     /// The read-out's waypoints (offsets from the first state) where it reads waypoints.
-    waypoints: Option<Vec<f32>>,
+    waypoints: Option<Waypoints>,
 }

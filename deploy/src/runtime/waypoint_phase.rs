@@ -45,14 +45,21 @@
 //! waypoint is next; the gate changes only the chunk's gripper commands.
 
 use joyra_model::action_space::ACTION_DIM;
-use joyra_model::batch::{WAYPOINTS, WAYPOINT_DIM};
-use joyra_sampler::keyposes::{
-    arm_realised, KEYFRAME_CLOSED_BELOW, KEYPOSE_ARMS, KEYPOSE_SCALE_M, KEY_ROTATION_DIMS,
+use joyra_model::batch::WAYPOINTS;
+#[cfg(test)]
+use joyra_model::batch::WAYPOINT_DIM;
+#[cfg(test)]
+use joyra_model::readouts::labels::HOLD_TICKS_AT;
+use joyra_model::readouts::labels::{
+    arm_realised, turn_only, Waypoints, HOLD_TICKS_UNIT, KEYFRAME_CLOSED_BELOW, KEYPOSE_ARMS,
+    KEYPOSE_SCALE_M, KEY_ROTATION_DIMS,
 };
-use joyra_sampler::waypoints::{
-    turn_only, CLOSED_AT, HOLD_MIN_TICKS, HOLD_SYNC_AT, HOLD_TICKS_AT, HOLD_TICKS_UNIT,
-    ROTATIONS_AT,
-};
+#[cfg(test)]
+use joyra_model::readouts::labels::{CLOSED_AT, HOLD_SYNC_AT, ROTATIONS_AT};
+
+/// A rest this many ticks or longer in a demonstration is a hold (the sampler's
+/// `HOLD_MIN_TICKS`); a read-out's hold counts from half of it.
+const HOLD_MIN_TICKS: usize = 10;
 
 /// A hand this close to its waypoint (metres) has arrived …
 pub const ARRIVE_M: f32 = 0.02;
@@ -108,15 +115,13 @@ enum Hold {
     Other(usize),
 }
 
-/// Waypoint slot `slot`'s hold in `waypoints` and whether it comes before the waypoint's
+/// Arm `arm`'s waypoint `k`'s hold in `waypoints` and whether it comes before the waypoint's
 /// toggle (the read-out's values negative, `joyra_sampler::waypoints::hold_values`): a wait
 /// for the other arm where the read-out's count is 0.5 or more in size (rounded), else a rest
 /// of its ticks where they are half of `HOLD_MIN_TICKS` or more; else none.
-fn hold(waypoints: &[f32], slot: usize) -> Option<(Hold, bool)> {
-    let (ticks, other) = (
-        waypoints[HOLD_TICKS_AT + slot] * HOLD_TICKS_UNIT,
-        waypoints[HOLD_SYNC_AT + slot],
-    );
+fn hold(waypoints: &Waypoints, arm: usize, k: usize) -> Option<(Hold, bool)> {
+    let (ticks, other) = waypoints.hold(arm, k);
+    let ticks = ticks * HOLD_TICKS_UNIT;
     if other.abs() >= 0.5 {
         Some((Hold::Other(other.abs().round() as usize), other < 0.0))
     } else if ticks.abs() >= HOLD_MIN_TICKS as f32 / 2.0 {
@@ -134,39 +139,27 @@ struct Seen {
     closed: bool,
 }
 
-/// Arm `arm`'s waypoint positions in `waypoints` (offsets from the first state, units of
-/// [`KEYPOSE_SCALE_M`]), slot by slot.
-pub fn arm_positions(waypoints: &[f32], arm: usize) -> Vec<[f32; 3]> {
-    (0..WAYPOINTS)
-        .map(|k| std::array::from_fn(|j| waypoints[(arm * WAYPOINTS + k) * 3 + j]))
-        .collect()
-}
-
 fn norm(v: &[f32; 3]) -> f32 {
     v.iter().map(|x| x * x).sum::<f32>().sqrt()
 }
 
 impl WaypointPhase {
     /// Advance each arm's phase (see the module doc) at tick `tick` of the episode given the
-    /// read-out's `waypoints` (the layout of `joyra_sampler::waypoints::episode_waypoints`, as
+    /// read-out's `waypoints` (`joyra_model::readouts::labels::Waypoints`, as
     /// offsets from the episode's first state `first`), the current `state`, each gripper's
     /// commanded closedness `closed` and its toggles so far `toggles`, for an embodiment
-    /// realising `realised`. Arms the embodiment lacks stay at 0; a `waypoints` of another
-    /// length leaves the phase as it is.
+    /// realising `realised`. Arms the embodiment lacks stay at 0.
     #[allow(clippy::too_many_arguments)]
     pub fn advance(
         &mut self,
         tick: usize,
-        waypoints: &[f32],
+        waypoints: &Waypoints,
         first: &[f32; ACTION_DIM],
         state: &[f32; ACTION_DIM],
         closed: [bool; 2],
         toggles: [usize; 2],
         realised: &[bool],
     ) {
-        if waypoints.len() != WAYPOINT_DIM {
-            return;
-        }
         for arm in 0..KEYPOSE_ARMS.len() {
             if !arm_realised(realised, arm) {
                 continue;
@@ -177,25 +170,25 @@ impl WaypointPhase {
                 .clone()
                 .all(|d| realised.get(d).copied().unwrap_or(false));
             let seen = |k: usize| {
-                let slot = arm * WAYPOINTS + k;
+                let (p, r) = (waypoints.position(arm, k), waypoints.rotation(arm, k));
                 Seen {
                     xyz: std::array::from_fn(|j| {
                         let d = xyz.start + j;
-                        KEYPOSE_SCALE_M * waypoints[slot * 3 + j] + first[d] - state[d]
+                        KEYPOSE_SCALE_M * p[j] + first[d] - state[d]
                     }),
                     rot: std::array::from_fn(|j| {
                         let d = rot.start + j;
                         if with_rot {
-                            waypoints[ROTATIONS_AT + slot * 3 + j] + first[d] - state[d]
+                            r[j] + first[d] - state[d]
                         } else {
                             0.0
                         }
                     }),
-                    closed: waypoints[CLOSED_AT + slot] > 0.5,
+                    closed: waypoints.closed(arm, k),
                 }
             };
             let last = WAYPOINTS - 1;
-            let positions = arm_positions(waypoints, arm);
+            let positions = waypoints.positions(arm);
             // Toggles first: each one moves the phase past the first waypoint at or after it
             // whose gripper is as it was left by that toggle.
             while self.toggles_seen[arm] < toggles[arm] {
@@ -205,8 +198,7 @@ impl WaypointPhase {
                 if let Some(k) = (self.next[arm]..=last).find(|&k| seen(k).closed == now) {
                     // A toggle's waypoint with a hold after it: the hand rests there, from now
                     // (a hold before the toggle is over once it has come).
-                    let held = matches!(hold(waypoints, arm * WAYPOINTS + k), Some((_, false)))
-                        && k < last;
+                    let held = matches!(hold(waypoints, arm, k), Some((_, false))) && k < last;
                     self.next[arm] = if held { k } else { (k + 1).min(last) };
                     self.held_since[arm] = held.then_some(tick);
                 }
@@ -214,7 +206,7 @@ impl WaypointPhase {
             // Then arrivals and passings, as many as the hand has made, and holds' ends.
             while self.next[arm] < last {
                 let k = self.next[arm];
-                let held = hold(waypoints, arm * WAYPOINTS + k);
+                let held = hold(waypoints, arm, k);
                 if let Some(since) = self.held_since[arm] {
                     let over = match held.map(|(h, _)| h) {
                         Some(Hold::Ticks(n)) => tick >= since + n,
@@ -281,30 +273,27 @@ impl WaypointPhase {
     /// only toward the state of its phase's waypoint in `waypoints` (offsets from the episode's
     /// first state `first`), at it; `closed` is each gripper's commanded state before the
     /// chunk. A toggled gripper is commanded fully closed (0) or open (1). Arms the embodiment
-    /// (`realised`) lacks, and a `waypoints` of another length, are left as they are.
+    /// (`realised`) lacks are left as they are.
     pub fn gate_grippers(
         &self,
-        waypoints: &[f32],
+        waypoints: &Waypoints,
         first: &[f32; ACTION_DIM],
         closed: [bool; 2],
         actions: &mut [[f32; ACTION_DIM]],
         realised: &[bool],
     ) {
-        if waypoints.len() != WAYPOINT_DIM {
-            return;
-        }
         for (arm, (xyz, grip)) in KEYPOSE_ARMS.iter().enumerate() {
             if !arm_realised(realised, arm) {
                 continue;
             }
-            let slot = arm * WAYPOINTS + self.next[arm];
-            let target: [f32; 3] = std::array::from_fn(|j| {
-                first[xyz.start + j] + KEYPOSE_SCALE_M * waypoints[slot * 3 + j]
-            });
-            let want = waypoints[CLOSED_AT + slot] > 0.5;
+            let k = self.next[arm];
+            let p = waypoints.position(arm, k);
+            let target: [f32; 3] =
+                std::array::from_fn(|j| first[xyz.start + j] + KEYPOSE_SCALE_M * p[j]);
+            let want = waypoints.closed(arm, k);
             // Holding, or yet to hold before this waypoint's toggle: no toggle.
             let holding = self.held_since[arm].is_some()
-                || (matches!(hold(waypoints, slot), Some((_, true)))
+                || (matches!(hold(waypoints, arm, k), Some((_, true)))
                     && self.held_before[arm] != Some(self.next[arm]));
             let mut now = closed[arm];
             let mut before: Option<[f32; 3]> = None;
@@ -332,6 +321,10 @@ impl WaypointPhase {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn typed(w: &[f32]) -> Waypoints {
+        Waypoints::from_tensor(w.to_vec()).expect("waypoints")
+    }
 
     /// Right-arm waypoints (metres from the first state; closedness): above the grasp, the
     /// grasp (open), the close (closed, same pose), the lift, the release (open), then the last
@@ -377,7 +370,7 @@ mod tests {
         let realised = [true; ACTION_DIM];
         phase.advance(
             tick,
-            w,
+            &typed(w),
             &first,
             &state,
             [false, closed],
@@ -509,7 +502,15 @@ mod tests {
         let mut left_only = realised;
         left_only[13] = false;
         let mut q = WaypointPhase::default();
-        q.advance(0, &w, &first, &at(0.0, 0.0), [false; 2], [0, 0], &left_only);
+        q.advance(
+            0,
+            &typed(&w),
+            &first,
+            &at(0.0, 0.0),
+            [false; 2],
+            [0, 0],
+            &left_only,
+        );
         assert_eq!(q.next[0], WAYPOINTS - 1);
     }
 
@@ -531,7 +532,7 @@ mod tests {
         let mut o = WaypointPhase::default();
         o.advance(
             0,
-            &w,
+            &typed(&w),
             &first,
             &at(0.0, 0.0),
             [false; 2],
@@ -539,17 +540,8 @@ mod tests {
             &right_only,
         );
         assert_eq!(o.next[0], 0);
-        let mut r = WaypointPhase::default();
-        r.advance(
-            0,
-            &w[..10],
-            &first,
-            &at(0.1, 0.0),
-            [false; 2],
-            [0, 0],
-            &realised,
-        );
-        assert_eq!(r, WaypointPhase::default());
+        // A read-out of another length is no waypoints at all.
+        assert!(Waypoints::from_tensor(w[..10].to_vec()).is_err());
     }
 
     /// A chunk for the right arm: the hand at `x` (metres) in every row, at height 0, the
@@ -576,16 +568,16 @@ mod tests {
         let right_grips = |c: &[[f32; ACTION_DIM]]| c.iter().map(|a| a[13]).collect::<Vec<_>>();
         // The flow closes 5 cm short of it: held open until the hand is within 3 cm.
         let mut c = chunk(&[0.05, 0.06, 0.075, 0.08], &[0.0; 4]);
-        p.gate_grippers(&w, &first, [false; 2], &mut c, &realised);
+        p.gate_grippers(&typed(&w), &first, [false; 2], &mut c, &realised);
         assert_eq!(right_grips(&c), [1.0, 1.0, 0.0, 0.0]);
         // The flow never closes; the hand stops at the waypoint: the gate closes there, from
         // the first row that has stopped, and keeps it closed.
         let mut c = chunk(&[0.07, 0.09, 0.1, 0.1, 0.1], &[1.0; 5]);
-        p.gate_grippers(&w, &first, [false; 2], &mut c, &realised);
+        p.gate_grippers(&typed(&w), &first, [false; 2], &mut c, &realised);
         assert_eq!(right_grips(&c), [1.0, 1.0, 1.0, 0.0, 0.0]);
         // Already closed (the close's state): the flow's open is not let through.
         let mut c = chunk(&[0.1, 0.1], &[1.0, 1.0]);
-        p.gate_grippers(&w, &first, [false, true], &mut c, &realised);
+        p.gate_grippers(&typed(&w), &first, [false, true], &mut c, &realised);
         assert_eq!(right_grips(&c), [0.0, 0.0]);
         // Holding: no toggle at all, the flow's nor the gate's.
         let held = WaypointPhase {
@@ -593,14 +585,13 @@ mod tests {
             ..p
         };
         let mut c = chunk(&[0.1, 0.1, 0.1], &[0.0, 0.0, 1.0]);
-        held.gate_grippers(&w, &first, [false; 2], &mut c, &realised);
+        held.gate_grippers(&typed(&w), &first, [false; 2], &mut c, &realised);
         assert_eq!(right_grips(&c), [1.0, 1.0, 1.0]);
-        // An embodiment without the right gripper, or a read-out of another length: untouched.
+        // An embodiment without the right gripper: untouched.
         let mut no_right = realised;
         no_right[13] = false;
         let mut c = chunk(&[0.05], &[0.0]);
-        p.gate_grippers(&w, &first, [false; 2], &mut c, &no_right);
-        p.gate_grippers(&w[..10], &first, [false; 2], &mut c, &realised);
+        p.gate_grippers(&typed(&w), &first, [false; 2], &mut c, &no_right);
         assert_eq!(right_grips(&c), [0.0]);
     }
 
@@ -616,13 +607,13 @@ mod tests {
         let grips = |c: &[[f32; ACTION_DIM]]| c.iter().map(|a| a[13]).collect::<Vec<_>>();
         // On the way, 2.5 cm short: the flow's close is not let through (the hold comes first).
         let mut c = chunk(&[0.075, 0.075], &[0.0, 0.0]);
-        p.gate_grippers(&w, &first, [false; 2], &mut c, &realised);
+        p.gate_grippers(&typed(&w), &first, [false; 2], &mut c, &realised);
         assert_eq!(grips(&c), [1.0, 1.0]);
         // Arrived, open, at tick 8: holding, still heading for the close.
         right(&mut p, 8, &w, at(0.1, 0.005), false, 0);
         assert_eq!(p.next[1], 2);
         let mut c = chunk(&[0.1, 0.1, 0.1], &[0.0, 0.0, 0.0]);
-        p.gate_grippers(&w, &first, [false; 2], &mut c, &realised);
+        p.gate_grippers(&typed(&w), &first, [false; 2], &mut c, &realised);
         assert_eq!(grips(&c), [1.0, 1.0, 1.0], "held open");
         right(&mut p, 24, &w, at(0.1, 0.005), false, 0);
         assert!(p.held_since[1].is_some(), "16 of 20 ticks");
@@ -631,7 +622,7 @@ mod tests {
         right(&mut p, 28, &w, at(0.1, 0.005), false, 0);
         assert_eq!((p.next[1], p.held_since[1]), (2, None));
         let mut c = chunk(&[0.1, 0.1, 0.1], &[1.0, 1.0, 1.0]);
-        p.gate_grippers(&w, &first, [false; 2], &mut c, &realised);
+        p.gate_grippers(&typed(&w), &first, [false; 2], &mut c, &realised);
         assert_eq!(grips(&c), [1.0, 0.0, 0.0]);
         // It does not hold again at the same waypoint; the close moves the phase past it
         // without a hold after it.

@@ -12,6 +12,7 @@
 pub mod action_prior;
 pub mod keypoints;
 pub mod keypose;
+pub mod labels;
 pub mod pixel_ridge;
 
 use crate::batch::{Example, KEYPOSE_DIM};

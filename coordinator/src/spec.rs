@@ -683,8 +683,11 @@ weights = { sim = 0.5, real = 0.5 }
         // refit_keyframes goes to every stage's plan, and only with init_from.
         let refit = text.replacen("init_from =", "refit_keyframes = true\ninit_from =", 1);
         let j = Job::from_toml(&refit, Path::new("job.toml"), Path::new("/base")).unwrap();
-        assert!(j.stages.iter().all(|st| st.model.refit_keyframes));
-        assert!(!plain.stages[0].model.refit_keyframes);
+        assert!(j
+            .stages
+            .iter()
+            .all(|st| st.model.refit == ["expert.keyframe_ridge."]));
+        assert!(plain.stages[0].model.refit.is_empty());
         let alone = GOOD.replacen(
             "[model]\nconfig = \"tiny\"\n",
             "[model]\nconfig = \"tiny\"\nrefit_keyframes = true\n",

@@ -128,10 +128,11 @@ pub struct ModelPlan {
     /// the job's own data. The model must have the checkpoint's shapes.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_from: Option<PathBuf>,
-    /// With `init_from`: leave the checkpoint's keyframes' read-out out, so the worker fits it
-    /// again before the first step (its labels changed; the rest of the model did not).
-    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
-    pub refit_keyframes: bool,
+    /// With `init_from`: parameters (by name prefix) not loaded from the checkpoint but fitted
+    /// again before the first step (a fitted read-out whose labels changed; the rest of the
+    /// model did not). Empty: load everything.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub refit: Vec<String>,
 }
 
 /// Everything one stage needs, identical for every rank of the group.

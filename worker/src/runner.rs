@@ -258,10 +258,10 @@ fn init_checkpoint(dir: &Path) -> Result<Init, RunError> {
 /// Loads the initial checkpoint's weights into `vla`: its moving average where it has one
 /// (what its policy export carries), else its raw weights. Every parameter must be there
 /// with its shape, but for a keyframes' read-out (`ModelConfig::keyframe_ridge`) that the
-/// checkpoint's model did not have, or had of another shape, or that `refit` asks to fit again
-/// (`ModelPlan::refit_keyframes`): registered last, it is left unfitted, and the worker fits it
-/// before the first step (so a trained policy can gain one, or a new one, without retraining).
-fn load_init(init: &Init, vla: &mut Vla, refit: bool) -> Result<(), RunError> {
+/// checkpoint's model did not have, or had of another shape, or whose parameters `refit` names
+/// (`ModelPlan::refit`): registered last, it is left unfitted, and the worker fits it before
+/// the first step (so a trained policy can gain one, or a new one, without retraining).
+fn load_init(init: &Init, vla: &mut Vla, refit: &[String]) -> Result<(), RunError> {
     let what = |e: String| fatal(format!("model.init_from {}: {e}", init.dir.display()));
     let params: Vec<(String, usize)> = vla
         .params()
@@ -276,7 +276,9 @@ fn load_init(init: &Init, vla: &mut Vla, refit: bool) -> Result<(), RunError> {
         match init.loaded.model().get(name) {
             Ok(t)
                 if name.starts_with("expert.keyframe_ridge.")
-                    && (refit || t.data.len() != *len || missing_from.is_some()) =>
+                    && (refit.iter().any(|p| name.starts_with(p.as_str()))
+                        || t.data.len() != *len
+                        || missing_from.is_some()) =>
             {
                 missing_from.get_or_insert(offset);
                 replaced += t.data.len();
@@ -525,7 +527,7 @@ impl StageRunner for ModelRunner {
         match choose_start(order, &store)? {
             Start::Fresh => {
                 if let (Some(init), 1) = (&init, plan.stage) {
-                    load_init(init, &mut vla, plan.model.refit_keyframes)?;
+                    load_init(init, &mut vla, &plan.model.refit)?;
                     if let Some(e) = ema.as_mut() {
                         *e = Ema::new(e.decay(), vla.params().flat()).map_err(fatal)?;
                     }

@@ -71,7 +71,7 @@ fn plan(stage: u8, steps: u64, every: u64, ckpt: &Path) -> StagePlan {
             config: "tiny".into(),
             overrides: BTreeMap::new(),
             init_from: None,
-            refit_keyframes: false,
+            refit: Vec::new(),
         },
         seed: 11,
         sources: SOURCES
@@ -991,7 +991,9 @@ fn a_checkpoint_without_a_keyframes_readout_gains_one_when_fine_tuned() {
         let mut p = fine_tuned(&t.path().join(dir), &o.out_dir, &c);
         with(&mut p, Some(16));
         waypoints(&mut p);
-        p.model.refit_keyframes = refit_keyframes;
+        if refit_keyframes {
+            p.model.refit = vec!["expert.keyframe_ridge.".into()];
+        }
         let d = run(&order(p, &t.path().join(format!("run-{dir}")), None), None)
             .0
             .expect("fine-tuned run from the waypoints' checkpoint");

@@ -162,7 +162,12 @@ impl Job {
             config: spec.model.config.clone(),
             overrides,
             init_from,
-            refit_keyframes: spec.model.refit_keyframes,
+            // The keyframes' read-out's parameters (`joyra_model::readouts::pixel_ridge`).
+            refit: if spec.model.refit_keyframes {
+                vec!["expert.keyframe_ridge.".to_string()]
+            } else {
+                Vec::new()
+            },
         };
         let run_dir = resolve(&base_dir, &spec.run_dir);
         let data_root = resolve(&base_dir, &spec.data.root);

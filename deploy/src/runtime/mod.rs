@@ -23,6 +23,7 @@
 pub mod cli;
 pub mod control;
 pub mod episode;
+pub mod keyframes;
 pub mod notice;
 pub mod policy;
 pub mod robot;

@@ -25,17 +25,14 @@ use joyra_model::batch::Example;
 use joyra_model::config::ModelConfig;
 use joyra_model::normalize::{NormStats, Quantity};
 use joyra_model::readouts::action_prior::{keypose_prior, PriorSpeed};
-use joyra_model::readouts::labels::{
-    arm_realised, turn_only, KeyframeReadout, Waypoints, KEYPOSE_ARMS, KEYPOSE_SCALE_M,
-    KEY_ROTATION_DIMS,
-};
-use joyra_model::tokens::{resize_to_chw, ExampleInput, ExampleLimits, ImageInput, Tokenizers};
+use joyra_model::readouts::labels::{KeyframeReadout, KEYPOSE_SCALE_M};
+use joyra_model::tokens::{ExampleInput, ExampleLimits, ImageInput, Tokenizers};
 use joyra_model::vla::Vla;
 use serde::{Deserialize, Serialize};
 
 use super::episode::{Episode, Observation};
 pub use super::episode::{PolicyObservation, PolicyOutput};
-use super::waypoint_phase::WaypointPhase;
+use super::keyframes::{KeyframeAdapter, PlanAdapter};
 
 /// Actions executed per chunk before re-planning when neither the caller nor the policy
 /// ([`RunSettings::n_action_steps`]) says.
@@ -162,6 +159,7 @@ pub struct Policy {
     source: String,
     settings: RunSettings,
     episode: Option<Episode>,
+    adapter: Option<KeyframeAdapter>,
 }
 
 fn part<T: serde::de::DeserializeOwned>(
@@ -211,6 +209,7 @@ impl Policy {
             part: "run_settings.json",
             why,
         })?;
+        let cfg_keyframes = cfg.readouts.pixel_ridge.keyframes;
         let mut vla = Vla::new(cfg, 0)?;
         let names: Vec<String> = vla.params().iter().map(|(n, _, _)| n.to_string()).collect();
         for name in names {
@@ -228,6 +227,9 @@ impl Policy {
             spec,
             digest: loaded.manifest_sha256,
             source: loaded.manifest.source_checkpoint,
+            adapter: (cfg_keyframes > 0).then_some(KeyframeAdapter {
+                gripper_gate: settings.gripper_gate,
+            }),
             settings,
             episode: None,
         })
@@ -410,13 +412,19 @@ impl Policy {
         noise_seed: u64,
     ) -> Result<PolicyOutput, PolicyError> {
         let mut ex = self.example(obs, embodiment)?;
-        // The expert's next keypose: the oracle's (a diagnostic), else the keyframes'
-        // read-out's for each arm's phase; else the model reads its pixel read-out itself.
-        let targets = self.keyframe_targets(obs, embodiment)?;
-        let (keyframes, rotation, waypoint_phase, waypoints) = match targets {
-            Some(t) => (Some(t.xyz), t.rotation, t.phase, t.waypoints),
-            None => (None, Vec::new(), obs.waypoint_phase, None),
+        // The expert's next keypose: the oracle's (a diagnostic), else the adapter's (the
+        // keyframes' read-out's for each arm's phase); else the model reads its pixel
+        // read-out itself.
+        let targets = match &self.adapter {
+            Some(a) => a.before(&self.vla, obs, embodiment)?,
+            None => None,
         };
+        let keyframes = targets.as_ref().map(|t| t.xyz.clone());
+        let waypoint_phase = targets.as_ref().map_or(obs.waypoint_phase, |t| t.phase);
+        let rotation = targets
+            .as_ref()
+            .map(|t| t.rotation.clone())
+            .unwrap_or_default();
         if let Some(k) = obs.oracle_keypose.map(|k| k.to_vec()).or(keyframes.clone()) {
             ex.keypose_mask = vec![1.0; k.len()];
             ex.keypose = k;
@@ -469,15 +477,8 @@ impl Policy {
                 a
             })
             .collect();
-        if let (true, Some(w)) = (self.settings.gripper_gate, &waypoints) {
-            let first = obs.history.first().unwrap_or(obs.state);
-            waypoint_phase.gate_grippers(
-                w,
-                first,
-                obs.gripper_closed,
-                &mut actions,
-                &embodiment.mask()[..],
-            );
+        if let (Some(a), Some(t)) = (&self.adapter, &targets) {
+            a.after(t, obs, &mut actions, embodiment);
         }
         // The head's offsets (units of KEYPOSE_SCALE_M) from each arm's hand.
         let keypose = inf.keypose.as_deref().and_then(|k| {
@@ -495,144 +496,28 @@ impl Policy {
         })
     }
 
-    /// The next keypose of each arm from the keyframes' read-out (`Vla::keyframe_prediction`
-    /// of the episode's first frame: every pose each arm grasps or releases at, as offsets
-    /// from the first state): the keyframe of the arm's phase (`obs.gripper_toggles`; the
-    /// last slot once past them), as the offset from the current state in units of 10 cm;
-    /// 0 for an arm the embodiment does not realise. `None` for a policy without the read-out
-    /// or an observation without the first frame.
+    /// The next keypose of each arm from the keyframes' read-out
+    /// ([`super::keyframes::KeyframeAdapter`]) for `obs`, as offsets from the current state in
+    /// units of 10 cm; `None` for a policy without the read-out or an observation without the
+    /// first frame.
     pub fn keyframe_keypose(
         &self,
         obs: &PolicyObservation<'_>,
         embodiment: Embodiment,
     ) -> Result<Option<Vec<f32>>, PolicyError> {
-        Ok(self.keyframe_targets(obs, embodiment)?.map(|t| t.xyz))
+        Ok(KeyframeAdapter {
+            gripper_gate: false,
+        }
+        .before(&self.vla, obs, embodiment)?
+        .map(|t| t.xyz))
     }
 
     /// The keyframes' read-out of an episode's first frame (`first`, one image per camera,
-    /// head first), typed by what it reads (`joyra_model::readouts::labels`): keyframes (with
-    /// rotations or not) or waypoints, offsets from the first state; `None` for a policy without
-    /// the read-out.
+    /// head first), typed by what it reads; `None` for a policy without the read-out.
     pub fn keyframe_readout(
         &self,
         first: &[ImageInput<'_>],
     ) -> Result<Option<KeyframeReadout>, PolicyError> {
-        let cfg = self.vla.config();
-        if cfg.readouts.pixel_ridge.keyframes == 0 {
-            return Ok(None);
-        }
-        if first.len() < cfg.backbone.n_cameras {
-            return Err(PolicyError::Observation(format!(
-                "{} first-frame images, the policy needs {}",
-                first.len(),
-                cfg.backbone.n_cameras
-            )));
-        }
-        let images = first[..cfg.backbone.n_cameras]
-            .iter()
-            .enumerate()
-            .map(|(i, im)| resize_to_chw(i, im, cfg.backbone.image_size))
-            .collect::<Result<Vec<_>, _>>()?;
-        Ok(self.vla.keyframe_prediction(&images)?)
+        super::keyframes::read_first_frame(&self.vla, first)
     }
-
-    /// [`Policy::keyframe_keypose`] and, where the read-out has them
-    /// (`joyra_model::readouts::pixel_ridge::Target::KeyframePoses`), the same keyframe's rotation as
-    /// each arm's axis-angle offset from the current state in radians (else empty), and the
-    /// waypoint phase: for a read-out of waypoints (`ModelConfig::keyframe_waypoints`) the
-    /// observation's advanced by [`WaypointPhase::advance`], whose slots it reads in place of
-    /// the toggles'; else the observation's.
-    fn keyframe_targets(
-        &self,
-        obs: &PolicyObservation<'_>,
-        embodiment: Embodiment,
-    ) -> Result<Option<KeyframeTargets>, PolicyError> {
-        let Some(first) = obs.first_images else {
-            return Ok(None);
-        };
-        let Some(kf) = self.keyframe_readout(first)? else {
-            return Ok(None);
-        };
-        // The episode's first state: the oldest of the history, else this one.
-        let s0 = obs.history.first().unwrap_or(obs.state);
-        let realised = embodiment.mask();
-        let mut out = vec![0.0f32; KEYPOSE_ARMS.len() * 3];
-        let kf = match kf {
-            KeyframeReadout::Waypoints(w) => w,
-            KeyframeReadout::Keyframes(k) => {
-                let mut rot = vec![0.0f32; if k.has_rotations() { out.len() } else { 0 }];
-                for (arm, (xyz, _)) in KEYPOSE_ARMS.iter().enumerate() {
-                    if !arm_realised(&realised[..], arm) {
-                        continue;
-                    }
-                    let n = obs.gripper_toggles[arm];
-                    let p = k.position(arm, n);
-                    for (j, d) in xyz.clone().enumerate() {
-                        out[arm * 3 + j] = p[j] + (s0[d] - obs.state[d]) / KEYPOSE_SCALE_M;
-                    }
-                    if let Some(r) = k.rotation(arm, n) {
-                        for (j, d) in KEY_ROTATION_DIMS[arm].clone().enumerate() {
-                            rot[arm * 3 + j] = r[j] + s0[d] - obs.state[d];
-                        }
-                    }
-                }
-                return Ok(Some(KeyframeTargets {
-                    xyz: out,
-                    rotation: rot,
-                    phase: obs.waypoint_phase,
-                    waypoints: None,
-                }));
-            }
-        };
-        let mut phase = obs.waypoint_phase;
-        phase.advance(
-            obs.history.len(),
-            &kf,
-            s0,
-            obs.state,
-            obs.gripper_closed,
-            obs.gripper_toggles,
-            &realised[..],
-        );
-        let mut rot = vec![0.0f32; out.len()];
-        for (arm, (xyz, _)) in KEYPOSE_ARMS.iter().enumerate() {
-            if !arm_realised(&realised[..], arm) {
-                continue;
-            }
-            let k = phase.next[arm];
-            let p = kf.position(arm, k);
-            for (j, d) in xyz.clone().enumerate() {
-                out[arm * 3 + j] = p[j] + (s0[d] - obs.state[d]) / KEYPOSE_SCALE_M;
-            }
-            // Only a waypoint that only turns the hand hands the prior its rotation, as in
-            // training (`joyra_sampler::waypoints::next_waypoints`).
-            if !turn_only(&kf.positions(arm), k, [0.0; 3], KEYPOSE_SCALE_M) {
-                continue;
-            }
-            let r = kf.rotation(arm, k);
-            for (j, d) in KEY_ROTATION_DIMS[arm].clone().enumerate() {
-                if realised[d] {
-                    rot[arm * 3 + j] = r[j] + s0[d] - obs.state[d];
-                }
-            }
-        }
-        Ok(Some(KeyframeTargets {
-            xyz: out,
-            rotation: rot,
-            phase,
-            waypoints: Some(kf),
-        }))
-    }
-}
-
-/// What the keyframes' read-out gives the expert and the runtime at one call.
-struct KeyframeTargets {
-    /// Each arm's next keypose (xyz offsets from the state, units of 10 cm).
-    xyz: Vec<f32>,
-    /// Its rotation (axis-angle offsets, radians; empty when the read-out has none).
-    rotation: Vec<f32>,
-    /// The waypoint phase they were read at.
-    phase: WaypointPhase,
-    /// The read-out's waypoints (offsets from the first state) where it reads waypoints.
-    waypoints: Option<Waypoints>,
 }

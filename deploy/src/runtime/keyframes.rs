@@ -70,6 +70,20 @@ pub fn read_first_frame(
     Ok(vla.keyframe_prediction(&images)?)
 }
 
+/// A position read from the first frame (`p`, offset from the first state `s0` in units of
+/// [`KEYPOSE_SCALE_M`]) as the offset from `state`, into `out[..3]`; `xyz` its unified dims.
+fn seen_from(
+    out: &mut [f32],
+    xyz: &std::ops::Range<usize>,
+    p: [f32; 3],
+    s0: &[f32; ACTION_DIM],
+    state: &[f32; ACTION_DIM],
+) {
+    for (j, d) in xyz.clone().enumerate() {
+        out[j] = p[j] + (s0[d] - state[d]) / KEYPOSE_SCALE_M;
+    }
+}
+
 impl PlanAdapter for KeyframeAdapter {
     /// Each arm's next keypose from the keyframes' read-out of the episode's first frame: the
     /// keyframe of the arm's phase (`obs.gripper_toggles`; the last slot once past them) or,
@@ -102,10 +116,7 @@ impl PlanAdapter for KeyframeAdapter {
                         continue;
                     }
                     let n = obs.gripper_toggles[arm];
-                    let p = k.position(arm, n);
-                    for (j, d) in xyz.clone().enumerate() {
-                        out[arm * 3 + j] = p[j] + (s0[d] - obs.state[d]) / KEYPOSE_SCALE_M;
-                    }
+                    seen_from(&mut out[arm * 3..], xyz, k.position(arm, n), s0, obs.state);
                     if let Some(r) = k.rotation(arm, n) {
                         for (j, d) in KEY_ROTATION_DIMS[arm].clone().enumerate() {
                             rot[arm * 3 + j] = r[j] + s0[d] - obs.state[d];
@@ -136,10 +147,7 @@ impl PlanAdapter for KeyframeAdapter {
                 continue;
             }
             let k = phase.next[arm];
-            let p = kf.position(arm, k);
-            for (j, d) in xyz.clone().enumerate() {
-                out[arm * 3 + j] = p[j] + (s0[d] - obs.state[d]) / KEYPOSE_SCALE_M;
-            }
+            seen_from(&mut out[arm * 3..], xyz, kf.position(arm, k), s0, obs.state);
             // Only a waypoint that only turns the hand hands the prior its rotation, as in
             // training (`joyra_sampler::waypoints::next_waypoints`).
             if !turn_only(&kf.positions(arm), k, [0.0; 3], KEYPOSE_SCALE_M) {

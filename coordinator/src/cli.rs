@@ -171,6 +171,25 @@ pub enum Command {
         /// longer than this (seconds).
         #[arg(long, default_value_t = 30)]
         term_grace_secs: u64,
+        /// Run N ranks of this host as child processes with ids `<id>-0` … `<id>-<N-1>`
+        /// (each `--listen` port raised by the rank's index); forwards SIGTERM to them and
+        /// exits with their worst status (`crate::ranks`).
+        #[arg(long, value_name = "N")]
+        ranks: Option<u32>,
+    },
+    /// Ask running processes for their health over zenoh (exit 0 when each answered, 1
+    /// naming those that did not): a probe for Kubernetes.
+    Health {
+        /// zenoh settings (use --connect ENDPOINT: the process's own listener, or the
+        /// coordinator's).
+        #[command(flatten)]
+        zenoh: ZenohArgs,
+        /// The process to ask (repeatable): `coordinator` or a worker id.
+        #[arg(long, required = true)]
+        id: Vec<String>,
+        /// How long to wait for every answer, in ms.
+        #[arg(long, default_value_t = 5_000)]
+        timeout_ms: u64,
     },
     /// Train a job on this machine.
     Train {
@@ -347,6 +366,14 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
                 zenoh.listen.push("tcp/127.0.0.1:7447".into());
             }
             let session = open_session(&zenoh.settings())?;
+            crate::health::serve(
+                &session,
+                &zenoh.keys(),
+                crate::health::COORDINATOR_ID,
+                "coordinator",
+                &host_name(),
+            )
+            .map_err(anyhow::Error::msg)?;
             let mut cfg = ServiceConfig::new(zenoh.keys(), state_dir);
             cfg.replacement_grace = Duration::from_millis(replacement_grace_ms);
             let root = crate::storage::StorageRoot::new(&storage_root)
@@ -375,10 +402,22 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
             runner: kind,
             step_delay_ms,
             term_grace_secs,
+            ranks,
         } => {
             let host = host.unwrap_or_else(host_name);
+            if let Some(n) = ranks {
+                let base = id.unwrap_or_else(|| host.clone());
+                let worst = crate::ranks::run(n, &base)?;
+                if worst != 0 {
+                    anyhow::bail!("--ranks {n}: the worst rank exited with status {worst}");
+                }
+                return Ok(());
+            }
+            crate::ranks::die_with_parent();
             let id = id.unwrap_or_else(|| format!("{host}-{}", std::process::id()));
             let session = open_session(&zenoh.settings())?;
+            crate::health::serve(&session, &zenoh.keys(), &id, "worker", &host)
+                .map_err(anyhow::Error::msg)?;
             let shutdown = Arc::new(AtomicBool::new(false));
             let term = term_flag()?;
             crate::agent::exit_after_grace(term.clone(), Duration::from_secs(term_grace_secs))?;
@@ -400,6 +439,32 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
                 &shutdown,
                 term,
             )?;
+        }
+        Command::Health {
+            zenoh,
+            id,
+            timeout_ms,
+        } => {
+            let session = open_session(&zenoh.settings())?;
+            let asked = format!("{:?}", zenoh.connect);
+            let got = crate::health::check(
+                &session,
+                &zenoh.keys(),
+                &id,
+                Duration::from_millis(timeout_ms),
+                &asked,
+            )
+            .map_err(anyhow::Error::msg)?;
+            for h in got {
+                println!(
+                    "{} healthy: {} on {}, pid {}, up {:.1} s",
+                    h.id,
+                    h.role,
+                    h.host,
+                    h.pid,
+                    h.uptime_ms as f64 / 1000.0
+                );
+            }
         }
         Command::Train {
             local: _,

@@ -7,6 +7,7 @@
 //! - the coordinator refuses everything not allowed: workers may declare worker liveliness,
 //!   their control queryables, put events and run collectives; client `U` may query only
 //!   `<ns>/coordinator/api/U` (so the API knows who asks) and see the coordinator's token;
+//! - every identity may ask `<ns>/health/*` (`joyra health`, the probes);
 //! - a worker refuses a control command from anyone but the coordinator;
 //! - a robot refuses a notice from anyone but the coordinator and the admins.
 
@@ -355,6 +356,23 @@ fn access_control(ids: &Identities, name: &str) -> Value {
             ),
             policy(&["c-watch", "c-out", "c-out-live"], &["users"]),
         ];
+        // Health probes (`joyra health`, any identity, the coordinator's own included).
+        rules.push(rule(
+            "h-query",
+            "ingress",
+            "allow",
+            &["query"],
+            &[k("health/**")],
+        ));
+        rules.push(rule(
+            "h-out",
+            "egress",
+            "allow",
+            &["declare_queryable", "reply"],
+            &[k("health/**")],
+        ));
+        subjects.push(subject("everyone", &ids.all()));
+        policies.push(policy(&["h-query", "h-out"], &["everyone"]));
         for (i, u) in users.iter().enumerate() {
             let (r, s) = (format!("api-{i}"), format!("user-{i}"));
             rules.push(rule(

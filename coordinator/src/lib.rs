@@ -7,7 +7,9 @@
 //! final checkpoint through the deploy crate ([`job_end`]) — and the subcommands ([`cli`]).
 //! The control plane's security: the storage root a job's paths cannot leave ([`storage`]),
 //! job owners and admins ([`security`]), the cluster's CA, certificates and zenoh access
-//! control ([`keys`], `joyra keys cluster`) and `--zenoh-config` ([`transport`]).
+//! control ([`keys`], `joyra keys cluster`) and `--zenoh-config` ([`transport`]). For
+//! Kubernetes: health queryables and `joyra health` ([`health`]), `joyra worker --ranks N`
+//! ([`ranks`]).
 //!
 //! It must not compute gradients or touch model parameters: workers train; the coordinator
 //! decides who trains what, from which checkpoint, and remembers it across restarts.
@@ -16,6 +18,7 @@
 pub mod agent;
 pub mod cli;
 pub mod client;
+pub mod health;
 pub mod job_end;
 pub mod journal;
 pub mod keys;
@@ -23,6 +26,7 @@ pub mod local;
 pub mod membership;
 pub mod metrics;
 pub mod quickstart;
+pub mod ranks;
 pub mod security;
 pub mod service;
 pub mod spec;

@@ -1,3 +1,5 @@
+# The job the chart submits, mounted at /etc/joyra/job/job.toml. The spec is a template:
+# `{{ "{{" }} include "joyra.worldSize" . {{ "}}" }}` is worker.pods × worker.ranksPerPod.
 apiVersion: v1
 kind: ConfigMap
 metadata:
@@ -6,4 +8,4 @@ metadata:
     {{- include "joyra.labels" . | nindent 4 }}
 data:
   job.toml: |
-    {{- .Values.job.spec | nindent 4 }}
+    {{- tpl .Values.job.spec . | nindent 4 }}

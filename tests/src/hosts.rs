@@ -293,6 +293,32 @@ impl Hosts {
         }
     }
 
+    /// Starts a prepared command `cmd` (one that enters host `i`'s namespaces itself, e.g.
+    /// [`crate::pods`]' wrapper) labelled `label`, stdout and stderr to `<label>.log` in
+    /// [`dir`](Self::dir); it is killed and waited for like [`spawn`](Self::spawn)'s.
+    pub fn spawn_command(&mut self, i: usize, label: &str, mut cmd: Command) {
+        let path = self.dir().join(format!("{label}.log"));
+        let open = || {
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&path)
+                .unwrap_or_else(|e| panic!("log file {}: {e}", path.display()))
+        };
+        let child = cmd
+            .stdout(open())
+            .stderr(open())
+            .spawn()
+            .unwrap_or_else(|e| panic!("start {label} on {}: {e}", self.hosts[i].name));
+        self.procs.push(Proc {
+            label: label.to_string(),
+            child,
+        });
+        if !self.labels.iter().any(|l| l == label) {
+            self.labels.push(label.to_string());
+        }
+    }
+
     /// Runs `program ARGS` on host `i` to its end.
     pub fn output(&self, i: usize, program: &Path, args: &[&str]) -> Output {
         self.command(i, program, args)

@@ -1,0 +1,308 @@
+//! Runs what the Helm chart renders: `helm/joyra` rendered with 2 worker pods × 2 ranks, the
+//! `tiny` model, a few steps a stage and small generated data; every rendered pod (the
+//! coordinator with its submit container, both worker pods, the data Job) started as its
+//! containers' command, arguments and env on a simulated host of its own (pod DNS names in
+//! `/etc/hosts`, `/dev/shm` a tmpfs of the chart's size, the claim one shared directory, a
+//! read-only root, the chart's non-root user: [`joyra_tests::pods`]). The job the chart submits
+//! must train and succeed, the gradients must go pod to pod (not through the coordinator),
+//! ranks of one pod over iceoryx2, the probes (`joyra health`) must pass, SIGTERM must end a
+//! worker pod with status 0, and the final weights must equal a local single-worker run of
+//! the same spec (`joyra train --local`) bit for bit.
+
+use std::time::{Duration, Instant};
+
+use joyra_tests::cluster::{differing_values, final_checkpoint, joyra_bin, model_bits, TensorBits};
+use joyra_tests::pods::{name_of, of_kind, render_chart, Kubelet};
+use joyra_wire::{ClientResponse, JobState, JobStatus};
+use serde_json::json;
+use sha2::{Digest, Sha256};
+
+/// Steps per stage.
+const STEPS: u64 = 3;
+/// Worker pods and ranks per pod.
+const PODS: u64 = 2;
+const RANKS: u64 = 2;
+/// The release name and namespace the chart is rendered for.
+const RELEASE: &str = "joyra";
+const NS: &str = "ml";
+
+/// The tiny three-stage job, with the chart's world size filled in by the chart.
+fn spec() -> String {
+    let mut s = String::from(
+        "name = \"chart-tiny\"\nseed = 5\nrun_dir = \"/data/runs/chart-tiny\"\n\
+         [model]\nconfig = \"tiny\"\n[data]\nroot = \"/data/datasets/joyra\"\n\
+         sources = [{ name = \"web\" }, { name = \"human\" }, { name = \"sim\" }, { name = \"real\" }]\n\
+         [checkpoint]\nevery_steps = 2\nkeep_last = 8\n\
+         [workers]\ncount = {{ include \"joyra.worldSize\" . }}\nmin_count = 1\n\
+         collective_deadline_ms = 20000\nstep_timeout_ms = 60000\n",
+    );
+    for (loss, weights) in [
+        ("nll", "web = 0.4, human = 0.2, sim = 0.4"),
+        ("nll_flow", "web = 0.1, human = 0.2, sim = 0.3, real = 0.4"),
+        ("flow", "real = 1.0"),
+    ] {
+        s.push_str(&format!(
+            "[[stages]]\nloss = \"{loss}\"\nsteps = {STEPS}\nglobal_batch = 8\nmicro_batches = 4\n\
+             lr = {{ peak = 1e-3, warmup_steps = 1, floor = 1e-4 }}\n\
+             mixture = {{ weights = {{ {weights} }} }}\n"
+        ));
+        if loss == "nll_flow" {
+            s.push_str("alpha = 0.5\n");
+        }
+    }
+    s
+}
+
+fn values() -> serde_json::Value {
+    json!({
+        "worker": { "pods": PODS, "ranksPerPod": RANKS, "shm": { "sizeLimit": "512Mi" } },
+        "coordinator": { "replacementGraceMs": 500 },
+        "data": { "generate": {
+            "tasks": "mouse", "setting": "easy", "episodes": 1, "seed": 11, "size": 16,
+            "wristCameras": true
+        } },
+        "job": { "spec": spec() },
+    })
+}
+
+/// sha256 of the tensors' names, shapes and bits.
+fn digest(bits: &[TensorBits]) -> String {
+    let mut h = Sha256::new();
+    for (name, shape, values) in bits {
+        h.update(name.as_bytes());
+        for d in shape {
+            h.update((*d as u64).to_le_bytes());
+        }
+        for v in values {
+            h.update(v.to_le_bytes());
+        }
+    }
+    hex::encode(h.finalize())
+}
+
+/// Every job's status, asked from inside the coordinator's pod (as `kubectl exec` would).
+fn jobs(k: &Kubelet, coordinator: usize) -> Option<Vec<JobStatus>> {
+    let c = k.container(coordinator, "coordinator");
+    let argv: Vec<String> = [
+        "joyra",
+        "job",
+        "status",
+        "--json",
+        "--namespace=joyra",
+        "--connect=tcp/127.0.0.1:7447",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let out = k.command(coordinator, &c, &argv).output().ok()?;
+    match serde_json::from_slice::<ClientResponse>(&out.stdout) {
+        Ok(ClientResponse::Status { jobs }) => Some(jobs),
+        _ => None,
+    }
+}
+
+/// Waits for `f` to hold, polling every 250 ms; past `limit` dumps the logs and fails.
+fn wait_until(k: &Kubelet, what: &str, limit: Duration, mut f: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !f() {
+        if start.elapsed() > limit {
+            k.hosts.dump_logs(50);
+            panic!("waited {limit:?} for {what}");
+        }
+        std::thread::sleep(Duration::from_millis(250));
+    }
+}
+
+#[test]
+fn the_rendered_chart_trains_on_two_pods_of_two_ranks_and_equals_one_worker() {
+    let t0 = Instant::now();
+    let _ = joyra_bin();
+    let scratch = tempfile::tempdir().expect("scratch");
+    let manifests = render_chart(&values(), RELEASE, NS, scratch.path());
+    // One spare host for the local reference run.
+    let mut k = Kubelet::new("chart", manifests, NS, 1);
+    let names: Vec<String> = k.pods.iter().map(|p| p.name.clone()).collect();
+    eprintln!("pods: {names:?}");
+    let coordinator = k.pod("joyra-coordinator-0");
+    let workers: Vec<usize> = (0..PODS)
+        .map(|i| k.pod(&format!("joyra-worker-{i}")))
+        .collect();
+    let job_names: Vec<String> = of_kind(&k.manifests, "Job")
+        .iter()
+        .map(|j| name_of(j))
+        .collect();
+    assert_eq!(job_names, ["joyra-data-1"], "the chart's Jobs");
+    let data = k.pod("joyra-data-1-pod");
+
+    // Everything starts at once, as on a cluster.
+    for i in 0..k.pods.len() {
+        k.start(i);
+    }
+    let data_label = format!("{}.generate", k.pods[data].name);
+    let status = k.hosts.wait_exit(&data_label, Duration::from_secs(180));
+    if status.map(|s| s.success()) != Some(true) {
+        k.hosts.dump_logs(40);
+        panic!("the data Job ended {status:?}");
+    }
+    eprintln!("data generated: {:?}", t0.elapsed());
+
+    // The probes pass: the coordinator's and each worker pod's (every rank answers).
+    for &i in std::iter::once(&coordinator).chain(&workers) {
+        let name = if i == coordinator {
+            "coordinator"
+        } else {
+            "worker"
+        };
+        let mut last = String::new();
+        wait_until(
+            &k,
+            &format!("{}'s readiness", k.pods[i].name),
+            Duration::from_secs(60),
+            || {
+                let out = k.probe(i, name, "readinessProbe");
+                last = String::from_utf8_lossy(&out.stderr).into_owned();
+                out.status.success()
+            },
+        );
+        let out = k.probe(i, name, "livenessProbe");
+        assert!(out.status.success(), "{}: liveness: {last}", k.pods[i].name);
+        eprintln!(
+            "{}: {}",
+            k.pods[i].name,
+            String::from_utf8_lossy(&out.stdout).trim()
+        );
+    }
+
+    // The submit container submits once the data is there; the job trains and succeeds.
+    let rx0 = k.hosts.rx_bytes(coordinator);
+    let t_job = Instant::now();
+    let mut last: Option<Vec<JobStatus>> = None;
+    wait_until(&k, "the job's end", Duration::from_secs(300), || {
+        last = jobs(&k, coordinator);
+        last.as_ref()
+            .is_some_and(|j| j.len() == 1 && j[0].state.is_terminal())
+    });
+    let job = last.expect("status").remove(0);
+    let coordinator_rx = k.hosts.rx_bytes(coordinator) - rx0;
+    eprintln!(
+        "job {} {:?} in {:?} (W = {}); the coordinator's pod received {coordinator_rx} B",
+        job.job.0,
+        job.state,
+        t_job.elapsed(),
+        PODS * RANKS
+    );
+    if job.state != JobState::Succeeded {
+        k.hosts.dump_logs(60);
+        panic!("the chart's job ended {job:?}");
+    }
+    assert_eq!(job.generation, 3, "one generation a stage: {job:?}");
+    // Every stage ran on every rank of every pod, host-major.
+    let c = k.container(coordinator, "coordinator");
+    let argv: Vec<String> = [
+        "joyra",
+        "job",
+        "logs",
+        &job.job.0,
+        "--connect=tcp/127.0.0.1:7447",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let out = k
+        .command(coordinator, &c, &argv)
+        .output()
+        .expect("job logs");
+    let logs = String::from_utf8_lossy(&out.stdout);
+    let ranks: Vec<String> = (0..PODS)
+        .flat_map(|p| (0..RANKS).map(move |r| format!("\"joyra-worker-{p}-{r}\"")))
+        .collect();
+    let ranks = format!("ranks [{}]", ranks.join(", "));
+    assert_eq!(
+        logs.matches(&ranks).count(),
+        3,
+        "{ranks} in every stage:\n{logs}"
+    );
+    // Ranks of a pod reduced over iceoryx2 (one level), pods over zenoh.
+    for &i in &workers {
+        let log = k.hosts.log(&format!("{}.worker", k.pods[i].name));
+        assert!(
+            log.matches("iceoryx2_levels=1").count() >= RANKS as usize,
+            "{}: every rank's all-reduce has an iceoryx2 level:\n{log}",
+            k.pods[i].name
+        );
+    }
+
+    // SIGTERM to a worker pod's process: forwarded to its ranks, which drain; exit 0.
+    let label = format!("{}.worker", k.pods[workers[1]].name);
+    k.hosts.signal(&label, "TERM");
+    let status = k.hosts.wait_exit(&label, Duration::from_secs(40));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "{label} after SIGTERM: {status:?}\n{}",
+        k.hosts.log(&label)
+    );
+
+    // The same spec (the rendered ConfigMap's), trained by one local worker on the spare host,
+    // on a copy of the generated data.
+    let spare = k.pods.len();
+    let ref_claim = k.hosts.dir().join("reference-claim");
+    std::fs::create_dir_all(&ref_claim).expect("reference claim");
+    let cp = std::process::Command::new("cp")
+        .arg("-a")
+        .arg(k.claim.join("datasets"))
+        .arg(&ref_claim)
+        .status()
+        .expect("cp");
+    assert!(cp.success(), "copy the data");
+    let spec_text = of_kind(&k.manifests, "ConfigMap")
+        .into_iter()
+        .find(|m| name_of(m) == "joyra-job")
+        .expect("the job ConfigMap")["data"]["job.toml"]
+        .as_str()
+        .expect("job.toml")
+        .to_string();
+    assert!(
+        spec_text.contains(&format!("count = {}", PODS * RANKS)),
+        "{spec_text}"
+    );
+    let ref_job = ref_claim.join("job");
+    std::fs::create_dir_all(&ref_job).expect("reference job dir");
+    std::fs::write(ref_job.join("job.toml"), &spec_text).expect("spec");
+    let out = std::process::Command::new("sh")
+        .arg("-c")
+        .arg(format!(
+            "chown -R 10001:10001 '{}' && ip netns exec {} unshare --mount --propagation private \
+             sh -c \"mkdir -p /data && mount --bind '{}' /data && cd / && exec setpriv \
+             --reuid=10001 --regid=10001 --clear-groups {} train --local /data/job/job.toml \
+             --no-evaluate\"",
+            ref_claim.display(),
+            k.hosts.host(spare).netns,
+            ref_claim.display(),
+            joyra_bin().display()
+        ))
+        .env("RUST_LOG", "warn")
+        .env("NO_COLOR", "1")
+        .output()
+        .expect("run the reference");
+    assert!(
+        out.status.success(),
+        "train --local: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let want = model_bits(&final_checkpoint(&ref_claim.join("runs/chart-tiny")));
+    let got = model_bits(&final_checkpoint(&k.claim.join("runs/chart-tiny")));
+    let (dg, dw) = (digest(&got), digest(&want));
+    eprintln!("final weights sha256: chart {dg}, train --local {dw}");
+    let total: usize = want.iter().map(|t| t.2.len()).sum();
+    assert_eq!(differing_values(&got, &want), 0, "of {total} values");
+    assert_eq!(dg, dw);
+
+    // The gradients went pod to pod: the coordinator's pod saw control traffic only
+    // (each rank sends about its whole gradient once a step across pods).
+    let grads = 2 * 4 * total as u64 * 3 * STEPS;
+    assert!(
+        coordinator_rx < grads / 10,
+        "the coordinator's pod received {coordinator_rx} B, the gradients are {grads} B: relayed?"
+    );
+    eprintln!("chart test: {:?} in all", t0.elapsed());
+}

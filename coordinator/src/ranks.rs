@@ -3,8 +3,9 @@
 //! same arguments, ids `<id>-0` … `<id>-<N-1>`, the same `--host` (so they reduce over
 //! iceoryx2 through the shared `/dev/shm`) and each `--listen` endpoint's port raised by
 //! the rank's index (`tcp/IP:7448` → 7448, 7449, …; port 0 stays 0), forwards SIGTERM and
-//! SIGINT to them, and exits with the worst of their statuses once all have exited. Each
-//! child dies with its parent (a parent-death signal it sets itself, [`die_with_parent`]).
+//! SIGINT to them, and exits with the worst of their statuses once all have exited; a rank
+//! that fails makes it SIGTERM the others (the pod fails and restarts as one). Each child
+//! dies with its parent (a parent-death signal it sets itself, [`die_with_parent`]).
 //!
 //! It must not train or talk zenoh: the children are ordinary workers.
 
@@ -129,8 +130,16 @@ pub fn run(n: u32, id: &str) -> anyhow::Result<i32> {
         children.push((rank_id, Some(child)));
     }
     let mut worst = 0;
+    let mut failed = false;
     while children.iter().any(|(_, c)| c.is_some()) {
-        if term.swap(false, Ordering::Relaxed) {
+        // A rank that fails takes its siblings down (they checkpoint and drain on SIGTERM):
+        // the container exits non-zero as one, and its restart brings every rank back.
+        let failing = worst != 0 && !failed;
+        if failing {
+            failed = true;
+            tracing::warn!(code = worst, "a rank failed; stopping the others");
+        }
+        if term.swap(false, Ordering::Relaxed) || failing {
             for (rank, c) in children.iter().filter_map(|(r, c)| Some((r, c.as_ref()?))) {
                 tracing::info!(%rank, "forwarding SIGTERM");
                 if let Err(e) = kill_process(Pid::from_child(c), Signal::TERM) {

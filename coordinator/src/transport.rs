@@ -41,10 +41,9 @@ pub fn zenoh_config(settings: &ZenohSettings) -> Result<zenoh::Config, String> {
         "scouting/multicast/enabled",
         settings.multicast_scouting.into(),
     )?;
-    set(
-        "scouting/gossip/enabled",
-        settings.multicast_scouting.into(),
-    )?;
+    // As without a file: a listening peer gossips, so peers behind one coordinator learn
+    // each other's listeners and connect directly (on TLS too).
+    set("scouting/gossip/enabled", settings.gossips().into())?;
     set("transport/link/tx/lease", settings.lease_ms.max(100).into())?;
     let plain: Vec<&String> = settings
         .listen
@@ -84,6 +83,11 @@ mod tests {
         let listen = cfg.get_json("listen/endpoints").expect("listen");
         assert!(listen.contains("tls/127.0.0.1:7447"), "{listen}");
         assert!(cfg.get_json("mode").expect("mode").contains("peer"));
+        let gossip = cfg.get_json("scouting/gossip/enabled").expect("gossip");
+        assert_eq!(
+            gossip, "true",
+            "a listening peer gossips with a config file too"
+        );
         let mtls = cfg
             .get_json("transport/link/tls/enable_mtls")
             .expect("mtls");

@@ -64,6 +64,30 @@ fn without_a_certificate_nothing_answers_and_with_one_users_do_only_their_own() 
     w.wait_log("coordinator", "worker joined", 2, Duration::from_secs(30));
     let robot_ep = robot(&mut w);
 
+    // `joyra health` (the chart's probes): a client's and a worker's certificate get the
+    // coordinator's answer through the access control; no certificate gets none.
+    let health = |name: Option<&str>| {
+        let mut c = Command::new(JOYRA);
+        c.args(["health", "--id", "coordinator", "--timeout-ms", "3000"])
+            .args(["--namespace", &w.ns, "--connect", &w.endpoint]);
+        if let Some(n) = name {
+            c.args(w.zenoh_args(n));
+        }
+        c.env("RUST_LOG", "warn")
+            .output()
+            .expect("run joyra health")
+    };
+    for name in ["alice", "w0"] {
+        let out = health(Some(name));
+        assert!(out.status.success(), "health as {name}: {}", stderr(&out));
+    }
+    let out = health(None);
+    assert!(
+        !out.status.success() && stderr(&out).contains("unhealthy"),
+        "{}",
+        stderr(&out)
+    );
+
     // bob's job runs; alice's certificate answers as alice only.
     let spec = w.spec("owned", 1, 1000, 1, 1);
     w.user = "bob".into();

@@ -22,8 +22,9 @@
 //! `joyra` is found on `PATH` (the directory of [`crate::cluster::joyra_bin`]) as in the image.
 //! Mount points the chart names (`/data`, `/etc/joyra/…`, `/var/lib/joyra`) are created empty
 //! on the machine's root filesystem if absent; everything else is private to the pod.
-//! A Secret volume, a Deployment or a Service port that differs from its target port panics,
-//! naming it: the harness cannot run them as a cluster would.
+//! A Secret's files come from a directory the test names in [`Kubelet::secrets`]. A
+//! Deployment or a Service port that differs from its target port panics, naming it: the
+//! harness cannot run them as a cluster would.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -212,6 +213,8 @@ pub struct Kubelet {
     pub namespace: String,
     /// The shared claim's directory (every pod's ReadWriteMany claim).
     pub claim: PathBuf,
+    /// The directory each Secret's files are in, by Secret name (the test provides them).
+    pub secrets: BTreeMap<String, PathBuf>,
     hosts_file: PathBuf,
 }
 
@@ -231,6 +234,7 @@ impl Kubelet {
             manifests,
             namespace: namespace.to_string(),
             claim,
+            secrets: BTreeMap::new(),
             hosts_file: PathBuf::new(),
         };
         k.check_services();
@@ -387,6 +391,15 @@ impl Kubelet {
                 std::fs::write(d.join(k), text.as_str().expect("text")).expect("configmap file");
             }
             return Backing::Dir(d);
+        }
+        if let Some(secret) = v["secret"]["secretName"].as_str() {
+            let d = self.secrets.get(secret).unwrap_or_else(|| {
+                panic!(
+                    "{}: Secret {secret}: the test must provide its files",
+                    pod.name
+                )
+            });
+            return Backing::Dir(d.clone());
         }
         if v.get("emptyDir").is_some() {
             if v["emptyDir"]["medium"] == "Memory" {

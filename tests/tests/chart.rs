@@ -7,7 +7,9 @@
 //! must train and succeed, the gradients must go pod to pod (not through the coordinator),
 //! ranks of one pod over iceoryx2, the probes (`joyra health`) must pass, SIGTERM must end a
 //! worker pod with status 0, and the final weights must equal a local single-worker run of
-//! the same spec (`joyra train --local`) bit for bit.
+//! the same spec (`joyra train --local`) bit for bit. Once with plain zenoh, once with TLS on
+//! (the Secret made as docs/cluster.md says). `JOYRA_CHART_LOG=info,zenoh=debug` sets the
+//! pods' `RUST_LOG` (the chart's `logLevel`) when a run needs looking into.
 
 use std::time::{Duration, Instant};
 
@@ -80,25 +82,74 @@ fn digest(bits: &[TensorBits]) -> String {
     hex::encode(h.finalize())
 }
 
-/// Every job's status, asked from inside the coordinator's pod (as `kubectl exec` would).
-fn jobs(k: &Kubelet, coordinator: usize) -> Option<Vec<JobStatus>> {
+/// `joyra ARGS` as a client inside the coordinator's pod (as `kubectl exec` would), with
+/// the client identity's certificate when TLS is on.
+fn client_argv(tls: bool, args: &[&str]) -> Vec<String> {
+    let mut v: Vec<String> = std::iter::once("joyra")
+        .chain(args.iter().copied())
+        .map(String::from)
+        .collect();
+    v.push("--namespace=joyra".into());
+    if tls {
+        v.push("--connect=tls/127.0.0.1:7447".into());
+        v.push("--zenoh-config=/etc/joyra/tls/client.json5".into());
+        v.push("--user=client".into());
+    } else {
+        v.push("--connect=tcp/127.0.0.1:7447".into());
+    }
+    v
+}
+
+/// Every job's status, asked from inside the coordinator's pod.
+fn jobs(k: &Kubelet, coordinator: usize, tls: bool) -> Option<Vec<JobStatus>> {
     let c = k.container(coordinator, "coordinator");
-    let argv: Vec<String> = [
-        "joyra",
-        "job",
-        "status",
-        "--json",
-        "--namespace=joyra",
-        "--connect=tcp/127.0.0.1:7447",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
+    let argv = client_argv(tls, &["job", "status", "--json"]);
     let out = k.command(coordinator, &c, &argv).output().ok()?;
     match serde_json::from_slice::<ClientResponse>(&out.stdout) {
         Ok(ClientResponse::Status { jobs }) => Some(jobs),
         _ => None,
     }
+}
+
+/// The Secret `joyra keys cluster` writes for the chart, as docs/cluster.md makes it: written
+/// at the Secret's mount path (the JSON5 files name their certificates by absolute path), the
+/// CA key taken out, name verification off for the worker identity (pods dial each other by
+/// IP), readable by the pods' fsGroup as a Secret volume with defaultMode 0440 is.
+fn tls_secret(k: &Kubelet) -> std::path::PathBuf {
+    let dir = k.hosts.dir().join("secret-joyra-tls");
+    std::fs::create_dir_all(&dir).expect("secret dir");
+    let out = std::process::Command::new("unshare")
+        .args(["--mount", "--propagation", "private", "sh", "-c"])
+        .arg(format!(
+            "mkdir -p /etc/joyra/tls && mount --bind '{}' /etc/joyra/tls && exec {} keys \
+             cluster --out /etc/joyra/tls --namespace joyra --host joyra-coordinator \
+             --host 127.0.0.1 --worker worker --client client",
+            dir.display(),
+            joyra_bin().display()
+        ))
+        .output()
+        .expect("joyra keys cluster");
+    assert!(
+        out.status.success(),
+        "keys cluster: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    std::fs::remove_file(dir.join("ca.key")).expect("take the CA key out");
+    let wpath = dir.join("worker.json5");
+    let mut w: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&wpath).expect("worker.json5"))
+            .expect("json");
+    w["transport"]["link"]["tls"]["verify_name_on_connect"] = json!(false);
+    std::fs::write(&wpath, serde_json::to_vec_pretty(&w).expect("json")).expect("write");
+    for e in std::fs::read_dir(&dir).expect("secret files").flatten() {
+        std::os::unix::fs::chown(e.path(), Some(0), Some(10001)).expect("chown");
+        std::fs::set_permissions(
+            e.path(),
+            std::os::unix::fs::PermissionsExt::from_mode(0o440),
+        )
+        .expect("chmod");
+    }
+    dir
 }
 
 /// Waits for `f` to hold, polling every 250 ms; past `limit` dumps the logs and fails.
@@ -115,12 +166,31 @@ fn wait_until(k: &Kubelet, what: &str, limit: Duration, mut f: impl FnMut() -> b
 
 #[test]
 fn the_rendered_chart_trains_on_two_pods_of_two_ranks_and_equals_one_worker() {
+    run_chart("chart", false);
+}
+
+#[test]
+fn the_rendered_chart_with_tls_trains_the_same_bits() {
+    run_chart("chart-tls", true);
+}
+
+/// Renders the chart (TLS on or off), runs its pods, and checks what the file's doc says.
+fn run_chart(test: &str, tls: bool) {
     let t0 = Instant::now();
     let _ = joyra_bin();
     let scratch = tempfile::tempdir().expect("scratch");
-    let manifests = render_chart(&values(), RELEASE, NS, scratch.path());
+    let mut v = values();
+    v["tls"] = json!({ "enabled": tls });
+    if let Ok(l) = std::env::var("JOYRA_CHART_LOG") {
+        v["logLevel"] = json!(l);
+    }
+    let manifests = render_chart(&v, RELEASE, NS, scratch.path());
     // One spare host for the local reference run.
-    let mut k = Kubelet::new("chart", manifests, NS, 1);
+    let mut k = Kubelet::new(test, manifests, NS, 1);
+    if tls {
+        let dir = tls_secret(&k);
+        k.secrets.insert("joyra-tls".into(), dir);
+    }
     let names: Vec<String> = k.pods.iter().map(|p| p.name.clone()).collect();
     eprintln!("pods: {names:?}");
     let coordinator = k.pod("joyra-coordinator-0");
@@ -178,14 +248,14 @@ fn the_rendered_chart_trains_on_two_pods_of_two_ranks_and_equals_one_worker() {
     let t_job = Instant::now();
     let mut last: Option<Vec<JobStatus>> = None;
     wait_until(&k, "the job's end", Duration::from_secs(300), || {
-        last = jobs(&k, coordinator);
+        last = jobs(&k, coordinator, tls);
         last.as_ref()
             .is_some_and(|j| j.len() == 1 && j[0].state.is_terminal())
     });
     let job = last.expect("status").remove(0);
     let coordinator_rx = k.hosts.rx_bytes(coordinator) - rx0;
     eprintln!(
-        "job {} {:?} in {:?} (W = {}); the coordinator's pod received {coordinator_rx} B",
+        "{test}: job {} {:?} in {:?} (W = {}); the coordinator's pod received {coordinator_rx} B",
         job.job.0,
         job.state,
         t_job.elapsed(),
@@ -198,16 +268,7 @@ fn the_rendered_chart_trains_on_two_pods_of_two_ranks_and_equals_one_worker() {
     assert_eq!(job.generation, 3, "one generation a stage: {job:?}");
     // Every stage ran on every rank of every pod, host-major.
     let c = k.container(coordinator, "coordinator");
-    let argv: Vec<String> = [
-        "joyra",
-        "job",
-        "logs",
-        &job.job.0,
-        "--connect=tcp/127.0.0.1:7447",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
+    let argv = client_argv(tls, &["job", "logs", &job.job.0]);
     let out = k
         .command(coordinator, &c, &argv)
         .output()
@@ -292,7 +353,7 @@ fn the_rendered_chart_trains_on_two_pods_of_two_ranks_and_equals_one_worker() {
     let want = model_bits(&final_checkpoint(&ref_claim.join("runs/chart-tiny")));
     let got = model_bits(&final_checkpoint(&k.claim.join("runs/chart-tiny")));
     let (dg, dw) = (digest(&got), digest(&want));
-    eprintln!("final weights sha256: chart {dg}, train --local {dw}");
+    eprintln!("{test}: final weights sha256: chart {dg}, train --local {dw}");
     let total: usize = want.iter().map(|t| t.2.len()).sum();
     assert_eq!(differing_values(&got, &want), 0, "of {total} values");
     assert_eq!(dg, dw);
@@ -304,5 +365,5 @@ fn the_rendered_chart_trains_on_two_pods_of_two_ranks_and_equals_one_worker() {
         coordinator_rx < grads / 10,
         "the coordinator's pod received {coordinator_rx} B, the gradients are {grads} B: relayed?"
     );
-    eprintln!("chart test: {:?} in all", t0.elapsed());
+    eprintln!("{test}: {:?} in all", t0.elapsed());
 }

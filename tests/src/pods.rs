@@ -19,6 +19,7 @@
 //! - the pod's name as host name, the root filesystem read-only when the container asks, and
 //!   the container's `runAsUser`/`runAsGroup`/`fsGroup` (no new privileges) for the process.
 //!
+//! [`Kubelet::tick`] restarts containers that exit as their pod's `restartPolicy` says.
 //! `joyra` is found on `PATH` (the directory of [`crate::cluster::joyra_bin`]) as in the image.
 //! Mount points the chart names (`/data`, `/etc/joyra/…`, `/var/lib/joyra`) are created empty
 //! on the machine's root filesystem if absent; everything else is private to the pod.
@@ -28,7 +29,8 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::{Command, ExitStatus, Output};
+use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
@@ -216,7 +218,30 @@ pub struct Kubelet {
     /// The directory each Secret's files are in, by Secret name (the test provides them).
     pub secrets: BTreeMap<String, PathBuf>,
     hosts_file: PathBuf,
+    containers: Vec<Container>,
 }
+
+/// A container the kubelet started and supervises.
+struct Container {
+    /// Its pod's index.
+    pod: usize,
+    /// Its spec.
+    spec: Value,
+    /// Its process's label (`<pod>.<container>`).
+    label: String,
+    /// When to start it again (it exited and its pod's restartPolicy says so).
+    restart_at: Option<Instant>,
+    /// Times it was restarted.
+    restarts: u32,
+    /// How it ended for good (no restart).
+    done: Option<ExitStatus>,
+    /// No longer supervised ([`Kubelet::forget`]).
+    forgotten: bool,
+}
+
+/// The kubelet's back-off before a restart (a real one starts at 10 s and doubles; shortened
+/// so a test stays short).
+pub const RESTART_BACKOFF: Duration = Duration::from_secs(1);
 
 /// The uid and gid pods run as when their security context names none (root).
 const ROOT: u32 = 0;
@@ -236,6 +261,7 @@ impl Kubelet {
             claim,
             secrets: BTreeMap::new(),
             hosts_file: PathBuf::new(),
+            containers: Vec::new(),
         };
         k.check_services();
         k.hosts_file = k.write_hosts_file();
@@ -547,6 +573,7 @@ impl Kubelet {
             }
         }
         let mut seen = memory_volumes.clone();
+        seen.sort();
         seen.dedup();
         assert_eq!(
             seen.len(),
@@ -554,14 +581,93 @@ impl Kubelet {
             "{}: a memory emptyDir mounted by several containers (the harness gives each its own)",
             self.pods[i].name
         );
-        for c in &containers {
+        for c in containers {
             let label = format!(
                 "{}.{}",
                 self.pods[i].name,
                 c["name"].as_str().expect("name")
             );
-            let cmd = self.command(i, c, &Self::argv(c));
+            let cmd = self.command(i, &c, &Self::argv(&c));
             self.hosts.spawn_command(i, &label, cmd);
+            self.containers.push(Container {
+                pod: i,
+                spec: c,
+                label,
+                restart_at: None,
+                restarts: 0,
+                done: None,
+                forgotten: false,
+            });
+        }
+    }
+
+    /// One round of the kubelet's loop: a container that exited is started again after
+    /// [`RESTART_BACKOFF`] when its pod's `restartPolicy` (default `Always`) says so
+    /// (`OnFailure`: only after a failure), else its status is kept ([`done`](Self::done)).
+    pub fn tick(&mut self) {
+        for n in 0..self.containers.len() {
+            let c = &self.containers[n];
+            if c.done.is_some() || c.forgotten {
+                continue;
+            }
+            if let Some(at) = c.restart_at {
+                if Instant::now() >= at {
+                    let (pod, spec, label) = (c.pod, c.spec.clone(), c.label.clone());
+                    let cmd = self.command(pod, &spec, &Self::argv(&spec));
+                    self.hosts.spawn_command(pod, &label, cmd);
+                    let c = &mut self.containers[n];
+                    c.restart_at = None;
+                    c.restarts += 1;
+                }
+                continue;
+            }
+            let label = c.label.clone();
+            let policy = self.pods[c.pod].spec["restartPolicy"]
+                .as_str()
+                .unwrap_or("Always")
+                .to_string();
+            if let Some(st) = self.hosts.wait_exit(&label, Duration::ZERO) {
+                let again = policy == "Always" || (policy == "OnFailure" && !st.success());
+                eprintln!(
+                    "kubelet: {label} exited ({st}); restartPolicy {policy}: {}",
+                    if again { "restarting" } else { "done" }
+                );
+                let c = &mut self.containers[n];
+                if again {
+                    c.restart_at = Some(Instant::now() + RESTART_BACKOFF);
+                } else {
+                    c.done = Some(st);
+                }
+            }
+        }
+    }
+
+    /// How container `label` ended for good, if it has.
+    pub fn done(&self, label: &str) -> Option<ExitStatus> {
+        self.containers.iter().find(|c| c.label == label)?.done
+    }
+
+    /// How many times container `label` was restarted.
+    pub fn restarts(&self, label: &str) -> u32 {
+        self.containers
+            .iter()
+            .find(|c| c.label == label)
+            .map_or(0, |c| c.restarts)
+    }
+
+    /// Every container the kubelet restarted, with how many times.
+    pub fn restarted(&self) -> Vec<(String, u32)> {
+        self.containers
+            .iter()
+            .filter(|c| c.restarts > 0)
+            .map(|c| (c.label.clone(), c.restarts))
+            .collect()
+    }
+
+    /// Stops supervising container `label` (a test that signals it waits for it itself).
+    pub fn forget(&mut self, label: &str) {
+        for c in self.containers.iter_mut().filter(|c| c.label == label) {
+            c.forgotten = true;
         }
     }
 

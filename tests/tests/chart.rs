@@ -4,11 +4,12 @@
 //! containers' command, arguments and env on a simulated host of its own (pod DNS names in
 //! `/etc/hosts`, `/dev/shm` a tmpfs of the chart's size, the claim one shared directory, a
 //! read-only root, the chart's non-root user: [`joyra_tests::pods`]). The job the chart submits
-//! must train and succeed, the gradients must go pod to pod (not through the coordinator),
+//! must train and succeed, the gradients must go pod to pod in peer mode (not through the coordinator),
 //! ranks of one pod over iceoryx2, the probes (`joyra health`) must pass, SIGTERM must end a
 //! worker pod with status 0, and the final weights must equal a local single-worker run of
 //! the same spec (`joyra train --local`) bit for bit. Once with plain zenoh, once with TLS on
-//! (the Secret made as docs/cluster.md says). `JOYRA_CHART_LOG=info,zenoh=debug` sets the
+//! (the Secret made as docs/cluster.md says), once in router mode (client-mode workers, every
+//! gradient byte through the coordinator). `JOYRA_CHART_LOG=info,zenoh=debug` sets the
 //! pods' `RUST_LOG` (the chart's `logLevel`) when a run needs looking into.
 
 use std::time::{Duration, Instant};
@@ -21,11 +22,13 @@ use sha2::{Digest, Sha256};
 
 /// Steps per stage.
 const STEPS: u64 = 3;
-/// Worker pods and ranks per pod.
+/// Worker pods.
 const PODS: u64 = 2;
+/// Ranks per worker pod.
 const RANKS: u64 = 2;
-/// The release name and namespace the chart is rendered for.
+/// The release name the chart is rendered for.
 const RELEASE: &str = "joyra";
+/// The Kubernetes namespace it is rendered for.
 const NS: &str = "ml";
 
 /// The tiny three-stage job, with the chart's world size filled in by the chart.
@@ -152,10 +155,15 @@ fn tls_secret(k: &Kubelet) -> std::path::PathBuf {
     dir
 }
 
-/// Waits for `f` to hold, polling every 250 ms; past `limit` dumps the logs and fails.
-fn wait_until(k: &Kubelet, what: &str, limit: Duration, mut f: impl FnMut() -> bool) {
+/// Waits for `f` to hold, polling every 250 ms while the kubelet restarts what exits; past
+/// `limit` dumps the logs and fails.
+fn wait_until(k: &mut Kubelet, what: &str, limit: Duration, mut f: impl FnMut(&Kubelet) -> bool) {
     let start = Instant::now();
-    while !f() {
+    loop {
+        k.tick();
+        if f(k) {
+            return;
+        }
         if start.elapsed() > limit {
             k.hosts.dump_logs(50);
             panic!("waited {limit:?} for {what}");
@@ -166,21 +174,34 @@ fn wait_until(k: &Kubelet, what: &str, limit: Duration, mut f: impl FnMut() -> b
 
 #[test]
 fn the_rendered_chart_trains_on_two_pods_of_two_ranks_and_equals_one_worker() {
-    run_chart("chart", false);
+    run_chart("chart", false, false);
 }
 
 #[test]
 fn the_rendered_chart_with_tls_trains_the_same_bits() {
-    run_chart("chart-tls", true);
+    run_chart("chart-tls", true, false);
 }
 
-/// Renders the chart (TLS on or off), runs its pods, and checks what the file's doc says.
-fn run_chart(test: &str, tls: bool) {
+#[test]
+fn the_rendered_chart_in_router_mode_trains_the_same_bits_through_the_coordinator() {
+    run_chart("chart-router", false, true);
+}
+
+/// Renders the chart (TLS on or off; peer mode, or client-mode workers of the coordinator as
+/// router), runs its pods, and checks what the file's doc says.
+fn run_chart(test: &str, tls: bool, router: bool) {
+    // One cluster at a time: three at once on two cores starve their own deadlines.
+    static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
     let t0 = Instant::now();
     let _ = joyra_bin();
     let scratch = tempfile::tempdir().expect("scratch");
     let mut v = values();
     v["tls"] = json!({ "enabled": tls });
+    if router {
+        v["coordinator"]["mode"] = json!("router");
+        v["worker"]["mode"] = json!("client");
+    }
     if let Ok(l) = std::env::var("JOYRA_CHART_LOG") {
         v["logLevel"] = json!(l);
     }
@@ -209,7 +230,10 @@ fn run_chart(test: &str, tls: bool) {
         k.start(i);
     }
     let data_label = format!("{}.generate", k.pods[data].name);
-    let status = k.hosts.wait_exit(&data_label, Duration::from_secs(180));
+    wait_until(&mut k, "the data Job", Duration::from_secs(180), |k| {
+        k.done(&data_label).is_some()
+    });
+    let status = k.done(&data_label);
     if status.map(|s| s.success()) != Some(true) {
         k.hosts.dump_logs(40);
         panic!("the data Job ended {status:?}");
@@ -223,17 +247,24 @@ fn run_chart(test: &str, tls: bool) {
         } else {
             "worker"
         };
-        let mut last = String::new();
-        wait_until(
-            &k,
-            &format!("{}'s readiness", k.pods[i].name),
-            Duration::from_secs(60),
-            || {
-                let out = k.probe(i, name, "readinessProbe");
-                last = String::from_utf8_lossy(&out.stderr).into_owned();
-                out.status.success()
-            },
-        );
+        let mut last: String;
+        let start = Instant::now();
+        loop {
+            k.tick();
+            let out = k.probe(i, name, "readinessProbe");
+            last = String::from_utf8_lossy(&out.stderr).into_owned();
+            if out.status.success() {
+                break;
+            }
+            if start.elapsed() > Duration::from_secs(60) {
+                k.hosts.dump_logs(50);
+                panic!(
+                    "{}'s readiness probe failed for 60 s: {last}",
+                    k.pods[i].name
+                );
+            }
+            std::thread::sleep(Duration::from_millis(250));
+        }
         let out = k.probe(i, name, "livenessProbe");
         assert!(out.status.success(), "{}: liveness: {last}", k.pods[i].name);
         eprintln!(
@@ -247,8 +278,8 @@ fn run_chart(test: &str, tls: bool) {
     let rx0 = k.hosts.rx_bytes(coordinator);
     let t_job = Instant::now();
     let mut last: Option<Vec<JobStatus>> = None;
-    wait_until(&k, "the job's end", Duration::from_secs(300), || {
-        last = jobs(&k, coordinator, tls);
+    wait_until(&mut k, "the job's end", Duration::from_secs(300), |k| {
+        last = jobs(k, coordinator, tls);
         last.as_ref()
             .is_some_and(|j| j.len() == 1 && j[0].state.is_terminal())
     });
@@ -266,6 +297,16 @@ fn run_chart(test: &str, tls: bool) {
         panic!("the chart's job ended {job:?}");
     }
     assert_eq!(job.generation, 3, "one generation a stage: {job:?}");
+    // Peer-mode workers wait for the coordinator however the pods start; client-mode ones
+    // exit when the router is not up yet and their pod restarts (a real kubelet backs off).
+    let restarted = k.restarted();
+    eprintln!("{test}: restarted containers {restarted:?}");
+    if !router {
+        assert!(
+            restarted.is_empty(),
+            "no container restarts in peer mode: {restarted:?}"
+        );
+    }
     // Every stage ran on every rank of every pod, host-major.
     let c = k.container(coordinator, "coordinator");
     let argv = client_argv(tls, &["job", "logs", &job.job.0]);
@@ -295,6 +336,7 @@ fn run_chart(test: &str, tls: bool) {
 
     // SIGTERM to a worker pod's process: forwarded to its ranks, which drain; exit 0.
     let label = format!("{}.worker", k.pods[workers[1]].name);
+    k.forget(&label);
     k.hosts.signal(&label, "TERM");
     let status = k.hosts.wait_exit(&label, Duration::from_secs(40));
     assert!(
@@ -361,9 +403,18 @@ fn run_chart(test: &str, tls: bool) {
     // The gradients went pod to pod: the coordinator's pod saw control traffic only
     // (each rank sends about its whole gradient once a step across pods).
     let grads = 2 * 4 * total as u64 * 3 * STEPS;
-    assert!(
-        coordinator_rx < grads / 10,
-        "the coordinator's pod received {coordinator_rx} B, the gradients are {grads} B: relayed?"
-    );
+    if router {
+        // Client mode: the router (the coordinator) relays every gradient byte.
+        assert!(
+            coordinator_rx > grads,
+            "the coordinator's pod received {coordinator_rx} B, less than the gradients' {grads} B"
+        );
+    } else {
+        assert!(
+            coordinator_rx < grads / 10,
+            "the coordinator's pod received {coordinator_rx} B, the gradients are {grads} B: \
+             relayed?"
+        );
+    }
     eprintln!("{test}: {:?} in all", t0.elapsed());
 }

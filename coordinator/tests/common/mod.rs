@@ -209,6 +209,26 @@ impl World {
         self.children.retain(|(l, _)| l != label);
     }
 
+    /// Waits at most `limit` for a process this world started to exit; its status.
+    pub fn wait_exit(&mut self, label: &str, limit: Duration) -> Option<std::process::ExitStatus> {
+        let start = Instant::now();
+        loop {
+            let (_, child) = self
+                .children
+                .iter_mut()
+                .find(|(l, _)| l == label)
+                .expect("a process with that label");
+            if let Ok(Some(status)) = child.try_wait() {
+                self.children.retain(|(l, _)| l != label);
+                return Some(status);
+            }
+            if start.elapsed() > limit {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
     /// Sends `signal` (e.g. `-STOP`) to a process this world started.
     pub fn signal(&self, label: &str, signal: &str) {
         let (_, child) = self

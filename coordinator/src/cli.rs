@@ -312,6 +312,28 @@ fn term_flag() -> std::io::Result<Arc<AtomicBool>> {
     Ok(flag)
 }
 
+/// A worker's zenoh session. A client of a router that is not listening yet retries every
+/// 2 s until it is (a peer's connection retries by itself), so worker pods may start before
+/// the coordinator's; `None` when SIGTERM came first.
+fn worker_session(zenoh: &ZenohArgs, term: &AtomicBool) -> anyhow::Result<Option<zenoh::Session>> {
+    loop {
+        match open_session(&zenoh.settings()) {
+            Ok(s) => return Ok(Some(s)),
+            Err(e) if zenoh.mode == ModeArg::Client => {
+                tracing::warn!(error = %e, "the router is not reachable yet; retrying in 2 s");
+            }
+            Err(e) => return Err(e.into()),
+        }
+        for _ in 0..40 {
+            if term.load(std::sync::atomic::Ordering::Relaxed) {
+                tracing::info!("SIGTERM before the router was reachable; exiting");
+                return Ok(None);
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
 fn print_status(jobs: &[JobStatus]) {
     println!(
         "{:<24} {:<10} {:>5} {:>13} {:>4}  workers / message",
@@ -415,11 +437,13 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
             }
             crate::ranks::die_with_parent();
             let id = id.unwrap_or_else(|| format!("{host}-{}", std::process::id()));
-            let session = open_session(&zenoh.settings())?;
+            let term = term_flag()?;
+            let Some(session) = worker_session(&zenoh, &term)? else {
+                return Ok(());
+            };
             crate::health::serve(&session, &zenoh.keys(), &id, "worker", &host)
                 .map_err(anyhow::Error::msg)?;
             let shutdown = Arc::new(AtomicBool::new(false));
-            let term = term_flag()?;
             crate::agent::exit_after_grace(term.clone(), Duration::from_secs(term_grace_secs))?;
             // The model runner stops itself at its next step boundary on SIGTERM.
             let runner = match kind {

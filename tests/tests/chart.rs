@@ -296,16 +296,10 @@ fn run_chart(test: &str, tls: bool, router: bool) {
         k.hosts.dump_logs(60);
         panic!("the chart's job ended {job:?}");
     }
-    // Peer-mode workers wait for the coordinator however the pods start; client-mode ones
-    // exit when the router is not up yet and their pod restarts (a real kubelet backs off).
+    // Workers wait for the coordinator however the pods start (peer links retry; a client
+    // of a router not up yet retries its session): nothing restarts.
     let restarted = k.restarted();
-    eprintln!("{test}: restarted containers {restarted:?}");
-    if !router {
-        assert!(
-            restarted.is_empty(),
-            "no container restarts in peer mode: {restarted:?}"
-        );
-    }
+    assert!(restarted.is_empty(), "no container restarts: {restarted:?}");
     // Every stage ran on every rank of every pod, host-major.
     let c = k.container(coordinator, "coordinator");
     let argv = client_argv(tls, &["job", "logs", &job.job.0]);

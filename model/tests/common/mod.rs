@@ -86,3 +86,36 @@ pub fn batch(cfg: &ModelConfig, base: u64, n: usize) -> Vec<Example> {
         })
         .collect()
 }
+
+/// `steps` AdamW steps of `stage` on `ex` at peak rate `lr` (10 warm-up steps, cosine to a
+/// tenth); the losses, step by step.
+pub fn train(
+    vla: &mut joyra_model::vla::Vla,
+    ex: &[Example],
+    stage: joyra_model::loss::StageLoss,
+    steps: u64,
+    lr: f32,
+) -> Vec<f32> {
+    let cfg = joyra_model::optim::AdamWConfig {
+        schedule: joyra_model::optim::LrSchedule {
+            peak_lr: lr,
+            min_lr: lr * 0.1,
+            warmup_steps: 10,
+            total_steps: steps,
+        },
+        weight_decay: 0.0,
+        ..joyra_model::optim::AdamWConfig::default()
+    };
+    let mut opt = joyra_model::optim::AdamW::new(cfg, vla.params().decay_mask());
+    let mut g = vec![0.0; vla.param_count()];
+    let mut losses = Vec::new();
+    for s in 0..steps {
+        let r = vla
+            .loss_and_grad(ex, &stage, 1000 + s, &mut g)
+            .expect("valid");
+        losses.push(r.total);
+        opt.step(vla.params_mut().flat_mut(), &g)
+            .expect("same layout");
+    }
+    losses
+}

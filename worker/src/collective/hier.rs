@@ -6,7 +6,8 @@
 //! host). At partner distance `d` rank `r` meets `r ⊕ d`: when both sit on one host that
 //! level runs over iceoryx2 (one group per host, `{group}-h{host}`, global ranks), otherwise
 //! over zenoh. With `L` ranks per host (a power of two) the first `log2 L` levels are inside a
-//! host; uneven layouts work too, level by level. The tree is the same whichever transport
+//! host; uneven layouts work too, level by level. For a world size that is not a power of two
+//! every rank is a partner ([`super::direct`]) and each pair takes its host's transport. The tree is the same whichever transport
 //! carries a level, so the bits equal one transport's. This module must not choose the
 //! layout: the coordinator assigns ranks.
 
@@ -14,7 +15,7 @@ use std::time::Duration;
 
 use super::iceoryx2::{IceLink, IceOptions};
 use super::zenoh::{ZenohLink, ZenohOptions};
-use super::{check_world, partners, CollectiveError, Exchanged, Link, RecvOp, Tag, Until};
+use super::{check_rank, partners, CollectiveError, Exchanged, Link, RecvOp, Tag, Until};
 
 /// A link whose same-host levels use iceoryx2 and whose cross-host levels use zenoh.
 #[derive(Debug)]
@@ -69,13 +70,12 @@ impl HierLink {
         zenoh: &ZenohOptions,
         setup_timeout: Duration,
     ) -> Result<Self, CollectiveError> {
-        check_world(rank, world)?;
-        check_world(0, local_world)?;
-        if local_world > world {
+        check_rank(rank, world)?;
+        if local_world == 0 || !world.is_multiple_of(local_world) {
             return Err(CollectiveError::World {
                 world,
                 rank,
-                reason: "more ranks per host than ranks in all",
+                reason: "the ranks per host must divide the ranks in all",
             });
         }
         let hosts: Vec<usize> = (0..world).map(|r| r / local_world).collect();
@@ -103,7 +103,7 @@ impl HierLink {
     /// Connects global `rank` of a group whose rank `r` runs on host `hosts[r]` (host-major:
     /// same-host ranks are neighbours): same-host partners over iceoryx2 (services named after
     /// `group`), the others over zenoh on `session` under `prefix` (the worker's own session,
-    /// in peer or client mode). `hosts.len()` is the world size, a power of two.
+    /// in peer or client mode). `hosts.len()` is the world size.
     pub fn with_session(
         group: &str,
         session: ::zenoh::Session,
@@ -113,7 +113,7 @@ impl HierLink {
         max_len: usize,
         setup_timeout: Duration,
     ) -> Result<Self, CollectiveError> {
-        check_world(rank, hosts.len())?;
+        check_rank(rank, hosts.len())?;
         let (same, other) = split_partners(rank, hosts);
         let local = Self::connect_local(
             group,

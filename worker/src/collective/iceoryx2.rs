@@ -121,7 +121,7 @@ impl Default for IceOptions {
     }
 }
 
-/// A connected iceoryx2 link of one rank to its recursive-halving partners on this host.
+/// A connected iceoryx2 link of one rank to its all-reduce partners on this host.
 pub struct IceLink {
     group: String,
     rank: usize,
@@ -196,7 +196,7 @@ impl IceLink {
         options: &IceOptions,
         setup_timeout: Duration,
     ) -> Result<Self, CollectiveError> {
-        super::check_world(rank, world)?;
+        super::check_rank(rank, world)?;
         Self::connect_partners(
             group,
             rank,

@@ -1,13 +1,17 @@
 //! Collectives: the all-reduce that sums every rank's gradient in a fixed order.
 //!
 //! The algorithm ([`RecursiveHalving`]) is written once, over a [`Link`] that moves segments
-//! between two ranks: recursive-halving reduce-scatter with *growing* partner distance
-//! (r⊕1, r⊕2, r⊕4, …) followed by a recursive-doubling all-gather. Every addition it performs
-//! is one node of the fixed balanced tree over the ranks' leaf sums (see [`tree`]), so for any
-//! power-of-two world size the result has the same bits as one process summing all micro-batch
-//! gradients with [`tree::tree_sum`]. Links: [`iceoryx2::IceLink`] (same host, shared memory),
-//! [`zenoh::ZenohLink`] (across hosts, TCP), [`hier::HierLink`] (host-major ranks: the first
-//! levels over iceoryx2, the rest over zenoh). [`Local`] is the W = 1 collective.
+//! between two ranks. For a power-of-two world it is recursive-halving reduce-scatter with
+//! *growing* partner distance (r⊕1, r⊕2, r⊕4, …) followed by a recursive-doubling all-gather;
+//! for any other world size it is the direct reduce-scatter of [`direct`] (each segment's
+//! owner gathers every rank's piece of it and sums them with the fixed tree), then a direct
+//! all-gather. Either way every addition is one node of the fixed tree over the ranks' leaf
+//! sums (see [`tree`]: the dyadic tree padded to the next power of two), so for any world
+//! size whose ranks hold aligned power-of-two blocks of the micro-batches the result has the
+//! same bits as one process summing all micro-batch gradients with [`tree::tree_sum`]. Links:
+//! [`iceoryx2::IceLink`] (same host, shared memory), [`zenoh::ZenohLink`] (across hosts, TCP),
+//! [`hier::HierLink`] (host-major ranks: same-host partners over iceoryx2, the rest over
+//! zenoh). [`Local`] is the W = 1 collective.
 //!
 //! Every wait is bounded: a lost or stalled peer gives [`CollectiveError::Timeout`] or
 //! [`CollectiveError::PeerLost`], never a hang; and every wait slice looks at the rank's stop
@@ -16,6 +20,7 @@
 //! module must not decide membership or retry: the rank loop reports the error and the
 //! coordinator re-forms the group.
 
+pub mod direct;
 pub mod hier;
 pub mod iceoryx2;
 pub mod tree;
@@ -82,7 +87,7 @@ pub enum CollectiveError {
     /// A tree sum was finished without any leaf.
     #[error("a tree sum needs at least one leaf")]
     NoLeaves,
-    /// The world size is not supported (the fixed tree needs a power of two).
+    /// The world size or rank is not supported (a rank outside the world, too many ranks).
     #[error("world size {world} (rank {rank}) is not supported: {reason}")]
     World {
         /// The world size given.
@@ -433,8 +438,12 @@ pub trait Link {
     }
 }
 
-/// The partner ranks of `rank` in a world of `world` ranks: `rank ⊕ 2^k` for every level.
+/// The partner ranks of `rank` in a world of `world` ranks: for a power of two `rank ⊕ 2^k`
+/// for every level (recursive halving), otherwise every other rank (the direct algorithm).
 pub fn partners(rank: usize, world: usize) -> Vec<usize> {
+    if !world.is_power_of_two() {
+        return (0..world).filter(|&p| p != rank).collect();
+    }
     let mut out = Vec::new();
     let mut d = 1;
     while d < world {
@@ -450,7 +459,20 @@ pub fn check_world(rank: usize, world: usize) -> Result<u32, CollectiveError> {
         return Err(CollectiveError::World {
             world,
             rank,
-            reason: "the fixed reduction tree needs a power-of-two world size",
+            reason: "recursive halving needs a power-of-two world size",
+        });
+    }
+    check_rank(rank, world)?;
+    Ok(world.trailing_zeros())
+}
+
+/// Checks that `0 < world ≤` [`direct::MAX_WORLD`] and `rank < world` (any world size).
+pub fn check_rank(rank: usize, world: usize) -> Result<(), CollectiveError> {
+    if world == 0 || world > direct::MAX_WORLD {
+        return Err(CollectiveError::World {
+            world,
+            rank,
+            reason: "the world size must be in 1..=256",
         });
     }
     if rank >= world {
@@ -460,31 +482,37 @@ pub fn check_world(rank: usize, world: usize) -> Result<u32, CollectiveError> {
             reason: "rank must be below the world size",
         });
     }
-    Ok(world.trailing_zeros())
+    Ok(())
 }
 
-/// Recursive-halving reduce-scatter + recursive-doubling all-gather over a [`Link`].
+/// The fixed-tree all-reduce over a [`Link`]: recursive-halving reduce-scatter +
+/// recursive-doubling all-gather for a power-of-two world, the [`direct`] reduce-scatter and
+/// all-gather for any other.
 #[derive(Debug)]
 pub struct RecursiveHalving<L> {
     link: L,
     rank: usize,
     world: usize,
-    levels: u32,
+    /// log2(world) for a power of two; `None` runs the direct algorithm.
+    levels: Option<u32>,
     seq: u64,
     step: u64,
+    /// The direct algorithm's gathered pieces of this rank's segment, one slot per rank.
+    scratch: Vec<f32>,
 }
 
 impl<L: Link> RecursiveHalving<L> {
-    /// Wraps a connected link; `world` must be a power of two.
+    /// Wraps a connected link (its partners must be [`partners`]`(rank, world)`).
     pub fn new(link: L, rank: usize, world: usize) -> Result<Self, CollectiveError> {
-        let levels = check_world(rank, world)?;
+        check_rank(rank, world)?;
         Ok(Self {
             link,
             rank,
             world,
-            levels,
+            levels: world.is_power_of_two().then(|| world.trailing_zeros()),
             seq: 0,
             step: 0,
+            scratch: Vec::new(),
         })
     }
 
@@ -493,17 +521,19 @@ impl<L: Link> RecursiveHalving<L> {
         &self.link
     }
 
+    /// One bucket by recursive halving and doubling, over `levels` = log2(world) levels.
     fn reduce_one(
         &mut self,
         buf: &mut [f32],
         bucket: u32,
+        levels: u32,
         until: &Until<'_>,
         stats: &mut CommStats,
     ) -> Result<(), CollectiveError> {
         let seq = self.seq;
         let (mut lo, mut hi) = (0usize, buf.len());
-        let mut ranges = Vec::with_capacity(self.levels as usize);
-        for k in 0..self.levels {
+        let mut ranges = Vec::with_capacity(levels as usize);
+        for k in 0..levels {
             let d = 1usize << k;
             let peer = self.rank ^ d;
             let mid = lo + (hi - lo) / 2;
@@ -527,7 +557,7 @@ impl<L: Link> RecursiveHalving<L> {
             ranges.push((lo, hi));
             (lo, hi) = if keep_low { (lo, mid) } else { (mid, hi) };
         }
-        for k in (0..self.levels).rev() {
+        for k in (0..levels).rev() {
             let d = 1usize << k;
             let peer = self.rank ^ d;
             let (plo, phi) = ranges[k as usize];
@@ -577,7 +607,25 @@ impl<L: Link> RecursiveHalving<L> {
         let result = (|| {
             if self.world > 1 && !buf.is_empty() {
                 for (b, chunk) in buf.chunks_mut(bucket_len.max(1)).enumerate() {
-                    self.reduce_one(chunk, b as u32, &until, &mut stats)?;
+                    match self.levels {
+                        Some(levels) => {
+                            self.reduce_one(chunk, b as u32, levels, &until, &mut stats)?
+                        }
+                        None => direct::reduce_bucket(
+                            &mut self.link,
+                            direct::Call {
+                                rank: self.rank,
+                                world: self.world,
+                                seq: self.seq,
+                                step: self.step,
+                                bucket: b as u32,
+                            },
+                            chunk,
+                            &mut self.scratch,
+                            &until,
+                            &mut stats,
+                        )?,
+                    }
                 }
             }
             Ok(())
@@ -627,150 +675,4 @@ impl<L: Link> Collective for RecursiveHalving<L> {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use std::collections::HashMap;
-    use std::sync::mpsc;
-
-    /// An in-process link over channels, to test the algorithm apart from the transports.
-    struct ChanLink {
-        rank: usize,
-        tx: Vec<mpsc::Sender<(usize, Tag, Vec<f32>)>>,
-        rx: mpsc::Receiver<(usize, Tag, Vec<f32>)>,
-        stash: HashMap<(usize, Tag), Vec<f32>>,
-    }
-
-    impl Link for ChanLink {
-        fn send(&mut self, peer: usize, tag: Tag, data: &[f32]) -> Result<u64, CollectiveError> {
-            self.tx[peer]
-                .send((self.rank, tag, data.to_vec()))
-                .map_err(|e| CollectiveError::Transport {
-                    transport: "chan",
-                    op: "send".into(),
-                    detail: e.to_string(),
-                })?;
-            Ok((data.len() * 4) as u64)
-        }
-        fn recv(
-            &mut self,
-            peer: usize,
-            tag: Tag,
-            step: u64,
-            until: &Until<'_>,
-            op: RecvOp,
-            dst: &mut [f32],
-        ) -> Result<Duration, CollectiveError> {
-            let msg = loop {
-                if let Some(m) = self.stash.remove(&(peer, tag)) {
-                    break m;
-                }
-                let left = until.deadline.saturating_duration_since(Instant::now());
-                match self.rx.recv_timeout(left) {
-                    Ok((src, t, m)) => {
-                        self.stash.insert((src, t), m);
-                    }
-                    Err(_) => {
-                        return Err(CollectiveError::Timeout {
-                            peer,
-                            step,
-                            round: tag.round,
-                            phase: tag.phase,
-                            waited_ms: 0,
-                        })
-                    }
-                }
-            };
-            match op {
-                RecvOp::Add => tree::add_assign(dst, &msg),
-                RecvOp::Copy => dst.copy_from_slice(&msg),
-            }
-            Ok(Duration::ZERO)
-        }
-    }
-
-    fn data(r: usize, len: usize) -> Vec<f32> {
-        (0..len)
-            .map(|i| {
-                let h = ((r * 7919 + i * 104729) as u32).wrapping_mul(2654435761);
-                ((h >> 8) as f32 / 16777216.0 - 0.5) * 2f32.powi((h % 23) as i32 - 11)
-            })
-            .collect()
-    }
-
-    fn run_world(world: usize, len: usize, bucket: usize) -> Vec<Vec<f32>> {
-        let mut txs = Vec::new();
-        let mut rxs = Vec::new();
-        for _ in 0..world {
-            let (tx, rx) = mpsc::channel();
-            txs.push(tx);
-            rxs.push(rx);
-        }
-        let handles: Vec<_> = rxs
-            .into_iter()
-            .enumerate()
-            .map(|(rank, rx)| {
-                let link = ChanLink {
-                    rank,
-                    tx: txs.clone(),
-                    rx,
-                    stash: HashMap::new(),
-                };
-                std::thread::Builder::new()
-                    .name(format!("rank-{rank}"))
-                    .spawn(move || {
-                        let mut c = RecursiveHalving::new(link, rank, world).expect("pow2");
-                        let mut buf = data(rank, len);
-                        c.all_reduce_sum_bucketed(&mut buf, bucket, Duration::from_secs(20))
-                            .expect("all-reduce");
-                        buf
-                    })
-                    .expect("spawn")
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().expect("join"))
-            .collect()
-    }
-
-    #[test]
-    fn recursive_halving_equals_the_fixed_tree_bit_for_bit() {
-        for world in [2usize, 4, 8] {
-            for (len, bucket) in [(1usize, 1usize), (13, 13), (1000, 1000), (1000, 77)] {
-                let leaves: Vec<Vec<f32>> = (0..world).map(|r| data(r, len)).collect();
-                let refs: Vec<&[f32]> = leaves.iter().map(|v| v.as_slice()).collect();
-                let mut want = vec![0.0; len];
-                tree::tree_sum(&refs, &mut want).expect("lengths");
-                for (r, got) in run_world(world, len, bucket).iter().enumerate() {
-                    let same = got
-                        .iter()
-                        .zip(&want)
-                        .all(|(a, b)| a.to_bits() == b.to_bits());
-                    assert!(same, "W={world} len={len} bucket={bucket} rank {r}");
-                }
-            }
-        }
-    }
-
-    #[test]
-    fn non_power_of_two_world_is_refused() {
-        assert!(matches!(
-            check_world(0, 3),
-            Err(CollectiveError::World { world: 3, .. })
-        ));
-        assert!(check_world(4, 4).is_err());
-        assert_eq!(check_world(3, 4).ok(), Some(2));
-    }
-
-    #[test]
-    fn tags_round_trip() {
-        let t = Tag {
-            seq: 123456789,
-            phase: Phase::AllGather,
-            round: 5,
-            bucket: 4000,
-        };
-        assert_eq!(Tag::from_words(t.to_words()), Some(t));
-        assert_eq!(Tag::from_words([0, 7 << 40]), None);
-    }
-}
+mod testing;

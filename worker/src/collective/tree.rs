@@ -169,6 +169,33 @@ pub fn add_assign(dst: &mut [f32], src: &[f32]) {
     }
 }
 
+/// Sums `slots.len() / seg` contiguous slots of `seg` elements with the fixed tree, in place:
+/// the total lands in slot 0 (the others are clobbered). The same bits as [`tree_sum`] over
+/// the slots in order: the left subtree of a node of `n` leaves holds the largest power of two
+/// below `n` (the dyadic tree padded to the next power of two, its empty leaves left out).
+pub fn fold_slots(slots: &mut [f32], seg: usize) {
+    if seg == 0 {
+        return;
+    }
+    fold_range(slots, seg, 0, slots.len() / seg);
+}
+
+fn fold_range(slots: &mut [f32], seg: usize, lo: usize, hi: usize) {
+    let n = hi - lo;
+    if n <= 1 {
+        return;
+    }
+    let left = if n.is_power_of_two() {
+        n / 2
+    } else {
+        1 << (usize::BITS - 1 - n.leading_zeros())
+    };
+    fold_range(slots, seg, lo, lo + left);
+    fold_range(slots, seg, lo + left, hi);
+    let (a, b) = slots.split_at_mut((lo + left) * seg);
+    add_assign(&mut a[lo * seg..(lo + 1) * seg], &b[..seg]);
+}
+
 /// The element range a rank holds after `levels` rounds of recursive halving over `len`
 /// elements, with partner distances 1, 2, 4, …: at each round the lower half goes to the
 /// rank whose bit for that distance is 0.
@@ -273,6 +300,44 @@ mod tests {
             whole.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
             composed.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
         );
+    }
+
+    #[test]
+    fn folded_slots_equal_the_streamed_tree_for_every_count() {
+        for count in 1..=17usize {
+            let leaves: Vec<Vec<f32>> = (0..count).map(|s| leaf(s as u32 + 40, 29)).collect();
+            let refs: Vec<&[f32]> = leaves.iter().map(|v| v.as_slice()).collect();
+            let mut want = vec![0.0; 29];
+            tree_sum(&refs, &mut want).expect("equal lengths");
+            let mut slots: Vec<f32> = leaves.concat();
+            fold_slots(&mut slots, 29);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&slots[..29]), bits(&want), "count {count}");
+        }
+    }
+
+    #[test]
+    fn aligned_power_of_two_blocks_compose_for_any_block_count() {
+        // M = W · 2^k leaves: the tree over M equals the tree over the W block sums.
+        for (w, per) in [(3usize, 1usize), (3, 4), (5, 2), (6, 2), (6, 1), (7, 8)] {
+            let m = w * per;
+            let leaves: Vec<Vec<f32>> = (0..m).map(|s| leaf(s as u32 + 7, 19)).collect();
+            let refs: Vec<&[f32]> = leaves.iter().map(|v| v.as_slice()).collect();
+            let mut whole = vec![0.0; 19];
+            tree_sum(&refs, &mut whole).expect("equal lengths");
+            let blocks: Vec<Vec<f32>> = refs
+                .chunks(per)
+                .map(|b| {
+                    let mut s = vec![0.0; 19];
+                    tree_sum(b, &mut s).expect("equal lengths");
+                    s
+                })
+                .collect();
+            let mut slots = blocks.concat();
+            fold_slots(&mut slots, 19);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&slots[..19]), bits(&whole), "W={w} M={m}");
+        }
     }
 
     #[test]

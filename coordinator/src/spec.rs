@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 mod job;
-pub use job::{parse_spec, Job};
+pub use job::{parse_spec, world_fits, Job};
 
 use joyra_wire::{
     CheckpointPlan, EarlyFrames, LossKind, LrSchedule, MixtureEntry, ModelPlan, SourcePlan,
@@ -150,7 +150,7 @@ pub struct StageSpec {
     pub steps: u64,
     /// Samples per global batch.
     pub global_batch: u32,
-    /// Fixed micro-batches per global batch: a power of two, ≥ workers, dividing the batch.
+    /// Fixed micro-batches per global batch: `workers.count · 2^k`, dividing the batch.
     #[serde(default = "default_micro_batches")]
     pub micro_batches: u32,
     /// The mixture.
@@ -541,17 +541,38 @@ weights = { sim = 0.5, real = 0.5 }
     }
 
     #[test]
-    fn a_worker_count_the_collective_cannot_run_is_refused_naming_the_key() {
-        for count in [3, 5, 6] {
-            let bad = format!("{GOOD}\n[workers]\ncount = {count}\nmin_count = 1\n");
-            match job(&bad) {
+    fn any_worker_count_runs_when_each_rank_takes_a_power_of_two_block() {
+        let with = |count: u32, min: u32, micro: u32| {
+            format!("{GOOD}\n[workers]\ncount = {count}\nmin_count = {min}\n")
+                .replace("global_batch = 4", &format!("global_batch = {}", micro * 2))
+                .replace("micro_batches = 2", &format!("micro_batches = {micro}"))
+        };
+        for (count, micro) in [(3, 3), (3, 12), (5, 10), (6, 6), (6, 24)] {
+            let j = job(&with(count, 1, micro)).expect("M = W·2^k is valid");
+            assert_eq!(j.workers, count);
+        }
+        // M not W·2^k: refused naming the stage's micro_batches.
+        for (count, micro) in [(3, 4), (3, 6), (5, 15), (6, 18), (4, 6)] {
+            match job(&with(count, 1, micro)) {
                 Err(SpecError::Invalid { key, message, .. }) => {
-                    assert_eq!(key, "workers.count");
+                    assert_eq!(key, "stages[0].micro_batches", "W={count} M={micro}");
                     assert!(message.contains("power of two"), "{message}");
                 }
-                other => panic!("count {count}: wrong result {other:?}"),
+                other => panic!("W={count} M={micro}: wrong result {other:?}"),
             }
         }
+        // A re-form the fixed tree cannot run: refused naming min_count.
+        match job(&with(6, 4, 12)) {
+            Err(SpecError::Invalid { key, message, .. }) => {
+                assert_eq!(key, "workers.min_count");
+                assert!(message.contains("1, 3, 6"), "{message}");
+            }
+            other => panic!("wrong result {other:?}"),
+        }
+        assert!(job(&with(6, 3, 12)).is_ok());
+        assert!(world_fits(12, 3) && world_fits(12, 6) && !world_fits(12, 4));
+        assert!(!world_fits(12, 5) && world_fits(5, 5) && !world_fits(5, 0));
+        assert!(world_fits(12, 1) && world_fits(6, 1), "one rank sums any M");
     }
 
     #[test]

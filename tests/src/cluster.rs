@@ -73,6 +73,19 @@ pub fn model_spec_text(
     micro: u32,
     deadline_ms: u64,
 ) -> String {
+    model_spec_batch(name, data, steps, workers, (8, micro), deadline_ms)
+}
+
+/// [`model_spec_text`] with a global batch of `batch.0` samples in `batch.1` micro-batches.
+pub fn model_spec_batch(
+    name: &str,
+    data: &Path,
+    steps: u64,
+    workers: u32,
+    batch: (u32, u32),
+    deadline_ms: u64,
+) -> String {
+    let (global, micro) = batch;
     let mut s = format!(
         "name = \"{name}\"\nseed = 5\nrun_dir = \"run\"\n[model]\nconfig = \"tiny\"\n\
          [data]\nroot = \"{}\"\n\
@@ -101,7 +114,7 @@ pub fn model_spec_text(
     ];
     for (loss, weights, lr) in stages {
         s.push_str(&format!(
-            "[[stages]]\nloss = \"{loss}\"\nsteps = {steps}\nglobal_batch = 8\nmicro_batches = {micro}\n\
+            "[[stages]]\nloss = \"{loss}\"\nsteps = {steps}\nglobal_batch = {global}\nmicro_batches = {micro}\n\
              lr = {{ {lr} }}\nmixture = {{ weights = {{ {weights} }} }}\n"
         ));
         if loss == "nll_flow" {

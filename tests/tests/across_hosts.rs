@@ -2,7 +2,9 @@
 //! `joyra coordinator` on host 0, `joyra worker` processes on hosts 1 and 2, W ranks
 //! host-major. Same-host levels of the all-reduce go over iceoryx2 (each host's private
 //! `/dev/shm`), cross-host levels over zenoh between the hosts' addresses; the final
-//! parameters of a three-stage job equal one worker's (`joyra train --local`) bit for bit.
+//! parameters of a three-stage job equal one worker's (`joyra train --local`) bit for bit,
+//! for power-of-two W (recursive halving) and for W = 3 and 6 (the direct reduce-scatter over
+//! the padded tree) alike.
 //!
 //! New tests of training across hosts go here; fault tests go in `host_faults.rs`.
 
@@ -10,8 +12,8 @@ use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use joyra_tests::cluster::{
-    differing_values, final_checkpoint, model_bits, model_spec_text, reference_bits, shared_data,
-    Cluster, TensorBits,
+    differing_values, final_checkpoint, model_bits, model_spec_batch, model_spec_text,
+    reference_bits, shared_data, Cluster, TensorBits,
 };
 use joyra_wire::JobState;
 
@@ -25,16 +27,41 @@ fn spec(workers: u32) -> String {
     model_spec_text("hosts", shared_data(), STEPS, workers, MICRO, 20_000)
 }
 
-/// W = 1's final tensors, computed once for the file's tests.
+/// Micro-batches of the any-W spec: W = 1, 3 and 6 take blocks of 6, 2 and 1 (a global
+/// batch of 12, two samples a micro-batch); 6 is not a power of two, so W = 1 sums it with
+/// the padded tree too.
+const MICRO_6: u32 = 6;
+
+/// The spec of the any-W tests (W = 3 and 6), for `workers` wanted.
+fn spec6(workers: u32) -> String {
+    model_spec_batch(
+        "hosts6",
+        shared_data(),
+        STEPS,
+        workers,
+        (12, MICRO_6),
+        20_000,
+    )
+}
+
+/// W = 1's final tensors of `spec(1)`, computed once for the file's tests.
 fn reference() -> &'static Vec<TensorBits> {
     static REF: OnceLock<Vec<TensorBits>> = OnceLock::new();
-    REF.get_or_init(|| {
-        let c = Cluster::new("reference", 1);
-        let t = Instant::now();
-        let bits = reference_bits(&c.hosts, &spec(1));
-        eprintln!("reference (W = 1): {:?}", t.elapsed());
-        bits
-    })
+    REF.get_or_init(|| reference_of("reference", &spec(1)))
+}
+
+/// W = 1's final tensors of `spec6(1)`, computed once for the file's tests.
+fn reference6() -> &'static Vec<TensorBits> {
+    static REF: OnceLock<Vec<TensorBits>> = OnceLock::new();
+    REF.get_or_init(|| reference_of("reference6", &spec6(1)))
+}
+
+fn reference_of(name: &str, spec: &str) -> Vec<TensorBits> {
+    let c = Cluster::new(name, 1);
+    let t = Instant::now();
+    let bits = reference_bits(&c.hosts, spec);
+    eprintln!("{name} (W = 1): {:?}", t.elapsed());
+    bits
 }
 
 /// What one run across hosts gave.
@@ -48,6 +75,16 @@ struct Run {
 /// Trains `spec(per_host.iter().sum())` on a coordinator host plus one host per entry of
 /// `per_host` (that many peer-mode workers each, or client-mode ones with `router`).
 fn train_across(test: &str, per_host: &[usize], router: bool) -> Run {
+    train_spec_across(test, per_host, router, spec)
+}
+
+/// [`train_across`] of `spec_for(W)`.
+fn train_spec_across(
+    test: &str,
+    per_host: &[usize],
+    router: bool,
+    spec_for: fn(u32) -> String,
+) -> Run {
     let mut c = Cluster::new(test, per_host.len() + 1);
     c.coordinator(if router { &["--mode", "router"] } else { &[] });
     for (h, &n) in per_host.iter().enumerate() {
@@ -69,7 +106,7 @@ fn train_across(test: &str, per_host: &[usize], router: bool) -> Run {
     c.wait_joined(&ids.iter().map(String::as_str).collect::<Vec<_>>());
     let t = Instant::now();
     let rx0 = c.hosts.rx_bytes(0);
-    let (job, dir) = c.submit(test, &spec(w as u32));
+    let (job, dir) = c.submit(test, &spec_for(w as u32));
     let s = c.wait_for(&job, "the job's end", Duration::from_secs(240), |s| {
         s.state.is_terminal()
     });
@@ -96,13 +133,9 @@ fn train_across(test: &str, per_host: &[usize], router: bool) -> Run {
     for (h, &n) in per_host.iter().enumerate() {
         for k in 0..n {
             let log = c.hosts.log(&format!("w{}{k}", h + 1));
-            let want_ice = if n > 1 {
-                "iceoryx2_levels=1"
-            } else {
-                "iceoryx2_levels=0"
-            };
+            let want_ice = format!("iceoryx2_partners={}", n - 1);
             assert!(
-                log.contains("hierarchical all-reduce") && log.contains(want_ice),
+                log.contains("hierarchical all-reduce") && log.contains(&want_ice),
                 "w{}{k}: expected {want_ice}:\n{log}",
                 h + 1
             );
@@ -122,7 +155,10 @@ fn gradient_bytes_w2() -> u64 {
 }
 
 fn assert_equal_to_reference(test: &str, got: &[TensorBits]) {
-    let want = reference();
+    assert_equal_to(test, got, reference());
+}
+
+fn assert_equal_to(test: &str, got: &[TensorBits], want: &[TensorBits]) {
     let diff = differing_values(got, want);
     let total: usize = want.iter().map(|t| t.2.len()).sum();
     assert_eq!(
@@ -161,4 +197,16 @@ fn two_workers_as_clients_of_the_coordinator_router_equal_one_worker() {
         "the coordinator's host received {} B, less than the gradients' {grads} B",
         run.coordinator_rx
     );
+}
+
+#[test]
+fn three_workers_on_three_hosts_equal_one_worker() {
+    let run = train_spec_across("w3-3x1", &[1, 1, 1], false, spec6);
+    assert_equal_to("w3-3x1", &run.bits, reference6());
+}
+
+#[test]
+fn six_workers_two_per_host_on_three_hosts_equal_one_worker() {
+    let run = train_spec_across("w6-3x2", &[2, 2, 2], false, spec6);
+    assert_equal_to("w6-3x2", &run.bits, reference6());
 }

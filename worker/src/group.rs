@@ -103,8 +103,8 @@ pub fn connect_collective(plan: &GroupPlan) -> Result<Box<dyn Collective>, Colle
         rank,
         world,
         host = plan.hosts[rank],
-        iceoryx2_levels = same,
-        zenoh_levels = other,
+        iceoryx2_partners = same,
+        zenoh_partners = other,
         "hierarchical all-reduce"
     );
     Ok(Box::new(RecursiveHalving::new(link, rank, world)?))

@@ -60,6 +60,26 @@ pub enum TrainError {
         /// What was wrong.
         what: String,
     },
+    /// The stage's micro-batches cannot be split over the group with the fixed tree's bits.
+    #[error(
+        "stage {stage}: rank {rank} of {world} would take micro-batches [{lo}, {hi}) of {micro}, \
+         not an aligned power-of-two block, so its sum would not be a subtree of the fixed tree \
+         (micro_batches must be W·2^k)"
+    )]
+    Layout {
+        /// The sampler stage.
+        stage: usize,
+        /// This rank.
+        rank: usize,
+        /// The world size.
+        world: usize,
+        /// The block's first micro-batch.
+        lo: usize,
+        /// One past its last.
+        hi: usize,
+        /// The stage's micro-batch count.
+        micro: usize,
+    },
     /// Writing metrics failed.
     #[error("write {path}: {source}")]
     Io {
@@ -68,6 +88,30 @@ pub enum TrainError {
         /// The cause.
         source: std::io::Error,
     },
+}
+
+/// The micro-batches `[lo, hi)` `rank` of `world` takes in `stage`: the whole batch for one
+/// rank, otherwise an aligned power-of-two block (a subtree of the fixed tree), or
+/// [`TrainError::Layout`].
+pub fn rank_block(
+    sampler: &MixtureSampler,
+    stage: usize,
+    rank: usize,
+    world: usize,
+) -> Result<(usize, usize), TrainError> {
+    let (lo, hi) = sampler.micro_batch_range(stage, rank, world)?;
+    let size = hi - lo;
+    if world > 1 && !(size.is_power_of_two() && lo.is_multiple_of(size)) {
+        return Err(TrainError::Layout {
+            stage,
+            rank,
+            world,
+            lo,
+            hi,
+            micro: sampler.stage(stage)?.micro_batches,
+        });
+    }
+    Ok((lo, hi))
 }
 
 /// Turns a sampler's [`SampleRef`] into the model's [`Example`] (the loader's job).
@@ -170,7 +214,7 @@ impl RankStep {
         let spec = sampler.stage(stage)?;
         let micro_total = spec.micro_batches;
         let per_micro = spec.batch_size / micro_total;
-        let (lo, hi) = sampler.micro_batch_range(stage, rank, world)?;
+        let (lo, hi) = rank_block(sampler, stage, rank, world)?;
         let slice = sampler.rank_slice(stage, step, rank, world)?;
         // Loss sums over this rank's micro-batches: total, nll, count(nll), flow, count(flow).
         let mut sums = [0.0f32; 5];

@@ -258,6 +258,60 @@ fn hierarchical_four_ranks_two_per_host_bit_identical_to_the_tree() {
     });
 }
 
+#[test]
+fn iceoryx2_three_ranks_bit_identical_to_the_tree() {
+    // W = 3, M = 6: the direct reduce-scatter over the tree padded to 8 leaves.
+    check_all_ranks_match_the_tree(Run {
+        transport: "iceoryx2",
+        group: group("ice3"),
+        world: 3,
+        local_world: 1,
+        len: 3001,
+        micro: 6,
+        calls: 2,
+        bucket: 1000,
+        port: base_port(),
+        chunk_len: 0,
+        window: 0,
+    });
+}
+
+#[test]
+fn zenoh_five_ranks_bit_identical_to_the_tree() {
+    check_all_ranks_match_the_tree(Run {
+        transport: "zenoh",
+        group: group("zen5"),
+        world: 5,
+        local_world: 1,
+        len: 2053,
+        micro: 10,
+        calls: 2,
+        bucket: 0,
+        port: base_port(),
+        chunk_len: 0,
+        window: 0,
+    });
+}
+
+#[test]
+fn hierarchical_six_ranks_two_per_host_bit_identical_to_the_tree() {
+    // Three hosts of two: each rank's same-host partner over iceoryx2, the four others over
+    // zenoh.
+    check_all_ranks_match_the_tree(Run {
+        transport: "hier",
+        group: group("hier6"),
+        world: 6,
+        local_world: 2,
+        len: 2053,
+        micro: 12,
+        calls: 2,
+        bucket: 0,
+        port: base_port(),
+        chunk_len: 0,
+        window: 0,
+    });
+}
+
 /// Rank 1 connects, then stalls and is SIGKILLed; rank 0 must fail (Timeout or PeerLost)
 /// rather than hang.
 fn killed_peer_is_reported(transport: &str, name: &str) {

@@ -3,8 +3,8 @@
 //! - Order: higher `[workers] priority` first, then first submitted first (FIFO), then id.
 //! - Gang scheduling: a job that has not started yet starts with all of its `count` workers
 //!   or not at all; a job already under way (a later stage, a re-form) keeps the elastic
-//!   rules (after the replacement grace, any size from `min_count` that divides the
-//!   micro-batches).
+//!   rules (after the replacement grace, any size from `min_count` that every remaining
+//!   stage can run with one worker's bits: `micro_batches = W·2^k`, see `spec::world_fits`).
 //! - No job jumps the queue over an earlier one that could be placed once workers free up
 //!   (no starvation); an earlier job that wants more workers than are alive for it blocks
 //!   no one, since it cannot start until more join.
@@ -70,13 +70,16 @@ impl Service {
             let id = &place.id;
             let (want, min, hosts, grace_over, micro, fresh, timeout) = {
                 let l = &self.jobs[id];
-                let stage = &l.rec.job.stages[usize::from(l.rec.stage - 1)];
+                let from = usize::from(l.rec.stage - 1);
                 (
                     l.rec.job.workers as usize,
                     l.rec.job.min_workers as usize,
                     l.rec.job.hosts.clone(),
                     l.waiting_since.elapsed() >= self.cfg.replacement_grace,
-                    stage.micro_batches as usize,
+                    l.rec.job.stages[from..]
+                        .iter()
+                        .map(|s| s.micro_batches)
+                        .collect::<Vec<u32>>(),
                     l.rec.generation == 0,
                     l.rec.job.spec.workers.queue_timeout_ms,
                 )
@@ -126,10 +129,10 @@ impl Service {
                 if n < want && !grace_over {
                     0
                 } else {
-                    // A world size must divide the fixed micro-batches (bit-identical results;
-                    // with a power-of-two M that makes it a power of two, which the collective
-                    // needs), even below `min` (then the job waits).
-                    while n > 0 && micro % n != 0 {
+                    // Only a world size every remaining stage can run with one rank's bits
+                    // (`micro_batches = W·2^k`, or W = 1), even below `min` (then the job
+                    // waits).
+                    while n > 0 && !micro.iter().all(|&m| crate::spec::world_fits(m, n as u32)) {
                         n -= 1;
                     }
                     if n < min.max(1) {

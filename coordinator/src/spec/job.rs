@@ -189,17 +189,6 @@ impl Job {
         if w.count == 0 {
             return Err(bad("workers.count".into(), "must be at least 1".into()));
         }
-        if !w.count.is_power_of_two() {
-            return Err(bad(
-                "workers.count".into(),
-                format!(
-                    "{} is not a power of two (1, 2, 4, 8, …): the all-reduce's fixed \
-                     summation tree, which gives every worker count one worker's bits, pairs \
-                     ranks by halving",
-                    w.count
-                ),
-            ));
-        }
         let min_workers = w.min_count.unwrap_or(w.count);
         if min_workers == 0 || min_workers > w.count {
             return Err(bad(
@@ -250,16 +239,44 @@ impl Job {
                 return Err(bad(key("steps"), "must be at least 1".into()));
             }
             let m = s.micro_batches;
-            if m == 0 || !m.is_power_of_two() {
-                return Err(bad(
-                    key("micro_batches"),
-                    format!("{m} is not a power of two"),
-                ));
+            if m == 0 {
+                return Err(bad(key("micro_batches"), "must be at least 1".into()));
             }
             if m < w.count {
                 return Err(bad(
                     key("micro_batches"),
                     format!("{m} is fewer than workers.count = {}", w.count),
+                ));
+            }
+            if !world_fits(m, w.count) {
+                return Err(bad(
+                    key("micro_batches"),
+                    format!(
+                        "{m} micro-batches cannot be split over workers.count = {} ranks: each \
+                         rank takes an aligned block of M/W micro-batches, which must be a \
+                         power of two for the fixed summation tree (M = W·2^k: {})",
+                        w.count,
+                        (0..4)
+                            .map(|k| (w.count << k).to_string())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ),
+                ));
+            }
+            if !world_fits(m, min_workers) {
+                let can: Vec<String> = (1..=w.count)
+                    .filter(|&n| spec.stages.iter().all(|t| world_fits(t.micro_batches, n)))
+                    .map(|n| n.to_string())
+                    .collect();
+                return Err(bad(
+                    "workers.min_count".into(),
+                    format!(
+                        "{min_workers}: a group re-formed with {min_workers} workers cannot split \
+                         {}'s {m} micro-batches into power-of-two blocks; worker counts that can \
+                         run every stage: {}",
+                        key("micro_batches"),
+                        can.join(", ")
+                    ),
                 ));
             }
             if s.global_batch == 0 || s.global_batch % m != 0 {
@@ -501,4 +518,11 @@ fn stage_loss_kind(s: &StageSpec, i: usize) -> LossKind {
         1 => LossKind::NllFlow,
         _ => LossKind::Flow,
     })
+}
+
+/// Whether `world` ranks can run a stage of `micro` micro-batches with the bits of one rank:
+/// one rank sums any `micro` with the whole tree; more need `micro = world · 2^k` (each rank's
+/// aligned block is then a power-of-two subtree of the fixed tree).
+pub fn world_fits(micro: u32, world: u32) -> bool {
+    world == 1 || (world > 0 && micro.is_multiple_of(world) && (micro / world).is_power_of_two())
 }

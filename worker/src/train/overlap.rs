@@ -478,7 +478,7 @@ impl OverlapStep {
         let spec = sampler.stage(stage)?;
         let micro_total = spec.micro_batches;
         let per_micro = spec.batch_size / micro_total;
-        let (lo, hi) = sampler.micro_batch_range(stage, rank, world)?;
+        let (lo, hi) = crate::rank::rank_block(sampler, stage, rank, world)?;
         if hi <= lo {
             return Err(TrainError::Collective(CollectiveError::NoLeaves));
         }

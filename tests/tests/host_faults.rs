@@ -1,7 +1,8 @@
 //! Faults across simulated hosts with the real `tiny` model and the real binaries: SIGTERM
-//! of a worker and of the coordinator (preemption: finish the step, commit, exit 0), and a
-//! host's link going down mid-stage. Each ends in a finished job whose final parameters
-//! equal one uninterrupted worker's (`joyra train --local`) bit for bit.
+//! of a worker and of the coordinator (preemption: finish the step, commit, exit 0), a
+//! host's link going down mid-stage, and coming back (its worker rejoins at the next
+//! checkpoint). Each ends in a finished job whose final parameters equal one uninterrupted
+//! worker's (`joyra train --local`) bit for bit.
 //!
 //! New fault tests across hosts go here; plain training across hosts in `across_hosts.rs`.
 
@@ -25,6 +26,15 @@ fn spec() -> String {
     model_spec_text("faults", shared_data(), STEPS, 2, MICRO, 10_000)
 }
 
+/// Steps per stage of the link-back test: long enough at W = 1 for the host's worker to
+/// reconnect before the job ends.
+const LONG_STEPS: u64 = 40;
+
+/// The link-back test's spec: [`spec`] with [`LONG_STEPS`] steps a stage.
+fn long_spec() -> String {
+    model_spec_text("faults", shared_data(), LONG_STEPS, 2, MICRO, 10_000)
+}
+
 /// W = 1's final tensors, computed once for the file's tests.
 fn reference() -> &'static Vec<TensorBits> {
     static REF: OnceLock<Vec<TensorBits>> = OnceLock::new();
@@ -34,15 +44,29 @@ fn reference() -> &'static Vec<TensorBits> {
     })
 }
 
+/// W = 1's final tensors of [`long_spec`].
+fn long_reference() -> &'static Vec<TensorBits> {
+    static REF: OnceLock<Vec<TensorBits>> = OnceLock::new();
+    REF.get_or_init(|| {
+        let c = Cluster::new("fault-ref-long", 1);
+        reference_bits(&c.hosts, &long_spec())
+    })
+}
+
 /// A coordinator on host 0 and peer-mode workers `w1` (host 1, rank 0) and `w2` (host 2,
 /// rank 1), the job submitted; returns the cluster, the job and its directory.
 fn two_host_job(test: &str) -> (Cluster, String, std::path::PathBuf) {
+    two_host_job_of(test, &spec())
+}
+
+/// [`two_host_job`] of `spec`.
+fn two_host_job_of(test: &str, spec: &str) -> (Cluster, String, std::path::PathBuf) {
     let mut c = Cluster::new(test, 3);
     c.coordinator(&[]);
     c.peer_worker(1, "w1");
     c.peer_worker(2, "w2");
     c.wait_joined(&["w1", "w2"]);
-    let (job, dir) = c.submit(test, &spec());
+    let (job, dir) = c.submit(test, spec);
     (c, job, dir)
 }
 
@@ -76,6 +100,17 @@ fn wait_checkpoint(c: &Cluster, dir: &std::path::Path, stage: u8, after: u64) {
 
 /// Waits for the job's end, which must be a success, and compares with the reference.
 fn finish_equal(c: &Cluster, job: &str, dir: &std::path::Path, what: &str) -> String {
+    finish_equal_to(c, job, dir, what, reference())
+}
+
+/// [`finish_equal`] against `want`.
+fn finish_equal_to(
+    c: &Cluster,
+    job: &str,
+    dir: &std::path::Path,
+    what: &str,
+    want: &[TensorBits],
+) -> String {
     let s = c.wait_for(job, "the job's end", Duration::from_secs(180), |s| {
         s.state.is_terminal()
     });
@@ -85,7 +120,7 @@ fn finish_equal(c: &Cluster, job: &str, dir: &std::path::Path, what: &str) -> St
         panic!("{what}: the job ended {s:?}\n{logs}");
     }
     let got = model_bits(&final_checkpoint(&dir.join("run")));
-    let diff = differing_values(&got, reference());
+    let diff = differing_values(&got, want);
     if diff != 0 {
         c.hosts.dump_logs(40);
         panic!("{what}: {diff} values differ from W = 1\n{logs}");
@@ -143,4 +178,44 @@ fn a_host_whose_link_goes_down_mid_stage_is_dropped_and_the_job_ends_with_the_sa
         logs.contains("re-forming") && logs.contains("ranks [\"w1\"]"),
         "the loss was seen and the group re-formed without w2:\n{logs}"
     );
+}
+
+#[test]
+fn a_host_whose_link_comes_back_rejoins_at_a_checkpoint_and_the_bits_stay_the_same() {
+    long_reference();
+    let (c, job, dir) = two_host_job_of("link-back", &long_spec());
+    wait_checkpoint(&c, &dir, 1, 0);
+    c.hosts.set_link(2, false);
+    let t = Instant::now();
+    let alone = "ranks [\"w1\"]";
+    c.wait_for(&job, "a group without w2", Duration::from_secs(60), |s| {
+        s.state == JobState::Running && s.message.contains("running") && {
+            let logs = c.logs(&job);
+            logs.contains(alone)
+        }
+    });
+    let dropped = t.elapsed();
+    c.hosts.set_link(2, true);
+    let t = Instant::now();
+    let logs = finish_equal_to(&c, &job, &dir, "link back", long_reference());
+    let both = "ranks [\"w1\", \"w2\"]";
+    let back = logs
+        .rfind(alone)
+        .and_then(|at| logs[at..].find(both))
+        .is_some();
+    eprintln!(
+        "w2 dropped {dropped:?} after its link went down; the job ended {:?} after it came \
+         back\n{logs}",
+        t.elapsed()
+    );
+    assert!(
+        back,
+        "w2 rejoined the group after its link came back:\n{logs}"
+    );
+    let at = if logs.contains("scaling up from 1 to 2") {
+        "a checkpoint"
+    } else {
+        "a stage's start"
+    };
+    eprintln!("w2 rejoined at {at}");
 }

@@ -158,6 +158,8 @@ impl Service {
                         path.display()
                     ),
                 )?;
+                // A boundary: workers that came back (a host's link up again) join here.
+                self.grow_at_checkpoint(&ev.job)?;
             }
             EventKind::StageDone { stage, checkpoint } if ev.rank == 0 => {
                 self.stage_done(&ev.job, stage, checkpoint)?;

@@ -16,7 +16,7 @@
 
 use joyra_wire::{JobId, JobState, Peer};
 
-use super::{Service, ServiceError};
+use super::{reforming_line, Service, ServiceError};
 use crate::journal::unix_ms;
 
 /// One waiting job's place in the queue.
@@ -163,6 +163,48 @@ impl Service {
             }
             self.form(id, peers)?;
         }
+        Ok(())
+    }
+
+    /// At a checkpoint of a running group smaller than the job wants: when idle workers make
+    /// a larger group that every remaining stage can run (`spec::world_fits`), stops the group
+    /// and sends the job back to the queue, to resume from that checkpoint with them (the
+    /// bits do not depend on W). Spends no restart. Not at a stage's last step: the stage's
+    /// end is a boundary of its own.
+    pub(super) fn grow_at_checkpoint(&mut self, id: &JobId) -> Result<(), ServiceError> {
+        let Some(live) = self.jobs.get(id) else {
+            return Ok(());
+        };
+        let (have, want) = (live.rec.group.len(), live.rec.job.workers as usize);
+        let from = usize::from(live.rec.stage - 1);
+        let last_step = live.rec.job.stages[from].steps;
+        if live.rec.state != JobState::Running || have >= want || live.rec.step >= last_step {
+            return Ok(());
+        }
+        let idle = self.idle_workers(&live.rec.job.hosts).len();
+        let fits = |n: usize| {
+            live.rec.job.stages[from..]
+                .iter()
+                .all(|s| crate::spec::world_fits(s.micro_batches, n as u32))
+        };
+        let Some(target) = (have + 1..=want.min(have + idle)).rev().find(|&n| fits(n)) else {
+            return Ok(());
+        };
+        let reason = format!(
+            "scaling up from {have} to {target} workers at the checkpoint of step {}",
+            live.rec.step
+        );
+        let live = self.jobs.get_mut(id).expect("looked up above");
+        live.rec.state = JobState::Reforming;
+        live.rec.message = reason.clone();
+        // The replacement grace lets the stopped ranks report free before the group forms.
+        live.waiting_since = std::time::Instant::now();
+        let group = std::mem::take(&mut live.rec.group);
+        let generation = live.rec.generation;
+        self.journal
+            .record(&live.rec, &reforming_line(&live.rec, &reason))?;
+        tracing::info!(job = %id, reason, "re-forming");
+        self.stop_group(id, generation, &group, &reason);
         Ok(())
     }
 

@@ -283,6 +283,8 @@ mod tests {
                 samples_per_sec: 10.0,
                 comm_fraction: 0.0,
                 world_size: 1,
+                rank_busy_ms: Vec::new(),
+                rank_delay_ms: Vec::new(),
             },
         }
     }

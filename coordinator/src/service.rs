@@ -34,6 +34,7 @@ use crate::spec::Job;
 mod group;
 mod job_end;
 mod queue;
+mod straggler;
 
 /// An error that stops the service; names what failed.
 #[derive(Debug, thiserror::Error)]
@@ -103,6 +104,8 @@ struct Live {
     waiting_since: Instant,
     /// After a restart: the group must be checked once membership has settled.
     verify_at: Option<Instant>,
+    /// The running group's busy times per rank, for the straggler report.
+    busy: straggler::BusyTimes,
 }
 
 /// The coordinator service.
@@ -219,6 +222,7 @@ impl Service {
                     last_progress: now,
                     waiting_since: now,
                     verify_at,
+                    busy: Default::default(),
                 },
             );
         }
@@ -453,6 +457,7 @@ impl Service {
                 last_progress: now,
                 waiting_since: now,
                 verify_at: None,
+                busy: Default::default(),
             },
         );
     }

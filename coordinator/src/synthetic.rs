@@ -354,6 +354,8 @@ impl StageRunner for SyntheticRunner {
                     samples_per_sec: batch as f64 / secs,
                     comm_fraction: 0.0,
                     world_size: order.world_size(),
+                    rank_busy_ms: Vec::new(),
+                    rank_delay_ms: Vec::new(),
                 }));
             }
             let done = step + 1;

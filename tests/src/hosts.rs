@@ -355,6 +355,28 @@ impl Hosts {
         .unwrap_or_else(|e| panic!("link of {}: {e}", self.hosts[i].name));
     }
 
+    /// Limits the rate host `i` sends at on its link (`tc qdisc … tbf`, e.g. `rate` =
+    /// `"16mbit"`): a slow host. Its traffic beyond the token bucket queues, up to 400 ms.
+    pub fn limit_rate(&self, i: usize, rate: &str) {
+        let args = [
+            "-n",
+            &self.hosts[i].netns,
+            "qdisc",
+            "replace",
+            "dev",
+            "eth0",
+            "root",
+            "tbf",
+            "rate",
+            rate,
+            "burst",
+            "32kbit",
+            "latency",
+            "400ms",
+        ];
+        sh("tc", &args).unwrap_or_else(|e| panic!("rate limit of {}: {e}", self.hosts[i].name));
+    }
+
     /// Bytes host `i` has received on its link so far (the kernel's count for `eth0`).
     pub fn rx_bytes(&self, i: usize) -> u64 {
         let out = Command::new("ip")

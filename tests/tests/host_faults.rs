@@ -1,7 +1,8 @@
 //! Faults across simulated hosts with the real `tiny` model and the real binaries: SIGTERM
 //! of a worker and of the coordinator (preemption: finish the step, commit, exit 0), a
 //! host's link going down mid-stage, and coming back (its worker rejoins at the next
-//! checkpoint). Each ends in a finished job whose final parameters equal one uninterrupted
+//! checkpoint), and a slow host (a `tc tbf` rate limit on its link: the coordinator names its
+//! worker as the straggler in `joyra job status`). Each ends in a finished job whose final parameters equal one uninterrupted
 //! worker's (`joyra train --local`) bit for bit.
 //!
 //! New fault tests across hosts go here; plain training across hosts in `across_hosts.rs`.
@@ -11,8 +12,8 @@ use std::time::{Duration, Instant};
 
 use joyra_checkpoint::Store;
 use joyra_tests::cluster::{
-    differing_values, final_checkpoint, model_bits, model_spec_text, reference_bits, shared_data,
-    Cluster, TensorBits,
+    differing_values, final_checkpoint, model_bits, model_spec_batch, model_spec_text,
+    reference_bits, shared_data, Cluster, TensorBits,
 };
 use joyra_wire::JobState;
 
@@ -218,4 +219,56 @@ fn a_host_whose_link_comes_back_rejoins_at_a_checkpoint_and_the_bits_stay_the_sa
         "a stage's start"
     };
     eprintln!("w2 rejoined at {at}");
+}
+
+/// The slow-host test's spec: W = 3 (one worker on each of three hosts), a global batch of
+/// 12 in 6 micro-batches (two a rank).
+fn slow_spec() -> String {
+    model_spec_batch("slow", shared_data(), 8, 3, (12, 6), 20_000)
+}
+
+#[test]
+fn a_slow_host_is_named_the_straggler_and_the_job_ends_with_the_same_bits() {
+    let want = {
+        let c = Cluster::new("slow-ref", 1);
+        reference_bits(&c.hosts, &slow_spec())
+    };
+    let mut c = Cluster::new("slow-host", 4);
+    c.coordinator(&[]);
+    for h in 1..=3 {
+        c.peer_worker(h, &format!("w{h}"));
+    }
+    c.wait_joined(&["w1", "w2", "w3"]);
+    // Host 3 sends at 16 Mbit/s; the others at the veth's speed.
+    c.hosts.limit_rate(3, "16mbit");
+    let t = Instant::now();
+    let (job, dir) = c.submit("slow-host", &slow_spec());
+    let s = c.wait_for(
+        &job,
+        "a straggler in the status",
+        Duration::from_secs(120),
+        |s| s.message.contains("straggler") || s.state.is_terminal(),
+    );
+    eprintln!("{:?} after submission: {}", t.elapsed(), s.message);
+    let busy: Vec<String> = std::fs::read_to_string(dir.join("run/metrics.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).ok()?;
+            Some(format!("{} {}", v.pointer("/rank_busy_ms")?, v.pointer("/rank_delay_ms")?))
+        })
+        .collect();
+    assert!(
+        s.message.contains("straggler: w3 (rank 2, host h3)"),
+        "the status names w3 on h3: {s:?}\nbusy ms by step: {busy:?}"
+    );
+    let logs = finish_equal_to(&c, &job, &dir, "slow host", &want);
+    eprintln!(
+        "slow host: the job ended {:?} after submission",
+        t.elapsed()
+    );
+    assert!(
+        logs.contains("straggler: w3"),
+        "the job's log names the straggler:\n{logs}"
+    );
 }

@@ -730,6 +730,14 @@ pub struct StepMetrics {
     pub comm_fraction: f64,
     /// The world size that ran it.
     pub world_size: u32,
+    /// Each rank's busy time of its previous step, in ms (wall time less the wait for
+    /// peers), in rank order: the coordinator's straggler report reads it.
+    #[serde(default)]
+    pub rank_busy_ms: Vec<f64>,
+    /// Each rank's mean delay as a sender in its previous step, in ms (how long its
+    /// cross-host messages took to arrive; 0 where none was measured), in rank order.
+    #[serde(default)]
+    pub rank_delay_ms: Vec<f64>,
 }
 
 /// What a worker reports, `put` on [`Keys::events`].

@@ -25,7 +25,7 @@ use joyra_model::optim::{AdamW, AdamWConfig, LrSchedule};
 use joyra_model::vla::Vla;
 use joyra_sampler::{ExhaustPolicy, MixtureSampler, SourceSpec, StageMixture, Weight};
 use joyra_worker::peer::GroupArgs;
-use joyra_worker::rank::RankStep;
+use joyra_worker::rank::{RankStep, StepCtx, NEVER_STOP};
 use joyra_worker::train::overlap::{CommThread, OverlapStep};
 use joyra_worker::train::SyntheticExamples;
 
@@ -132,20 +132,22 @@ fn child() -> Result<(), String> {
             .map_err(|e| e.to_string())?;
         let mut buf = OverlapStep::new(n, overlap);
         for step in 0..steps {
+            let ctx = StepCtx {
+                vla: &mut vla,
+                optim: &mut optim,
+                sampler: &sampler,
+                examples: &examples,
+                stage: 0,
+                step,
+                loss: &loss,
+                job_seed: 99,
+                deadline,
+                stop: &NEVER_STOP,
+                busy_ms: 0.0,
+                delays: &[],
+            };
             let out = buf
-                .run(
-                    &mut vla,
-                    &mut optim,
-                    &sampler,
-                    &examples,
-                    &mut comm,
-                    0,
-                    step,
-                    &loss,
-                    99,
-                    deadline,
-                    &mut |_| {},
-                )
+                .run(ctx, &mut comm, &mut |_| {})
                 .map_err(|e| format!("step {step}: {e}"))?;
             println!(
                 "step {step} {} {} {}",
@@ -159,20 +161,22 @@ fn child() -> Result<(), String> {
         let mut coll = joyra_worker::peer::connect(&args).map_err(|e| e.to_string())?;
         let mut buf = RankStep::new(n);
         for step in 0..steps {
+            let ctx = StepCtx {
+                vla: &mut vla,
+                optim: &mut optim,
+                sampler: &sampler,
+                examples: &examples,
+                stage: 0,
+                step,
+                loss: &loss,
+                job_seed: 99,
+                deadline,
+                stop: &NEVER_STOP,
+                busy_ms: 0.0,
+                delays: &[],
+            };
             let out = buf
-                .run(
-                    &mut vla,
-                    &mut optim,
-                    &sampler,
-                    &examples,
-                    coll.as_mut(),
-                    0,
-                    step,
-                    &loss,
-                    99,
-                    INLINE_BUCKET,
-                    deadline,
-                )
+                .run(ctx, coll.as_mut(), INLINE_BUCKET)
                 .map_err(|e| format!("step {step}: {e}"))?;
             let comm = out.comm.elapsed.as_secs_f64();
             println!("step {step} {} {comm} {comm}", out.elapsed.as_secs_f64());

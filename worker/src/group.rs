@@ -11,6 +11,7 @@ use joyra_wire::{Peer, RunError, RunStage};
 /// How long a rank waits for its partners to appear when the collective is set up.
 pub const SETUP_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(60);
 
+use crate::collective::delays::SendDelays;
 use crate::collective::hier::HierLink;
 use crate::collective::iceoryx2::IceLink;
 use crate::collective::{Collective, CollectiveError, Local, RecursiveHalving};
@@ -46,6 +47,9 @@ pub struct GroupPlan {
     pub prefix: String,
     /// The gradient's length, in elements.
     pub n_params: usize,
+    /// Where the cross-host links record their messages' arrival delays (the rank loop takes
+    /// them each step, for the straggler report).
+    pub delays: std::sync::Arc<SendDelays>,
 }
 
 /// The host index of every peer, in rank order: a new index wherever the host name changes.
@@ -89,7 +93,7 @@ pub fn connect_collective(plan: &GroupPlan) -> Result<Box<dyn Collective>, Colle
             op: format!("connect rank {rank} of {world}"),
             detail: "ranks on several hosts need a zenoh session".into(),
         })?;
-    let link = HierLink::with_session(
+    let mut link = HierLink::with_session(
         &plan.group,
         session,
         &plan.prefix,
@@ -98,6 +102,7 @@ pub fn connect_collective(plan: &GroupPlan) -> Result<Box<dyn Collective>, Colle
         plan.n_params,
         SETUP_TIMEOUT,
     )?;
+    link.set_delays(plan.delays.clone());
     let (same, other) = link.partner_counts();
     tracing::info!(
         rank,

@@ -141,7 +141,94 @@ pub struct StepOutcome {
     pub comm: CommStats,
     /// Wall time of the whole step.
     pub elapsed: Duration,
+    /// Every rank's busy time of its previous step (ms; [`StepCtx::busy_ms`]), in rank order.
+    pub rank_busy_ms: Vec<f32>,
+    /// Every rank's mean message delay as a sender in the previous step (ms; 0 where none was
+    /// measured), in rank order.
+    pub rank_delay_ms: Vec<f32>,
 }
+
+impl StepOutcome {
+    /// This step's busy time on this rank (ms): its wall time less the wait for peers.
+    pub fn busy_ms(&self) -> f32 {
+        self.elapsed.saturating_sub(self.comm.wait).as_secs_f32() * 1000.0
+    }
+}
+
+/// A stop flag nobody sets: for steps that cannot be cancelled.
+pub static NEVER_STOP: AtomicBool = AtomicBool::new(false);
+
+/// What one step of a rank reads and updates, whichever way its gradient is reduced.
+pub struct StepCtx<'a> {
+    /// The model (its parameters are updated).
+    pub vla: &'a mut Vla,
+    /// The optimiser (its state is updated).
+    pub optim: &'a mut AdamW,
+    /// The sampler, which fixes the global batch of (stage, step).
+    pub sampler: &'a MixtureSampler,
+    /// Turns sample references into examples.
+    pub examples: &'a dyn ExampleSource,
+    /// The sampler stage.
+    pub stage: usize,
+    /// The step within the stage.
+    pub step: u64,
+    /// The stage's loss.
+    pub loss: &'a StageLoss,
+    /// The job's seed (noise seeds derive from it).
+    pub job_seed: u64,
+    /// The collective deadline of each reduce.
+    pub deadline: Duration,
+    /// The rank loop's stop flag: a set flag ends the reduce's waits with
+    /// [`CollectiveError::Cancelled`] ([`NEVER_STOP`] for none).
+    pub stop: &'a AtomicBool,
+    /// This rank's busy time (ms, wall time less the wait for peers) of its previous step,
+    /// gathered into every rank's [`StepOutcome::rank_busy_ms`].
+    pub busy_ms: f32,
+    /// What this rank saw of its partners' messages in its previous step: per sender rank,
+    /// (sum of arrival delays in ms, messages) ([`crate::collective::delays`]; empty for
+    /// none), gathered into every rank's [`StepOutcome::rank_delay_ms`].
+    pub delays: &'a [(f32, f32)],
+}
+
+/// The small sums reduced beside the gradient: the five loss sums (total, nll, count(nll),
+/// flow, count(flow)); one slot per rank holding that rank's busy time (the others' slots
+/// zero, so the sum gathers them exactly); per sender rank the sum of the delays its
+/// messages took to arrive, and their count, over every receiver.
+pub(crate) fn small_sums(
+    busy_ms: f32,
+    delays: &[(f32, f32)],
+    rank: usize,
+    world: usize,
+) -> Vec<f32> {
+    let mut sums = vec![0.0f32; LOSS_SUMS + 3 * world];
+    sums[LOSS_SUMS + rank] = busy_ms;
+    for (p, &(sum, n)) in delays.iter().enumerate().take(world) {
+        sums[LOSS_SUMS + world + p] = sum;
+        sums[LOSS_SUMS + 2 * world + p] = n;
+    }
+    sums
+}
+
+/// The per-rank timings at the tail of reduced [`small_sums`]: each rank's busy time, and
+/// each rank's mean message delay as a sender (0 where nothing was measured).
+pub(crate) fn rank_timings(sums: &[f32], world: usize) -> (Vec<f32>, Vec<f32>) {
+    let t = &sums[LOSS_SUMS..];
+    let busy = t[..world].to_vec();
+    let delay = (0..world)
+        .map(|p| {
+            let n = t[2 * world + p];
+            if n > 0.0 {
+                t[world + p] / n
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    (busy, delay)
+}
+
+/// The number of loss sums at the head of [`small_sums`].
+pub(crate) const LOSS_SUMS: usize = 5;
 
 /// Reusable buffers of one rank's step.
 #[derive(Debug)]
@@ -166,49 +253,31 @@ impl RankStep {
         &self.grad
     }
 
-    /// Runs `step` of sampler stage `stage` as this collective's rank.
-    #[allow(clippy::too_many_arguments)]
+    /// Runs `ctx.step` of sampler stage `ctx.stage` as this collective's rank, reducing the
+    /// gradient in buckets of `bucket_len` elements. The all-reduce's waits end, with
+    /// [`CollectiveError::Cancelled`](crate::collective::CollectiveError::Cancelled) inside
+    /// [`TrainError::Collective`], soon after `ctx.stop` is set (the rank loop's stop flag,
+    /// set by a coordinator cancel or re-form from another thread).
     pub fn run(
         &mut self,
-        vla: &mut Vla,
-        optim: &mut AdamW,
-        sampler: &MixtureSampler,
-        examples: &dyn ExampleSource,
+        ctx: StepCtx<'_>,
         coll: &mut dyn Collective,
-        stage: usize,
-        step: u64,
-        loss: &StageLoss,
-        job_seed: u64,
         bucket_len: usize,
-        deadline: Duration,
     ) -> Result<StepOutcome, TrainError> {
-        let never = AtomicBool::new(false);
-        self.run_cancellable(
-            vla, optim, sampler, examples, coll, stage, step, loss, job_seed, bucket_len, deadline,
-            &never,
-        )
-    }
-
-    /// [`run`](Self::run) whose all-reduce waits also end, with
-    /// [`CollectiveError::Cancelled`](crate::collective::CollectiveError::Cancelled) inside
-    /// [`TrainError::Collective`], soon after `stop` is set (the rank loop's stop flag, set by
-    /// a coordinator cancel or re-form from another thread).
-    #[allow(clippy::too_many_arguments)]
-    pub fn run_cancellable(
-        &mut self,
-        vla: &mut Vla,
-        optim: &mut AdamW,
-        sampler: &MixtureSampler,
-        examples: &dyn ExampleSource,
-        coll: &mut dyn Collective,
-        stage: usize,
-        step: u64,
-        loss: &StageLoss,
-        job_seed: u64,
-        bucket_len: usize,
-        deadline: Duration,
-        stop: &AtomicBool,
-    ) -> Result<StepOutcome, TrainError> {
+        let StepCtx {
+            vla,
+            optim,
+            sampler,
+            examples,
+            stage,
+            step,
+            loss,
+            job_seed,
+            deadline,
+            stop,
+            busy_ms,
+            delays,
+        } = ctx;
         let start = Instant::now();
         let (rank, world) = (coll.rank(), coll.world());
         let spec = sampler.stage(stage)?;
@@ -216,8 +285,8 @@ impl RankStep {
         let per_micro = spec.batch_size / micro_total;
         let (lo, hi) = rank_block(sampler, stage, rank, world)?;
         let slice = sampler.rank_slice(stage, step, rank, world)?;
-        // Loss sums over this rank's micro-batches: total, nll, count(nll), flow, count(flow).
-        let mut sums = [0.0f32; 5];
+        // Loss sums over this rank's micro-batches, then the ranks' busy times.
+        let mut sums = small_sums(busy_ms, delays, rank, world);
         for m in lo..hi {
             let refs = &slice[(m - lo) * per_micro..(m - lo + 1) * per_micro];
             let batch: Vec<Example> = refs
@@ -236,11 +305,14 @@ impl RankStep {
         let small = coll.all_reduce_sum_cancellable(&mut sums, deadline, stop)?;
         comm.merge(&small);
         let (losses, optim_stats) = apply_reduced(vla, optim, &mut self.grad, &sums, micro_total)?;
+        let (rank_busy_ms, rank_delay_ms) = rank_timings(&sums, world);
         Ok(StepOutcome {
             losses,
             optim: optim_stats,
             comm,
             elapsed: start.elapsed(),
+            rank_busy_ms,
+            rank_delay_ms,
         })
     }
 }
@@ -250,7 +322,7 @@ pub(crate) type LossTerms = Vec<(&'static str, f64)>;
 
 /// Adds one micro-batch's [`LossReport`] to a rank's loss sums: total, nll, count(nll), flow,
 /// count(flow) (the five values reduced beside the gradient).
-pub(crate) fn add_report(sums: &mut [f32; 5], report: &LossReport) {
+pub(crate) fn add_report(sums: &mut [f32], report: &LossReport) {
     sums[0] += report.total;
     if let Some(nll) = report.nll {
         sums[1] += nll;
@@ -268,7 +340,7 @@ pub(crate) fn apply_reduced(
     vla: &mut Vla,
     optim: &mut AdamW,
     grad: &mut [f32],
-    sums: &[f32; 5],
+    sums: &[f32],
     micro_total: usize,
 ) -> Result<(LossTerms, StepStats), TrainError> {
     let count = micro_total as f32;

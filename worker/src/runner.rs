@@ -44,6 +44,7 @@ use joyra_wire::{
 use crate::collective::CollectiveError;
 use crate::data::{self, DataError, DatasetExamples, Prepared, StageNeeds};
 use crate::group::{connect_collective, host_indices, ice_group, GroupPlan};
+use crate::rank::StepCtx;
 use crate::train::overlap::{CommThread, DEFAULT_BUCKET_LEN};
 use crate::train::{
     checkpoint_id, commit_state, resume, ReducedStep, Reducer, Stepper, TrainError,
@@ -470,6 +471,7 @@ impl ModelRunner {
             session: self.session.clone(),
             prefix: self.keys.collective(&order.job, order.generation),
             n_params,
+            delays: Default::default(),
         })
     }
 }
@@ -615,6 +617,8 @@ impl StageRunner for ModelRunner {
             return Ok(final_dir);
         }
         let group = self.group_plan(order, vla.param_count())?;
+        let delays = group.delays.clone();
+        let world = group.hosts.len();
         let transport = |e: CollectiveError| RunError::Retryable(e.to_string());
         let mut inline;
         let mut thread;
@@ -637,6 +641,10 @@ impl StageRunner for ModelRunner {
         bar.set_position(start_step);
         let mut parent = None;
         let mut last_losses = BTreeMap::new();
+        // This rank's busy time and its partners' message delays of the previous step,
+        // gathered with the next step's sums.
+        let mut busy_ms = 0.0f32;
+        let mut seen: Vec<(f32, f32)> = Vec::new();
         for step in start_step..plan.steps {
             if stop.load(Ordering::Relaxed) {
                 bar.finish_and_clear();
@@ -680,18 +688,22 @@ impl StageRunner for ModelRunner {
                 exposed,
             } = step_buf
                 .run(
-                    &mut vla,
-                    &mut optim,
-                    &sampler,
-                    &examples,
+                    StepCtx {
+                        vla: &mut vla,
+                        optim: &mut optim,
+                        sampler: &sampler,
+                        examples: &examples,
+                        stage: 0,
+                        step,
+                        loss: &loss,
+                        job_seed: plan.seed,
+                        deadline,
+                        stop,
+                        busy_ms,
+                        delays: &seen,
+                    },
                     &mut reducer,
-                    0,
-                    step,
-                    &loss,
-                    plan.seed,
                     self.bucket_len,
-                    deadline,
-                    stop,
                 )
                 .map_err(|e| match e {
                     TrainError::Collective(CollectiveError::Cancelled { .. })
@@ -701,6 +713,8 @@ impl StageRunner for ModelRunner {
                     }
                     e => train_err(e),
                 })?;
+            busy_ms = out.busy_ms();
+            seen = delays.take(world);
             if let Some(e) = ema.as_mut() {
                 e.update(vla.params().flat()).map_err(fatal)?;
             }
@@ -729,6 +743,8 @@ impl StageRunner for ModelRunner {
                     samples_per_sec: f64::from(plan.global_batch) / secs,
                     comm_fraction: (exposed.as_secs_f64() / secs).min(1.0),
                     world_size: order.world_size(),
+                    rank_busy_ms: out.rank_busy_ms.iter().map(|&b| f64::from(b)).collect(),
+                    rank_delay_ms: out.rank_delay_ms.iter().map(|&d| f64::from(d)).collect(),
                 }));
             }
             let done = step + 1;

@@ -15,7 +15,6 @@
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::PathBuf;
-use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
 use joyra_checkpoint::{ManifestFields, Store, TensorRef};
@@ -30,7 +29,7 @@ use joyra_sampler::{ExhaustPolicy, MixtureSampler, SampleRef, SourceSpec, StageM
 use joyra_wire::StepMetrics;
 
 use crate::collective::Collective;
-use crate::rank::{ExampleSource, RankStep, StepOutcome};
+use crate::rank::{ExampleSource, RankStep, StepCtx, StepOutcome, NEVER_STOP};
 
 pub mod overlap;
 
@@ -273,32 +272,20 @@ impl Stepper {
         Self::default()
     }
 
-    /// Runs `step` of sampler stage `stage` as `reducer`'s rank, in buckets of `bucket_len`
-    /// elements; the reduce ends with `CollectiveError::Cancelled` soon after `stop` is set.
-    #[allow(clippy::too_many_arguments)]
+    /// Runs `ctx.step` of sampler stage `ctx.stage` as `reducer`'s rank, in buckets of
+    /// `bucket_len` elements; the reduce ends with `CollectiveError::Cancelled` soon after
+    /// `ctx.stop` is set.
     pub fn run(
         &mut self,
-        vla: &mut Vla,
-        optim: &mut AdamW,
-        sampler: &MixtureSampler,
-        examples: &dyn ExampleSource,
+        ctx: StepCtx<'_>,
         reducer: &mut Reducer<'_>,
-        stage: usize,
-        step: u64,
-        loss: &StageLoss,
-        job_seed: u64,
         bucket_len: usize,
-        deadline: Duration,
-        stop: &AtomicBool,
     ) -> Result<ReducedStep, TrainError> {
-        let n = vla.param_count();
+        let n = ctx.vla.param_count();
         match reducer {
             Reducer::Inline(coll) => {
                 let buf = self.inline.get_or_insert_with(|| RankStep::new(n));
-                let outcome = buf.run_cancellable(
-                    vla, optim, sampler, examples, *coll, stage, step, loss, job_seed, bucket_len,
-                    deadline, stop,
-                )?;
+                let outcome = buf.run(ctx, *coll, bucket_len)?;
                 Ok(ReducedStep {
                     exposed: outcome.comm.elapsed,
                     outcome,
@@ -315,20 +302,7 @@ impl Stepper {
                 let buf = self
                     .overlapped
                     .get_or_insert_with(|| OverlapStep::new(n, bucket_len));
-                let out = buf.run_cancellable(
-                    vla,
-                    optim,
-                    sampler,
-                    examples,
-                    comm,
-                    stage,
-                    step,
-                    loss,
-                    job_seed,
-                    deadline,
-                    &mut |_: StepEvent| {},
-                    stop,
-                )?;
+                let out = buf.run(ctx, comm, &mut |_: StepEvent| {})?;
                 Ok(ReducedStep {
                     outcome: out.step,
                     exposed: out.exposed,
@@ -377,7 +351,6 @@ pub fn train_stage_with(
     let stage = sampler.stage(spec.stage_index)?.clone();
     let (rank, world) = (reducer.rank(), reducer.world());
     let mut step_buf = Stepper::new();
-    let never = AtomicBool::new(false);
     let mut report = StageReport {
         next_step: start_step,
         checkpoints: Vec::new(),
@@ -404,24 +377,27 @@ pub fn train_stage_with(
     };
     let names: Vec<String> = sampler.sources().iter().map(|s| s.name.clone()).collect();
     let mut parent: Option<String> = None;
+    let mut busy_ms = 0.0f32;
     for step in start_step..stage.steps {
+        let ctx = StepCtx {
+            vla: &mut *vla,
+            optim: &mut *optim,
+            sampler,
+            examples,
+            stage: spec.stage_index,
+            step,
+            loss: &spec.loss,
+            job_seed: spec.seed,
+            deadline: spec.collective_deadline,
+            stop: &NEVER_STOP,
+            busy_ms,
+            delays: &[],
+        };
         let ReducedStep {
             outcome: out,
             exposed,
-        } = step_buf.run(
-            vla,
-            optim,
-            sampler,
-            examples,
-            &mut reducer,
-            spec.stage_index,
-            step,
-            &spec.loss,
-            spec.seed,
-            spec.bucket_len,
-            spec.collective_deadline,
-            &never,
-        )?;
+        } = step_buf.run(ctx, &mut reducer, spec.bucket_len)?;
+        busy_ms = out.busy_ms();
         let losses: BTreeMap<String, f64> = out
             .losses
             .iter()
@@ -443,6 +419,8 @@ pub fn train_stage_with(
                 samples_per_sec: stage.batch_size as f64 / secs,
                 comm_fraction: (exposed.as_secs_f64() / secs).min(1.0),
                 world_size: world as u32,
+                rank_busy_ms: out.rank_busy_ms.iter().map(|&b| f64::from(b)).collect(),
+                rank_delay_ms: out.rank_delay_ms.iter().map(|&d| f64::from(d)).collect(),
             };
             let line = serde_json::to_string(&m).unwrap_or_default();
             let path = spec.metrics_path.clone().unwrap_or_default();

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use joyra_checkpoint::Store;
 use joyra_model::optim::AdamW;
 use joyra_worker::collective::{Collective, CollectiveError, CommStats, Local};
-use joyra_worker::rank::RankStep;
+use joyra_worker::rank::{RankStep, StepCtx, NEVER_STOP};
 use joyra_worker::train::overlap::{CommThread, OverlapStep, StepEvent};
 use joyra_worker::train::{
     run_tiny, run_tiny_with, tiny_job, train_stage, Reducer, SyntheticExamples,
@@ -239,12 +239,21 @@ fn the_first_bucket_is_reduced_while_the_last_backward_still_runs() {
     let mut vla = fresh();
     let mut optim = AdamW::new(optim_cfg, vla.params().decay_mask());
     let mut inline = RankStep::new(n);
-    inline
-        .run(
-            &mut vla, &mut optim, &sampler, &examples, &mut Local, 0, 0, &spec.loss, spec.seed,
-            4096, deadline,
-        )
-        .expect("inline step");
+    let ctx = StepCtx {
+        vla: &mut vla,
+        optim: &mut optim,
+        sampler: &sampler,
+        examples: &examples,
+        stage: 0,
+        step: 0,
+        loss: &spec.loss,
+        job_seed: spec.seed,
+        deadline,
+        stop: &NEVER_STOP,
+        busy_ms: 0.0,
+        delays: &[],
+    };
+    inline.run(ctx, &mut Local, 4096).expect("inline step");
     let want = bits(vla.params().flat());
     // Overlapped, recorded: the step's thread waits (bounded) at the first queued bucket for
     // the communication thread to start reducing it, so the order below is deterministic
@@ -261,31 +270,33 @@ fn the_first_bucket_is_reduced_while_the_last_backward_still_runs() {
     let bucket_len = 256;
     let mut step = OverlapStep::new(n, bucket_len);
     let mut first = true;
+    let ctx = StepCtx {
+        vla: &mut vla,
+        optim: &mut optim,
+        sampler: &sampler,
+        examples: &examples,
+        stage: 0,
+        step: 0,
+        loss: &spec.loss,
+        job_seed: spec.seed,
+        deadline,
+        stop: &NEVER_STOP,
+        busy_ms: 0.0,
+        delays: &[],
+    };
     let out = step
-        .run(
-            &mut vla,
-            &mut optim,
-            &sampler,
-            &examples,
-            &mut comm,
-            0,
-            0,
-            &spec.loss,
-            spec.seed,
-            deadline,
-            &mut |e| match e {
-                StepEvent::BucketQueued { bucket, .. } => {
-                    log.lock().expect("log lock").push(Event::Queued(bucket));
-                    if std::mem::take(&mut first) {
-                        let _ = rx.recv_timeout(Duration::from_secs(20));
-                    }
+        .run(ctx, &mut comm, &mut |e| match e {
+            StepEvent::BucketQueued { bucket, .. } => {
+                log.lock().expect("log lock").push(Event::Queued(bucket));
+                if std::mem::take(&mut first) {
+                    let _ = rx.recv_timeout(Duration::from_secs(20));
                 }
-                StepEvent::BackwardDone { last: true, .. } => {
-                    log.lock().expect("log lock").push(Event::LastBackwardDone)
-                }
-                _ => {}
-            },
-        )
+            }
+            StepEvent::BackwardDone { last: true, .. } => {
+                log.lock().expect("log lock").push(Event::LastBackwardDone)
+            }
+            _ => {}
+        })
         .expect("overlapped step");
     let log = log.lock().expect("log lock").clone();
     let buckets = step.buckets();
@@ -430,20 +441,21 @@ fn a_stop_flag_cancels_an_overlapped_step_waiting_for_a_silent_peer() {
         }
     };
     // A deadline far beyond the test: only the stop flag can end the wait.
-    let r = step.run_cancellable(
-        &mut vla,
-        &mut optim,
-        &sampler,
-        &examples,
-        &mut comm,
-        0,
-        0,
-        &spec.loss,
-        spec.seed,
-        Duration::from_secs(600),
-        &mut observe,
-        &stop,
-    );
+    let ctx = StepCtx {
+        vla: &mut vla,
+        optim: &mut optim,
+        sampler: &sampler,
+        examples: &examples,
+        stage: 0,
+        step: 0,
+        loss: &spec.loss,
+        job_seed: spec.seed,
+        deadline: Duration::from_secs(600),
+        stop: &stop,
+        busy_ms: 0.0,
+        delays: &[],
+    };
+    let r = step.run(ctx, &mut comm, &mut observe);
     assert!(
         matches!(
             r,
@@ -455,19 +467,21 @@ fn a_stop_flag_cancels_an_overlapped_step_waiting_for_a_silent_peer() {
     );
     assert!(comm.is_broken());
     // A broken thread refuses the next step at once.
-    let again = step.run(
-        &mut vla,
-        &mut optim,
-        &sampler,
-        &examples,
-        &mut comm,
-        0,
-        1,
-        &spec.loss,
-        spec.seed,
-        Duration::from_secs(600),
-        &mut |_| {},
-    );
+    let ctx = StepCtx {
+        vla: &mut vla,
+        optim: &mut optim,
+        sampler: &sampler,
+        examples: &examples,
+        stage: 0,
+        step: 1,
+        loss: &spec.loss,
+        job_seed: spec.seed,
+        deadline: Duration::from_secs(600),
+        stop: &NEVER_STOP,
+        busy_ms: 0.0,
+        delays: &[],
+    };
+    let again = step.run(ctx, &mut comm, &mut |_| {});
     assert!(again.is_err());
     drop(comm);
     let _ = release_tx.send(());

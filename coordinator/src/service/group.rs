@@ -134,6 +134,24 @@ impl Service {
             EventKind::Step(m) => {
                 live.last_progress = Instant::now();
                 live.rec.step = m.step + 1;
+                let (slow, fresh) = live.busy.observe(&m.rank_busy_ms, &m.rank_delay_ms);
+                let running = format!("stage {} running", live.rec.stage);
+                match slow.and_then(|s| Some((live.rec.group.get(s.rank)?.worker.clone(), s))) {
+                    Some((worker, s)) => {
+                        let host = self
+                            .members
+                            .info(&worker)
+                            .map_or_else(|| "an unknown host".to_string(), |i| i.host.clone());
+                        let note = s.describe(&format!("{worker} (rank {}, host {host})", s.rank));
+                        live.rec.message = format!("{running}; {note}");
+                        if fresh {
+                            tracing::warn!(job = %ev.job, %worker, "{note}");
+                            self.journal.log(&ev.job, &note)?;
+                        }
+                    }
+                    None if live.rec.message.contains("straggler") => live.rec.message = running,
+                    None => {}
+                }
                 let record = MetricsRecord {
                     unix_ms: unix_ms(),
                     generation: ev.generation,
@@ -430,6 +448,7 @@ impl Service {
         live.rec.group = peers.clone();
         live.rec.state = JobState::Running;
         live.rec.message = format!("stage {} running", live.rec.stage);
+        live.busy.reset();
         live.last_progress = Instant::now();
         live.verify_at = None;
         let names: Vec<&str> = peers.iter().map(|p| p.worker.as_str()).collect();

@@ -161,6 +161,14 @@ impl HierLink {
             .map(Some)
     }
 
+    /// Records the arrival delays of cross-host messages into `delays` (see
+    /// [`super::delays`]; same-host ones cross no link).
+    pub fn set_delays(&mut self, delays: std::sync::Arc<super::delays::SendDelays>) {
+        if let Some(r) = self.remote.as_mut() {
+            r.set_delays(delays);
+        }
+    }
+
     /// How many of this rank's partners share its host, and how many do not.
     pub fn partner_counts(&self) -> (usize, usize) {
         let (same, other) = split_partners(self.rank, &self.hosts);

@@ -20,6 +20,7 @@
 //! module must not decide membership or retry: the rank loop reports the error and the
 //! coordinator re-forms the group.
 
+pub mod delays;
 pub mod direct;
 pub mod hier;
 pub mod iceoryx2;

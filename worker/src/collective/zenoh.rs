@@ -4,8 +4,8 @@
 //! lower-ranked partners (explicit endpoints; multicast scouting and gossip off, so nothing
 //! outside the group is discovered; [`ZenohLink::with_session`] instead rides an existing session, prefix `{prefix}`). A rank subscribes to `{prefix}/ar/{rank}/*` and
 //! publishes to each partner on `{prefix}/ar/{peer}/{rank}` with congestion control
-//! `Block` (reliable, never dropped). A message is a 32-byte header (sender, [`Tag`], piece
-//! index) followed by f32 values in the host's byte order. A round ([`Link::exchange`]) goes
+//! `Block` (reliable, never dropped). A message is a 40-byte header (sender, [`Tag`], piece
+//! index, send time: [`super::delays`]) followed by f32 values in the host's byte order. A round ([`Link::exchange`]) goes
 //! in pieces of [`PIECE_LEN`] elements, interleaving this rank's puts with applying the
 //! partner's pieces, at most [`WINDOW`] ahead; values are applied straight out of the slices
 //! zenoh reassembled, without a contiguous copy. Messages that arrive before they are
@@ -16,6 +16,7 @@
 
 use std::collections::HashMap;
 use std::fmt;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use ::zenoh::bytes::ZBytes;
@@ -26,10 +27,12 @@ use ::zenoh::qos::CongestionControl;
 use ::zenoh::sample::{Sample, SampleKind};
 use ::zenoh::{Config, Session, Wait};
 
+use super::delays::{now_micros, SendDelays};
 use super::{tree, CollectiveError, Exchanged, Link, RecvOp, Tag, Until};
 
-/// Message header: sender, the tag's two words, the piece index (native-order u64s).
-const HEADER_BYTES: usize = 32;
+/// Message header: sender, the tag's two words, the piece index, the send time in µs since
+/// the Unix epoch (native-order u64s).
+const HEADER_BYTES: usize = 40;
 
 /// The piece index of a message sent whole by [`Link::send`].
 const WHOLE: u64 = u64::MAX;
@@ -97,6 +100,8 @@ pub struct ZenohLink {
     stash: HashMap<(usize, Tag, u64), ZBytes>,
     piece_len: usize,
     lost: Vec<usize>,
+    /// Where arrival delays per sender are recorded, if anyone reads them.
+    delays: Option<Arc<SendDelays>>,
     // Dropped last.
     session: Session,
 }
@@ -227,6 +232,7 @@ impl ZenohLink {
             stash: HashMap::new(),
             piece_len: PIECE_LEN,
             lost: Vec::new(),
+            delays: None,
             session,
         })
     }
@@ -254,8 +260,13 @@ impl ZenohLink {
         }
     }
 
-    /// The 32-byte header of a message: sender, tag and piece index.
-    fn decode(payload: &ZBytes) -> Option<(usize, Tag, u64)> {
+    /// Records every message's arrival delay into `delays` (see [`super::delays`]).
+    pub fn set_delays(&mut self, delays: Arc<SendDelays>) {
+        self.delays = Some(delays);
+    }
+
+    /// The header of a message: sender, tag, piece index and send time.
+    fn decode(payload: &ZBytes) -> Option<(usize, Tag, u64, u64)> {
         let mut head = [0u8; HEADER_BYTES];
         let mut n = 0;
         for s in payload.slices() {
@@ -275,7 +286,7 @@ impl ZenohLink {
             u64::from_ne_bytes(w)
         };
         let tag = Tag::from_words([word(1), word(2)])?;
-        Some((word(0) as usize, tag, word(3)))
+        Some((word(0) as usize, tag, word(3), word(4)))
     }
 
     /// Puts piece `piece` of `tag` (`data`) to `peer`: header and values copied once into
@@ -294,7 +305,7 @@ impl ZenohLink {
         })?;
         let mut msg = Vec::with_capacity(HEADER_BYTES + data.len() * 4);
         let [w0, w1] = tag.to_words();
-        for w in [self.rank as u64, w0, w1, piece] {
+        for w in [self.rank as u64, w0, w1, piece, now_micros()] {
             msg.extend_from_slice(&w.to_ne_bytes());
         }
         msg.extend_from_slice(bytemuck::cast_slice(data));
@@ -341,12 +352,15 @@ impl ZenohLink {
                 continue;
             };
             let payload = sample.payload().clone();
-            let Some((src, got, got_piece)) = Self::decode(&payload) else {
+            let Some((src, got, got_piece, sent)) = Self::decode(&payload) else {
                 return Err(err(
                     format!("decode message on {}", sample.key_expr()),
                     "shorter than its header or unknown phase",
                 ));
             };
+            if let Some(d) = &self.delays {
+                d.record(src, sent);
+            }
             if src == peer && got == tag && got_piece == piece {
                 return Ok((payload, start.elapsed()));
             }

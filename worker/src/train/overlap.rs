@@ -8,7 +8,7 @@
 //!   each (the last may be shorter).
 //! - The micro-batches before the last are pushed into [`TreeAccumulator`], the same fixed tree
 //!   ([`crate::collective::tree`]) `RankStep` uses. On the last one the model's ready hook
-//!   ([`Vla::loss_and_grad_with_values`]) hands over each parameter's final gradient; the
+//!   ([`Vla::loss_and_grad_with_values`](joyra_model::vla::Vla::loss_and_grad_with_values)) hands over each parameter's final gradient; the
 //!   rank's subtree for that range is finished there ([`TreeAccumulator::finish_range`]: the same
 //!   additions, on the same elements, in the same order as [`TreeAccumulator`]'s push and
 //!   finish), so no element's bits change.
@@ -21,7 +21,8 @@
 //!   has no expert graph): buckets are therefore queued in one fixed order, the highest index
 //!   first (the layout is creation order, so the last layers, which backward finishes first),
 //!   a finished bucket waiting until those above it are queued. The last of the order,
-//!   bucket 0, goes when backward returns, with the five loss sums appended (one call fewer).
+//!   bucket 0, goes when backward returns, with the small sums appended (the five loss sums
+//!   and one busy time per rank: one call fewer).
 //!
 //! The collectives may not be `Send` (iceoryx2 ports are not): [`CommThread::spawn`] builds
 //! the collective inside the thread from a `Send` closure, and the step talks to it through
@@ -46,14 +47,13 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use joyra_model::batch::Example;
-use joyra_model::loss::{LossReport, StageLoss};
-use joyra_model::optim::AdamW;
-use joyra_model::vla::Vla;
-use joyra_sampler::MixtureSampler;
+use joyra_model::loss::LossReport;
 
 use crate::collective::tree::TreeAccumulator;
 use crate::collective::{Collective, CollectiveError, CommStats};
-use crate::rank::{add_report, apply_reduced, micro_noise_seed, ExampleSource, StepOutcome};
+use crate::rank::{
+    add_report, apply_reduced, micro_noise_seed, rank_timings, small_sums, StepCtx, StepOutcome,
+};
 use crate::train::TrainError;
 
 /// The default bucket: 4 MB of `f32` gradients.
@@ -397,58 +397,23 @@ impl OverlapStep {
         &self.grad
     }
 
-    /// Runs `step` of sampler stage `stage` as `comm`'s rank, telling `observe` what happens.
-    #[allow(clippy::too_many_arguments)]
+    /// Runs `ctx.step` of sampler stage `ctx.stage` as `comm`'s rank, telling `observe`
+    /// what happens. The reduce ends, with [`CollectiveError::Cancelled`] inside
+    /// [`TrainError::Collective`], soon after `ctx.stop` is set (the rank loop's stop flag,
+    /// set by a coordinator cancel or re-form from another thread); the thread is broken then.
     pub fn run(
         &mut self,
-        vla: &mut Vla,
-        optim: &mut AdamW,
-        sampler: &MixtureSampler,
-        examples: &dyn ExampleSource,
+        ctx: StepCtx<'_>,
         comm: &mut CommThread,
-        stage: usize,
-        step: u64,
-        loss: &StageLoss,
-        job_seed: u64,
-        deadline: Duration,
         observe: &mut dyn FnMut(StepEvent),
-    ) -> Result<OverlapOutcome, TrainError> {
-        let never = AtomicBool::new(false);
-        self.run_cancellable(
-            vla, optim, sampler, examples, comm, stage, step, loss, job_seed, deadline, observe,
-            &never,
-        )
-    }
-
-    /// [`run`](Self::run) whose reduce also ends, with [`CollectiveError::Cancelled`] inside
-    /// [`TrainError::Collective`], soon after `stop` is set (the rank loop's stop flag, set by
-    /// a coordinator cancel or re-form from another thread); the thread is broken then.
-    #[allow(clippy::too_many_arguments)]
-    pub fn run_cancellable(
-        &mut self,
-        vla: &mut Vla,
-        optim: &mut AdamW,
-        sampler: &MixtureSampler,
-        examples: &dyn ExampleSource,
-        comm: &mut CommThread,
-        stage: usize,
-        step: u64,
-        loss: &StageLoss,
-        job_seed: u64,
-        deadline: Duration,
-        observe: &mut dyn FnMut(StepEvent),
-        stop: &AtomicBool,
     ) -> Result<OverlapOutcome, TrainError> {
         if comm.broken {
             return Err(TrainError::Collective(thread_error(
-                format!("step {step}"),
+                format!("step {}", ctx.step),
                 "an earlier step failed on this communication thread",
             )));
         }
-        let result = self.run_inner(
-            vla, optim, sampler, examples, comm, stage, step, loss, job_seed, deadline, observe,
-            stop,
-        );
+        let result = self.run_inner(ctx, comm, observe);
         if result.is_err() {
             // The queued calls no longer match the peers': no later step may use the thread.
             comm.broken = true;
@@ -457,22 +422,26 @@ impl OverlapStep {
         result
     }
 
-    #[allow(clippy::too_many_arguments)]
     fn run_inner(
         &mut self,
-        vla: &mut Vla,
-        optim: &mut AdamW,
-        sampler: &MixtureSampler,
-        examples: &dyn ExampleSource,
+        ctx: StepCtx<'_>,
         comm: &mut CommThread,
-        stage: usize,
-        step: u64,
-        loss: &StageLoss,
-        job_seed: u64,
-        deadline: Duration,
         observe: &mut dyn FnMut(StepEvent),
-        stop: &AtomicBool,
     ) -> Result<OverlapOutcome, TrainError> {
+        let StepCtx {
+            vla,
+            optim,
+            sampler,
+            examples,
+            stage,
+            step,
+            loss,
+            job_seed,
+            deadline,
+            stop,
+            busy_ms,
+            delays,
+        } = ctx;
         let start = Instant::now();
         let (rank, world) = (comm.rank(), comm.world());
         let spec = sampler.stage(stage)?;
@@ -501,8 +470,8 @@ impl OverlapStep {
         }
         let mut exposed = Duration::ZERO;
         let mut queued = 0usize;
-        // Loss sums over this rank's micro-batches: total, nll, count(nll), flow, count(flow).
-        let mut sums = [0.0f32; 5];
+        // Loss sums over this rank's micro-batches, then the ranks' busy times.
+        let mut sums = small_sums(busy_ms, delays, rank, world);
         for m in lo..hi {
             let refs = &slice[(m - lo) * per_micro..(m - lo + 1) * per_micro];
             let batch: Vec<Example> = refs
@@ -588,7 +557,7 @@ impl OverlapStep {
             observe(StepEvent::BackwardDone { micro: m, last });
             add_report(&mut sums, &report);
         }
-        // Bucket 0 (the last of the order) goes now, with the five loss sums appended: the
+        // Bucket 0 (the last of the order) goes now, with the small sums appended: the
         // tree is per element, so neither its gradient nor the sums change bits.
         if queued + 1 != n_buckets.max(1) || self.remaining.first().is_some_and(|&r| r > 0) {
             let b = if queued + 1 < n_buckets {
@@ -643,12 +612,15 @@ impl OverlapStep {
         }
         exposed += wait.elapsed();
         let (losses, optim_stats) = apply_reduced(vla, optim, &mut self.grad, &sums, micro_total)?;
+        let (rank_busy_ms, rank_delay_ms) = rank_timings(&sums, world);
         Ok(OverlapOutcome {
             step: StepOutcome {
                 losses,
                 optim: optim_stats,
                 comm: stats,
                 elapsed: start.elapsed(),
+                rank_busy_ms,
+                rank_delay_ms,
             },
             exposed,
             buckets: n_buckets,

@@ -119,7 +119,8 @@ pub fn serve(
 /// refuses new runs, and lets the running one end by itself (a preemptible runner stops at
 /// its next step boundary with a checkpoint). A run that stops because of the drain sends
 /// no `Stopped`: the coordinator learns of the leave from the liveliness token, which goes
-/// with the process, so it never counts the leaving worker as idle.
+/// with the process, so it never counts the leaving worker as idle. A drained agent closes
+/// `session` before it returns, flushing its last reports (the preemption's log line).
 pub fn serve_draining(
     session: &Session,
     keys: &Keys,
@@ -294,6 +295,14 @@ pub fn serve_draining(
     }
     for h in threads {
         let _ = h.join();
+    }
+    if drain.load(Ordering::Relaxed) {
+        // Leaving for good: a graceful close writes what is still queued on the wire (the
+        // preempted run's last reports, its "preempted" line among them) before the
+        // liveliness token goes, so the coordinator journals them before it sees the leave.
+        if let Err(e) = session.close().wait() {
+            tracing::warn!(error = %e, "closing the session after the drain");
+        }
     }
     Ok(())
 }

@@ -144,9 +144,12 @@ fn sigterm_of_a_worker_commits_exits_zero_and_the_job_resumes_with_the_same_bits
     );
     assert!(log.contains("preempted"), "w2 said what it did:\n{log}");
     eprintln!("w2 left {:?} after SIGTERM", t.elapsed());
-    // The job's log may or may not carry w2's own "preempted" line: it races with w2's exit.
     let logs = finish_equal(&c, &job, &dir, "SIGTERM of w2");
-    eprintln!("{logs}");
+    // w2 said so to the coordinator before it left: its session's close flushed the report.
+    assert!(
+        logs.contains("[w2 rank 1] preempted"),
+        "the job's log carries w2's preemption:\n{logs}"
+    );
 }
 
 #[test]

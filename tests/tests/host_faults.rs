@@ -2,7 +2,8 @@
 //! of a worker and of the coordinator (preemption: finish the step, commit, exit 0), a
 //! host's link going down mid-stage, and coming back (its worker rejoins at the next
 //! checkpoint), and a slow host (a `tc tbf` rate limit on its link: the coordinator names its
-//! worker as the straggler in `joyra job status`). Each ends in a finished job whose final parameters equal one uninterrupted
+//! worker as the straggler in `joyra job status`), and high latency (a delaying TCP proxy
+//! of the test crate between a host and the coordinator's router). Each ends in a finished job whose final parameters equal one uninterrupted
 //! worker's (`joyra train --local`) bit for bit.
 //!
 //! New fault tests across hosts go here; plain training across hosts in `across_hosts.rs`.
@@ -258,7 +259,11 @@ fn a_slow_host_is_named_the_straggler_and_the_job_ends_with_the_same_bits() {
         .lines()
         .filter_map(|l| {
             let v: serde_json::Value = serde_json::from_str(l).ok()?;
-            Some(format!("{} {}", v.pointer("/rank_busy_ms")?, v.pointer("/rank_delay_ms")?))
+            Some(format!(
+                "{} {}",
+                v.pointer("/rank_busy_ms")?,
+                v.pointer("/rank_delay_ms")?
+            ))
         })
         .collect();
     assert!(
@@ -273,5 +278,58 @@ fn a_slow_host_is_named_the_straggler_and_the_job_ends_with_the_same_bits() {
     assert!(
         logs.contains("straggler: w3"),
         "the job's log names the straggler:\n{logs}"
+    );
+}
+
+/// The delaying proxy (`tests/src/bin/joyra-delay-proxy.rs`).
+const PROXY: &str = env!("CARGO_BIN_EXE_joyra-delay-proxy");
+
+#[test]
+fn a_high_latency_link_slows_the_job_but_the_bits_stay_the_same() {
+    let mut c = Cluster::new("latency", 3);
+    c.coordinator(&["--mode", "router"]);
+    // Host 2 reaches the router only through a proxy on host 0 that delays every byte by
+    // 25 ms each way (a 50 ms round trip); host 1 connects directly.
+    let h0 = c.hosts.host(0).addr.clone();
+    let proxied = format!("{h0}:7449");
+    let upstream = format!("{h0}:{}", joyra_tests::cluster::COORDINATOR_PORT);
+    c.hosts.spawn(
+        0,
+        "proxy",
+        std::path::Path::new(PROXY),
+        &[&proxied, &upstream, "25"],
+    );
+    // It logs only failures (a bind error exits it); clients retry their connect anyway.
+    std::thread::sleep(Duration::from_millis(300));
+    let proxy_log = c.hosts.log("proxy");
+    assert!(proxy_log.is_empty(), "the proxy failed: {proxy_log}");
+    c.worker_with(1, "w1", &["--mode", "client"]);
+    let via = format!("tcp/{proxied}");
+    let (ep, host) = (via.as_str(), c.hosts.host(2).name.clone());
+    let args = [
+        "worker",
+        "--connect",
+        ep,
+        "--id",
+        "w2",
+        "--host",
+        &host,
+        "--mode",
+        "client",
+    ];
+    c.hosts
+        .spawn(2, "w2", &joyra_tests::cluster::joyra_bin(), &args);
+    c.wait_joined(&["w1", "w2"]);
+    reference();
+    let t = Instant::now();
+    let (job, dir) = c.submit("latency", &spec());
+    let logs = finish_equal(&c, &job, &dir, "high latency");
+    eprintln!(
+        "high latency (50 ms round trip for w2): the job took {:?}",
+        t.elapsed()
+    );
+    assert!(
+        logs.contains("ranks [\"w1\", \"w2\"]") && !logs.contains("re-forming"),
+        "both workers trained through the delay, without a re-form:\n{logs}"
     );
 }

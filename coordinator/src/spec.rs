@@ -552,7 +552,7 @@ weights = { sim = 0.5, real = 0.5 }
             assert_eq!(j.workers, count);
         }
         // M not W·2^k: refused naming the stage's micro_batches.
-        for (count, micro) in [(3, 4), (3, 6), (5, 15), (6, 18), (4, 6)] {
+        for (count, micro) in [(3, 4), (3, 9), (5, 15), (6, 18), (4, 6)] {
             match job(&with(count, 1, micro)) {
                 Err(SpecError::Invalid { key, message, .. }) => {
                     assert_eq!(key, "stages[0].micro_batches", "W={count} M={micro}");

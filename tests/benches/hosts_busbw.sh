@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # All-reduce busbw between two simulated hosts (zenoh over a veth pair) and inside one
-# (iceoryx2), W = 2, with the bench peer of joyra-worker. By hand, as root, never in CI:
+# (iceoryx2), W = 2, with the bench peer of joyra-worker; beside it, where PyTorch is
+# installed, torch.distributed Gloo between the same two hosts
+# (benches/peers/gloo_allreduce.py), and memcpy (numpy.copyto). By hand, as root, never in CI:
 #   cargo build --release -p joyra-worker --bin joyra-allreduce-peer
 #   bash tests/benches/hosts_busbw.sh [target/release/joyra-allreduce-peer] [MiB list]
 # busbw = bytes · 2(W−1)/W / seconds (the median of the timed calls); W = 2 makes it bytes/s.
@@ -35,12 +37,24 @@ wait
 "$peer" --transport iceoryx2 --group "i$$" --rank 1 "${common[@]}" --out "$out/i1.jsonl" >/dev/null &
 "$peer" --transport iceoryx2 --group "i$$" --rank 0 "${common[@]}" --out "$out/i0.jsonl" >/dev/null
 wait
+gloo=$(dirname "$0")/../../benches/peers/gloo_allreduce.py
+if python3 -c "import torch" 2>/dev/null; then
+    g=(--world 2 --addr 10.78.0.1 --port 29511 --mib "$mib" --iters 5)
+    ip netns exec "$tag-b" python3 "$gloo" --rank 1 "${g[@]}" --out "$out/g1.jsonl" &
+    ip netns exec "$tag-a" python3 "$gloo" --rank 0 "${g[@]}" --out "$out/g0.jsonl"
+    wait
+fi
+python3 "$gloo" --memcpy --mib "$mib" --iters 5 --out "$out/m0.jsonl"
 python3 - "$out" <<'PY'
-import json, statistics, sys
+import json, os, statistics, sys
 d = sys.argv[1]
 print("| transport | MiB | median s | busbw GB/s |")
 print("| --- | --- | --- | --- |")
-for name, f in [("zenoh, 2 hosts", "z0.jsonl"), ("iceoryx2, 1 host", "i0.jsonl")]:
+runs = [("zenoh, 2 hosts", "z0.jsonl"), ("iceoryx2, 1 host", "i0.jsonl"),
+        ("Gloo, 2 hosts", "g0.jsonl"), ("memcpy (bytes copied / s)", "m0.jsonl")]
+for name, f in runs:
+    if not os.path.exists(f"{d}/{f}"):
+        continue
     for line in open(f"{d}/{f}"):
         r = json.loads(line)
         s = statistics.median(r["seconds"])

@@ -124,6 +124,14 @@ pub fn model_spec_batch(
     s
 }
 
+/// Holds the machine for one timing-sensitive test: the fault tests of a file run one at a
+/// time (on two cores, parallel jobs starve each other's leases and control replies).
+/// Recovers from a test that panicked while holding it.
+pub fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// One model tensor: name, shape, values as bits.
 pub type TensorBits = (String, Vec<usize>, Vec<u32>);
 

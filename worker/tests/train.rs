@@ -335,10 +335,10 @@ fn the_first_bucket_is_reduced_while_the_last_backward_still_runs() {
             _ => None,
         })
         .collect();
-    // Bucket 0, the last, carries the five loss sums.
+    // Bucket 0, the last, carries the small sums: five loss sums, three timing slots a rank.
     let want_lens: Vec<usize> = (0..out.buckets)
         .rev()
-        .map(|b| buckets.range(b).len() + if b == 0 { 5 } else { 0 })
+        .map(|b| buckets.range(b).len() + if b == 0 { 5 + 3 } else { 0 })
         .collect();
     assert_eq!(starts, want_lens);
     assert!(

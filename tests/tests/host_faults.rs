@@ -296,7 +296,7 @@ fn a_high_latency_link_slows_the_job_but_the_bits_stay_the_same() {
     c.coordinator(&["--mode", "router"]);
     // Host 2 reaches the router only through a proxy on host 0 that delays every byte by
     // 25 ms each way (a 50 ms round trip); host 1 connects directly.
-    let h0 = c.hosts.host(0).addr.clone();
+    let h0 = c.hosts.host(0).addr;
     let proxied = format!("{h0}:7449");
     let upstream = format!("{h0}:{}", joyra_tests::cluster::COORDINATOR_PORT);
     c.hosts.spawn(

@@ -152,11 +152,11 @@ mod tests {
         for world in 1..=17usize {
             let mut met = vec![vec![0u32; world]; world];
             for round in 0..rounds(world) {
-                for r in 0..world {
+                for (r, row) in met.iter_mut().enumerate() {
                     if let Some(p) = round_partner(r, world, round) {
                         assert_ne!(p, r, "W={world} round {round}");
                         assert_eq!(round_partner(p, world, round), Some(r), "W={world}");
-                        met[r][p] += 1;
+                        row[p] += 1;
                     }
                 }
             }

@@ -10,11 +10,14 @@
 //! with [`tree::fold_slots`] — the padded tree, exactly as one process would. The all-gather
 //! then copies each finished segment to every rank, without arithmetic.
 //!
-//! Both phases run in `W − 1` (even `W`) or `W` (odd `W`) rounds of the round-robin
-//! tournament ([`round_partner`]): in each round every rank exchanges with at most one partner,
-//! so a link needs no more buffering than recursive halving needs. Each rank sends and
-//! receives `(W − 1)/W · S` bytes per phase for a bucket of `S` bytes, the volume of a ring,
-//! in `W − 1` messages per phase instead of `log2 W`.
+//! Both phases run in the `W − 1` rounds of the shift schedule ([`shift_partners`]): in round
+//! `j` rank `r` sends to `r + j` and receives from `r − j` (mod `W`), so every rank is busy in
+//! every round and at most one message per directed pair and phase is in flight (a link needs
+//! no more buffering than recursive halving needs). Each rank sends and receives
+//! `(W − 1)/W · S` bytes per phase for a bucket of `S` bytes, the volume of a ring, in `W − 1`
+//! messages per phase instead of `log2 W`. (A first version paired ranks by the round-robin
+//! tournament, one exchange a round: for odd W a rank idles each round and the rounds
+//! serialise; W = 3 over iceoryx2 reached 0.26–0.31 GB/s busbw against 0.59–0.65 for W = 4.)
 
 use std::ops::Range;
 
@@ -29,34 +32,14 @@ pub fn segment(len: usize, s: usize, world: usize) -> Range<usize> {
     s * len / world..(s + 1) * len / world
 }
 
-/// The number of rounds of the round-robin schedule for `world` ranks: `world − 1` for an
-/// even world, `world` for an odd one (each rank idles in one round).
-pub fn rounds(world: usize) -> usize {
-    (world + (world & 1)).saturating_sub(1)
-}
-
-/// `rank`'s partner in `round` of the round-robin tournament over `world` ranks (the circle
-/// method on the next even count; `None`: this rank idles this round). Symmetric: if `p` is
-/// `r`'s partner then `r` is `p`'s, and over all rounds every other rank is met exactly once.
-pub fn round_partner(rank: usize, world: usize, round: usize) -> Option<usize> {
-    let n = world + (world & 1);
-    if n < 2 {
-        return None;
-    }
-    let m = n - 1;
-    let j = round % m;
-    let p = if rank == m {
-        // The fixed seat meets the i with 2i ≡ j (mod m); m is odd, so 2⁻¹ = (m + 1)/2.
-        j * m.div_ceil(2) % m
-    } else {
-        let p = (j + m - rank) % m;
-        if p == rank {
-            m
-        } else {
-            p
-        }
-    };
-    (p < world).then_some(p)
+/// The ranks `rank` sends to and receives from in round `round` (1 ≤ round < world) of the
+/// shift schedule: `rank + round` and `rank − round` (mod world). Every rank is busy in every
+/// round, and over the `world − 1` rounds it sends to and receives from every other rank once.
+pub fn shift_partners(rank: usize, world: usize, round: usize) -> (usize, usize) {
+    (
+        (rank + round) % world,
+        (rank + world - round % world) % world,
+    )
 }
 
 /// Who is calling and which message of the protocol: the tags' fields.
@@ -101,43 +84,27 @@ pub fn reduce_bucket<L: Link + ?Sized>(
     scratch.clear();
     scratch.resize(world * seg, 0.0);
     scratch[rank * seg..(rank + 1) * seg].copy_from_slice(&buf[mine.clone()]);
-    for round in 0..rounds(world) {
-        let Some(p) = round_partner(rank, world, round) else {
-            continue;
-        };
+    for round in 1..world {
+        let (to, from) = shift_partners(rank, world, round);
         let tag = call.tag(Phase::ReduceScatter, round);
-        let give = &buf[segment(len, p, world)];
-        let slot = &mut scratch[p * seg..(p + 1) * seg];
-        let x = link.exchange(p, tag, call.step, until, give, RecvOp::Copy, slot)?;
-        stats.bytes_sent += x.bytes_sent;
-        stats.messages += x.messages;
-        stats.wait += x.wait;
+        stats.bytes_sent += link.send(to, tag, &buf[segment(len, to, world)])?;
+        stats.messages += 1;
+        let slot = &mut scratch[from * seg..(from + 1) * seg];
+        stats.wait += link.recv(from, tag, call.step, until, RecvOp::Copy, slot)?;
         stats.bytes_received += (seg * 4) as u64;
     }
     if seg > 0 {
         tree::fold_slots(scratch, seg);
         buf[mine.clone()].copy_from_slice(&scratch[..seg]);
     }
-    for round in 0..rounds(world) {
-        let Some(p) = round_partner(rank, world, round) else {
-            continue;
-        };
+    for round in 1..world {
+        let (to, from) = shift_partners(rank, world, round);
         let tag = call.tag(Phase::AllGather, round);
-        let theirs = segment(len, p, world);
+        stats.bytes_sent += link.send(to, tag, &buf[mine.clone()])?;
+        stats.messages += 1;
+        let theirs = segment(len, from, world);
         let received = theirs.len();
-        // My finished segment and the partner's, disjoint ranges of `buf` (either may be
-        // empty when the bucket has fewer elements than ranks).
-        let (done, other) = if mine.end <= theirs.start {
-            let (a, b) = buf.split_at_mut(theirs.start);
-            (&a[mine.clone()], &mut b[..received])
-        } else {
-            let (a, b) = buf.split_at_mut(mine.start);
-            (&b[..seg], &mut a[theirs])
-        };
-        let x = link.exchange(p, tag, call.step, until, done, RecvOp::Copy, other)?;
-        stats.bytes_sent += x.bytes_sent;
-        stats.messages += x.messages;
-        stats.wait += x.wait;
+        stats.wait += link.recv(from, tag, call.step, until, RecvOp::Copy, &mut buf[theirs])?;
         stats.bytes_received += (received * 4) as u64;
     }
     Ok(())
@@ -148,21 +115,22 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_schedule_meets_every_partner_once_symmetrically() {
-        for world in 1..=17usize {
-            let mut met = vec![vec![0u32; world]; world];
-            for round in 0..rounds(world) {
-                for (r, row) in met.iter_mut().enumerate() {
-                    if let Some(p) = round_partner(r, world, round) {
-                        assert_ne!(p, r, "W={world} round {round}");
-                        assert_eq!(round_partner(p, world, round), Some(r), "W={world}");
-                        row[p] += 1;
-                    }
+    fn the_shift_schedule_pairs_every_send_with_its_receive_once() {
+        for world in 2..=17usize {
+            let mut sent = vec![vec![0u32; world]; world];
+            for round in 1..world {
+                for (r, row) in sent.iter_mut().enumerate() {
+                    let (to, from) = shift_partners(r, world, round);
+                    assert_ne!(to, r, "W={world} round {round}");
+                    // Whom r sends to this round receives from r this round.
+                    assert_eq!(shift_partners(to, world, round).1, r, "W={world}");
+                    assert_ne!(from, r);
+                    row[to] += 1;
                 }
             }
-            for (r, row) in met.iter().enumerate() {
+            for (r, row) in sent.iter().enumerate() {
                 for (p, &n) in row.iter().enumerate() {
-                    assert_eq!(n, u32::from(p != r), "W={world}: {r} met {p} {n} times");
+                    assert_eq!(n, u32::from(p != r), "W={world}: {r} sent to {p} {n} times");
                 }
             }
         }

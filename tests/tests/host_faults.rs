@@ -149,7 +149,8 @@ fn sigterm_of_a_worker_commits_exits_zero_and_the_job_resumes_with_the_same_bits
     let logs = finish_equal(&c, &job, &dir, "SIGTERM of w2");
     // w2 said so to the coordinator before it left: its session's close flushed the report.
     assert!(
-        logs.contains("[w2 rank 1] preempted"),
+        logs.lines()
+            .any(|l| l.contains("[w2 rank 1") && l.contains("] preempted")),
         "the job's log carries w2's preemption:\n{logs}"
     );
 }

@@ -114,6 +114,16 @@ impl Service {
             return Ok(());
         };
         if ev.generation != live.rec.generation || live.rec.state != JobState::Running {
+            // A log line is history whatever the group: a preempted worker's last words may
+            // arrive after the coordinator saw its token go and re-formed.
+            if let EventKind::Log { text } = &ev.kind {
+                let line = format!(
+                    "[{} rank {}, generation {}] {text}",
+                    ev.worker, ev.rank, ev.generation
+                );
+                self.journal.log(&ev.job, &line)?;
+                return Ok(());
+            }
             tracing::debug!(job = %ev.job, generation = ev.generation, "stale event ignored");
             return Ok(());
         }

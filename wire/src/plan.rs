@@ -152,7 +152,7 @@ pub struct StagePlan {
     pub steps: u64,
     /// Samples per global batch (summed over ranks).
     pub global_batch: u32,
-    /// Fixed micro-batches per global batch (a power of two ≥ the largest world size);
+    /// Fixed micro-batches per global batch (W·2^k for every world size W the job runs at);
     /// rank r of W takes micro-batches `[r·M/W, (r+1)·M/W)`.
     pub micro_batches: u32,
     /// The learning-rate schedule.

@@ -114,6 +114,16 @@ impl Service {
             return Ok(());
         };
         if ev.generation != live.rec.generation || live.rec.state != JobState::Running {
+            // A log line is history whatever the group: a preempted worker's last words may
+            // arrive after the coordinator saw its token go and re-formed.
+            if let EventKind::Log { text } = &ev.kind {
+                let line = format!(
+                    "[{} rank {}, generation {}] {text}",
+                    ev.worker, ev.rank, ev.generation
+                );
+                self.journal.log(&ev.job, &line)?;
+                return Ok(());
+            }
             tracing::debug!(job = %ev.job, generation = ev.generation, "stale event ignored");
             return Ok(());
         }
@@ -134,6 +144,24 @@ impl Service {
             EventKind::Step(m) => {
                 live.last_progress = Instant::now();
                 live.rec.step = m.step + 1;
+                let (slow, fresh) = live.busy.observe(&m.rank_busy_ms, &m.rank_delay_ms);
+                let running = format!("stage {} running", live.rec.stage);
+                match slow.and_then(|s| Some((live.rec.group.get(s.rank)?.worker.clone(), s))) {
+                    Some((worker, s)) => {
+                        let host = self
+                            .members
+                            .info(&worker)
+                            .map_or_else(|| "an unknown host".to_string(), |i| i.host.clone());
+                        let note = s.describe(&format!("{worker} (rank {}, host {host})", s.rank));
+                        live.rec.message = format!("{running}; {note}");
+                        if fresh {
+                            tracing::warn!(job = %ev.job, %worker, "{note}");
+                            self.journal.log(&ev.job, &note)?;
+                        }
+                    }
+                    None if live.rec.message.contains("straggler") => live.rec.message = running,
+                    None => {}
+                }
                 let record = MetricsRecord {
                     unix_ms: unix_ms(),
                     generation: ev.generation,
@@ -158,6 +186,8 @@ impl Service {
                         path.display()
                     ),
                 )?;
+                // A boundary: workers that came back (a host's link up again) join here.
+                self.grow_at_checkpoint(&ev.job)?;
             }
             EventKind::StageDone { stage, checkpoint } if ev.rank == 0 => {
                 self.stage_done(&ev.job, stage, checkpoint)?;
@@ -428,6 +458,7 @@ impl Service {
         live.rec.group = peers.clone();
         live.rec.state = JobState::Running;
         live.rec.message = format!("stage {} running", live.rec.stage);
+        live.busy.reset();
         live.last_progress = Instant::now();
         live.verify_at = None;
         let names: Vec<&str> = peers.iter().map(|p| p.worker.as_str()).collect();

@@ -3,8 +3,8 @@
 //! - Order: higher `[workers] priority` first, then first submitted first (FIFO), then id.
 //! - Gang scheduling: a job that has not started yet starts with all of its `count` workers
 //!   or not at all; a job already under way (a later stage, a re-form) keeps the elastic
-//!   rules (after the replacement grace, any size from `min_count` that divides the
-//!   micro-batches).
+//!   rules (after the replacement grace, any size from `min_count` that every remaining
+//!   stage can run with one worker's bits: `micro_batches = W·2^k`, see `spec::world_fits`).
 //! - No job jumps the queue over an earlier one that could be placed once workers free up
 //!   (no starvation); an earlier job that wants more workers than are alive for it blocks
 //!   no one, since it cannot start until more join.
@@ -16,7 +16,7 @@
 
 use joyra_wire::{JobId, JobState, Peer};
 
-use super::{Service, ServiceError};
+use super::{reforming_line, Service, ServiceError};
 use crate::journal::unix_ms;
 
 /// One waiting job's place in the queue.
@@ -70,13 +70,16 @@ impl Service {
             let id = &place.id;
             let (want, min, hosts, grace_over, micro, fresh, timeout) = {
                 let l = &self.jobs[id];
-                let stage = &l.rec.job.stages[usize::from(l.rec.stage - 1)];
+                let from = usize::from(l.rec.stage - 1);
                 (
                     l.rec.job.workers as usize,
                     l.rec.job.min_workers as usize,
                     l.rec.job.hosts.clone(),
                     l.waiting_since.elapsed() >= self.cfg.replacement_grace,
-                    stage.micro_batches as usize,
+                    l.rec.job.stages[from..]
+                        .iter()
+                        .map(|s| s.micro_batches)
+                        .collect::<Vec<u32>>(),
                     l.rec.generation == 0,
                     l.rec.job.spec.workers.queue_timeout_ms,
                 )
@@ -126,10 +129,10 @@ impl Service {
                 if n < want && !grace_over {
                     0
                 } else {
-                    // A world size must divide the fixed micro-batches (bit-identical results;
-                    // with a power-of-two M that makes it a power of two, which the collective
-                    // needs), even below `min` (then the job waits).
-                    while n > 0 && micro % n != 0 {
+                    // Only a world size every remaining stage can run with one rank's bits
+                    // (`micro_batches = W·2^k`, or W = 1), even below `min` (then the job
+                    // waits).
+                    while n > 0 && !micro.iter().all(|&m| crate::spec::world_fits(m, n as u32)) {
                         n -= 1;
                     }
                     if n < min.max(1) {
@@ -160,6 +163,48 @@ impl Service {
             }
             self.form(id, peers)?;
         }
+        Ok(())
+    }
+
+    /// At a checkpoint of a running group smaller than the job wants: when idle workers make
+    /// a larger group that every remaining stage can run (`spec::world_fits`), stops the group
+    /// and sends the job back to the queue, to resume from that checkpoint with them (the
+    /// bits do not depend on W). Spends no restart. Not at a stage's last step: the stage's
+    /// end is a boundary of its own.
+    pub(super) fn grow_at_checkpoint(&mut self, id: &JobId) -> Result<(), ServiceError> {
+        let Some(live) = self.jobs.get(id) else {
+            return Ok(());
+        };
+        let (have, want) = (live.rec.group.len(), live.rec.job.workers as usize);
+        let from = usize::from(live.rec.stage - 1);
+        let last_step = live.rec.job.stages[from].steps;
+        if live.rec.state != JobState::Running || have >= want || live.rec.step >= last_step {
+            return Ok(());
+        }
+        let idle = self.idle_workers(&live.rec.job.hosts).len();
+        let fits = |n: usize| {
+            live.rec.job.stages[from..]
+                .iter()
+                .all(|s| crate::spec::world_fits(s.micro_batches, n as u32))
+        };
+        let Some(target) = (have + 1..=want.min(have + idle)).rev().find(|&n| fits(n)) else {
+            return Ok(());
+        };
+        let reason = format!(
+            "scaling up from {have} to {target} workers at the checkpoint of step {}",
+            live.rec.step
+        );
+        let live = self.jobs.get_mut(id).expect("looked up above");
+        live.rec.state = JobState::Reforming;
+        live.rec.message = reason.clone();
+        // The replacement grace lets the stopped ranks report free before the group forms.
+        live.waiting_since = std::time::Instant::now();
+        let group = std::mem::take(&mut live.rec.group);
+        let generation = live.rec.generation;
+        self.journal
+            .record(&live.rec, &reforming_line(&live.rec, &reason))?;
+        tracing::info!(job = %id, reason, "re-forming");
+        self.stop_group(id, generation, &group, &reason);
         Ok(())
     }
 

@@ -334,8 +334,8 @@ fn run_chart(test: &str, tls: bool, router: bool) {
     for &i in &workers {
         let log = k.hosts.log(&format!("{}.worker", k.pods[i].name));
         assert!(
-            log.matches("iceoryx2_levels=1").count() >= RANKS as usize,
-            "{}: every rank's all-reduce has an iceoryx2 level:\n{log}",
+            log.matches("iceoryx2_partners=1").count() >= RANKS as usize,
+            "{}: every rank's all-reduce has an iceoryx2 partner:\n{log}",
             k.pods[i].name
         );
     }

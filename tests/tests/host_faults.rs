@@ -209,8 +209,11 @@ fn a_host_whose_link_comes_back_rejoins_at_a_checkpoint_and_the_bits_stay_the_sa
     let t = Instant::now();
     let logs = finish_equal_to(&c, &job, &dir, "link back", long_reference());
     let both = "ranks [\"w1\", \"w2\"]";
+    // A group with both after the one without w2: w2 rejoined at a checkpoint or a stage's
+    // start. (Its first step there can still time out while zenoh re-links the two hosts, and
+    // the group re-forms without it again; the bits hold either way.)
     let back = logs
-        .rfind(alone)
+        .find(alone)
         .and_then(|at| logs[at..].find(both))
         .is_some();
     eprintln!(

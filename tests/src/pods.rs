@@ -20,7 +20,8 @@
 //!   the container's `runAsUser`/`runAsGroup`/`fsGroup` (no new privileges) for the process.
 //!
 //! [`Kubelet::tick`] restarts containers that exit as their pod's `restartPolicy` says.
-//! `joyra` is found on `PATH` (the directory of [`crate::cluster::joyra_bin`]) as in the image.
+//! `joyra` is found on `PATH` (the directory of [`crate::cluster::joyra_bin`], bound at
+//! `/opt/joyra-test/bin`) as in the image.
 //! Mount points the chart names (`/data`, `/etc/joyra/…`, `/var/lib/joyra`) are created empty
 //! on the machine's root filesystem if absent; everything else is private to the pod.
 //! A Secret's files come from a directory the test names in [`Kubelet::secrets`]. A
@@ -35,6 +36,10 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 use crate::cluster::joyra_bin;
+
+/// Where a container finds `joyra` (the image's `PATH` entry for it): the test's target
+/// directory bound there in the pod's mount namespace.
+const POD_BIN: &str = "/opt/joyra-test/bin";
 use crate::hosts::Hosts;
 
 /// The chart's directory in the repository.
@@ -476,6 +481,13 @@ impl Kubelet {
         // Bind sources live under /tmp: cover /tmp last.
         mounts.sort_by_key(|(at, _, _)| (at == "/tmp", at.matches('/').count(), at.clone()));
         let mut script = String::from("set -e; ");
+        // The joyra binary at a fixed path, bound before any volume covers where it lies (a
+        // checkout under /tmp is hidden by the pod's /tmp emptyDir).
+        let bin_dir = joyra_bin().parent().expect("a bin dir").to_path_buf();
+        script.push_str(&format!(
+            "mkdir -p {POD_BIN}; mount --bind {} {POD_BIN}; mount -o remount,bind,ro {POD_BIN}; ",
+            q(&bin_dir)
+        ));
         for (at, _, _) in &mounts {
             script.push_str(&format!("mkdir -p {}; ", q(Path::new(at))));
         }
@@ -509,11 +521,8 @@ impl Kubelet {
              --groups={fs_group} {nnp} -- \"$@\""
         ));
         let argv: Vec<String> = argv.iter().map(|a| expand(a, &env)).collect();
-        let bin_dir = joyra_bin().parent().expect("a bin dir").to_path_buf();
-        let path = format!(
-            "{}:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
-            bin_dir.display()
-        );
+        let path =
+            format!("{POD_BIN}:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin");
         let mut c = Command::new("setpriv");
         c.env_clear()
             .env("PATH", path)

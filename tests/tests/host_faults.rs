@@ -30,7 +30,7 @@ fn spec() -> String {
 
 /// Steps per stage of the link-back test: long enough at W = 1 for the host's worker to
 /// reconnect before the job ends.
-const LONG_STEPS: u64 = 80;
+const LONG_STEPS: u64 = 300;
 
 /// The link-back test's spec: [`spec`] with [`LONG_STEPS`] steps a stage.
 fn long_spec() -> String {

@@ -28,8 +28,8 @@ fn spec() -> String {
     model_spec_text("faults", shared_data(), STEPS, 2, MICRO, 10_000)
 }
 
-/// Steps per stage of the link-back test: long enough at W = 1 for the host's worker to
-/// reconnect before the job ends.
+/// Steps per stage of the link-back and worker-SIGTERM tests: long enough at W = 1 for the
+/// host's worker to reconnect before the job ends, and for a SIGTERM to land mid-stage.
 const LONG_STEPS: u64 = 300;
 
 /// The link-back test's spec: [`spec`] with [`LONG_STEPS`] steps a stage.
@@ -133,8 +133,11 @@ fn finish_equal_to(
 #[test]
 fn sigterm_of_a_worker_commits_exits_zero_and_the_job_resumes_with_the_same_bits() {
     let _machine = one_at_a_time();
-    let (mut c, job, dir) = two_host_job("sigterm-worker");
-    wait_checkpoint(&c, &dir, 2, 0);
+    // The long stages: with 6 steps a stage the SIGTERM could land between two stages (the
+    // tiny model's steps take milliseconds), where the agent rightly leaves without a commit.
+    long_reference();
+    let (mut c, job, dir) = two_host_job_of("sigterm-worker", &long_spec());
+    wait_checkpoint(&c, &dir, 1, 2);
     // Rank 1 goes: any rank can commit (every rank holds the same state).
     c.hosts.signal("w2", "TERM");
     let t = Instant::now();
@@ -146,7 +149,7 @@ fn sigterm_of_a_worker_commits_exits_zero_and_the_job_resumes_with_the_same_bits
     );
     assert!(log.contains("preempted"), "w2 said what it did:\n{log}");
     eprintln!("w2 left {:?} after SIGTERM", t.elapsed());
-    let logs = finish_equal(&c, &job, &dir, "SIGTERM of w2");
+    let logs = finish_equal_to(&c, &job, &dir, "SIGTERM of w2", long_reference());
     // w2 said so to the coordinator before it left: its session's close flushed the report.
     assert!(
         logs.lines()

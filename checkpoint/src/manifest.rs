@@ -43,6 +43,10 @@ pub struct ManifestFields {
     pub metrics: BTreeMap<String, f64>,
     /// Id of the checkpoint this one continued from.
     pub parent: Option<String>,
+    /// The scene seeds of every episode the weights were trained on, this job's data and
+    /// that of any checkpoint it started from, as sorted half-open `[start, end)` pairs
+    /// (`joyra_sampler::splits::SeedRanges`); evaluation refuses seeds inside them.
+    pub training_seeds: Vec<[u64; 2]>,
 }
 
 /// A checkpoint's `manifest.json`.
@@ -72,6 +76,10 @@ pub struct Manifest {
     pub metrics: BTreeMap<String, f64>,
     /// Parent checkpoint id.
     pub parent: Option<String>,
+    /// The training data's scene seeds as `[start, end)` pairs (none recorded before
+    /// manifests carried them).
+    #[serde(default)]
+    pub training_seeds: Vec<[u64; 2]>,
     /// Commit time, seconds since the Unix epoch.
     pub created_unix: u64,
     /// Every file of the checkpoint except the manifest itself and its signature.
@@ -99,6 +107,7 @@ impl Manifest {
             world_size: f.world_size,
             metrics: f.metrics.clone(),
             parent: f.parent.clone(),
+            training_seeds: f.training_seeds.clone(),
             created_unix,
             files,
         }

@@ -54,6 +54,8 @@ pub struct PolicyInputs<'a> {
     pub action_space: &'a Value,
     /// Run settings of the deployed policy (an object; `{}`: the runtime's defaults).
     pub run_settings: &'a Value,
+    /// The scene seeds the weights were trained on (`Manifest::training_seeds`).
+    pub training_seeds: &'a [[u64; 2]],
 }
 
 /// A policy directory's `policy.json`.
@@ -69,6 +71,11 @@ pub struct PolicyManifest {
     pub source_manifest_sha256: String,
     /// Export time, seconds since the Unix epoch.
     pub created_unix: u64,
+    /// The scene seeds the weights were trained on, `[start, end)` pairs (signed with the
+    /// manifest; none recorded for exports made before they existed, or for an untrained
+    /// policy).
+    #[serde(default)]
+    pub training_seeds: Vec<[u64; 2]>,
     /// Size and sha256 of every file except this manifest and its signature.
     pub files: BTreeMap<String, FileEntry>,
 }
@@ -154,6 +161,7 @@ pub fn export_policy(
             source_checkpoint: inputs.source_checkpoint.to_string(),
             source_manifest_sha256: inputs.source_manifest_sha256.to_string(),
             created_unix: fsio::unix_now(),
+            training_seeds: inputs.training_seeds.to_vec(),
             files,
         };
         let mpath = tmp.join(POLICY_MANIFEST_FILE);

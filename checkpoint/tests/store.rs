@@ -33,6 +33,7 @@ fn fields(step: u64, loss: f64) -> ManifestFields {
             ("success".to_string(), 1.0 - loss),
         ]),
         parent: None,
+        training_seeds: vec![[10_000, 10_004]],
     }
 }
 
@@ -387,6 +388,7 @@ fn signed_checkpoints_and_policies_refuse_unsigned_foreign_and_tampered() {
         tokenizer: &tok,
         action_space: &act,
         run_settings: &serde_json::json!({ "n_action_steps": 8 }),
+        training_seeds: &[[10_000, 10_020]],
     };
     let pdir = t.path().join("policy-c2");
     policy::export_policy(&pdir, &inputs, &sk).unwrap();
@@ -397,6 +399,7 @@ fn signed_checkpoints_and_policies_refuse_unsigned_foreign_and_tampered() {
     );
     assert_eq!(p.norm_stats, norm);
     assert_eq!(p.run_settings["n_action_steps"], 8);
+    assert_eq!(p.manifest.training_seeds, vec![[10_000, 10_020]]);
     assert!(
         p.weights.get("adamw.m.blocks.0.attn.wq").is_err(),
         "no optimiser state in a policy"

@@ -63,6 +63,9 @@ enum PolicyCommand {
     /// DAgger: a policy drives the sim G1, the scripted expert takes over; writes the
     /// takeovers as `sim` episodes (recovery demonstrations to train on).
     Dagger(joyra_deploy::runtime::cli::DaggerArgs),
+    /// Render the results tables of a page (`docs/results.md`) from the committed results
+    /// JSON (`docs/results/<table>/`), or check that it holds them (`--check`).
+    Tables(joyra_deploy::runtime::cli::TablesArgs),
 }
 
 /// `joyra robot`: the robot runtime and what it runs.
@@ -217,6 +220,9 @@ fn main() -> std::process::ExitCode {
             PolicyCommand::Dagger(a) => joyra_deploy::runtime::cli::run_dagger(&a)
                 .map(|_| ())
                 .map_err(Into::into),
+            PolicyCommand::Tables(a) => {
+                joyra_deploy::runtime::cli::run_tables(&a).map_err(Into::into)
+            }
         },
         Command::Robot(a) => match a.command {
             RobotCommand::Run(a) => joyra_deploy::runtime::cli::run_robot(&a).map_err(Into::into),

@@ -31,8 +31,18 @@ fn the_tiny_quickstart_passes_end_to_end() {
         assert!(p.exists(), "{}", p.display());
     }
     assert!(s.recordings.join("rollouts-mouse.mcap").exists());
-    assert!(s.promoted, "the open gate passes");
-    assert_eq!(s.robot_swaps, 1, "the robot runtime took the promotion");
+    // The gate is a real one: promoted only if it beats the untrained policy on the
+    // validation seeds; a few training steps of the tiny model may not.
+    assert!(
+        s.promoted == (s.val_success > s.val_untrained_success),
+        "gate: {}",
+        s.gate_reason
+    );
+    assert_eq!(
+        s.robot_swaps,
+        u64::from(s.promoted),
+        "the robot took what passed"
+    );
     assert!(args.out.join("summary.json").exists());
     assert!(args
         .out

@@ -155,7 +155,62 @@ pub fn promote(
             .map(|d| d.candidate_success),
         None => None,
     };
-    let (passed, reason) = judge(gate, results.average_success, promoted_success);
+    let verdict = judge(gate, results.average_success, promoted_success);
+    record_decision(
+        dir,
+        robot,
+        policy_dir,
+        results,
+        gate,
+        promoted_success,
+        verdict,
+    )
+}
+
+/// The gate of a candidate against baselines evaluated on the same seeds (the quickstart's:
+/// the validation split): it must clear `gate.min_success`, beat the untrained policy's
+/// success strictly, and beat the promoted policy's (re-evaluated there, if any) by
+/// `gate.beat_promoted_by`.
+pub fn judge_against(
+    gate: &Gate,
+    candidate: &EvalResults,
+    untrained: &EvalResults,
+    promoted: Option<&EvalResults>,
+) -> (bool, String) {
+    let (c, u) = (candidate.average_success, untrained.average_success);
+    if c <= u {
+        return (
+            false,
+            format!(
+                "average success {c:.3} does not beat the untrained policy's {u:.3} on the same \
+                 seeds{}",
+                candidate
+                    .split
+                    .as_deref()
+                    .map(|s| format!(" (the {s} split)"))
+                    .unwrap_or_default()
+            ),
+        );
+    }
+    let (passed, reason) = judge(gate, c, promoted.map(|p| p.average_success));
+    (
+        passed,
+        format!("{reason}; beats the untrained policy's {u:.3}"),
+    )
+}
+
+/// Logs the decision `verdict` on `results` and, on a pass, moves `robot`'s pointer.
+pub fn record_decision(
+    dir: &Path,
+    robot: &str,
+    policy_dir: &Path,
+    results: &EvalResults,
+    gate: &Gate,
+    promoted_success: Option<f64>,
+    verdict: (bool, String),
+) -> Result<(Decision, Option<PromotionRecord>), PromoteError> {
+    let (passed, reason) = verdict;
+    let promotions = Promotions::open(dir)?;
     let name = policy_dir
         .file_name()
         .and_then(|n| n.to_str())

@@ -13,6 +13,7 @@ use std::sync::Arc;
 
 use joyra_model::action_space::Embodiment;
 use joyra_sampler::episode::Source;
+use joyra_sampler::splits::Split;
 use serde::{Deserialize, Serialize};
 
 use crate::datagen::{generate, GenerateOptions};
@@ -51,7 +52,8 @@ pub struct QuickstartOptions {
     pub out_dir: PathBuf,
     /// The CI variant: one task's data, a few training steps, two short trials per task.
     pub tiny: bool,
-    /// Seed of data, training and evaluation.
+    /// Seed of data (counted from the train split's first seed), training, and evaluation
+    /// (counted from the val and test splits' first seeds).
     pub seed: u64,
     /// Endpoint the local robot runtime listens on.
     pub robot_endpoint: String,
@@ -79,10 +81,18 @@ pub struct QuickstartSummary {
     pub report: Vec<PathBuf>,
     /// The rollout recordings.
     pub recordings: PathBuf,
-    /// Average success.
+    /// Average success on the test seeds.
     pub average_success: f64,
     /// Average rubric score.
     pub average_score: f64,
+    /// The untrained policy's average success on the same test seeds.
+    pub untrained_success: f64,
+    /// The policy's average success on the validation seeds (the gate's).
+    pub val_success: f64,
+    /// The untrained policy's there.
+    pub val_untrained_success: f64,
+    /// The gate's reason.
+    pub gate_reason: String,
     /// Whether the gate passed and the robot was told.
     pub promoted: bool,
     /// Swaps the robot runtime applied.
@@ -108,7 +118,8 @@ pub fn generate_data(
     let mut out = Vec::new();
     for (source, name) in SOURCES {
         let mut o = GenerateOptions::new(source, data_dir.join(name));
-        o.seed = seed;
+        // Training scenes come from the train split only; evaluation draws val and test.
+        o.seed = Split::Train.first() + seed;
         o.wrist_cameras = true;
         if tiny {
             o.tasks = vec!["mouse".into()];
@@ -264,23 +275,51 @@ pub fn run(
         tracing::warn!("{note}");
     }
 
-    tracing::info!("quickstart 4/5: evaluating on the sim G1");
-    let mut eo = EvalOptions::new(Setting::Easy, opts.seed);
-    if opts.tiny {
-        eo.tasks = vec![Task::Mouse, Task::Cup];
-        eo.trials = 2;
-        eo.max_ticks = Some(40);
-    } else {
-        eo.trials = 3;
-        eo.max_ticks = Some(400);
-        eo.jobs = 2;
-    }
+    tracing::info!(
+        "quickstart 4/5: evaluating on the sim G1 (val split: the gate; test split: the report)"
+    );
+    let eval_opts = |split: Split| {
+        let mut eo = EvalOptions::new(Setting::Easy, opts.seed);
+        eo.split = Some(split);
+        if opts.tiny {
+            eo.tasks = vec![Task::Mouse, Task::Cup];
+            eo.trials = 2;
+            eo.max_ticks = Some(40);
+        } else {
+            eo.trials = 3;
+            eo.max_ticks = Some(400);
+            eo.jobs = 2;
+        }
+        eo.progress = true;
+        eo
+    };
+    let run_eval =
+        |dir: &Path, eo: &EvalOptions| eval::evaluate(dir, &pk, eo).map_err(step("evaluate"));
+    // The gate's evidence: the candidate, the untrained policy and the promoted one (if any)
+    // on the same validation seeds.
+    let val = eval_opts(Split::Val);
+    let (val_candidate, _) = run_eval(&policy_dir, &val)?;
+    let (val_untrained, _) = run_eval(&baseline, &val)?;
+    let promotions_dir = out.join("promotions");
+    let current = promote::current_policy_dir(&promotions_dir, "g1-local")
+        .map_err(step("promote"))?
+        .filter(|d| d.is_dir() && *d != policy_dir);
+    let val_promoted = match &current {
+        Some(d) => Some(run_eval(d, &val)?.0),
+        None => None,
+    };
+    // The report: test seeds, the policy beside the untrained one and the scripted expert.
     let report_dir = out.join("report");
-    eo.record_dir = Some(report_dir.join("rollouts"));
-    eo.progress = true;
-    let (results, timing) = eval::evaluate(&policy_dir, &pk, &eo).map_err(step("evaluate"))?;
+    let mut test = eval_opts(Split::Test);
+    test.record_dir = Some(report_dir.join("rollouts"));
+    let (results, timing) = run_eval(&policy_dir, &test)?;
     let paths =
         report::write_report(&report_dir, &results, &timing).map_err(step("write report"))?;
+    test.record_dir = None;
+    let (untrained, untrained_timing) = run_eval(&baseline, &test)?;
+    report::write_report(&report_dir.join("untrained"), &untrained, &untrained_timing)
+        .map_err(step("write report"))?;
+    let baselines = write_baselines(&report_dir, &results, &untrained)?;
 
     tracing::info!("quickstart 5/5: promoting to the local robot runtime");
     let robot_opts = RobotOptions {
@@ -311,12 +350,16 @@ pub fn run(
         min_success: 0.0,
         beat_promoted_by: 0.0,
     };
-    let (decision, record) = promote::promote(
-        &out.join("promotions"),
+    let verdict =
+        promote::judge_against(&gate, &val_candidate, &val_untrained, val_promoted.as_ref());
+    let (decision, record) = promote::record_decision(
+        &promotions_dir,
         "g1-local",
         &policy_dir,
-        &results,
+        &val_candidate,
         &gate,
+        val_promoted.as_ref().map(|p| p.average_success),
+        verdict,
     )
     .map_err(step("promote"))?;
     // Give the runtime a moment to come up, then tell it.
@@ -361,10 +404,14 @@ pub fn run(
         policy_dir,
         trained,
         note,
-        report: vec![paths.json, paths.table, paths.chart],
+        report: vec![paths.json, paths.table, paths.chart, baselines],
         recordings: report_dir.join("rollouts"),
         average_success: results.average_success,
         average_score: results.average_score,
+        untrained_success: untrained.average_success,
+        val_success: val_candidate.average_success,
+        val_untrained_success: val_untrained.average_success,
+        gate_reason: decision.reason.clone(),
         promoted: decision.passed,
         robot_swaps: robot_report.swaps,
         robot_digest: robot_report.digest,
@@ -372,6 +419,34 @@ pub fn run(
     let sj = serde_json::to_vec_pretty(&summary).map_err(step("write summary"))?;
     std::fs::write(out.join("summary.json"), sj).map_err(step("write summary"))?;
     Ok(summary)
+}
+
+/// Writes `baselines.md`: the policy beside the untrained policy and the scripted expert on
+/// the same test seeds, with Wilson intervals.
+fn write_baselines(
+    report_dir: &Path,
+    policy: &eval::EvalResults,
+    untrained: &eval::EvalResults,
+) -> Result<PathBuf, QuickstartError> {
+    let spec = eval::tables::TableSpec {
+        title: "The quickstart's policy and its baselines (test split)".into(),
+        caption: String::new(),
+        rows: vec![
+            eval::tables::RowSpec {
+                label: "quickstart policy".into(),
+                results: "results.json".into(),
+            },
+            eval::tables::RowSpec {
+                label: "untrained policy (same config, seeded init)".into(),
+                results: "untrained/results.json".into(),
+            },
+        ],
+        expert_row: true,
+    };
+    let md = eval::tables::render_table(&spec, &[policy.clone(), untrained.clone()]);
+    let path = report_dir.join("baselines.md");
+    std::fs::write(&path, md).map_err(step("write report"))?;
+    Ok(path)
 }
 
 /// The summary as the terminal shows it.
@@ -384,14 +459,21 @@ pub fn print_summary(s: &QuickstartSummary) {
     }
     println!("  policy:      {} ({})", s.policy_dir.display(), s.note);
     println!(
-        "  evaluation:  average success {:.1}%, rubric score {:.1}%",
+        "  evaluation:  test split: average success {:.1}% (untrained {:.1}%), rubric score {:.1}%",
         100.0 * s.average_success,
+        100.0 * s.untrained_success,
         100.0 * s.average_score
     );
     for p in &s.report {
         println!("  report:      {}", p.display());
     }
     println!("  recordings:  {}", s.recordings.display());
+    println!(
+        "  gate (val):  {:.1}% against the untrained policy's {:.1}%: {}",
+        100.0 * s.val_success,
+        100.0 * s.val_untrained_success,
+        s.gate_reason
+    );
     println!(
         "  promotion:   {} · robot swaps {} · robot runs {}",
         if s.promoted { "passed" } else { "refused" },

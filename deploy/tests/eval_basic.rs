@@ -430,6 +430,7 @@ fn export_tiny(
             source_checkpoint: "test",
             source_manifest_sha256: &"0".repeat(64),
             run_settings: &run,
+            training_seeds: &joyra_sampler::splits::SeedRanges::new(),
         },
         &f.sk,
     )

@@ -65,6 +65,7 @@ fn export_edited(
             source_checkpoint: "test",
             source_manifest_sha256: &"0".repeat(64),
             run_settings: &Default::default(),
+            training_seeds: &joyra_sampler::splits::SeedRanges::new(),
         },
         &sk,
     )

@@ -8,6 +8,7 @@ use joyra_checkpoint::{ManifestFields, Store, TensorRef};
 use joyra_deploy::quickstart::{self, QuickstartOptions};
 use joyra_model::config::ModelConfig;
 use joyra_model::vla::Vla;
+use joyra_sampler::splits::Split;
 
 #[test]
 fn the_tiny_quickstart_runs_end_to_end() {
@@ -54,8 +55,27 @@ fn the_tiny_quickstart_runs_end_to_end() {
     for p in &s.report {
         assert!(p.exists(), "{}", p.display());
     }
-    assert!(s.promoted);
-    assert_eq!(s.robot_swaps, 1, "the robot swapped to the promoted policy");
+    // An untrained model against the untrained baseline on the validation seeds: the gate
+    // refuses it (it must beat the untrained policy), and the robot keeps the baseline.
+    assert!(!s.promoted, "{}", s.gate_reason);
+    assert!(s.gate_reason.contains("untrained"), "{}", s.gate_reason);
+    assert_eq!(s.robot_swaps, 0, "nothing promoted, nothing swapped");
+    // The splits: data from train seeds, the gate on val, the report on test.
+    let index = joyra_sampler::DatasetIndex::build(s.data_dir.join("sim"), false).expect("index");
+    let trained_on = index.seeds();
+    assert!(!trained_on.is_empty());
+    assert!(trained_on
+        .ranges()
+        .all(|r| Split::of(r.start) == Split::Train && Split::of(r.end - 1) == Split::Train));
+    let results: joyra_deploy::eval::EvalResults =
+        serde_json::from_slice(&std::fs::read(&s.report[0]).expect("results")).expect("json");
+    assert_eq!(results.split.as_deref(), Some("test"));
+    for t in &results.tasks {
+        for trial in &t.trials {
+            assert_eq!(Split::of(trial.seed), Split::Test, "{}", trial.seed);
+            assert!(!trained_on.contains(trial.seed));
+        }
+    }
     let policy = joyra_deploy::runtime::policy::Policy::load(
         &s.policy_dir,
         &joyra_checkpoint::signing::load_verifying_key(
@@ -64,6 +84,10 @@ fn the_tiny_quickstart_runs_end_to_end() {
         .expect("key"),
     )
     .expect("policy");
-    assert_eq!(s.robot_digest, policy.digest());
+    assert_ne!(
+        s.robot_digest,
+        policy.digest(),
+        "the robot runs the baseline"
+    );
     assert_eq!(policy.source_checkpoint(), "s3-000004");
 }

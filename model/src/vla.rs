@@ -73,6 +73,8 @@ pub struct Vla {
     host: Vec<f32>,
     expert_run: ExpertInfer,
     noise_scale: f32,
+    /// [`Vla::set_flow_off`].
+    flow_off: bool,
 }
 
 /// Parameter count of a config (builds it once).
@@ -129,6 +131,7 @@ impl Vla {
             host: Vec::new(),
             expert_run: ExpertInfer::default(),
             noise_scale: 1.0,
+            flow_off: false,
         })
     }
 

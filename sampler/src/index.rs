@@ -32,7 +32,7 @@ use std::path::{Path, PathBuf};
 
 /// Name of the cache file written beside the data.
 pub const INDEX_CACHE_NAME: &str = ".joyra-index.json";
-const CACHE_VERSION: u32 = 1;
+const CACHE_VERSION: u32 = 2;
 
 /// Errors of indexing and statistics; each names the file or directory.
 #[derive(Debug, thiserror::Error)]
@@ -91,6 +91,8 @@ pub struct EpisodeEntry {
     pub task: String,
     /// Number of frames (= samples).
     pub frames: u64,
+    /// The seed that generated the episode's scene (its split: [`crate::splits::Split::of`]).
+    pub seed: u64,
 }
 
 /// One good file in the index.
@@ -199,6 +201,7 @@ fn index_file(path: &Path, name: &str, size: u64, mtime: u128) -> Result<FileEnt
             embodiment: meta.embodiment,
             task: meta.task.clone(),
             frames: frames as u64,
+            seed: meta.seed,
         });
     }
     Ok(FileEntry {
@@ -387,6 +390,15 @@ impl DatasetIndex {
     /// Full path of file `i`.
     pub fn file_path(&self, i: usize) -> Option<PathBuf> {
         self.files.get(i).map(|f| self.root.join(&f.name))
+    }
+
+    /// The scene seeds of every episode in the index (every source).
+    pub fn seeds(&self) -> crate::splits::SeedRanges {
+        crate::splits::SeedRanges::from_seeds(
+            self.files
+                .iter()
+                .flat_map(|f| f.episodes.iter().map(|e| e.seed)),
+        )
     }
 
     /// A digest of the files and episodes that make up `source`.

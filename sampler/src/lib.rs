@@ -22,6 +22,7 @@ pub mod keyposes;
 pub mod loader;
 pub mod mcap_io;
 pub mod mixture;
+pub mod splits;
 pub mod waypoints;
 
 pub use index::{DatasetIndex, IndexError};

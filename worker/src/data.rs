@@ -29,6 +29,7 @@ use joyra_model::tokens::{
 use joyra_sampler::episode::Source;
 use joyra_sampler::index::{compute_stats_from, compute_stats_per_step, compute_stats_with};
 use joyra_sampler::loader::SampleReader;
+use joyra_sampler::splits::SeedRanges;
 use joyra_sampler::{
     DatasetIndex, EpisodeFile, ExhaustPolicy, MixtureSampler, SampleRef, SourceSpec,
 };
@@ -116,6 +117,9 @@ pub struct Prepared {
     pub norm_json: String,
     /// The tokenizers' JSON as written (checkpoint extra).
     pub tokenizers_json: String,
+    /// The scene seeds of every episode in the index; the runner adds those of the
+    /// checkpoint it starts from (`ManifestFields::training_seeds`).
+    pub training_seeds: SeedRanges,
 }
 
 fn io(what: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> DataError {
@@ -479,6 +483,7 @@ pub fn prepare_with(
         }
     };
     Ok(Prepared {
+        training_seeds: index.seeds(),
         index: Arc::new(index),
         stats: Arc::new(stats),
         tokenizers: Arc::new(tokenizers),

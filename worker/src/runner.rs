@@ -36,6 +36,7 @@ use joyra_model::loss::StageLoss;
 use joyra_model::optim::{AdamW, AdamWConfig, LrSchedule};
 use joyra_model::vla::Vla;
 use joyra_sampler::mixture::mix64;
+use joyra_sampler::splits::SeedRanges;
 use joyra_sampler::{MixtureSampler, StageMixture, Weight};
 use joyra_wire::{
     EventKind, Keys, LossKind, RunError, RunStage, StagePlan, StageRunner, StepMetrics,
@@ -422,6 +423,7 @@ fn commit(
             )
             .collect(),
         parent,
+        training_seeds: prepared.training_seeds.pairs(),
     };
     let id = checkpoint_id(plan.stage, next_step);
     let extras: [(&str, &[u8]); 2] = [
@@ -495,7 +497,7 @@ impl StageRunner for ModelRunner {
             Some(dir) => Some(init_checkpoint(dir)?),
             None => None,
         };
-        let prepared = data::prepare_with(
+        let mut prepared = data::prepare_with(
             &sources,
             &stats_from,
             &order.run_dir,
@@ -503,6 +505,11 @@ impl StageRunner for ModelRunner {
             init.as_ref().map(|i| &i.inherited),
         )
         .map_err(|e: DataError| fatal(format!("prepare data: {e}")))?;
+        if let Some(i) = &init {
+            prepared.training_seeds = prepared
+                .training_seeds
+                .union(&SeedRanges::from_pairs(&i.loaded.manifest().training_seeds));
+        }
         let cfg = base_cfg.with_vocab_size(prepared.tokenizers.vocab_size());
         cfg.validate().map_err(fatal)?;
         let sampler = stage_sampler(plan, &prepared)?;
@@ -557,6 +564,9 @@ impl StageRunner for ModelRunner {
                 if let Some(e) = ema.as_mut() {
                     *e = Ema::new(e.decay(), vla.params().flat()).map_err(fatal)?;
                 }
+                prepared.training_seeds = prepared
+                    .training_seeds
+                    .union(&SeedRanges::from_pairs(&loaded.manifest().training_seeds));
                 tracing::info!(id, "starting from the previous stage's weights");
             }
         }

@@ -111,6 +111,8 @@ pub fn commit_checkpoint(
         world_size: world as u32,
         metrics: metrics.into_iter().filter(|(_, v)| v.is_finite()).collect(),
         parent,
+        // This loop trains on sample references alone and sees no episode's seed.
+        training_seeds: Vec::new(),
     };
     let id = checkpoint_id(spec.loss.number(), next_step);
     commit_state(store, &id, vla, optim, None, &fields, &[])?;

@@ -10,12 +10,14 @@
 pub mod diagnostics;
 pub mod keypose_oracle;
 pub mod report;
+pub mod tables;
 
 use std::path::{Path, PathBuf};
 
 use ed25519_dalek::VerifyingKey;
 use joyra_model::action_space::{Embodiment, ACTION_DIM};
 use joyra_sampler::episode::{Episode, EpisodeMeta, Source};
+use joyra_sampler::splits::{SeedRanges, Split};
 use serde::{Deserialize, Serialize};
 
 use crate::datagen::common::camera_info;
@@ -76,6 +78,20 @@ pub enum EvalError {
     /// Bad options.
     #[error("eval options: {0}")]
     Options(String),
+    /// The policy was trained on scenes the evaluation would draw.
+    #[error(
+        "the policy was trained on seeds {overlap} of the {split}, which this evaluation draws \
+         from (seeds {drawn}); evaluate on a split the policy never saw (`--split val` or \
+         `--split test`), or train on data generated from the train split (seeds >= 10000)"
+    )]
+    SeedOverlap {
+        /// The split (or `seed range` for a plain `--seed`).
+        split: String,
+        /// The seeds an evaluation could draw there.
+        drawn: String,
+        /// Those the policy was trained on.
+        overlap: String,
+    },
     /// Writing an output failed.
     #[error("write {path}: {why}")]
     Output {
@@ -95,8 +111,17 @@ pub struct EvalOptions {
     pub setting: Setting,
     /// Trials per task (seeds the expert solves).
     pub trials: usize,
-    /// Base seed: candidate seeds are `seed, seed + 1, …`.
+    /// Base seed: candidate seeds are `seed, seed + 1, …` (with `split`, counted from the
+    /// split's first seed).
     pub seed: u64,
+    /// The seed split drawn from ([`Split::first`] + `seed` onwards), if one is named; the
+    /// policy must not have been trained on any seed of it.
+    pub split: Option<Split>,
+    /// Zero the learned flow's output ([`Policy::set_flow_off`]): the row of what the
+    /// hand-written and fitted parts do alone.
+    pub flow_off: bool,
+    /// The command line that asked for this evaluation (written into the results).
+    pub command: Option<String>,
     /// The robot.
     pub embodiment: Embodiment,
     /// Cut every trial at this many ticks (None: the task's own budget).
@@ -134,6 +159,9 @@ impl EvalOptions {
             setting,
             trials: 20,
             seed,
+            split: None,
+            flow_off: false,
+            command: None,
             embodiment: Embodiment::G1Gripper,
             max_ticks: None,
             replan_every: None,
@@ -213,8 +241,20 @@ pub struct EvalResults {
     pub source_checkpoint: String,
     /// `easy` or `hard`.
     pub setting: String,
-    /// Base seed.
+    /// First candidate seed (within the split, when one is named, this is the absolute seed).
     pub seed: u64,
+    /// The split the seeds came from (`val`, `test`; none: a plain seed range).
+    #[serde(default)]
+    pub split: Option<String>,
+    /// The scene seeds the policy was trained on, as its signed manifest records them.
+    #[serde(default)]
+    pub training_seeds: SeedRanges,
+    /// Whether the learned flow's output was zeroed (the hand-written parts alone).
+    #[serde(default)]
+    pub flow_off: bool,
+    /// The command that produced these results, if it was given.
+    #[serde(default)]
+    pub command: Option<String>,
     /// Trials per task.
     pub trials: usize,
     /// Embodiment name.
@@ -267,7 +307,7 @@ pub fn expert_seeds(
         ..ExpertOptions::default()
     };
     let (mut ok, mut failed) = (Vec::new(), Vec::new());
-    let limit = (4 * n as u64).max(8);
+    let limit = candidate_limit(n);
     let mut s = seed;
     while ok.len() < n && s - seed < limit {
         let r = expert::rollout(&EnvConfig::new(task, setting, s, embodiment), &opts).map_err(
@@ -453,6 +493,61 @@ fn percentile(sorted: &[u64], q: f64) -> u64 {
     sorted[i.min(sorted.len() - 1)]
 }
 
+/// The most candidate seeds [`expert_seeds`] tries for `trials` trials.
+pub fn candidate_limit(trials: usize) -> u64 {
+    (4 * trials as u64).max(8)
+}
+
+/// The first candidate seed: `opts.seed`, counted from the split's first seed when a split
+/// is named; refused where the candidates would leave the split.
+pub fn first_seed(opts: &EvalOptions) -> Result<u64, EvalError> {
+    let Some(split) = opts.split else {
+        return Ok(opts.seed);
+    };
+    let range = split.seeds();
+    let first = range.start.saturating_add(opts.seed);
+    if split == Split::Train {
+        return Err(EvalError::Options(
+            "--split train: the train split's seeds are for data generation; evaluate on \
+             `val` (development decisions) or `test` (reported tables)"
+                .into(),
+        ));
+    }
+    if first.saturating_add(candidate_limit(opts.trials)) > range.end {
+        return Err(EvalError::Options(format!(
+            "--split {split} --seed {}: {} trials may try up to {} seeds from {first}, past the \
+             split's last seed {}",
+            opts.seed,
+            opts.trials,
+            candidate_limit(opts.trials),
+            range.end - 1
+        )));
+    }
+    Ok(first)
+}
+
+/// Refuses a policy trained on any seed the evaluation could draw: with a split, any seed
+/// of the split (a development decision taken on one seed of it would leak); without, the
+/// candidate seeds from `first`.
+pub fn check_unseen(trained: &SeedRanges, opts: &EvalOptions, first: u64) -> Result<(), EvalError> {
+    let (what, range) = match opts.split {
+        Some(s) => (format!("{s} split"), s.seeds()),
+        None => (
+            "evaluation's seed range".to_string(),
+            first..first.saturating_add(candidate_limit(opts.trials)),
+        ),
+    };
+    let overlap = trained.intersect(range.clone());
+    if overlap.is_empty() {
+        return Ok(());
+    }
+    Err(EvalError::SeedOverlap {
+        split: what,
+        drawn: SeedRanges::from_pairs(&[[range.start, range.end]]).to_string(),
+        overlap: overlap.to_string(),
+    })
+}
+
 /// Runs the evaluation of the policy at `policy_dir` (verified against `key`).
 pub fn evaluate(
     policy_dir: &Path,
@@ -481,6 +576,10 @@ pub fn evaluate(
                 .into(),
         ));
     }
+    first.set_flow_off(opts.flow_off);
+    let base_seed = first_seed(opts)?;
+    check_unseen(first.training_seeds(), opts, base_seed)?;
+    let training_seeds = first.training_seeds().clone();
     let digest = first.digest().to_string();
     let source = first.source_checkpoint().to_string();
     // Seeds the expert solves, per task (deterministic, sequential).
@@ -495,7 +594,7 @@ pub fn evaluate(
             )));
         }
         let (ok, failed) =
-            expert_seeds(task, opts.setting, opts.embodiment, opts.seed, opts.trials)?;
+            expert_seeds(task, opts.setting, opts.embodiment, base_seed, opts.trials)?;
         skipped.push(failed);
         for seed in ok {
             jobs.push(Job {
@@ -509,7 +608,9 @@ pub fn evaluate(
     let n_workers = opts.jobs.min(jobs.len()).max(1);
     let mut slots = vec![PolicySlot::new(first)];
     for _ in 1..n_workers {
-        slots.push(PolicySlot::new(Policy::load(policy_dir, key)?));
+        let mut p = Policy::load(policy_dir, key)?;
+        p.set_flow_off(opts.flow_off);
+        slots.push(PolicySlot::new(p));
     }
     let mut done: Vec<Result<Done, EvalError>> = Vec::new();
     std::thread::scope(|scope| {
@@ -577,7 +678,11 @@ pub fn evaluate(
         policy_digest: digest,
         source_checkpoint: source,
         setting: opts.setting.name().to_string(),
-        seed: opts.seed,
+        seed: base_seed,
+        split: opts.split.map(|s| s.name().to_string()),
+        training_seeds,
+        flow_off: opts.flow_off,
+        command: opts.command.clone(),
         trials: opts.trials,
         embodiment: opts.embodiment.name().to_string(),
         max_ticks: opts.max_ticks,

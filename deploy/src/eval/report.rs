@@ -64,6 +64,20 @@ pub fn markdown_table(r: &EvalResults) -> String {
             .unwrap_or_default(),
         r.noise_scale
     );
+    s.push_str(&format!(
+        "Scene seeds: {}; the policy was trained on seeds {}.\n\n",
+        match &r.split {
+            Some(split) => format!("the **{split}** split, from seed {}", r.seed),
+            None => format!("from seed {} (no split named)", r.seed),
+        },
+        r.training_seeds
+    ));
+    if r.flow_off {
+        s.push_str(
+            "**A baseline, not the policy's score: the learned flow's output was zeroed** (the \
+             hand-written and fitted parts alone).\n\n",
+        );
+    }
     match r.keypose_oracle.as_deref() {
         Some("use") => s.push_str(
             "**A diagnostic, not the policy's score: the keypose oracle replaced the pixel \
@@ -90,8 +104,22 @@ pub fn markdown_table(r: &EvalResults) -> String {
         s.push_str(&format!(" {:.1} |", 100.0 * t.success_rate));
     }
     s.push_str(&format!(
-        " **{:.1}** |\n| Score (%) |",
+        " **{:.1}** |\n| Success, Wilson 95 % |",
         100.0 * r.average_success
+    ));
+    let (mut ks, mut ns) = (0, 0);
+    for t in &r.tasks {
+        let k = t.trials.iter().filter(|x| x.success).count();
+        let (lo, hi) = super::tables::wilson(k, t.trials.len());
+        ks += k;
+        ns += t.trials.len();
+        s.push_str(&format!(" {:.0}–{:.0} |", 100.0 * lo, 100.0 * hi));
+    }
+    let (lo, hi) = super::tables::wilson(ks, ns);
+    s.push_str(&format!(
+        " {:.0}–{:.0} |\n| Score (%) |",
+        100.0 * lo,
+        100.0 * hi
     ));
     for t in &r.tasks {
         s.push_str(&format!(" {:.1} |", 100.0 * t.mean_score));

@@ -94,9 +94,19 @@ pub struct EvalArgs {
     /// Trials per task.
     #[arg(long, default_value_t = 20)]
     pub trials: usize,
-    /// Base seed.
+    /// Base seed; with `--split`, counted from the split's first seed (`--split test --seed
+    /// 0` draws seeds 5000, 5001, …).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// The seed split to draw scenes from: `val` (every development decision) or `test`
+    /// (reported tables). Refused for a policy trained on any seed of it. Left out: plain
+    /// seeds from `--seed`, refused where the policy was trained on one of them.
+    #[arg(long, value_name = "val|test")]
+    pub split: Option<String>,
+    /// Zero the learned flow's output: what the policy's hand-written and fitted parts (read-
+    /// outs, prior, phase machine, gripper gate) do alone, a baseline row.
+    #[arg(long)]
+    pub flow_off: bool,
     /// Embodiment.
     #[arg(long, default_value = "g1_gripper")]
     pub embodiment: String,
@@ -188,11 +198,39 @@ impl EvalArgs {
                 arg: "--keypose-oracle",
                 why,
             })?;
+        o.split = self
+            .split
+            .as_deref()
+            .map(str::parse)
+            .transpose()
+            .map_err(|why| CliError::Arg {
+                arg: "--split",
+                why,
+            })?;
+        o.flow_off = self.flow_off;
+        o.command = Some(command_line());
         o.jobs = self.jobs;
         o.record_dir = (!self.no_record).then(|| self.out.join("rollouts"));
         o.progress = true;
         Ok(o)
     }
+}
+
+/// This process's command line as a shell would take it back (`joyra` for the program,
+/// arguments quoted where they need it).
+pub fn command_line() -> String {
+    let mut parts = vec!["joyra".to_string()];
+    for a in std::env::args().skip(1) {
+        let plain = !a.is_empty()
+            && a.chars()
+                .all(|c| c.is_ascii_alphanumeric() || "-_./=,:+@".contains(c));
+        parts.push(if plain {
+            a
+        } else {
+            format!("'{}'", a.replace('\'', r"'\''"))
+        });
+    }
+    parts.join(" ")
 }
 
 /// `joyra policy dagger POLICY --key KEY --out DIR`: the policy drives, the scripted expert takes
@@ -301,6 +339,56 @@ pub fn run_eval(args: &EvalArgs) -> Result<(EvalResults, report::ReportPaths), C
         paths.chart.display()
     );
     Ok((results, paths))
+}
+
+/// `joyra policy tables --results docs/results --page docs/results.md [--check]`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct TablesArgs {
+    /// The directory of tables (one sub-directory per table: `table.toml` and its rows'
+    /// `results.json` files).
+    #[arg(long, default_value = "docs/results")]
+    pub results: PathBuf,
+    /// The Markdown page whose `<!-- table: NAME -->` … `<!-- end table -->` sections hold them.
+    #[arg(long, default_value = "docs/results.md")]
+    pub page: PathBuf,
+    /// Write nothing; fail unless the page already holds what the JSON renders to.
+    #[arg(long)]
+    pub check: bool,
+}
+
+/// Runs `joyra policy tables`.
+pub fn run_tables(args: &TablesArgs) -> Result<(), CliError> {
+    let page = std::fs::read_to_string(&args.page).map_err(|e| CliError::Arg {
+        arg: "--page",
+        why: format!("{}: {e}", args.page.display()),
+    })?;
+    let rendered = eval::tables::render_page(&page, &args.results)?;
+    if args.check {
+        if rendered != page {
+            return Err(CliError::Arg {
+                arg: "--check",
+                why: format!(
+                    "{} differs from what {} renders to; run `joyra policy tables` to rewrite it",
+                    args.page.display(),
+                    args.results.display()
+                ),
+            });
+        }
+        println!(
+            "{}: the tables match {}",
+            args.page.display(),
+            args.results.display()
+        );
+    } else if rendered != page {
+        std::fs::write(&args.page, &rendered).map_err(|e| CliError::Arg {
+            arg: "--page",
+            why: format!("{}: {e}", args.page.display()),
+        })?;
+        println!("rewrote the tables of {}", args.page.display());
+    } else {
+        println!("{}: already up to date", args.page.display());
+    }
+    Ok(())
 }
 
 /// `joyra robot promote POLICY_DIR --robot NAME`: evaluate, gate, promote, notify.

@@ -91,6 +91,7 @@ pub fn initial_policy(
             source_checkpoint: &source,
             source_manifest_sha256: &"0".repeat(64),
             run_settings: &policy::RunSettings::default(),
+            training_seeds: &joyra_sampler::splits::SeedRanges::new(),
         },
         key,
     )

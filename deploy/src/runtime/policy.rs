@@ -28,6 +28,7 @@ use joyra_model::readouts::action_prior::{keypose_prior, PriorSpeed};
 use joyra_model::readouts::labels::{KeyframeReadout, KEYPOSE_SCALE_M};
 use joyra_model::tokens::{ExampleInput, ExampleLimits, ImageInput, Tokenizers};
 use joyra_model::vla::Vla;
+use joyra_sampler::splits::SeedRanges;
 use serde::{Deserialize, Serialize};
 
 use super::episode::{Episode, Observation};
@@ -157,6 +158,7 @@ pub struct Policy {
     spec: ActionSpaceSpec,
     digest: String,
     source: String,
+    training_seeds: SeedRanges,
     settings: RunSettings,
     episode: Option<Episode>,
     adapter: Option<KeyframeAdapter>,
@@ -227,6 +229,7 @@ impl Policy {
             spec,
             digest: loaded.manifest_sha256,
             source: loaded.manifest.source_checkpoint,
+            training_seeds: SeedRanges::from_pairs(&loaded.manifest.training_seeds),
             adapter: (cfg_keyframes > 0).then_some(KeyframeAdapter {
                 gripper_gate: settings.gripper_gate,
             }),
@@ -261,6 +264,18 @@ impl Policy {
     /// The checkpoint the weights come from.
     pub fn source_checkpoint(&self) -> &str {
         &self.source
+    }
+
+    /// The scene seeds the weights were trained on, as the signed manifest records them
+    /// (none for an untrained policy or an export made before manifests carried them).
+    pub fn training_seeds(&self) -> &SeedRanges {
+        &self.training_seeds
+    }
+
+    /// Zeroes the learned flow's output ([`Vla::set_flow_off`]): what the hand-written and
+    /// fitted parts around it do alone.
+    pub fn set_flow_off(&mut self, off: bool) {
+        self.vla.set_flow_off(off);
     }
 
     /// The model config.

@@ -19,6 +19,19 @@ impl Vla {
         Ok(())
     }
 
+    /// Zeroes the flow's output in [`Vla::infer`] (on) or not (off, the default): the chunk
+    /// is then 0 in the normalised action space plus the action prior, if any, so an
+    /// evaluation measures what the parts around the learned flow do alone (fitted read-outs,
+    /// the prior, the runtime's phase machine and gripper gate). Training is unaffected.
+    pub fn set_flow_off(&mut self, off: bool) {
+        self.flow_off = off;
+    }
+
+    /// Whether [`Vla::set_flow_off`] zeroes the flow's output.
+    pub fn flow_off(&self) -> bool {
+        self.flow_off
+    }
+
     /// The current starting-noise scale ([`Vla::set_noise_scale`]).
     pub fn noise_scale(&self) -> f32 {
         self.noise_scale
@@ -103,6 +116,9 @@ impl Vla {
         if self.noise_scale != 1.0 {
             a.iter_mut().for_each(|x| *x *= self.noise_scale);
         }
+        if self.flow_off {
+            a.fill(0.0);
+        }
         let noise0 = a.clone();
         let mask = (example.action_mask.len() == chunk).then(|| example.action_mask.clone());
         let steps = self.cfg.flow.steps;
@@ -173,6 +189,9 @@ impl Vla {
                 tau,
                 &mut v,
             );
+            if self.flow_off {
+                v.fill(0.0);
+            }
             // The keypose head's reading, once, at the last step.
             if k + 1 == steps {
                 if let Some(head) = self.readouts.keypose.as_ref() {

@@ -18,6 +18,8 @@ pub struct ExportParts<'a> {
     pub source_manifest_sha256: &'a str,
     /// How the deployed policy runs.
     pub run_settings: &'a RunSettings,
+    /// The scene seeds the weights were trained on (none: an untrained policy).
+    pub training_seeds: &'a SeedRanges,
 }
 
 fn json<T: Serialize>(what: &'static str, v: &T) -> Result<serde_json::Value, PolicyError> {
@@ -59,6 +61,7 @@ pub fn export_vla(
         tokenizer: &tokenizer,
         action_space: &action_space,
         run_settings: &run_settings,
+        training_seeds: &parts.training_seeds.pairs(),
     };
     let verify = |source| PolicyError::Verify {
         dir: out_dir.display().to_string(),
@@ -219,6 +222,7 @@ pub fn export_checkpoint_with(
             source_checkpoint: &source,
             source_manifest_sha256: loaded.manifest_sha256(),
             run_settings: &opts.run_settings,
+            training_seeds: &SeedRanges::from_pairs(&loaded.manifest().training_seeds),
         },
         key,
     )?;

@@ -104,6 +104,14 @@ pub fn eval_options(job: &Job, opts: &JobEndOptions) -> Result<Option<EvalOption
     let setting = joyra_deploy::datagen::rollout::parse_setting(&e.setting)
         .map_err(fail("[evaluation] setting"))?;
     let mut eo = EvalOptions::new(setting, e.seed);
+    let split: joyra_sampler::splits::Split =
+        e.split.parse().map_err(fail("[evaluation] split"))?;
+    if split == joyra_sampler::splits::Split::Train {
+        return Err(fail("[evaluation] split")(
+            "train: its seeds are for data generation; use val or test".to_string(),
+        ));
+    }
+    eo.split = Some(split);
     if !e.tasks.is_empty() {
         eo.tasks = parse_tasks(&e.tasks.join(",")).map_err(fail("[evaluation] tasks"))?;
     }

@@ -283,9 +283,17 @@ pub struct EvaluationSpec {
     /// `easy` or `hard`.
     #[serde(default = "default_setting")]
     pub setting: String,
-    /// The evaluation seed.
+    /// The evaluation seed, counted from the split's first seed.
     #[serde(default)]
     pub seed: u64,
+    /// The seed split: `val` (the default: a job's own evaluation gates its promotion, a
+    /// development decision) or `test` (reported tables).
+    #[serde(default = "default_split")]
+    pub split: String,
+}
+
+fn default_split() -> String {
+    "val".to_string()
 }
 
 fn default_trials() -> u32 {

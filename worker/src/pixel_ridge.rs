@@ -43,7 +43,8 @@ pub fn fit_if_needed(
     if !vla.needs_pixel_ridge_fit() {
         return Ok(None);
     }
-    // As many frames as asked, or as the stage has.
+    // As many frames as asked, or as the fit's stream has (`runner::pixel_ridge_sampler`
+    // runs it for at least as many steps as the frames take).
     let stage = sampler.stage(0)?;
     let want = vla
         .config()

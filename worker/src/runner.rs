@@ -177,12 +177,18 @@ pub fn stage_sampler(plan: &StagePlan, prepared: &Prepared) -> Result<MixtureSam
 pub fn pixel_ridge_sampler(
     plan: &StagePlan,
     prepared: &Prepared,
+    frames: usize,
 ) -> Result<MixtureSampler, RunError> {
     let stage = stage_sampler(plan, prepared)?;
+    let mut spec = stage.stage(0).map_err(fatal)?.clone();
+    // A stage shorter than the fit's frames (a job that only fits its read-outs) runs the
+    // fit's own stream for as many steps as the frames take; a longer one is left as it is.
+    let need = frames.div_ceil(spec.batch_size.max(1)) as u64;
+    spec.steps = spec.steps.max(need);
     MixtureSampler::new(
         mix64(plan.seed ^ (u64::from(plan.stage) << 56) ^ PIXEL_RIDGE_STREAM),
         prepared.sources.clone(),
-        vec![stage.stage(0).map_err(fatal)?.clone()],
+        vec![spec],
     )
     .map_err(fatal)
 }
@@ -577,7 +583,8 @@ impl StageRunner for ModelRunner {
             report(EventKind::Log { text });
         };
         // … and the keyframes' read-out after it, on episodes' first frames.
-        let ridge_sampler = pixel_ridge_sampler(plan, &prepared)?;
+        let ridge_sampler =
+            pixel_ridge_sampler(plan, &prepared, vla.config().readouts.pixel_ridge.frames)?;
         let fits = [
             (
                 crate::pixel_ridge::fit_if_needed as crate::pixel_ridge::FitFn,

@@ -16,6 +16,9 @@
 /// Total length of the unified action (and state) vector.
 pub const ACTION_DIM: usize = 32;
 
+mod declared;
+pub use declared::{slot_index, slot_name, Declared};
+
 /// A named, contiguous group of dimensions of the unified vector.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Group {
@@ -94,12 +97,14 @@ pub const GROUPS: [Group; 7] = [
     RESERVED,
 ];
 
-/// The embodiments joyra knows. Each realises a subset of the groups; the rest are masked out
-/// of every loss and gradient.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
-)]
-#[serde(rename_all = "snake_case")]
+/// The embodiments joyra knows: four built in, and any number declared in data
+/// ([`Embodiment::declare`]: a name and the unified dimensions it realises). Each realises a
+/// subset of the dimensions; the rest are masked out of every loss and gradient.
+///
+/// Serialised as a string: a built-in's name (`g1_gripper`), or a declared one's name and
+/// realised dimensions (`toy_arm[6-8,13]`), so statistics and policy exports keyed by it carry
+/// the whole declaration.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum Embodiment {
     /// AgiBot G1-like dual-arm humanoid with parallel grippers.
     G1Gripper,
@@ -109,10 +114,12 @@ pub enum Embodiment {
     SingleArmGripper,
     /// A human hand seen egocentrically (right wrist pose + right hand joints).
     HumanHand,
+    /// An embodiment declared in data, not in code.
+    Declared(Declared),
 }
 
 impl Embodiment {
-    /// All embodiments, in a stable order.
+    /// The built-in embodiments, in a stable order.
     pub const ALL: [Embodiment; 4] = [
         Embodiment::G1Gripper,
         Embodiment::G1Dexterous,
@@ -120,33 +127,58 @@ impl Embodiment {
         Embodiment::HumanHand,
     ];
 
-    /// Stable snake_case name.
+    /// Stable snake_case name (a declared embodiment's declared name).
     pub fn name(self) -> &'static str {
         match self {
             Embodiment::G1Gripper => "g1_gripper",
             Embodiment::G1Dexterous => "g1_dexterous",
             Embodiment::SingleArmGripper => "single_arm_gripper",
             Embodiment::HumanHand => "human_hand",
+            Embodiment::Declared(d) => d.name(),
         }
     }
 
-    /// Parse a stable name.
+    /// Parse a built-in's name or a declared embodiment's key (`toy_arm[6-8,13]`, see
+    /// [`Embodiment::key`]).
     pub fn from_name(name: &str) -> Option<Embodiment> {
-        Embodiment::ALL.into_iter().find(|e| e.name() == name)
+        Embodiment::ALL
+            .into_iter()
+            .find(|e| e.name() == name)
+            .or_else(|| Declared::parse(name).ok().map(Embodiment::Declared))
     }
 
-    /// The groups this embodiment realises.
+    /// The string this embodiment is serialised as: the name of a built-in, the name and
+    /// realised dimensions of a declared one (`toy_arm[6-8,13]`).
+    pub fn key(self) -> String {
+        match self {
+            Embodiment::Declared(d) => d.key(),
+            e => e.name().to_string(),
+        }
+    }
+
+    /// Declare an embodiment in data: `name` (lowercase letters, digits, `_`; not a
+    /// built-in's) realising the unified dimensions `dims` (each below [`ACTION_DIM`]).
+    pub fn declare(name: &str, dims: &[usize]) -> Result<Embodiment, ActionSpaceError> {
+        Declared::new(name, dims).map(Embodiment::Declared)
+    }
+
+    /// The built-in groups this embodiment realises (a declared embodiment: none, it may
+    /// realise parts of groups; [`Embodiment::mask`] is its layout).
     pub fn groups(self) -> &'static [Group] {
         match self {
             Embodiment::G1Gripper => &[LEFT_ARM_POSE, RIGHT_ARM_POSE, LEFT_GRIPPER, RIGHT_GRIPPER],
             Embodiment::G1Dexterous => &[LEFT_ARM_POSE, RIGHT_ARM_POSE, LEFT_HAND, RIGHT_HAND],
             Embodiment::SingleArmGripper => &[RIGHT_ARM_POSE, RIGHT_GRIPPER],
             Embodiment::HumanHand => &[RIGHT_ARM_POSE, RIGHT_HAND],
+            Embodiment::Declared(_) => &[],
         }
     }
 
     /// The realised-dimension mask: `true` where this embodiment has an actuator.
     pub fn mask(self) -> [bool; ACTION_DIM] {
+        if let Embodiment::Declared(d) = self {
+            return d.mask();
+        }
         let mut m = [false; ACTION_DIM];
         for g in self.groups() {
             for i in g.range() {
@@ -234,6 +266,12 @@ pub enum ActionSpaceError {
         group: &'static str,
         /// Its length.
         len: usize,
+    },
+    /// A declared embodiment is malformed (name, dimensions, key).
+    #[error("declared embodiment {what}")]
+    Declaration {
+        /// What is wrong.
+        what: String,
     },
     /// A value is NaN or infinite.
     #[error("non-finite value in group `{group}` at offset {offset}")]

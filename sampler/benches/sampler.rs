@@ -217,6 +217,7 @@ fn small_episode(id: &str, source: Source, frames: usize) -> Episode {
             control_hz: 30.0,
             action_mask: mask,
             cameras: cams,
+            embodiment_spec: None,
         },
         frames,
         vqa: vec![],

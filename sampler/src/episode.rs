@@ -111,6 +111,35 @@ pub struct EpisodeMeta {
     /// The realised-dimension mask (`ACTION_DIM` entries).
     pub action_mask: Vec<bool>,
     pub cameras: Vec<CameraInfo>,
+    /// For an embodiment declared in data ([`Embodiment::Declared`]): its own action and state
+    /// vectors, value by value, and where each sits in the unified layout. Absent for the
+    /// built-ins (whose layout the code knows), and then not written.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub embodiment_spec: Option<EmbodimentSpec>,
+}
+
+/// One value of a declared embodiment's own action or state vector.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DimSpec {
+    /// The robot's own name for it (`x`, `gripper`, `elbow`).
+    pub name: String,
+    /// Its index in the unified layout
+    /// ([`joyra_model::action_space::slot_name`] names them: `right_arm_pose.x`).
+    pub slot: usize,
+    /// Its unit, for people (`m`, `rad`, `0..1`).
+    #[serde(default)]
+    pub unit: String,
+}
+
+/// How an embodiment declared in data lays out its own vectors: the robot's action and state
+/// values in its own order, each mapped onto a unified dimension. Values are stored in the
+/// robot's own units; the unified vector holds them unchanged at their slots.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EmbodimentSpec {
+    /// The action vector, value by value.
+    pub action: Vec<DimSpec>,
+    /// The state vector, value by value.
+    pub state: Vec<DimSpec>,
 }
 
 /// A whole episode in memory.

@@ -65,6 +65,7 @@ pub fn episode_from(traj: &Trajectory, source: Source) -> Episode {
             control_hz: CONTROL_HZ,
             action_mask: traj.embodiment.mask().to_vec(),
             cameras,
+            embodiment_spec: None,
         },
         frames,
         vqa: Vec::new(),

@@ -370,6 +370,7 @@ pub fn generate(
             control_hz: CONTROL_HZ,
             action_mask: vec![false; ACTION_DIM],
             cameras,
+            embodiment_spec: None,
         },
         frames,
         vqa,

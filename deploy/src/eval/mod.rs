@@ -395,6 +395,7 @@ fn run_trial(
                 control_hz: CONTROL_HZ,
                 action_mask: cfg.embodiment.mask().to_vec(),
                 cameras,
+                embodiment_spec: None,
             },
             frames: out.frames.clone(),
             vqa: Vec::new(),

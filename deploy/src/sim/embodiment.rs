@@ -20,11 +20,27 @@ pub const MAX_IMAGE_SIZE: u32 = 224;
 /// Smallest image side, pixels.
 pub const MIN_IMAGE_SIZE: u32 = 8;
 
-/// The action arms an embodiment realises.
+/// The action arms an embodiment realises (a declared one: each arm any of whose pose,
+/// gripper or hand dimensions it realises).
 pub fn arm_sides(embodiment: Embodiment) -> &'static [ArmSide] {
     match embodiment {
         Embodiment::G1Gripper | Embodiment::G1Dexterous => &[ArmSide::Left, ArmSide::Right],
         Embodiment::SingleArmGripper | Embodiment::HumanHand => &[ArmSide::Right],
+        Embodiment::Declared(d) => {
+            use joyra_model::action_space::Arm as A;
+            let mask = d.mask();
+            let has = |a: A| {
+                [a.pose_group(), a.gripper_group(), a.hand_group()]
+                    .iter()
+                    .any(|g| g.range().any(|i| mask[i]))
+            };
+            match (has(A::Left), has(A::Right)) {
+                (true, true) => &[ArmSide::Left, ArmSide::Right],
+                (true, false) => &[ArmSide::Left],
+                (false, true) => &[ArmSide::Right],
+                (false, false) => &[],
+            }
+        }
     }
 }
 
@@ -43,14 +59,16 @@ fn chain_arm(side: ArmSide, shoulder: Isometry3<f64>, effector: Effector) -> Arm
     }
 }
 
-/// Build the robot of `embodiment` with square cameras of `image_size` pixels.
-pub fn build_robot(embodiment: Embodiment, image_size: u32, wrist_cameras: bool) -> Robot {
+/// Build the robot of `embodiment` with square cameras of `image_size` pixels; `None` for an
+/// embodiment declared in data (the sim has no body for it).
+pub fn build_robot(embodiment: Embodiment, image_size: u32, wrist_cameras: bool) -> Option<Robot> {
     let open_gripper = Effector::Gripper { opening: 1.0 };
     let open_hand = |skin| Effector::Hand {
         closure: [0.0; 6],
         skin,
     };
-    match embodiment {
+    Some(match embodiment {
+        Embodiment::Declared(_) => return None,
         Embodiment::G1Gripper | Embodiment::G1Dexterous => {
             let eff = |_: ArmSide| {
                 if embodiment == Embodiment::G1Gripper {
@@ -131,5 +149,5 @@ pub fn build_robot(embodiment: Embodiment, image_size: u32, wrist_cameras: bool)
             );
             Robot::new(embodiment, arms, cam, wrist_cameras, image_size, None, None)
         }
-    }
+    })
 }

@@ -43,6 +43,12 @@ pub enum SimError {
         /// The embodiment.
         embodiment: &'static str,
     },
+    /// The embodiment was declared in data; the sim has no body for it.
+    #[error("embodiment `{embodiment}` is declared in data; the sim has no body for it")]
+    NotSimulated {
+        /// The embodiment.
+        embodiment: &'static str,
+    },
     /// The robot could not follow the action (non-finite value, IK failure).
     #[error("task `{task}` seed {seed} tick {tick}: {source}")]
     Robot {
@@ -144,7 +150,11 @@ impl Env {
         }
         let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x6a6f_7972_6173_696d);
         let built = tasks::build(config.task, config.setting, &mut rng);
-        let robot = build_robot(config.embodiment, config.image_size, config.wrist_cameras);
+        let robot = build_robot(config.embodiment, config.image_size, config.wrist_cameras).ok_or(
+            SimError::NotSimulated {
+                embodiment: config.embodiment.name(),
+            },
+        )?;
         let n = config.task.rubric_items().len();
         let mut env = Env {
             config,

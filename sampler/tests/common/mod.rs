@@ -100,6 +100,7 @@ pub fn episode(
             control_hz: 30.0,
             action_mask: mask,
             cameras,
+            embodiment_spec: None,
         },
         frames,
         vqa,

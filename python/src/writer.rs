@@ -229,24 +229,30 @@ impl EpisodeWriter {
     }
 }
 
-/// Index a data directory as `joyra data index` does; returns
-/// `{"episodes": n, "samples": n, "embodiments": [keys]}`.
+/// Index a data directory as `joyra data index` does (its `.mcap` files, else those of each
+/// subdirectory); returns `{"episodes": n, "samples": n, "embodiments": [keys]}`.
 #[pyfunction]
 pub fn index_data(py: Python<'_>, dir: PathBuf) -> PyResult<Py<PyAny>> {
-    let index = py
-        .detach(|| joyra_sampler::index::DatasetIndex::build(&dir, false))
+    let indices = py
+        .detach(|| -> Result<Vec<_>, joyra_sampler::IndexError> {
+            joyra_sampler::cli::data_dirs(&dir)?
+                .iter()
+                .map(|d| joyra_sampler::index::DatasetIndex::build(d, false))
+                .collect()
+        })
         .map_err(joyra_err)?;
-    let mut embodiments: Vec<String> = index
-        .summary()
-        .keys()
-        .map(|(_, e, _)| e.key())
-        .collect();
+    let mut embodiments: Vec<String> = Vec::new();
+    let (mut episodes, mut samples) = (0usize, 0u64);
+    for index in &indices {
+        embodiments.extend(index.summary().keys().map(|(_, e, _)| e.key()));
+        episodes += index.files.iter().map(|f| f.episodes.len()).sum::<usize>();
+        samples += index.len();
+    }
     embodiments.sort();
     embodiments.dedup();
     let d = PyDict::new(py);
-    let episodes: usize = index.files.iter().map(|f| f.episodes.len()).sum();
     d.set_item("episodes", episodes)?;
-    d.set_item("samples", index.len())?;
+    d.set_item("samples", samples)?;
     d.set_item("embodiments", embodiments)?;
     Ok(d.into_any().unbind())
 }

@@ -1,5 +1,7 @@
 """gymnasium wrapper and registration of the simulated G1 (``joyra/SimG1-<task>-<setting>``)."""
 
+import string
+
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
@@ -25,7 +27,7 @@ class SimG1Env(gym.Env):
         self.observation_space = spaces.Dict({
             "images": spaces.Dict(cams),
             "state": spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float32),
-            "instruction": spaces.Text(max_length=512),
+            "instruction": spaces.Text(max_length=512, charset=string.printable),
         })
 
     def reset(self, *, seed=None, options=None):

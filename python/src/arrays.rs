@@ -24,7 +24,10 @@ pub(crate) fn vector(
     let at = place(field, frame);
     let (shape, values): (Vec<usize>, Vec<f32>) =
         if let Ok(a) = obj.extract::<PyReadonlyArrayDyn<'_, f32>>() {
-            (a.as_array().shape().to_vec(), a.as_array().iter().copied().collect())
+            (
+                a.as_array().shape().to_vec(),
+                a.as_array().iter().copied().collect(),
+            )
         } else if let Ok(a) = obj.extract::<PyReadonlyArrayDyn<'_, f64>>() {
             (
                 a.as_array().shape().to_vec(),

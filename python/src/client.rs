@@ -102,7 +102,12 @@ impl Client {
     /// The status of `job` (or of every job) as a list of dicts.
     #[pyo3(signature = (job=None))]
     fn status(&self, py: Python<'_>, job: Option<String>) -> PyResult<Py<PyAny>> {
-        match self.call(py, ClientRequest::Status { job: job.map(JobId) })? {
+        match self.call(
+            py,
+            ClientRequest::Status {
+                job: job.map(JobId),
+            },
+        )? {
             ClientResponse::Status { jobs } => to_py(py, &jobs),
             other => Err(joyra_err(format!("unexpected answer {other:?}"))),
         }
@@ -139,7 +144,13 @@ impl Client {
             .map_err(joyra_err)?;
             return Ok(lines);
         }
-        match self.call(py, ClientRequest::Logs { job: JobId(job), since: 0 })? {
+        match self.call(
+            py,
+            ClientRequest::Logs {
+                job: JobId(job),
+                since: 0,
+            },
+        )? {
             ClientResponse::Logs { lines, .. } => {
                 Ok(lines.into_iter().map(|l| (l.unix_ms, l.text)).collect())
             }

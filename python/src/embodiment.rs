@@ -243,13 +243,17 @@ impl Embodiment {
         let mut seen = std::collections::HashSet::new();
         for c in &cameras {
             if !seen.insert(c.info.name.clone()) {
-                return Err(value_err(format!("camera {:?} declared twice", c.info.name)));
+                return Err(value_err(format!(
+                    "camera {:?} declared twice",
+                    c.info.name
+                )));
             }
         }
         let mut slots: Vec<usize> = action.iter().chain(&state).map(|d| d.slot).collect();
         slots.sort_unstable();
         slots.dedup();
-        let rust = space::Embodiment::declare(name, &slots).map_err(|e| value_err(e.to_string()))?;
+        let rust =
+            space::Embodiment::declare(name, &slots).map_err(|e| value_err(e.to_string()))?;
         Ok(Embodiment {
             rust,
             action,
@@ -351,7 +355,10 @@ impl Embodiment {
             self.rust.key(),
             self.action_names(),
             self.state.len(),
-            self.cameras.iter().map(|c| c.name.as_str()).collect::<Vec<_>>(),
+            self.cameras
+                .iter()
+                .map(|c| c.name.as_str())
+                .collect::<Vec<_>>(),
             self.control_hz
         )
     }

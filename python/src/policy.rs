@@ -48,7 +48,8 @@ pub struct Policy {
 type Images = Vec<(u32, u32, Vec<u8>)>;
 
 fn lock(m: &Mutex<State>) -> PyResult<std::sync::MutexGuard<'_, State>> {
-    m.lock().map_err(|_| joyra_err("policy lock poisoned (an earlier call failed)"))
+    m.lock()
+        .map_err(|_| joyra_err("policy lock poisoned (an earlier call failed)"))
 }
 
 fn resolve(policy: &RustPolicy, asked: Option<&Bound<'_, PyAny>>) -> PyResult<Embodiment> {
@@ -310,7 +311,12 @@ impl Policy {
     #[getter]
     fn embodiments(&self) -> PyResult<Vec<String>> {
         let s = lock(&self.state)?;
-        Ok(s.policy.action_space().embodiments.iter().map(|e| e.key()).collect())
+        Ok(s.policy
+            .action_space()
+            .embodiments
+            .iter()
+            .map(|e| e.key())
+            .collect())
     }
 
     /// Actions per chunk.
@@ -329,8 +335,7 @@ impl Policy {
     #[getter]
     fn cameras(&self) -> PyResult<Vec<crate::embodiment::Camera>> {
         let s = lock(&self.state)?;
-        Ok(s
-            .embodiment
+        Ok(s.embodiment
             .cameras
             .iter()
             .map(|c| crate::embodiment::Camera { info: c.clone() })
@@ -412,7 +417,12 @@ pub fn export_policy(
 fn checkpoint_embodiments(ckpt: &std::path::Path) -> PyResult<Vec<space::Embodiment>> {
     let (store, id) = match (ckpt.parent(), ckpt.file_name().and_then(|n| n.to_str())) {
         (Some(p), Some(id)) => (p, id),
-        _ => return Err(value_err(format!("checkpoint {}: not a checkpoint path", ckpt.display()))),
+        _ => {
+            return Err(value_err(format!(
+                "checkpoint {}: not a checkpoint path",
+                ckpt.display()
+            )))
+        }
     };
     let loaded = joyra_checkpoint::Store::open(store)
         .and_then(|s| s.load(id))

@@ -159,10 +159,18 @@ impl SimG1 {
         let Some(tick) = tick else {
             return Err(value_err("call reset() before step()"));
         };
-        let a = vector(action, "action", Some(tick as usize), s.embodiment.action.len())?;
+        let a = vector(
+            action,
+            "action",
+            Some(tick as usize),
+            s.embodiment.action.len(),
+        )?;
         let unified: [f32; ACTION_DIM] = Embodiment::to_unified(&s.embodiment.action, &a);
         let max_ticks = s.max_ticks;
-        let env = s.env.as_mut().ok_or_else(|| value_err("call reset() first"))?;
+        let env = s
+            .env
+            .as_mut()
+            .ok_or_else(|| value_err("call reset() first"))?;
         if env.success() || env.tick() >= max_ticks {
             return Err(value_err("the episode has ended; call reset()"));
         }
@@ -172,7 +180,13 @@ impl SimG1 {
         let _ = result.done;
         let (score, success, t) = (env.rubric_score(), env.success(), env.tick());
         let (obs, info) = obs_and_info(py, &mut s)?;
-        Ok((obs, score - before, success, !success && t >= max_ticks, info))
+        Ok((
+            obs,
+            score - before,
+            success,
+            !success && t >= max_ticks,
+            info,
+        ))
     }
 
     /// The head camera's RGB image now, uint8 (H, W, 3).
@@ -261,10 +275,7 @@ pub fn evaluate(
         .map_err(|e| crate::VerificationError::new_err(format!("key {}: {e}", key.display())))?;
     let setting: Setting = parse_setting(setting).map_err(|e| value_err(e.to_string()))?;
     let mut opts = joyra_deploy::eval::EvalOptions::new(setting, seed);
-    opts.tasks = tasks
-        .iter()
-        .map(|t| task_of(t))
-        .collect::<PyResult<_>>()?;
+    opts.tasks = tasks.iter().map(|t| task_of(t)).collect::<PyResult<_>>()?;
     opts.trials = trials;
     opts.max_ticks = max_ticks;
     opts.jobs = jobs;
@@ -276,8 +287,5 @@ pub fn evaluate(
             e => joyra_err(e),
         })?;
     let json = serde_json::to_string(&results).map_err(joyra_err)?;
-    Ok(py
-        .import("json")?
-        .call_method1("loads", (json,))?
-        .unbind())
+    Ok(py.import("json")?.call_method1("loads", (json,))?.unbind())
 }

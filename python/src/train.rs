@@ -20,9 +20,12 @@ pub fn train_local(
     progress: Option<&Bound<'_, PyAny>>,
     state_dir: Option<PathBuf>,
 ) -> PyResult<Py<PyAny>> {
-    let job = joyra_coordinator::spec::Job::load(&spec_path).map_err(|e| value_err(e.to_string()))?;
+    let job =
+        joyra_coordinator::spec::Job::load(&spec_path).map_err(|e| value_err(e.to_string()))?;
     let bar = progress.is_some_and(|p| p.extract::<bool>().unwrap_or(false));
-    let callback = progress.filter(|p| p.is_callable()).map(|p| p.clone().unbind());
+    let callback = progress
+        .filter(|p| p.is_callable())
+        .map(|p| p.clone().unbind());
     let total = job.total_steps();
     let opts = LocalOptions {
         state_dir,

@@ -112,7 +112,10 @@ impl EpisodeWriter {
         action: &Bound<'_, PyAny>,
         subtask: Option<String>,
     ) -> PyResult<()> {
-        let mut guard = self.open.lock().map_err(|_| joyra_err("writer lock poisoned"))?;
+        let mut guard = self
+            .open
+            .lock()
+            .map_err(|_| joyra_err("writer lock poisoned"))?;
         let open = guard
             .as_mut()
             .ok_or_else(|| value_err("add_frame after close()"))?;
@@ -139,8 +142,7 @@ impl EpisodeWriter {
             let obj = given
                 .get(&cam.name)
                 .ok_or_else(|| value_err(format!("frame {k}: {field} is missing")))?;
-            let (width, height, rgb) =
-                image(obj, &field, Some(k), Some((cam.height, cam.width)))?;
+            let (width, height, rgb) = image(obj, &field, Some(k), Some((cam.height, cam.width)))?;
             out.push(Image {
                 camera: cam.name.clone(),
                 width,
@@ -162,7 +164,10 @@ impl EpisodeWriter {
     /// Frames added so far.
     #[getter]
     fn frames(&self) -> PyResult<usize> {
-        let g = self.open.lock().map_err(|_| joyra_err("writer lock poisoned"))?;
+        let g = self
+            .open
+            .lock()
+            .map_err(|_| joyra_err("writer lock poisoned"))?;
         Ok(g.as_ref().map_or(0, |o| o.frames.len()))
     }
 
@@ -176,7 +181,10 @@ impl EpisodeWriter {
     /// call does nothing.
     fn close(&self, py: Python<'_>) -> PyResult<()> {
         let open = {
-            let mut g = self.open.lock().map_err(|_| joyra_err("writer lock poisoned"))?;
+            let mut g = self
+                .open
+                .lock()
+                .map_err(|_| joyra_err("writer lock poisoned"))?;
             match g.take() {
                 Some(o) => o,
                 None => return Ok(()),

@@ -16,14 +16,18 @@ use crate::local::{train_local, LocalOptions};
 /// `joyra quickstart [--tiny] [--out DIR]`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct QuickstartArgs {
-    /// The CI variant (a few minutes at most): one task's data, 4 steps per stage, two short
-    /// trials of two tasks.
+    /// The CI variant (a minute at most): one Easy Mouse episode of each of the four
+    /// sources, stages 1 → 2 → 3 of the `tiny` model at 4 steps each, two short trials of two
+    /// tasks. Without it: the recipe's stage 3 at a quickstart's budget (about 20 minutes on
+    /// 2 cores): the G1's demonstrations of Mouse, Cup and Headphones, the fitted read-outs,
+    /// 400 flow steps of the `small` model.
     #[arg(long)]
     pub tiny: bool,
     /// Output directory (data, run, policies, report, promotions).
     #[arg(long, default_value = "quickstart")]
     pub out: PathBuf,
-    /// Seed of data, training and evaluation.
+    /// Seed of data (train split: scene seeds from 10,000 + SEED), training, and evaluation
+    /// (val and test splits: from their first seed + SEED).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Endpoint the local robot runtime listens on.

@@ -1,9 +1,11 @@
 //! The quickstart's robot-side steps (README's main command, `joyra quickstart [--tiny]`):
-//! generate a small data set of all four sources, write the three-stage job spec, hand it to
-//! a training callback (the coordinator's local mode — this crate must not train), export the
-//! final checkpoint as a signed policy, evaluate it on the sim G1, gate and promote it to a
-//! robot runtime running on zenoh in this process, and summarise with the paths of the
-//! report and plots.
+//! generate data from the train split's seeds (the G1's demonstrations; `--tiny`: all four
+//! sources), write the job spec, hand it to a training callback (the coordinator's local mode
+//! — this crate must not train), export the final checkpoint as a signed policy and the
+//! untrained baseline of the same model, evaluate both on the sim G1 (val seeds: the gate;
+//! test seeds: the report, with the flow-zeroed baseline and the expert's row), gate and
+//! promote to a robot runtime running on zenoh in this process, and summarise with the paths
+//! of the report and plots.
 //!
 //! It must not contain the training loop: training is the caller's callback.
 
@@ -12,6 +14,7 @@ use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
 use joyra_model::action_space::Embodiment;
+use joyra_model::config::ModelConfig;
 use joyra_sampler::episode::Source;
 use joyra_sampler::splits::Split;
 use serde::{Deserialize, Serialize};
@@ -19,8 +22,10 @@ use serde::{Deserialize, Serialize};
 use crate::datagen::{generate, GenerateOptions};
 use crate::eval::{self, report, EvalOptions};
 use crate::promote::{self, Gate};
-use crate::runtime::initial_policy;
-use crate::runtime::policy::{export_checkpoint, Policy};
+use crate::runtime::initial_policy_of;
+use crate::runtime::policy::{
+    export_checkpoint_with, ExportOptions, ExportWeights, Policy, RunSettings,
+};
 use crate::runtime::robot::{self, PromotionNotice, RobotOptions};
 use crate::sim::tasks::{Setting, Task};
 
@@ -109,39 +114,113 @@ pub const SOURCES: [(Source, &str); 4] = [
     (Source::Real, "real"),
 ];
 
-/// Generates the data set under `data_dir/<source>`.
+/// The tasks the full quickstart trains and evaluates (its read-outs are fitted per task).
+pub const TASKS: [Task; 3] = [Task::Mouse, Task::Cup, Task::Headphones];
+
+/// Episodes per task of the full quickstart's data.
+pub const EPISODES: usize = 200;
+
+/// Training steps of the full quickstart (chosen on the val split: 400 steps reached 73 %
+/// averaged over its three tasks, the read-outs alone 20 %).
+pub const STEPS: u64 = 400;
+
+/// Generates the data set under `data_dir/<source>`: with `tiny`, one Easy Mouse episode of
+/// each of the four sources at 16×16; else the G1 gripper's Easy demonstrations of [`TASKS`]
+/// ([`EPISODES`] scenes each, three 64×64 cameras), the data its stage-3 job trains on.
 pub fn generate_data(
     data_dir: &Path,
     tiny: bool,
     seed: u64,
 ) -> Result<Vec<(String, usize)>, QuickstartError> {
     let mut out = Vec::new();
+    // Training scenes come from the train split only; evaluation draws val and test.
+    let first = Split::Train.first() + seed;
+    if !tiny {
+        let mut o = GenerateOptions::new(Source::Sim, data_dir.join("sim"));
+        o.seed = first;
+        o.wrist_cameras = true;
+        o.tasks = TASKS.iter().map(|t| t.name().to_string()).collect();
+        o.episodes = EPISODES;
+        o.settings = vec![Setting::Easy];
+        o.embodiments = vec![Embodiment::G1Gripper];
+        o.progress = true;
+        let r = generate(&o).map_err(step("generate data"))?;
+        out.push(("sim".to_string(), r.episodes));
+        return Ok(out);
+    }
     for (source, name) in SOURCES {
         let mut o = GenerateOptions::new(source, data_dir.join(name));
-        // Training scenes come from the train split only; evaluation draws val and test.
-        o.seed = Split::Train.first() + seed;
+        o.seed = first;
         o.wrist_cameras = true;
-        if tiny {
-            o.tasks = vec!["mouse".into()];
-            o.episodes = 1;
-            o.settings = vec![Setting::Easy];
-            o.image_size = 16;
-        } else {
-            o.episodes = 2;
-            o.image_size = 32;
-        }
+        o.tasks = vec!["mouse".into()];
+        o.episodes = 1;
+        o.settings = vec![Setting::Easy];
+        o.image_size = 16;
         let r = generate(&o).map_err(step("generate data"))?;
         out.push((name.to_string(), r.episodes));
     }
     Ok(out)
 }
 
-/// The three-stage job spec (coordinator TOML) for `data_dir` and `run_dir`.
+/// The job spec (coordinator TOML) for `data_dir` and `run_dir`: with `tiny`, stages 1 → 2
+/// → 3 of the `tiny` model on the four sources (4 steps each: the plumbing); else the
+/// recipe's stage 3 at a quickstart's budget: the `small` model with three cameras, the
+/// fitted pixel and keyframe read-outs, the keypose prior, [`STEPS`] flow steps, and the
+/// policy run with the gripper gate.
 pub fn job_spec(data_dir: &Path, run_dir: &Path, tiny: bool, seed: u64) -> String {
-    let steps = if tiny { 4 } else { 60 };
+    if !tiny {
+        return format!(
+            r#"# Written by `joyra quickstart`: the recipe's stage 3 on the G1's Easy demonstrations.
+name = "quickstart"
+seed = {seed}
+run_dir = "{run}"
+
+[model]
+config = "small"
+[model.overrides]
+backbone = {{ n_cameras = 3, sincos_positions = true }}
+flow = {{ samples = 2, per_step_action_stats = true }}
+readouts.keypoints = {{ count = 8 }}
+readouts.keypose = {{ weight = 2, source = "expert" }}
+readouts.pixel_ridge = {{ frames = 8000, clusters = 3, route = "task", keyframes = 4800, input_label_noise_m = 0.005, waypoints = true }}
+readouts.action_prior = {{ m_per_step = 0.0125, rad_per_step = 0.075 }}
+
+[data]
+root = "{data}"
+sources = [{{ name = "sim" }}]
+
+[[stages]]
+loss = "flow"
+steps = {STEPS}
+global_batch = 8
+micro_batches = 1
+weight_decay = 0.01
+clip_grad_norm = 1.0
+ema_decay = 0.999
+lr = {{ peak = 5e-4, warmup_steps = 50, floor = 3e-5 }}
+mixture = {{ weights = {{ sim = 1.0 }} }}
+
+[checkpoint]
+every_steps = 200
+keep_last = 2
+
+[workers]
+count = 1
+step_timeout_ms = 600000
+
+[policy]
+n_action_steps = 8
+noise_scale = 0.0
+gripper_gate = true
+"#,
+            run = run_dir.display(),
+            data = data_dir.display(),
+        );
+    }
+    let steps = 4;
     format!(
-        r#"# Written by `joyra quickstart`: stages 1 → 2 → 3 on the four generated sources.
-name = "quickstart{tiny}"
+        r#"# Written by `joyra quickstart --tiny`: stages 1 → 2 → 3 on the four generated sources.
+name = "quickstart-tiny"
 seed = {seed}
 run_dir = "{run}"
 
@@ -183,16 +262,11 @@ keep_last = 2
 keep_best = 1
 best_metric = "loss"
 
-[promotion]
-min_success = 0.0
-beat_promoted_by = 0.0
-
 [workers]
 count = 1
 collective_deadline_ms = 5000
 step_timeout_ms = 60000
 "#,
-        tiny = if tiny { "-tiny" } else { "" },
         run = run_dir.display(),
         data = data_dir.display(),
     )
@@ -216,11 +290,25 @@ pub fn run(
     let (sk, pk) = keys(&out.join("keys"))?;
     let embodiments = [Embodiment::G1Gripper, Embodiment::G1Dexterous];
 
-    tracing::info!("quickstart 1/5: generating data (web, human, sim, real)");
+    tracing::info!(
+        "quickstart 1/5: generating data ({})",
+        if opts.tiny {
+            "web, human, sim, real"
+        } else {
+            "the G1's Easy demonstrations"
+        }
+    );
     let data_dir = out.join("data");
     let episodes = generate_data(&data_dir, opts.tiny, opts.seed)?;
 
-    tracing::info!("quickstart 2/5: training stages 1 → 2 → 3 locally");
+    tracing::info!(
+        "quickstart 2/5: training locally ({})",
+        if opts.tiny {
+            "stages 1 → 2 → 3"
+        } else {
+            "the read-outs' fits, then the flow"
+        }
+    );
     let spec_path = out.join("job.toml");
     std::fs::write(
         &spec_path,
@@ -232,10 +320,33 @@ pub fn run(
     tracing::info!("quickstart 3/5: exporting the signed policy");
     let policies = out.join("policies");
     std::fs::create_dir_all(&policies).map_err(step("export policy"))?;
-    let baseline = policies.join(format!("initial-tiny-{}", opts.seed));
+    // How the policy runs: the job's `[policy]` (the full quickstart's reads waypoints and
+    // gates its gripper), and the untrained baseline of the same model runs the same way.
+    let run_settings = if opts.tiny {
+        RunSettings::default()
+    } else {
+        RunSettings {
+            n_action_steps: Some(8),
+            noise_scale: Some(0.0),
+            gripper_gate: true,
+        }
+    };
+    let cfg = match &final_checkpoint {
+        Some(ck) => checkpoint_config(ck).unwrap_or_else(ModelConfig::tiny),
+        None => ModelConfig::tiny(),
+    };
+    let baseline = policies.join(format!("initial-{}-{}", cfg.name, opts.seed));
     if !baseline.exists() {
-        initial_policy(&baseline, "tiny", opts.seed, &embodiments, &sk)
-            .map_err(step("export baseline"))?;
+        initial_policy_of(
+            &baseline,
+            &cfg,
+            &format!("init-{}-{}", cfg.name, opts.seed),
+            opts.seed,
+            &embodiments,
+            &run_settings,
+            &sk,
+        )
+        .map_err(step("export baseline"))?;
     }
     let (policy_dir, trained, note) = match &final_checkpoint {
         Some(ck) => {
@@ -248,7 +359,11 @@ pub fn run(
             if dir.exists() {
                 std::fs::remove_dir_all(&dir).map_err(step("export policy"))?;
             }
-            match export_checkpoint(ck, &dir, &embodiments, &sk) {
+            let export = ExportOptions {
+                weights: ExportWeights::PreferEma,
+                run_settings,
+            };
+            match export_checkpoint_with(ck, &dir, &embodiments, &sk, &export) {
                 Ok((_, own)) => (
                     dir,
                     true,
@@ -286,11 +401,12 @@ pub fn run(
             eo.trials = 2;
             eo.max_ticks = Some(40);
         } else {
-            eo.trials = 3;
-            eo.max_ticks = Some(400);
+            eo.tasks = TASKS.to_vec();
+            eo.trials = if split == Split::Test { 20 } else { 10 };
             eo.jobs = 2;
         }
         eo.progress = true;
+        eo.command = Some(crate::runtime::cli::command_line());
         eo
     };
     let run_eval =
@@ -319,7 +435,17 @@ pub fn run(
     let (untrained, untrained_timing) = run_eval(&baseline, &test)?;
     report::write_report(&report_dir.join("untrained"), &untrained, &untrained_timing)
         .map_err(step("write report"))?;
-    let baselines = write_baselines(&report_dir, &results, &untrained)?;
+    // The parts around the learned flow alone (fitted read-outs, prior, phase machine, gate).
+    let flow_off = if opts.tiny {
+        None
+    } else {
+        let mut off = test.clone();
+        off.flow_off = true;
+        let (r, t) = run_eval(&policy_dir, &off)?;
+        report::write_report(&report_dir.join("flow-off"), &r, &t).map_err(step("write report"))?;
+        Some(r)
+    };
+    let baselines = write_baselines(&report_dir, &results, flow_off.as_ref(), &untrained)?;
 
     tracing::info!("quickstart 5/5: promoting to the local robot runtime");
     let robot_opts = RobotOptions {
@@ -421,29 +547,46 @@ pub fn run(
     Ok(summary)
 }
 
+/// The model config a checkpoint's manifest records, if it reads as one.
+fn checkpoint_config(ck: &Path) -> Option<ModelConfig> {
+    let store = joyra_checkpoint::Store::open(ck.parent()?).ok()?;
+    let loaded = store.load(ck.file_name()?.to_str()?).ok()?;
+    serde_json::from_value(loaded.manifest().model_config.clone()).ok()
+}
+
 /// Writes `baselines.md`: the policy beside the untrained policy and the scripted expert on
 /// the same test seeds, with Wilson intervals.
 fn write_baselines(
     report_dir: &Path,
     policy: &eval::EvalResults,
+    flow_off: Option<&eval::EvalResults>,
     untrained: &eval::EvalResults,
 ) -> Result<PathBuf, QuickstartError> {
+    let row = |label: &str, results: &str| eval::tables::RowSpec {
+        label: label.into(),
+        results: results.into(),
+    };
+    let mut rows = vec![row("quickstart policy", "results.json")];
+    let mut results = vec![policy.clone()];
+    if let Some(r) = flow_off {
+        rows.push(row(
+            "its read-outs, prior, phase machine and gate alone (flow output zeroed)",
+            "flow-off/results.json",
+        ));
+        results.push(r.clone());
+    }
+    rows.push(row(
+        "untrained policy (same config, seeded init)",
+        "untrained/results.json",
+    ));
+    results.push(untrained.clone());
     let spec = eval::tables::TableSpec {
         title: "The quickstart's policy and its baselines (test split)".into(),
         caption: String::new(),
-        rows: vec![
-            eval::tables::RowSpec {
-                label: "quickstart policy".into(),
-                results: "results.json".into(),
-            },
-            eval::tables::RowSpec {
-                label: "untrained policy (same config, seeded init)".into(),
-                results: "untrained/results.json".into(),
-            },
-        ],
+        rows,
         expert_row: true,
     };
-    let md = eval::tables::render_table(&spec, &[policy.clone(), untrained.clone()]);
+    let md = eval::tables::render_table(&spec, &results);
     let path = report_dir.join("baselines.md");
     std::fs::write(&path, md).map_err(step("write report"))?;
     Ok(path)

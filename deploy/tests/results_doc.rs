@@ -16,11 +16,19 @@ fn the_results_page_holds_the_tables_the_committed_json_renders_to() {
          `joyra policy tables --results docs/results --page docs/results.md`"
     );
     // Every reported row came from a split the policy never saw, and names its command.
-    for (name, dir) in joyra_deploy::eval::tables::table_dirs(&docs.join("results")).expect("dirs") {
+    for (name, dir) in joyra_deploy::eval::tables::table_dirs(&docs.join("results")).expect("dirs")
+    {
         let (_, rows) = joyra_deploy::eval::tables::read_table(&dir).expect("table");
         for r in rows {
-            assert_eq!(r.split.as_deref(), Some("test"), "table {name}: a row not on the test split");
-            assert!(r.command.is_some(), "table {name}: a row without its command");
+            assert_eq!(
+                r.split.as_deref(),
+                Some("test"),
+                "table {name}: a row not on the test split"
+            );
+            assert!(
+                r.command.is_some(),
+                "table {name}: a row without its command"
+            );
         }
     }
 }

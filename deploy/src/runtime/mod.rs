@@ -72,15 +72,36 @@ pub fn initial_policy(
     key: &SigningKey,
 ) -> Result<String, PolicyError> {
     let base = ModelConfig::named(config)?;
+    initial_policy_of(
+        out_dir,
+        &base,
+        &format!("init-{config}-{seed}"),
+        seed,
+        embodiments,
+        &policy::RunSettings::default(),
+        key,
+    )
+}
+
+/// [`initial_policy`] of any model config (its vocabulary replaced by the plain tokenizers'),
+/// exported as `source` with `run_settings`: the untrained baseline of a trained policy.
+pub fn initial_policy_of(
+    out_dir: &Path,
+    base: &ModelConfig,
+    source: &str,
+    seed: u64,
+    embodiments: &[Embodiment],
+    run_settings: &policy::RunSettings,
+    key: &SigningKey,
+) -> Result<String, PolicyError> {
     let tokenizers = plain_tokenizers(base.flow.horizon)?;
-    let cfg = base.with_vocab_size(tokenizers.vocab_size());
+    let cfg = base.clone().with_vocab_size(tokenizers.vocab_size());
     let vla = Vla::new(cfg, seed)?;
     let mut norm = NormStats::new();
     for &e in embodiments {
         norm.insert(e, EmbodimentStats::default());
     }
     let spec = ActionSpaceSpec::unified(embodiments);
-    let source = format!("init-{config}-{seed}");
     export_vla(
         out_dir,
         &vla,
@@ -88,9 +109,9 @@ pub fn initial_policy(
             norm: &norm,
             tokenizers: &tokenizers,
             action_space: &spec,
-            source_checkpoint: &source,
+            source_checkpoint: source,
             source_manifest_sha256: &"0".repeat(64),
-            run_settings: &policy::RunSettings::default(),
+            run_settings,
             training_seeds: &joyra_sampler::splits::SeedRanges::new(),
         },
         key,

@@ -18,8 +18,8 @@ use crate::local::{train_local, LocalOptions};
 pub struct QuickstartArgs {
     /// The CI variant (a minute at most): one Easy Mouse episode of each of the four
     /// sources, stages 1 → 2 → 3 of the `tiny` model at 4 steps each, two short trials of two
-    /// tasks. Without it: the recipe's stage 3 at a quickstart's budget (about 20 minutes on
-    /// 2 cores): the G1's demonstrations of Mouse, Cup and Headphones, the fitted read-outs,
+    /// tasks. Without it: the recipe's stage 3 at a quickstart's budget (about 30 minutes on
+    /// 2 cores, half of them evaluation): the G1's demonstrations of Mouse, Cup and Headphones, the fitted read-outs,
     /// 400 flow steps of the `small` model.
     #[arg(long)]
     pub tiny: bool,

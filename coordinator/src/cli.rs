@@ -504,6 +504,7 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
             replan_every,
             eval_jobs,
         } => {
+            let started = std::time::Instant::now();
             let status = train_local(
                 &spec,
                 LocalOptions {
@@ -547,6 +548,15 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
                     }
                 }
             }
+            println!(
+                "wall time: {:.1} min (data, training{})",
+                started.elapsed().as_secs_f64() / 60.0,
+                if no_evaluate || job.evaluation.is_none() {
+                    ""
+                } else {
+                    ", evaluation"
+                }
+            );
         }
     }
     Ok(())

@@ -18,6 +18,7 @@
 pub mod agent;
 pub mod cli;
 pub mod client;
+pub mod datagen;
 pub mod health;
 pub mod job_end;
 pub mod journal;

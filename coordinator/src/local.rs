@@ -41,6 +41,9 @@ pub enum LocalError {
         /// The OS error.
         source: std::io::Error,
     },
+    /// A `[[data.generate]]` entry failed.
+    #[error("{0}")]
+    Generate(String),
     /// The job was refused at submission.
     #[error("job refused: {0}")]
     Refused(String),
@@ -86,6 +89,13 @@ pub fn host_name() -> String {
 /// that job is carried on instead of submitting a new one.
 pub fn train_local(spec_path: &Path, opts: LocalOptions) -> Result<JobStatus, LocalError> {
     let job = Job::load(spec_path)?;
+    for g in crate::datagen::ensure_data(&job).map_err(LocalError::Generate)? {
+        if g.skipped {
+            tracing::info!(source = %g.source, dir = %g.dir.display(), "data.generate: already generated");
+        } else {
+            tracing::info!(source = %g.source, dir = %g.dir.display(), episodes = g.episodes, seconds = g.seconds, "data.generate: generated");
+        }
+    }
     let state_dir = opts
         .state_dir
         .clone()

@@ -9,7 +9,10 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+mod generate;
 mod job;
+
+pub use generate::GenerateSpec;
 pub use job::{parse_spec, world_fits, Job};
 
 use joyra_deploy::runtime::policy::RunSettings;
@@ -135,6 +138,9 @@ pub struct DataSpec {
     /// this is empty (the default), takes the statistics of all the sources.
     #[serde(default)]
     pub stats_from: Vec<String>,
+    /// Data the job generates before its first stage (`[[data.generate]]`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub generate: Vec<GenerateSpec>,
 }
 
 /// `[[data.sources]]`: one source.

@@ -21,6 +21,16 @@ refit_keyframes = true
 root = "data"
 sources = [{ name = "sim", dir = "sim" }]
 stats_from = ["sim"]
+[[data.generate]]
+source = "sim"
+tasks = ["cup"]
+episodes = 2
+seed = 10000
+setting = "easy"
+embodiments = ["g1_gripper"]
+wrist_cameras = true
+size = 16
+dart_noise = 0.0
 [[stages]]
 loss = "nll_flow"
 steps = 2

@@ -212,6 +212,16 @@ impl Job {
                 ));
             }
         }
+        for (i, g) in spec.data.generate.iter().enumerate() {
+            let Some(p) = sources.iter().find(|p| p.name == g.source) else {
+                return Err(bad(
+                    format!("data.generate[{i}].source"),
+                    format!("unknown source {:?}; not in data.sources", g.source),
+                ));
+            };
+            g.options(&p.dir)
+                .map_err(|e| bad(format!("data.generate[{i}]"), e))?;
+        }
         if !spec.data.stats_from.is_empty() {
             for p in &mut sources {
                 p.stats = spec.data.stats_from.contains(&p.name);

@@ -4,7 +4,7 @@
 //!
 //! It must not hold logic of its own beyond parsing and printing.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
@@ -626,11 +626,44 @@ pub struct PolicyInitArgs {
     /// Init seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// The untrained baseline of this policy export: its model config (add-ons included,
+    /// nothing fitted) and run settings, in place of `--config`.
+    #[arg(long, conflicts_with = "config")]
+    pub like: Option<PathBuf>,
+}
+
+/// Reads `file` of the policy export `dir` as JSON.
+fn read_export_json<T: serde::de::DeserializeOwned>(dir: &Path, file: &str) -> Result<T, CliError> {
+    let path = dir.join(file);
+    let text = std::fs::read_to_string(&path).map_err(|e| CliError::Arg {
+        arg: "--like",
+        why: format!("cannot read {}: {e}", path.display()),
+    })?;
+    serde_json::from_str(&text).map_err(|e| CliError::Arg {
+        arg: "--like",
+        why: format!("{} is not a policy export's {file}: {e}", path.display()),
+    })
 }
 
 /// Runs `joyra policy init`.
 pub fn run_policy_init(args: &PolicyInitArgs) -> Result<String, CliError> {
     let key = joyra_checkpoint::signing::load_signing_key(&args.signing_key)?;
+    if let Some(like) = &args.like {
+        let cfg: joyra_model::config::ModelConfig = read_export_json(like, "model_config.json")?;
+        let settings: crate::runtime::policy::RunSettings =
+            read_export_json(like, "run_settings.json")?;
+        let d = crate::runtime::initial_policy_of(
+            &args.out,
+            &cfg,
+            &format!("init-{}-{}", cfg.name, args.seed),
+            args.seed,
+            &[Embodiment::G1Gripper, Embodiment::G1Dexterous],
+            &settings,
+            &key,
+        )?;
+        println!("{} {}", args.out.display(), d);
+        return Ok(d);
+    }
     let d = crate::runtime::initial_policy(
         &args.out,
         &args.config,

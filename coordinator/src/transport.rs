@@ -17,7 +17,10 @@ pub fn zenoh_config(settings: &ZenohSettings) -> Result<zenoh::Config, String> {
             );
         }
         let json = settings.to_json5();
-        return zenoh::Config::from_json5(&json).map_err(|e| format!("zenoh config {json}: {e}"));
+        let mut cfg =
+            zenoh::Config::from_json5(&json).map_err(|e| format!("zenoh config {json}: {e}"))?;
+        joyra_worker::collective::zenoh::set_throughput(&mut cfg)?;
+        return Ok(cfg);
     };
     let mut cfg = zenoh::Config::from_file(file)
         .map_err(|e| format!("--zenoh-config {}: {e}", file.display()))?;
@@ -45,6 +48,7 @@ pub fn zenoh_config(settings: &ZenohSettings) -> Result<zenoh::Config, String> {
     // each other's listeners and connect directly (on TLS too).
     set("scouting/gossip/enabled", settings.gossips().into())?;
     set("transport/link/tx/lease", settings.lease_ms.max(100).into())?;
+    joyra_worker::collective::zenoh::set_throughput(&mut cfg)?;
     let plain: Vec<&String> = settings
         .listen
         .iter()

@@ -37,13 +37,36 @@ const HEADER_BYTES: usize = 40;
 /// The piece index of a message sent whole by [`Link::send`].
 const WHOLE: u64 = u64::MAX;
 
-/// Pieces a rank may put ahead of the partner's pieces it has consumed, in one round.
-pub const WINDOW: usize = 4;
+/// Pieces a rank may put ahead of the partner's pieces it has consumed, in one round (2 MiB
+/// in flight at [`PIECE_LEN`]).
+pub const WINDOW: usize = 32;
 
-/// Elements per piece of a round (256 KiB; measured against 64 KiB–4 MiB and whole
-/// segments on loopback): big enough for the socket, small enough that applying piece `i`
-/// overlaps the transfer of the next and no message needs a large allocation.
-pub const PIECE_LEN: usize = 1 << 16;
+/// Elements per piece of a round: 64,000 bytes, so that a piece and its header fit one zenoh
+/// batch (at most 65,535 bytes). zenoh then never fragments it, and the receiver applies it
+/// straight from the link's receive buffer, with no reassembly copy. Measured between two
+/// simulated hosts (`tests/benches/hosts_busbw.sh`, W = 2): with [`THROUGHPUT`] and this
+/// window, 1.06 / 1.33 / 1.35 GB/s at 16 / 64 / 256 MiB against 0.59 / 0.55 / 0.71 for
+/// 256 KiB pieces, a window of 4 and zenoh's default queues (Gloo 1.17 / 1.40 / 1.40 in the
+/// same run).
+pub const PIECE_LEN: usize = 16_000;
+
+/// The zenoh settings the link needs for throughput, applied to every session it runs on
+/// ([`session_config`], and the processes' own sessions: `joyra_coordinator::transport`):
+/// 16 batches in the data priority's transmit queue (default 2: a blocking put waits for the
+/// socket after 128 KiB) and a 1 MiB receive buffer per link (default 64 KiB).
+pub const THROUGHPUT: [(&str, &str); 2] = [
+    ("transport/link/tx/queue/size/data", "16"),
+    ("transport/link/rx/buffer_size", "1048576"),
+];
+
+/// Sets [`THROUGHPUT`] on `c`.
+pub fn set_throughput(c: &mut Config) -> Result<(), String> {
+    for (k, v) in THROUGHPUT {
+        c.insert_json5(k, v)
+            .map_err(|e| format!("zenoh config {k} = {v}: {e}"))?;
+    }
+    Ok(())
+}
 
 fn err(op: impl Into<String>, e: impl fmt::Display) -> CollectiveError {
     CollectiveError::Transport {
@@ -86,6 +109,7 @@ pub fn session_config(
         "connect/retry",
         "{period_init_ms: 50, period_max_ms: 500, period_increase_factor: 2}".into(),
     )?;
+    set_throughput(&mut c).map_err(|e| err("config", e))?;
     Ok(c)
 }
 

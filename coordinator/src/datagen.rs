@@ -1,7 +1,9 @@
 //! Runs a job's `[[data.generate]]` entries ([`crate::spec::GenerateSpec`]) before its first
 //! stage. Each runs once: a marker file named by the entry's digest records that it finished,
 //! so a rerun (or a resumed job) skips it; an entry interrupted half-way left no marker and is
-//! generated again in full.
+//! generated again in full. Two jobs that share a data directory (run side by side) take
+//! turns on it: an exclusive lock on `<dir>/.joyra-generate.lock` (released by the OS if a
+//! process dies) is held while an entry's marker is checked and its data generated.
 
 use std::path::PathBuf;
 
@@ -40,6 +42,16 @@ pub fn ensure_data(job: &Job) -> Result<Vec<Generated>, String> {
                 g.source
             ));
         };
+        std::fs::create_dir_all(&dir)
+            .map_err(|e| format!("data.generate[{i}]: cannot create {}: {e}", dir.display()))?;
+        let lock_path = dir.join(".joyra-generate.lock");
+        let lock = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&lock_path)
+            .and_then(|f| f.lock().map(|()| f))
+            .map_err(|e| format!("data.generate[{i}]: cannot lock {}: {e}", lock_path.display()))?;
         let marker = g.marker(&dir);
         if marker.exists() {
             out.push(Generated {
@@ -72,6 +84,7 @@ pub fn ensure_data(job: &Job) -> Result<Vec<Generated>, String> {
             seconds: report.seconds,
             skipped: false,
         });
+        drop(lock);
     }
     Ok(out)
 }

@@ -283,9 +283,88 @@ fn validate(opts: &GenerateOptions) -> Result<Vec<&'static str>, DatagenError> {
     Ok(tasks)
 }
 
+/// One file's share of a [`GenerateReport`].
+struct FilePart {
+    episodes: usize,
+    frames: usize,
+    vqa_pairs: usize,
+    file: Option<PathBuf>,
+    expert_failures: Vec<(String, &'static str, u64)>,
+}
+
+/// The file of `task` and `setting` under `opts.out_dir` (a chosen set of embodiments is named
+/// apart, so that it can share a source directory with the full set, e.g. a target-robot
+/// post-training set).
+fn output_path(opts: &GenerateOptions, task: &str, setting: Setting) -> PathBuf {
+    let mut path = file_path(&opts.out_dir, opts.source, task, setting);
+    if !opts.embodiments.is_empty() {
+        let names: Vec<&str> = opts.embodiments.iter().map(|e| e.name()).collect();
+        path.set_extension("");
+        let stem = path.file_name().map(|n| n.to_string_lossy().into_owned());
+        path.set_file_name(format!(
+            "{}_{}.mcap",
+            stem.unwrap_or_default(),
+            names.join("_")
+        ));
+    }
+    path
+}
+
+/// Writes the episodes of one task and setting to their file.
+fn generate_file(
+    opts: &GenerateOptions,
+    task: &'static str,
+    setting: Setting,
+    bar: &indicatif::ProgressBar,
+) -> Result<FilePart, DatagenError> {
+    let path = output_path(opts, task, setting);
+    let mut part = FilePart {
+        episodes: 0,
+        frames: 0,
+        vqa_pairs: 0,
+        file: None,
+        expert_failures: Vec::new(),
+    };
+    // The file is created with its first episode: a source that cannot do a task (the human
+    // hand and the two-arm tasks) writes no file rather than an empty one, which the dataset
+    // index would rightly refuse as "not a joyra episode file".
+    let mut writer: Option<EpisodeWriter> = None;
+    for i in 0..opts.episodes {
+        let seed = opts.seed.wrapping_add(i as u64);
+        for g in generate_one(opts.source, task, setting, seed, opts)? {
+            if !g.expert_success {
+                part.expert_failures
+                    .push((task.to_string(), setting.name(), seed));
+                if opts.dart_noise_m > 0.0 {
+                    continue;
+                }
+            }
+            part.episodes += 1;
+            part.frames += g.episode.frames.len();
+            part.vqa_pairs += g.episode.vqa.len();
+            let w = match writer.as_mut() {
+                Some(w) => w,
+                None => writer.insert(EpisodeWriter::create(&path)?),
+            };
+            w.write_episode(&g.episode)?;
+        }
+        bar.inc(1);
+    }
+    if common::finish_or_remove(writer, &path)? {
+        tracing::debug!(file = %path.display(), "wrote");
+        part.file = Some(path);
+    } else {
+        tracing::debug!(task = %task, setting = setting.name(), "no episodes for this source");
+    }
+    Ok(part)
+}
+
 /// Generates `opts.episodes` episodes per task and setting of `opts.source` into
-/// `opts.out_dir`, showing progress, and returns what was written.
+/// `opts.out_dir`, showing progress, and returns what was written. The files (one per task
+/// and setting) are written in parallel on rayon's pool; each holds the same episodes in the
+/// same order whatever the thread count, and the report lists them in task, setting order.
 pub fn generate(opts: &GenerateOptions) -> Result<GenerateReport, DatagenError> {
+    use rayon::prelude::*;
     let tasks = validate(opts)?;
     std::fs::create_dir_all(&opts.out_dir).map_err(|source| DatagenError::Output {
         path: opts.out_dir.clone(),
@@ -294,6 +373,14 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateReport, DatagenError> 
     let total = (tasks.len() * opts.settings.len() * opts.episodes) as u64;
     let bar = common::progress_bar(total, opts.progress, opts.source.name());
     let start = Instant::now();
+    let files: Vec<(&'static str, Setting)> = tasks
+        .iter()
+        .flat_map(|&t| opts.settings.iter().map(move |&s| (t, s)))
+        .collect();
+    let parts = files
+        .par_iter()
+        .map(|&(task, setting)| generate_file(opts, task, setting, &bar))
+        .collect::<Result<Vec<_>, _>>()?;
     let mut report = GenerateReport {
         source: opts.source,
         episodes: 0,
@@ -303,54 +390,12 @@ pub fn generate(opts: &GenerateOptions) -> Result<GenerateReport, DatagenError> 
         expert_failures: Vec::new(),
         seconds: 0.0,
     };
-    for &task in &tasks {
-        for &setting in &opts.settings {
-            let mut path = file_path(&opts.out_dir, opts.source, task, setting);
-            if !opts.embodiments.is_empty() {
-                // A set of chosen embodiments is named apart, so that it can share a source
-                // directory with the full set (e.g. a target-robot post-training set).
-                let names: Vec<&str> = opts.embodiments.iter().map(|e| e.name()).collect();
-                path.set_extension("");
-                let stem = path.file_name().map(|n| n.to_string_lossy().into_owned());
-                path.set_file_name(format!(
-                    "{}_{}.mcap",
-                    stem.unwrap_or_default(),
-                    names.join("_")
-                ));
-            }
-            // The file is created with its first episode: a source that cannot do a task (the
-            // human hand and the two-arm tasks) writes no file rather than an empty one,
-            // which the dataset index would rightly refuse as "not a joyra episode file".
-            let mut writer: Option<EpisodeWriter> = None;
-            for i in 0..opts.episodes {
-                let seed = opts.seed.wrapping_add(i as u64);
-                for g in generate_one(opts.source, task, setting, seed, opts)? {
-                    if !g.expert_success {
-                        report
-                            .expert_failures
-                            .push((task.to_string(), setting.name(), seed));
-                        if opts.dart_noise_m > 0.0 {
-                            continue;
-                        }
-                    }
-                    report.episodes += 1;
-                    report.frames += g.episode.frames.len();
-                    report.vqa_pairs += g.episode.vqa.len();
-                    let w = match writer.as_mut() {
-                        Some(w) => w,
-                        None => writer.insert(EpisodeWriter::create(&path)?),
-                    };
-                    w.write_episode(&g.episode)?;
-                }
-                bar.inc(1);
-            }
-            if common::finish_or_remove(writer, &path)? {
-                tracing::debug!(file = %path.display(), "wrote");
-                report.files.push(path);
-            } else {
-                tracing::debug!(task = %task, setting = setting.name(), "no episodes for this source");
-            }
-        }
+    for p in parts {
+        report.episodes += p.episodes;
+        report.frames += p.frames;
+        report.vqa_pairs += p.vqa_pairs;
+        report.files.extend(p.file);
+        report.expert_failures.extend(p.expert_failures);
     }
     bar.finish_and_clear();
     report.seconds = start.elapsed().as_secs_f64();

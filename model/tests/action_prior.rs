@@ -96,3 +96,22 @@ fn a_config_with_the_prior_refuses_an_example_without_it() {
     cfg.readouts.action_prior.m_per_step = Some(0.0);
     assert!(cfg.validate().is_err());
 }
+
+#[test]
+fn with_the_flow_off_the_chunk_is_the_prior_alone() {
+    let cfg = ModelConfig::tiny();
+    let mut vla = Vla::new(cfg.clone(), 7).expect("tiny config is valid");
+    let mut ex = common::example(&cfg, 3, 0);
+    let mask = ex.action_mask.clone();
+    let p = prior(&cfg, 0.4);
+    ex.action_prior = p.clone();
+    vla.set_flow_off(true);
+    let off = vla.infer(&ex, 2, common::EOS, 9).unwrap().actions;
+    for i in 0..cfg.chunk_len() {
+        let want = if mask[i] > 0.0 { p[i] } else { 0.0 };
+        assert_eq!(off[i], want, "element {i}");
+    }
+    vla.set_flow_off(false);
+    let on = vla.infer(&ex, 2, common::EOS, 9).unwrap().actions;
+    assert_ne!(on, off, "the flow's own chunk is not zero");
+}

@@ -178,6 +178,11 @@ impl Vla {
         // LayerNorm once per chunk, AdaLN's modulation in the cheaper exact form.
         self.expert_run.prepare(&self.expert, &ze_host, None);
         for k in 0..steps {
+            // With the flow off every velocity is zeroed, so the chunk stays at 0: only the
+            // last step runs, for the keypose head's reading of the expert's state row.
+            if self.flow_off && k + 1 < steps {
+                continue;
+            }
             let tau = k as f32 * dtau;
             self.expert_run.velocity(
                 self.tape.backend(),

@@ -119,6 +119,8 @@ pub fn eval_options(job: &Job, opts: &JobEndOptions) -> Result<Option<EvalOption
     eo.replan_every = opts.replan_every.map(|r| r.max(1));
     eo.jobs = opts.jobs.max(1);
     eo.progress = true;
+    // The results record the command that asked for the evaluation: the job's own.
+    eo.command = Some(joyra_deploy::runtime::cli::command_line());
     Ok(Some(eo))
 }
 

@@ -51,7 +51,12 @@ pub fn ensure_data(job: &Job) -> Result<Vec<Generated>, String> {
             .write(true)
             .open(&lock_path)
             .and_then(|f| f.lock().map(|()| f))
-            .map_err(|e| format!("data.generate[{i}]: cannot lock {}: {e}", lock_path.display()))?;
+            .map_err(|e| {
+                format!(
+                    "data.generate[{i}]: cannot lock {}: {e}",
+                    lock_path.display()
+                )
+            })?;
         let marker = g.marker(&dir);
         if marker.exists() {
             out.push(Generated {

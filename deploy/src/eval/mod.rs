@@ -8,6 +8,7 @@
 //! deterministic results (latency goes to a separate summary).
 
 pub mod diagnostics;
+pub mod interval;
 pub mod keypose_oracle;
 pub mod report;
 pub mod tables;

@@ -110,12 +110,12 @@ pub fn markdown_table(r: &EvalResults) -> String {
     let (mut ks, mut ns) = (0, 0);
     for t in &r.tasks {
         let k = t.trials.iter().filter(|x| x.success).count();
-        let (lo, hi) = super::tables::wilson(k, t.trials.len());
+        let (lo, hi) = super::interval::wilson(k, t.trials.len());
         ks += k;
         ns += t.trials.len();
         s.push_str(&format!(" {:.0}–{:.0} |", 100.0 * lo, 100.0 * hi));
     }
-    let (lo, hi) = super::tables::wilson(ks, ns);
+    let (lo, hi) = super::interval::wilson(ks, ns);
     s.push_str(&format!(
         " {:.0}–{:.0} |\n| Score (%) |",
         100.0 * lo,

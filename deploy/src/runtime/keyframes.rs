@@ -14,7 +14,7 @@ use joyra_model::tokens::{resize_to_chw, ImageInput};
 use joyra_model::vla::Vla;
 
 use super::episode::PolicyObservation;
-use super::policy::PolicyError;
+use super::policy_error::PolicyError;
 use super::waypoint_phase::WaypointPhase;
 
 /// What a policy's hand-written parts do around the model's inference.

@@ -26,6 +26,7 @@ pub mod episode;
 pub mod keyframes;
 pub mod notice;
 pub mod policy;
+pub mod policy_error;
 pub mod robot;
 pub mod waypoint_phase;
 

@@ -6,7 +6,6 @@
 mod common;
 use common::*;
 
-
 /// The moving average of the weights (`ema_decay`): committed beside the moments, resumed bit
 /// for bit, distinct from the raw weights, and what a policy export takes by default
 /// (`ExportWeights::Raw` takes the raw ones).

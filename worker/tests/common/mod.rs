@@ -181,8 +181,6 @@ pub fn params(ckpt: &Path) -> Vec<(String, Vec<u32>)> {
     out
 }
 
-
-
 /// A one-step stage 1 (a job's first stage is the one that starts from `init_from`) on `sim`
 /// alone, from checkpoint `init`, at learning rate 0 and no weight decay: its weights end as they
 /// began, so what it changes is what loading and fitting did.

@@ -371,15 +371,7 @@ fn a_checkpoint_without_a_keyframes_readout_gains_one_when_fine_tuned() {
         .all(|(n, _)| !n.starts_with("expert.keyframe_ridge")));
     // Sixteen episodes, so sixteen first frames to fit on.
     let sim16 = t.path().join("sim16");
-    let mut o = GenerateOptions::new(Source::Sim, sim16.clone());
-    o.seed = 5;
-    o.wrist_cameras = true;
-    o.tasks = vec!["mouse".into()];
-    o.episodes = 16;
-    o.settings = vec![Setting::Easy];
-    o.image_size = 16;
-    o.progress = false;
-    generate(&o).expect("generate data");
+    mouse_episodes(Source::Sim, &sim16, 5, 16);
     let mut tuned = fine_tuned(&t.path().join("ckpt-tuned"), &sim16, &a);
     with(&mut tuned, Some(16));
     let b = run(&order(tuned, &t.path().join("run-tuned"), None), None)

@@ -33,19 +33,24 @@ pub fn data_dir() -> &'static Path {
         let t = tempfile::tempdir().expect("temp dir");
         let root = t.path().join("data");
         for (source, name) in SOURCES {
-            let mut o = GenerateOptions::new(source, root.join(name));
-            o.seed = 3;
-            o.wrist_cameras = true;
-            o.tasks = vec!["mouse".into()];
-            o.episodes = 1;
-            o.settings = vec![Setting::Easy];
-            o.image_size = 16;
-            o.progress = false;
-            generate(&o).expect("generate data");
+            mouse_episodes(source, &root.join(name), 3, 1);
         }
         (t, root)
     });
     p
+}
+
+/// Generates `episodes` Easy mouse episodes of `source` at 16×16 with wrist cameras into `dir`.
+pub fn mouse_episodes(source: Source, dir: &Path, seed: u64, episodes: usize) {
+    let mut o = GenerateOptions::new(source, dir.to_path_buf());
+    o.seed = seed;
+    o.wrist_cameras = true;
+    o.tasks = vec!["mouse".into()];
+    o.episodes = episodes;
+    o.settings = vec![Setting::Easy];
+    o.image_size = 16;
+    o.progress = false;
+    generate(&o).expect("generate data");
 }
 
 pub fn plan(stage: u8, steps: u64, every: u64, ckpt: &Path) -> StagePlan {

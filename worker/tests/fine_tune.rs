@@ -431,11 +431,10 @@ fn a_checkpoint_without_a_keyframes_readout_gains_one_when_fine_tuned() {
     // A read-out of the same shape is the checkpoint's unless the job asks to fit it again
     // (`refit_keyframes`, for labels that changed): fitted on another 16 scenes' first frames,
     // it differs from the loaded one, and the rest is kept either way.
-    o.out_dir = t.path().join("sim16b");
-    o.seed = 21;
-    generate(&o).expect("generate other data");
+    let sim16b = t.path().join("sim16b");
+    mouse_episodes(Source::Sim, &sim16b, 21, 16);
     let same = |dir: &str, refit_keyframes: bool| {
-        let mut p = fine_tuned(&t.path().join(dir), &o.out_dir, &c);
+        let mut p = fine_tuned(&t.path().join(dir), &sim16b, &c);
         with(&mut p, Some(16));
         waypoints(&mut p);
         if refit_keyframes {

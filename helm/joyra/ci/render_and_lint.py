@@ -10,7 +10,7 @@ router), and exits non-zero, naming the configuration, file and problem, on any 
 of severity warning or worse, any schema violation, a missing manifest, a container without
 the hardening the chart promises, or an embedded job spec that `joyra job validate` refuses.
 The defaults' job spec must equal examples/cluster.toml (so that example schedules on them).
-`joyra` is $JOYRA_BIN, else target/release/joyra, else `joyra` on PATH (CI builds it first).
+`joyra` is $JOYRA_BIN, else $CARGO_TARGET_DIR (or target)/release/joyra, else `joyra` on PATH (CI builds it first).
 
     python3 helm/joyra/ci/render_and_lint.py --emit-json VALUES.json [--name N --namespace NS]
 prints the manifests rendered with those values as one JSON list and checks nothing
@@ -58,7 +58,8 @@ def manifests(rendered: dict) -> list:
 
 
 def joyra_bin() -> str | None:
-    for cand in (os.environ.get("JOYRA_BIN"), str(REPO / "target" / "release" / "joyra")):
+    target = pathlib.Path(os.environ.get("CARGO_TARGET_DIR") or REPO / "target")
+    for cand in (os.environ.get("JOYRA_BIN"), str(target / "release" / "joyra")):
         if cand and pathlib.Path(cand).is_file():
             return cand
     return shutil.which("joyra")

@@ -183,8 +183,21 @@ fn without_a_certificate_nothing_answers_and_with_one_users_do_only_their_own() 
         "{log}"
     );
     // A worker starved of CPU may be lost and join again; the two of them stay the only ones.
-    let joined = log.matches("worker joined").count();
-    assert_eq!(joined - log.matches("worker lost").count(), 2, "{log}");
+    let joined: Vec<&str> = log
+        .lines()
+        .filter(|l| l.contains("worker joined"))
+        .collect();
+    assert!(
+        joined
+            .iter()
+            .all(|l| l.contains("w0 ") || l.contains("w1 ")),
+        "{log}"
+    );
+    assert_eq!(
+        joined.len() - log.matches("worker lost").count(),
+        2,
+        "{log}"
+    );
     let st = joyra_deploy::runtime::robot::query_status_in(
         Some(&w.tls.as_ref().expect("tls").join("root.json5")),
         &w.ns,

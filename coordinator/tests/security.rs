@@ -194,8 +194,8 @@ fn without_a_certificate_nothing_answers_and_with_one_users_do_only_their_own() 
         "{log}"
     );
     assert_eq!(
-        joined.len() - log.matches("worker lost").count(),
-        2,
+        joined.len(),
+        2 + log.matches("worker lost").count(),
         "{log}"
     );
     let st = joyra_deploy::runtime::robot::query_status_in(

@@ -292,7 +292,9 @@ fn fit_one(
         .collect();
     let y = Mat::<f64>::from_fn(n, dim, |r, j| label(rows[r], j) - y_mean[j]);
     // The Gram matrix in blocks of rows, a progress line after each: on 12,000 frames it
-    // takes minutes, and the coordinator takes a silent worker for a stuck one.
+    // takes minutes, and the coordinator takes a silent worker for a stuck one. faer splits
+    // each block over rayon's threads by output tiles, never along the sum, so the bits do
+    // not depend on the thread count (`gram_bits_do_not_depend_on_threads`).
     let mut gram = Mat::<f64>::zeros(n, n);
     let blocks = n.div_ceil(GRAM_BLOCK);
     for (i, at) in (0..n).step_by(GRAM_BLOCK).enumerate() {
@@ -303,7 +305,7 @@ fn fit_one(
             xc.as_ref().subrows(at, len),
             xc.transpose(),
             1.0,
-            Par::Seq,
+            Par::rayon(0),
         );
         if blocks > 1 {
             progress(format!(
@@ -403,7 +405,7 @@ fn fit_one(
         xc.transpose(),
         alpha.as_ref(),
         1.0,
-        Par::Seq,
+        Par::rayon(0),
     );
     let b: Vec<f32> = (0..dim)
         .map(|j| (y_mean[j] - (0..p).map(|i| x_mean[i] * w[(i, j)]).sum::<f64>()) as f32)
@@ -438,6 +440,37 @@ fn solve(g: &Mat<f64>, lambda: f64, y: &Mat<f64>) -> Option<Mat<f64>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The Gram product on rayon's threads gives the same bits as on one (the fit, and so a
+    /// policy's digest, must not depend on how many cores ran it).
+    #[test]
+    fn gram_bits_do_not_depend_on_threads() {
+        let (n, p) = (300, 2000);
+        let x = Mat::<f64>::from_fn(n, p, |i, j| ((i * 31 + j * 17) % 101) as f64 / 7.0 - 6.0);
+        let gram = |par: Par| {
+            let mut g = Mat::<f64>::zeros(n, n);
+            matmul(
+                g.as_mut(),
+                Accum::Replace,
+                x.as_ref(),
+                x.transpose(),
+                1.0,
+                par,
+            );
+            g
+        };
+        let seq = gram(Par::Seq);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        let par = pool.install(|| gram(Par::rayon(0)));
+        for i in 0..n {
+            for j in 0..n {
+                assert_eq!(seq[(i, j)].to_bits(), par[(i, j)].to_bits(), "({i}, {j})");
+            }
+        }
+    }
 
     /// Each output chooses its own λ: one an exact linear function of the inputs takes a small
     /// one, one of pure noise the largest (the mean is its best guess), and a fit with both

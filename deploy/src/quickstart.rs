@@ -462,7 +462,9 @@ pub fn run(
         replan_every: Some(results.replan_every),
         noise_scale: Some(results.noise_scale),
         ensemble: results.ensemble,
-        episodes: Some(1),
+        // Episodes of 60 ticks until told to stop: the quickstart stops it once the robot
+        // reports the promoted policy running (or a refusal), not after a fixed time.
+        episodes: None,
         max_ticks: Some(60),
         realtime: true,
         cache_dir: out.join("robot-cache"),
@@ -470,7 +472,10 @@ pub fn run(
     let stop = Arc::new(AtomicBool::new(false));
     let robot_thread = std::thread::Builder::new()
         .name("robot-runtime".into())
-        .spawn(move || robot::run_robot(&robot_opts, stop))
+        .spawn({
+            let stop = stop.clone();
+            move || robot::run_robot(&robot_opts, stop)
+        })
         .map_err(step("start robot runtime"))?;
     let gate = Gate {
         min_success: 0.0,
@@ -488,8 +493,18 @@ pub fn run(
         verdict,
     )
     .map_err(step("promote"))?;
-    // Give the runtime a moment to come up, then tell it.
-    std::thread::sleep(std::time::Duration::from_millis(800));
+    let expected = Policy::load(&policy_dir, &pk)
+        .map_err(step("check robot"))?
+        .digest()
+        .to_string();
+    // Tell the runtime once it answers on its status key (it has loaded its first policy).
+    let stop_robot = || stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let ready = wait_for_robot(&opts.robot_endpoint, &|_| true);
+    if let Err(e) = ready {
+        stop_robot();
+        let _ = robot_thread.join();
+        return Err(step("start robot runtime")(e));
+    }
     if record.is_some() {
         let bytes = std::fs::read(policy_dir.join(joyra_checkpoint::policy::POLICY_MANIFEST_FILE))
             .map_err(step("notify robot"))?;
@@ -506,16 +521,23 @@ pub fn run(
             zenoh_config: None,
             signing_key: sk.clone(),
         };
-        robot::send_notice(&link, &notice).map_err(step("notify robot"))?;
+        let sent = robot::send_notice(&link, &notice).and_then(|()| {
+            wait_for_robot(&opts.robot_endpoint, &|st| {
+                st.digest == expected || !st.refusals.is_empty()
+            })
+            .map(|_| ())
+        });
+        if let Err(e) = sent {
+            stop_robot();
+            let _ = robot_thread.join();
+            return Err(step("notify robot")(e));
+        }
     }
+    stop_robot();
     let robot_report = robot_thread
         .join()
         .map_err(|_| step("robot runtime")("panicked"))?
         .map_err(step("robot runtime"))?;
-    let expected = Policy::load(&policy_dir, &pk)
-        .map_err(step("check robot"))?
-        .digest()
-        .to_string();
     if decision.passed && robot_report.digest != expected && policy_dir != baseline {
         return Err(step("check robot")(format!(
             "the robot runs {} after the promotion of {expected}",
@@ -555,6 +577,32 @@ fn checkpoint_config(ck: &Path) -> Option<ModelConfig> {
 }
 
 /// Writes `baselines.md`: the policy beside the untrained policy and the scripted expert on
+
+/// Polls the local robot's status (`g1-local`) until `done` holds for it, for at most
+/// [`ROBOT_WAIT`]: the robot answers once it runs its first policy, and a promotion shows as
+/// the new digest (or a refusal). Errors say what it last answered.
+fn wait_for_robot(
+    endpoint: &str,
+    done: &dyn Fn(&robot::RobotStatus) -> bool,
+) -> Result<robot::RobotStatus, String> {
+    let start = std::time::Instant::now();
+    let mut last = String::from("no answer");
+    while start.elapsed() < ROBOT_WAIT {
+        match robot::query_status("g1-local", endpoint) {
+            Ok(st) if done(&st) => return Ok(st),
+            Ok(st) => last = format!("running {} after {} ticks", st.digest, st.ticks),
+            Err(e) => last = e,
+        }
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+    Err(format!(
+        "the local robot did not get there in {} s: {last}",
+        ROBOT_WAIT.as_secs()
+    ))
+}
+
+/// How long the quickstart waits for its local robot to come up, and then to swap.
+const ROBOT_WAIT: std::time::Duration = std::time::Duration::from_secs(60);
 /// the same test seeds, with Wilson intervals.
 fn write_baselines(
     report_dir: &Path,

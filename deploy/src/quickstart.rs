@@ -576,8 +576,6 @@ fn checkpoint_config(ck: &Path) -> Option<ModelConfig> {
     serde_json::from_value(loaded.manifest().model_config.clone()).ok()
 }
 
-/// Writes `baselines.md`: the policy beside the untrained policy and the scripted expert on
-
 /// Polls the local robot's status (`g1-local`) until `done` holds for it, for at most
 /// [`ROBOT_WAIT`]: the robot answers once it runs its first policy, and a promotion shows as
 /// the new digest (or a refusal). Errors say what it last answered.
@@ -603,6 +601,8 @@ fn wait_for_robot(
 
 /// How long the quickstart waits for its local robot to come up, and then to swap.
 const ROBOT_WAIT: std::time::Duration = std::time::Duration::from_secs(60);
+
+/// Writes `baselines.md`: the policy beside the untrained policy and the scripted expert on
 /// the same test seeds, with Wilson intervals.
 fn write_baselines(
     report_dir: &Path,

@@ -405,7 +405,8 @@ fn fit_one(
         xc.transpose(),
         alpha.as_ref(),
         1.0,
-        Par::rayon(0),
+        // One thread: cheap (dim columns), and the test covers only the Gram product's bits.
+        Par::Seq,
     );
     let b: Vec<f32> = (0..dim)
         .map(|j| (y_mean[j] - (0..p).map(|i| x_mean[i] * w[(i, j)]).sum::<f64>()) as f32)
